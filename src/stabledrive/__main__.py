@@ -1,0 +1,5 @@
+import sys
+
+from stabledrive.cli import main
+
+sys.exit(main())

@@ -1,0 +1,52 @@
+"""The ``stabledrive`` console script: one entry point, a subcommand per job.
+
+Each subcommand group lives in its own module of this package and exposes
+``register(subparsers)``; the parser sets ``func`` to the handler. Handlers return an exit code.
+Errors that are the user's (bad input, missing files) print one line and exit with 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: Subcommand modules, in the order ``--help`` lists them.
+COMMAND_MODULES = ("data", "eval", "train", "ckpt", "reproduce", "cost")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="stabledrive",
+        description="StableDrive long-horizon planning on nuScenes: data conversion, training "
+                    "(SMM, MSTS, train-retire, fixed midpoint), the MomAD 6 s evaluation "
+                    "protocol, LT-nuScenes curation and inference cost.",
+    )
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(f"stabledrive.cli.{name}")
+        except ModuleNotFoundError as error:
+            if error.name == f"stabledrive.cli.{name}":
+                continue  # a subcommand that is not part of this build
+            raise
+        module.register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError, KeyError) as error:
+        message = error.args[0] if isinstance(error, KeyError) and error.args else error
+        print(f"stabledrive {args.command}: error: {message}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,126 @@
+"""``stabledrive data build|info|lt-curate``: convert nuScenes tables, describe a cache."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stabledrive.config import DataConfig, StableDriveConfig, get_preset, with_overrides
+from stabledrive.data.cache import PlanningCache, build_cache
+from stabledrive.data.nuscenes import dataroot_from_env
+
+COMMAND_NAMES = ("right", "left", "straight")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    data = subparsers.add_parser("data", help="convert nuScenes into a planning cache; inspect it",
+                                 description="Convert nuScenes tables into the planning cache, "
+                                             "describe a cache, curate LT-nuScenes.")
+    sub = data.add_subparsers(dest="data_command", metavar="DATA_COMMAND", required=True)
+
+    build = sub.add_parser(
+        "build", help="convert a nuScenes dataroot into a planning cache",
+        description="Read the official nuScenes tables through nuscenes-devkit and write the "
+                    "6 s planning records (SPEC §2) of every keyframe into CACHE "
+                    "(manifest.json + samples.npz). An existing cache with the same settings "
+                    "is kept; with other settings it is an error unless --force.")
+    build.add_argument("--dataroot", type=Path, default=None,
+                       help="nuScenes dataroot (default: $STABLEDRIVE_DATAROOT, else the bundled "
+                            "../shared/data/nuscenes-mini-kf)")
+    build.add_argument("--version", default="v1.0-mini", help="nuScenes version (v1.0-mini, "
+                       "v1.0-trainval)")
+    build.add_argument("--out", type=Path, required=True, help="cache directory to write")
+    build.add_argument("--preset", default="mini-cpu", help="config preset for data settings")
+    build.add_argument("--set", dest="overrides", action="append", default=[],
+                       metavar="data.FIELD=VALUE", help="override a data setting (repeatable)")
+    build.add_argument("--force", action="store_true", help="replace a cache with other settings")
+    build.set_defaults(func=run_build)
+
+    info = sub.add_parser("info", help="describe a planning cache",
+                          description="Samples per split and scene, samples with a complete "
+                                      "12-step future, command counts, agents per sample and "
+                                      "history availability.")
+    info.add_argument("--cache", type=Path, required=True)
+    info.add_argument("--json", action="store_true", help="print JSON instead of tables")
+    info.set_defaults(func=run_info)
+
+    try:
+        from stabledrive.cli.data_lt import add_lt_parser
+    except ModuleNotFoundError:  # pragma: no cover - part of every release
+        return
+    add_lt_parser(sub)
+
+
+def resolve_config(preset: str, overrides: list[str]) -> StableDriveConfig:
+    return with_overrides(get_preset(preset), overrides)
+
+
+def run_build(args: argparse.Namespace) -> int:
+    cfg = resolve_config(args.preset, args.overrides).data
+    dataroot = args.dataroot or dataroot_from_env()
+    print(f"data build: dataroot {dataroot} ({args.version}) -> cache {args.out.resolve()}")
+    out = build_cache(dataroot, args.version, args.out, cfg, force=args.force)
+    manifest = json.loads((out / "manifest.json").read_text())
+    print(f"data build: {manifest['num_samples']} samples, {manifest['num_agents']} agents, "
+          f"{manifest['num_future_boxes']} future boxes in {len(manifest['scenes'])} scenes "
+          f"(key {manifest['cache_key']}, {manifest['build_seconds']} s)")
+    return 0
+
+
+def cache_summary(cache: PlanningCache) -> dict[str, Any]:
+    """Per split and scene: samples, complete futures, commands, agents, history."""
+    a = cache.arrays
+    complete = a["ego_future_mask"].all(axis=1)
+    agents = a["agent_counts"]
+    history = a["ego_history_mask"].sum(axis=1)
+
+    def describe(idx: np.ndarray) -> dict[str, Any]:
+        command_counts = np.bincount(a["command"][idx[complete[idx]]].astype(np.int64),
+                                     minlength=3)
+        return {
+            "samples": int(len(idx)),
+            "complete_future": int(complete[idx].sum()),
+            "commands_complete_future": dict(zip(COMMAND_NAMES, map(int, command_counts))),
+            "agents_per_sample_mean": float(agents[idx].mean()) if len(idx) else 0.0,
+            "agents_per_sample_max": int(agents[idx].max()) if len(idx) else 0,
+            "full_history": int((history[idx] == a["ego_history_mask"].shape[1]).sum()),
+            "no_history": int((history[idx] == 0).sum()),
+            "polylines_per_sample_mean": float(a["map_counts"][idx].mean()) if len(idx) else 0.0,
+        }
+
+    splits = {"all": describe(np.arange(cache.num_samples))}
+    for split in cache.manifest["splits"]:
+        splits[split] = describe(cache.split_indices(split))
+    scenes = {name: describe(cache.scene_indices([name])) for name in cache.manifest["scenes"]}
+    return {"cache": str(cache.root), "cache_key": cache.manifest["cache_key"],
+            "version": cache.manifest["version"], "splits": splits, "scenes": scenes,
+            "scenes_with_map": cache.manifest["scenes_with_map"]}
+
+
+def run_info(args: argparse.Namespace) -> int:
+    summary = cache_summary(PlanningCache.open(args.cache))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(f"cache {summary['cache']} (key {summary['cache_key']}, {summary['version']})")
+    header = ("name", "samples", "6s-future", "right", "left", "straight", "agents/sample",
+              "full-history", "no-history")
+    for title, rows in (("splits", summary["splits"]), ("scenes", summary["scenes"])):
+        print(f"\n{title}:")
+        print(" | ".join(header))
+        for name, row in rows.items():
+            c = row["commands_complete_future"]
+            print(" | ".join(str(v) for v in (
+                name, row["samples"], row["complete_future"], c["right"], c["left"],
+                c["straight"], f"{row['agents_per_sample_mean']:.1f}", row["full_history"],
+                row["no_history"])))
+    print(f"\nscenes with a map: {len(summary['scenes_with_map'])}/{len(summary['scenes'])}")
+    return 0
+
+
+def data_config_of(args: argparse.Namespace) -> DataConfig:
+    return resolve_config(args.preset, args.overrides).data

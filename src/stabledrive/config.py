@@ -1,0 +1,395 @@
+"""Every configuration dataclass of stabledrive, and the named presets.
+
+Each module receives its own sub-config (``SceneEncoder(cfg.model)``), never the root. Configs
+are frozen; cross-field checks live in ``__post_init__`` and name both fields. ``to_dict`` /
+``from_dict`` give the JSON form saved beside every checkpoint and report; ``with_overrides``
+applies typed ``section.field=value`` overrides from the command line and refuses unknown keys.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+from dataclasses import dataclass, field, fields, is_dataclass
+from typing import Any, TypeVar, get_type_hints
+
+T = TypeVar("T")
+
+
+def _check_positive(obj: Any, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if not value > 0:
+            raise ValueError(f"{type(obj).__name__}.{name} must be > 0 (got {value})")
+
+
+class MemoryKind(str, enum.Enum):
+    """Which cross-cycle memory a planner uses."""
+
+    NONE = "none"  # no memory: the base planner
+    SMM = "smm"  # Selective Momentum Memory (paper Eq. 2-6)
+    MOMENTUM = "momentum"  # MomAD-style momentum (paper Eq. 1), trained weights
+
+
+class NormStyle(str, enum.Enum):
+    """Where LayerNorm sits in the scene-interaction blocks."""
+
+    PRE = "pre"
+    POST = "post"
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """How nuScenes samples become planning records (SPEC §2).
+
+    Attributes:
+        horizon_steps: future keyframes T (12 at 0.5 s = 6 s).
+        history_steps: past keyframes Hh of ego and agent history (4 at 0.5 s = 2 s).
+        step_s: nominal keyframe spacing [s].
+        max_continuity_gap_s: a sample continues the previous one iff same scene and
+            0 < dt <= this [s].
+        command_threshold_m: |x| of the last future position beyond which the command is
+            right (x >= t) or left (x <= -t) [m].
+        map_chunk_length_m: polylines are cut into chunks of this arc length [m].
+        map_points_per_polyline: each chunk is resampled to this many points N.
+        map_radius_m: chunks whose nearest point is farther from the ego are dropped [m].
+        max_cached_polylines: at most this many nearest chunks are stored per sample.
+    """
+
+    horizon_steps: int = 12
+    history_steps: int = 4
+    step_s: float = 0.5
+    max_continuity_gap_s: float = 1.0
+    command_threshold_m: float = 2.0
+    map_chunk_length_m: float = 20.0
+    map_points_per_polyline: int = 10
+    map_radius_m: float = 60.0
+    max_cached_polylines: int = 64
+
+    def __post_init__(self) -> None:
+        _check_positive(self, "horizon_steps", "history_steps", "step_s", "max_continuity_gap_s",
+                        "map_chunk_length_m", "map_radius_m", "max_cached_polylines")
+        if self.map_points_per_polyline < 2:
+            raise ValueError("DataConfig.map_points_per_polyline must be >= 2 "
+                             f"(got {self.map_points_per_polyline})")
+        if self.max_continuity_gap_s < self.step_s:
+            raise ValueError(
+                f"DataConfig.max_continuity_gap_s ({self.max_continuity_gap_s}) must be >= "
+                f"DataConfig.step_s ({self.step_s}), or no two keyframes are ever continuous")
+
+
+@dataclass(frozen=True)
+class MambaConfig:
+    """Shape of a Mamba selective state-space block (names follow ``mamba_ssm.Mamba``)."""
+
+    d_state: int = 16
+    d_conv: int = 4
+    expand: int = 2
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The deployable planner (SPEC §3).
+
+    Attributes:
+        d_model: channel width D.
+        num_heads: attention heads in the scene-interaction blocks.
+        num_blocks: scene-interaction blocks.
+        ffn_ratio: FFN hidden width / d_model.
+        norm: pre- or post-norm blocks.
+        dropout: dropout in attention/FFN (0 for deterministic small runs).
+        num_commands: C (3: right, left, straight).
+        num_modes: K plan modes per command.
+        horizon_steps: T.
+        history_steps: Hh ego/agent history steps the encoder reads.
+        max_agents: nearest agents kept as keys.
+        max_polylines: nearest polylines kept as keys.
+        map_points_per_polyline: points per polyline (must match the data cache).
+        num_agent_categories: size of the agent category vocabulary.
+        agent_modes: forecast modes of the agent motion head.
+        memory: which cross-cycle memory the planner uses.
+        history_frames: n cached cycles the memory reads (1, 2 or 4).
+        memory_alpha_init: initial value of the learned SMM residual scale alpha_mem.
+        mamba: the SMM Mamba block shape.
+        ego_length_m, ego_width_m, ego_inflation: the swept ego box of collision-aware
+            rescoring (4.08 x 1.73 m inflated by 1.1).
+        rescoring_confidence: forecast agents at or above this confidence are obstacles.
+    """
+
+    d_model: int = 256
+    num_heads: int = 8
+    num_blocks: int = 3
+    ffn_ratio: int = 4
+    norm: NormStyle = NormStyle.PRE
+    dropout: float = 0.0
+    num_commands: int = 3
+    num_modes: int = 6
+    horizon_steps: int = 12
+    history_steps: int = 4
+    max_agents: int = 50
+    max_polylines: int = 10
+    map_points_per_polyline: int = 10
+    num_agent_categories: int = 24
+    agent_modes: int = 6
+    memory: MemoryKind = MemoryKind.SMM
+    history_frames: int = 1
+    memory_alpha_init: float = 1e-3
+    mamba: MambaConfig = field(default_factory=MambaConfig)
+    ego_length_m: float = 4.08
+    ego_width_m: float = 1.73
+    ego_inflation: float = 1.1
+    rescoring_confidence: float = 0.5
+
+    def __post_init__(self) -> None:
+        _check_positive(self, "d_model", "num_heads", "num_blocks", "num_commands", "num_modes",
+                        "horizon_steps", "max_agents", "max_polylines", "agent_modes")
+        if self.d_model % self.num_heads:
+            raise ValueError(f"ModelConfig.d_model ({self.d_model}) must be divisible by "
+                             f"ModelConfig.num_heads ({self.num_heads})")
+        if self.history_frames not in (1, 2, 4):
+            raise ValueError(f"ModelConfig.history_frames must be 1, 2 or 4 "
+                             f"(got {self.history_frames})")
+        if self.memory == MemoryKind.NONE and self.history_frames != 1:
+            raise ValueError("ModelConfig.history_frames > 1 needs ModelConfig.memory != 'none'")
+
+
+@dataclass(frozen=True)
+class ScaffoldConfig:
+    """The training-only Motion-Stage Training Scaffold (paper Algorithm 1)."""
+
+    d_model: int = 256
+    num_phases: int = 4
+    mamba: MambaConfig = field(default_factory=MambaConfig)
+    step_s: float = 0.5
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Loss weights and motion-stage thresholds (SPEC §4)."""
+
+    cls_weight: float = 0.5
+    focal_gamma: float = 2.0
+    focal_alpha: float = 0.25
+    reg_weight: float = 1.0
+    agent_reg_weight: float = 0.2
+    agent_cls_weight: float = 0.2
+    phase_weight: float = 0.05
+    far_weight: float = 0.10
+    far_first_step: int = 8  # 1-based: steps 8..12
+    long_weight: float = 0.10
+    long_y_weight: float = 0.5
+    long_vy_weight: float = 0.3
+    long_ay_weight: float = 0.2
+    stationary_speed_mps: float = 0.5
+    accel_threshold_mps2: float = 0.5
+    step_s: float = 0.5
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """AdamW with linear warm-up and cosine annealing (SPEC §4)."""
+
+    lr: float = 1.5e-4
+    weight_decay: float = 1e-3
+    warmup_steps: int = 500
+    min_lr_ratio: float = 1e-3
+    grad_clip_norm: float = 25.0
+    betas: tuple[float, float] = (0.9, 0.999)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run."""
+
+    steps: int = 1000
+    batch_size: int = 8
+    segments_per_scene: int = 2
+    seed: int = 0
+    log_every: int = 10
+    checkpoint_every: int = 200
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """The MomAD 6 s evaluation protocol (SPEC §5)."""
+
+    horizon_steps: int = 12
+    ego_length_m: float = 4.084
+    ego_width_m: float = 1.85
+    forward_shift_m: float = 0.5
+    stationary_threshold_m: float = 0.5
+    min_lidar_points: int = 1
+
+
+@dataclass(frozen=True)
+class LTConfig:
+    """LT-nuScenes curation thresholds (SPEC §6), paper values by default."""
+
+    step_s: float = 0.5
+    stationary_speed_mps: float = 0.5
+    accel_threshold_mps2: float = 0.5
+    sustained_s: float = 1.0
+    turn_heading_deg: float = 15.0
+    turn_min_displacement_m: float = 2.0
+    lane_change_lateral_m: float = 1.5
+    lane_change_min_forward_m: float = 5.0
+    early_onset_s: tuple[float, float] = (0.5, 2.0)
+    middle_onset_s: tuple[float, float] = (2.5, 3.5)
+    far_onset_s: tuple[float, float] = (4.0, 6.0)
+
+
+@dataclass(frozen=True)
+class StableDriveConfig:
+    """The root config: one per run, saved with every checkpoint and report."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    scaffold: ScaffoldConfig = field(default_factory=ScaffoldConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    lt: LTConfig = field(default_factory=LTConfig)
+
+    def __post_init__(self) -> None:
+        if self.model.horizon_steps != self.data.horizon_steps:
+            raise ValueError(f"model.horizon_steps ({self.model.horizon_steps}) must equal "
+                             f"data.horizon_steps ({self.data.horizon_steps})")
+        if self.model.history_steps > self.data.history_steps:
+            raise ValueError(f"model.history_steps ({self.model.history_steps}) must be <= "
+                             f"data.history_steps ({self.data.history_steps})")
+        if self.model.map_points_per_polyline != self.data.map_points_per_polyline:
+            raise ValueError(
+                f"model.map_points_per_polyline ({self.model.map_points_per_polyline}) must "
+                f"equal data.map_points_per_polyline ({self.data.map_points_per_polyline})")
+        if self.scaffold.d_model != self.model.d_model:
+            raise ValueError(f"scaffold.d_model ({self.scaffold.d_model}) must equal "
+                             f"model.d_model ({self.model.d_model})")
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_dict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "StableDriveConfig":
+        return from_dict(cls, values)
+
+
+# ---------------------------------------------------------------------------------------------
+# Presets
+# ---------------------------------------------------------------------------------------------
+
+#: The paper's hyper-parameters (full nuScenes trainval, torchrun on GPUs).
+NUSCENES_FULL = StableDriveConfig(
+    train=TrainConfig(steps=40_000, batch_size=8, segments_per_scene=4, checkpoint_every=2000),
+)
+
+#: A small model for the bundled 10-scene data on a 2-core CPU.
+MINI_CPU = StableDriveConfig(
+    model=ModelConfig(d_model=64, num_heads=4, num_blocks=2, ffn_ratio=2, max_agents=32),
+    scaffold=ScaffoldConfig(d_model=64),
+    optim=OptimConfig(lr=1e-3, warmup_steps=50),
+    train=TrainConfig(steps=300, batch_size=8, segments_per_scene=4, log_every=10,
+                      checkpoint_every=100),
+)
+
+PRESETS: dict[str, StableDriveConfig] = {"mini-cpu": MINI_CPU, "nuscenes-full": NUSCENES_FULL}
+
+
+def get_preset(name: str) -> StableDriveConfig:
+    """The named preset; a clear error lists the known names."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; known presets: {sorted(PRESETS)}") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# Generic dict conversion and typed overrides
+# ---------------------------------------------------------------------------------------------
+
+
+def to_dict(obj: Any) -> Any:
+    """A dataclass tree as JSON primitives (enums by value, tuples as lists)."""
+    if is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in fields(obj)}
+    if isinstance(obj, enum.Enum):
+        return obj.value
+    if isinstance(obj, (tuple, list)):
+        return [to_dict(v) for v in obj]
+    return obj
+
+
+def from_dict(cls: type[T], values: dict[str, Any], path: str = "") -> T:
+    """Rebuild dataclass ``cls`` from ``to_dict`` output; unknown keys are an error."""
+    if not isinstance(values, dict):
+        raise ValueError(f"config{path or ''}: expected a mapping, got {type(values).__name__}")
+    hints = get_type_hints(cls)
+    known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"config{path}: unknown keys {unknown}; known: {sorted(known)}")
+    kwargs = {}
+    for name, value in values.items():
+        kwargs[name] = _coerce(hints[name], value, f"{path}.{name}")
+    return cls(**kwargs)
+
+
+def _coerce(hint: Any, value: Any, path: str) -> Any:
+    if isinstance(hint, type) and is_dataclass(hint):
+        return from_dict(hint, value, path)
+    if isinstance(hint, type) and issubclass(hint, enum.Enum):
+        try:
+            return hint(value)
+        except ValueError:
+            raise ValueError(f"config{path}: {value!r} is not one of "
+                             f"{[m.value for m in hint]}") from None
+    origin = getattr(hint, "__origin__", None)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"config{path}: expected a list, got {value!r}")
+        args = hint.__args__
+        return tuple(_coerce(args[0], v, path) for v in value)
+    if hint is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if hint in (int, float, str, bool) and not isinstance(value, hint):
+        raise ValueError(f"config{path}: expected {hint.__name__}, got {value!r}")
+    if hint is int and isinstance(value, bool):
+        raise ValueError(f"config{path}: expected int, got {value!r}")
+    return value
+
+
+def with_overrides(cfg: StableDriveConfig, overrides: list[str]) -> StableDriveConfig:
+    """Apply ``section.field=value`` overrides (values parsed as JSON, else as strings).
+
+    Example: ``["model.d_model=128", "train.steps=50", "model.memory=momentum"]``.
+    """
+    values = cfg.to_dict()
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise ValueError(f"override {item!r}: expected section.field=value")
+        parts = key.strip().split(".")
+        node = values
+        for depth, part in enumerate(parts):
+            if not isinstance(node, dict) or part not in node:
+                where = ".".join(parts[:depth]) or "the root config"
+                known = sorted(node) if isinstance(node, dict) else []
+                raise ValueError(f"override {item!r}: {part!r} is not a field of {where}; "
+                                 f"known: {known}")
+            if depth == len(parts) - 1:
+                try:
+                    node[part] = json.loads(raw)
+                except json.JSONDecodeError:
+                    node[part] = raw
+            else:
+                node = node[part]
+    return StableDriveConfig.from_dict(values)
+
+
+def replace(cfg: T, **changes: Any) -> T:
+    """``dataclasses.replace`` re-exported so callers need not import dataclasses."""
+    return dataclasses.replace(cfg, **changes)  # type: ignore[type-var]

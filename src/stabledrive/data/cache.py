@@ -1,0 +1,367 @@
+"""The converted planning cache: build once from nuScenes tables, load batches fast.
+
+Layout of a cache directory (an explicit root, printed by ``data build``)::
+
+    CACHE/manifest.json   builder version, cache key, settings, splits, counts, source hashes
+    CACHE/samples.npz     flat / ragged arrays (no pickles: loaded with allow_pickle=False)
+
+``samples.npz`` holds, for the Ns samples (scene order, then time order):
+
+    sample_token, scene_token, scene_name (Ns,) str; scene_id (Ns,) int64;
+    index_in_scene (Ns,) int32; timestamp_us (Ns,) int64; lidar2global (Ns, 4, 4) float64;
+    continuous (Ns,) bool; ego_future_xy / ego_future_increments (Ns, T, 2) float64;
+    ego_future_mask (Ns, T) bool; command (Ns,) int8 [0 right, 1 left, 2 straight];
+    ego_history_xy (Ns, Hh, 2) float64; ego_history_mask (Ns, Hh) bool;
+    agent_counts (Ns,) int64 and, over the Na agents of all samples, agent_xy (Na, 2),
+    agent_yaw (Na,), agent_size (Na, 3) [length, width, height], agent_velocity (Na, 2),
+    agent_velocity_mask, agent_category, agent_num_lidar_pts, agent_instance,
+    agent_history_xy (Na, Hh, 2) / _mask, agent_future_xy (Na, T, 2) / _mask;
+    fut_box_counts (Ns*T,) int64 and fut_boxes (Nb, 5) float64 [x, y, length, width, yaw],
+    fut_box_num_lidar_pts (Nb,) int64: the future GT boxes of (sample, step) in the current frame;
+    map_counts (Ns,) int64 and map_points (Np, N, 2) float32, map_kind (Np,) int8.
+
+The cache key hashes the builder version, the data settings, the nuScenes version and the scene
+list; opening a cache with other settings is an error. A build writes into a temporary sibling
+folder and renames it into place with the manifest already inside, so an interrupted build never
+leaves a cache that looks complete.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from stabledrive.config import DataConfig, from_dict, to_dict
+from stabledrive.data.maps import LanesJsonMapSource, MapSource, NoMap
+from stabledrive.data.nuscenes import (REQUIRED_TABLES, DataError, build_planning_arrays,
+                                       default_splits, load_nuscenes)
+from stabledrive.types import SceneBatch, Targets
+
+BUILDER_VERSION = "stabledrive-planning-cache/1"
+MANIFEST = "manifest.json"
+SAMPLES = "samples.npz"
+
+#: Per-sample arrays whose ragged rows are counted by the named counts array.
+RAGGED = {
+    "agent_counts": ("agent_xy", "agent_yaw", "agent_size", "agent_velocity",
+                     "agent_velocity_mask", "agent_category", "agent_num_lidar_pts",
+                     "agent_instance", "agent_history_xy", "agent_history_mask",
+                     "agent_future_xy", "agent_future_mask"),
+    "fut_box_counts": ("fut_boxes", "fut_box_num_lidar_pts"),
+    "map_counts": ("map_points", "map_kind"),
+}
+
+
+def cache_key(cfg: DataConfig, version: str, scenes: Sequence[str]) -> str:
+    """Hash of what decides the cache content: builder version, settings, data version, scenes."""
+    blob = json.dumps({"builder": BUILDER_VERSION, "data": to_dict(cfg), "version": version,
+                       "scenes": list(scenes)}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def build_cache(dataroot: str | Path, version: str, out: str | Path,
+                cfg: DataConfig = DataConfig(), map_source: MapSource | None = None,
+                force: bool = False, show_progress: bool = True) -> Path:
+    """Convert a nuScenes dataroot into a planning cache at ``out`` (see the module docstring).
+
+    If ``out`` already holds a complete cache with the same key it is kept (returned as is);
+    with another key it is an error unless ``force``.
+    """
+    out = Path(out)
+    splits = default_splits(version)
+    nusc = load_nuscenes(dataroot, version)
+    known = {s["name"] for s in nusc.scene}
+    # Scenes of the official splits present in this dataroot, then any others (a custom root).
+    scenes = [n for names in splits.values() for n in names if n in known]
+    scenes += sorted(known - set(scenes))
+    key = cache_key(cfg, version, scenes)
+    if (out / MANIFEST).is_file() and not force:
+        existing = json.loads((out / MANIFEST).read_text())
+        if existing.get("cache_key") == key:
+            return out
+        raise DataError(f"{out}: holds a cache with key {existing.get('cache_key')} built with "
+                        f"other settings (this build has key {key}); pass --force to replace it")
+    if map_source is None:
+        maps_dir = Path(dataroot) / "maps"
+        map_source = LanesJsonMapSource(maps_dir) if maps_dir.is_dir() else NoMap()
+    progress = None
+    if show_progress:
+        from tqdm import tqdm
+
+        def progress(items):  # noqa: ANN001, ANN202 - a thin tqdm wrapper
+            return tqdm(items, desc="data build (scenes)", unit="scene")
+    start = time.perf_counter()
+    arrays = build_planning_arrays(nusc, scenes, map_source, cfg, progress)
+    seconds = time.perf_counter() - start
+    present = {name: [n for n in names if n in known] for name, names in splits.items()}
+    manifest = {
+        "builder_version": BUILDER_VERSION,
+        "cache_key": key,
+        "version": version,
+        "dataroot": str(Path(dataroot).resolve()),
+        "data_config": to_dict(cfg),
+        "scenes": scenes,
+        "splits": present,
+        "scenes_with_map": [n for n in scenes if _has_map(map_source, n)],
+        "num_samples": int(len(arrays["sample_token"])),
+        "num_agents": int(len(arrays["agent_xy"])),
+        "num_future_boxes": int(len(arrays["fut_boxes"])),
+        "build_seconds": round(seconds, 3),
+        "source_sha256": _source_hashes(Path(dataroot), version),
+        "complete": True,
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.building-", dir=out.parent))
+    try:
+        with open(tmp / SAMPLES, "wb") as f:
+            np.savez(f, **arrays)
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def _has_map(source: MapSource, scene: str) -> bool:
+    has = getattr(source, "has_map", None)
+    return bool(has(scene)) if has else False
+
+
+def _source_hashes(dataroot: Path, version: str) -> dict[str, str]:
+    out = {}
+    for table in REQUIRED_TABLES:
+        path = dataroot / version / f"{table}.json"
+        out[f"{version}/{table}.json"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return out
+
+
+@dataclass(frozen=True)
+class EvalArrays:
+    """Evaluation inputs of a set of samples, in the given order (numpy, float64).
+
+    Attributes:
+        sample_tokens: (N,) str.
+        scene_ids: (N,) int64.
+        gt_xy: (N, T, 2) GT future positions [m]; gt_mask (N, T) bool.
+        box_offsets: (N*T + 1,) int64 rows of (sample i, step h) in ``boxes``.
+        boxes: (M, 5) [x, y, length, width, yaw] future GT boxes in the current frame.
+        box_num_lidar_pts: (M,) int64.
+        lidar2global: (N, 4, 4); continuous: (N,) bool, i continues i-1 in the same scene.
+    """
+
+    sample_tokens: NDArray[np.str_]
+    scene_ids: NDArray[np.int64]
+    gt_xy: NDArray[np.float64]
+    gt_mask: NDArray[np.bool_]
+    box_offsets: NDArray[np.int64]
+    boxes: NDArray[np.float64]
+    box_num_lidar_pts: NDArray[np.int64]
+    lidar2global: NDArray[np.float64]
+    continuous: NDArray[np.bool_]
+
+
+class PlanningCache:
+    """A loaded planning cache: split indices, batches and evaluation arrays.
+
+    Open with ``PlanningCache.open(root, expected=DataConfig(...))``; the arrays stay in memory
+    (the full nuScenes val set is a few hundred MB).
+    """
+
+    def __init__(self, root: Path, manifest: dict[str, Any], arrays: dict[str, NDArray]) -> None:
+        self.root = root
+        self.manifest = manifest
+        self.arrays = arrays
+        self.data_config: DataConfig = from_dict(DataConfig, manifest["data_config"])
+        self.offsets = {counts: np.concatenate([[0], np.cumsum(arrays[counts])]).astype(np.int64)
+                        for counts in RAGGED}
+        self.token_index = {str(t): i for i, t in enumerate(arrays["sample_token"])}
+
+    @classmethod
+    def open(cls, root: str | Path, expected: DataConfig | None = None) -> "PlanningCache":
+        root = Path(root)
+        manifest_path = root / MANIFEST
+        if not manifest_path.is_file():
+            raise DataError(f"{root}: not a planning cache (no {MANIFEST}; build it with "
+                            f"`stabledrive data build`)")
+        try:
+            manifest = json.loads(manifest_path.read_text())
+        except json.JSONDecodeError as error:
+            raise DataError(f"{manifest_path}: invalid JSON ({error})") from None
+        if manifest.get("builder_version") != BUILDER_VERSION or not manifest.get("complete"):
+            raise DataError(f"{manifest_path}: built by {manifest.get('builder_version')!r}, "
+                            f"expected {BUILDER_VERSION!r}; rebuild with `stabledrive data build`")
+        if expected is not None:
+            key = cache_key(expected, manifest["version"], manifest["scenes"])
+            if key != manifest["cache_key"]:
+                theirs = manifest["data_config"]
+                diff = sorted(k for k, v in to_dict(expected).items() if theirs.get(k) != v)
+                raise DataError(f"{root}: cache built with other data settings (differs in "
+                                f"{diff}); rebuild it or use matching settings")
+        try:
+            with np.load(root / SAMPLES, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in data.files}
+        except (OSError, ValueError) as error:
+            raise DataError(f"{root / SAMPLES}: unreadable cache arrays ({error})") from None
+        return cls(root, manifest, arrays)
+
+    # -- indexing ------------------------------------------------------------------------------
+
+    @property
+    def num_samples(self) -> int:
+        return int(len(self.arrays["sample_token"]))
+
+    def split_indices(self, split: str) -> NDArray[np.int64]:
+        """Sample indices of a split in scene order, then time order."""
+        if split == "all":
+            return np.arange(self.num_samples)
+        splits = self.manifest["splits"]
+        if split not in splits:
+            raise DataError(f"{self.root}: unknown split {split!r}; this cache has "
+                            f"{sorted(splits) + ['all']}")
+        return self.scene_indices(splits[split])
+
+    def scene_indices(self, scene_names: Sequence[str]) -> NDArray[np.int64]:
+        names = self.arrays["scene_name"]
+        unknown = sorted(set(scene_names) - set(names.tolist()))
+        if unknown:
+            raise DataError(f"{self.root}: scene(s) {unknown} not in this cache")
+        return np.nonzero(np.isin(names, list(scene_names)))[0]
+
+    def indices_of_tokens(self, tokens: Sequence[str]) -> NDArray[np.int64]:
+        missing = [t for t in tokens if t not in self.token_index]
+        if missing:
+            raise DataError(f"{len(missing)} sample token(s) not in cache {self.root}: "
+                            f"{missing[:5]}")
+        return np.asarray([self.token_index[t] for t in tokens], dtype=np.int64)
+
+    def scenes_of(self, indices: NDArray[np.int64]) -> list[str]:
+        """Scene names of the given samples in first-appearance order."""
+        return list(dict.fromkeys(self.arrays["scene_name"][indices].tolist()))
+
+    def complete_future(self, indices: NDArray[np.int64]) -> NDArray[np.bool_]:
+        return self.arrays["ego_future_mask"][indices].all(axis=1)
+
+    # -- batches -------------------------------------------------------------------------------
+
+    def batch(self, indices: Sequence[int] | NDArray[np.int64], max_agents: int,
+              max_polylines: int, reset: Sequence[bool] | None = None
+              ) -> tuple[SceneBatch, Targets]:
+        """Planner inputs and targets of the given samples, padded.
+
+        Keeps the ``max_agents`` agents and ``max_polylines`` polylines nearest to the ego
+        (distance of the current centre / nearest point: both are inputs, never the future).
+        """
+        a = self.arrays
+        idx = np.asarray(indices, dtype=np.int64)
+        B, T = len(idx), self.data_config.horizon_steps
+        Hh, N = self.data_config.history_steps, self.data_config.map_points_per_polyline
+        A, P = max_agents, max_polylines
+        agent_rows = np.full((B, A), -1, dtype=np.int64)
+        map_rows = np.full((B, P), -1, dtype=np.int64)
+        agent_off, map_off = self.offsets["agent_counts"], self.offsets["map_counts"]
+        for b, i in enumerate(idx):
+            start, stop = agent_off[i], agent_off[i + 1]
+            if stop > start:
+                dist = np.linalg.norm(a["agent_xy"][start:stop], axis=-1)
+                order = np.argsort(dist, kind="stable")[:A]
+                agent_rows[b, : len(order)] = start + order
+            start, stop = map_off[i], map_off[i + 1]  # already sorted by distance at build
+            count = min(P, stop - start)
+            map_rows[b, :count] = np.arange(start, start + count)
+        agent_mask = agent_rows >= 0
+        map_mask = map_rows >= 0
+        ar, mr = np.maximum(agent_rows, 0), np.maximum(map_rows, 0)
+
+        def gather(name: str, rows: NDArray, mask: NDArray, dtype: Any) -> torch.Tensor:
+            source = a[name]
+            if len(source) == 0:
+                shape = rows.shape + source.shape[1:]
+                return torch.zeros(shape, dtype=dtype)
+            value = source[rows]
+            value = np.where(mask.reshape(mask.shape + (1,) * (value.ndim - mask.ndim)),
+                             value, np.zeros((), value.dtype))
+            return torch.from_numpy(np.ascontiguousarray(value)).to(dtype)
+
+        f32, i64, b8 = torch.float32, torch.int64, torch.bool
+        batch = SceneBatch(
+            sample_tokens=tuple(str(t) for t in a["sample_token"][idx]),
+            scene_ids=torch.from_numpy(a["scene_id"][idx].copy()),
+            timestamps_us=torch.from_numpy(a["timestamp_us"][idx].copy()),
+            lidar2global=torch.from_numpy(a["lidar2global"][idx].copy()),
+            reset=torch.as_tensor(np.zeros(B, bool) if reset is None else np.asarray(reset, bool)),
+            ego_history_xy=torch.from_numpy(a["ego_history_xy"][idx]).to(f32),
+            ego_history_mask=torch.from_numpy(a["ego_history_mask"][idx].copy()),
+            agent_xy=gather("agent_xy", ar, agent_mask, f32),
+            agent_yaw=gather("agent_yaw", ar, agent_mask, f32),
+            agent_size=gather("agent_size", ar, agent_mask, f32),
+            agent_velocity=gather("agent_velocity", ar, agent_mask, f32),
+            agent_velocity_mask=gather("agent_velocity_mask", ar, agent_mask, b8),
+            agent_category=gather("agent_category", ar, agent_mask, i64),
+            agent_history_xy=gather("agent_history_xy", ar, agent_mask, f32),
+            agent_history_mask=gather("agent_history_mask", ar, agent_mask, b8),
+            agent_mask=torch.from_numpy(agent_mask),
+            map_points=gather("map_points", mr, map_mask, f32),
+            map_kind=gather("map_kind", mr, map_mask, i64),
+            map_mask=torch.from_numpy(map_mask),
+        )
+        command = np.zeros((B, 3), dtype=np.float32)
+        command[np.arange(B), a["command"][idx].astype(np.int64)] = 1.0
+        targets = Targets(
+            ego_future_xy=torch.from_numpy(a["ego_future_xy"][idx]).to(f32),
+            ego_future_increments=torch.from_numpy(a["ego_future_increments"][idx]).to(f32),
+            ego_future_mask=torch.from_numpy(a["ego_future_mask"][idx].copy()),
+            command=torch.from_numpy(command),
+            agent_future_xy=gather("agent_future_xy", ar, agent_mask, f32),
+            agent_future_mask=gather("agent_future_mask", ar, agent_mask, b8),
+        )
+        assert batch.agent_xy.shape == (B, A, 2) and batch.map_points.shape == (B, P, N, 2)
+        assert targets.ego_future_xy.shape == (B, T, 2) and batch.ego_history_xy.shape[1] == Hh
+        return batch, targets
+
+    # -- evaluation ----------------------------------------------------------------------------
+
+    def eval_arrays(self, indices: NDArray[np.int64]) -> EvalArrays:
+        """The evaluation inputs of the given samples (in that order)."""
+        a = self.arrays
+        idx = np.asarray(indices, dtype=np.int64)
+        T = self.data_config.horizon_steps
+        box_off = self.offsets["fut_box_counts"]
+        slots = (idx[:, None] * T + np.arange(T)[None]).reshape(-1)  # (N*T,)
+        starts, stops = box_off[slots], box_off[slots + 1]
+        counts = stops - starts
+        rows = np.repeat(starts - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts) \
+            + np.arange(counts.sum())
+        return EvalArrays(
+            sample_tokens=a["sample_token"][idx],
+            scene_ids=a["scene_id"][idx],
+            gt_xy=a["ego_future_xy"][idx],
+            gt_mask=a["ego_future_mask"][idx],
+            box_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+            boxes=a["fut_boxes"][rows],
+            box_num_lidar_pts=a["fut_box_num_lidar_pts"][rows],
+            lidar2global=a["lidar2global"][idx],
+            continuous=_continuity_within(a, idx),
+        )
+
+
+def _continuity_within(arrays: dict[str, NDArray], idx: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """Sample k continues sample k-1 *of this selection*: the cache flag and adjacency."""
+    continuous = arrays["continuous"][idx].copy()
+    if len(idx):
+        continuous[1:] &= np.diff(idx) == 1
+        continuous[0] = False
+    return continuous

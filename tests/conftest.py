@@ -1,0 +1,40 @@
+"""Shared fixtures: the bundled real data (read from ../shared, never copied) and its cache."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from stabledrive.data.nuscenes import dataroot_from_env
+
+
+@pytest.fixture(scope="session")
+def dataroot() -> Path:
+    root = dataroot_from_env()
+    if not (root / "v1.0-mini" / "sample.json").is_file():
+        pytest.skip(f"bundled nuScenes mini data not found at {root} "
+                    "(set STABLEDRIVE_DATAROOT)")
+    return root
+
+
+@pytest.fixture(scope="session")
+def mini_cache_dir(dataroot: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from stabledrive.data.cache import build_cache
+
+    return build_cache(dataroot, "v1.0-mini", tmp_path_factory.mktemp("cache") / "mini",
+                       show_progress=False)
+
+
+@pytest.fixture(scope="session")
+def mini_cache(mini_cache_dir: Path):
+    from stabledrive.data.cache import PlanningCache
+
+    return PlanningCache.open(mini_cache_dir)
+
+
+@pytest.fixture(scope="session")
+def nusc(dataroot: Path):
+    from stabledrive.data.nuscenes import load_nuscenes
+
+    return load_nuscenes(dataroot, "v1.0-mini")
