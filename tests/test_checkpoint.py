@@ -26,6 +26,7 @@ from stabledrive.checkpoint import (
     CheckpointError,
     CheckpointKind,
     MergeReport,
+    Stage,
     StateDictMismatchError,
     UnsafeCheckpointError,
     capture_rng_state,
@@ -206,14 +207,14 @@ def test_save_refuses_malformed_payloads(tmp_path: Path, change: dict, message: 
 
 
 def test_save_accepts_stage_enum_and_stores_its_string(tmp_path: Path) -> None:
-    from stabledrive.checkpoint import Stage
-
     save_checkpoint(tmp_path / "c.pt", {**_payload(0, "smm", with_scaffold=False),
                                         "stage": Stage.SMM})
     assert type(torch.load(tmp_path / "c.pt", weights_only=True)["stage"]) is str
 
 
-def test_atomic_save_leaves_no_partial_output(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_atomic_save_leaves_no_partial_output(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     payload = _payload(0, "smm", with_scaffold=False)
     fresh, existing = tmp_path / "fresh.pt", tmp_path / "existing.pt"
     existing.write_bytes(b"old content")
@@ -243,7 +244,8 @@ def test_load_corrupt_file_is_a_clear_error(tmp_path: Path, damage: str) -> None
     path = tmp_path / "broken.pt"
     save_checkpoint(path, _payload(0, "smm", with_scaffold=False))
     data = path.read_bytes()
-    path.write_bytes({"truncate": data[: len(data) // 2], "empty": b"", "junk": b"\x00junk" * 50}[damage])
+    damaged = {"truncate": data[: len(data) // 2], "empty": b"", "junk": b"\x00junk" * 50}
+    path.write_bytes(damaged[damage])
     for loader in (load_checkpoint, load_state_dict_any, inspect_checkpoint):
         with pytest.raises(CheckpointError, match=r"broken\.pt is not a valid checkpoint"):
             loader(path)
@@ -258,7 +260,8 @@ def test_load_checkpoint_refuses_other_objects(tmp_path: Path) -> None:
         load_checkpoint(tmp_path / "list.pt")
     future = {**_payload(0, "smm", with_scaffold=False), "format": "stabledrive-checkpoint/v9"}
     torch.save(future, tmp_path / "future.pt")
-    with pytest.raises(CheckpointError, match=r"unsupported checkpoint format 'stabledrive-checkpoint/v9'"):
+    with pytest.raises(CheckpointError,
+                       match=r"unsupported checkpoint format 'stabledrive-checkpoint/v9'"):
         load_checkpoint(tmp_path / "future.pt")
 
 
@@ -385,6 +388,14 @@ def test_midpoint_is_the_element_wise_mean() -> None:
     assert report.merged_elements == sum(a[name].numel() for name in report.merged)
 
 
+def test_alpha_is_the_weight_of_b() -> None:
+    a = {"w": torch.zeros(3), "v": torch.tensor([1.0, -2.0, 3.0])}
+    b = {"w": torch.full((3,), 4.0), "v": torch.tensor([5.0, 2.0, -1.0])}
+    merged, _ = merge_state_dicts(a, b, 0.25)
+    assert torch.equal(merged["w"], torch.ones(3))
+    assert torch.equal(merged["v"], torch.tensor([2.0, -1.0, 2.0]))
+
+
 @pytest.mark.parametrize("alpha", [0.0, 1.0])
 def test_endpoints_are_returned_exactly(alpha: float) -> None:
     a, b = _state_dict(1), _state_dict(2)
@@ -413,6 +424,15 @@ def test_midpoint_is_equidistant_from_the_endpoints(dtype: torch.dtype, toleranc
     assert report.distance_merged_to_a == pytest.approx(report.distance_a_to_b / 2, rel=tolerance)
     assert report.distance_merged_to_a == pytest.approx(distance(merged, a), rel=1e-12)
     assert report.distance_a_to_b == pytest.approx(distance(a, b), rel=1e-12)
+
+
+def test_tensors_equal_in_both_endpoints_stay_bit_identical() -> None:
+    generator = torch.Generator().manual_seed(0)
+    shared = {"w64": torch.randn(1000, generator=generator, dtype=torch.float64),
+              "w32": torch.randn(1000, generator=generator)}
+    merged, report = merge_state_dicts(shared, {n: t.clone() for n, t in shared.items()}, 0.3)
+    assert all(torch.equal(merged[name], shared[name]) for name in shared)
+    assert report.distance_a_to_b == report.distance_merged_to_a == 0.0
 
 
 def test_merge_does_not_mutate_its_inputs() -> None:
@@ -457,7 +477,8 @@ def test_merge_refuses_names_present_on_one_side_only() -> None:
 
 def test_merge_lists_the_first_few_of_many_missing_names() -> None:
     a = {f"layer{i}.weight": torch.ones(1) for i in range(30)}
-    with pytest.raises(StateDictMismatchError, match=r"30 names only in A: \['layer0.weight'.*and 22 more\]"):
+    with pytest.raises(StateDictMismatchError,
+                       match=r"30 names only in A: \['layer0.weight'.*and 22 more\]"):
         merge_state_dicts(a, {})
 
 
@@ -486,7 +507,8 @@ def test_merge_refuses_non_tensor_values() -> None:
     a, b = _state_dict(1), _state_dict(2)
     a["version"] = 3
     b["version"] = 3
-    with pytest.raises(StateDictMismatchError, match=r"entries of A are not tensors: \['version'\]"):
+    with pytest.raises(StateDictMismatchError,
+                       match=r"entries of A are not tensors: \['version'\]"):
         merge_state_dicts(a, b)
 
 
@@ -520,7 +542,8 @@ def test_merge_checkpoints_builds_the_midpoint_checkpoint(tmp_path: Path) -> Non
     report = merge_checkpoints(t0, t1_off, 0.5, out)
 
     merged = load_checkpoint(out)
-    expected, _ = merge_state_dicts(load_checkpoint(t0)["planner"], load_checkpoint(t1_off)["planner"])
+    expected, _ = merge_state_dicts(load_checkpoint(t0)["planner"],
+                                    load_checkpoint(t1_off)["planner"])
     assert (merged["stage"], merged["config"], merged["step"]) == ("merged", CONFIG, 1)
     assert set(merged) == {"format", "config", "stage", "step", "planner", "extra"}
     assert all(torch.equal(merged["planner"][name], expected[name]) for name in expected)
@@ -633,7 +656,8 @@ def test_inspect_checkpoint_summarises(tmp_path: Path) -> None:
     assert summary["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest() == file_sha256(path)
     assert (summary["kind"], summary["stage"], summary["step"]) == ("stabledrive", "msts", 1)
     assert summary["planner_tensors"] == 9
-    assert summary["planner_parameters"] == sum(t.numel() for t in _planner(0).state_dict().values())
+    planner = _planner(0).state_dict()
+    assert summary["planner_parameters"] == sum(tensor.numel() for tensor in planner.values())
     assert summary["planner_dtypes"] == {"float32": 8, "int64": 1}
     assert (summary["scaffold_tensors"], summary["scaffold_parameters"]) == (4, 90)
     assert summary["has_optimizer"] and summary["has_scheduler"] and summary["has_rng"]

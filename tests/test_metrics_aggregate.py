@@ -49,6 +49,14 @@ def test_paper_horizons_report_the_step_at_each_second_and_the_six_horizon_mean(
     assert report["avg"] == pytest.approx(np.mean([2, 4, 6, 8, 10, 12]))
 
 
+def test_paper_horizons_of_cumulative_values_average_all_six_seconds():
+    report = paper_horizons(STEPS, cumulative=True)
+    momad = momad_cumulative(STEPS)
+    for second in range(1, 7):
+        assert report[f"{second}s"] == momad[f"{second}s"]
+    assert report["avg"] == pytest.approx(np.mean([1.5, 2.5, 3.5, 4.5, 5.5, 6.5]))
+
+
 def test_eleven_steps_cover_five_seconds():
     # The aligned TPC has steps 1..11 only.
     assert list(paper_horizons(STEPS[:11])) == ["1s", "2s", "3s", "4s", "5s", "avg"]
@@ -83,7 +91,8 @@ def test_accumulator_with_sample_mask_and_bool_values():
 
 
 def test_accumulator_steps_without_values_are_nan():
-    means, counts = MetricAccumulator.empty(2).add(np.ones((2, 2)), np.array([[True, False]] * 2)).finalize()
+    mask = np.array([[True, False]] * 2)
+    means, counts = MetricAccumulator.empty(2).add(np.ones((2, 2)), mask).finalize()
     assert means[0] == 1.0 and np.isnan(means[1]) and counts[1] == 0
 
 
@@ -99,7 +108,8 @@ def test_accumulator_batches_merge_and_round_trip_like_one_pass():
     for combined in (first.merge(second), first.add(values[20:], mask[20:]), reduced):
         np.testing.assert_allclose(combined.sums, whole.sums, rtol=1e-14)
         np.testing.assert_array_equal(combined.counts, whole.counts)
-    np.testing.assert_allclose(whole.finalize()[0], [values[mask[:, s], s].mean() for s in range(12)])
+    expected = [values[mask[:, step], step].mean() for step in range(12)]
+    np.testing.assert_allclose(whole.finalize()[0], expected)
 
 
 def test_accumulator_is_immutable():
@@ -110,7 +120,8 @@ def test_accumulator_is_immutable():
 
 
 def test_accumulator_accepts_no_samples():
-    means, counts = MetricAccumulator.empty(3).add(np.zeros((0, 3)), np.zeros(0, dtype=bool)).finalize()
+    accumulator = MetricAccumulator.empty(3).add(np.zeros((0, 3)), np.zeros(0, dtype=bool))
+    means, counts = accumulator.finalize()
     assert np.isnan(means).all() and (counts == 0).all()
 
 

@@ -38,7 +38,8 @@ def test_corners_broadcast_over_leading_shapes(leading):
     assert corners.shape == leading + (4, 2)
     np.testing.assert_allclose(corners.mean(axis=-2), xy, atol=1e-12)
     edge_lengths = np.linalg.norm(np.roll(corners, -1, axis=-2) - corners, axis=-1)
-    np.testing.assert_allclose(edge_lengths, np.broadcast_to([3.0, 1.0, 3.0, 1.0], edge_lengths.shape))
+    expected = np.broadcast_to([3.0, 1.0, 3.0, 1.0], edge_lengths.shape)
+    np.testing.assert_allclose(edge_lengths, expected)
 
 
 def test_edge_contact_counts_as_overlap():

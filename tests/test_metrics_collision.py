@@ -49,8 +49,8 @@ def pack_boxes(per_slot: dict[tuple[int, int], list[tuple]], num_samples: int):
 
 def run_single(plan, gt, per_step: dict[int, list[tuple]], **kwargs):
     offsets, boxes, points = pack_boxes({(0, step): row for step, row in per_step.items()}, 1)
-    collides, gt_collides, mask = collision_per_step(plan[None], gt[None], offsets, boxes, points, **kwargs)
-    return collides[0], gt_collides[0], mask[0]
+    outputs = collision_per_step(plan[None], gt[None], offsets, boxes, points, **kwargs)
+    return tuple(output[0] for output in outputs)
 
 
 # ----------------------------------------------------------------------------- yaw rule
@@ -152,7 +152,8 @@ def test_forward_shift_moves_boxes_into_and_out_of_collision():
 
 
 def test_stationary_plan_box_points_straight_ahead():
-    creeping_right = np.stack([0.02 * np.arange(1, T + 1), np.zeros(T)], axis=-1)  # 0.22 m of travel
+    # 0.22 m of travel: stationary.
+    creeping_right = np.stack([0.02 * np.arange(1, T + 1), np.zeros(T)], axis=-1)
     # Clear of an upright ego box (x <= ~1.17), inside a sideways one (x up to ~2.8).
     obstacle = {step: [(2.0, 0.5, 1.0, 1.0, 0.0, 1)] for step in range(T)}
     assert not run_single(creeping_right, far_gt(), obstacle)[0].any()
@@ -203,10 +204,11 @@ def test_samples_are_kept_apart():
     plans = np.stack([straight_plan(), straight_plan() + np.array([10.0, 0.0])])
     gts = np.stack([far_gt(), far_gt()])
     # Sample 1's box sits where sample 0's ego is: it must not hit sample 0.
-    offsets, boxes, points = pack_boxes({(1, 2): [(0.0, plans[0, 2, 1] + 0.5, 1.0, 1.0, 0.0, 1)]}, 2)
+    obstacle = [(0.0, plans[0, 2, 1] + 0.5, 1.0, 1.0, 0.0, 1)]
+    offsets, boxes, points = pack_boxes({(1, 2): obstacle}, 2)
     collides, _, _ = collision_per_step(plans, gts, offsets, boxes, points)
     assert not collides.any()
-    offsets, boxes, points = pack_boxes({(0, 2): [(0.0, plans[0, 2, 1] + 0.5, 1.0, 1.0, 0.0, 1)]}, 2)
+    offsets, boxes, points = pack_boxes({(0, 2): obstacle}, 2)
     collides, _, _ = collision_per_step(plans, gts, offsets, boxes, points)
     np.testing.assert_array_equal(np.argwhere(collides), [[0, 2]])
 
@@ -376,7 +378,9 @@ def test_rotating_the_scene_about_the_origin_leaves_collisions_unchanged():
     rotated_boxes[:, :2] = boxes[:, :2] @ rotation.T
     rotated_boxes[:, 4] = boxes[:, 4] + angle
     original = collision_per_step(plans, gts, offsets, boxes, points)
-    rotated = collision_per_step(plans @ rotation.T, gts @ rotation.T, offsets, rotated_boxes, points)
+    rotated = collision_per_step(
+        plans @ rotation.T, gts @ rotation.T, offsets, rotated_boxes, points
+    )
     assert moving.sum() > 10
     for before, after in zip(original[:2], rotated[:2]):
         np.testing.assert_array_equal(before[moving], after[moving])

@@ -80,13 +80,17 @@ def test_momad_tpc_shape_and_errors():
 
 
 def test_current_from_previous_moves_points_from_the_previous_frame():
-    poses = np.stack([lidar_pose(0.0, 0.0, 0.0), lidar_pose(5.0, 1.0, 0.4), lidar_pose(9.0, 3.0, 0.9)])
+    poses = np.stack(
+        [lidar_pose(0.0, 0.0, 0.0), lidar_pose(5.0, 1.0, 0.4), lidar_pose(9.0, 3.0, 0.9)]
+    )
     transforms = current_from_previous(poses)
     np.testing.assert_array_equal(transforms[0], np.eye(4))
     for i in (1, 2):
-        np.testing.assert_allclose(transforms[i], np.linalg.inv(poses[i]) @ poses[i - 1], atol=1e-12)
+        expected = np.linalg.inv(poses[i]) @ poses[i - 1]
+        np.testing.assert_allclose(transforms[i], expected, atol=1e-12)
         point = np.array([2.0, 7.0, 0.0, 1.0])
-        np.testing.assert_allclose(poses[i] @ transforms[i] @ point, poses[i - 1] @ point, atol=1e-12)
+        moved = poses[i] @ transforms[i] @ point
+        np.testing.assert_allclose(moved, poses[i - 1] @ point, atol=1e-12)
 
 
 def test_aligned_tpc_is_zero_for_a_perfectly_consistent_planner():

@@ -18,10 +18,10 @@ Planner and scaffold weights live under separate keys so that inference rebuilds
 from "config" and loads "planner" with ``strict=True`` without any scaffold code (SPEC §4):
 
 - `retire` turns the MSTS-trained endpoint T1 into T1-off by dropping the scaffold and the
-  training state; the planner tensors are untouched (paper Eq. 8).
+  training state; the planner tensors are untouched (paper eq:retired_endpoint).
 - `merge_state_dicts` / `merge_checkpoints` build the fixed midpoint
   θ = (1 − α)·T0 + α·T1-off over name-, shape- and dtype-matched floating tensors
-  (paper Eq. 9–10); anything that does not match is an error, never a silent skip.
+  (paper eq:midpoint_construction); anything unmatched is an error, never a silent skip.
 
 Files from elsewhere are untrusted: every read goes through ``torch.load(weights_only=True)`` or
 safetensors, and a file that needs arbitrary unpickling is refused, never loaded unsafely.
@@ -311,7 +311,6 @@ def _write_atomically(path: Path, write: Callable[[IO[bytes]], None]) -> None:
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(temporary, path)
-        raise OSError("x")
     except BaseException:
         temporary.unlink(missing_ok=True)
         raise
@@ -549,7 +548,7 @@ def load_state_dict_any(path: PathLike) -> tuple[dict[str, torch.Tensor], Checkp
 def retire(
     checkpoint: Mapping[str, Any], scaffold_prefix: str = DEFAULT_SCAFFOLD_PREFIX
 ) -> dict[str, Any]:
-    """Turn an MSTS-trained endpoint (T1) into its deployable form T1-off (paper Eq. 8).
+    """Turn an MSTS-trained endpoint (T1) into its deployable form T1-off (SPEC §4 step 3).
 
     Drops exactly the scaffold tensors ("scaffold") and the training state ("optimizer",
     "scheduler", "rng"); "config", "step" and every planner tensor are kept unchanged, so T1-off
@@ -628,11 +627,9 @@ class MergeReport:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (tuples become lists)."""
-        return {
-            field.name: list(value) if isinstance(value, tuple) else value
-            for field in dataclasses.fields(self)
-            for value in [getattr(self, field.name)]
-        }
+        values = dataclasses.asdict(self)
+        return {name: list(value) if isinstance(value, tuple) else value
+                for name, value in values.items()}
 
     def to_markdown(self) -> str:
         """A two-column Markdown table of the merge."""
@@ -691,18 +688,18 @@ def _check_mergeable(a: Mapping[str, Any], b: Mapping[str, Any]) -> None:
         problems.append(f"{len(shapes)} shape mismatches (A vs B): {_name_list(shapes)}")
     if dtypes:
         problems.append(f"{len(dtypes)} dtype mismatches (A vs B): {_name_list(dtypes)}")
-    if not problems:
-        unequal = [
-            name
-            for name in shared
-            if not a[name].is_floating_point()
-            and not torch.equal(a[name], b[name].to(a[name].device))
-        ]
-        if unequal:
-            problems.append(
-                f"{len(unequal)} non-floating tensors differ between A and B (they are copied, "
-                f"so they must be equal): {_name_list(unequal)}"
-            )
+    unequal = [
+        name
+        for name in shared
+        if not a[name].is_floating_point()
+        and (a[name].shape, a[name].dtype) == (b[name].shape, b[name].dtype)
+        and not torch.equal(a[name], b[name].to(a[name].device))
+    ]
+    if unequal:
+        problems.append(
+            f"{len(unequal)} non-floating tensors differ between A and B (they are copied, so "
+            f"they must be equal): {_name_list(unequal)}"
+        )
     if problems:
         raise StateDictMismatchError("cannot merge state dicts:\n  " + "\n  ".join(problems))
 
@@ -717,7 +714,7 @@ def _squared_distance(x: torch.Tensor, y: torch.Tensor) -> float:
 def merge_state_dicts(
     a: Mapping[str, torch.Tensor], b: Mapping[str, torch.Tensor], alpha: float = 0.5
 ) -> tuple[dict[str, torch.Tensor], MergeReport]:
-    """Interpolate two architecture-aligned state dicts: C = (1 − α)·A + α·B (paper Eq. 9).
+    """Interpolate two architecture-aligned state dicts: C = (1 − α)·A + α·B (SPEC §4, 4).
 
     Every floating tensor is interpolated in float64 and cast back to its dtype; elements equal
     in A and B are kept bit-identical, and α = 0 / α = 1 return A / B exactly. Non-floating

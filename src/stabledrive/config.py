@@ -224,7 +224,13 @@ class EvalConfig:
 
 @dataclass(frozen=True)
 class LTConfig:
-    """LT-nuScenes curation thresholds (SPEC §6), paper values by default."""
+    """LT-nuScenes curation thresholds (SPEC §6), paper values by default.
+
+    Two fields are ours (the paper names no value): ``reversal_max_gap_s``, the longest
+    cruising stretch allowed between the two sustained runs of an acceleration<->deceleration
+    reversal [s]; ``stop_restart_min_s``, how long the new speed state of a stop or restart must
+    hold within the horizon [s] (0.5 s = one step: the paper's unqualified stop/restart).
+    """
 
     step_s: float = 0.5
     stationary_speed_mps: float = 0.5
@@ -237,6 +243,8 @@ class LTConfig:
     early_onset_s: tuple[float, float] = (0.5, 2.0)
     middle_onset_s: tuple[float, float] = (2.5, 3.5)
     far_onset_s: tuple[float, float] = (4.0, 6.0)
+    reversal_max_gap_s: float = 0.5
+    stop_restart_min_s: float = 0.5
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Pure metric functions of the MomAD 6 s evaluation protocol (SPEC §5), on numpy float64 arrays."""
+"""Pure metric functions of the MomAD 6 s evaluation protocol (SPEC §5), numpy float64."""
 
 from stabledrive.metrics.aggregate import (
     MetricAccumulator,

@@ -8,7 +8,8 @@ named reporting styles:
   per-step means over steps 1 .. 2T (cumulative), and "avg" is the mean of the 1, 2 and 3 s
   values. Collision rates use the same formula on the per-step rates.
 - :func:`paper_horizons`: the StableDrive paper's tables. The value at T s is the per-step mean
-  at step 2T, and "avg" is the mean over all whole-second horizons (1 .. 6 s for T = 12 steps).
+  at step 2T (or, with ``cumulative=True``, the MomAD cumulative value), and "avg" is the mean
+  over all whole-second horizons (1 .. 6 s for T = 12 steps).
 
 Both return plain fractions/metres; scale collision rates by 100 for percent.
 """
@@ -68,19 +69,25 @@ def momad_cumulative(
 def paper_horizons(
     per_step_mean: np.ndarray,
     steps_per_second: int = STEPS_PER_SECOND,
+    *,
+    cumulative: bool = False,
 ) -> dict[str, float]:
-    """StableDrive paper reporting: the per-step mean at each whole second, and their mean.
+    """StableDrive paper reporting: a value at each whole second, and their mean ("Avg.").
 
     Args:
         per_step_mean: (T,) float per-step means (step k at k / steps_per_second s).
         steps_per_second: steps per second of horizon.
+        cumulative: report the MomAD cumulative value at each second instead of the per-step
+            mean at that second. The rows the paper copies from MomAD's README are of this kind
+            (e.g. MomAD's L2 "Avg." 1.41 is the mean of its six cumulative values).
 
     Returns:
-        {"1s": per_step_mean[steps_per_second - 1], ..., "avg": mean of those values}.
+        {"1s": value at step steps_per_second, ..., "avg": mean of all those values}.
     """
     per_step_mean = _as_series(per_step_mean)
-    horizons = _whole_seconds(per_step_mean.shape[0], steps_per_second)
-    report = {f"{second}s": float(per_step_mean[second * steps_per_second - 1]) for second in horizons}
+    series = cumulative_mean(per_step_mean) if cumulative else per_step_mean
+    horizons = _whole_seconds(series.shape[0], steps_per_second)
+    report = {f"{second}s": float(series[second * steps_per_second - 1]) for second in horizons}
     report["avg"] = float(np.mean([report[f"{second}s"] for second in horizons]))
     return report
 
@@ -101,7 +108,10 @@ class MetricAccumulator:
         sums = np.asarray(self.sums, dtype=np.float64)
         counts = np.asarray(self.counts)
         if sums.ndim != 1 or counts.shape != sums.shape:
-            raise ValueError(f"MetricAccumulator: sums and counts must both be (S,), got {sums.shape} and {counts.shape}")
+            raise ValueError(
+                f"MetricAccumulator: sums and counts must both be (S,), got {sums.shape} and "
+                f"{counts.shape}"
+            )
         if (counts < 0).any() or not np.array_equal(counts, np.round(counts)):
             raise ValueError("MetricAccumulator: counts must be non-negative whole numbers")
         object.__setattr__(self, "sums", sums.copy())
@@ -128,7 +138,9 @@ class MetricAccumulator:
         """
         values = np.asarray(values)
         if values.ndim != 2 or values.shape[1] != self.num_steps:
-            raise ValueError(f"MetricAccumulator.add: values must be (N, {self.num_steps}), got {values.shape}")
+            raise ValueError(
+                f"MetricAccumulator.add: values must be (N, {self.num_steps}), got {values.shape}"
+            )
         values = values.astype(np.float64)
         if mask is None:
             mask = np.ones(values.shape, dtype=bool)
@@ -136,13 +148,16 @@ class MetricAccumulator:
             mask = np.asarray(mask)
             if mask.dtype != bool or mask.shape not in (values.shape, values.shape[:1]):
                 raise ValueError(
-                    f"MetricAccumulator.add: mask must be bool (N, S) or (N,) for values {values.shape}, "
+                    f"MetricAccumulator.add: mask must be bool (N, S) or (N,) for values "
+                    f"{values.shape}, "
                     f"got {mask.dtype} {mask.shape}"
                 )
             if mask.ndim == 1:
                 mask = np.broadcast_to(mask[:, None], values.shape)
         if not np.isfinite(values[mask]).all():
-            raise ValueError("MetricAccumulator.add: values contain non-finite entries under the mask")
+            raise ValueError(
+                "MetricAccumulator.add: values contain non-finite entries under the mask"
+            )
         return MetricAccumulator(
             self.sums + np.where(mask, values, 0.0).sum(axis=0),
             self.counts + mask.sum(axis=0),
@@ -151,7 +166,9 @@ class MetricAccumulator:
     def merge(self, other: MetricAccumulator) -> MetricAccumulator:
         """The sum of two accumulators (e.g. from two batches or ranks)."""
         if other.num_steps != self.num_steps:
-            raise ValueError(f"MetricAccumulator.merge: {self.num_steps} steps vs {other.num_steps}")
+            raise ValueError(
+                f"MetricAccumulator.merge: {self.num_steps} steps vs {other.num_steps}"
+            )
         return MetricAccumulator(self.sums + other.sums, self.counts + other.counts)
 
     def to_array(self) -> np.ndarray:
@@ -181,7 +198,9 @@ class MetricAccumulator:
 def _as_series(per_step_mean: np.ndarray) -> np.ndarray:
     per_step_mean = np.asarray(per_step_mean, dtype=np.float64)
     if per_step_mean.ndim != 1 or per_step_mean.shape[0] == 0:
-        raise ValueError(f"per_step_mean must have shape (T,) with T >= 1, got {per_step_mean.shape}")
+        raise ValueError(
+            f"per_step_mean must have shape (T,) with T >= 1, got {per_step_mean.shape}"
+        )
     return per_step_mean
 
 
@@ -190,5 +209,7 @@ def _whole_seconds(num_steps: int, steps_per_second: int) -> list[int]:
         raise ValueError(f"steps_per_second must be >= 1, got {steps_per_second}")
     horizons = list(range(1, num_steps // steps_per_second + 1))
     if not horizons:
-        raise ValueError(f"{num_steps} steps cover no whole second at {steps_per_second} steps per second")
+        raise ValueError(
+            f"{num_steps} steps cover no whole second at {steps_per_second} steps per second"
+        )
     return horizons

@@ -84,7 +84,9 @@ def boxes_overlap(
     corners_b = np.asarray(corners_b, dtype=np.float64)
     for name, corners in (("corners_a", corners_a), ("corners_b", corners_b)):
         if corners.ndim < 2 or corners.shape[-2:] != (4, 2):
-            raise ValueError(f"boxes_overlap: {name} must have shape (..., 4, 2), got {corners.shape}")
+            raise ValueError(
+                f"boxes_overlap: {name} must have shape (..., 4, 2), got {corners.shape}"
+            )
     leading = np.broadcast_shapes(corners_a.shape[:-2], corners_b.shape[:-2])
     flat_a = np.broadcast_to(corners_a, leading + (4, 2)).reshape(-1, 4, 2)
     flat_b = np.broadcast_to(corners_b, leading + (4, 2)).reshape(-1, 4, 2)

@@ -161,8 +161,10 @@ def collision_per_step(
         forward_shift_m=forward_shift_m,
         stationary_threshold_m=stationary_threshold_m,
     )
-    plan_hits = _any_overlap_per_slot(ego_boxes_from_plan(plans, **geometry).reshape(-1, 5), obstacles)
-    gt_hits = _any_overlap_per_slot(ego_boxes_from_plan(gt, **geometry).reshape(-1, 5), obstacles)
+    plan_boxes = ego_boxes_from_plan(plans, **geometry).reshape(-1, 5)  # (N*T, 5)
+    gt_boxes = ego_boxes_from_plan(gt, **geometry).reshape(-1, 5)  # (N*T, 5)
+    plan_hits = _any_overlap_per_slot(plan_boxes, obstacles)
+    gt_hits = _any_overlap_per_slot(gt_boxes, obstacles)
     gt_collides = gt_hits.reshape(num_samples, num_steps)
     collides = plan_hits.reshape(num_samples, num_steps) & ~gt_collides
     return collides, gt_collides, mask
@@ -230,7 +232,8 @@ def _validate_boxes(
             f"box_offsets must be non-decreasing from 0 to the number of boxes ({num_boxes}), "
             f"got first {box_offsets[0]}, last {box_offsets[-1]}"
         )
-    if box_num_lidar_pts.shape != (num_boxes,) or not np.issubdtype(box_num_lidar_pts.dtype, np.integer):
+    points_are_integers = np.issubdtype(box_num_lidar_pts.dtype, np.integer)
+    if box_num_lidar_pts.shape != (num_boxes,) or not points_are_integers:
         raise ValueError(
             f"box_num_lidar_pts must be an int array of shape ({num_boxes},), "
             f"got {box_num_lidar_pts.dtype} {box_num_lidar_pts.shape}"

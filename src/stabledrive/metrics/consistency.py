@@ -83,18 +83,25 @@ def tpc_aligned(
     """
     plans = as_positions(plans, "plans")
     if plans.ndim != 3 or plans.shape[1] < 2:
-        raise ValueError(f"tpc_aligned: plans must have shape (N, T, 2) with T >= 2, got {plans.shape}")
+        raise ValueError(
+            f"tpc_aligned: plans must have shape (N, T, 2) with T >= 2, got {plans.shape}"
+        )
     num_samples, num_steps = plans.shape[:2]
     lidar2global = np.asarray(lidar2global, dtype=np.float64)
     if lidar2global.shape != (num_samples, 4, 4):
-        raise ValueError(f"lidar2global must have shape ({num_samples}, 4, 4), got {lidar2global.shape}")
+        raise ValueError(
+            f"lidar2global must have shape ({num_samples}, 4, 4), got {lidar2global.shape}"
+        )
     continuous = np.asarray(continuous)
     if continuous.shape != (num_samples,) or continuous.dtype != bool:
         raise ValueError(
-            f"continuous must be a bool array of shape ({num_samples},), got {continuous.dtype} {continuous.shape}"
+            f"continuous must be a bool array of shape ({num_samples},), got {continuous.dtype} "
+            f"{continuous.shape}"
         )
     if num_samples > 0 and continuous[0]:
-        raise ValueError("continuous[0] is True, but the first sample has no predecessor in the array")
+        raise ValueError(
+            "continuous[0] is True, but the first sample has no predecessor in the array"
+        )
 
     transforms = current_from_previous(lidar2global)  # (N, 4, 4)
     previous = np.concatenate([np.zeros_like(plans[:1]), plans[:-1]], axis=0)  # (N, T, 2)

@@ -29,7 +29,9 @@ def step_mask(mask: np.ndarray | None, shape: tuple[int, ...], name: str) -> np.
         return np.ones(shape, dtype=bool)
     mask = np.asarray(mask)
     if mask.shape != shape or mask.dtype != bool:
-        raise ValueError(f"{name} must be a bool array of shape {shape}, got {mask.dtype} {mask.shape}")
+        raise ValueError(
+            f"{name} must be a bool array of shape {shape}, got {mask.dtype} {mask.shape}"
+        )
     return mask.copy()
 
 
@@ -53,7 +55,8 @@ def l2_per_step(
     gt = as_positions(gt, "gt")
     if plans.ndim != 3 or gt.shape != plans.shape:
         raise ValueError(
-            f"l2_per_step: plans and gt must both have shape (N, T, 2), got {plans.shape} and {gt.shape}"
+            f"l2_per_step: plans and gt must both have shape (N, T, 2), got {plans.shape} and "
+            f"{gt.shape}"
         )
     mask = step_mask(gt_mask, plans.shape[:2], "gt_mask")
     difference = plans - gt

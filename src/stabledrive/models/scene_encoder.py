@@ -205,12 +205,19 @@ class SceneEncoder(nn.Module):
             batch.agent_velocity / SPEED_SCALE_MPS * velocity_mask, velocity_mask,
             torch.cat([history, history_mask], dim=-1).flatten(-2),  # (B, A, 3Hh)
         ], dim=-1)  # (B, A, 10 + 3Hh)
-        category = batch.agent_category.clamp(0, self.agent_category.num_embeddings - 1)
-        tokens = self.agent_encoder(features) + self.agent_category(category)
+        _check_index("SceneBatch.agent_category", batch.agent_category,
+                     self.agent_category.num_embeddings)
+        tokens = self.agent_encoder(features) + self.agent_category(batch.agent_category)
         return tokens * batch.agent_mask[..., None].to(dtype)  # padding tokens are zero
 
     def _map_tokens(self, batch: SceneBatch) -> Tensor:
         points = batch.map_points / POSITION_SCALE_M  # (B, P, N, 2)
-        kind = batch.map_kind.clamp(0, self.map_kind.num_embeddings - 1)
-        tokens = self.map_encoder(points.flatten(-2)) + self.map_kind(kind)  # (B, P, D)
+        _check_index("SceneBatch.map_kind", batch.map_kind, self.map_kind.num_embeddings)
+        tokens = self.map_encoder(points.flatten(-2)) + self.map_kind(batch.map_kind)  # (B, P, D)
         return tokens * batch.map_mask[..., None].to(tokens.dtype)
+
+
+def _check_index(name: str, index: Tensor, size: int) -> None:
+    if index.numel() and (int(index.min()) < 0 or int(index.max()) >= size):
+        raise ValueError(f"{name}: indices must lie in [0, {size}), got "
+                         f"[{int(index.min())}, {int(index.max())}]")

@@ -1,0 +1,113 @@
+"""``stabledrive eval``: the MomAD 6 s protocol on a split, for predictions, references or
+checkpoints; ``stabledrive eval compare DIR ...``: several runs side by side."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from stabledrive.config import EvalConfig
+from stabledrive.data.cache import PlanningCache
+from stabledrive.evaluation import (REFERENCE_PLANNERS, evaluate, evaluated_indices,
+                                    file_sha256, load_predictions, reference_plans)
+from stabledrive.reports import write_comparison, write_eval_report
+
+DESCRIPTION = """\
+Evaluate the selected plans of a split with the MomAD 6 s protocol: L2, collision rate and TPC
+(MomAD-compatible and aligned) at 1-6 s, in both reporting styles (StableDrive paper: value at
+each horizon; MomAD: cumulative mean). Samples without a complete 12-step future are skipped.
+
+Plans come from exactly one of:
+  --predictions P.npz   your planner: sample_tokens (N,) strings, plans (N, 12, 2) floats, the
+                        selected plan positions in each sample's current LIDAR_TOP frame
+                        (x right, y forward, metres)
+  --planner NAME        a reference planner: gt, constant-velocity, stationary
+  --checkpoint CKPT     a stabledrive checkpoint, run sequentially (memory carried within
+                        scenes, reset across them)
+
+Writes DIR/metrics.json, metrics.md, per_sample.csv and curves.png.
+
+  stabledrive eval compare DIR1 DIR2 ... --out DIR   one table and one plot of several runs
+"""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("eval", help="evaluate plans with the 6 s protocol",
+                                   description=DESCRIPTION,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("compare", nargs="*", metavar="compare DIR",
+                        help="`compare` followed by evaluation run directories")
+    parser.add_argument("--cache", type=Path, help="planning cache (stabledrive data build)")
+    parser.add_argument("--split", default="mini_val", help="split to evaluate (default "
+                        "mini_val; 'all' for every sample)")
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument("--predictions", type=Path, help="predictions .npz")
+    source.add_argument("--planner", choices=REFERENCE_PLANNERS, help="reference planner")
+    source.add_argument("--checkpoint", type=Path, help="stabledrive checkpoint")
+    parser.add_argument("--scaffold-on", action="store_true",
+                        help="with --checkpoint: keep the MSTS scaffold at inference (T1-on)")
+    parser.add_argument("--subset", type=Path, default=None,
+                        help="LT-nuScenes manifest (stabledrive data lt-curate): run over all "
+                             "frames of its kept scenes, score its targets only")
+    parser.add_argument("--name", default=None, help="run name in reports")
+    parser.add_argument("--out", type=Path, required=True, help="output directory")
+    parser.set_defaults(func=run_eval)
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    if args.compare:
+        if args.compare[0] != "compare" or len(args.compare) < 2:
+            raise ValueError("usage: stabledrive eval compare DIR1 [DIR2 ...] --out DIR")
+        print(write_comparison([Path(d) for d in args.compare[1:]], args.out))
+        print(f"eval compare: wrote {args.out}/comparison.md, comparison.json, comparison.png")
+        return 0
+    if args.cache is None:
+        raise ValueError("--cache is required")
+    sources = [s for s in (args.predictions, args.planner, args.checkpoint) if s]
+    if len(sources) != 1:
+        raise ValueError("give exactly one of --predictions, --planner, --checkpoint")
+    cache = PlanningCache.open(args.cache)
+    cfg = EvalConfig()
+    scored = None
+    if args.subset:
+        from stabledrive.data.lt import load_lt_manifest
+
+        subset = load_lt_manifest(args.subset, cache)
+        frames = np.asarray(subset.frame_indices, dtype=np.int64)
+        targets = set(np.asarray(subset.target_indices, dtype=np.int64).tolist())
+        indices = evaluated_indices(cache, frames)
+        scored = np.asarray([i in targets for i in indices.tolist()])
+        run_frames = frames
+    else:
+        run_frames = cache.split_indices(args.split)
+        indices = evaluated_indices(cache, run_frames)
+    meta: dict[str, object] = {"cache": str(cache.root), "split": args.split,
+                               "subset": str(args.subset) if args.subset else None}
+    if args.planner:
+        plans = reference_plans(cache, indices, args.planner)
+        name = args.name or args.planner
+        meta["planner"] = args.planner
+    elif args.predictions:
+        plans = load_predictions(args.predictions, cache, indices)
+        name = args.name or args.predictions.stem
+        meta["predictions"] = str(args.predictions)
+        meta["predictions_sha256"] = file_sha256(args.predictions)
+    else:
+        from stabledrive.inference import plans_from_checkpoint
+
+        plans = plans_from_checkpoint(cache, run_frames, indices, args.checkpoint,
+                                      scaffold_on=args.scaffold_on)
+        name = args.name or args.checkpoint.parent.name
+        meta["checkpoint"] = str(args.checkpoint)
+        meta["checkpoint_sha256"] = file_sha256(args.checkpoint)
+    per, summary = evaluate(cache, indices, plans, cfg, scored=scored,
+                            tpc_needs_predecessor=args.subset is not None)
+    write_eval_report(args.out, name, per, summary, meta)
+    paper = summary["reporting"]["paper_per_horizon"]
+    print(f"eval {name}: {summary['num_samples']} samples | L2 avg {paper['l2_m']['avg']:.3f} m"
+          f" | Col avg {100 * paper['collision_rate']['avg']:.3f} % | TPC avg "
+          f"{paper['tpc_momad_m']['avg']:.3f} m (aligned {paper['tpc_aligned_m']['avg']:.3f} m)"
+          f" -> {args.out}")
+    return 0

@@ -1,0 +1,168 @@
+"""A thin online runner: play scenes cycle by cycle, the memory carried per batch row.
+
+``run_sequential`` splits the given time-ordered sample indices into *streams* (maximal runs of
+consecutive entries from one scene) and plays them on ``batch_rows`` rows at once: each row
+plays one stream from its first cycle to its last, then takes the next waiting stream with its
+memory reset. Within a stream the planner's own reset rule (``history_validity``) still applies,
+so a time gap or out-of-order timestamps reset the row as they would online. The command of each
+sample (ground-truth derived, evaluator-side) only picks the branch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import Tensor
+
+from stabledrive.data.cache import PlanningCache
+from stabledrive.models.planner import Planner
+from stabledrive.types import MemoryState, PlanOutput, SceneBatch
+
+#: (output, batch) -> refined increments (B, C, K, T, 2) [m]; e.g. the MSTS scaffold (T1-on).
+ScaffoldRefine = Callable[[PlanOutput, SceneBatch], Tensor]
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """Per-sample outputs of a sequential run, in the order of the given indices.
+
+    Attributes:
+        indices: (N,) int64 cache sample indices.
+        sample_tokens: (N,) str.
+        plans: (N, T, 2) float64 selected plans in each sample's current lidar frame [m].
+        selected_mode: (N,) int64 chosen mode within the command branch.
+        history_valid: (N,) bool r_t of the cycle.
+        history_weights: (N, Hm, C, K) float32 sigma(s^) of the cached cycles read.
+        positions: (N, C, K, T, 2) float32 every slot's positions (refined if a scaffold ran).
+        logits: (N, C, K) float32 slot scores.
+    """
+
+    indices: NDArray[np.int64]
+    sample_tokens: NDArray[np.str_]
+    plans: NDArray[np.float64]
+    selected_mode: NDArray[np.int64]
+    history_valid: NDArray[np.bool_]
+    history_weights: NDArray[np.float32]
+    positions: NDArray[np.float32]
+    logits: NDArray[np.float32]
+
+
+def scene_streams(scene_ids: NDArray[np.int64]) -> list[NDArray[np.int64]]:
+    """Positions (into ``scene_ids``) of each maximal run of consecutive equal scene ids."""
+    ids = np.asarray(scene_ids)
+    if len(ids) == 0:
+        return []
+    starts = np.concatenate([[0], np.nonzero(ids[1:] != ids[:-1])[0] + 1, [len(ids)]])
+    return [np.arange(a, b) for a, b in zip(starts[:-1], starts[1:])]
+
+
+def _put_rows(full: MemoryState, rows: Tensor, part: MemoryState) -> MemoryState:
+    """``full`` with its ``rows`` replaced by ``part`` (a new state; inputs untouched)."""
+    changes = {}
+    for f in dataclasses.fields(full):
+        value = getattr(full, f.name).clone()
+        value[rows] = getattr(part, f.name)
+        changes[f.name] = value
+    return dataclasses.replace(full, **changes)
+
+
+def run_sequential(planner: Planner, cache: PlanningCache,
+                   indices: Sequence[int] | NDArray[np.int64], batch_rows: int = 8,
+                   scaffold_refine: ScaffoldRefine | None = None,
+                   device: torch.device | str = "cpu", progress: bool = True) -> RunResult:
+    """Run the planner online over time-ordered samples, memory carried within each scene.
+
+    Args:
+        planner: the planner (moved to ``device``; run in eval mode under ``torch.no_grad``,
+            its previous train/eval mode restored afterwards).
+        cache: the planning cache the indices refer to.
+        indices: (N,) sample indices, time-ordered within each scene (``split_indices``).
+        batch_rows: streams played in parallel.
+        scaffold_refine: optional ``(output, batch) -> refined increments (B, C, K, T, 2)``;
+            when given, selection is re-run on the refined positions (the T1-on variant).
+        device: where the planner runs.
+        progress: show a progress bar over samples.
+
+    Returns:
+        ``RunResult`` in the order of ``indices``.
+    """
+    if batch_rows < 1:
+        raise ValueError(f"run_sequential: batch_rows must be >= 1, got {batch_rows}")
+    idx = np.asarray(indices, dtype=np.int64)
+    if idx.ndim != 1:
+        raise ValueError(f"run_sequential: indices must be (N,), got shape {idx.shape}")
+    if len(idx) and (idx.min() < 0 or idx.max() >= cache.num_samples):
+        raise ValueError(f"run_sequential: indices must lie in [0, {cache.num_samples})")
+    cfg = planner.cfg
+    N, T = len(idx), cfg.horizon_steps
+    C, K, Hm = cfg.num_commands, cfg.num_modes, cfg.history_frames
+    result = RunResult(
+        indices=idx.copy(),
+        sample_tokens=cache.arrays["sample_token"][idx].astype(str),
+        plans=np.zeros((N, T, 2), np.float64),
+        selected_mode=np.zeros(N, np.int64),
+        history_valid=np.zeros(N, bool),
+        history_weights=np.zeros((N, Hm, C, K), np.float32),
+        positions=np.zeros((N, C, K, T, 2), np.float32),
+        logits=np.zeros((N, C, K), np.float32),
+    )
+    waiting = scene_streams(cache.arrays["scene_id"][idx])[::-1]  # pop() takes the first
+    slots: list[NDArray[np.int64] | None] = [None] * batch_rows  # positions left per row
+    was_training = planner.training
+    planner.to(device).eval()
+    memory = planner.initial_memory(batch_rows, device=device)
+    bar = _progress_bar(N, progress)
+    try:
+        with torch.no_grad():
+            while True:
+                starting = []
+                for row in range(batch_rows):
+                    if (slots[row] is None or not len(slots[row])) and waiting:
+                        slots[row] = waiting.pop()
+                        starting.append(row)
+                rows = [r for r in range(batch_rows) if slots[r] is not None and len(slots[r])]
+                if not rows:
+                    break
+                positions_now = np.asarray([slots[r][0] for r in rows])  # into idx
+                for r in rows:
+                    slots[r] = slots[r][1:]
+                batch, targets = cache.batch(idx[positions_now], cfg.max_agents,
+                                             cfg.max_polylines,
+                                             reset=[r in starting for r in rows])
+                batch, command = batch.to(device), targets.command.to(device)
+                row_index = torch.as_tensor(rows, device=device)
+                output, new_memory = planner(batch, memory.select_rows(row_index), command)
+                memory = _put_rows(memory, row_index, new_memory)
+                positions, selected, mode = output.positions, output.selected, \
+                    output.selected_mode
+                if scaffold_refine is not None:
+                    positions = scaffold_refine(output, batch).cumsum(dim=-2)
+                    selected, mode = planner.select(positions, output.logits, command, batch,
+                                                    output.agent_increments,
+                                                    output.agent_logits)
+                result.plans[positions_now] = selected.cpu().double().numpy()
+                result.selected_mode[positions_now] = mode.cpu().numpy()
+                result.history_valid[positions_now] = output.history_valid.cpu().numpy()
+                result.history_weights[positions_now] = output.history_weights.cpu().numpy()
+                result.positions[positions_now] = positions.cpu().numpy()
+                result.logits[positions_now] = output.logits.cpu().numpy()
+                if bar is not None:
+                    bar.update(len(rows))
+    finally:
+        if bar is not None:
+            bar.close()
+        planner.train(was_training)
+    return result
+
+
+def _progress_bar(total: int, enabled: bool):  # noqa: ANN202 - tqdm or None
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="planner cycles", unit="sample")

@@ -1,0 +1,171 @@
+"""Reports of evaluation runs: metrics.json, metrics.md, per_sample.csv and per-horizon plots.
+
+Files are written to temporary names and renamed into place, ``metrics.json`` last, so a
+directory with a ``metrics.json`` always holds a complete report.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from stabledrive.evaluation import PerSample
+
+METRIC_LABELS = {
+    "l2_m": "L2 (m)",
+    "collision_rate": "Col. rate (%)",
+    "tpc_momad_m": "TPC MomAD-compatible (m)",
+    "tpc_aligned_m": "TPC aligned, ours (m)",
+}
+STYLE_LABELS = {
+    "paper_per_horizon": "StableDrive paper style (value at each horizon; Avg. = mean of six)",
+    "momad_cumulative": "MomAD style (cumulative mean up to T s; avg = mean of 1/2/3 s)",
+}
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _scale(metric: str, value: float) -> float:
+    return 100.0 * value if metric == "collision_rate" else value
+
+
+def metrics_table(runs: Sequence[tuple[str, dict[str, Any]]], style: str) -> str:
+    """A Markdown table: one row per run and metric, columns 1..6 s and the style's average."""
+    horizons = [k for k in runs[0][1]["reporting"][style]["l2_m"] if k != "avg"]
+    header = "| run | metric | " + " | ".join(horizons) + " | avg | samples |"
+    lines = [header, "|" + "---|" * (len(horizons) + 4)]
+    for metric, label in METRIC_LABELS.items():
+        for name, summary in runs:
+            values = summary["reporting"][style][metric]
+            cells = [f"{_scale(metric, values.get(h, float('nan'))):.3f}" if h in values else "–"
+                     for h in horizons]
+            count_key = "num_tpc_aligned_samples" if metric == "tpc_aligned_m" else (
+                "num_tpc_samples" if metric == "tpc_momad_m" else "num_samples")
+            lines.append(f"| {name} | {label} | " + " | ".join(cells) +
+                         f" | {_scale(metric, values['avg']):.3f} | {summary[count_key]} |")
+    return "\n".join(lines)
+
+
+def markdown_report(name: str, summary: dict[str, Any], meta: dict[str, Any]) -> str:
+    parts = [f"# Evaluation: {name}", ""]
+    for key, value in meta.items():
+        parts.append(f"- {key}: `{value}`")
+    parts += [f"- evaluated samples: {summary['num_samples']} (TPC: {summary['num_tpc_samples']}"
+              f", aligned TPC: {summary['num_tpc_aligned_samples']}); GT-colliding steps "
+              f"excluded: {summary['num_gt_collision_steps_excluded']}", ""]
+    for style, label in STYLE_LABELS.items():
+        parts += [f"## {label}", "", metrics_table([(name, summary)], style), ""]
+    parts += ["Aligned TPC has 11 steps (5 whole seconds); collision rate in %.", ""]
+    return "\n".join(parts)
+
+
+def per_sample_csv(per: PerSample) -> str:
+    T = per.l2_m.shape[1]
+    out = io.StringIO()
+    writer = csv.writer(out)
+    writer.writerow(["sample_token", "scene", "scored", "tpc_scored"]
+                    + [f"l2_m_{h + 1}" for h in range(T)]
+                    + [f"collision_{h + 1}" for h in range(T)]
+                    + [f"gt_collision_{h + 1}" for h in range(T)]
+                    + [f"tpc_momad_m_{h + 1}" for h in range(T)]
+                    + [f"tpc_aligned_m_{h + 1}" for h in range(T - 1)])
+    for i in range(len(per.sample_tokens)):
+        aligned = [f"{v:.6f}" if m else "" for v, m in zip(per.tpc_aligned_m[i],
+                                                             per.tpc_aligned_mask[i])]
+        writer.writerow([per.sample_tokens[i], per.scene_names[i], int(per.scored[i]),
+                         int(per.tpc_scored[i])]
+                        + [f"{v:.6f}" for v in per.l2_m[i]]
+                        + [int(v) for v in per.collision[i]]
+                        + [int(v) for v in per.gt_collision[i]]
+                        + [f"{v:.6f}" for v in per.tpc_momad_m[i]] + aligned)
+    return out.getvalue()
+
+
+def plot_curves(runs: Sequence[tuple[str, dict[str, Any]]], path: Path) -> None:
+    """Per-step curves of every metric, runs side by side (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(18, 4))
+    for ax, (metric, label) in zip(axes, METRIC_LABELS.items()):
+        for name, summary in runs:
+            values = np.asarray(summary["per_step"][metric], dtype=float)
+            seconds = 0.5 * np.arange(1, len(values) + 1)
+            ax.plot(seconds, _scale(metric, 1.0) * values, marker="o", ms=3, label=name)
+        ax.set_xlabel("horizon (s)")
+        ax.set_title(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Per-step values (not cumulative)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def write_eval_report(out_dir: Path, name: str, per: PerSample, summary: dict[str, Any],
+                      meta: dict[str, Any]) -> None:
+    """Write the four outputs of one evaluation run into ``out_dir`` (metrics.json last)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stale = out_dir / "metrics.json"
+    if stale.exists():
+        stale.unlink()  # the directory is incomplete until the new metrics.json lands
+    full = {"name": name, **meta, **summary}
+    atomic_write_text(out_dir / "per_sample.csv", per_sample_csv(per))
+    atomic_write_text(out_dir / "metrics.md", markdown_report(name, summary, meta))
+    plot_curves([(name, summary)], out_dir / "curves.png")
+    atomic_write_text(out_dir / "metrics.json", json.dumps(full, indent=2))
+
+
+def load_report(run_dir: Path) -> dict[str, Any]:
+    path = Path(run_dir) / "metrics.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{run_dir}: no metrics.json (not a finished evaluation run)")
+    return json.loads(path.read_text())
+
+
+def write_comparison(run_dirs: Sequence[Path], out_dir: Path,
+                     names: Sequence[str] | None = None) -> str:
+    """One table (both styles) and one plot comparing several evaluation runs."""
+    reports = [load_report(d) for d in run_dirs]
+    labels = list(names) if names else [r.get("name") or Path(d).name
+                                        for r, d in zip(reports, run_dirs)]
+    runs = list(zip(labels, reports))
+    text = ["# Comparison", ""]
+    for d, label in zip(run_dirs, labels):
+        text.append(f"- {label}: `{d}`")
+    text.append("")
+    for style, title in STYLE_LABELS.items():
+        text += [f"## {title}", "", metrics_table(runs, style), ""]
+    markdown = "\n".join(text)
+    out_dir = Path(out_dir)
+    atomic_write_text(out_dir / "comparison.md", markdown)
+    atomic_write_text(out_dir / "comparison.json",
+                      json.dumps({label: r for label, r in runs}, indent=2))
+    plot_curves(runs, out_dir / "comparison.png")
+    return markdown

@@ -1,0 +1,153 @@
+"""Multi-process training under ``torchrun``: process group, gradient averaging, rank-0 work.
+
+``torchrun --nproc_per_node N`` starts N processes with RANK, WORLD_SIZE and LOCAL_RANK in their
+environment; `init_distributed` reads them (a plain ``python`` run is a world of one) and opens a
+process group: nccl when CUDA is available, gloo on CPU. Each rank keeps its own planning memory
+and its own share of the scene segments (`stabledrive.data.sampler.SceneSequentialSampler` with
+this rank and world size); only gradients, logged scalars and the checkpoint state cross ranks.
+
+Gradients are averaged by one flat all-reduce after the backward pass instead of wrapping the
+model in DistributedDataParallel: the planner's memory parameters are unused on rows without
+history and the scaffold is a second module, and a plain average of every parameter's gradient
+(zeros where a rank did not use it) is the same update DDP computes, without its unused-parameter
+search. Rank 0 writes checkpoints, logs and progress; the other ranks only train.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any, Iterable
+
+import torch
+import torch.distributed as dist
+from torch import nn
+
+__all__ = ["DistributedContext", "all_reduce_mean", "average_gradients", "broadcast_parameters",
+           "gather_objects", "init_distributed", "shutdown_distributed"]
+
+
+@dataclass(frozen=True)
+class DistributedContext:
+    """Where this process sits in the training job.
+
+    Attributes:
+        rank: global rank (0 writes checkpoints and logs).
+        world_size: number of processes.
+        local_rank: rank on this machine (selects the CUDA device).
+        device: the device this rank trains on.
+        backend: "nccl", "gloo" or "none" (a single process without a process group).
+    """
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    device: torch.device = torch.device("cpu")
+    backend: str = "none"
+
+    @property
+    def is_main(self) -> bool:
+        """This rank writes checkpoints, logs and the progress bar."""
+        return self.rank == 0
+
+    @property
+    def is_distributed(self) -> bool:
+        return self.world_size > 1
+
+
+def _env_int(name: str, default: int) -> int:
+    value = os.environ.get(name)
+    if value is None:
+        return default
+    try:
+        return int(value)
+    except ValueError:
+        raise ValueError(f"environment variable {name}={value!r} is not an integer") from None
+
+
+def init_distributed(device: str | None = None) -> DistributedContext:
+    """Read the torchrun environment and open the process group when there are several ranks.
+
+    Args:
+        device: "cpu", "cuda" or None (CUDA when available). Under several ranks on CUDA each
+            rank takes ``cuda:LOCAL_RANK``.
+
+    Returns:
+        The context; with WORLD_SIZE unset or 1 no process group is created.
+    """
+    rank, world_size = _env_int("RANK", 0), _env_int("WORLD_SIZE", 1)
+    local_rank = _env_int("LOCAL_RANK", 0)
+    if not 0 <= rank < world_size:
+        raise ValueError(f"RANK={rank} is not in [0, WORLD_SIZE={world_size})")
+    use_cuda = torch.cuda.is_available() if device is None else device.startswith("cuda")
+    if use_cuda and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} requested but CUDA is not available")
+    if use_cuda:
+        torch.cuda.set_device(local_rank)
+        chosen = torch.device("cuda", local_rank)
+    else:
+        chosen = torch.device("cpu")
+    if world_size == 1:
+        return DistributedContext(device=chosen)
+    backend = "nccl" if use_cuda else "gloo"
+    if not dist.is_initialized():
+        dist.init_process_group(backend=backend, rank=rank, world_size=world_size)
+    return DistributedContext(rank=rank, world_size=world_size, local_rank=local_rank,
+                              device=chosen, backend=backend)
+
+
+def shutdown_distributed(context: DistributedContext) -> None:
+    """Close the process group opened by `init_distributed` (no-op for a single process)."""
+    if context.is_distributed and dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
+
+
+def broadcast_parameters(modules: Iterable[nn.Module], context: DistributedContext) -> None:
+    """Give every rank rank 0's parameters and buffers (in place), as DDP does at start."""
+    if not context.is_distributed:
+        return
+    with torch.no_grad():
+        for module in modules:
+            for tensor in module.state_dict().values():
+                dist.broadcast(tensor, src=0)
+
+
+def average_gradients(parameters: list[nn.Parameter], context: DistributedContext) -> None:
+    """Replace every gradient by its mean over ranks, with one flat all-reduce.
+
+    Every parameter must have a gradient tensor (zero where unused): the loop zeroes gradients
+    with ``set_to_none=False`` so all ranks reduce the same layout.
+    """
+    if not context.is_distributed:
+        return
+    grads = [p.grad for p in parameters]
+    missing = [i for i, g in enumerate(grads) if g is None]
+    if missing:
+        raise ValueError(f"average_gradients: {len(missing)} parameters have no gradient "
+                         "tensor; zero gradients with set_to_none=False")
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    dist.all_reduce(flat, op=dist.ReduceOp.SUM)
+    flat /= context.world_size
+    offset = 0
+    for g in grads:
+        g.copy_(flat[offset:offset + g.numel()].view_as(g))
+        offset += g.numel()
+
+
+def all_reduce_mean(values: torch.Tensor, context: DistributedContext) -> torch.Tensor:
+    """The mean over ranks of a tensor (a copy; the input is unchanged)."""
+    result = values.detach().clone()
+    if context.is_distributed:
+        dist.all_reduce(result, op=dist.ReduceOp.SUM)
+        result /= context.world_size
+    return result
+
+
+def gather_objects(value: Any, context: DistributedContext) -> list[Any]:
+    """Every rank's ``value`` in rank order (picklable, small: sampler/memory/RNG state)."""
+    if not context.is_distributed:
+        return [value]
+    gathered: list[Any] = [None] * context.world_size
+    dist.all_gather_object(gathered, value)
+    return gathered

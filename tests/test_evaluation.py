@@ -1,0 +1,124 @@
+"""``stabledrive eval`` end to end on the bundled data: references, predictions, bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stabledrive.config import EvalConfig
+from stabledrive.evaluation import (PredictionError, evaluate, evaluated_indices,
+                                    load_predictions, reference_plans)
+
+
+def _eval(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "stabledrive", "eval", *args],
+                          capture_output=True, text=True)
+
+
+def test_gt_planner_has_zero_l2_and_collision(mini_cache_dir, tmp_path):
+    run = _eval("--cache", str(mini_cache_dir), "--split", "mini_val", "--planner", "gt",
+                "--out", str(tmp_path / "gt"))
+    assert run.returncode == 0, run.stderr
+    metrics = json.loads((tmp_path / "gt" / "metrics.json").read_text())
+    assert metrics["num_samples"] == 57
+    per_step = metrics["per_step"]
+    assert [len(per_step[k]) for k in ("l2_m", "collision_rate", "tpc_momad_m",
+                                       "tpc_aligned_m")] == [12, 12, 12, 11]
+    assert max(per_step["l2_m"]) == 0.0 and max(per_step["collision_rate"]) == 0.0
+    # GT plans of consecutive keyframes agree once aligned (to lidar tilt): a few mm.
+    assert max(per_step["tpc_aligned_m"]) < 0.02
+    for name in ("metrics.md", "per_sample.csv", "curves.png"):
+        assert (tmp_path / "gt" / name).stat().st_size > 0
+    rows = (tmp_path / "gt" / "per_sample.csv").read_text().splitlines()
+    assert len(rows) == 58
+
+
+def test_constant_velocity_is_the_last_displacement(mini_cache):
+    idx = evaluated_indices(mini_cache, mini_cache.split_indices("all"))
+    plans = reference_plans(mini_cache, idx, "constant-velocity")
+    a = mini_cache.arrays
+    for row, i in enumerate(idx[:50]):
+        if a["index_in_scene"][i] == 0:
+            assert not plans[row].any()
+            continue
+        previous = np.linalg.inv(a["lidar2global"][i]) @ a["lidar2global"][i - 1]
+        step = -previous[:2, 3]
+        np.testing.assert_allclose(plans[row], np.outer(np.arange(1, 13), step), atol=1e-9)
+
+
+def test_predictions_file_equals_reference_planner(mini_cache, mini_cache_dir, tmp_path):
+    idx = evaluated_indices(mini_cache, mini_cache.split_indices("mini_val"))
+    plans = reference_plans(mini_cache, idx, "constant-velocity")
+    tokens = mini_cache.arrays["sample_token"][idx]
+    order = np.random.default_rng(0).permutation(len(idx))  # any order is accepted
+    np.savez(tmp_path / "cv.npz", sample_tokens=tokens[order], plans=plans[order])
+    run = _eval("--cache", str(mini_cache_dir), "--predictions", str(tmp_path / "cv.npz"),
+                "--out", str(tmp_path / "pred"))
+    assert run.returncode == 0, run.stderr
+    ref = _eval("--cache", str(mini_cache_dir), "--planner", "constant-velocity", "--out",
+                str(tmp_path / "ref"))
+    assert ref.returncode == 0
+    a = json.loads((tmp_path / "pred" / "metrics.json").read_text())
+    b = json.loads((tmp_path / "ref" / "metrics.json").read_text())
+    assert a["per_step"] == b["per_step"] and a["reporting"] == b["reporting"]
+    compare = _eval("compare", str(tmp_path / "pred"), str(tmp_path / "ref"), "--out",
+                    str(tmp_path / "cmp"))
+    assert compare.returncode == 0, compare.stderr
+    assert (tmp_path / "cmp" / "comparison.png").is_file()
+
+
+@pytest.mark.parametrize("problem, message", [
+    ("nan", "1 plan\\(s\\) with NaN/inf"),
+    ("shape", "plans must have shape"),
+    ("duplicate", "1 duplicate sample token"),
+    ("unknown", "2 sample token\\(s\\) not in cache"),
+    ("missing", "3 evaluated sample\\(s\\) have no plan"),
+    ("keys", "missing array"),
+])
+def test_bad_predictions_are_refused(mini_cache, tmp_path, problem, message):
+    idx = evaluated_indices(mini_cache, mini_cache.split_indices("mini_val"))
+    tokens = mini_cache.arrays["sample_token"][idx].astype("U40")
+    plans = reference_plans(mini_cache, idx, "gt")
+    arrays = {"sample_tokens": tokens, "plans": plans}
+    if problem == "nan":
+        plans[4, 3, 1] = np.nan
+    elif problem == "shape":
+        arrays["plans"] = plans[:, :6]
+    elif problem == "duplicate":
+        tokens[1] = tokens[0]
+    elif problem == "unknown":
+        arrays["sample_tokens"] = np.concatenate([tokens, ["nope1", "nope2"]])
+        arrays["plans"] = np.concatenate([plans, plans[:2]])
+    elif problem == "missing":
+        arrays = {"sample_tokens": tokens[3:], "plans": plans[3:]}
+    elif problem == "keys":
+        arrays = {"tokens": tokens, "plans": plans}
+    np.savez(tmp_path / "p.npz", **arrays)
+    with pytest.raises(PredictionError, match=message):
+        load_predictions(tmp_path / "p.npz", mini_cache, idx)
+
+
+def test_failed_eval_writes_no_metrics(mini_cache_dir, tmp_path):
+    np.savez(tmp_path / "p.npz", sample_tokens=np.array(["x"]), plans=np.zeros((1, 12, 2)))
+    run = _eval("--cache", str(mini_cache_dir), "--predictions", str(tmp_path / "p.npz"),
+                "--out", str(tmp_path / "out"))
+    assert run.returncode == 2 and "not in cache" in run.stderr
+    assert not (tmp_path / "out" / "metrics.json").exists()
+
+
+def test_reporting_styles_follow_their_definitions(mini_cache):
+    idx = evaluated_indices(mini_cache, mini_cache.split_indices("all"))
+    _, summary = evaluate(mini_cache, idx, reference_plans(mini_cache, idx, "stationary"),
+                          EvalConfig())
+    l2 = np.asarray(summary["per_step"]["l2_m"])
+    paper = summary["reporting"]["paper_per_horizon"]["l2_m"]
+    momad = summary["reporting"]["momad_cumulative"]["l2_m"]
+    assert paper["3s"] == pytest.approx(l2[5])
+    assert paper["avg"] == pytest.approx(l2[1::2].mean())
+    assert momad["3s"] == pytest.approx(l2[:6].mean())
+    assert momad["avg"] == pytest.approx(np.mean([l2[:2].mean(), l2[:4].mean(), l2[:6].mean()]))
