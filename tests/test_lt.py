@@ -26,24 +26,23 @@ S, A, C, D = (MotionState.STATIONARY, MotionState.ACCELERATING, MotionState.CRUI
               MotionState.DECELERATING)
 
 
-def profile(velocities: list[float], previous_velocity: float | None = 0.0,
-            history: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def profile(velocities: list[float], previous_velocity: float | None = None,
+            past_poses: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Straight-line target from forward velocities v_0 ... v_12 [m/s] (v_0: now, past).
 
     Returns future_xy (12, 2), history_xy (4, 2), history_mask (4,). ``previous_velocity`` is
-    v_-1 (None: only one past pose); ``history=False``: the first frame of a scene.
+    v_-1 (default v_0); ``past_poses`` how many past poses exist (0: first frame of a scene).
     """
     v = np.asarray(velocities, dtype=np.float64)
     assert v.shape == (13,)
     future_y = np.cumsum(v[1:] * DT)
     history_xy = np.zeros((4, 2))
     mask = np.zeros(4, dtype=bool)
-    if history:
-        history_xy[0, 1] = -v[0] * DT
-        mask[0] = True
-        if previous_velocity is not None:
-            history_xy[1, 1] = history_xy[0, 1] - previous_velocity * DT
-            mask[1] = True
+    history_xy[0, 1] = -v[0] * DT
+    history_xy[1, 1] = history_xy[0, 1] - (v[0] if previous_velocity is None
+                                           else previous_velocity) * DT
+    mask[:past_poses] = True
+    history_xy[~mask] = 0.0
     future = np.stack([np.zeros(12), future_y], axis=-1)
     return future, history_xy, mask
 
@@ -72,11 +71,11 @@ def test_constant_speed_is_cruising_with_exact_velocity():
 
 
 def test_first_frame_of_a_scene_masks_what_needs_past_poses():
-    kin = target_kinematics(*profile([8.0] * 13, history=False), CFG)
+    kin = target_kinematics(*profile([8.0] * 13, past_poses=0), CFG)
     assert not kin.velocity_mask[0] and kin.velocity_mask[1:].all()
     assert not kin.acceleration_mask[:2].any() and kin.acceleration_mask[2:].all()
     assert kin.state_string() == "??" + "C" * 11
-    one_pose = target_kinematics(*profile([8.0] * 13, previous_velocity=None), CFG)
+    one_pose = target_kinematics(*profile([8.0] * 13, past_poses=1), CFG)
     assert one_pose.velocity_mask.all() and not one_pose.acceleration_mask[0]
     assert one_pose.state_string() == "?" + "C" * 12
 
@@ -144,7 +143,7 @@ def test_restart_onset():
 def test_transition_at_half_a_second_uses_the_present_state():
     stopping = [1.0, 0.0] + [0.0] * 11  # moving now, stationary at step 1
     assert ("stop", 0.5) in events_of(stopping)
-    assert [e for e in events_of(stopping, history=False) if e[0] == "stop"] == []
+    assert [e for e in events_of(stopping, past_poses=0) if e[0] == "stop"] == []
 
 
 def test_stop_restart_persistence_option():

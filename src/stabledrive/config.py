@@ -248,6 +248,45 @@ class LTConfig:
 
 
 @dataclass(frozen=True)
+class ReproduceConfig:
+    """Step budgets and scope of ``stabledrive reproduce`` (the full protocol, SPEC §4).
+
+    Attributes:
+        base_steps: optimiser steps of the base planner (no memory, from scratch).
+        smm_init_steps: steps of the SMM initialisation from the base (0 = the pure
+            initialisation theta_init).
+        branch_steps: the matched budget B of every branch from theta_init / the base (SMM-only
+            T0, SMM+MSTS T1, no-memory, momentum, SMM 2/4-frame).
+        cv_folds: scene-level cross-validation folds over all scenes (0 = none).
+        cv_base_steps, cv_branch_steps: the budgets inside each fold.
+        alphas: the merge coefficients of the analysis-only alpha sweep (the deployed alpha
+            stays ``midpoint_alpha``).
+        midpoint_alpha: the fixed midpoint coefficient, decided before evaluation.
+        train_split, eval_split: the main comparison's splits.
+        cost_repeats: timed cycles per variant in the inference-cost report.
+    """
+
+    base_steps: int = 400
+    smm_init_steps: int = 0
+    branch_steps: int = 300
+    cv_folds: int = 5
+    cv_base_steps: int = 300
+    cv_branch_steps: int = 200
+    alphas: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
+    midpoint_alpha: float = 0.5
+    train_split: str = "mini_train"
+    eval_split: str = "mini_val"
+    cost_repeats: int = 50
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.midpoint_alpha <= 1.0:
+            raise ValueError(f"ReproduceConfig.midpoint_alpha must be in [0, 1] "
+                             f"(got {self.midpoint_alpha})")
+        if self.cv_folds == 1 or self.cv_folds < 0:
+            raise ValueError(f"ReproduceConfig.cv_folds must be 0 or >= 2 (got {self.cv_folds})")
+
+
+@dataclass(frozen=True)
 class StableDriveConfig:
     """The root config: one per run, saved with every checkpoint and report."""
 
@@ -259,6 +298,7 @@ class StableDriveConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     lt: LTConfig = field(default_factory=LTConfig)
+    reproduce: ReproduceConfig = field(default_factory=ReproduceConfig)
 
     def __post_init__(self) -> None:
         if self.model.horizon_steps != self.data.horizon_steps:
@@ -293,6 +333,8 @@ class StableDriveConfig:
 #: The paper's hyper-parameters (full nuScenes trainval, torchrun on GPUs).
 NUSCENES_FULL = StableDriveConfig(
     train=TrainConfig(steps=40_000, batch_size=8, segments_per_scene=4, checkpoint_every=2000),
+    reproduce=ReproduceConfig(base_steps=60_000, branch_steps=40_000, cv_folds=0,
+                              train_split="train", eval_split="val", cost_repeats=200),
 )
 
 #: A small model for the bundled 10-scene data on a 2-core CPU.

@@ -169,3 +169,46 @@ def write_comparison(run_dirs: Sequence[Path], out_dir: Path,
                       json.dumps({label: r for label, r in runs}, indent=2))
     plot_curves(runs, out_dir / "comparison.png")
     return markdown
+
+
+def horizon_table(rows: Sequence[tuple[str, dict[str, Any]]], style: str,
+                  spread: dict[str, dict[str, Any]] | None = None) -> str:
+    """Variants as rows: L2 and collision at 1..6 s with the style's avg, TPC avg, aligned TPC avg.
+
+    ``spread`` (label -> a summary-shaped dict of standard deviations) adds "± std" to cells,
+    for cross-validation means.
+    """
+    if not rows:
+        return "(no rows)"
+    horizons = [k for k in rows[0][1]["reporting"][style]["l2_m"] if k != "avg"]
+    header = ("| variant | " + " | ".join(f"L2 {h}" for h in horizons) + " | L2 avg | "
+              + " | ".join(f"Col {h}" for h in horizons) + " | Col avg | TPC avg | "
+              "TPC-aligned avg | samples |")
+    lines = [header, "|" + "---|" * (2 * len(horizons) + 6)]
+    for label, summary in rows:
+        report = summary["reporting"][style]
+        err = spread.get(label) if spread else None
+
+        def cell(metric: str, key: str) -> str:
+            value = _scale(metric, report[metric][key])
+            if err is None:
+                return f"{value:.3f}"
+            return f"{value:.3f} ± {_scale(metric, err['reporting'][style][metric][key]):.3f}"
+
+        cells = [cell("l2_m", h) for h in horizons] + [cell("l2_m", "avg")]
+        cells += [cell("collision_rate", h) for h in horizons] + [cell("collision_rate", "avg")]
+        cells += [cell("tpc_momad_m", "avg"), cell("tpc_aligned_m", "avg")]
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {summary['num_samples']} |")
+    return "\n".join(lines)
+
+
+def both_styles(title: str, rows: Sequence[tuple[str, dict[str, Any]]],
+                spread: dict[str, dict[str, Any]] | None = None, note: str = "") -> str:
+    """A titled Markdown section with the table in both reporting styles."""
+    parts = [f"# {title}", ""]
+    if note:
+        parts += [note, ""]
+    for style, label in STYLE_LABELS.items():
+        parts += [f"## {label}", "", horizon_table(rows, style, spread), ""]
+    parts.append("Col. in %; TPC = MomAD-compatible; TPC-aligned = ours (SPEC §5).")
+    return "\n".join(parts) + "\n"

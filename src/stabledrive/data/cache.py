@@ -224,8 +224,14 @@ class PlanningCache:
     def num_samples(self) -> int:
         return int(len(self.arrays["sample_token"]))
 
-    def split_indices(self, split: str) -> NDArray[np.int64]:
-        """Sample indices of a split in scene order, then time order."""
+    def split_indices(self, split: str | Sequence[str]) -> NDArray[np.int64]:
+        """Sample indices of a split in scene order, then time order.
+
+        ``split`` is a split name of the manifest, ``"all"``, or a list of scene names (e.g. a
+        cross-validation fold).
+        """
+        if not isinstance(split, str):
+            return self.scene_indices(list(split))
         if split == "all":
             return np.arange(self.num_samples)
         splits = self.manifest["splits"]

@@ -66,7 +66,7 @@ import json
 import math
 import os
 import tempfile
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -334,6 +334,7 @@ def detect_events(kinematics: Kinematics, cfg: LTConfig = LTConfig()) -> tuple[E
         events.append(Event(_SUSTAINED_TYPE[run.state], run.start * dt, (run.stop - 1) * dt))
         if run.start < 1 or i == 0:
             continue
+        # The run before this one, looking through at most ``max_gap`` cruising steps.
         before = runs[i - 1]
         if (before.state == MotionState.CRUISING and before.stop == run.start
                 and before.length <= max_gap and i >= 2):
@@ -514,7 +515,7 @@ class LTCuration:
     scene_rule: bool
     targets: tuple[TargetResult, ...]  # every sample of the split, cache order
     scenes: tuple[SceneResult, ...]  # every scene of the split, cache order
-    frame_tokens: tuple[str, ...] = field(default=())  # all frames of kept scenes, time order
+    frame_tokens: tuple[str, ...]  # all frames of the kept scenes, cache (time) order
 
     @property
     def scored(self) -> tuple[TargetResult, ...]:

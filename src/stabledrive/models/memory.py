@@ -158,24 +158,35 @@ class SelectiveMomentumMemory(nn.Module):
         weights = torch.sigmoid(memory.logits) * read[..., None, None]  # (B, Hm, C, K)
         history = weights[..., None] * memory.queries.detach()  # (B, Hm, C, K, D) h, sg(q^)
 
-        last = queries.new_zeros(B, C, K, D)  # U[-1] per row, zeros where nothing is read
-        groups = [(v, lengths == v) for v in range(1, Hm + 1)]
-        if self.training and not bool(history_valid.any()):
+        if bool((lengths == Hm).all()):  # steady state: every row reads all Hm cycles
+            last = self._last_output(history, queries, Hm)
+        elif self.training and not bool(history_valid.any()):
             # Keep every parameter in the graph (DDP) even when no row has history; the result
             # is discarded by the r_t = 0 bypass below and contributes zero gradient.
-            groups = [(1, torch.ones_like(history_valid))]
-        for v, rows in groups:
-            if not bool(rows.any()):
-                continue
-            index = rows.nonzero().squeeze(-1)  # (Bv,)
-            tokens = torch.cat([history[index, Hm - v:], queries[index, None]], dim=1)
-            tokens = tokens.permute(0, 2, 3, 1, 4).reshape(-1, v + 1, D)  # (Bv*C*K, v+1, D)
-            out = self.mamba(tokens)[:, -1].reshape(len(index), C, K, D)
-            last = last.index_put((index,), out)
+            last = self._last_output(history, queries, 1)
+        else:
+            last = queries.new_zeros(B, C, K, D)  # U[-1] per row, zeros where nothing is read
+            for v in range(1, Hm + 1):
+                rows = lengths == v
+                if bool(rows.any()):
+                    index = rows.nonzero().squeeze(-1)  # (Bv,)
+                    last = last.index_put((index,),
+                                          self._last_output(history[index], queries[index], v))
         enhanced = queries + self.alpha * self.norm(last)
         # r_t = 0: q~ = q bit for bit (a select, not a multiplication by zero).
         q_tilde = torch.where(history_valid[:, None, None, None], enhanced, queries)
         return MemoryReadout(queries=q_tilde, history_weights=weights)
+
+    def _last_output(self, history: Tensor, queries: Tensor, length: int) -> Tensor:
+        """U[-1] of [h_{t-length}, ..., h_{t-1}, q_t] per slot.
+
+        ``history`` (n, Hm, C, K, D) modulated cached queries, ``queries`` (n, C, K, D) ->
+        (n, C, K, D).
+        """
+        n, Hm, C, K, D = history.shape
+        tokens = torch.cat([history[:, Hm - length:], queries[:, None]], dim=1)
+        tokens = tokens.permute(0, 2, 3, 1, 4).reshape(n * C * K, length + 1, D)
+        return self.mamba(tokens)[:, -1].reshape(n, C, K, D)
 
 
 class MomentumMemory(nn.Module):

@@ -47,7 +47,7 @@ import os
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -352,10 +352,21 @@ def _memory_tensors(memory: MemoryState) -> dict[str, Tensor]:
     return {f.name: getattr(memory, f.name).detach().cpu() for f in fields(memory)}
 
 
-def _build_run(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache, split: str,
-               init: Path | None, resume: dict[str, Any] | None,
+def _split_indices(cache: PlanningCache, split: str | Sequence[str]) -> np.ndarray:
+    """Time-ordered sample indices of a split name or of explicit scene names."""
+    if isinstance(split, str):
+        return cache.split_indices(split)
+    return cache.scene_indices(list(split))
+
+
+def _split_record(split: str | Sequence[str]) -> str | list[str]:
+    return split if isinstance(split, str) else list(split)
+
+
+def _build_run(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
+               split: str | Sequence[str], init: Path | None, resume: dict[str, Any] | None,
                context: DistributedContext) -> _Run:
-    indices = cache.split_indices(split)
+    indices = _split_indices(cache, split)
     segments = scene_segments(cache.arrays["scene_name"][indices], indices,
                               cfg.train.segments_per_scene)
     sampler = SceneSequentialSampler(segments, cfg.train.batch_size, rank=context.rank,
@@ -363,7 +374,7 @@ def _build_run(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache, split
     # Same seed on every rank: identical initial weights (rank 0's are broadcast anyway).
     torch.manual_seed(cfg.train.seed)
     T, K, C = cfg.model.horizon_steps, cfg.model.num_modes, cfg.model.num_commands
-    extra: dict[str, Any] = {"stage": stage.value, "split": split,
+    extra: dict[str, Any] = {"stage": stage.value, "split": _split_record(split),
                              "world_size": context.world_size,
                              "batch_size_per_rank": cfg.train.batch_size}
     init_checkpoint = None
@@ -438,7 +449,7 @@ def _payload(run: _Run, cfg: StableDriveConfig, stage: Stage, step: int,
     }
 
 
-def _read_resume(path: Path, cfg: StableDriveConfig, stage: Stage,
+def _read_resume(path: Path, cfg: StableDriveConfig, stage: Stage, split: str | Sequence[str],
                  context: DistributedContext) -> dict[str, Any] | None:
     if not path.exists():
         return None
@@ -451,6 +462,10 @@ def _read_resume(path: Path, cfg: StableDriveConfig, stage: Stage,
     if checkpoint["stage"] != stage.value:
         raise ValueError(f"cannot resume from {path}: it is a {checkpoint['stage']!r} run, "
                          f"this is {stage.value!r}")
+    trained_on = checkpoint.get("extra", {}).get("split")
+    if trained_on != _split_record(split):
+        raise ValueError(f"cannot resume from {path}: it trained on split {trained_on!r}, "
+                         f"this run on {_split_record(split)!r}")
     for key in ("optimizer", "scheduler", "rng"):
         if not checkpoint.get(key):
             raise CheckpointError(f"cannot resume from {path}: it has no {key!r} state "
@@ -493,7 +508,8 @@ def _sample_rows(step: int, tokens: list[str], reset: np.ndarray, valid: Tensor,
 
 
 def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str | Path,
-          out_dir: str | Path, init: str | Path | None = None, split: str = "mini_train",
+          out_dir: str | Path, init: str | Path | None = None,
+          split: str | Sequence[str] = "mini_train",
           context: DistributedContext | None = None, show_progress: bool = True,
           log_samples: bool = False) -> TrainResult:
     """Train one protocol stage for ``cfg.train.steps`` optimiser steps (module docstring).
@@ -506,7 +522,8 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
         out_dir: DIR; a ``DIR/checkpoint.pt`` from an earlier run of the same config and stage
             is resumed.
         init: the checkpoint to start from (every stage but base needs one; ignored on resume).
-        split: the cache split trained on.
+        split: the cache split trained on, or the names of the scenes to train on (a
+            cross-validation fold).
         context: the torchrun process context (`distributed.init_distributed`); one process
             when None.
         show_progress: a tqdm bar on rank 0.
@@ -527,7 +544,7 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
                          f"{cfg.model.memory.value!r} (use config_for_stage)")
     out_dir = Path(out_dir)
     checkpoint_path = out_dir / CHECKPOINT_NAME
-    resume = _read_resume(checkpoint_path, cfg, stage, context)
+    resume = _read_resume(checkpoint_path, cfg, stage, split, context)
     if resume is None and init is None and stage != Stage.BASE:
         raise ValueError(f"stage {stage.value!r} starts from a checkpoint: pass init (--init), "
                          "e.g. the base run's checkpoint.pt")

@@ -1,0 +1,121 @@
+"""``stabledrive ckpt retire|merge|inspect``: train-retire and fixed-midpoint construction.
+
+Thin commands over `stabledrive.checkpoint`. Every input is read safely (weights only); a
+failing command writes nothing, and an existing output is replaced only with ``--force``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from stabledrive.checkpoint import (inspect_checkpoint, load_checkpoint, merge_checkpoints,
+                                    retire, save_checkpoint)
+from stabledrive.config import ModelConfig, from_dict
+from stabledrive.models.planner import Planner
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    ckpt = subparsers.add_parser("ckpt", help="retire, merge or inspect checkpoints",
+                                 description="Train-retire (drop the MSTS scaffold), fixed-"
+                                             "midpoint merge and inspection of checkpoints.")
+    sub = ckpt.add_subparsers(dest="ckpt_command", metavar="CKPT_COMMAND", required=True)
+
+    retire_parser = sub.add_parser(
+        "retire", help="drop the scaffold and training state: T1 -> T1-off",
+        description="Drop exactly the scaffold tensors (and optimiser, scheduler and RNG "
+                    "state) of an MSTS-trained checkpoint. The planner tensors are unchanged, "
+                    "and the result is checked to load strict=True into the deployed planner.")
+    retire_parser.add_argument("input", type=Path, metavar="IN")
+    retire_parser.add_argument("--out", type=Path, required=True)
+    retire_parser.add_argument("--force", action="store_true", help="replace an existing OUT")
+    retire_parser.set_defaults(func=run_retire)
+
+    merge = sub.add_parser(
+        "merge", help="fixed-midpoint merge: C = (1 - alpha) A + alpha B",
+        description="Interpolate every name-, shape- and dtype-matched floating tensor of two "
+                    "architecture-aligned checkpoints (StableDrive: A = T0, B = T1-off, "
+                    "alpha = 0.5); equal non-floating buffers are copied; scaffold, optimiser "
+                    "and scheduler state are excluded. Mismatched names, shapes or dtypes and "
+                    "unequal integer buffers are an error naming them. Also reads plain, "
+                    "mmengine-style and safetensors files.")
+    merge.add_argument("a", type=Path, metavar="A")
+    merge.add_argument("b", type=Path, metavar="B")
+    merge.add_argument("--alpha", type=float, default=0.5, help="weight of B (default 0.5)")
+    merge.add_argument("--out", type=Path, required=True, metavar="C")
+    merge.add_argument("--report", type=Path, default=None,
+                       help="also write the merge report as JSON here")
+    merge.add_argument("--force", action="store_true", help="replace an existing C")
+    merge.set_defaults(func=run_merge)
+
+    inspect = sub.add_parser("inspect", help="summarise a checkpoint",
+                             description="Layout, stage, step, tensor and parameter counts of "
+                                         "planner and scaffold, training state, config.")
+    inspect.add_argument("path", type=Path, metavar="CKPT")
+    inspect.add_argument("--json", action="store_true", help="print JSON")
+    inspect.set_defaults(func=run_inspect)
+
+
+def _check_output(out: Path, inputs: list[Path], force: bool) -> None:
+    for source in inputs:
+        if source.exists() and out.exists() and out.resolve() == source.resolve():
+            raise ValueError(f"--out {out} is an input; write to a new file")
+    if out.exists() and not force:
+        raise ValueError(f"--out {out} exists; pass --force to replace it")
+
+
+def run_retire(args: argparse.Namespace) -> int:
+    _check_output(args.out, [args.input], args.force)
+    checkpoint = load_checkpoint(args.input)
+    retired = retire(checkpoint)
+    model_config = from_dict(ModelConfig, retired["config"]["model"], ".model")
+    Planner.from_state_dict(model_config, retired["planner"])  # must load strict=True
+    save_checkpoint(args.out, retired)
+    record = retired["extra"]["retire"]
+    print(f"ckpt retire: {args.input} ({record['from_stage']}) -> {args.out}: dropped "
+          f"{record['dropped'] or 'nothing'} ({record['scaffold_tensors']} scaffold tensors, "
+          f"{record['scaffold_parameters']:,} elements); {len(retired['planner'])} planner "
+          "tensors kept unchanged; loads strict=True into the deployed planner")
+    return 0
+
+
+def run_merge(args: argparse.Namespace) -> int:
+    _check_output(args.out, [args.a, args.b], args.force)
+    report = merge_checkpoints(args.a, args.b, args.alpha, args.out)
+    print(f"ckpt merge: C = (1 - {report.alpha:g}) * {args.a} + {report.alpha:g} * {args.b} "
+          f"-> {args.out}")
+    print(report.to_markdown(), end="")
+    if args.report is not None:
+        args.report.parent.mkdir(parents=True, exist_ok=True)
+        args.report.write_text(json.dumps(report.to_dict(), indent=2) + "\n")
+        print(f"ckpt merge: report written to {args.report}")
+    return 0
+
+
+_LIST_SHOWN = 8
+
+
+def _shortened(value: Any) -> Any:
+    """Long name lists (a merge report's tensor names) as their length; --json shows them."""
+    if isinstance(value, dict):
+        return {key: _shortened(item) for key, item in value.items()}
+    if isinstance(value, list) and len(value) > _LIST_SHOWN:
+        return f"<{len(value)} entries>"
+    return value
+
+
+def _describe(summary: dict[str, Any]) -> str:
+    lines = []
+    for key, value in summary.items():
+        if key in ("model_config", "extra") and value:
+            value = json.dumps(_shortened(value), sort_keys=True)
+        lines.append(f"{key:>20}: {value}")
+    return "\n".join(lines)
+
+
+def run_inspect(args: argparse.Namespace) -> int:
+    summary = inspect_checkpoint(args.path)
+    print(json.dumps(summary, indent=2) if args.json else _describe(summary))
+    return 0

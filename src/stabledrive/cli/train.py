@@ -1,0 +1,85 @@
+"""``stabledrive train``: train one stage of the protocol (SPEC §4), single process or torchrun."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from stabledrive.checkpoint import Stage
+from stabledrive.config import get_preset
+from stabledrive.training.distributed import init_distributed, shutdown_distributed
+from stabledrive.training.loop import TRAINABLE_STAGES, config_for_stage, train
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "train", help="train a protocol stage (base, smm-init, smm, msts, momentum)",
+        description="Train one stage of the StableDrive protocol on a planning cache and write "
+                    "DIR/checkpoint.pt, DIR/config.json and DIR/train_log.csv. An existing "
+                    "DIR/checkpoint.pt of the same config and stage is resumed exactly. "
+                    "Stages: base (no memory, from scratch), smm-init (SMM added to a base "
+                    "checkpoint; --steps 0 is the pure initialisation), smm (T0, SMM only), "
+                    "msts (T1, SMM + scaffold), momentum (MomAD-style baseline from the base). "
+                    "Under torchrun every rank trains its own scene segments with its own "
+                    "memory; rank 0 writes.")
+    parser.add_argument("--stage", required=True, choices=[s.value for s in TRAINABLE_STAGES])
+    parser.add_argument("--cache", type=Path, required=True, help="planning cache directory")
+    parser.add_argument("--init", type=Path, default=None, metavar="CKPT",
+                        help="checkpoint to start from (required except for base)")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="optimiser steps (default: the preset's train.steps)")
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR",
+                        help="output directory")
+    parser.add_argument("--preset", default="mini-cpu", help="config preset (mini-cpu, "
+                        "nuscenes-full)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="SECTION.FIELD=VALUE",
+                        help="config override, e.g. model.history_frames=2 (repeatable)")
+    parser.add_argument("--split", default="mini_train", help="cache split to train on")
+    parser.add_argument("--device", default=None, choices=["cpu", "cuda"],
+                        help="default: cuda when available")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch CPU threads per process (default: torch's choice; 1 is "
+                             "often fastest for the small presets on a shared CPU)")
+    parser.add_argument("--log-samples", action="store_true",
+                        help="also write DIR/train_samples.csv (rank, row, token, memory "
+                             "validity of every row and step)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run_train)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    if args.steps is not None and args.steps < 0:
+        raise ValueError(f"--steps must be >= 0 (got {args.steps})")
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError(f"--threads must be >= 1 (got {args.threads})")
+        torch.set_num_threads(args.threads)
+    overrides = list(args.overrides)
+    if args.steps is not None:
+        overrides.append(f"train.steps={args.steps}")
+    cfg = config_for_stage(get_preset(args.preset), Stage(args.stage), overrides)
+    context = init_distributed(args.device)
+    try:
+        if context.is_main:
+            print(f"train {args.stage}: resolved config (saved to {args.out / 'config.json'}):")
+            print(cfg.to_json())
+            print(f"train {args.stage}: {context.world_size} rank(s), backend "
+                  f"{context.backend}, device {context.device}, batch {cfg.train.batch_size} "
+                  f"per rank")
+        result = train(cfg, args.stage, args.cache, args.out, init=args.init, split=args.split,
+                       context=context, show_progress=not args.no_progress,
+                       log_samples=args.log_samples)
+        if context.is_main:
+            resumed = ("" if result.resumed_from is None
+                       else f", resumed from step {result.resumed_from}")
+            losses = ("no step taken" if result.first_loss is None else
+                      f"loss {result.first_loss:.4f} -> {result.last_loss:.4f}, "
+                      f"{result.samples_per_s:.1f} samples/s")
+            print(f"train {args.stage}: step {result.step}{resumed}; {losses}; "
+                  f"checkpoint {result.checkpoint}, log {result.log}")
+    finally:
+        shutdown_distributed(context)
+    return 0

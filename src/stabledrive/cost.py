@@ -1,0 +1,148 @@
+"""Inference cost of one planning cycle: parameters, FLOPs, latency, FPS, peak memory (SPEC §7).
+
+* parameters: every parameter of the modules that run at inference (planner, plus the scaffold
+  for the T1-on variant);
+* FLOPs: counted by ``torch.utils.flop_counter.FlopCounterMode`` over one cycle (matrix
+  multiplies, convolutions and attention kernels, 2 FLOPs per multiply-add; elementwise ops,
+  e.g. the scan's exp/multiply, are not counted by PyTorch's counter);
+* latency: median (and 90th percentile) wall time of ``repeats`` steady-state cycles after
+  ``warmup`` cycles, batch 1, memory valid (the second cycle of a scene); FPS = 1 / median;
+* peak memory: CUDA ``max_memory_allocated`` delta; on CPU the peak resident-set growth over the
+  timed cycles (Linux: ``VmHWM`` after resetting it through ``/proc/self/clear_refs``), else the
+  tracemalloc peak of Python allocations (named in ``memory_method``).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+import tracemalloc
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class InferenceCost:
+    """Cost of one planning cycle of one variant.
+
+    Attributes:
+        name: variant name.
+        parameters: parameters of the modules run at inference.
+        flops: FLOPs of one cycle (counted).
+        latency_ms: median cycle time [ms]; latency_p90_ms the 90th percentile [ms].
+        fps: cycles per second (1000 / latency_ms).
+        peak_memory_mb: peak memory growth during the timed cycles [MiB].
+        memory_method: how peak memory was measured.
+        device: where it ran; batch_size: rows per cycle; repeats: timed cycles.
+        num_state_dict_keys: keys of the deployed planner's state dict.
+    """
+
+    name: str
+    parameters: int
+    flops: int
+    latency_ms: float
+    latency_p90_ms: float
+    fps: float
+    peak_memory_mb: float
+    memory_method: str
+    device: str
+    batch_size: int
+    repeats: int
+    num_state_dict_keys: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def count_parameters(modules: Iterable[nn.Module]) -> int:
+    return sum(p.numel() for m in modules for p in m.parameters())
+
+
+def count_flops(cycle: Callable[[], Any]) -> int:
+    """FLOPs of one call of ``cycle`` (see the module docstring for what is counted)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        cycle()
+    return int(counter.get_total_flops())
+
+
+def _rss_peak_kib() -> int | None:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def _reset_rss_peak() -> bool:
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+def measure_cost(name: str, cycle: Callable[[], Any], modules: Iterable[nn.Module],
+                 num_state_dict_keys: int, device: torch.device | str = "cpu",
+                 batch_size: int = 1, warmup: int = 10, repeats: int = 50) -> InferenceCost:
+    """Measure one variant's cycle (``cycle`` runs one full planning cycle)."""
+    modules = list(modules)
+    device = torch.device(device)
+    flops = count_flops(cycle)
+
+    def synchronize() -> None:
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+
+    with torch.no_grad():
+        for _ in range(warmup):
+            cycle()
+        synchronize()
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
+            base = torch.cuda.memory_allocated(device)
+            method = "cuda max_memory_allocated"
+        elif _reset_rss_peak() and _rss_peak_kib() is not None:
+            base = _rss_peak_kib() * 1024
+            method = "cpu peak RSS growth (VmHWM)"
+        else:
+            tracemalloc.start()
+            base = 0
+            method = "cpu tracemalloc peak (python allocations)"
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            cycle()
+            synchronize()
+            times.append(time.perf_counter() - start)
+        if device.type == "cuda":
+            peak = torch.cuda.max_memory_allocated(device) - base
+        elif method.startswith("cpu peak RSS"):
+            peak = (_rss_peak_kib() or 0) * 1024 - base
+        else:
+            peak = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
+    median = statistics.median(times)
+    p90 = sorted(times)[min(len(times) - 1, int(0.9 * len(times)))]
+    return InferenceCost(name=name, parameters=count_parameters(modules), flops=flops,
+                         latency_ms=1e3 * median, latency_p90_ms=1e3 * p90, fps=1.0 / median,
+                         peak_memory_mb=max(peak, 0) / 2**20, memory_method=method,
+                         device=str(device), batch_size=batch_size, repeats=repeats,
+                         num_state_dict_keys=num_state_dict_keys)
+
+
+def cost_table(costs: Iterable[InferenceCost]) -> str:
+    """A Markdown table of several variants' costs."""
+    lines = ["| variant | params | GFLOPs/cycle | latency (ms, median) | p90 (ms) | FPS | "
+             "peak mem (MiB) |", "|---|---|---|---|---|---|---|"]
+    for c in costs:
+        lines.append(f"| {c.name} | {c.parameters:,} | {c.flops / 1e9:.4f} | {c.latency_ms:.2f} "
+                     f"| {c.latency_p90_ms:.2f} | {c.fps:.1f} | {c.peak_memory_mb:.2f} |")
+    return "\n".join(lines)

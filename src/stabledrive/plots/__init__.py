@@ -1,0 +1,1 @@
+"""Figures saved beside reports (matplotlib, Agg backend, imported lazily)."""

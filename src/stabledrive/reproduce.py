@@ -1,0 +1,357 @@
+"""``stabledrive reproduce``: the full StableDrive protocol end to end, with tables and figures.
+
+Per fold (the main one trains on ``reproduce.train_split`` and evaluates on ``eval_split``; the
+cross-validation folds hold out two scenes each):
+
+    base (no memory, from scratch)
+      -> smm-init theta_init -> SMM-only T0 | SMM+MSTS T1 (same step budget)
+      -> T1-off = retire(T1); StableDrive = merge(T0, T1-off, alpha = 0.5)
+      -> baselines from the same base with the same budget: no-memory, MomAD-style momentum,
+         SMM with 2- and 4-frame history (main fold only)
+    -> sequential evaluation of every variant, on the LT subset too, inference cost, alpha sweep.
+
+Every stage writes into its own folder under RUN_DIR and is skipped when its output exists, so an
+interrupted job continues where it stopped (training itself resumes from its last checkpoint).
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from stabledrive.checkpoint import load_checkpoint, merge_checkpoints, retire, save_checkpoint
+from stabledrive.config import StableDriveConfig, with_overrides
+from stabledrive.cost import InferenceCost, measure_cost
+from stabledrive.data.cache import PlanningCache, build_cache
+from stabledrive.evaluation import (evaluate, evaluated_indices, file_sha256, reference_plans)
+from stabledrive.inference import load_planner, run_checkpoint, scaffold_refiner
+from stabledrive.models.runner import RunResult
+from stabledrive.reports import atomic_write_text, write_eval_report
+
+#: Deployable variants: label in tables, and whether the MSTS scaffold runs at inference.
+LABELS = {
+    "no_memory": "No-memory planner",
+    "momad": "MomAD† (momentum, trained)",
+    "t0": "SMM planner (T0, SMM-only)",
+    "t1_on": "T1-on (MSTS kept)",
+    "t1_off": "MSTS-trained planner (T1-off)",
+    "stabledrive": "StableDrive (midpoint)",
+    "smm_2f": "SMM, 2-frame history",
+    "smm_4f": "SMM, 4-frame history",
+    "constant-velocity": "constant velocity (reference)",
+    "stationary": "stationary (reference)",
+}
+MAIN_VARIANTS = ("no_memory", "momad", "t0", "t1_on", "t1_off", "stabledrive", "smm_2f",
+                 "smm_4f")
+CV_VARIANTS = ("no_memory", "momad", "t0", "t1_off", "stabledrive")
+REFERENCES = ("constant-velocity", "stationary")
+COST_VARIANTS = ("t0", "t1_on", "t1_off", "stabledrive", "no_memory", "momad")
+
+
+@dataclass(frozen=True)
+class Fold:
+    """Scenes a fold trains on and evaluates on (a split name or scene names)."""
+
+    name: str
+    train: str | tuple[str, ...]
+    eval: str | tuple[str, ...]
+
+
+def cross_validation_folds(scenes: list[str], folds: int) -> list[Fold]:
+    """Scene-level folds in cache scene order: fold k holds out every folds-th scene from k."""
+    if folds > len(scenes):
+        raise ValueError(f"{folds} folds need at least {folds} scenes, the cache has "
+                         f"{len(scenes)}")
+    out = []
+    for k in range(folds):
+        held = tuple(scenes[i] for i in range(len(scenes)) if i % folds == k)
+        out.append(Fold(f"cv{k}", tuple(s for s in scenes if s not in held), held))
+    return out
+
+
+class Reproduction:
+    """One reproduce run: owns RUN_DIR, the cache and the stage bookkeeping."""
+
+    def __init__(self, cfg: StableDriveConfig, run_dir: Path, dataroot: Path, version: str,
+                 progress: bool = True, log: Callable[[str], None] = print) -> None:
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.dataroot = Path(dataroot)
+        self.version = version
+        self.progress = progress
+        self.log = log
+        self.timings: dict[str, float] = {}
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        timings = self.run_dir / "timings.json"
+        if timings.is_file():
+            self.timings = json.loads(timings.read_text())
+
+    # -- bookkeeping ---------------------------------------------------------------------------
+
+    def _timed(self, key: str, work: Callable[[], Any]) -> Any:
+        start = time.perf_counter()
+        self.log(f"[reproduce] {key} ...")
+        result = work()
+        seconds = time.perf_counter() - start
+        self.timings[key] = round(self.timings.get(key, 0.0) + seconds, 2)
+        atomic_write_text(self.run_dir / "timings.json", json.dumps(self.timings, indent=2))
+        self.log(f"[reproduce] {key}: {seconds:.1f} s")
+        return result
+
+    # -- data ----------------------------------------------------------------------------------
+
+    def open_cache(self) -> PlanningCache:
+        root = self.run_dir / "cache"
+        self._timed("data build", lambda: build_cache(self.dataroot, self.version, root,
+                                                      self.cfg.data,
+                                                      show_progress=self.progress))
+        return PlanningCache.open(root, expected=self.cfg.data)
+
+    # -- training ------------------------------------------------------------------------------
+
+    def train_stage(self, cache: PlanningCache, fold: Fold, name: str, stage: str, steps: int,
+                    init: Path | None, overrides: tuple[str, ...] = ()) -> Path:
+        from stabledrive.training.loop import config_for_stage, train
+
+        out = self.run_dir / fold.name / "train" / name
+        cfg = config_for_stage(with_overrides(self.cfg, [f"train.steps={steps}"]), stage,
+                               list(overrides))
+        self._timed(f"{fold.name}/train/{name}",
+                    lambda: train(cfg, stage, cache, out, init=init, split=fold.train,
+                                  show_progress=self.progress))
+        return out / "checkpoint.pt"
+
+    def construct(self, fold: Fold, t0: Path, t1: Path) -> dict[str, Path]:
+        """T1-off = retire(T1) and StableDrive = merge(T0, T1-off, alpha), plus the alpha sweep."""
+        ckpt_dir = self.run_dir / fold.name / "checkpoints"
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        t1_off = ckpt_dir / "t1_off.pt"
+        if not t1_off.is_file():
+            save_checkpoint(t1_off, retire(load_checkpoint(t1)))
+        out = {"t1_off": t1_off}
+        rc = self.cfg.reproduce
+        alphas = sorted(set(rc.alphas) | {rc.midpoint_alpha})
+        for alpha in alphas:
+            path = ckpt_dir / f"merge_alpha_{alpha:.2f}.pt"
+            if not path.is_file():
+                report = merge_checkpoints(t0, t1_off, alpha, path)
+                atomic_write_text(path.with_suffix(".md"), report.to_markdown())
+            out[f"alpha_{alpha:.2f}"] = path
+        out["stabledrive"] = out[f"alpha_{rc.midpoint_alpha:.2f}"]
+        return out
+
+    def train_fold(self, cache: PlanningCache, fold: Fold, base_steps: int, branch_steps: int,
+                   history_variants: bool) -> dict[str, tuple[Path, bool]]:
+        """Every stage of one fold; returns variant -> (checkpoint, scaffold at inference)."""
+        rc = self.cfg.reproduce
+        base = self.train_stage(cache, fold, "base", "base", base_steps, None)
+        smm_init = self.train_stage(cache, fold, "smm_init", "smm-init", rc.smm_init_steps,
+                                    base)
+        t0 = self.train_stage(cache, fold, "t0_smm", "smm", branch_steps, smm_init)
+        t1 = self.train_stage(cache, fold, "t1_msts", "msts", branch_steps, smm_init)
+        built = self.construct(fold, t0, t1)
+        variants = {
+            "no_memory": (self.train_stage(cache, fold, "no_memory", "base", branch_steps, base),
+                          False),
+            "momad": (self.train_stage(cache, fold, "momad", "momentum", branch_steps, base),
+                      False),
+            "t0": (t0, False), "t1_on": (t1, True), "t1_off": (built["t1_off"], False),
+            "stabledrive": (built["stabledrive"], False),
+        }
+        for key, path in built.items():
+            if key.startswith("alpha_"):
+                variants[key] = (path, False)
+        if history_variants:
+            for frames in (2, 4):
+                over = (f"model.history_frames={frames}",)
+                init = self.train_stage(cache, fold, f"smm_init_{frames}f", "smm-init",
+                                        rc.smm_init_steps, base, over)
+                variants[f"smm_{frames}f"] = (self.train_stage(
+                    cache, fold, f"smm_{frames}f", "smm", branch_steps, init, over), False)
+        return variants
+
+    # -- evaluation ----------------------------------------------------------------------------
+
+    def run_variant(self, cache: PlanningCache, fold: Fold, name: str, checkpoint: Path,
+                    scaffold_on: bool) -> RunResult:
+        """Sequential inference over the fold's evaluation frames (cached in run.npz)."""
+        out = self.run_dir / fold.name / "runs" / f"{name}.npz"
+        frames = cache.split_indices(fold.eval)
+        if out.is_file():
+            with np.load(out, allow_pickle=False) as data:
+                if data["checkpoint_sha256"].item() == file_sha256(checkpoint):
+                    return RunResult(**{k: data[k] for k in RunResult.__dataclass_fields__})
+        result = self._timed(f"{fold.name}/run/{name}", lambda: run_checkpoint(
+            cache, frames, checkpoint, scaffold_on, progress=self.progress))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_suffix(".tmp.npz")
+        np.savez(tmp, checkpoint_sha256=np.asarray(file_sha256(checkpoint)),
+                 **{k: getattr(result, k) for k in RunResult.__dataclass_fields__})
+        tmp.replace(out)
+        return result
+
+    def evaluate_plans(self, cache: PlanningCache, fold: Fold, name: str, frames: np.ndarray,
+                       plans_of: Callable[[np.ndarray], np.ndarray], meta: dict[str, Any],
+                       subset: Any = None) -> dict[str, Any]:
+        """Evaluate one variant on the fold (or the LT subset) and write its report."""
+        folder = "eval_lt" if subset is not None else "eval"
+        out = self.run_dir / fold.name / folder / name
+        if (out / "metrics.json").is_file():
+            return json.loads((out / "metrics.json").read_text())
+        indices = evaluated_indices(cache, frames)
+        scored = None
+        if subset is not None:
+            targets = set(int(i) for i in subset.target_indices)
+            scored = np.asarray([int(i) in targets for i in indices])
+        per, summary = evaluate(cache, indices, plans_of(indices), self.cfg.eval, scored=scored,
+                                tpc_needs_predecessor=subset is not None)
+        write_eval_report(out, LABELS.get(name, name), per, summary, meta)
+        return json.loads((out / "metrics.json").read_text())
+
+    def evaluate_fold(self, cache: PlanningCache, fold: Fold,
+                      variants: dict[str, tuple[Path, bool]], subset: Any = None
+                      ) -> tuple[dict[str, dict], dict[str, dict], dict[str, RunResult]]:
+        frames = cache.split_indices(fold.eval)
+        summaries, lt_summaries, results = {}, {}, {}
+        for name in REFERENCES:
+            def plans_of(idx: np.ndarray, name: str = name) -> np.ndarray:
+                return reference_plans(cache, idx, name)
+            summaries[name] = self.evaluate_plans(cache, fold, name, frames, plans_of,
+                                                  {"planner": name})
+            if subset is not None:
+                lt_summaries[name] = self.evaluate_plans(
+                    cache, fold, name, np.asarray(subset.frame_indices), plans_of,
+                    {"planner": name}, subset)
+        for name, (checkpoint, scaffold_on) in variants.items():
+            result = self.run_variant(cache, fold, name, checkpoint, scaffold_on)
+            results[name] = result
+            position = {int(i): k for k, i in enumerate(result.indices)}
+
+            def plans_of(idx: np.ndarray, result: RunResult = result) -> np.ndarray:
+                return result.plans[[position[int(i)] for i in idx]]
+            meta = {"checkpoint": str(checkpoint), "checkpoint_sha256": file_sha256(checkpoint),
+                    "scaffold_at_inference": scaffold_on}
+            summaries[name] = self.evaluate_plans(cache, fold, name, frames, plans_of, meta)
+            if subset is not None:
+                lt_summaries[name] = self.evaluate_plans(
+                    cache, fold, name, np.asarray(subset.frame_indices), plans_of, meta, subset)
+        return summaries, lt_summaries, results
+
+    # -- inference cost ------------------------------------------------------------------------
+
+    def inference_cost(self, cache: PlanningCache, fold: Fold,
+                       variants: dict[str, tuple[Path, bool]]) -> list[InferenceCost]:
+        out = self.run_dir / "tables" / "cost.json"
+        if out.is_file():
+            return [InferenceCost(**c) for c in json.loads(out.read_text())]
+        frames = cache.split_indices(fold.eval)
+        # Two consecutive frames of one scene: the timed cycle has a valid memory.
+        previous, current = frames[10], frames[11]
+        costs = []
+        for name in COST_VARIANTS:
+            checkpoint, scaffold_on = variants[name]
+            planner, cfg, ckpt = load_planner(checkpoint)
+            modules: list[torch.nn.Module] = [planner]
+            refine = None
+            if scaffold_on:
+                scaffold, refine = scaffold_refiner(ckpt, cfg)
+                modules.append(scaffold)
+            with torch.no_grad():
+                batch0, targets0 = cache.batch([previous], cfg.model.max_agents,
+                                               cfg.model.max_polylines)
+                _, memory = planner(batch0, planner.initial_memory(1), targets0.command)
+                batch, targets = cache.batch([current], cfg.model.max_agents,
+                                             cfg.model.max_polylines)
+
+            def cycle(planner=planner, refine=refine, batch=batch, memory=memory,
+                      command=targets.command):  # noqa: ANN001, ANN202
+                output, new_memory = planner(batch, memory, command)
+                if refine is not None:
+                    positions = refine(output, batch).cumsum(dim=-2)
+                    planner.select(positions, output.logits, command, batch,
+                                   output.agent_increments, output.agent_logits)
+                return new_memory
+
+            costs.append(self._timed(f"cost/{name}", lambda name=name, cycle=cycle, modules=modules,
+                                     planner=planner: measure_cost(
+                LABELS[name], cycle, modules, len(planner.state_dict()),
+                repeats=self.cfg.reproduce.cost_repeats)))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out, json.dumps([c.to_dict() for c in costs], indent=2))
+        return costs
+
+    # -- the whole job -------------------------------------------------------------------------
+
+    def run(self) -> Path:
+        started = time.strftime("%Y-%m-%d %H:%M:%S %Z")
+        rc = self.cfg.reproduce
+        atomic_write_text(self.run_dir / "config.json", self.cfg.to_json() + "\n")
+        cache = self.open_cache()
+        main = Fold("main", rc.train_split, rc.eval_split)
+        variants = self.train_fold(cache, main, rc.base_steps, rc.branch_steps, True)
+        subset, lt_note = self.lt_subset(cache, main)
+        summaries, lt_summaries, results = self.evaluate_fold(cache, main, variants, subset)
+        costs = self.inference_cost(cache, main, variants)
+        cv = self.cross_validation(cache) if rc.cv_folds else None
+        from stabledrive.reproduce_report import write_outputs
+
+        return write_outputs(self, cache, main, variants, summaries, lt_summaries, lt_note,
+                             results, costs, cv, started)
+
+    def lt_subset(self, cache: PlanningCache, fold: Fold) -> tuple[Any, str]:
+        """LT-nuScenes of the evaluation split; the scene rule is dropped if it keeps nothing."""
+        from stabledrive.data.lt import curate, load_lt_manifest, write_manifest
+
+        path = self.run_dir / "lt" / "manifest.json"
+        note_path = path.with_suffix(".note.txt")
+        if not path.is_file():
+            curation = curate(cache, fold.eval, self.cfg.lt, scene_rule=True)
+            note = "scene rule on"
+            if not curation.manifest()["kept_scenes"]:
+                curation = curate(cache, fold.eval, self.cfg.lt, scene_rule=False)
+                note = ("the scene rule (SPEC §6) keeps no scene of this split, so the subset "
+                        "uses --scene-rule off: every eligible target of every scene")
+            write_manifest(curation.manifest(), path)
+            atomic_write_text(note_path, note)
+        return load_lt_manifest(path, cache), note_path.read_text()
+
+    def cross_validation(self, cache: PlanningCache) -> dict[str, Any]:
+        rc = self.cfg.reproduce
+        folds = cross_validation_folds(list(cache.manifest["scenes"]), rc.cv_folds)
+        per_fold = {}
+        for fold in folds:
+            variants = self.train_fold(cache, fold, rc.cv_base_steps, rc.cv_branch_steps, False)
+            keep = {k: v for k, v in variants.items() if k in CV_VARIANTS}
+            summaries, _, _ = self.evaluate_fold(cache, fold, keep)
+            per_fold[fold.name] = {"train": list(fold.train), "eval": list(fold.eval),
+                                   "summaries": summaries}
+        return per_fold
+
+
+def mean_and_spread(summaries: list[dict[str, Any]]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Fold mean and sample standard deviation of every reported number (same layout)."""
+    def combine(values: list[Any], how: Callable[[list[float]], float]) -> Any:
+        first = values[0]
+        if isinstance(first, dict):
+            return {k: combine([v[k] for v in values], how) for k in first}
+        if isinstance(first, list):
+            return [combine([v[i] for v in values], how) for i in range(len(first))]
+        if isinstance(first, (int, float)) and not isinstance(first, bool):
+            return how([float(v) for v in values])
+        return first
+
+    def std(values: list[float]) -> float:
+        return statistics.stdev(values) if len(values) > 1 else 0.0
+
+    keys = ("reporting", "per_step", "num_samples")
+    mean = combine([{k: s[k] for k in keys} for s in summaries], statistics.fmean)
+    spread = combine([{k: s[k] for k in keys} for s in summaries], std)
+    mean["num_samples"] = int(sum(s["num_samples"] for s in summaries))
+    return mean, spread

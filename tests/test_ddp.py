@@ -1,0 +1,64 @@
+"""Two gloo processes under torchrun: training runs, ranks keep their own memory, one checkpoint."""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from stabledrive.checkpoint import load_checkpoint
+from stabledrive.config import MINI_CPU
+from stabledrive.training.loop import config_for_stage, train
+
+TINY = ["model.d_model=32", "scaffold.d_model=32", "model.num_heads=2", "model.num_blocks=1",
+        "model.max_agents=16", "model.mamba.d_state=8", "train.batch_size=3",
+        "train.segments_per_scene=2", "optim.warmup_steps=2"]
+
+
+def test_two_rank_gloo_training(mini_cache, mini_cache_dir: Path, tmp_path: Path) -> None:
+    base = tmp_path / "base"
+    train(config_for_stage(MINI_CPU, "base", [*TINY, "train.steps=1"]), "base", mini_cache, base,
+          show_progress=False)
+    out = tmp_path / "smm"
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone",
+               "--nproc_per_node", "2", "-m", "stabledrive", "train", "--stage", "smm",
+               "--cache", str(mini_cache_dir), "--init", str(base / "checkpoint.pt"),
+               "--steps", "5", "--out", str(out), "--device", "cpu", "--log-samples",
+               "--no-progress", "--set", "train.checkpoint_every=2"]
+    for item in TINY:
+        command += ["--set", item]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(command, capture_output=True, text=True, env=env, timeout=120)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
+    assert result.stdout.count("train smm: step 5") == 1  # rank 0 reports, rank 1 stays quiet
+
+    assert sorted(p.name for p in out.iterdir() if p.suffix == ".pt") == ["checkpoint.pt"]
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+    checkpoint = load_checkpoint(out / "checkpoint.pt")
+    assert checkpoint["step"] == 5 and checkpoint["extra"]["world_size"] == 2
+    rank_states = checkpoint["scheduler"]["data"]
+    assert len(rank_states) == 2 and len(checkpoint["rng"]["ranks"]) == 2
+    memory = [state["memory"] for state in rank_states]
+    assert memory[0]["valid"].any() and memory[1]["valid"].any()
+    assert not torch.equal(memory[0]["queries"], memory[1]["queries"])
+
+    with open(out / "train_samples.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == 5 * 2 * 3
+    tokens = {rank: {r["sample_token"] for r in rows if r["rank"] == rank} for rank in "01"}
+    assert tokens["0"] and tokens["1"] and not tokens["0"] & tokens["1"]
+    previous: dict[tuple[str, str], str] = {}
+    for row in rows:
+        # Rank-local memory: a row has history iff it continues its own previous sample.
+        key = (row["rank"], row["row"])
+        assert row["history_valid"] == ("0" if row["reset"] == "1" else "1"), row
+        if row["reset"] == "0":
+            index = mini_cache.indices_of_tokens([row["sample_token"], previous[key]])
+            assert index[0] == index[1] + 1
+        previous[key] = row["sample_token"]
+    with open(out / "train_log.csv", newline="") as handle:
+        assert [r["step"] for r in csv.DictReader(handle)] == ["1", "2", "3", "4", "5"]
