@@ -13,7 +13,10 @@ are counted by ``torch.utils.flop_counter`` (matmuls and convolutions; it does n
 ``scaled_dot_product_attention`` on CPU, so the attention score products of the planner are
 missing and the memory's FLOP share is slightly overstated): a noise-free view of the overhead.
 
-    python benchmarks/bench_planner.py --repeats 60
+    python benchmarks/bench_planner.py --repeats 40 [--threads 1] [--cache DIR]
+
+On a CPU shared with other jobs, 2 threads can stall in OpenMP barriers (10x slower cycles
+that vary run to run); --threads 1 then gives the stable ratios.
 """
 
 from __future__ import annotations
@@ -27,14 +30,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from stabledrive.config import MINI_CPU, MemoryKind, ModelConfig, replace
 from stabledrive.data.cache import PlanningCache, build_cache
 from stabledrive.data.nuscenes import dataroot_from_env
 from stabledrive.models import Planner, training_anchors
 from stabledrive.models.memory import clear_invalid_rows, history_validity
-
-from torch.utils.flop_counter import FlopCounterMode
 
 VARIANTS: list[tuple[str, MemoryKind, int]] = [
     ("none", MemoryKind.NONE, 1),

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
+
+# The models under test are small: one thread is several times faster than two on a 2-core
+# machine (and subprocesses started by the tests inherit it).
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest
 

@@ -22,6 +22,6 @@ def test_models_do_not_import_training() -> None:
         print(",".join(leaked) or "clean")
     """)
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                            timeout=120)
+                            timeout=120, check=False)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "clean", result.stdout

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from stabledrive.config import MemoryKind, ModelConfig
+from stabledrive.config import MemoryKind, ModelConfig, NormStyle, replace
 from stabledrive.data.cache import PlanningCache
 from stabledrive.models.anchors import training_anchors
 from stabledrive.models.memory import history_validity
@@ -460,3 +460,12 @@ def test_bad_inputs_are_clear_errors(mini_cache, anchors, scene_a) -> None:
     bad = dataclasses.replace(batch, agent_category=batch.agent_category + 100)
     with pytest.raises(ValueError, match="agent_category"):
         planner(bad, planner.initial_memory(2), targets.command)
+
+
+def test_post_norm_planner_runs(mini_cache, anchors, scene_a) -> None:
+    torch.manual_seed(0)
+    planner = Planner(replace(_config(SMM), norm=NormStyle.POST), anchors).eval()
+    outs, memory = _run_cycles(planner, mini_cache, [scene_a[:2], scene_a[1:3]])
+    outs[-1].validate()
+    memory.validate()
+    assert outs[-1].history_valid.all()

@@ -14,7 +14,7 @@ from stabledrive.models.selection import (AgentBoxes, boxes_overlap, command_bra
 
 T = 12
 STRAIGHT = [0.0, 0.0, 1.0]
-EGO = dict(ego_length_m=4.08, ego_width_m=1.73, ego_inflation=1.1)
+EGO = {"ego_length_m": 4.08, "ego_width_m": 1.73, "ego_inflation": 1.1}
 
 
 def _overlap(a: tuple, b: tuple) -> bool:
@@ -118,7 +118,7 @@ def test_rescore_blocks_colliding_modes_unless_all_collide() -> None:
 
 
 def test_select_plan_takes_branch_and_avoids_collision() -> None:
-    C, K = 3, 3
+    C = 3
     branch_plans = _straight_plans([0.0, 4.0, -4.0])[0]  # (K, T, 2)
     positions = torch.stack([branch_plans + 100.0 * c for c in range(C)])[None]  # (1, C, K, T, 2)
     positions[0, 2] = branch_plans  # the straight branch holds the test plans

@@ -1,4 +1,4 @@
-"""The training loop on the bundled data: learning, exact resume, stages, bad input, retire/merge."""
+"""The training loop on the bundled data: learning, resume, stages, bad input, retire, merge."""
 
 from __future__ import annotations
 

@@ -123,8 +123,8 @@ def test_plan_loss_is_zero_for_an_exact_winner_and_uses_the_command_branch_only(
 def test_rows_without_valid_future_contribute_nothing() -> None:
     generator = torch.Generator().manual_seed(1)
     targets = make_targets(generator)
-    targets = dataclasses.replace(
-        targets, ego_future_mask=targets.ego_future_mask & torch.tensor([True, True, False])[:, None])
+    keep = torch.tensor([True, True, False])
+    targets = dataclasses.replace(targets, ego_future_mask=targets.ego_future_mask & keep[:, None])
     increments = torch.randn(B, C, K, T, 2, generator=generator, requires_grad=True)
     logits = torch.randn(B, C, K, generator=generator, requires_grad=True)
     terms, _, row_valid = plan_losses(increments, logits, targets, CFG)
@@ -151,7 +151,8 @@ def test_base_loss_is_the_configured_weighted_sum() -> None:
     cfg = LossConfig(cls_weight=0.3, reg_weight=2.0, agent_reg_weight=0.7, agent_cls_weight=0.1)
     losses = base_loss(output, targets, AGENT_XY, AGENT_MASK, cfg)
     t = losses.terms
-    expected = 0.3 * t["plan_cls"] + 2.0 * t["plan_reg"] + 0.7 * t["agent_reg"] + 0.1 * t["agent_cls"]
+    expected = (0.3 * t["plan_cls"] + 2.0 * t["plan_reg"] + 0.7 * t["agent_reg"]
+                + 0.1 * t["agent_cls"])
     assert torch.allclose(losses.total, expected)
     assert all(torch.isfinite(v) and v > 0 for v in t.values())
 

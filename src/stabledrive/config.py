@@ -208,6 +208,9 @@ class TrainConfig:
     seed: int = 0
     log_every: int = 10
     checkpoint_every: int = 200
+    # CPU threads for torch (0 = torch's default). Small models on a shared 2-core CPU run
+    # several times faster on one thread than on two.
+    num_threads: int = 0
 
 
 @dataclass(frozen=True)
@@ -343,7 +346,9 @@ MINI_CPU = StableDriveConfig(
     scaffold=ScaffoldConfig(d_model=64),
     optim=OptimConfig(lr=1e-3, warmup_steps=50),
     train=TrainConfig(steps=300, batch_size=8, segments_per_scene=4, log_every=10,
-                      checkpoint_every=100),
+                      checkpoint_every=100, num_threads=1),
+    reproduce=ReproduceConfig(base_steps=1000, branch_steps=600, cv_base_steps=800,
+                              cv_branch_steps=400),
 )
 
 PRESETS: dict[str, StableDriveConfig] = {"mini-cpu": MINI_CPU, "nuscenes-full": NUSCENES_FULL}

@@ -7,9 +7,10 @@
   e.g. the scan's exp/multiply, are not counted by PyTorch's counter);
 * latency: median (and 90th percentile) wall time of ``repeats`` steady-state cycles after
   ``warmup`` cycles, batch 1, memory valid (the second cycle of a scene); FPS = 1 / median;
-* peak memory: CUDA ``max_memory_allocated`` delta; on CPU the peak resident-set growth over the
-  timed cycles (Linux: ``VmHWM`` after resetting it through ``/proc/self/clear_refs``), else the
-  tracemalloc peak of Python allocations (named in ``memory_method``).
+* peak memory: CUDA ``max_memory_allocated`` growth; on CPU the peak resident-set growth over the
+  warm-up and timed cycles (Linux: ``VmHWM`` after resetting it through ``/proc/self/clear_refs``,
+  minus ``VmRSS`` before), else the tracemalloc peak of Python allocations (named in
+  ``memory_method``). The model weights are loaded before, so they are not part of the growth.
 """
 
 from __future__ import annotations
@@ -71,10 +72,11 @@ def count_flops(cycle: Callable[[], Any]) -> int:
     return int(counter.get_total_flops())
 
 
-def _rss_peak_kib() -> int | None:
+def _proc_status_kib(field: str) -> int | None:
+    """A ``/proc/self/status`` memory field (``VmHWM``, ``VmRSS``) [KiB], None if unavailable."""
     try:
         for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1])
     except OSError:
         return None
@@ -95,27 +97,28 @@ def measure_cost(name: str, cycle: Callable[[], Any], modules: Iterable[nn.Modul
     """Measure one variant's cycle (``cycle`` runs one full planning cycle)."""
     modules = list(modules)
     device = torch.device(device)
-    flops = count_flops(cycle)
 
     def synchronize() -> None:
         if device.type == "cuda":
             torch.cuda.synchronize(device)
 
     with torch.no_grad():
-        for _ in range(warmup):
-            cycle()
-        synchronize()
+        # Peak memory covers the warm-up too: the first cycles are where buffers get allocated.
         if device.type == "cuda":
+            torch.cuda.synchronize(device)
             torch.cuda.reset_peak_memory_stats(device)
             base = torch.cuda.memory_allocated(device)
-            method = "cuda max_memory_allocated"
-        elif _reset_rss_peak() and _rss_peak_kib() is not None:
-            base = _rss_peak_kib() * 1024
-            method = "cpu peak RSS growth (VmHWM)"
+            method = "cuda max_memory_allocated growth"
+        elif _reset_rss_peak() and _proc_status_kib("VmRSS") is not None:
+            base = (_proc_status_kib("VmRSS") or 0) * 1024
+            method = "cpu peak RSS growth over warm-up + timed cycles (VmHWM - VmRSS)"
         else:
             tracemalloc.start()
             base = 0
-            method = "cpu tracemalloc peak (python allocations)"
+            method = "cpu tracemalloc peak (python allocations only)"
+        for _ in range(warmup):
+            cycle()
+        synchronize()
         times = []
         for _ in range(repeats):
             start = time.perf_counter()
@@ -125,10 +128,11 @@ def measure_cost(name: str, cycle: Callable[[], Any], modules: Iterable[nn.Modul
         if device.type == "cuda":
             peak = torch.cuda.max_memory_allocated(device) - base
         elif method.startswith("cpu peak RSS"):
-            peak = (_rss_peak_kib() or 0) * 1024 - base
+            peak = (_proc_status_kib("VmHWM") or 0) * 1024 - base
         else:
             peak = tracemalloc.get_traced_memory()[1]
             tracemalloc.stop()
+    flops = count_flops(cycle)  # after the memory measurement: its first cycle allocates
     median = statistics.median(times)
     p90 = sorted(times)[min(len(times) - 1, int(0.9 * len(times)))]
     return InferenceCost(name=name, parameters=count_parameters(modules), flops=flops,
@@ -146,3 +150,70 @@ def cost_table(costs: Iterable[InferenceCost]) -> str:
         lines.append(f"| {c.name} | {c.parameters:,} | {c.flops / 1e9:.4f} | {c.latency_ms:.2f} "
                      f"| {c.latency_p90_ms:.2f} | {c.fps:.1f} | {c.peak_memory_mb:.2f} |")
     return "\n".join(lines)
+
+
+def checkpoint_cost(name: str, cache: Any, checkpoint: str | Path, frames: Any,
+                    scaffold_on: bool = False, device: str = "cpu", warmup: int = 10,
+                    repeats: int = 50) -> InferenceCost:
+    """Cost of one cycle of a checkpoint's planner on real data (batch 1, valid memory).
+
+    The memory comes from running the planner on the sample before the timed one, so SMM and
+    momentum pay for their history path. ``scaffold_on`` adds the MSTS refinement and the
+    re-selection (the T1-on variant).
+    """
+    from stabledrive.inference import load_planner, scaffold_refiner
+
+    if len(frames) < 12:
+        raise ValueError(f"cost: need at least 12 frames of one scene, got {len(frames)}")
+    previous, current = int(frames[10]), int(frames[11])
+    if cache.arrays["scene_id"][previous] != cache.arrays["scene_id"][current]:
+        raise ValueError("cost: frames 10 and 11 must be consecutive samples of one scene")
+    planner, cfg, ckpt = load_planner(checkpoint)
+    planner.to(device)
+    modules: list[nn.Module] = [planner]
+    refine = None
+    if scaffold_on:
+        scaffold, refine = scaffold_refiner(ckpt, cfg)
+        scaffold.to(device)
+        modules.append(scaffold)
+    with torch.no_grad():
+        batch0, targets0 = cache.batch([previous], cfg.model.max_agents, cfg.model.max_polylines)
+        _, memory = planner(batch0.to(device), planner.initial_memory(1, device),
+                            targets0.command.to(device))
+        batch, targets = cache.batch([current], cfg.model.max_agents, cfg.model.max_polylines)
+    batch, command = batch.to(device), targets.command.to(device)
+
+    def cycle() -> Any:
+        output, new_memory = planner(batch, memory, command)
+        if refine is not None:
+            positions = refine(output, batch).cumsum(dim=-2)
+            planner.select(positions, output.logits, command, batch, output.agent_increments,
+                           output.agent_logits)
+        return new_memory
+
+    return measure_cost(name, cycle, modules, len(planner.state_dict()), device=device,
+                        warmup=warmup, repeats=repeats)
+
+
+def checkpoint_cost_isolated(name: str, cache_root: str | Path, checkpoint: str | Path,
+                             split: str, scaffold_on: bool = False, device: str = "cpu",
+                             warmup: int = 10, repeats: int = 50, threads: int = 0
+                             ) -> InferenceCost:
+    """``checkpoint_cost`` in a fresh Python process, so that its peak-memory growth is the
+    variant's own (allocator caches of earlier variants do not hide it)."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "cost.json"
+        target = f"{name}={checkpoint}" + (":on" if scaffold_on else "")
+        command = [sys.executable, "-m", "stabledrive", "cost", target, "--cache",
+                   str(cache_root), "--split", split, "--device", device, "--warmup",
+                   str(warmup), "--repeats", str(repeats), "--threads", str(threads),
+                   "--json", str(out)]
+        run = subprocess.run(command, capture_output=True, text=True)
+        if run.returncode != 0:
+            raise RuntimeError(f"cost of {name} failed: {run.stderr.strip()[-500:]}")
+        return InferenceCost(**json.loads(out.read_text())[0])

@@ -28,10 +28,10 @@ import torch
 
 from stabledrive.checkpoint import load_checkpoint, merge_checkpoints, retire, save_checkpoint
 from stabledrive.config import StableDriveConfig, with_overrides
-from stabledrive.cost import InferenceCost, measure_cost
+from stabledrive.cost import InferenceCost, checkpoint_cost_isolated
 from stabledrive.data.cache import PlanningCache, build_cache
 from stabledrive.evaluation import (evaluate, evaluated_indices, file_sha256, reference_plans)
-from stabledrive.inference import load_planner, run_checkpoint, scaffold_refiner
+from stabledrive.inference import run_checkpoint
 from stabledrive.models.runner import RunResult
 from stabledrive.reports import atomic_write_text, write_eval_report
 
@@ -229,9 +229,12 @@ class Reproduction:
                 lt_summaries[name] = self.evaluate_plans(
                     cache, fold, name, np.asarray(subset.frame_indices), plans_of,
                     {"planner": name}, subset)
+        already: dict[tuple[Path, bool], RunResult] = {}  # the midpoint is also alpha 0.5
         for name, (checkpoint, scaffold_on) in variants.items():
-            result = self.run_variant(cache, fold, name, checkpoint, scaffold_on)
-            results[name] = result
+            key = (checkpoint.resolve(), scaffold_on)
+            if key not in already:
+                already[key] = self.run_variant(cache, fold, name, checkpoint, scaffold_on)
+            result = results[name] = already[key]
             position = {int(i): k for k, i in enumerate(result.indices)}
 
             def plans_of(idx: np.ndarray, result: RunResult = result) -> np.ndarray:
@@ -251,38 +254,15 @@ class Reproduction:
         out = self.run_dir / "tables" / "cost.json"
         if out.is_file():
             return [InferenceCost(**c) for c in json.loads(out.read_text())]
-        frames = cache.split_indices(fold.eval)
-        # Two consecutive frames of one scene: the timed cycle has a valid memory.
-        previous, current = frames[10], frames[11]
+        if not isinstance(fold.eval, str):
+            raise ValueError("inference cost runs on a named split")
         costs = []
         for name in COST_VARIANTS:
             checkpoint, scaffold_on = variants[name]
-            planner, cfg, ckpt = load_planner(checkpoint)
-            modules: list[torch.nn.Module] = [planner]
-            refine = None
-            if scaffold_on:
-                scaffold, refine = scaffold_refiner(ckpt, cfg)
-                modules.append(scaffold)
-            with torch.no_grad():
-                batch0, targets0 = cache.batch([previous], cfg.model.max_agents,
-                                               cfg.model.max_polylines)
-                _, memory = planner(batch0, planner.initial_memory(1), targets0.command)
-                batch, targets = cache.batch([current], cfg.model.max_agents,
-                                             cfg.model.max_polylines)
-
-            def cycle(planner=planner, refine=refine, batch=batch, memory=memory,
-                      command=targets.command):  # noqa: ANN001, ANN202
-                output, new_memory = planner(batch, memory, command)
-                if refine is not None:
-                    positions = refine(output, batch).cumsum(dim=-2)
-                    planner.select(positions, output.logits, command, batch,
-                                   output.agent_increments, output.agent_logits)
-                return new_memory
-
-            costs.append(self._timed(f"cost/{name}", lambda name=name, cycle=cycle, modules=modules,
-                                     planner=planner: measure_cost(
-                LABELS[name], cycle, modules, len(planner.state_dict()),
-                repeats=self.cfg.reproduce.cost_repeats)))
+            costs.append(self._timed(f"cost/{name}", lambda checkpoint=checkpoint,
+                                     scaffold_on=scaffold_on, name=name: checkpoint_cost_isolated(
+                LABELS[name], cache.root, checkpoint, fold.eval, scaffold_on,
+                repeats=self.cfg.reproduce.cost_repeats, threads=self.cfg.train.num_threads)))
         out.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out, json.dumps([c.to_dict() for c in costs], indent=2))
         return costs
@@ -292,6 +272,8 @@ class Reproduction:
     def run(self) -> Path:
         started = time.strftime("%Y-%m-%d %H:%M:%S %Z")
         rc = self.cfg.reproduce
+        if self.cfg.train.num_threads:
+            torch.set_num_threads(self.cfg.train.num_threads)
         atomic_write_text(self.run_dir / "config.json", self.cfg.to_json() + "\n")
         cache = self.open_cache()
         main = Fold("main", rc.train_split, rc.eval_split)

@@ -62,6 +62,7 @@ def run_train(args: argparse.Namespace) -> int:
         overrides.append(f"train.steps={args.steps}")
     cfg = config_for_stage(get_preset(args.preset), Stage(args.stage), overrides)
     context = init_distributed(args.device)
+    finished = False
     try:
         if context.is_main:
             print(f"train {args.stage}: resolved config (saved to {args.out / 'config.json'}):")
@@ -80,6 +81,7 @@ def run_train(args: argparse.Namespace) -> int:
                       f"{result.samples_per_s:.1f} samples/s")
             print(f"train {args.stage}: step {result.step}{resumed}; {losses}; "
                   f"checkpoint {result.checkpoint}, log {result.log}")
+        finished = True
     finally:
-        shutdown_distributed(context)
+        shutdown_distributed(context, wait=finished)
     return 0

@@ -151,7 +151,7 @@ def _sorted_by_end_point(anchors: NDArray[np.float64]) -> NDArray[np.float64]:
     return anchors[np.lexsort((end[:, 0], end[:, 1]))]
 
 
-def training_anchors(cache: "PlanningCache", indices: NDArray[np.int64], num_modes: int,
+def training_anchors(cache: PlanningCache, indices: NDArray[np.int64], num_modes: int,
                      seed: int, num_commands: int = 3) -> Tensor:
     """``compute_anchors`` on the samples of ``indices`` that have a complete future.
 

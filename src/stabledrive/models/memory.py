@@ -70,7 +70,7 @@ def history_validity(memory: MemoryState, batch: SceneBatch,
         raise ValueError(f"MemoryState has {memory.valid.shape[0]} rows, SceneBatch has "
                          f"{batch.batch_size}")
     dt_us = batch.timestamps_us - memory.timestamps_us  # (B,) int64
-    max_gap_us = int(round(max_gap_s * 1e6))
+    max_gap_us = round(max_gap_s * 1e6)
     return (memory.valid[:, -1] & (memory.scene_ids == batch.scene_ids)
             & (dt_us > 0) & (dt_us <= max_gap_us) & ~batch.reset)
 

@@ -55,7 +55,7 @@ class Planner(nn.Module):
         self.memory = build_memory(cfg)
 
     @classmethod
-    def from_state_dict(cls, cfg: ModelConfig, state_dict: Mapping[str, Tensor]) -> "Planner":
+    def from_state_dict(cls, cfg: ModelConfig, state_dict: Mapping[str, Tensor]) -> Planner:
         """A planner with the anchors and weights of ``state_dict`` (loaded ``strict=True``)."""
         if "anchors" not in state_dict:
             raise ValueError("planner state dict: no 'anchors' entry")

@@ -11,8 +11,10 @@ sample (ground-truth derived, evaluator-side) only picks the branch.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -58,7 +60,7 @@ def scene_streams(scene_ids: NDArray[np.int64]) -> list[NDArray[np.int64]]:
     if len(ids) == 0:
         return []
     starts = np.concatenate([[0], np.nonzero(ids[1:] != ids[:-1])[0] + 1, [len(ids)]])
-    return [np.arange(a, b) for a, b in zip(starts[:-1], starts[1:])]
+    return [np.arange(a, b) for a, b in itertools.pairwise(starts)]
 
 
 def _put_rows(full: MemoryState, rows: Tensor, part: MemoryState) -> MemoryState:
@@ -99,6 +101,11 @@ def run_sequential(planner: Planner, cache: PlanningCache,
     if len(idx) and (idx.min() < 0 or idx.max() >= cache.num_samples):
         raise ValueError(f"run_sequential: indices must lie in [0, {cache.num_samples})")
     cfg = planner.cfg
+    for field in ("horizon_steps", "map_points_per_polyline"):
+        if getattr(cache.data_config, field) != getattr(cfg, field):
+            raise ValueError(f"run_sequential: the cache has {field}="
+                             f"{getattr(cache.data_config, field)}, the planner "
+                             f"{getattr(cfg, field)}")
     N, T = len(idx), cfg.horizon_steps
     C, K, Hm = cfg.num_commands, cfg.num_modes, cfg.history_frames
     result = RunResult(
@@ -128,10 +135,10 @@ def run_sequential(planner: Planner, cache: PlanningCache,
                 rows = [r for r in range(batch_rows) if slots[r] is not None and len(slots[r])]
                 if not rows:
                     break
-                positions_now = np.asarray([slots[r][0] for r in rows])  # into idx
+                where_in_indices = np.asarray([slots[r][0] for r in rows])  # into idx
                 for r in rows:
                     slots[r] = slots[r][1:]
-                batch, targets = cache.batch(idx[positions_now], cfg.max_agents,
+                batch, targets = cache.batch(idx[where_in_indices], cfg.max_agents,
                                              cfg.max_polylines,
                                              reset=[r in starting for r in rows])
                 batch, command = batch.to(device), targets.command.to(device)
@@ -141,16 +148,21 @@ def run_sequential(planner: Planner, cache: PlanningCache,
                 positions, selected, mode = output.positions, output.selected, \
                     output.selected_mode
                 if scaffold_refine is not None:
-                    positions = scaffold_refine(output, batch).cumsum(dim=-2)
+                    refined = scaffold_refine(output, batch)
+                    if refined.shape != output.increments.shape:
+                        raise ValueError(f"scaffold_refine: expected increments of shape "
+                                         f"{tuple(output.increments.shape)}, got "
+                                         f"{tuple(refined.shape)}")
+                    positions = refined.cumsum(dim=-2)
                     selected, mode = planner.select(positions, output.logits, command, batch,
                                                     output.agent_increments,
                                                     output.agent_logits)
-                result.plans[positions_now] = selected.cpu().double().numpy()
-                result.selected_mode[positions_now] = mode.cpu().numpy()
-                result.history_valid[positions_now] = output.history_valid.cpu().numpy()
-                result.history_weights[positions_now] = output.history_weights.cpu().numpy()
-                result.positions[positions_now] = positions.cpu().numpy()
-                result.logits[positions_now] = output.logits.cpu().numpy()
+                result.plans[where_in_indices] = selected.cpu().double().numpy()
+                result.selected_mode[where_in_indices] = mode.cpu().numpy()
+                result.history_valid[where_in_indices] = output.history_valid.cpu().numpy()
+                result.history_weights[where_in_indices] = output.history_weights.cpu().numpy()
+                result.positions[where_in_indices] = positions.cpu().numpy()
+                result.logits[where_in_indices] = output.logits.cpu().numpy()
                 if bar is not None:
                     bar.update(len(rows))
     finally:
@@ -160,7 +172,8 @@ def run_sequential(planner: Planner, cache: PlanningCache,
     return result
 
 
-def _progress_bar(total: int, enabled: bool):  # noqa: ANN202 - tqdm or None
+def _progress_bar(total: int, enabled: bool) -> Any:
+    """A tqdm bar over samples, or None."""
     if not enabled:
         return None
     from tqdm import tqdm

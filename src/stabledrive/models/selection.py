@@ -120,7 +120,7 @@ def forecast_agent_boxes(agent_xy: Tensor, agent_yaw: Tensor, agent_size: Tensor
     Returns:
         ``AgentBoxes``; yaw from the forecast path, the current yaw until the agent moves.
     """
-    B, A, M, T, _ = agent_increments.shape
+    B, A, _, T, _ = agent_increments.shape
     top_logit, top = agent_logits.max(dim=-1)  # (B, A)
     index = top[:, :, None, None, None].expand(B, A, 1, T, 2)
     top_increments = agent_increments.gather(2, index)[:, :, 0]  # (B, A, T, 2)
@@ -144,7 +144,7 @@ def plan_collisions(plan_positions: Tensor, boxes: AgentBoxes, *, ego_length_m: 
     Returns:
         (B, K) bool.
     """
-    B, K, T, _ = plan_positions.shape
+    B, K = plan_positions.shape[:2]
     origin = plan_positions.new_zeros(B, K, 2)
     straight = plan_positions.new_full((B, K), math.pi / 2)
     ego_yaw = path_headings(plan_positions, origin, straight, min_step_m)  # (B, K, T)
@@ -191,7 +191,7 @@ def select_plan(positions: Tensor, logits: Tensor, command: Tensor, boxes: Agent
     Returns:
         selected: (B, T, 2) positions [m]; mode: (B,) int64 chosen k within the branch.
     """
-    B, C, K, T, _ = positions.shape
+    B, C, K = positions.shape[:3]
     if logits.shape != (B, C, K):
         raise ValueError(f"logits: expected (B, C, K) = {(B, C, K)}, got {tuple(logits.shape)}")
     rows = torch.arange(B, device=positions.device)

@@ -96,10 +96,16 @@ def init_distributed(device: str | None = None) -> DistributedContext:
                               device=chosen, backend=backend)
 
 
-def shutdown_distributed(context: DistributedContext) -> None:
-    """Close the process group opened by `init_distributed` (no-op for a single process)."""
+def shutdown_distributed(context: DistributedContext, wait: bool = True) -> None:
+    """Close the process group opened by `init_distributed` (no-op for a single process).
+
+    Args:
+        wait: meet the other ranks first (a clean end); False after an error, when they may
+            never arrive.
+    """
     if context.is_distributed and dist.is_initialized():
-        dist.barrier()
+        if wait:
+            dist.barrier()
         dist.destroy_process_group()
 
 

@@ -26,7 +26,8 @@ Output directory (rank 0 writes it):
                           history_valid (fraction of rows with memory), samples_per_s
     DIR/train_samples.csv with ``log_samples``: step, rank, row, sample_token, reset,
                           history_valid of every row (which rank saw what, and its memory)
-    DIR/tensorboard/      the same scalars, when TensorBoard is installed
+    DIR/tensorboard/      the same scalars every ``train.log_every`` steps, when TensorBoard
+                          is installed (the progress bar's loss refreshes as often)
 
 Checkpoint payload (`stabledrive.checkpoint` format): "planner" and "scaffold" state dicts of
 the unwrapped modules, "optimizer", "scheduler" = {"lr": the LR schedule, "data": per rank
@@ -35,11 +36,14 @@ into the next step}}, "rng" = {"ranks": per rank `capture_rng_state()`}, and "ex
 size, initialisation record, losses). The sampler position and memory sit under "scheduler"
 because the format has no loop-state key; like the rest of the training state they are
 dropped by ``retire`` and excluded by ``merge``. Resuming restores all of it, so on CPU steps
-after a resume equal an uninterrupted run bit for bit.
+after a resume equal an uninterrupted run bit for bit. A resume needs the same config in the
+sections that decide the weights (`RESUME_SECTIONS`; logging and checkpoint cadence may
+differ), the same stage, split and number of ranks.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import math
@@ -89,8 +93,14 @@ TRAINABLE_STAGES = tuple(STAGE_MEMORY)
 
 BASE_TERMS = ("base", "plan_cls", "plan_reg", "agent_reg", "agent_cls")
 MSTS_TERMS = BASE_TERMS + ("phase", "far", "long", "long_y", "long_vy", "long_ay")
-# Model fields a stage may change relative to its initialisation checkpoint.
-_MEMORY_FIELDS = ("memory", "history_frames", "memory_alpha_init")
+#: Config sections that decide a training run's result: a resume must match them exactly.
+RESUME_SECTIONS = ("data", "model", "scaffold", "loss", "optim", "train")
+#: Fields that do not change the trained weights and may differ on resume.
+RESUME_IGNORED = ("train.log_every", "train.checkpoint_every")
+# Model fields a stage may change relative to its initialisation checkpoint: the memory (a
+# base planner has none, so its memory Mamba shape is free too).
+_MEMORY_FIELDS = ("memory", "history_frames", "memory_alpha_init", "mamba.d_state",
+                  "mamba.d_conv", "mamba.expand")
 
 
 class NonFiniteLossError(ValueError):
@@ -127,7 +137,7 @@ class TrainResult:
 
 
 def config_for_stage(cfg: StableDriveConfig, stage: Stage | str,
-                     overrides: list[str] = ()) -> StableDriveConfig:
+                     overrides: Sequence[str] = ()) -> StableDriveConfig:
     """The resolved config of a stage: the stage's memory kind, then the user's overrides.
 
     Raises:
@@ -225,8 +235,7 @@ def load_initial_weights(planner: Planner, checkpoint: dict[str, Any],
             different shape or dtype (names listed).
     """
     theirs = checkpoint["config"].get("model", {})
-    differences = _config_differences(to_dict(cfg), theirs,
-                                      ignore=tuple(f"{f}" for f in _MEMORY_FIELDS))
+    differences = _config_differences(to_dict(cfg), theirs, ignore=_MEMORY_FIELDS)
     if differences:
         raise ValueError(f"--init {source}: the model config differs from this run's in "
                          f"{len(differences)} fields: {differences[:8]}")
@@ -265,13 +274,15 @@ class _StepLog:
         self.samples = open(self.samples_path, "a", newline="") if self.samples_path else None
         self.tensorboard = _tensorboard_writer(out_dir / "tensorboard")
 
-    def write(self, row: dict[str, float], samples: list[list[Any]] | None) -> None:
+    def write(self, row: dict[str, float], samples: list[list[Any]] | None,
+              tensorboard: bool) -> None:
+        """One step's row (every step) and, when ``tensorboard``, its TensorBoard scalars."""
         csv.writer(self.file).writerow([_fmt(row[c]) for c in self.columns])
         self.file.flush()  # a killed run keeps every finished step's row
         if self.samples is not None and samples is not None:
             csv.writer(self.samples).writerows(samples)
             self.samples.flush()
-        if self.tensorboard is not None:
+        if self.tensorboard is not None and tensorboard:
             for name, value in row.items():
                 if name != "step":
                     self.tensorboard.add_scalar(f"train/{name}", value, int(row["step"]))
@@ -454,7 +465,9 @@ def _read_resume(path: Path, cfg: StableDriveConfig, stage: Stage, split: str | 
     if not path.exists():
         return None
     checkpoint = load_checkpoint(path, map_location="cpu")
-    differences = _config_differences(cfg.to_dict(), checkpoint["config"])
+    mine = {k: v for k, v in cfg.to_dict().items() if k in RESUME_SECTIONS}
+    theirs = {k: v for k, v in checkpoint["config"].items() if k in RESUME_SECTIONS}
+    differences = _config_differences(mine, theirs, ignore=RESUME_IGNORED)
     if differences:
         raise ValueError(f"cannot resume from {path}: it was written with another config "
                          f"({len(differences)} differences: {differences[:8]}); use another "
@@ -491,7 +504,8 @@ def _check_finite(values: Tensor, what: str, step: int, tokens: list[str],
     flags = gather_objects((mine, tokens), context)
     bad = [(rank, rank_tokens) for rank, (ok, rank_tokens) in enumerate(flags) if not ok]
     if bad:
-        details = "; ".join(f"rank {rank}: sample tokens {rank_tokens}" for rank, rank_tokens in bad)
+        details = "; ".join(f"rank {rank}: sample tokens {rank_tokens}"
+                            for rank, rank_tokens in bad)
         raise NonFiniteLossError(f"non-finite {what} at step {step} ({details}); stopped "
                                  "without saving, the last checkpoint is kept")
 
@@ -548,14 +562,33 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
     if resume is None and init is None and stage != Stage.BASE:
         raise ValueError(f"stage {stage.value!r} starts from a checkpoint: pass init (--init), "
                          "e.g. the base run's checkpoint.pt")
-    if context.device.type == "cpu":
-        torch.use_deterministic_algorithms(True)
     if not isinstance(cache, PlanningCache):
         cache = PlanningCache.open(cache, expected=cfg.data)
     elif cache.data_config != cfg.data:
         raise ValueError(f"cache {cache.root} was built with data settings "
                          f"{to_dict(cache.data_config)}, the config has {to_dict(cfg.data)}")
-    run = _build_run(cfg, stage, cache, split, Path(init) if init else None, resume, context)
+    with _deterministic(context.device.type == "cpu"):
+        return _train(cfg, stage, cache, out_dir, Path(init) if init else None, split, context,
+                      resume, show_progress, log_samples)
+
+
+@contextlib.contextmanager
+def _deterministic(enabled: bool) -> Iterator[None]:
+    """Deterministic kernels while training on CPU; the caller's setting is restored after."""
+    before = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(enabled or before)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before)
+
+
+def _train(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache, out_dir: Path,
+           init: Path | None, split: str | Sequence[str], context: DistributedContext,
+           resume: dict[str, Any] | None, show_progress: bool, log_samples: bool
+           ) -> TrainResult:
+    checkpoint_path = out_dir / CHECKPOINT_NAME
+    run = _build_run(cfg, stage, cache, split, init, resume, context)
     start = resume["step"] if resume is not None else 0
     names = MSTS_TERMS if stage == Stage.MSTS else BASE_TERMS
     log = None
@@ -566,7 +599,8 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
         log = _StepLog(out_dir, columns, start if resume is not None else None, log_samples)
     try:
         first, last, throughput = _loop(run, cfg, stage, cache, names, start, checkpoint_path,
-                                        context, log, show_progress, log_samples)
+                                        context, log, show_progress, log_samples,
+                                        resumed=resume is not None)
     finally:
         if log is not None:
             log.close()
@@ -587,9 +621,14 @@ def _batches(run: _Run, cache: PlanningCache, cfg: StableDriveConfig,
 def _loop(run: _Run, cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
           names: tuple[str, ...], start: int, checkpoint_path: Path,
           context: DistributedContext, log: _StepLog | None, show_progress: bool,
-          log_samples: bool) -> tuple[float | None, float | None, float | None]:
+          log_samples: bool, resumed: bool) -> tuple[float | None, float | None, float | None]:
     total = cfg.train.steps
     parameters = run.parameters()
+    # Every parameter gets a gradient tensor (zero where a step does not use it), so all ranks
+    # reduce the same layout and AdamW treats used and unused parameters alike on every rank.
+    for parameter in parameters:
+        if parameter.grad is None:
+            parameter.grad = torch.zeros_like(parameter)
     for module in run.modules:
         module.train()
     first = last = None
@@ -635,16 +674,17 @@ def _loop(run: _Run, cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
             last = loss_value
             if log is not None:
                 row = {"step": step, "lr": lr, "loss": loss_value,
-                       **{n: float(v) for n, v in zip(names, reduced[1:-1])},
+                       **{n: float(v) for n, v in zip(names, reduced[1:-1], strict=True)},
                        "grad_norm": float(grad_norm), "history_valid": float(reduced[-1]),
                        "samples_per_s": rate}
-                log.write(row, samples)
-                progress.set_postfix(loss=f"{loss_value:.3f}", refresh=False)
+                log.write(row, samples, tensorboard=step % cfg.train.log_every == 0)
+                if step % cfg.train.log_every == 0:
+                    progress.set_postfix(loss=f"{loss_value:.3f}", refresh=False)
             progress.update(1)
             if step % cfg.train.checkpoint_every == 0 or step == total:
                 run.extra.update({"last_loss": loss_value})
                 _save(run, cfg, stage, step, checkpoint_path, context)
-    if start == 0 and total == 0:  # smm-init with 0 steps: the initialisation itself
+    if total == 0 and not resumed:  # smm-init with 0 steps: the initialisation theta_init
         _save(run, cfg, stage, 0, checkpoint_path, context)
     return first, last, (seen / elapsed if elapsed > 0 else None)
 

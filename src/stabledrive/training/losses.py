@@ -320,7 +320,7 @@ def msts_loss(output: PlanOutput, refined_increments: Tensor, phase_logits: Tens
 
     predicted = longitudinal_kinematics(increments, cfg.step_s)
     actual = longitudinal_kinematics(targets.ego_future_increments, cfg.step_s)
-    for name, p, a in zip(("long_y", "long_vy", "long_ay"), predicted, actual):
+    for name, p, a in zip(("long_y", "long_vy", "long_ay"), predicted, actual, strict=True):
         terms[name] = masked_l1(p[..., None], a[..., None], mask)
     terms["long"] = (cfg.long_y_weight * terms["long_y"] + cfg.long_vy_weight * terms["long_vy"]
                      + cfg.long_ay_weight * terms["long_ay"])

@@ -1,0 +1,66 @@
+"""``stabledrive reproduce`` end to end on the bundled data at a tiny budget."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+TINY = ["--set", "reproduce.base_steps=3", "--set", "reproduce.branch_steps=2",
+        "--set", "reproduce.cv_base_steps=2", "--set", "reproduce.cv_branch_steps=1",
+        "--set", "reproduce.cost_repeats=2", "--set", "train.batch_size=2",
+        "--set", "model.d_model=32", "--set", "scaffold.d_model=32",
+        "--set", "model.num_heads=2", "--set", "optim.warmup_steps=1"]
+
+TABLES = ("main_comparison", "component_ablation", "panel_a_train_retire_midpoint",
+          "history_length", "lt_subset", "alpha_sweep", "cross_validation")
+FIGURES = ("comparison/comparison.png", "cross_cycle_drift.png", "smm_history_weights.png",
+           "alpha_sweep.png", "training_dynamics.png")
+
+
+def _reproduce(out: Path, dataroot: Path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "stabledrive", "reproduce", "--out", str(out),
+                           "--dataroot", str(dataroot), "--no-progress", *TINY, *extra],
+                          capture_output=True, text=True)
+
+
+@pytest.mark.slow
+def test_reproduce_writes_every_table_and_figure_and_resumes(dataroot, tmp_path):
+    out = tmp_path / "run"
+    run = _reproduce(out, dataroot, "--set", "reproduce.cv_folds=2")
+    assert run.returncode == 0, run.stderr[-3000:]
+    for table in TABLES:
+        assert (out / "tables" / f"{table}.md").stat().st_size > 0, table
+        json.loads((out / "tables" / f"{table}.json").read_text())
+    assert json.loads((out / "tables" / "cost.json").read_text())
+    for figure in FIGURES:
+        assert (out / "figures" / figure).stat().st_size > 0, figure
+    summary = (out / "summary.md").read_text()
+    assert "identical parameters, FLOPs and state-dict keys: True" in summary
+    costs = {c["name"]: c for c in json.loads((out / "tables" / "cost.json").read_text())}
+    same = {(c["parameters"], c["flops"], c["num_state_dict_keys"])
+            for name, c in costs.items() if name.startswith(("SMM planner", "MSTS-trained",
+                                                             "StableDrive"))}
+    assert len(same) == 1
+
+    # A rerun redoes nothing: every stage's output is there.
+    timings = json.loads((out / "timings.json").read_text())
+    again = _reproduce(out, dataroot, "--set", "reproduce.cv_folds=2")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "[reproduce] main/run/" not in again.stdout  # inference results are reused
+    assert "[reproduce] main/train/base" in again.stdout  # training stages resume as no-ops
+    rerun_timings = json.loads((out / "timings.json").read_text())
+    for key, seconds in timings.items():
+        if "/run/" in key or key.startswith("cost/"):
+            assert rerun_timings[key] == seconds, key
+
+    # Same seed, fresh directory: the same tables.
+    fresh = tmp_path / "fresh"
+    third = _reproduce(fresh, dataroot, "--set", "reproduce.cv_folds=0")
+    assert third.returncode == 0, third.stderr[-3000:]
+    for table in ("main_comparison", "panel_a_train_retire_midpoint", "lt_subset"):
+        assert (json.loads((fresh / "tables" / f"{table}.json").read_text())
+                == json.loads((out / "tables" / f"{table}.json").read_text())), table
