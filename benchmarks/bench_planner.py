@@ -1,22 +1,31 @@
 """Per-cycle cost of the planner variants on CPU: no memory, SMM (1, 2, 4 frames), momentum.
 
 For the mini-cpu preset (D = 64) and the full model (D = 256), each variant runs steady-state
-cycles on real samples of the bundled data with a valid memory (every row continues its previous
-cycle): latency at batch 1 and throughput at batch 8 (8 rows x 18 plan slots). Variants are timed
-round-robin, one cycle each per round, so machine load drifts over all of them alike; the numbers
-are medians over rounds. Every ratio is against the no-memory planner measured in the same run.
+cycles on real samples of the bundled data with a valid memory (every row continues all its
+previous cycles, so SMM takes its no-grouping path): latency at batch 1 and throughput at batch 8
+(8 rows x 18 plan slots). Variants are timed round-robin, one cycle each per round, so machine
+load drifts over all of them alike; the numbers are medians over rounds. Every ratio is against
+the no-memory planner measured in the same run.
 
-"memory module" is the memory's own forward alone on the same inputs, as a share of the
-no-memory planner's cycle: the direct measure of SMM's overhead (target <= 5 %); "cycle vs none"
-is the whole planner's cycle ratio, which also carries timing noise. "MFLOP" and "FLOP vs none"
-are counted by ``torch.utils.flop_counter`` (matmuls and convolutions; it does not count
-``scaled_dot_product_attention`` on CPU, so the attention score products of the planner are
-missing and the memory's FLOP share is slightly overstated): a noise-free view of the overhead.
+Columns:
+- "cycle ms": one whole planner cycle (encoder, interaction, memory, heads, selection).
+- "memory ms" and "overhead": the memory module's own forward alone on the same inputs, and that
+  time as a share of the no-memory planner's cycle. This is the overhead the issue's target
+  (SMM <= 5 % of the planner's cycle) is about; "target" says whether an SMM variant meets it.
+  "cycle vs none" is the whole-cycle ratio, which also carries timing noise.
+- "MFLOP" and "FLOP vs none": counted by ``torch.utils.flop_counter`` (matmuls and convolutions;
+  it does not count ``scaled_dot_product_attention`` on CPU, so the planner's attention score
+  products are missing and the memory's share is slightly overstated; nor the scan's elementwise
+  work): a noise-free view of the overhead.
+The planner here has no image backbone, so the memory is measured against a much smaller cycle
+than a camera-based planner's.
 
-    python benchmarks/bench_planner.py --repeats 40 [--threads 1] [--cache DIR]
+    python benchmarks/bench_planner.py --cache /tmp/sdcache --repeats 40 [--threads 1]
 
-On a CPU shared with other jobs, 2 threads can stall in OpenMP barriers (10x slower cycles
-that vary run to run); --threads 1 then gives the stable ratios.
+--threads defaults to 1: the tensors here are small (18 slots x D channels per row), so a second
+thread buys little, and on a 2-core machine shared with other work two OpenMP threads stall in
+barriers whenever the other core is busy (10x slower cycles that vary run to run). One thread
+gives faster and stable numbers there; pass --threads to measure otherwise.
 """
 
 from __future__ import annotations
@@ -45,6 +54,9 @@ VARIANTS: list[tuple[str, MemoryKind, int]] = [
     ("smm-4", MemoryKind.SMM, 4),
     ("momentum-1", MemoryKind.MOMENTUM, 1),
 ]
+
+#: The issue's target: SMM's memory module within this share of the no-memory planner's cycle.
+SMM_OVERHEAD_TARGET = 0.05
 
 MODELS: dict[str, ModelConfig] = {
     "mini-cpu (D=64)": MINI_CPU.model,
@@ -78,7 +90,8 @@ def _memory_module_call(planner: Planner, batch, memory) -> Callable[[], object]
     cfg = planner.cfg
     valid = history_validity(memory, batch)
     cleared = clear_invalid_rows(memory, valid)
-    assert bool(valid.all()), "benchmark rows must continue their previous cycle"
+    if not (bool(valid.all()) and bool(cleared.valid.all())):
+        raise RuntimeError("benchmark rows must continue all their previous cycles")
     queries = torch.randn(batch.batch_size, cfg.num_commands, cfg.num_modes, cfg.d_model)
     return lambda: planner.memory(queries, cleared, valid)
 
@@ -105,7 +118,8 @@ def _time_round_robin(calls: dict[str, Callable[[], object]], repeats: int, warm
 
 
 def bench_model(label: str, model_cfg: ModelConfig, cache: PlanningCache, anchors: torch.Tensor,
-                repeats: int, warmup: int) -> None:
+                repeats: int, warmup: int) -> dict[str, float]:
+    """Print the tables of one model size; returns SMM's overhead share per "batch/variant"."""
     # Rows that have 4 earlier samples in their scene, from different scenes where possible.
     scene_ids = cache.arrays["scene_id"]
     index_in_scene = cache.arrays["index_in_scene"]
@@ -123,12 +137,15 @@ def bench_model(label: str, model_cfg: ModelConfig, cache: PlanningCache, anchor
     total_params = {name: sum(p.numel() for p in planner.parameters())
                     for name, planner in planners.items()}
 
+    base_params = total_params["none"]
     print(f"\n## {label}: d_model {model_cfg.d_model}, blocks {model_cfg.num_blocks}, "
           f"agents {model_cfg.max_agents}, polylines {model_cfg.max_polylines}")
-    print(f"{'variant':<12} {'params':>9} {'memory params':>14}")
+    print(f"{'variant':<12} {'params':>10} {'memory params':>14} {'memory vs base':>15}")
     for name in planners:
-        print(f"{name:<12} {total_params[name]:>9,} {memory_params[name]:>14,}")
+        print(f"{name:<12} {total_params[name]:>10,} {memory_params[name]:>14,} "
+              f"{memory_params[name] / base_params:>14.1%}")
 
+    smm_overheads: dict[str, float] = {}
     for batch_label, rows in batches.items():
         calls: dict[str, Callable[[], object]] = {}
         for name, planner in planners.items():
@@ -142,14 +159,24 @@ def bench_model(label: str, model_cfg: ModelConfig, cache: PlanningCache, anchor
         base = medians["none"]
         B = len(rows)
         print(f"\n{batch_label} ({B} rows x {model_cfg.num_commands * model_cfg.num_modes} "
-              f"slots), median of {repeats} rounds")
+              f"slots), median of {repeats} rounds; target: SMM overhead <= "
+              f"{SMM_OVERHEAD_TARGET:.0%} of the no-memory cycle")
         print(f"{'variant':<12} {'cycle ms':>9} {'samples/s':>10} {'cycle vs none':>14} "
-              f"{'memory module':>14} {'MFLOP':>9} {'FLOP vs none':>13}")
-        for name in planners:
+              f"{'memory ms':>10} {'overhead':>9} {'target':>8} {'MFLOP':>9} "
+              f"{'FLOP vs none':>13}")
+        for name, kind, _ in VARIANTS:
             cycle = medians[name]
-            module = "" if name == "none" else f"{medians[name + '/memory'] / base:.1%}"
+            memory_ms = overhead = target = ""
+            if name != "none":
+                share = medians[f"{name}/memory"] / base
+                memory_ms, overhead = f"{medians[name + '/memory'] * 1e3:.2f}", f"{share:.1%}"
+                if kind == MemoryKind.SMM:
+                    target = "met" if share <= SMM_OVERHEAD_TARGET else "not met"
+                    smm_overheads[f"{batch_label}/{name}"] = share
             print(f"{name:<12} {cycle * 1e3:>9.2f} {B / cycle:>10.1f} {cycle / base:>13.3f}x "
-                  f"{module:>14} {flops[name] / 1e6:>9.1f} {flops[name] / flops['none']:>12.3f}x")
+                  f"{memory_ms:>10} {overhead:>9} {target:>8} {flops[name] / 1e6:>9.1f} "
+                  f"{flops[name] / flops['none']:>12.3f}x")
+    return smm_overheads
 
 
 def main() -> None:
@@ -158,15 +185,23 @@ def main() -> None:
                                         "data into a temporary folder)")
     parser.add_argument("--repeats", type=int, default=60)
     parser.add_argument("--warmup", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch CPU threads (default 1: see the module docstring)")
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cache = _open_cache(args.cache)
     anchors = training_anchors(cache, cache.split_indices("mini_train"), 6, seed=0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, cache {cache.root}")
+    overheads = {}
     for label in args.models:
-        bench_model(label, MODELS[label], cache, anchors, args.repeats, args.warmup)
+        shares = bench_model(label, MODELS[label], cache, anchors, args.repeats, args.warmup)
+        overheads.update({f"{label} {key}": share for key, share in shares.items()})
+    met = [key for key, share in overheads.items() if share <= SMM_OVERHEAD_TARGET]
+    print(f"\nSMM overhead (memory module / no-memory cycle): "
+          f"{min(overheads.values()):.1%} to {max(overheads.values()):.1%}; target <= "
+          f"{SMM_OVERHEAD_TARGET:.0%} met in {len(met)} of {len(overheads)} settings"
+          + (f" ({', '.join(met)})" if met else ""))
 
 
 if __name__ == "__main__":

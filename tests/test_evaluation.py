@@ -122,3 +122,21 @@ def test_reporting_styles_follow_their_definitions(mini_cache):
     assert paper["avg"] == pytest.approx(l2[1::2].mean())
     assert momad["3s"] == pytest.approx(l2[:6].mean())
     assert momad["avg"] == pytest.approx(np.mean([l2[:2].mean(), l2[:4].mean(), l2[:6].mean()]))
+
+
+def test_pdms_lite_protocol_through_the_cli(mini_cache_dir, tmp_path):
+    run = _eval("--cache", str(mini_cache_dir), "--planner", "gt", "--protocol", "pdms-lite",
+                "--out", str(tmp_path / "lite"))
+    assert run.returncode == 0, run.stderr
+    assert "UNOFFICIAL" in run.stdout
+    metrics = json.loads((tmp_path / "lite" / "pdm_lite_metrics.json").read_text())
+    assert metrics["v1_lite"]["score"]["mean"] > 0.95
+    assert not (tmp_path / "lite" / "metrics.json").exists()
+
+    def keys(tree):
+        if isinstance(tree, dict):
+            for key, value in tree.items():
+                yield key
+                yield from keys(value)
+
+    assert not [k for k in keys(metrics) if "pdms" in k.lower()]  # nothing is called PDMS

@@ -288,6 +288,30 @@ def test_smm_rows_read_exactly_their_own_valid_cycles(mini_cache, anchors, scene
             assert readout.history_weights[row, 4 - v:].gt(0).all()
 
 
+@pytest.mark.parametrize("frames", [1, 2])
+def test_smm_steady_state_equals_the_full_mamba_sequence(mini_cache, anchors, scene_a,
+                                                         frames) -> None:
+    """Every row reading all its cycles (SMM's fast path, last-token Mamba output) gives
+    q + alpha LN(Mamba([h..., q])[-1]) of the whole-sequence forward, up to float rounding."""
+    planner = _planner(anchors, SMM, history_frames=frames)
+    smm = planner.memory
+    torch.nn.init.constant_(smm.alpha, 0.5)
+    _, state = _run_cycles(planner, mini_cache, [scene_a[i:i + 3] for i in range(frames)])
+    assert state.valid.all()
+    queries = torch.randn(3, 3, 6, 32, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        readout = smm(queries, state, torch.ones(3, dtype=torch.bool))
+        history = torch.sigmoid(state.logits)[..., None] * state.queries  # (B, Hm, C, K, D)
+        tokens = torch.cat([history, queries[:, None]], 1)  # (B, Hm + 1, C, K, D)
+        tokens = tokens.permute(0, 2, 3, 1, 4).reshape(3 * 18, frames + 1, 32)
+        last = smm.mamba(tokens)[:, -1].view(3, 3, 6, 32)
+        expected = queries + smm.alpha * smm.norm(last)
+    torch.testing.assert_close(readout.queries, expected, rtol=1e-6, atol=1e-6)
+    assert not torch.allclose(readout.queries, queries, atol=1e-2)
+    torch.testing.assert_close(readout.history_weights, torch.sigmoid(state.logits), rtol=0,
+                               atol=0)
+
+
 @pytest.mark.parametrize("memory", [SMM, MOMENTUM])
 def test_shortened_history_equals_the_shorter_planner(mini_cache, anchors, scene_a,
                                                       memory) -> None:

@@ -158,6 +158,66 @@ def test_scan_split_with_initial_state_equals_whole_sequence():
     torch.testing.assert_close(final, final_full, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("shape", SCAN_SHAPES)
+@pytest.mark.parametrize("options", SCAN_OPTIONS)
+@pytest.mark.parametrize("return_final_state", [False, True])
+def test_scan_last_only_is_the_reference_last_step(shape, options, return_final_state):
+    args = _select(_scan_inputs(*shape, seed=18), options)
+    y_ref, final_ref = _reference_scan(**args)
+    result = selective_scan(**args, return_final_state=return_final_state, last_only=True)
+    y = result[0] if return_final_state else result
+    assert y.shape == y_ref.shape[:2]
+    torch.testing.assert_close(y, y_ref[..., -1], rtol=1e-12, atol=1e-12)
+    if return_final_state:
+        torch.testing.assert_close(result[1], final_ref, rtol=1e-12, atol=1e-12)
+    if "z" in args:  # the last step's gate alone gives the same output
+        only_last_gate = selective_scan(**{**args, "z": args["z"][..., -1]}, last_only=True)
+        torch.testing.assert_close(only_last_gate, y_ref[..., -1], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape", SCAN_SHAPES)
+@pytest.mark.parametrize("with_initial_state", [False, True])
+def test_scan_last_only_gradients_match_fp64_reference(shape, with_initial_state):
+    options = {**SCAN_OPTIONS[-1], "initial_state": with_initial_state}
+    args = _select(_scan_inputs(*shape, seed=19), options)
+    leaves = {k: v.clone().requires_grad_(True) for k, v in args.items() if torch.is_tensor(v)}
+    weight = torch.randn(shape[0], shape[1], generator=torch.Generator().manual_seed(20),
+                         dtype=torch.float64)
+
+    def grads(fn):
+        loss = (fn({**args, **leaves}) * weight).sum()
+        # With L = 1 from zero, A has no effect on the output (ours leaves it out of the graph).
+        found = torch.autograd.grad(loss, list(leaves.values()), allow_unused=True)
+        return [torch.zeros_like(v) if g is None else g for g, v in zip(found, leaves.values())]
+
+    ours = grads(lambda a: selective_scan(**a, last_only=True))
+    reference = grads(lambda a: _reference_scan(**a)[0][..., -1])
+    for name, g, g_ref in zip(leaves, ours, reference):
+        torch.testing.assert_close(g, g_ref, rtol=1e-10, atol=1e-10, msg=f"grad of {name}")
+
+
+@pytest.mark.parametrize("with_initial_state", [False, True])
+def test_scan_last_only_gradcheck(with_initial_state):
+    inputs = _scan_inputs(2, 3, 4, 2, seed=21)
+    names = ["u", "delta", "A", "B", "C", "D", "z", "delta_bias"]
+    if with_initial_state:
+        names.append("initial_state")
+    leaves = tuple(inputs[k].clone().requires_grad_(True) for k in names)
+
+    def fn(*tensors):
+        return selective_scan(**dict(zip(names, tensors)), delta_softplus=True, last_only=True)
+
+    assert torch.autograd.gradcheck(fn, leaves, eps=1e-6, atol=1e-7)
+
+
+def test_scan_last_only_rejects_a_misshapen_gate():
+    args = _select(_scan_inputs(2, 4, 3, 2, seed=22), SCAN_OPTIONS[1])
+    with pytest.raises(ValueError, match=r"z: expected shape \(B, E\)"):
+        selective_scan(**{**args, "z": args["z"][:1, :, -1]}, last_only=True)
+    with pytest.raises(ValueError, match=r"z: expected shape \(B, E, L\)"):
+        selective_scan(**{**args, "z": args["z"][..., -1]})  # (B, E) only with last_only
+
+
 def test_scan_does_not_mutate_inputs():
     args = _select(_scan_inputs(2, 4, 3, 2, seed=8), SCAN_OPTIONS[-1])
     before = {k: v.clone() for k, v in args.items() if torch.is_tensor(v)}
@@ -280,6 +340,46 @@ def test_chunked_forward_equals_full_forward(split):
     torch.testing.assert_close(torch.cat([y_head, y_tail], dim=1), y_full, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(state.ssm_state, state_full.ssm_state, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(state.conv_state, state_full.conv_state, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("length", [1, 2, 3, 5, 6])
+@pytest.mark.parametrize("start", ["zeros", "random"])
+def test_block_last_only_equals_last_token_of_forward(length, start):
+    block = _fp64_block(d_model=8, d_state=4, bias=True)  # d_conv 4: shorter and longer L
+    x = torch.randn(3, length, 8, generator=torch.Generator().manual_seed(23),
+                    dtype=torch.float64, requires_grad=True)
+    state = None if start == "zeros" else _random_state(block, 3, seed=24)
+    y_full, final_full = block(x, initial_state=state, return_state=True)
+    y_last = block(x, initial_state=state, last_only=True)
+    assert y_last.shape == (3, 8)
+    torch.testing.assert_close(y_last, y_full[:, -1], rtol=1e-12, atol=1e-12)
+    y_last_state, final = block(x, initial_state=state, return_state=True, last_only=True)
+    torch.testing.assert_close(y_last_state, y_full[:, -1], rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(final.ssm_state, final_full.ssm_state, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(final.conv_state, final_full.conv_state, rtol=0, atol=0)
+    weight = torch.randn(3, 8, generator=torch.Generator().manual_seed(25), dtype=torch.float64)
+    params = [x, *block.parameters()]
+    # allow_unused: from zeros with L = 1, A_log has no effect on either output.
+    grads = torch.autograd.grad((y_last * weight).sum(), params, allow_unused=True)
+    grads_ref = torch.autograd.grad((y_full[:, -1] * weight).sum(), params, allow_unused=True)
+    for g, g_ref in zip(grads, grads_ref):
+        assert (g is None) == (g_ref is None)
+        if g is not None:
+            torch.testing.assert_close(g, g_ref, rtol=1e-10, atol=1e-12)
+
+
+def test_block_without_conv_bias_equals_a_zero_conv_bias():
+    with_bias = _fp64_block(d_model=8, d_state=4)
+    without = MambaBlock(8, d_state=4, conv_bias=False).double()
+    with torch.no_grad():
+        with_bias.conv1d.bias.zero_()
+    without.load_state_dict({k: v for k, v in with_bias.state_dict().items()
+                             if k != "conv1d.bias"}, strict=True)
+    x = torch.randn(2, 5, 8, generator=torch.Generator().manual_seed(26), dtype=torch.float64)
+    state = _random_state(with_bias, 2, seed=27)
+    for kwargs in ({}, {"initial_state": state}, {"last_only": True}):
+        torch.testing.assert_close(without(x, **kwargs), with_bias(x, **kwargs), rtol=1e-12,
+                                   atol=1e-12)
 
 
 def test_step_does_not_modify_the_given_state():

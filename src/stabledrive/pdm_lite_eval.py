@@ -25,12 +25,13 @@ from stabledrive.config import to_dict
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.maps import POLYLINE_KINDS, MapSource
 from stabledrive.data.nuscenes import CATEGORIES
-from stabledrive.metrics.pdm_lite import (LiteTerms, PDMLiteConfig, combine_scores,
-                                          score_trajectory)
+from stabledrive.metrics.pdm_lite import LiteTerms, PDMLiteConfig, score_trajectory
+from stabledrive.metrics.pdm_lite_aggregate import combine_scores
 from stabledrive.metrics.pdm_lite_comfort import extended_comfort
 from stabledrive.metrics.pdm_lite_map import LaneGeometry, LaneMap
 from stabledrive.metrics.pdm_lite_scene import (agents_at_steps, ego_states_from_plan,
                                                 progress_path)
+from stabledrive.tracking import EgoStates
 
 DISCLAIMER = ("pdm-lite is an unofficial local approximation of the NAVSIM PDMS/EPDMS "
               "structure on nuScenes data; its numbers are not NAVSIM scores and must not be "
@@ -122,7 +123,6 @@ def evaluate_pdm_lite(cache: PlanningCache, indices: NDArray[np.int64], plans: N
     idx = np.asarray(indices, dtype=np.int64)
     plans = _check_plans(plans, idx, cfg)
     a = cache.arrays
-    offsets = cache.offsets["agent_counts"]
     eval_arrays = cache.eval_arrays(idx)
     ttc_steps = int(round(max(cfg.ttc_projections_s) / cfg.step_s))
     agent_steps = cfg.num_steps + ttc_steps
@@ -132,38 +132,19 @@ def evaluate_pdm_lite(cache: PlanningCache, indices: NDArray[np.int64], plans: N
         raise ValueError(f"indices: {int(short.sum())} sample(s) lack the {needed_future} "
                          f"future keyframes pdm-lite needs, e.g. "
                          f"{a['sample_token'][idx][short][:3].tolist()}")
-    tracking = cfg.tracking if cfg.track else None
     lanes_of: dict[str, LaneGeometry | None] = {}
     plan_rows: list[LiteTerms] = []
     expert_rows: list[LiteTerms] = []
-    futures = []
+    futures: list[EgoStates] = []
     for k, i in enumerate(idx):
         scene = str(a["scene_name"][i])
         if scene not in lanes_of:
             lanes_of[scene] = lane_geometry(lane_source, scene, cfg)
-        future_times, history_times = _keyframe_times(cache, int(i), cfg)
-        rows = slice(offsets[i], offsets[i + 1])
-        keep = a["agent_num_lidar_pts"][rows] >= cfg.min_agent_lidar_points
-        agents = agents_at_steps(
-            a["agent_xy"][rows][keep], a["agent_yaw"][rows][keep], a["agent_size"][rows][keep],
-            a["agent_future_xy"][rows][keep], a["agent_future_mask"][rows][keep],
-            _is_road_user(a["agent_category"][rows][keep]), future_times, cfg.step_s,
-            agent_steps)
-        expert_plan = a["ego_future_xy"][i][a["ego_future_mask"][i]]
-        line = progress_path(expert_plan, cfg.lidar_to_center_m)
-        terms = []
-        for plan in (plans[k], expert_plan):
-            steps = _steps_to_horizon(future_times[:len(plan)], cfg.horizon_s)
-            states, past = ego_states_from_plan(
-                plan[:steps], future_times[:steps], a["ego_history_xy"][i], history_times,
-                a["ego_history_mask"][i], cfg.horizon_s, cfg.step_s, cfg.rear_axle_to_lidar_m,
-                cfg.min_moving_speed_mps, tracking)
-            terms.append((score_trajectory(states, past, agents, lanes_of[scene],
-                                           a["lidar2global"][i], line, cfg),
-                          states.slice_steps(past)))
-        plan_rows.append(terms[0][0])
-        expert_rows.append(terms[1][0])
-        futures.append(terms[0][1])
+        plan_terms, expert_terms, future = _sample_terms(cache, int(i), plans[k],
+                                                         lanes_of[scene], agent_steps, cfg)
+        plan_rows.append(plan_terms)
+        expert_rows.append(expert_terms)
+        futures.append(future)
     timestamps = a["timestamp_us"][idx]
     v1: dict[str, list[float]] = {name: [] for name in V1_TERMS}
     v2: dict[str, list[float]] = {name: [] for name in V2_TERMS}
@@ -186,6 +167,34 @@ def evaluate_pdm_lite(cache: PlanningCache, indices: NDArray[np.int64], plans: N
         plan_terms_lite=_columns(plan_rows),
         expert_terms_lite=_columns(expert_rows))
     return per, summarize_pdm_lite(per, lanes_of, cfg)
+
+
+def _sample_terms(cache: PlanningCache, i: int, plan: NDArray[np.float64],
+                  lanes: LaneGeometry | None, agent_steps: int, cfg: PDMLiteConfig
+                  ) -> tuple[LiteTerms, LiteTerms, EgoStates]:
+    """The plan's and the logged expert's terms on sample ``i``, and the plan's future states
+    (for extended comfort)."""
+    a = cache.arrays
+    future_times, history_times = _keyframe_times(cache, i, cfg)
+    rows = slice(cache.offsets["agent_counts"][i], cache.offsets["agent_counts"][i + 1])
+    keep = a["agent_num_lidar_pts"][rows] >= cfg.min_agent_lidar_points
+    agents = agents_at_steps(
+        a["agent_xy"][rows][keep], a["agent_yaw"][rows][keep], a["agent_size"][rows][keep],
+        a["agent_future_xy"][rows][keep], a["agent_future_mask"][rows][keep],
+        _is_road_user(a["agent_category"][rows][keep]), future_times, cfg.step_s, agent_steps)
+    expert_plan = a["ego_future_xy"][i][a["ego_future_mask"][i]]
+    line = progress_path(expert_plan, cfg.lidar_to_center_m)
+    tracking = cfg.tracking if cfg.track else None
+    out = []
+    for positions in (plan, expert_plan):
+        steps = _steps_to_horizon(future_times[:len(positions)], cfg.horizon_s)
+        states, past = ego_states_from_plan(
+            positions[:steps], future_times[:steps], a["ego_history_xy"][i], history_times,
+            a["ego_history_mask"][i], cfg.horizon_s, cfg.step_s, cfg.rear_axle_to_lidar_m,
+            cfg.min_moving_speed_mps, tracking)
+        out.append((score_trajectory(states, past, agents, lanes, a["lidar2global"][i], line,
+                                     cfg), states.slice_steps(past)))
+    return out[0][0], out[1][0], out[0][1]
 
 
 def _keyframe_times(cache: PlanningCache, i: int, cfg: PDMLiteConfig
@@ -234,7 +243,7 @@ def summarize_pdm_lite(per: PDMLitePerSample, lanes_of: dict[str, LaneGeometry |
         "disclaimer": DISCLAIMER,
         "num_samples": int(len(per.sample_tokens)),
         "ego_motion_lite": "kinematic bicycle tracking the plan" if cfg.track
-        else "plan interpolated (cubic spline), not tracked",
+        else "plan interpolated (spline path, monotone progress), not tracked",
         "v1_lite": {name: _mean(values) for name, values in per.v1_lite.items()},
         "v2_lite": {name: _mean(values) for name, values in per.v2_lite.items()},
         "plan_terms_lite": {n: _mean(v) for n, v in per.plan_terms_lite.items()},

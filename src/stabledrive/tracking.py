@@ -126,7 +126,8 @@ def reference_from_rear_axle(rear_axle_xy: Array, heading: Array,
 
 def rear_axle_poses(reference_xy: Array, step_s: float, rear_axle_to_reference_m: float,
                     fallback_heading: float | Array, min_speed_mps: float = 0.2,
-                    iterations: int = 4) -> tuple[Array, Array]:
+                    iterations: int = 4, first_heading: float | None = None
+                    ) -> tuple[Array, Array]:
     """Rear-axle path and headings of a body whose reference point follows ``reference_xy``.
 
     A car's heading is the direction of motion of its rear axle (kinematic bicycle), not of a
@@ -144,15 +145,24 @@ def rear_axle_poses(reference_xy: Array, step_s: float, rear_axle_to_reference_m
         fallback_heading: heading while the path never moves [rad] (see :func:`path_headings`).
         min_speed_mps: stopped-speed threshold of :func:`path_headings` [m/s].
         iterations: fixed-point passes.
+        first_heading: the heading at sample 0 when it is known (a plan starting at the
+            current pose), instead of the one-sided difference there [rad].
 
     Returns:
         (rear-axle xy (..., S, 2), heading (..., S)) float64.
     """
     reference_xy = np.asarray(reference_xy, dtype=np.float64)
-    heading = path_headings(reference_xy, step_s, fallback_heading, min_speed_mps)
+
+    def headings(path: Array) -> Array:
+        out = path_headings(path, step_s, fallback_heading, min_speed_mps)
+        if first_heading is not None:
+            out[..., 0] = first_heading
+        return out
+
+    heading = headings(reference_xy)
     for _ in range(iterations if rear_axle_to_reference_m else 0):  # 0: the reference tangent
         rear = rear_axle_from_reference(reference_xy, heading, rear_axle_to_reference_m)
-        heading = path_headings(rear, step_s, fallback_heading, min_speed_mps)
+        heading = headings(rear)
     return rear_axle_from_reference(reference_xy, heading, rear_axle_to_reference_m), heading
 
 

@@ -51,6 +51,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--subset", type=Path, default=None,
                         help="LT-nuScenes manifest (stabledrive data lt-curate): run over all "
                              "frames of its kept scenes, score its targets only")
+    parser.add_argument("--protocol", default="momad-6s",
+                        choices=["momad-6s", "pdms-lite", "pdm-lite"],
+                        help="momad-6s (default): L2/collision/TPC; pdms-lite (= pdm-lite): an "
+                             "UNOFFICIAL local approximation of the NAVSIM v1/v2 score structure "
+                             "(docs/navsim.md); official NAVSIM numbers come only from NAVSIM")
+    parser.add_argument("--track", action="store_true",
+                        help="pdms-lite: follow the plan with a kinematic bicycle model first")
     parser.add_argument("--name", default=None, help="run name in reports")
     parser.add_argument("--out", type=Path, required=True, help="output directory")
     parser.set_defaults(func=run_eval)
@@ -102,6 +109,8 @@ def run_eval(args: argparse.Namespace) -> int:
         name = args.name or args.checkpoint.parent.name
         meta["checkpoint"] = str(args.checkpoint)
         meta["checkpoint_sha256"] = file_sha256(args.checkpoint)
+    if args.protocol in ("pdms-lite", "pdm-lite"):
+        return _pdm_lite(args, cache, indices, plans, name, meta)
     per, summary = evaluate(cache, indices, plans, cfg, scored=scored,
                             tpc_needs_predecessor=args.subset is not None)
     write_eval_report(args.out, name, per, summary, meta)
@@ -110,4 +119,25 @@ def run_eval(args: argparse.Namespace) -> int:
           f" | Col avg {100 * paper['collision_rate']['avg']:.3f} % | TPC avg "
           f"{paper['tpc_momad_m']['avg']:.3f} m (aligned {paper['tpc_aligned_m']['avg']:.3f} m)"
           f" -> {args.out}")
+    return 0
+
+
+def _pdm_lite(args: argparse.Namespace, cache: PlanningCache, indices: np.ndarray,
+              plans: np.ndarray, name: str, meta: dict) -> int:
+    """The unofficial NAVSIM-style score structure on our data (never called PDMS)."""
+    if args.subset:
+        raise ValueError("--protocol pdms-lite does not support --subset")
+    from stabledrive.data.maps import LanesJsonMapSource
+    from stabledrive.metrics.pdm_lite import PDMLiteConfig
+    from stabledrive.pdm_lite_eval import evaluate_pdm_lite, write_pdm_lite_report
+
+    maps_dir = Path(cache.manifest["dataroot"]) / "maps"
+    lane_source = LanesJsonMapSource(maps_dir) if maps_dir.is_dir() else None
+    per, summary = evaluate_pdm_lite(cache, indices, plans, lane_source,
+                                     PDMLiteConfig(track=args.track))
+    meta["protocol"] = "pdm-lite (unofficial)"
+    write_pdm_lite_report(args.out, name, per, summary, meta)
+    v1, v2 = summary["v1_lite"]["score"], summary["v2_lite"]["score"]
+    print(f"eval {name} [pdm-lite, UNOFFICIAL]: {summary['num_samples']} samples | v1_lite "
+          f"{v1['mean']} ({v1['count']}) | v2_lite {v2['mean']} ({v2['count']}) -> {args.out}")
     return 0

@@ -41,8 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--device", default=None, choices=["cpu", "cuda"],
                         help="default: cuda when available")
     parser.add_argument("--threads", type=int, default=None,
-                        help="torch CPU threads per process (default: torch's choice; 1 is "
-                             "often fastest for the small presets on a shared CPU)")
+                        help="torch CPU threads per process (default: the preset's "
+                             "train.num_threads; 0 = torch's choice; 1 is often fastest for "
+                             "the small presets on a shared CPU)")
     parser.add_argument("--log-samples", action="store_true",
                         help="also write DIR/train_samples.csv (rank, row, token, memory "
                              "validity of every row and step)")
@@ -53,14 +54,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run_train(args: argparse.Namespace) -> int:
     if args.steps is not None and args.steps < 0:
         raise ValueError(f"--steps must be >= 0 (got {args.steps})")
-    if args.threads is not None:
-        if args.threads < 1:
-            raise ValueError(f"--threads must be >= 1 (got {args.threads})")
-        torch.set_num_threads(args.threads)
+    if args.threads is not None and args.threads < 1:
+        raise ValueError(f"--threads must be >= 1 (got {args.threads})")
     overrides = list(args.overrides)
     if args.steps is not None:
         overrides.append(f"train.steps={args.steps}")
     cfg = config_for_stage(get_preset(args.preset), Stage(args.stage), overrides)
+    threads = args.threads if args.threads is not None else cfg.train.num_threads
+    if threads:
+        torch.set_num_threads(threads)
     context = init_distributed(args.device)
     finished = False
     try:

@@ -44,7 +44,8 @@ from stabledrive.data.maps import POLYLINE_KINDS, chunk_polyline
 from stabledrive.data.nuscenes import (CATEGORIES, COMMAND_LEFT, COMMAND_RIGHT,
                                        COMMAND_STRAIGHT, UNKNOWN_CATEGORY, scene_id_from_token)
 from stabledrive.geometry import invert_se3, rotate_yaw, transform_points
-from stabledrive.tracking import NUSCENES_REAR_AXLE_TO_LIDAR_M, rear_axle_poses
+from stabledrive.tracking import (NUSCENES_REAR_AXLE_TO_LIDAR_M, rear_axle_poses,
+                                  reference_from_rear_axle)
 from stabledrive.types import SceneBatch
 
 Array = NDArray[np.float64]
@@ -94,9 +95,9 @@ def lidar_plan_to_navsim(plan: Array, rear_axle_to_lidar_m: float = NUSCENES_REA
     """NAVSIM poses of our plan: rear-axle (x, y, heading) in the current NAVSIM ego frame.
 
     The heading follows the rear axle's path (``tracking.rear_axle_poses``: central
-    differences over the whole plan, held while stopped, 0 = straight ahead for a plan that
-    never moves); the rear axle is placed ``rear_axle_to_lidar_m`` behind the planned lidar
-    point along it.
+    differences over the current pose and the whole plan, held while stopped, 0 = straight
+    ahead for a plan that never moves); the rear axle is placed ``rear_axle_to_lidar_m``
+    behind the planned lidar point along it.
 
     Args:
         plan: (..., T, 2) lidar-origin positions at 0.5 s steps in our current lidar frame [m],
@@ -118,8 +119,9 @@ def lidar_plan_to_navsim(plan: Array, rear_axle_to_lidar_m: float = NUSCENES_REA
     origin = np.zeros(plan.shape[:-2] + (1, 2))
     lidar_in_ego = _lidar_to_ego_points(np.concatenate([origin, plan], axis=-2),
                                         rear_axle_to_lidar_m)  # (..., T+1, 2)
+    # Sample 0 is the current pose: rear axle at the origin, heading 0.
     rear, heading = rear_axle_poses(lidar_in_ego, NAVSIM_STEP_S, rear_axle_to_lidar_m, 0.0,
-                                    min_speed_mps)
+                                    min_speed_mps, first_heading=0.0)
     steps = slice(1, num_poses + 1)
     return np.concatenate([rear[..., steps, :], heading[..., steps, None]], axis=-1)
 
@@ -131,9 +133,7 @@ def navsim_to_lidar_plan(poses: Array, rear_axle_to_lidar_m: float = NUSCENES_RE
     poses = np.asarray(poses, np.float64)
     if poses.ndim < 2 or poses.shape[-1] != 3:
         raise ValueError(f"poses: expected (..., P, 3) (x, y, heading), got {poses.shape}")
-    heading = poses[..., 2]
-    lidar = poses[..., :2] + rear_axle_to_lidar_m * np.stack([np.cos(heading), np.sin(heading)],
-                                                             axis=-1)
+    lidar = reference_from_rear_axle(poses[..., :2], poses[..., 2], rear_axle_to_lidar_m)
     return _ego_to_lidar_points(lidar, rear_axle_to_lidar_m)
 
 
@@ -162,7 +162,8 @@ def navsim_command(driving_command: Sequence[float] | Array) -> int:
     if command.shape != (4,):
         raise ValueError(f"driving_command: expected 4 entries [left, straight, right, "
                          f"unknown], got {command.tolist()}")
-    return (COMMAND_LEFT, COMMAND_STRAIGHT, COMMAND_RIGHT, COMMAND_STRAIGHT)[int(np.argmax(command))]
+    ours = (COMMAND_LEFT, COMMAND_STRAIGHT, COMMAND_RIGHT, COMMAND_STRAIGHT)
+    return ours[int(np.argmax(command))]
 
 
 def navsim_category(name: str) -> int:

@@ -38,7 +38,8 @@ Terms, each per plan (rules verified in autonomousvision/navsim,
 
 v1 score = NC * DAC * (5 EP + 5 TTC + 2 C) / 12; v2 score = NC * DAC * DDC * (5 EP + 5 TTC +
 2 LK + 2 HC + 2 EC) / 16, each v2 term first passed through NAVSIM's human filter (a term the
-expert fails does not count against the plan). A score whose terms are unavailable is NaN.
+expert fails does not count against the plan); see
+:mod:`stabledrive.metrics.pdm_lite_aggregate`. A score whose terms are unavailable is NaN.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from stabledrive.geometry import box_corners
+from stabledrive.geometry import box_corners, rotate_yaw, transform_points
 from stabledrive.metrics.pdm_lite_comfort import V1_FILTERS, V2_FILTERS, comfort_checks
 from stabledrive.metrics.pdm_lite_map import LaneGeometry
 from stabledrive.metrics.pdm_lite_scene import LiteAgents, footprint_centers
@@ -191,8 +192,6 @@ class _EgoGeometry:
 
 def _ego_geometry(states: EgoStates, lanes: LaneGeometry | None,
                   global_from_current: Array, cfg: PDMLiteConfig) -> _EgoGeometry:
-    from stabledrive.geometry import transform_points
-
     centers = footprint_centers(states, cfg.rear_axle_to_center_m)
     corners = box_corners(centers, cfg.ego_length_m, cfg.ego_width_m, states.heading)
     S = states.num_steps
@@ -280,8 +279,6 @@ def _driving_direction(states: EgoStates, geometry: _EgoGeometry, lanes: LaneGeo
                        ) -> tuple[float, Array, NDArray[np.bool_]]:
     """DDC, the centre's deviation from the travel-direction centerline, and the intersection
     flags of the centre (for LK)."""
-    from stabledrive.geometry import rotate_yaw, transform_points
-
     centers_global = transform_points(global_from_current, geometry.centers)
     heading_global = rotate_yaw(global_from_current, states.heading)
     agrees, deviation = lanes.direction_deviation(centers_global, heading_global)
@@ -360,80 +357,3 @@ def score_trajectory(states: EgoStates, history_samples: int, agents: LiteAgents
     history_comfort = float(comfort_checks(states, V2_FILTERS).all())
     return LiteTerms(nc, dac, ddc, max(float(end - start), 0.0), ttc_v1, ttc_v2, lk, comfort,
                      history_comfort)
-
-
-def _normalised_progress(progress_m: float, multiplier: float, best_m: float,
-                         cfg: PDMLiteConfig) -> float:
-    if best_m > cfg.progress_distance_threshold_m:
-        return progress_m * multiplier / best_m
-    return 1.0 if multiplier > 0 else 0.0
-
-
-def _product(*values: float) -> float:
-    return float(np.prod(values))
-
-
-def _weighted(values: list[float], weights: tuple[float, ...]) -> float:
-    pairs = [(v, w) for v, w in zip(values, weights) if not np.isnan(v)]
-    return sum(v * w for v, w in pairs) / sum(w for _, w in pairs)
-
-
-def combine_scores(plan: LiteTerms, expert: LiteTerms, extended_comfort: float,
-                   cfg: PDMLiteConfig) -> dict[str, dict[str, float]]:
-    """The v1 and v2 scores of a plan, with the expert as progress reference and human filter.
-
-    Args:
-        plan: the plan's terms.
-        expert: the logged expert's terms on the same sample.
-        extended_comfort: EC of the plan against the previous cycle's (NaN: no previous cycle;
-            EC then drops out of the weights, as NAVSIM).
-        cfg: settings.
-
-    Returns:
-        {"v1": {terms..., "ego_progress", "score"}, "v2": {...}} floats (NaN: unavailable).
-    """
-    def multiplier(terms: LiteTerms, version: int) -> float:
-        parts = [terms.no_at_fault_collision, terms.drivable_area_compliance]
-        if version == 2:
-            parts.append(terms.driving_direction_compliance)
-        return _product(*(p for p in parts if not np.isnan(p)))  # EP ignores unknown terms
-
-    out: dict[str, dict[str, float]] = {}
-    for version in (1, 2):
-        m_plan, m_expert = multiplier(plan, version), multiplier(expert, version)
-        best = max(plan.progress_m * m_plan, expert.progress_m * m_expert)
-        ep = _normalised_progress(plan.progress_m, m_plan, best, cfg)
-        if version == 1:
-            terms = {"no_at_fault_collision": plan.no_at_fault_collision,
-                     "drivable_area_compliance": plan.drivable_area_compliance,
-                     "ego_progress": ep, "time_to_collision": plan.time_to_collision_v1,
-                     "comfort": plan.comfort}
-            weighted = _weighted([ep, plan.time_to_collision_v1, plan.comfort], cfg.weights_v1)
-            multipliers = [terms["no_at_fault_collision"], terms["drivable_area_compliance"]]
-        else:
-            expert_ep = _normalised_progress(expert.progress_m, m_expert,
-                                             expert.progress_m * m_expert, cfg)
-            raw = {"no_at_fault_collision": (plan.no_at_fault_collision,
-                                             expert.no_at_fault_collision),
-                   "drivable_area_compliance": (plan.drivable_area_compliance,
-                                                expert.drivable_area_compliance),
-                   "driving_direction_compliance": (plan.driving_direction_compliance,
-                                                    expert.driving_direction_compliance),
-                   "ego_progress": (ep, expert_ep),
-                   "time_to_collision": (plan.time_to_collision_v2, expert.time_to_collision_v2),
-                   "lane_keeping": (plan.lane_keeping, expert.lane_keeping),
-                   "history_comfort": (plan.history_comfort, expert.history_comfort)}
-            terms = {name: (1.0 if cfg.human_penalty_filter and human == 0.0 else value)
-                     for name, (value, human) in raw.items()}
-            terms["extended_comfort"] = extended_comfort
-            weighted = _weighted([terms["ego_progress"], terms["time_to_collision"],
-                                  terms["lane_keeping"], terms["history_comfort"],
-                                  extended_comfort], cfg.weights_v2)
-            multipliers = [terms["no_at_fault_collision"], terms["drivable_area_compliance"],
-                           terms["driving_direction_compliance"]]
-            if np.isnan(terms["lane_keeping"]):
-                weighted = float("nan")  # LK is a scored term, not an optional one like EC
-        terms["score"] = _product(*multipliers) * weighted
-        out[f"v{version}"] = {k: float(v) for k, v in terms.items()}
-    return out
-

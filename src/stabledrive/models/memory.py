@@ -150,43 +150,46 @@ class SelectiveMomentumMemory(nn.Module):
                 ) -> MemoryReadout:
         """``queries`` (B, C, K, D) q; ``memory`` already cleared where ``history_valid`` (B,)
         is False. Returns q~ and sigma(s^) of the cycles read."""
-        B, C, K, D = queries.shape
         Hm = memory.valid.shape[1]
+        if bool(history_valid.all()) and bool(memory.valid.all()):
+            # Steady state: every row reads all Hm cycles, so no read mask, no row groups.
+            weights = torch.sigmoid(memory.logits)  # (B, Hm, C, K)
+            return MemoryReadout(queries=self._enhance(queries, weights, memory.queries, Hm),
+                                 history_weights=weights)
+
         lengths = torch.where(history_valid, valid_suffix_length(memory.valid),
                               torch.zeros_like(history_valid, dtype=torch.int64))  # (B,)
         read = torch.arange(Hm, device=queries.device)[None] >= Hm - lengths[:, None]  # (B, Hm)
         weights = torch.sigmoid(memory.logits) * read[..., None, None]  # (B, Hm, C, K)
-        history = weights[..., None] * memory.queries.detach()  # (B, Hm, C, K, D) h, sg(q^)
-
-        if bool((lengths == Hm).all()):  # steady state: every row reads all Hm cycles
-            last = self._last_output(history, queries, Hm)
-        elif self.training and not bool(history_valid.any()):
-            # Keep every parameter in the graph (DDP) even when no row has history; the result
-            # is discarded by the r_t = 0 bypass below and contributes zero gradient.
-            last = self._last_output(history, queries, 1)
-        else:
-            last = queries.new_zeros(B, C, K, D)  # U[-1] per row, zeros where nothing is read
-            for v in range(1, Hm + 1):
-                rows = lengths == v
-                if bool(rows.any()):
-                    index = rows.nonzero().squeeze(-1)  # (Bv,)
-                    last = last.index_put((index,),
-                                          self._last_output(history[index], queries[index], v))
-        enhanced = queries + self.alpha * self.norm(last)
-        # r_t = 0: q~ = q bit for bit (a select, not a multiplication by zero).
-        q_tilde = torch.where(history_valid[:, None, None, None], enhanced, queries)
+        if self.training and not bool(history_valid.any()):
+            # Keep every parameter in the graph (DDP) even when no row has history; the select
+            # discards the result (r_t = 0 everywhere), so it contributes zero gradient.
+            enhanced = self._enhance(queries, weights, memory.queries, 1)
+            q_tilde = torch.where(history_valid[:, None, None, None], enhanced, queries)
+            return MemoryReadout(queries=q_tilde, history_weights=weights)
+        # Rows grouped by how many cycles they read; r_t = 0 rows (length 0) are left as q bit
+        # for bit, and neither the Mamba block nor the norm runs on them.
+        q_tilde = queries
+        for v in range(1, Hm + 1):
+            rows = lengths == v
+            if bool(rows.any()):
+                index = rows.nonzero().squeeze(-1)  # (Bv,)
+                enhanced = self._enhance(queries[index], weights[index], memory.queries[index], v)
+                q_tilde = q_tilde.index_put((index,), enhanced)
         return MemoryReadout(queries=q_tilde, history_weights=weights)
 
-    def _last_output(self, history: Tensor, queries: Tensor, length: int) -> Tensor:
-        """U[-1] of [h_{t-length}, ..., h_{t-1}, q_t] per slot.
+    def _enhance(self, queries: Tensor, weights: Tensor, cached: Tensor, length: int) -> Tensor:
+        """q + alpha_mem * LN(U[-1]) of [h_{t-length}, ..., h_{t-1}, q_t] per slot.
 
-        ``history`` (n, Hm, C, K, D) modulated cached queries, ``queries`` (n, C, K, D) ->
-        (n, C, K, D).
+        ``queries`` (n, C, K, D) q, ``weights`` (n, Hm, C, K) sigma(s^), ``cached`` (n, Hm, C, K,
+        D) q^; the last ``length`` cycles are read. Returns (n, C, K, D).
         """
-        n, Hm, C, K, D = history.shape
-        tokens = torch.cat([history[:, Hm - length:], queries[:, None]], dim=1)
-        tokens = tokens.permute(0, 2, 3, 1, 4).reshape(n * C * K, length + 1, D)
-        return self.mamba(tokens)[:, -1].reshape(n, C, K, D)
+        n, Hm, C, K, D = cached.shape
+        history = weights[:, Hm - length:, ..., None] * cached[:, Hm - length:].detach()
+        # Slot-major sequences straight from the cycle-major cache: (n, C, K, length + 1, D).
+        tokens = torch.cat([history.permute(0, 2, 3, 1, 4), queries[:, :, :, None]], dim=3)
+        last = self.mamba(tokens.reshape(n * C * K, length + 1, D), last_only=True)  # (nCK, D)
+        return torch.addcmul(queries, self.alpha, self.norm(last).reshape(n, C, K, D))
 
 
 class MomentumMemory(nn.Module):

@@ -54,11 +54,13 @@ def selective_scan(
     delta_softplus: bool = False,
     initial_state: Tensor | None = None,
     return_final_state: bool = False,
+    last_only: bool = False,
 ) -> Tensor | tuple[Tensor, Tensor]:
     """Selective state-space scan with input-dependent B and C (Mamba S6).
 
     Same argument layout and semantics as `mamba_ssm`'s `selective_scan_fn`, plus an optional
-    initial state. Differentiable with respect to every tensor argument, the final state included.
+    initial state and `last_only`. Differentiable with respect to every tensor argument, the final
+    state included.
 
     Args:
         u: (B, E, L) input sequence.
@@ -67,15 +69,20 @@ def selective_scan(
         B: (B, N, L) input projection per step.
         C: (B, N, L) output projection per step.
         D: (E,) skip connection weight, or None for no skip.
-        z: (B, E, L) gate; the output is multiplied by silu(z). None for no gate.
+        z: (B, E, L) gate; the output is multiplied by silu(z). None for no gate. With
+            `last_only` the last step's gate alone, (B, E), is accepted too.
         delta_bias: (E,) added to `delta` before the softplus.
         delta_softplus: apply softplus to `delta + delta_bias`.
         initial_state: (B, E, N) state before the first step; zeros when None.
         return_final_state: also return the state after the last step.
+        last_only: return the output of the last step only, y[..., -1]. The state still runs
+            over all L steps, but no earlier output is formed; without `return_final_state` the
+            last output comes from a closed form that never materialises an intermediate state.
 
     Returns:
-        y: (B, E, L) in `u.dtype`; with `return_final_state`, also the final state (B, E, N) in
-        fp32 (fp64 if any input is fp64). All arithmetic runs in that state dtype.
+        y: (B, E, L), or (B, E) with `last_only`, in `u.dtype`; with `return_final_state`, also
+        the final state (B, E, N) in fp32 (fp64 if any input is fp64). All arithmetic runs in
+        that state dtype.
     """
     if u.dim() != 3:
         raise ValueError(f"u: expected shape (B, E, L), got {tuple(u.shape)}")
@@ -91,7 +98,11 @@ def selective_scan(
     if D is not None:
         _check_shape("D", D, (d_inner,), "(E,)")
     if z is not None:
-        _check_shape("z", z, (batch, d_inner, length), "(B, E, L)")
+        if last_only and z.dim() == 2:
+            _check_shape("z", z, (batch, d_inner), "(B, E)")
+            z = z[..., None]
+        else:
+            _check_shape("z", z, (batch, d_inner, length), "(B, E, L)")
     if delta_bias is not None:
         _check_shape("delta_bias", delta_bias, (d_inner,), "(E,)")
     if initial_state is not None:
@@ -108,26 +119,78 @@ def selective_scan(
     delta_u = delta_s * u_s  # (B, E, L)
     A_s, B_s, C_s = A.to(dtype), B.to(dtype), C.to(dtype)
     state = None if initial_state is None else initial_state.to(dtype)
-    outputs = []
-    for step in range(length):
-        # Discretised step by step, not for all L at once: the (B, E, N) working set then stays
-        # in cache, which measured 1.3-3x faster on CPU than materialising (B, E, L, N) tensors
-        # of exp(delta * A) and delta * B * u up front (benchmarks/bench_ssm.py).
-        drive = delta_u[:, :, step, None] * B_s[:, None, :, step]  # (B, E, N)
-        if state is None:
-            state = drive  # zero start: the decayed term vanishes
-        else:
-            decay = torch.exp(delta_s[:, :, step, None] * A_s)  # (B, E, N)
-            state = torch.addcmul(drive, decay, state)
-        outputs.append(state @ C_s[:, :, step, None])  # (B, E, N) @ (B, N, 1) -> (B, E, 1)
-    y = torch.cat(outputs, dim=-1)  # (B, E, L)
+    if last_only and not return_final_state:
+        y = _last_output_closed_form(delta_s, delta_u, A_s, B_s, C_s, state)  # (B, E, 1)
+    else:
+        y, state = _sequential_scan(delta_s, delta_u, A_s, B_s, C_s, state, last_only)
 
+    if last_only:  # skip and gate of the last step only
+        u_s = u_s[..., -1:]
+        z = None if z is None else z[..., -1:]
     if D is not None:
         y = y + u_s * D.to(dtype)[:, None]
     if z is not None:
         y = y * F.silu(z.to(dtype))
     y = y.to(u.dtype)
+    if last_only:
+        y = y.squeeze(-1)  # (B, E)
     return (y, state) if return_final_state else y
+
+
+def _sequential_scan(
+    delta: Tensor, delta_u: Tensor, A: Tensor, B: Tensor, C: Tensor, state: Tensor | None,
+    last_only: bool,
+) -> tuple[Tensor, Tensor]:
+    """The recurrence step by step: (B, E, L) outputs (B, E, 1 with `last_only`) before skip
+    and gate, and the final (B, E, N) state. `state` None is the zero state."""
+    outputs = []
+    for step in range(delta.shape[-1]):
+        # Discretised step by step, not for all L at once: the (B, E, N) working set then stays
+        # in cache, which measured 1.3-3x faster on CPU than materialising (B, E, L, N) tensors
+        # of exp(delta * A) and delta * B * u up front (benchmarks/bench_ssm.py).
+        drive = delta_u[:, :, step, None] * B[:, None, :, step]  # (B, E, N)
+        if state is None:
+            state = drive  # zero start: the decayed term vanishes
+        else:
+            decay = torch.exp(delta[:, :, step, None] * A)  # (B, E, N)
+            state = torch.addcmul(drive, decay, state)
+        if not last_only:
+            outputs.append(state @ C[:, :, step, None])  # (B, E, N) @ (B, N, 1) -> (B, E, 1)
+    y = state @ C[:, :, -1, None] if last_only else torch.cat(outputs, dim=-1)
+    return y, state
+
+
+def _last_output_closed_form(
+    delta: Tensor, delta_u: Tensor, A: Tensor, B: Tensor, C: Tensor, state: Tensor | None
+) -> Tensor:
+    """<x_L, C_L> without forming x_1 .. x_L: (B, E, 1), before skip and gate.
+
+    Unrolled, x_L = sum_t exp(A * S_t) * delta_t u_t B_t + exp(A * S_0) * x_0 with S_t the sum of
+    the step sizes after step t (S_L = 0, S_0 = all of them), so
+        <x_L, C_L> = sum_t delta_t u_t <exp(A * S_t), B_t * C_L> + <exp(A * S_0) * x_0, C_L>.
+    Contracting with C_L before summing over t leaves one (B, E, N) product per earlier step (the
+    last step needs none), against the recurrence's two and an output per step; equal to it up
+    to rounding (exp of a sum for a product of exps). SMM's L = 2 sequence is the case it is for.
+    """
+    length = delta.shape[-1]
+    c_last = C[:, :, -1]  # (B, N)
+    coupling = B * c_last[..., None]  # (B, N, L) B_t * C_L
+    # The last step enters undecayed: delta_L u_L <B_L, C_L>.
+    y = delta_u[:, :, -1:] * coupling[:, None, :, -1].sum(-1, keepdim=True)  # (B, E, 1)
+    suffix = [delta[:, :, -1]]  # S_{L-1}, then S_{L-2}, ... accumulated from the end: (B, E)
+    for step in range(length - 2, -1 if state is not None else 0, -1):
+        suffix.append(suffix[-1] + delta[:, :, step])
+    if length > 1:
+        exponent = torch.stack(suffix[length - 2::-1], dim=1)  # (B, L-1, E) S_1 .. S_{L-1}
+        # (B, L-1, N, E) with E innermost: the contraction over N is then a row-vector product,
+        # measured faster than an (E, N) @ (N, 1) one. In place: one buffer less.
+        decay = (exponent[:, :, None, :] * A.t()).exp_()
+        past = coupling[:, :, :-1].transpose(1, 2)[:, :, None, :] @ decay  # (B, L-1, 1, E)
+        y = y + (past.squeeze(2) * delta_u[:, :, :-1].transpose(1, 2)).sum(1)[..., None]
+    if state is not None:
+        decayed = torch.exp(suffix[-1][..., None] * A) * state  # (B, E, N), S_0 = all steps
+        y = y + decayed @ c_last[..., None]
+    return y
 
 
 @dataclass(frozen=True)
@@ -207,7 +270,8 @@ class MambaBlock(nn.Module):
         bias: bias on in_proj and out_proj.
         conv_bias: bias on conv1d.
         use_fast_path: allow `mamba_ssm`'s fused scan for CUDA inputs without an initial or
-            returned state, when that package imports; otherwise the pure-PyTorch scan runs.
+            returned state and without `last_only`, when that package imports; otherwise the
+            pure-PyTorch scan runs.
     """
 
     def __init__(
@@ -291,17 +355,49 @@ class MambaBlock(nn.Module):
                      (batch_size, self.d_inner, self.d_state), "(B, E, N)")
 
     def _ssm_inputs(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Step sizes (before bias), B and C from conv output x: (M, E) -> (M, E), 2 x (M, N)."""
-        x_dbl = self.x_proj(x)  # (M, R + 2N)
+        """Step sizes (before bias), B and C from conv output x: (..., E) -> (..., E),
+        2 x (..., N)."""
+        x_dbl = self.x_proj(x)  # (..., R + 2N)
         dt, b, c = torch.split(x_dbl, [self.dt_rank, self.d_state, self.d_state], dim=-1)
         # dt_proj's bias enters the scan in the state dtype as delta_bias, like upstream.
         return F.linear(dt, self.dt_proj.weight), b, c
+
+    def _causal_conv(self, x_in: Tensor, context: Tensor | None) -> Tensor:
+        """Depthwise causal conv1d before its activation: (B, L, E) -> (B, L, E).
+
+        Output t is bias + sum_k weight[:, k] * input[t - (W - 1) + k]; inputs before the
+        sequence are the last W - 1 entries of `context` (B, E, W), zeros when it is None.
+        Written as one multiply-add per tap rather than an F.conv1d call, whose fixed cost
+        dominated the block at SMM's few tokens (benchmarks/bench_ssm.py); with zero context the
+        taps that would read padding only are skipped.
+        """
+        length = x_in.shape[1]
+        # (W, E): each tap's weights contiguous, so the multiply-adds vectorise over E (2-3x
+        # faster than strided (E, W) columns at the horizon's sizes). Tap W - 1 is the current
+        # token.
+        taps = self.conv1d.weight[:, 0].t().contiguous()
+        prefix = 0 if context is None else self.d_conv - 1
+        if context is not None:
+            x_in = torch.cat([context[..., 1:].transpose(1, 2), x_in], dim=1)  # (B, W-1+L, E)
+        current = x_in[:, prefix:]
+        if self.conv1d.bias is None:
+            out = current * taps[-1]
+        else:
+            out = torch.addcmul(self.conv1d.bias, current, taps[-1])  # (B, L, E)
+        for back in range(1, self.d_conv):
+            start = max(0, back - prefix)  # the first output with an input `back` steps earlier
+            if start >= length:
+                break
+            earlier = x_in[:, prefix + start - back:prefix + length - back]
+            out[:, start:].addcmul_(earlier, taps[-1 - back])
+        return out
 
     def forward(
         self,
         x: Tensor,
         initial_state: MambaState | None = None,
         return_state: bool = False,
+        last_only: bool = False,
     ) -> Tensor | tuple[Tensor, MambaState]:
         """Run the block over whole sequences.
 
@@ -311,9 +407,13 @@ class MambaBlock(nn.Module):
                 context, so forward(x[:, :k]) then forward(x[:, k:], that state) equals
                 forward(x). Zeros when None (identical to `mamba_ssm.Mamba.forward`).
             return_state: also return the state after the last token.
+            last_only: return the last token's output only, forward(x)[:, -1] up to rounding:
+                the conv and the scan's state still run over all L tokens, but the gate, the
+                scan's output and out_proj are formed for the last token alone (what SMM reads).
 
         Returns:
-            (B, L, D) outputs in x's dtype, plus the final `MambaState` with `return_state`.
+            (B, L, D) outputs, or (B, D) with `last_only`, in x's dtype; plus the final
+            `MambaState` with `return_state`.
         """
         if x.dim() != 3 or x.shape[-1] != self.d_model:
             raise ValueError(f"x: expected shape (B, L, D={self.d_model}), got {tuple(x.shape)}")
@@ -324,21 +424,21 @@ class MambaBlock(nn.Module):
             self._check_state(initial_state, batch)
         state_dtype = _state_dtype(x)
 
-        xz = self.in_proj(x).transpose(1, 2)  # (B, 2E, L)
-        x_in, z = xz.chunk(2, dim=1)  # (B, E, L) each
-        if initial_state is None:
-            context = x_in.new_zeros((batch, self.d_inner, self.d_conv))
+        if last_only:
+            # in_proj's two halves: the conv input for every token, the gate z for the last.
+            weight, bias = self.in_proj.weight.chunk(2), self.in_proj.bias
+            bias = (None, None) if bias is None else bias.chunk(2)
+            x_in = F.linear(x, weight[0], bias[0])  # (B, L, E)
+            z = F.linear(x[:, -1], weight[1], bias[1])  # (B, E)
         else:
-            context = initial_state.conv_state.to(x_in.dtype)
-        # The conv sees the previous W - 1 inputs (zeros at a sequence start) as left padding.
-        history = torch.cat([context, x_in], dim=-1)  # (B, E, W + L)
-        conv = F.conv1d(history[..., 1:], self.conv1d.weight, self.conv1d.bias, groups=self.d_inner)
-        u = F.silu(conv)  # (B, E, L)
+            x_in, z = self.in_proj(x).chunk(2, dim=-1)  # (B, L, E) each
+            z = z.transpose(1, 2)  # (B, E, L)
+        context = None if initial_state is None else initial_state.conv_state.to(x_in.dtype)
+        u = F.silu(self._causal_conv(x_in, context))  # (B, L, E)
 
-        dt, b, c = self._ssm_inputs(u.transpose(1, 2).reshape(batch * length, self.d_inner))
-        dt = dt.reshape(batch, length, self.d_inner).transpose(1, 2)  # (B, E, L)
-        b = b.reshape(batch, length, self.d_state).transpose(1, 2)  # (B, N, L)
-        c = c.reshape(batch, length, self.d_state).transpose(1, 2)  # (B, N, L)
+        dt, b, c = self._ssm_inputs(u)  # (B, L, E), (B, L, N), (B, L, N)
+        # The scan's (B, E, L) / (B, N, L) layout as transposed views, no copies.
+        u, dt, b, c = u.transpose(1, 2), dt.transpose(1, 2), b.transpose(1, 2), c.transpose(1, 2)
         A = -torch.exp(self.A_log.to(state_dtype))  # (E, N)
         scan_args = dict(
             D=self.D.to(state_dtype),
@@ -347,28 +447,35 @@ class MambaBlock(nn.Module):
             delta_softplus=True,
         )
 
-        fused = self._fused_scan(u, initial_state, return_state)
+        fused = self._fused_scan(u, initial_state, return_state, last_only)
+        final_ssm = None
         if fused is not None:
             y = fused(u.contiguous(), dt.contiguous(), A, b.contiguous(), c.contiguous(),
                       **scan_args)
-            final_ssm = None
         else:
-            y, final_ssm = selective_scan(
+            y = selective_scan(
                 u, dt, A, b, c,
                 initial_state=None if initial_state is None else initial_state.ssm_state,
-                return_final_state=True, **scan_args,
+                return_final_state=return_state, last_only=last_only, **scan_args,
             )
-        out = self.out_proj(y.transpose(1, 2))  # (B, L, D)
+            if return_state:
+                y, final_ssm = y
+        out = self.out_proj(y if last_only else y.transpose(1, 2))  # (B, D) or (B, L, D)
         if not return_state:
             return out
+        previous = (x_in.new_zeros((batch, self.d_inner, self.d_conv)) if context is None
+                    else context)
+        history = torch.cat([previous, x_in.transpose(1, 2)], dim=-1)  # (B, E, W + L)
         conv_state = history[..., -self.d_conv:].to(state_dtype)  # (B, E, W)
         return out, MambaState(conv_state=conv_state, ssm_state=final_ssm)
 
     def _fused_scan(
-        self, u: Tensor, initial_state: MambaState | None, return_state: bool
+        self, u: Tensor, initial_state: MambaState | None, return_state: bool, last_only: bool
     ) -> Callable[..., Tensor] | None:
-        # The fused kernel takes no initial state and does not backpropagate its final state.
-        if not (self.use_fast_path and u.is_cuda and initial_state is None and not return_state):
+        # The fused kernel takes no initial state and does not backpropagate its final state;
+        # last_only keeps the pure-PyTorch closed form, which forms no per-token outputs.
+        if not (self.use_fast_path and u.is_cuda and initial_state is None and not return_state
+                and not last_only):
             return None
         if u.dtype not in (torch.float32, torch.float16, torch.bfloat16):
             return None
