@@ -129,24 +129,44 @@ def wrap_angle(angle: ArrayLike) -> Array:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def box_corners(center_xy: ArrayLike, length: ArrayLike, width: ArrayLike,
-                yaw: ArrayLike) -> Array:
-    """Corners (..., 4, 2) of oriented boxes, counter-clockwise from front-left.
+# Unit-box corner signs (along length, along width), counter-clockwise:
+# front-left, rear-left, rear-right, front-right.
+_LENGTH_SIGNS = np.array([1.0, -1.0, -1.0, 1.0])
+_WIDTH_SIGNS = np.array([1.0, 1.0, -1.0, -1.0])
+
+
+def box_corners(
+    xy: ArrayLike,
+    length: ArrayLike,
+    width: ArrayLike,
+    yaw: ArrayLike,
+) -> Array:
+    """Corners of oriented rectangles.
 
     Args:
-        center_xy: (..., 2) box centres [m].
-        length: (...,) extent along the heading [m].
-        width: (...,) extent across the heading [m].
-        yaw: (...,) heading, counter-clockwise from +x [rad].
+        xy: (..., 2) box centres [m].
+        length: (...) extent along the yaw direction [m]; broadcast against xy[..., 0].
+        width: (...) extent across the yaw direction [m]; broadcast likewise.
+        yaw: (...) heading [rad], counter-clockwise from +x; broadcast likewise.
+
+    Returns:
+        (..., 4, 2) float64 corners in counter-clockwise order: front-left, rear-left,
+        rear-right, front-right (front = +yaw direction).
     """
-    c = np.asarray(center_xy, dtype=np.float64)
-    half_l = 0.5 * np.asarray(length, dtype=np.float64)
-    half_w = 0.5 * np.asarray(width, dtype=np.float64)
-    y = np.asarray(yaw, dtype=np.float64)
-    forward = np.stack([np.cos(y), np.sin(y)], axis=-1)  # (..., 2)
-    left = np.stack([-np.sin(y), np.cos(y)], axis=-1)
-    signs = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # (4, 2) along, across
-    along = signs[:, 0] * half_l[..., None]  # (..., 4)
-    across = signs[:, 1] * half_w[..., None]
-    return c[..., None, :] + along[..., None] * forward[..., None, :] \
-        + across[..., None] * left[..., None, :]
+    xy = np.asarray(xy, dtype=np.float64)
+    if xy.ndim < 1 or xy.shape[-1] != 2:
+        raise ValueError(f"box_corners: xy must have shape (..., 2), got {xy.shape}")
+    center_x, center_y, length, width, yaw = np.broadcast_arrays(
+        xy[..., 0],
+        xy[..., 1],
+        np.asarray(length, dtype=np.float64),
+        np.asarray(width, dtype=np.float64),
+        np.asarray(yaw, dtype=np.float64),
+    )
+    cos_yaw = np.cos(yaw)[..., None]
+    sin_yaw = np.sin(yaw)[..., None]
+    along = 0.5 * length[..., None] * _LENGTH_SIGNS  # (..., 4)
+    across = 0.5 * width[..., None] * _WIDTH_SIGNS  # (..., 4)
+    corner_x = center_x[..., None] + (cos_yaw * along - sin_yaw * across)
+    corner_y = center_y[..., None] + (sin_yaw * along + cos_yaw * across)
+    return np.stack([corner_x, corner_y], axis=-1)

@@ -1,4 +1,4 @@
-"""Oriented boxes in the ground plane: corners and a batched overlap test.
+"""Oriented boxes in the ground plane: a batched overlap test (corners from ``geometry``).
 
 Frame-agnostic: any right-handed planar frame works (the evaluation uses the current lidar frame,
 x right, y forward, metres). Yaw is counter-clockwise from +x and points along the box length.
@@ -8,6 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from stabledrive.geometry import box_corners
+
+__all__ = ["TOUCH_TOLERANCE_M", "box_corners", "boxes_overlap"]
+
 # Gap [m] up to which two boxes still count as touching. Touching counts as overlap (shapely's
 # `intersects` on closed polygons); the tolerance only absorbs the rounding of the projections
 # (~1e-14 m at nuScenes coordinates), far below any physical distance.
@@ -16,48 +20,6 @@ TOUCH_TOLERANCE_M = 1e-9
 # Overlap tests run on flattened chunks of this many pairs to bound the temporaries
 # (~30 float64 values of 8 projections per pair).
 _CHUNK_PAIRS = 1 << 16
-
-# Unit-box corner signs (along length, along width), counter-clockwise:
-# front-left, rear-left, rear-right, front-right.
-_LENGTH_SIGNS = np.array([1.0, -1.0, -1.0, 1.0])
-_WIDTH_SIGNS = np.array([1.0, 1.0, -1.0, -1.0])
-
-
-def box_corners(
-    xy: np.ndarray,
-    length: np.ndarray | float,
-    width: np.ndarray | float,
-    yaw: np.ndarray | float,
-) -> np.ndarray:
-    """Corners of oriented rectangles.
-
-    Args:
-        xy: (..., 2) box centres [m].
-        length: (...) extent along the yaw direction [m]; broadcast against xy[..., 0].
-        width: (...) extent across the yaw direction [m]; broadcast likewise.
-        yaw: (...) heading [rad], counter-clockwise from +x; broadcast likewise.
-
-    Returns:
-        (..., 4, 2) float64 corners in counter-clockwise order: front-left, rear-left,
-        rear-right, front-right (front = +yaw direction).
-    """
-    xy = np.asarray(xy, dtype=np.float64)
-    if xy.ndim < 1 or xy.shape[-1] != 2:
-        raise ValueError(f"box_corners: xy must have shape (..., 2), got {xy.shape}")
-    center_x, center_y, length, width, yaw = np.broadcast_arrays(
-        xy[..., 0],
-        xy[..., 1],
-        np.asarray(length, dtype=np.float64),
-        np.asarray(width, dtype=np.float64),
-        np.asarray(yaw, dtype=np.float64),
-    )
-    cos_yaw = np.cos(yaw)[..., None]
-    sin_yaw = np.sin(yaw)[..., None]
-    along = 0.5 * length[..., None] * _LENGTH_SIGNS  # (..., 4)
-    across = 0.5 * width[..., None] * _WIDTH_SIGNS  # (..., 4)
-    corner_x = center_x[..., None] + (cos_yaw * along - sin_yaw * across)
-    corner_y = center_y[..., None] + (sin_yaw * along + cos_yaw * across)
-    return np.stack([corner_x, corner_y], axis=-1)
 
 
 def boxes_overlap(
