@@ -15,17 +15,20 @@ Columns:
   "cycle vs none" is the whole-cycle ratio, which also carries timing noise.
 - "MFLOP" and "FLOP vs none": counted by ``torch.utils.flop_counter`` (matmuls and convolutions;
   it does not count ``scaled_dot_product_attention`` on CPU, so the planner's attention score
-  products are missing and the memory's share is slightly overstated; nor the scan's elementwise
-  work): a noise-free view of the overhead.
+  products are missing and the memory's share is slightly overstated; nor elementwise work such
+  as the scan's exponentials or the Mamba block's depthwise conv taps): a noise-free view of the
+  overhead.
 The planner here has no image backbone, so the memory is measured against a much smaller cycle
 than a camera-based planner's.
 
     python benchmarks/bench_planner.py --cache /tmp/sdcache --repeats 40 [--threads 1]
 
---threads defaults to 1: the tensors here are small (18 slots x D channels per row), so a second
-thread buys little, and on a 2-core machine shared with other work two OpenMP threads stall in
-barriers whenever the other core is busy (10x slower cycles that vary run to run). One thread
-gives faster and stable numbers there; pass --threads to measure otherwise.
+--threads defaults to 1. The tensors are small (18 slots x D channels per row), so a second
+thread has little to split, and on a 2-core machine shared with other work two OpenMP threads
+wait for each other in barriers whenever the other core is busy: cycles then slow down by an
+amount that depends on the neighbours' load (earlier runs saw 10x; in quieter runs two threads
+were between 35 % slower and 15 % faster at D = 64). One thread keeps runs comparable with each
+other; pass --threads 2 to measure a dedicated machine.
 """
 
 from __future__ import annotations

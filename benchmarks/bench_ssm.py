@@ -4,9 +4,16 @@ Shapes: the SMM memory sequence (rows = 18 plan slots x batch 8, E = 2 x 128, L 
 horizon sequence (same rows, L = 12), N = 16, fp32. Two baselines, measured in the same run:
 "naive", a straightforward per-time-step scan, and "precomputed", which first materialises
 exp(delta * A) and delta * B * u for all L as (B, E, L, N) tensors (the layout of mamba_ssm's
-reference scan). Each ratio is baseline time / our time (above 1 means ours is faster).
+reference scan). "ours" forms every output; "last" is ours with `last_only=True`, the one
+output SMM reads (the baselines have no such mode, so its ratio is against their full scan).
+Each ratio is baseline time / our time (above 1 means ours is faster). Then the whole
+`MambaBlock` on SMM's token sequences: forward(x)[:, -1] against forward(x, last_only=True).
 
-    python benchmarks/bench_ssm.py --repeats 50
+    python benchmarks/bench_ssm.py --repeats 50 [--threads 1]
+
+--threads defaults to 1, as in bench_planner.py: with other work on a 2-core machine, two
+OpenMP threads wait for each other in barriers whenever the other core is busy, so one thread
+keeps runs comparable.
 """
 
 from __future__ import annotations
@@ -55,6 +62,11 @@ def ours(u, delta, A, B, C, D, z, delta_bias):
                           delta_softplus=True)
 
 
+def ours_last(u, delta, A, B, C, D, z, delta_bias):
+    return selective_scan(u, delta, A, B, C, D=D, z=z, delta_bias=delta_bias,
+                          delta_softplus=True, last_only=True)
+
+
 def median_ms(fn: Callable[[], object], repeats: int) -> float:
     for _ in range(3):  # warm-up: allocator and thread pool
         fn()
@@ -86,7 +98,7 @@ def bench_shape(label: str, rows: int, d_inner: int, length: int, repeats: int) 
         grad = mode != "forward"
         inputs = make_inputs(rows, d_inner, length, 16, requires_grad=grad)
 
-        def run(scan):
+        def run(scan, grad=grad, inputs=inputs):
             def call():
                 if grad:
                     scan(**inputs).sum().backward()
@@ -96,34 +108,54 @@ def bench_shape(label: str, rows: int, d_inner: int, length: int, repeats: int) 
             return call
 
         expected = naive_scan(**inputs)
-        timings = {}
+        torch.testing.assert_close(ours_last(**inputs), expected[..., -1], rtol=1e-4, atol=1e-5)
+        timings = {"last": median_ms(run(ours_last), repeats)}
         for name, scan in (("naive", naive_scan), ("precomputed", precomputed_scan),
                            ("ours", ours)):
             torch.testing.assert_close(scan(**inputs), expected, rtol=1e-4, atol=1e-5)
             timings[name] = median_ms(run(scan), repeats)
         print(f"{label:8s} rows={rows} E={d_inner} L={length:2d} {mode:17s} "
               f"naive {timings['naive']:7.3f} ms  precomputed {timings['precomputed']:7.3f} ms  "
-              f"ours {timings['ours']:7.3f} ms  ratio vs naive "
-              f"{timings['naive'] / timings['ours']:4.2f}x  vs precomputed "
-              f"{timings['precomputed'] / timings['ours']:4.2f}x")
+              f"ours {timings['ours']:7.3f} ms  last {timings['last']:7.3f} ms  | ours vs naive "
+              f"{timings['naive'] / timings['ours']:4.2f}x, vs precomputed "
+              f"{timings['precomputed'] / timings['ours']:4.2f}x; last vs naive "
+              f"{timings['naive'] / timings['last']:4.2f}x")
+
+
+def bench_block(d_model: int, rows: int, length: int, repeats: int) -> None:
+    """MambaBlock on (rows, length, d_model) tokens: every output then the last, or the last."""
+    torch.manual_seed(0)
+    block = MambaBlock(d_model)
+    x = torch.randn(rows, length, d_model, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        torch.testing.assert_close(block(x, last_only=True), block(x)[:, -1], rtol=1e-4,
+                                   atol=1e-5)
+        full = median_ms(lambda: block(x)[:, -1], repeats)
+        last = median_ms(lambda: block(x, last_only=True), repeats)
+    print(f"MambaBlock(d_model={d_model}) rows={rows} L={length} forward, no grad: "
+          f"forward(x)[:, -1] {full:7.3f} ms  last_only {last:7.3f} ms  ratio {full / last:4.2f}x")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=30, help="timed calls per measurement")
     parser.add_argument("--batch", type=int, default=8, help="batch size (rows = 18 x batch)")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch CPU threads (default 1: see the module docstring)")
     args = parser.parse_args()
     if args.repeats < 1 or args.batch < 1:
         parser.error("--repeats and --batch must be >= 1")
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"median of {args.repeats}, fp32, CPU")
     rows = 18 * args.batch
     bench_shape("SMM", rows, 2 * 128, 2, args.repeats)
     bench_shape("horizon", rows, 2 * 128, 12, args.repeats)
+    for d_model in (64, 256):
+        for batch in (1, args.batch):
+            for length in (2, 5):  # SMM with 1 and 4 history frames
+                bench_block(d_model, 18 * batch, length, args.repeats)
     for d_model in (128, 256):
         count = sum(p.numel() for p in MambaBlock(d_model).parameters())
         print(f"MambaBlock(d_model={d_model}) parameters: {count}")

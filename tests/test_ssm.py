@@ -175,6 +175,15 @@ def test_scan_last_only_is_the_reference_last_step(shape, options, return_final_
         torch.testing.assert_close(only_last_gate, y_ref[..., -1], rtol=1e-12, atol=1e-12)
 
 
+def test_scan_last_only_in_one_step_chunks_is_the_reference(monkeypatch):
+    """The closed form's earlier steps split into chunks (long or wide sequences): same output."""
+    monkeypatch.setattr(ssm, "_DECAY_CHUNK_ELEMENTS", 1)
+    args = _select(_scan_inputs(2, 6, 12, 4, seed=28), SCAN_OPTIONS[-1])
+    y_ref, _ = _reference_scan(**args)
+    torch.testing.assert_close(selective_scan(**args, last_only=True), y_ref[..., -1],
+                               rtol=1e-12, atol=1e-12)
+
+
 @pytest.mark.parametrize("shape", SCAN_SHAPES)
 @pytest.mark.parametrize("with_initial_state", [False, True])
 def test_scan_last_only_gradients_match_fp64_reference(shape, with_initial_state):

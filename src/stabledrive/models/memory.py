@@ -23,7 +23,8 @@ Decisions where the spec is silent:
 
 - n-frame history keeps a *suffix* of valid cycles (a discontinuity clears the whole row), so a
   row with v valid cycles runs SMM on its own (v + 1)-token sequence: rows are grouped by v and
-  each group runs the Mamba block on exactly its tokens, no padding tokens enter the scan.
+  each group runs the Mamba block on exactly its tokens, no padding tokens enter the scan. When
+  every row reads all Hm cycles (the steady state of a drive) the grouping is skipped.
 - MomentumMemory's LSTM runs over all C * K cached slots of a cycle in slot order (c, then k);
   with n frames the sequence is the valid cycles newest first, each as its C * K slots, so the
   valid tokens are a prefix and the causal LSTM never sees an invalid one before a valid one;
@@ -137,6 +138,9 @@ class SelectiveMomentumMemory(nn.Module):
 
     Parameters: ``mamba`` (MambaBlock over D channels), ``norm`` (LayerNorm of the last Mamba
     output), ``alpha`` (scalar residual scale alpha_mem, initialised to cfg.memory_alpha_init).
+
+    Only U[-1] is read, so the block runs with ``last_only`` (the gate, the scan output and
+    out_proj for the last token alone; equal to ``mamba(tokens)[:, -1]`` up to rounding).
     """
 
     def __init__(self, cfg: ModelConfig) -> None:

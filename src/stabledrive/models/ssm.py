@@ -14,6 +14,8 @@ Recurrence per row, channel e and state index n (ZOH-discretised, as in `selecti
     delta_t = softplus(dt_t + dt_bias)                 (softplus optional)
     x_t     = exp(delta_t * A) * x_{t-1} + delta_t * B_t * u_t
     y_t     = <x_t, C_t> + D * u_t,   then y_t * silu(z_t) when a gate z is given.
+Where only y_L is wanted (`last_only`, SMM reads U[-1]), it is computed from the unrolled sum
+over steps without the intermediate states (`_last_output_closed_form`).
 """
 
 from __future__ import annotations
@@ -77,7 +79,8 @@ def selective_scan(
         return_final_state: also return the state after the last step.
         last_only: return the output of the last step only, y[..., -1]. The state still runs
             over all L steps, but no earlier output is formed; without `return_final_state` the
-            last output comes from a closed form that never materialises an intermediate state.
+            last output comes from a closed form that forms no intermediate state (equal up to
+            rounding; what SMM's short sequences use).
 
     Returns:
         y: (B, E, L), or (B, E) with `last_only`, in `u.dtype`; with `return_final_state`, also
@@ -128,7 +131,7 @@ def selective_scan(
         u_s = u_s[..., -1:]
         z = None if z is None else z[..., -1:]
     if D is not None:
-        y = y + u_s * D.to(dtype)[:, None]
+        y = torch.addcmul(y, u_s, D.to(dtype)[:, None])
     if z is not None:
         y = y * F.silu(z.to(dtype))
     y = y.to(u.dtype)
@@ -137,12 +140,24 @@ def selective_scan(
     return (y, state) if return_final_state else y
 
 
+#: Largest (B, T, N, E) decay block the closed-form last output forms at once (32 MiB in
+#: fp32), measured on CPU at D = 256, batch 8: it keeps SMM's longest sequence (L = 5, 4.7 M
+#: entries) in one block, 20 % faster than two; one block for all 11 earlier steps of an L = 12
+#: sequence ran 2x slower than the recurrence (cache spills), hence a bound.
+_DECAY_CHUNK_ELEMENTS = 2**23
+
+
 def _sequential_scan(
     delta: Tensor, delta_u: Tensor, A: Tensor, B: Tensor, C: Tensor, state: Tensor | None,
     last_only: bool,
 ) -> tuple[Tensor, Tensor]:
-    """The recurrence step by step: (B, E, L) outputs (B, E, 1 with `last_only`) before skip
-    and gate, and the final (B, E, N) state. `state` None is the zero state."""
+    """The recurrence step by step, in the state dtype.
+
+    Args: `delta` (B, E, L) step sizes after bias and softplus, `delta_u` (B, E, L) their product
+    with u, `A` (E, N), `B` and `C` (B, N, L), `state` (B, E, N) before the first step (None:
+    zeros). Returns the outputs before skip and gate, (B, E, L) or with `last_only` (B, E, 1),
+    and the final (B, E, N) state.
+    """
     outputs = []
     for step in range(delta.shape[-1]):
         # Discretised step by step, not for all L at once: the (B, E, N) working set then stays
@@ -163,30 +178,36 @@ def _sequential_scan(
 def _last_output_closed_form(
     delta: Tensor, delta_u: Tensor, A: Tensor, B: Tensor, C: Tensor, state: Tensor | None
 ) -> Tensor:
-    """<x_L, C_L> without forming x_1 .. x_L: (B, E, 1), before skip and gate.
+    """<x_L, C_L> without forming the states x_1 .. x_L: (B, E, 1), before skip and gate.
 
-    Unrolled, x_L = sum_t exp(A * S_t) * delta_t u_t B_t + exp(A * S_0) * x_0 with S_t the sum of
-    the step sizes after step t (S_L = 0, S_0 = all of them), so
+    With steps t = 1 .. L and S_t = delta_{t+1} + ... + delta_L the step sizes after step t
+    (S_L = 0, S_0 = all of them), the recurrence unrolls to
+        x_L = sum_t exp(A * S_t) * delta_t u_t B_t + exp(A * S_0) * x_0,   so
         <x_L, C_L> = sum_t delta_t u_t <exp(A * S_t), B_t * C_L> + <exp(A * S_0) * x_0, C_L>.
-    Contracting with C_L before summing over t leaves one (B, E, N) product per earlier step (the
-    last step needs none), against the recurrence's two and an output per step; equal to it up
-    to rounding (exp of a sum for a product of exps). SMM's L = 2 sequence is the case it is for.
+    Per earlier step that is one (B, E, N) exponential and one contraction, and nothing for the
+    last step, where the recurrence forms a drive, a decay and a new state per step. Equal to it
+    up to rounding (the exponential of a sum for a product of exponentials). Arguments as in
+    `_sequential_scan`.
     """
     length = delta.shape[-1]
     c_last = C[:, :, -1]  # (B, N)
     coupling = B * c_last[..., None]  # (B, N, L) B_t * C_L
     # The last step enters undecayed: delta_L u_L <B_L, C_L>.
     y = delta_u[:, :, -1:] * coupling[:, None, :, -1].sum(-1, keepdim=True)  # (B, E, 1)
-    suffix = [delta[:, :, -1]]  # S_{L-1}, then S_{L-2}, ... accumulated from the end: (B, E)
+    # S_{L-1} = delta_L, then S_{L-2}, .. S_1 (and S_0 with an initial state), each (B, E).
+    suffix = [delta[:, :, -1]]
     for step in range(length - 2, -1 if state is not None else 0, -1):
-        suffix.append(suffix[-1] + delta[:, :, step])
+        suffix.append(suffix[-1] + delta[:, :, step])  # S_step = S_{step+1} + delta_{step+1}
     if length > 1:
         exponent = torch.stack(suffix[length - 2::-1], dim=1)  # (B, L-1, E) S_1 .. S_{L-1}
-        # (B, L-1, N, E) with E innermost: the contraction over N is then a row-vector product,
-        # measured faster than an (E, N) @ (N, 1) one. In place: one buffer less.
-        decay = (exponent[:, :, None, :] * A.t()).exp_()
-        past = coupling[:, :, :-1].transpose(1, 2)[:, :, None, :] @ decay  # (B, L-1, 1, E)
-        y = y + (past.squeeze(2) * delta_u[:, :, :-1].transpose(1, 2)).sum(1)[..., None]
+        steps = max(1, _DECAY_CHUNK_ELEMENTS // (delta.shape[0] * delta.shape[1] * A.shape[1]))
+        for first in range(0, length - 1, steps):
+            chunk = slice(first, min(first + steps, length - 1))
+            # (B, T, N, E), E innermost: the contraction over N is then a row-vector product,
+            # measured faster than an (E, N) @ (N, 1) one. In place: one buffer less.
+            decay = (exponent[:, chunk, None, :] * A.t()).exp_()
+            past = coupling[:, :, chunk].transpose(1, 2)[:, :, None, :] @ decay  # (B, T, 1, E)
+            y = y + (past.squeeze(2) * delta_u[:, :, chunk].transpose(1, 2)).sum(1)[..., None]
     if state is not None:
         decayed = torch.exp(suffix[-1][..., None] * A) * state  # (B, E, N), S_0 = all steps
         y = y + decayed @ c_last[..., None]
@@ -367,14 +388,15 @@ class MambaBlock(nn.Module):
 
         Output t is bias + sum_k weight[:, k] * input[t - (W - 1) + k]; inputs before the
         sequence are the last W - 1 entries of `context` (B, E, W), zeros when it is None.
-        Written as one multiply-add per tap rather than an F.conv1d call, whose fixed cost
-        dominated the block at SMM's few tokens (benchmarks/bench_ssm.py); with zero context the
-        taps that would read padding only are skipped.
+        Written as one multiply-add per tap rather than an F.conv1d call: at SMM's few tokens
+        the conv call's fixed cost was the largest single item of the module (about a sixth of
+        it at batch 1, D = 64, profiled on CPU). With zero context the taps that would read
+        padding only are skipped.
         """
         length = x_in.shape[1]
-        # (W, E): each tap's weights contiguous, so the multiply-adds vectorise over E (2-3x
-        # faster than strided (E, W) columns at the horizon's sizes). Tap W - 1 is the current
-        # token.
+        # (W, E): each tap's weights contiguous, so the multiply-adds vectorise over E (measured
+        # 2x faster than strided (E, W) columns at batch 8, D = 256). Tap W - 1 reads the
+        # current token.
         taps = self.conv1d.weight[:, 0].t().contiguous()
         prefix = 0 if context is None else self.d_conv - 1
         if context is not None:
@@ -440,12 +462,12 @@ class MambaBlock(nn.Module):
         # The scan's (B, E, L) / (B, N, L) layout as transposed views, no copies.
         u, dt, b, c = u.transpose(1, 2), dt.transpose(1, 2), b.transpose(1, 2), c.transpose(1, 2)
         A = -torch.exp(self.A_log.to(state_dtype))  # (E, N)
-        scan_args = dict(
-            D=self.D.to(state_dtype),
-            z=z,
-            delta_bias=self.dt_proj.bias.to(state_dtype),
-            delta_softplus=True,
-        )
+        scan_args = {
+            "D": self.D.to(state_dtype),
+            "z": z,
+            "delta_bias": self.dt_proj.bias.to(state_dtype),
+            "delta_softplus": True,
+        }
 
         fused = self._fused_scan(u, initial_state, return_state, last_only)
         final_ssm = None
