@@ -493,3 +493,23 @@ def test_post_norm_planner_runs(mini_cache, anchors, scene_a) -> None:
     outs[-1].validate()
     memory.validate()
     assert outs[-1].history_valid.all()
+
+
+def test_velocity_prior_starts_from_constant_velocity(mini_cache, anchors):
+    """With the velocity prior and a zero residual, every slot is the constant-velocity plan."""
+    from stabledrive.config import PlanPrior
+    from stabledrive.evaluation import reference_plans
+
+    cfg = replace(_config(MemoryKind.NONE), plan_prior=PlanPrior.VELOCITY)
+    planner = Planner(cfg, anchors).eval()
+    last = planner.plan_head.regression[-1]  # the MLP's output layer
+    torch.nn.init.zeros_(last.weight)
+    torch.nn.init.zeros_(last.bias)
+    idx = mini_cache.split_indices("mini_val")[:6]  # includes a scene's first frame
+    batch, targets = _batch(mini_cache, idx, cfg)
+    with torch.no_grad():
+        output, _ = planner(batch, planner.initial_memory(len(idx)), targets.command)
+    expected = torch.as_tensor(reference_plans(mini_cache, idx, "constant-velocity"),
+                               dtype=torch.float32)
+    torch.testing.assert_close(output.positions, expected[:, None, None].expand_as(
+        output.positions), atol=1e-5, rtol=0)

@@ -32,6 +32,13 @@ class MemoryKind(str, enum.Enum):
     MOMENTUM = "momentum"  # MomAD-style momentum (paper Eq. 1), trained weights
 
 
+class PlanPrior(str, enum.Enum):
+    """What the plan head's per-step increments are a residual over."""
+
+    ANCHOR = "anchor"  # the slot's anchor increments
+    VELOCITY = "velocity"  # the ego's last keyframe displacement (an input), repeated
+
+
 class NormStyle(str, enum.Enum):
     """Where LayerNorm sits in the scene-interaction blocks."""
 
@@ -108,6 +115,8 @@ class ModelConfig:
         map_points_per_polyline: points per polyline (must match the data cache).
         num_agent_categories: size of the agent category vocabulary.
         agent_modes: forecast modes of the agent motion head.
+        plan_prior: the plan head regresses increments as a residual over the slot's anchor, or
+            over the ego's last keyframe displacement (constant velocity, from the history).
         memory: which cross-cycle memory the planner uses.
         history_frames: n cached cycles the memory reads (1, 2 or 4).
         memory_alpha_init: initial value of the learned SMM residual scale alpha_mem.
@@ -132,6 +141,7 @@ class ModelConfig:
     map_points_per_polyline: int = 10
     num_agent_categories: int = 24
     agent_modes: int = 6
+    plan_prior: PlanPrior = PlanPrior.ANCHOR
     memory: MemoryKind = MemoryKind.SMM
     history_frames: int = 1
     memory_alpha_init: float = 1e-3
@@ -341,8 +351,11 @@ NUSCENES_FULL = StableDriveConfig(
 )
 
 #: A small model for the bundled 10-scene data on a 2-core CPU.
+#: The velocity prior because, on 8 training scenes, the anchor-residual head overfits (mini_val
+#: L2 10.1 m against 7.1 m after a 1000-step base; docs/decisions.md).
 MINI_CPU = StableDriveConfig(
-    model=ModelConfig(d_model=64, num_heads=4, num_blocks=2, ffn_ratio=2, max_agents=32),
+    model=ModelConfig(d_model=64, num_heads=4, num_blocks=2, ffn_ratio=2, max_agents=32,
+                      plan_prior=PlanPrior.VELOCITY),
     scaffold=ScaffoldConfig(d_model=64),
     optim=OptimConfig(lr=1e-3, warmup_steps=50),
     train=TrainConfig(steps=300, batch_size=8, segments_per_scene=4, log_every=10,

@@ -17,7 +17,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
-from stabledrive.config import ModelConfig
+from stabledrive.config import ModelConfig, PlanPrior
 from stabledrive.models.memory import (build_memory, clear_invalid_rows, history_validity,
                                        write_memory)
 from stabledrive.models.planning_head import (AgentMotionHead, InteractionBlock, PlanHead,
@@ -94,7 +94,12 @@ class Planner(nn.Module):
         for block in self.interaction:
             queries = block(queries, scene)
         readout = self.memory(queries.view(B, C, K, D), memory, history_valid)
-        increments, logits = self.plan_head(readout.queries, self.anchors)  # (B,C,K,T,2), (B,C,K)
+        ego_step = None
+        if cfg.plan_prior == PlanPrior.VELOCITY:
+            # The last keyframe displacement, from the ego history (the past only).
+            has_previous = batch.ego_history_mask[:, :1].to(batch.ego_history_xy.dtype)
+            ego_step = -batch.ego_history_xy[:, 0] * has_previous  # (B, 2)
+        increments, logits = self.plan_head(readout.queries, self.anchors, ego_step)
         positions = increments.cumsum(dim=-2)
         agent_increments, agent_logits = self.agent_head(
             scene.agents, batch.agent_velocity, batch.agent_velocity_mask)

@@ -65,7 +65,8 @@ class InteractionBlock(nn.Module):
 
 
 class PlanHead(nn.Module):
-    """Per slot: a score logit and T x 2 increments (residual over the anchor's increments)."""
+    """Per slot: a score logit and T x 2 increments (residual over the anchor's increments, or
+    over the ego's last displacement with ``plan_prior = velocity``)."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
@@ -73,13 +74,18 @@ class PlanHead(nn.Module):
         self.regression = mlp(cfg.d_model, cfg.d_model, 2 * cfg.horizon_steps)
         self.score = mlp(cfg.d_model, cfg.d_model, 1)
 
-    def forward(self, queries: Tensor, anchors: Tensor) -> tuple[Tensor, Tensor]:
-        """``queries`` (B, C, K, D), ``anchors`` (C, K, T, 2) ->
+    def forward(self, queries: Tensor, anchors: Tensor, ego_step: Tensor | None = None
+                ) -> tuple[Tensor, Tensor]:
+        """``queries`` (B, C, K, D), ``anchors`` (C, K, T, 2) [m], ``ego_step`` (B, 2) [m] the
+        ego's last keyframe displacement (velocity prior; None = anchor prior) ->
         increments (B, C, K, T, 2) [m], logits (B, C, K)."""
         B, C, K, _ = queries.shape
         residual = self.regression(queries).view(B, C, K, self.horizon_steps, 2)
-        increments = increments_from_positions(anchors)[None] + residual
-        return increments, self.score(queries).squeeze(-1)
+        if ego_step is None:
+            prior = increments_from_positions(anchors)[None]  # (1, C, K, T, 2)
+        else:
+            prior = ego_step[:, None, None, None, :]  # (B, 1, 1, 1, 2)
+        return prior + residual, self.score(queries).squeeze(-1)
 
 
 class AgentMotionHead(nn.Module):
