@@ -42,7 +42,7 @@ def plot_cross_cycle_drift(runs: dict[str, NDArray[np.float64]], lidar2global: N
     colors = {-1: "tab:blue", 0: "tab:red", 1: "tab:green"}
     for ax, (name, plans) in zip(axes[0], runs.items()):
         gt = gt_xy[center]
-        ax.plot(gt[:, 0], gt[:, 1], "k--", lw=1.5, label="GT (t)")
+        ax.plot(gt[:, 0], gt[:, 1], "k--", lw=2.0, label="GT (t)", zorder=5)
         for offset in (-1, 0, 1):
             i = center + offset
             moved = transform_points(relative_transform(lidar2global[center], lidar2global[i]),
