@@ -90,7 +90,7 @@ def main() -> None:
     from stabledrive.config import EvalConfig
     from stabledrive.data.cache import PlanningCache, build_cache
     from stabledrive.data.nuscenes import dataroot_from_env
-    from stabledrive.evaluation import (compute_per_sample, evaluated_indices, reference_plans,
+    from stabledrive.evaluation.evaluate import (compute_per_sample, evaluated_indices, reference_plans,
                                         summarize)
 
     with tempfile.TemporaryDirectory() as tmp:

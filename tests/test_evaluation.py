@@ -5,13 +5,12 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from stabledrive.config import EvalConfig
-from stabledrive.evaluation import (PredictionError, evaluate, evaluated_indices,
+from stabledrive.evaluation.evaluate import (PredictionError, evaluate, evaluated_indices,
                                     load_predictions, reference_plans)
 
 

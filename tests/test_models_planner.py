@@ -498,7 +498,7 @@ def test_post_norm_planner_runs(mini_cache, anchors, scene_a) -> None:
 def test_velocity_prior_starts_from_constant_velocity(mini_cache, anchors):
     """With the velocity prior and a zero residual, every slot is the constant-velocity plan."""
     from stabledrive.config import PlanPrior
-    from stabledrive.evaluation import reference_plans
+    from stabledrive.evaluation.evaluate import reference_plans
 
     cfg = replace(_config(MemoryKind.NONE), plan_prior=PlanPrior.VELOCITY)
     planner = Planner(cfg, anchors).eval()

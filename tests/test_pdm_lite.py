@@ -9,13 +9,13 @@ import math
 import numpy as np
 import pytest
 
-from stabledrive.metrics.pdm_lite import PDMLiteConfig, score_trajectory
-from stabledrive.metrics.pdm_lite_aggregate import combine_scores
-from stabledrive.metrics.pdm_lite_comfort import extended_comfort
-from stabledrive.metrics.pdm_lite_map import LaneGeometry, LaneMap
-from stabledrive.metrics.pdm_lite_scene import (agents_at_steps, ego_states_from_plan,
+from stabledrive.navsim.pdm_lite.score import PDMLiteConfig, score_trajectory
+from stabledrive.navsim.pdm_lite.aggregate import combine_scores
+from stabledrive.navsim.pdm_lite.comfort import extended_comfort
+from stabledrive.navsim.pdm_lite.map import LaneGeometry, LaneMap
+from stabledrive.navsim.pdm_lite.scene import (agents_at_steps, ego_states_from_plan,
                                                 progress_path)
-from stabledrive.tracking import rear_axle_poses, states_from_poses, track_states
+from stabledrive.navsim.tracking import rear_axle_poses, states_from_poses, track_states
 
 CFG = PDMLiteConfig()
 T = 12
@@ -206,8 +206,8 @@ def test_tracked_scoring_keeps_the_free_road_answers():
 @pytest.mark.slow
 def test_reference_planners_on_the_bundled_data(mini_cache, dataroot, tmp_path):
     from stabledrive.data.maps import LanesJsonMapSource
-    from stabledrive.evaluation import evaluated_indices, reference_plans
-    from stabledrive.pdm_lite_eval import evaluate_pdm_lite, write_pdm_lite_report
+    from stabledrive.evaluation.evaluate import evaluated_indices, reference_plans
+    from stabledrive.navsim.evaluate import evaluate_pdm_lite, write_pdm_lite_report
 
     indices = evaluated_indices(mini_cache, mini_cache.split_indices("mini_val"))
     source = LanesJsonMapSource(dataroot / "maps")
@@ -233,8 +233,8 @@ def test_reference_planners_on_the_bundled_data(mini_cache, dataroot, tmp_path):
 
 
 def test_evaluation_rejects_short_plans_and_reports_missing_maps(mini_cache):
-    from stabledrive.evaluation import evaluated_indices, reference_plans
-    from stabledrive.pdm_lite_eval import evaluate_pdm_lite
+    from stabledrive.evaluation.evaluate import evaluated_indices, reference_plans
+    from stabledrive.navsim.evaluate import evaluate_pdm_lite
 
     indices = evaluated_indices(mini_cache, mini_cache.split_indices("mini_val"))[:6]
     plans = reference_plans(mini_cache, indices, "gt")

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from stabledrive.cost import checkpoint_cost, cost_table
+from stabledrive.evaluation.cost import checkpoint_cost, cost_table
 from stabledrive.data.cache import PlanningCache
 
 

@@ -10,9 +10,9 @@ import numpy as np
 
 from stabledrive.config import EvalConfig
 from stabledrive.data.cache import PlanningCache
-from stabledrive.evaluation import (REFERENCE_PLANNERS, evaluate, evaluated_indices,
+from stabledrive.evaluation.evaluate import (REFERENCE_PLANNERS, evaluate, evaluated_indices,
                                     file_sha256, load_predictions, reference_plans)
-from stabledrive.reports import write_comparison, write_eval_report
+from stabledrive.evaluation.reports import write_comparison, write_eval_report
 
 DESCRIPTION = """\
 Evaluate the selected plans of a split with the MomAD 6 s protocol: L2, collision rate and TPC
@@ -102,7 +102,7 @@ def run_eval(args: argparse.Namespace) -> int:
         meta["predictions"] = str(args.predictions)
         meta["predictions_sha256"] = file_sha256(args.predictions)
     else:
-        from stabledrive.inference import plans_from_checkpoint
+        from stabledrive.evaluation.inference import plans_from_checkpoint
 
         plans = plans_from_checkpoint(cache, run_frames, indices, args.checkpoint,
                                       scaffold_on=args.scaffold_on)
@@ -128,8 +128,8 @@ def _pdm_lite(args: argparse.Namespace, cache: PlanningCache, indices: np.ndarra
     if args.subset:
         raise ValueError("--protocol pdms-lite does not support --subset")
     from stabledrive.data.maps import LanesJsonMapSource
-    from stabledrive.metrics.pdm_lite import PDMLiteConfig
-    from stabledrive.pdm_lite_eval import evaluate_pdm_lite, write_pdm_lite_report
+    from stabledrive.navsim.pdm_lite.score import PDMLiteConfig
+    from stabledrive.navsim.evaluate import evaluate_pdm_lite, write_pdm_lite_report
 
     maps_dir = Path(cache.manifest["dataroot"]) / "maps"
     lane_source = LanesJsonMapSource(maps_dir) if maps_dir.is_dir() else None

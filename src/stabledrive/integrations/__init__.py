@@ -1,6 +1,1 @@
-"""Bridges to external toolkits, each imported only when used.
-
-* :mod:`stabledrive.integrations.navsim`: a NAVSIM devkit planning agent for a stabledrive
-  checkpoint, and the pure frame conversions it relies on (NAVSIM itself is imported only when
-  the agent class is requested).
-"""
+"""Old import paths kept for users: ``stabledrive.integrations.navsim`` is now `stabledrive.navsim`."""

@@ -1,7 +1,7 @@
 """Aggregation of pdm-lite terms into the v1 and v2 scores (unofficial NAVSIM-like scores).
 
 v1 = NC * DAC * (5 EP + 5 TTC + 2 C) / 12 and v2 = NC * DAC * DDC * (5 EP + 5 TTC + 2 LK +
-2 HC + 2 EC) / 16 (NAVSIM's PDMS / EPDMS structure, see :mod:`stabledrive.metrics.pdm_lite`).
+2 HC + 2 EC) / 16 (NAVSIM's PDMS / EPDMS structure, see :mod:`stabledrive.navsim.pdm_lite.score`).
 Ego progress is normalised NAVSIM's way: by the best of the proposals' progress times their
 multipliers (here: the plan and the logged expert), 1 when that best is below the 5 m floor.
 v2 terms pass NAVSIM's human filter: a term the expert scores 0 on is 1 for the plan.
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stabledrive.metrics.pdm_lite import LiteTerms, PDMLiteConfig
+from stabledrive.navsim.pdm_lite.score import LiteTerms, PDMLiteConfig
 
 
 def _normalised_progress(progress_m: float, multiplier: float, best_m: float,

@@ -9,15 +9,17 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from stabledrive.cost import InferenceCost, cost_table
+from stabledrive.evaluation.cost import InferenceCost, cost_table
 from stabledrive.data.cache import PlanningCache
 from stabledrive.plots.figures import (STAGE_NAMES, plot_alpha_sweep, plot_cross_cycle_drift,
                                        plot_history_weights)
-from stabledrive.reports import atomic_write_text, both_styles, write_comparison
+from stabledrive.evaluation.reports import atomic_write_text, both_styles, write_comparison
+from stabledrive.reproduce.plan import (CV_VARIANTS, LABELS, MAIN_VARIANTS, REFERENCES, Fold,
+                                       mean_and_spread)
 
 if TYPE_CHECKING:
     from stabledrive.models.runner import RunResult
-    from stabledrive.reproduce import Fold, Reproduction
+    from stabledrive.reproduce.run import Reproduction
 
 TABLES = {
     "main_comparison": ("Main comparison on {split}",
@@ -74,7 +76,6 @@ def _stage_of_samples(cache: PlanningCache, indices: np.ndarray) -> list[str]:
 def _figures(run: "Reproduction", cache: PlanningCache, fold: "Fold",
              results: dict[str, "RunResult"], summaries: dict[str, dict],
              variants: dict[str, tuple[Path, bool]]) -> dict[str, Path]:
-    from stabledrive.reproduce import LABELS, MAIN_VARIANTS, REFERENCES
 
     figures = run.run_dir / "figures"
     figures.mkdir(parents=True, exist_ok=True)
@@ -132,7 +133,6 @@ def _figures(run: "Reproduction", cache: PlanningCache, fold: "Fold",
 
 
 def _cv_tables(run: "Reproduction", cv: dict[str, Any], tables: Path) -> Path:
-    from stabledrive.reproduce import CV_VARIANTS, LABELS, REFERENCES, mean_and_spread
 
     names = [n for n in (*REFERENCES, *CV_VARIANTS)]
     rows, spread = [], {}
@@ -155,7 +155,6 @@ def write_outputs(run: "Reproduction", cache: PlanningCache, fold: "Fold",
                   lt_summaries: dict[str, dict], lt_note: str, results: dict[str, "RunResult"],
                   costs: list[InferenceCost], cv: dict[str, Any] | None, started: str) -> Path:
     """Write every table (Markdown + JSON), every figure and ``summary.md``; returns it."""
-    from stabledrive.reproduce import LABELS, MAIN_VARIANTS, REFERENCES
 
     tables = run.run_dir / "tables"
     tables.mkdir(parents=True, exist_ok=True)

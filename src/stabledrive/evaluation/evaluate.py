@@ -2,7 +2,7 @@
 
 This module wires the pure metric functions of ``stabledrive.metrics`` to the cache's evaluation
 arrays, checks user predictions, and computes the summary written to ``metrics.json``. It holds no
-table printing (see ``stabledrive.reports``).
+table printing (see ``stabledrive.evaluation.reports``).
 
 Protocol choices, each named here once:
 

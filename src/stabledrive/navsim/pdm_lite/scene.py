@@ -3,7 +3,7 @@
 * the ego: a plan (lidar-origin positions at given times, current lidar frame) with the ego's
   past positions becomes a path through past, present and plan (:func:`_geometric_path`),
   sampled every ``step_s``, turned into rear-axle states with headings from the path
-  (:mod:`stabledrive.tracking`) and, optionally, tracked by a kinematic bicycle;
+  (:mod:`stabledrive.navsim.tracking`) and, optionally, tracked by a kinematic bicycle;
 * the other road users: their current boxes and future centres (keyframes, with masks),
   interpolated linearly in time, headings from their path (the annotated yaw while they
   stand), speed from their displacement.
@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from stabledrive.geometry import box_corners, wrap_angle
-from stabledrive.tracking import (EgoStates, TrackingConfig, rear_axle_poses, states_from_poses,
+from stabledrive.navsim.tracking import (EgoStates, TrackingConfig, rear_axle_poses, states_from_poses,
                                   track_states)
 
 Array = NDArray[np.float64]

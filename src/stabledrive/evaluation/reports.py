@@ -16,7 +16,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from stabledrive.evaluation import PerSample
+from stabledrive.evaluation.evaluate import PerSample
 
 METRIC_LABELS = {
     "l2_m": "L2 (m)",

@@ -1,7 +1,7 @@
 """``stabledrive eval --protocol pdm-lite``: the pdm-lite score of a split's plans.
 
 pdm-lite is an UNOFFICIAL local approximation of the structure of NAVSIM's PDMS (v1) and EPDMS
-(v2) on the bundled nuScenes data (:mod:`stabledrive.metrics.pdm_lite`); official NAVSIM
+(v2) on the bundled nuScenes data (:mod:`stabledrive.navsim.pdm_lite.score`); official NAVSIM
 numbers come only from the NAVSIM devkit (``docs/navsim.md``). Every key, table and file name
 written here says "lite".
 
@@ -25,13 +25,13 @@ from stabledrive.config import to_dict
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.maps import POLYLINE_KINDS, MapSource
 from stabledrive.data.nuscenes import CATEGORIES
-from stabledrive.metrics.pdm_lite import LiteTerms, PDMLiteConfig, score_trajectory
-from stabledrive.metrics.pdm_lite_aggregate import combine_scores
-from stabledrive.metrics.pdm_lite_comfort import extended_comfort
-from stabledrive.metrics.pdm_lite_map import LaneGeometry, LaneMap
-from stabledrive.metrics.pdm_lite_scene import (agents_at_steps, ego_states_from_plan,
+from stabledrive.navsim.pdm_lite.score import LiteTerms, PDMLiteConfig, score_trajectory
+from stabledrive.navsim.pdm_lite.aggregate import combine_scores
+from stabledrive.navsim.pdm_lite.comfort import extended_comfort
+from stabledrive.navsim.pdm_lite.map import LaneGeometry, LaneMap
+from stabledrive.navsim.pdm_lite.scene import (agents_at_steps, ego_states_from_plan,
                                                 progress_path)
-from stabledrive.tracking import EgoStates
+from stabledrive.navsim.tracking import EgoStates
 
 DISCLAIMER = ("pdm-lite is an unofficial local approximation of the NAVSIM PDMS/EPDMS "
               "structure on nuScenes data; its numbers are not NAVSIM scores and must not be "
@@ -310,7 +310,7 @@ def write_pdm_lite_report(out: str | Path, name: str, per: PDMLitePerSample,
                           summary: dict[str, Any], meta: dict[str, Any]) -> Path:
     """Write ``pdm_lite_metrics.md``, ``pdm_lite_per_sample.csv``, ``pdm_lite_terms.png`` and,
     last, ``pdm_lite_metrics.json`` into ``out``."""
-    from stabledrive.reports import atomic_write_text
+    from stabledrive.evaluation.reports import atomic_write_text
 
     out = Path(out)
     atomic_write_text(out / "pdm_lite_metrics.md", markdown_pdm_lite(name, summary, meta))

@@ -30,7 +30,7 @@ Terms, each per plan (rules verified in autonomousvision/navsim,
 * **C** comfort (v1, weight 2), **HC** history comfort (v2, weight 2: comfort over the ego's
   past and the plan), **EC** two-frame extended comfort (v2, weight 2: the plan against the
   previous cycle's plan; left out of the weights where there is none), see
-  :mod:`stabledrive.metrics.pdm_lite_comfort`.
+  :mod:`stabledrive.navsim.pdm_lite.comfort`.
 * **LK** lane keeping (v2, weight 2): 0 when the box centre stays more than 0.5 m from the
   travel-direction centerline for 2 s in a row (samples in intersections neither count nor
   break the run).
@@ -39,7 +39,7 @@ Terms, each per plan (rules verified in autonomousvision/navsim,
 v1 score = NC * DAC * (5 EP + 5 TTC + 2 C) / 12; v2 score = NC * DAC * DDC * (5 EP + 5 TTC +
 2 LK + 2 HC + 2 EC) / 16, each v2 term first passed through NAVSIM's human filter (a term the
 expert fails does not count against the plan); see
-:mod:`stabledrive.metrics.pdm_lite_aggregate`. A score whose terms are unavailable is NaN.
+:mod:`stabledrive.navsim.pdm_lite.aggregate`. A score whose terms are unavailable is NaN.
 """
 
 from __future__ import annotations
@@ -50,10 +50,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from stabledrive.geometry import box_corners, rotate_yaw, transform_points
-from stabledrive.metrics.pdm_lite_comfort import V1_FILTERS, V2_FILTERS, comfort_checks
-from stabledrive.metrics.pdm_lite_map import LaneGeometry
-from stabledrive.metrics.pdm_lite_scene import LiteAgents, footprint_centers
-from stabledrive.tracking import NUSCENES_REAR_AXLE_TO_LIDAR_M, EgoStates, TrackingConfig
+from stabledrive.navsim.pdm_lite.comfort import V1_FILTERS, V2_FILTERS, comfort_checks
+from stabledrive.navsim.pdm_lite.map import LaneGeometry
+from stabledrive.navsim.pdm_lite.scene import LiteAgents, footprint_centers
+from stabledrive.navsim.tracking import NUSCENES_REAR_AXLE_TO_LIDAR_M, EgoStates, TrackingConfig
 
 Array = NDArray[np.float64]
 
@@ -77,7 +77,7 @@ class PDMLiteConfig:
         min_moving_speed_mps: ego headings are held below this speed [m/s].
         connector_half_width_m: half width of buffered lane connectors [m].
         use_road_boundaries: add the region inside the road-boundary rings to the drivable
-            area (see :mod:`stabledrive.metrics.pdm_lite_map`).
+            area (see :mod:`stabledrive.navsim.pdm_lite.map`).
         min_agent_lidar_points: agents with fewer lidar points now are left out.
         stopped_speed_mps: ego / track "stopped" for collision classes (nuPlan) [m/s].
         ttc_stopped_speed_mps: the ego skips TTC below this speed (NAVSIM) [m/s].
@@ -319,7 +319,7 @@ def score_trajectory(states: EgoStates, history_samples: int, agents: LiteAgents
 
     Args:
         states: rear-axle states from ``history_samples`` before now to the horizon, every
-            ``cfg.step_s`` (:func:`~stabledrive.metrics.pdm_lite_scene.ego_states_from_plan`).
+            ``cfg.step_s`` (:func:`~stabledrive.navsim.pdm_lite.scene.ego_states_from_plan`).
         history_samples: samples before t = 0 in ``states``.
         agents: the agents, sample 0 = now, at least ``num_steps`` + the TTC look-ahead.
         lanes: the scene's lane geometry (global frame), or None (map terms unavailable).

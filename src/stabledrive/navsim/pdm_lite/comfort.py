@@ -21,7 +21,7 @@ Extended comfort compares two consecutive plans over their common time span: the
 difference of |acceleration| (0.7 m/s^2), jerk of |acceleration| (0.5 m/s^3), yaw rate
 (0.1 rad/s) and yaw acceleration (0.1 rad/s^2) must each stay within the threshold.
 
-States are rear-axle :class:`~stabledrive.tracking.EgoStates`; scipy is imported lazily.
+States are rear-axle :class:`~stabledrive.navsim.tracking.EgoStates`; scipy is imported lazily.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from stabledrive.tracking import EgoStates
+from stabledrive.navsim.tracking import EgoStates
 
 COMFORT_CHECKS = ("longitudinal_acceleration", "lateral_acceleration", "jerk",
                   "longitudinal_jerk", "yaw_acceleration", "yaw_rate")

@@ -161,7 +161,7 @@ def checkpoint_cost(name: str, cache: Any, checkpoint: str | Path, frames: Any,
     momentum pay for their history path. ``scaffold_on`` adds the MSTS refinement and the
     re-selection (the T1-on variant).
     """
-    from stabledrive.inference import load_planner, scaffold_refiner
+    from stabledrive.evaluation.inference import load_planner, scaffold_refiner
 
     if len(frames) < 12:
         raise ValueError(f"cost: need at least 12 frames of one scene, got {len(frames)}")

@@ -1,0 +1,57 @@
+"""Checkpoints: the file format, safe loading, train–retire, the fixed midpoint, inspection.
+
+* `io`: the stabledrive checkpoint format, safe reading of ours / plain PyTorch / mmengine /
+  safetensors files (never arbitrary unpickling), atomic writes, `Stage`, errors;
+* `retire`: T1 → T1-off (drop the MSTS scaffold and the training state);
+* `merge`: θ = (1 − α)·T0 + α·T1-off over matched tensors, mismatches are errors;
+* `inspect`: a JSON-ready summary of a model file;
+* `rng`: the global RNG state for exact resumption.
+
+May import: torch, numpy and the standard library only (no model, data or training code), so
+every other package can use it.
+"""
+
+from stabledrive.checkpoint.inspect import inspect_checkpoint
+from stabledrive.checkpoint.io import (
+    CHECKPOINT_FORMAT,
+    DEFAULT_SCAFFOLD_PREFIX,
+    TRAINING_STATE_KEYS,
+    WRAPPER_PREFIXES,
+    CheckpointError,
+    CheckpointKind,
+    Stage,
+    StateDictMismatchError,
+    UnsafeCheckpointError,
+    file_sha256,
+    load_checkpoint,
+    load_state_dict_any,
+    save_checkpoint,
+    strip_wrapper_prefixes,
+)
+from stabledrive.checkpoint.merge import MergeReport, merge_checkpoints, merge_state_dicts
+from stabledrive.checkpoint.retire import retire
+from stabledrive.checkpoint.rng import capture_rng_state, restore_rng_state
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "DEFAULT_SCAFFOLD_PREFIX",
+    "TRAINING_STATE_KEYS",
+    "WRAPPER_PREFIXES",
+    "CheckpointError",
+    "CheckpointKind",
+    "MergeReport",
+    "Stage",
+    "StateDictMismatchError",
+    "UnsafeCheckpointError",
+    "capture_rng_state",
+    "file_sha256",
+    "inspect_checkpoint",
+    "load_checkpoint",
+    "load_state_dict_any",
+    "merge_checkpoints",
+    "merge_state_dicts",
+    "restore_rng_state",
+    "retire",
+    "save_checkpoint",
+    "strip_wrapper_prefixes",
+]

@@ -1,0 +1,11 @@
+"""Everything NAVSIM-specific, in one place that the rest of stabledrive never imports.
+
+* `agent`: the NAVSIM devkit planning agent for a stabledrive checkpoint and its pure frame
+  conversions (NAVSIM itself is imported only when ``StableDriveAgent`` is asked for);
+* `tracking`: the kinematic ego model and LQR-style tracker used to roll a plan out at 10 Hz;
+* `pdm_lite/`: the unofficial local NAVSIM-style score (scene, map, comfort, score, aggregate);
+* `evaluate`: ``stabledrive eval --protocol pdm-lite`` over a planning cache, with its reports.
+
+May import: config, types, geometry, data, metrics, evaluation (for report writing). Only the
+CLI imports this package.
+"""
