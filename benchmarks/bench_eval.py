@@ -1,6 +1,7 @@
 """Benchmark: the 6 s evaluation (L2, collision, both TPCs, summary) at nuScenes-val size.
 
-    .venv/bin/python benchmarks/bench_eval.py [--cache DIR] [--samples 4219] [--baseline-samples 200]
+    .venv/bin/python benchmarks/bench_eval.py [--cache DIR] [--samples 4219] \
+        [--baseline-samples 200]
 
 The bundled data's 284 evaluable samples (with their real future boxes) are tiled to
 ``--samples`` (4,219 = the nuScenes val size under the 6 s protocol). Target: under 2 s on 2 cores.
@@ -90,7 +91,8 @@ def main() -> None:
     from stabledrive.config import EvalConfig
     from stabledrive.data.cache import PlanningCache, build_cache
     from stabledrive.data.nuscenes import dataroot_from_env
-    from stabledrive.evaluation.evaluate import (compute_per_sample, evaluated_indices, reference_plans,
+    from stabledrive.evaluation.evaluate import (compute_per_sample, evaluated_indices,
+                                                 reference_plans,
                                         summarize)
 
     with tempfile.TemporaryDirectory() as tmp:

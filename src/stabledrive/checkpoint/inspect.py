@@ -11,7 +11,6 @@ import torch
 from stabledrive.checkpoint.io import (
     CheckpointKind,
     PathLike,
-    _MAPPING_TYPES,
     _numel,
     _read_model_file,
     file_sha256,
@@ -48,7 +47,7 @@ def inspect_checkpoint(path: PathLike) -> dict[str, Any]:
     config = container.get("config", {}) if ours else {}
     step = container.get("step") if ours else None
     meta = container.get("meta")
-    if not ours and type(meta) in _MAPPING_TYPES and type(meta.get("iter")) is int:
+    if not ours and isinstance(meta, dict) and type(meta.get("iter")) is int:
         step = meta["iter"]
     return {
         "path": str(path),

@@ -1,4 +1,5 @@
-"""Fixed-midpoint merge θ = (1 − α)·T0 + α·T1-off over name-, shape- and dtype-matched tensors (SPEC §4 step 4)."""
+"""Fixed-midpoint merge θ = (1 − α)·T0 + α·T1-off over name-, shape- and dtype-matched tensors
+(SPEC §4 step 4)."""
 
 from __future__ import annotations
 
@@ -19,7 +20,6 @@ from stabledrive.checkpoint.io import (
     Stage,
     StateDictMismatchError,
     TRAINING_STATE_KEYS,
-    _MAPPING_TYPES,
     _ModelFile,
     _name_list,
     _read_model_file,
@@ -334,7 +334,7 @@ def merge_checkpoints(
         )
     elif file_a.kind is CheckpointKind.MMENGINE:
         meta = file_a.container.get("meta")
-        meta = {**meta, **record} if type(meta) in _MAPPING_TYPES else record
+        meta = {**meta, **record} if isinstance(meta, dict) else record
         _save_torch_atomically(out_path, {"state_dict": merged, "meta": meta})
     else:
         _save_torch_atomically(out_path, merged)

@@ -1,4 +1,5 @@
-"""Train–retire: T1 → T1-off by dropping the MSTS scaffold and the training state (SPEC §4 step 3)."""
+"""Train–retire: T1 → T1-off by dropping the MSTS scaffold and the training state (SPEC §4
+step 3)."""
 
 from __future__ import annotations
 

@@ -7,7 +7,15 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 import torch
+
+
+def _numpy_state() -> tuple[str, NDArray[np.uint32], int, int, float]:
+    """numpy's legacy global state as its 5-tuple (``get_state`` is typed as a union)."""
+    state = np.random.get_state(legacy=True)
+    assert isinstance(state, tuple)
+    return state
 
 
 def capture_rng_state() -> dict[str, Any]:
@@ -16,7 +24,7 @@ def capture_rng_state() -> dict[str, Any]:
     Everything is stored as tensors and plain scalars, so it loads with weights_only=True. The
     states are rank-local: under DDP each rank saves and restores its own.
     """
-    bit_generator, keys, position, has_gauss, cached_gaussian = np.random.get_state()
+    bit_generator, keys, position, has_gauss, cached_gaussian = _numpy_state()
     python_version, python_state, gauss_next = random.getstate()
     state: dict[str, Any] = {
         "torch": torch.get_rng_state(),

@@ -79,7 +79,8 @@ def _print_summary(curation: LTCuration, manifest: dict) -> None:
     reasons = ", ".join(f"{k} {v}" for k, v in counts["excluded_targets_by_reason"].items() if v)
     print(f"  excluded targets: {reasons or 'none'}")
     for scene in curation.scenes:
-        status = "kept" if scene.kept else f"excluded ({scene.reason.value}: {scene.detail})"
+        status = ("kept" if scene.reason is None
+                  else f"excluded ({scene.reason.value}: {scene.detail})")
         print(f"  {scene.scene}: {scene.num_eligible}/{scene.num_targets} eligible, events "
               f"[{', '.join(t.value for t in scene.coverage.event_types)}], windows "
               f"[{', '.join(scene.coverage.windows)}]: {status}")

@@ -264,7 +264,7 @@ class PlanningCache:
     # -- batches -------------------------------------------------------------------------------
 
     def batch(self, indices: Sequence[int] | NDArray[np.int64], max_agents: int,
-              max_polylines: int, reset: Sequence[bool] | None = None
+              max_polylines: int, reset: Sequence[bool] | NDArray[np.bool_] | None = None
               ) -> tuple[SceneBatch, Targets]:
         """Planner inputs and targets of the given samples, padded.
 

@@ -375,8 +375,12 @@ def exclusion_rule(end_xy: NDArray[np.float64], heading_change_deg: float,
 
 def onset_windows(cfg: LTConfig) -> dict[str, tuple[float, float]]:
     """The scene rule's onset windows by name (closed intervals [s])."""
-    return {"early": tuple(cfg.early_onset_s), "middle": tuple(cfg.middle_onset_s),
-            "far": tuple(cfg.far_onset_s)}
+    def window(bounds: tuple[float, ...]) -> tuple[float, float]:
+        low, high = bounds
+        return float(low), float(high)
+
+    return {"early": window(tuple(cfg.early_onset_s)), "middle": window(tuple(cfg.middle_onset_s)),
+            "far": window(tuple(cfg.far_onset_s))}
 
 
 @dataclass(frozen=True)
@@ -466,12 +470,13 @@ class TargetResult:
         return self.reason in (None, TargetReason.SCENE_EXCLUDED)
 
     def to_json(self) -> dict[str, Any]:
-        complete = self.kinematics is not None
+        kinematics = self.kinematics
+        complete = kinematics is not None
         out: dict[str, Any] = {
             "sample_token": self.sample_token, "scene": self.scene,
             "index_in_scene": self.index_in_scene,
             "events": [e.to_json() for e in self.events],
-            "states": self.kinematics.state_string() if complete else None,
+            "states": kinematics.state_string() if kinematics is not None else None,
             "heading_change_deg": round(self.heading_change_deg, 4) if complete else None,
             "end_x_m": round(float(self.end_xy[0]), 4) if complete else None,
             "end_y_m": round(float(self.end_xy[1]), 4) if complete else None,
@@ -510,7 +515,7 @@ class LTCuration:
     """LT-nuScenes curation of one cache split (build with ``curate``)."""
 
     cache_key: str
-    split: str
+    split: str | tuple[str, ...]
     cfg: LTConfig
     scene_rule: bool
     targets: tuple[TargetResult, ...]  # every sample of the split, cache order
@@ -570,7 +575,7 @@ def heading_change_deg(lidar2global_now: NDArray[np.float64],
     return np.degrees(wrap_angle(yaw - np.pi / 2))
 
 
-def curate(cache: PlanningCache, split: str, cfg: LTConfig = LTConfig(),
+def curate(cache: PlanningCache, split: str | tuple[str, ...], cfg: LTConfig = LTConfig(),
            scene_rule: bool = True) -> LTCuration:
     """Curate LT-nuScenes from one split of a planning cache (GT ego kinematics only).
 
@@ -634,18 +639,20 @@ def curate(cache: PlanningCache, split: str, cfg: LTConfig = LTConfig(),
         members = [t for t in preliminary if t.scene == name]
         eligible = [t for t in members if t.eligible]
         coverage = scene_coverage([t.events for t in eligible], cfg)
+        scene_reason: SceneReason | None
         if not eligible:
-            reason, detail = SceneReason.NO_ELIGIBLE_TARGETS, \
+            scene_reason, detail = SceneReason.NO_ELIGIBLE_TARGETS, \
                 f"{sum(t.kinematics is not None for t in members)} complete-future targets, " \
                 f"none eligible"
         elif scene_rule and not coverage.passes:
-            reason, detail = SceneReason.SCENE_RULE, coverage.describe()
+            scene_reason, detail = SceneReason.SCENE_RULE, coverage.describe()
         else:
-            reason, detail = None, ""
+            scene_reason, detail = None, ""
         scenes.append(SceneResult(
             scene=name, num_frames=len(members),
             num_targets=sum(t.kinematics is not None for t in members),
-            num_eligible=len(eligible), coverage=coverage, kept=reason is None, reason=reason,
+            num_eligible=len(eligible), coverage=coverage, kept=scene_reason is None,
+            reason=scene_reason,
             detail=detail))
 
     excluded_scenes = {s.scene: s for s in scenes if not s.kept}

@@ -134,7 +134,7 @@ def split_scene_names(version: str, split: str) -> list[str]:
 def default_splits(version: str) -> dict[str, list[str]]:
     """The splits a cache of ``version`` records: mini_train/mini_val or train/val/test."""
     if version == "v1.0-mini":
-        names = ("mini_train", "mini_val")
+        names: tuple[str, ...] = ("mini_train", "mini_val")
     elif version == "v1.0-trainval":
         names = ("train", "val")
     elif version == "v1.0-test":
@@ -374,7 +374,8 @@ def _agent_records(boxes: _SceneBoxes, frames: _SceneFrames, current_from_other:
                                                 dtype="U32"))
         m = lidar_from_global[i]
 
-        def track(offsets: NDArray[np.int64]) -> tuple[NDArray, NDArray]:
+        def track(offsets: NDArray[np.int64], i: int = i, inst: NDArray = inst,
+                  m: NDArray = m) -> tuple[NDArray, NDArray]:
             j = i + offsets  # (L,)
             inside = (j >= 0) & (j < S)
             jc = np.clip(j, 0, S - 1)

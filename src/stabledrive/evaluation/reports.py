@@ -189,7 +189,7 @@ def horizon_table(rows: Sequence[tuple[str, dict[str, Any]]], style: str,
         report = summary["reporting"][style]
         err = spread.get(label) if spread else None
 
-        def cell(metric: str, key: str) -> str:
+        def cell(metric: str, key: str, report: dict = report, err: dict | None = err) -> str:
             value = _scale(metric, report[metric][key])
             if err is None:
                 return f"{value:.3f}"

@@ -1,1 +1,2 @@
-"""Old import paths kept for users: ``stabledrive.integrations.navsim`` is now `stabledrive.navsim`."""
+"""Old import paths kept for users: ``stabledrive.integrations.navsim`` is now
+`stabledrive.navsim.agent`."""

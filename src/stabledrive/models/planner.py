@@ -36,6 +36,8 @@ class Planner(nn.Module):
             buffer ``anchors``.
     """
 
+    anchors: Tensor  # (C, K, T, 2) buffer
+
     def __init__(self, cfg: ModelConfig, anchors: Tensor) -> None:
         super().__init__()
         expected = (cfg.num_commands, cfg.num_modes, cfg.horizon_steps, 2)

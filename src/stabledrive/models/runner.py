@@ -73,6 +73,10 @@ def _put_rows(full: MemoryState, rows: Tensor, part: MemoryState) -> MemoryState
     return dataclasses.replace(full, **changes)
 
 
+def _has_left(slot: NDArray[np.int64] | None) -> bool:
+    return slot is not None and len(slot) > 0
+
+
 def run_sequential(planner: Planner, cache: PlanningCache,
                    indices: Sequence[int] | NDArray[np.int64], batch_rows: int = 8,
                    scaffold_refine: ScaffoldRefine | None = None,
@@ -129,15 +133,17 @@ def run_sequential(planner: Planner, cache: PlanningCache,
             while True:
                 starting = []
                 for row in range(batch_rows):
-                    if (slots[row] is None or not len(slots[row])) and waiting:
+                    if not _has_left(slots[row]) and waiting:
                         slots[row] = waiting.pop()
                         starting.append(row)
-                rows = [r for r in range(batch_rows) if slots[r] is not None and len(slots[r])]
+                left = {r: slot for r, slot in enumerate(slots)
+                        if slot is not None and len(slot)}
+                rows = list(left)
                 if not rows:
                     break
-                where_in_indices = np.asarray([slots[r][0] for r in rows])  # into idx
+                where_in_indices = np.asarray([left[r][0] for r in rows])  # into idx
                 for r in rows:
-                    slots[r] = slots[r][1:]
+                    slots[r] = left[r][1:]
                 batch, targets = cache.batch(idx[where_in_indices], cfg.max_agents,
                                              cfg.max_polylines,
                                              reset=[r in starting for r in rows])

@@ -24,6 +24,7 @@ import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -137,7 +138,10 @@ def selective_scan(
     y = y.to(u.dtype)
     if last_only:
         y = y.squeeze(-1)  # (B, E)
-    return (y, state) if return_final_state else y
+    if not return_final_state:
+        return y
+    assert state is not None
+    return y, state
 
 
 #: Largest (B, T, N, E) decay block the closed-form last output forms at once (32 MiB in
@@ -171,6 +175,7 @@ def _sequential_scan(
             state = torch.addcmul(drive, decay, state)
         if not last_only:
             outputs.append(state @ C[:, :, step, None])  # (B, E, N) @ (B, N, 1) -> (B, E, 1)
+    assert state is not None  # L >= 1 steps ran
     y = state @ C[:, :, -1, None] if last_only else torch.cat(outputs, dim=-1)
     return y, state
 
@@ -357,8 +362,8 @@ class MambaBlock(nn.Module):
         self.A_log = nn.Parameter(torch.log(a_init))  # (E, N)
         self.D = nn.Parameter(torch.ones(self.d_inner))  # (E,)
         # Upstream's marker for optimiser grouping (decay-free parameters); harmless otherwise.
-        self.A_log._no_weight_decay = True
-        self.D._no_weight_decay = True
+        self.A_log._no_weight_decay = True  # type: ignore[attr-defined]
+        self.D._no_weight_decay = True  # type: ignore[attr-defined]
         self.out_proj = nn.Linear(self.d_inner, d_model, bias=bias)
 
     def initial_state(self, batch_size: int, dtype: torch.dtype = torch.float32) -> MambaState:
@@ -448,10 +453,11 @@ class MambaBlock(nn.Module):
 
         if last_only:
             # in_proj's two halves: the conv input for every token, the gate z for the last.
-            weight, bias = self.in_proj.weight.chunk(2), self.in_proj.bias
-            bias = (None, None) if bias is None else bias.chunk(2)
-            x_in = F.linear(x, weight[0], bias[0])  # (B, L, E)
-            z = F.linear(x[:, -1], weight[1], bias[1])  # (B, E)
+            weight = self.in_proj.weight.chunk(2)
+            biases: tuple[Tensor | None, ...] = ((None, None) if self.in_proj.bias is None
+                                                 else self.in_proj.bias.chunk(2))
+            x_in = F.linear(x, weight[0], biases[0])  # (B, L, E)
+            z = F.linear(x[:, -1], weight[1], biases[1])  # (B, E)
         else:
             x_in, z = self.in_proj(x).chunk(2, dim=-1)  # (B, L, E) each
             z = z.transpose(1, 2)  # (B, E, L)
@@ -462,7 +468,7 @@ class MambaBlock(nn.Module):
         # The scan's (B, E, L) / (B, N, L) layout as transposed views, no copies.
         u, dt, b, c = u.transpose(1, 2), dt.transpose(1, 2), b.transpose(1, 2), c.transpose(1, 2)
         A = -torch.exp(self.A_log.to(state_dtype))  # (E, N)
-        scan_args = {
+        scan_args: dict[str, Any] = {
             "D": self.D.to(state_dtype),
             "z": z,
             "delta_bias": self.dt_proj.bias.to(state_dtype),
@@ -475,13 +481,15 @@ class MambaBlock(nn.Module):
             y = fused(u.contiguous(), dt.contiguous(), A, b.contiguous(), c.contiguous(),
                       **scan_args)
         else:
-            y = selective_scan(
+            scanned = selective_scan(
                 u, dt, A, b, c,
                 initial_state=None if initial_state is None else initial_state.ssm_state,
                 return_final_state=return_state, last_only=last_only, **scan_args,
             )
-            if return_state:
-                y, final_ssm = y
+            if isinstance(scanned, tuple):
+                y, final_ssm = scanned
+            else:
+                y = scanned
         out = self.out_proj(y if last_only else y.transpose(1, 2))  # (B, D) or (B, L, D)
         if not return_state:
             return out
@@ -489,6 +497,7 @@ class MambaBlock(nn.Module):
                     else context)
         history = torch.cat([previous, x_in.transpose(1, 2)], dim=-1)  # (B, E, W + L)
         conv_state = history[..., -self.d_conv:].to(state_dtype)  # (B, E, W)
+        assert final_ssm is not None  # the fused path is not taken when the state is asked for
         return out, MambaState(conv_state=conv_state, ssm_state=final_ssm)
 
     def _fused_scan(

@@ -33,7 +33,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -47,6 +47,9 @@ from stabledrive.geometry import invert_se3, rotate_yaw, transform_points
 from stabledrive.navsim.tracking import (NUSCENES_REAR_AXLE_TO_LIDAR_M, rear_axle_poses,
                                   reference_from_rear_axle)
 from stabledrive.types import SceneBatch
+
+if TYPE_CHECKING:
+    from stabledrive.models.planner import Planner
 
 Array = NDArray[np.float64]
 
@@ -289,7 +292,7 @@ def scene_batch_from_frames(frames: Sequence[NavsimFrame], index: int,
         map_kind[: len(near)] = np.asarray(kinds)[near]
         map_mask[: len(near)] = True
 
-    def padded(values: Array, shape: tuple[int, ...]) -> Array:
+    def padded(values: NDArray[Any], shape: tuple[int, ...]) -> NDArray[Any]:
         out = np.zeros((max_agents,) + shape, values.dtype)
         out[: len(order)] = values[order]
         return out
@@ -328,7 +331,7 @@ def scene_batch_from_frames(frames: Sequence[NavsimFrame], index: int,
     return batch
 
 
-def plan_from_frames(planner: torch.nn.Module, frames: Sequence[NavsimFrame],
+def plan_from_frames(planner: Planner, frames: Sequence[NavsimFrame],
                      map_polylines: Sequence[Array], map_kinds: Sequence[int],
                      data_cfg: DataConfig, scene_token: str,
                      rear_axle_to_lidar_m: float = NUSCENES_REAR_AXLE_TO_LIDAR_M,
@@ -360,6 +363,7 @@ def plan_from_frames(planner: torch.nn.Module, frames: Sequence[NavsimFrame],
             command[0, frame.command] = 1.0
             output, memory = planner(batch, memory, command)
             selected = output.selected
+    assert selected is not None
     return selected[0].double().cpu().numpy()
 
 
@@ -442,7 +446,7 @@ def _agent_class() -> type:
             self._rear_axle_to_lidar_m = rear_axle_to_lidar_m
             self._map_radius_m = map_radius_m
             self._device = device
-            self._planner = None
+            self._planner: Planner | None = None
             self._data_cfg: DataConfig | None = None
 
         def name(self) -> str:
@@ -468,11 +472,12 @@ def _agent_class() -> type:
                                  " its planner reads agent boxes and lanes (oracle perception)")
             if self._planner is None:
                 self.initialize()
-            data_cfg = self._data_cfg
+            planner, data_cfg = self._planner, self._data_cfg
+            assert planner is not None and data_cfg is not None
             radius = self._map_radius_m or data_cfg.map_radius_m + data_cfg.map_chunk_length_m
             frames = frames_from_navsim(agent_input, scene)
             lines, kinds = lane_polylines_from_navsim(scene, radius)
-            plan = plan_from_frames(self._planner, frames, lines, kinds, data_cfg,
+            plan = plan_from_frames(planner, frames, lines, kinds, data_cfg,
                                     str(scene.scene_metadata.scene_token),
                                     self._rear_axle_to_lidar_m, self._device)
             poses = lidar_plan_to_navsim(plan, self._rear_axle_to_lidar_m)

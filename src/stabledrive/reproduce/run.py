@@ -16,6 +16,7 @@ interrupted job continues where it stopped (training itself resumes from its las
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from pathlib import Path
@@ -28,7 +29,8 @@ from stabledrive.checkpoint import load_checkpoint, merge_checkpoints, retire, s
 from stabledrive.config import StableDriveConfig, with_overrides
 from stabledrive.evaluation.cost import InferenceCost, checkpoint_cost_isolated
 from stabledrive.data.cache import PlanningCache, build_cache
-from stabledrive.evaluation.evaluate import (evaluate, evaluated_indices, file_sha256, reference_plans)
+from stabledrive.evaluation.evaluate import (evaluate, evaluated_indices, file_sha256,
+                                             reference_plans)
 from stabledrive.evaluation.inference import run_checkpoint
 from stabledrive.models.runner import RunResult
 from stabledrive.evaluation.reports import atomic_write_text, write_eval_report
@@ -180,13 +182,13 @@ class Reproduction:
         frames = cache.split_indices(fold.eval)
         summaries, lt_summaries, results = {}, {}, {}
         for name in REFERENCES:
-            def plans_of(idx: np.ndarray, name: str = name) -> np.ndarray:
+            def reference_of(idx: np.ndarray, name: str = name) -> np.ndarray:
                 return reference_plans(cache, idx, name)
-            summaries[name] = self.evaluate_plans(cache, fold, name, frames, plans_of,
+            summaries[name] = self.evaluate_plans(cache, fold, name, frames, reference_of,
                                                   {"planner": name})
             if subset is not None:
                 lt_summaries[name] = self.evaluate_plans(
-                    cache, fold, name, np.asarray(subset.frame_indices), plans_of,
+                    cache, fold, name, np.asarray(subset.frame_indices), reference_of,
                     {"planner": name}, subset)
         already: dict[tuple[Path, bool], RunResult] = {}  # the midpoint is also alpha 0.5
         for name, (checkpoint, scaffold_on) in variants.items():
@@ -196,7 +198,8 @@ class Reproduction:
             result = results[name] = already[key]
             position = {int(i): k for k, i in enumerate(result.indices)}
 
-            def plans_of(idx: np.ndarray, result: RunResult = result) -> np.ndarray:
+            def plans_of(idx: np.ndarray, result: RunResult = result,
+                         position: dict[int, int] = position) -> np.ndarray:
                 return result.plans[[position[int(i)] for i in idx]]
             meta = {"checkpoint": str(checkpoint), "checkpoint_sha256": file_sha256(checkpoint),
                     "scaffold_at_inference": scaffold_on}
@@ -218,10 +221,11 @@ class Reproduction:
         costs = []
         for name in COST_VARIANTS:
             checkpoint, scaffold_on = variants[name]
-            costs.append(self._timed(f"cost/{name}", lambda checkpoint=checkpoint,
-                                     scaffold_on=scaffold_on, name=name: checkpoint_cost_isolated(
-                LABELS[name], cache.root, checkpoint, fold.eval, scaffold_on,
-                repeats=self.cfg.reproduce.cost_repeats, threads=self.cfg.train.num_threads)))
+            measure = functools.partial(
+                checkpoint_cost_isolated, LABELS[name], cache.root, checkpoint, fold.eval,
+                scaffold_on, repeats=self.cfg.reproduce.cost_repeats,
+                threads=self.cfg.train.num_threads)
+            costs.append(self._timed(f"cost/{name}", measure))
         out.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out, json.dumps([c.to_dict() for c in costs], indent=2))
         return costs

@@ -132,11 +132,12 @@ def average_gradients(parameters: list[nn.Parameter], context: DistributedContex
     if missing:
         raise ValueError(f"average_gradients: {len(missing)} parameters have no gradient "
                          "tensor; zero gradients with set_to_none=False")
-    flat = torch.cat([g.reshape(-1) for g in grads])
+    present = [g for g in grads if g is not None]  # all of them, checked above
+    flat = torch.cat([g.reshape(-1) for g in present])
     dist.all_reduce(flat, op=dist.ReduceOp.SUM)
     flat /= context.world_size
     offset = 0
-    for g in grads:
+    for g in present:
         g.copy_(flat[offset:offset + g.numel()].view_as(g))
         offset += g.numel()
 

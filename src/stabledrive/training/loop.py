@@ -192,7 +192,7 @@ def lr_factor(step: int, total_steps: int, cfg: OptimConfig) -> float:
     return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
-def build_optimizer(modules: list[nn.Module], cfg: OptimConfig) -> torch.optim.AdamW:
+def build_optimizer(modules: Sequence[nn.Module], cfg: OptimConfig) -> torch.optim.AdamW:
     """AdamW; weight decay only on matrices (not on biases, norms, scales or SSM A_log / D)."""
     decay, no_decay = [], []
     for module in modules:
@@ -205,7 +205,8 @@ def build_optimizer(modules: list[nn.Module], cfg: OptimConfig) -> torch.optim.A
                 decay.append(parameter)
     return torch.optim.AdamW(
         [{"params": decay, "weight_decay": cfg.weight_decay},
-         {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=tuple(cfg.betas))
+         {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr,
+        betas=(float(cfg.betas[0]), float(cfg.betas[1])))
 
 
 def build_scheduler(optimizer: torch.optim.Optimizer, total_steps: int,
@@ -402,6 +403,7 @@ def _build_run(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
     planner = Planner(cfg.model, anchors)
     scaffold = MotionStageScaffold(cfg.scaffold, T) if stage == Stage.MSTS else None
     if init_checkpoint is not None:
+        assert init is not None
         record = load_initial_weights(planner, init_checkpoint, cfg.model, str(init))
         if scaffold is not None and init_checkpoint.get("scaffold"):
             scaffold.load_state_dict(init_checkpoint["scaffold"], strict=True)

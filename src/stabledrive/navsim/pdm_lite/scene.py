@@ -20,8 +20,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from stabledrive.geometry import box_corners, wrap_angle
-from stabledrive.navsim.tracking import (EgoStates, TrackingConfig, rear_axle_poses, states_from_poses,
-                                  track_states)
+from stabledrive.navsim.tracking import (EgoStates, TrackingConfig, rear_axle_poses,
+                                         states_from_poses, track_states)
 
 Array = NDArray[np.float64]
 
@@ -107,13 +107,14 @@ def agents_at_steps(xy: Array, yaw: Array, size: Array, future_xy: Array,
         candidate = np.where(flip, wrap_angle(direction[:, k] + np.pi), direction[:, k])
         held = np.where(moving, candidate, held)
         heading[:, k] = held
-    k = np.clip(np.searchsorted(knot_times, times, side="right") - 1, 0, T - 1)  # (S,)
-    fraction = (times - knot_times[k]) / (knot_times[k + 1] - knot_times[k])
-    positions = knots[:, k] + fraction[None, :, None] * segment[:, k]
+    seg = np.clip(np.searchsorted(knot_times, times, side="right") - 1, 0, T - 1)  # (S,)
+    fraction = (times - knot_times[seg]) / (knot_times[seg + 1] - knot_times[seg])
+    positions = knots[:, seg] + fraction[None, :, None] * segment[:, seg]
     at_start = np.isclose(fraction, 0.0)[None]
     at_end = np.isclose(fraction, 1.0)[None]
-    valid = segment_valid[:, k] | (at_start & knot_valid[:, k]) | (at_end & knot_valid[:, k + 1])
-    return LiteAgents(positions, heading[:, k], segment_speed[:, k], valid,
+    valid = (segment_valid[:, seg] | (at_start & knot_valid[:, seg])
+             | (at_end & knot_valid[:, seg + 1]))
+    return LiteAgents(positions, heading[:, seg], segment_speed[:, seg], valid,
                       size[:, 0].copy(), size[:, 1].copy(), np.asarray(is_agent, bool))
 
 
