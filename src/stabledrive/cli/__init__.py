@@ -3,13 +3,19 @@
 Each subcommand group lives in its own module of this package and exposes
 ``register(subparsers)``; the parser sets ``func`` to the handler. Handlers return an exit code.
 Errors that are the user's (bad input, missing files) print one line and exit with 2.
+Warnings go through ``logging`` (module loggers under ``stabledrive``; Python ``warnings`` are
+captured too), printed to stderr as ``stabledrive: WARNING: ...``.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
+from typing import Any
+
+from stabledrive import __version__
 
 #: Subcommand modules, in the order ``--help`` lists them.
 COMMAND_MODULES = ("data", "eval", "train", "ckpt", "reproduce", "cost")
@@ -22,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "(SMM, MSTS, train-retire, fixed midpoint), the MomAD 6 s evaluation "
                     "protocol, LT-nuScenes curation and inference cost.",
     )
+    parser.add_argument("--version", action="version", version=f"stabledrive {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         try:
@@ -34,7 +41,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _StderrHandler(logging.StreamHandler):
+    """A handler on whatever ``sys.stderr`` is when a record is emitted (tests swap it)."""
+
+    @property  # type: ignore[override]
+    def stream(self) -> Any:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: Any) -> None:
+        pass
+
+
+def configure_logging() -> None:
+    """Warnings (ours and Python's) as one line each on stderr; once per process."""
+    handler = _StderrHandler()
+    handler.setFormatter(logging.Formatter("stabledrive: %(levelname)s: %(message)s"))
+    for name in ("stabledrive", "py.warnings"):
+        logger = logging.getLogger(name)
+        if not logger.handlers:
+            logger.addHandler(handler)
+            logger.setLevel(logging.INFO)
+            logger.propagate = False
+    logging.captureWarnings(True)
+
+
 def main(argv: list[str] | None = None) -> int:
+    configure_logging()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
