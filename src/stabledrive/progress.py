@@ -23,6 +23,6 @@ def progress_bar(requested: bool = True, **tqdm_kwargs: Any) -> Any:
     A disabled bar still accepts ``update``/``set_postfix``/``close`` and iterates, so callers
     need no branches.
     """
-    from tqdm import tqdm  # type: ignore[import-untyped]
+    from tqdm import tqdm
 
     return tqdm(disable=not progress_enabled(requested), **tqdm_kwargs)

@@ -46,6 +46,7 @@ from stabledrive.config import DataConfig, from_dict, to_dict
 from stabledrive.data.maps import LanesJsonMapSource, MapSource, NoMap
 from stabledrive.data.nuscenes import (REQUIRED_TABLES, DataError, build_planning_arrays,
                                        default_splits, load_nuscenes)
+from stabledrive.progress import progress_bar, progress_enabled
 from stabledrive.types import SceneBatch, Targets
 
 BUILDER_VERSION = "stabledrive-planning-cache/1"
@@ -96,11 +97,10 @@ def build_cache(dataroot: str | Path, version: str, out: str | Path,
         maps_dir = Path(dataroot) / "maps"
         map_source = LanesJsonMapSource(maps_dir) if maps_dir.is_dir() else NoMap()
     progress = None
-    if show_progress:
-        from tqdm import tqdm
+    if progress_enabled(show_progress):
 
         def progress(items):  # noqa: ANN001, ANN202 - a thin tqdm wrapper
-            return tqdm(items, desc="data build (scenes)", unit="scene")
+            return progress_bar(iterable=items, desc="data build (scenes)", unit="scene")
     start = time.perf_counter()
     arrays = build_planning_arrays(nusc, scenes, map_source, cfg, progress)
     seconds = time.perf_counter() - start

@@ -23,6 +23,7 @@ from torch import Tensor
 
 from stabledrive.data.cache import PlanningCache
 from stabledrive.models.planner import Planner
+from stabledrive.progress import progress_bar, progress_enabled
 from stabledrive.types import MemoryState, PlanOutput, SceneBatch
 
 #: (output, batch) -> refined increments (B, C, K, T, 2) [m]; e.g. the MSTS scaffold (T1-on).
@@ -173,9 +174,7 @@ def run_sequential(planner: Planner, cache: PlanningCache,
 
 
 def _progress_bar(total: int, enabled: bool) -> Any:
-    """A tqdm bar over samples, or None."""
-    if not enabled:
+    """A tqdm bar over samples (only on a terminal), or None."""
+    if not progress_enabled(enabled):
         return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc="planner cycles", unit="sample")
+    return progress_bar(total=total, desc="planner cycles", unit="sample")

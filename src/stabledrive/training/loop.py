@@ -56,7 +56,6 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 import torch
 from torch import Tensor, nn
-from tqdm import tqdm
 
 from stabledrive.checkpoint import (CheckpointError, Stage, capture_rng_state, file_sha256,
                                     load_checkpoint, restore_rng_state, save_checkpoint)
@@ -66,6 +65,7 @@ from stabledrive.data.cache import PlanningCache
 from stabledrive.data.sampler import SceneSequentialSampler, scene_segments
 from stabledrive.models.anchors import training_anchors
 from stabledrive.models.planner import Planner
+from stabledrive.progress import progress_bar
 from stabledrive.training.distributed import (DistributedContext, all_reduce_mean,
                                               average_gradients, broadcast_parameters,
                                               gather_objects)
@@ -634,8 +634,8 @@ def _loop(run: _Run, cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
     first = last = None
     elapsed, seen = 0.0, 0
     batches = _batches(run, cache, cfg, context.device)
-    progress = tqdm(total=total, initial=start, desc=f"train {stage.value}", unit="step",
-                    disable=not (context.is_main and show_progress), dynamic_ncols=True)
+    progress = progress_bar(context.is_main and show_progress, total=total, initial=start,
+                            desc=f"train {stage.value}", unit="step", dynamic_ncols=True)
     with progress:
         for step in range(start + 1, total + 1):
             began = time.perf_counter()
