@@ -73,7 +73,7 @@ def test_predictions_file_equals_reference_planner(mini_cache, mini_cache_dir, t
 
 @pytest.mark.parametrize("problem, message", [
     ("nan", "1 plan\\(s\\) with NaN/inf"),
-    ("shape", "plans must have shape"),
+    ("shape", "plans have 6 steps, the 6 s protocol needs 12"),
     ("duplicate", "1 duplicate sample token"),
     ("unknown", "2 sample token\\(s\\) not in cache"),
     ("missing", "3 evaluated sample\\(s\\) have no plan"),

@@ -225,7 +225,7 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """The MomAD 6 s evaluation protocol (SPEC §5)."""
+    """The MomAD 6 s evaluation protocol (SPEC §5); ``horizon_steps`` 6 = SparseDrive's 3 s."""
 
     horizon_steps: int = 12
     ego_length_m: float = 4.084
@@ -316,7 +316,12 @@ class StableDriveConfig:
     def __post_init__(self) -> None:
         if self.model.horizon_steps != self.data.horizon_steps:
             raise ValueError(f"model.horizon_steps ({self.model.horizon_steps}) must equal "
-                             f"data.horizon_steps ({self.data.horizon_steps})")
+                             f"data.horizon_steps ({self.data.horizon_steps}); override only "
+                             f"data.horizon_steps and the model follows")
+        if self.eval.horizon_steps > self.data.horizon_steps:
+            raise ValueError(f"eval.horizon_steps ({self.eval.horizon_steps}) must be <= "
+                             f"data.horizon_steps ({self.data.horizon_steps}); override only "
+                             f"data.horizon_steps and the evaluation follows")
         if self.model.history_steps > self.data.history_steps:
             raise ValueError(f"model.history_steps ({self.model.history_steps}) must be <= "
                              f"data.history_steps ({self.data.history_steps})")
@@ -434,8 +439,11 @@ def with_overrides(cfg: StableDriveConfig, overrides: list[str]) -> StableDriveC
     """Apply ``section.field=value`` overrides (values parsed as JSON, else as strings).
 
     Example: ``["model.d_model=128", "train.steps=50", "model.memory=momentum"]``.
+    ``data.horizon_steps`` carries ``model.horizon_steps`` and ``eval.horizon_steps`` with it
+    unless they are overridden too (``data.horizon_steps=6`` gives a 3 s planner and protocol).
     """
     values = cfg.to_dict()
+    keys = [item.partition("=")[0].strip() for item in overrides]
     for item in overrides:
         key, sep, raw = item.partition("=")
         if not sep:
@@ -455,6 +463,10 @@ def with_overrides(cfg: StableDriveConfig, overrides: list[str]) -> StableDriveC
                     node[part] = raw
             else:
                 node = node[part]
+    if "data.horizon_steps" in keys:
+        for follower in ("model", "eval"):
+            if f"{follower}.horizon_steps" not in keys:
+                values[follower]["horizon_steps"] = values["data"]["horizon_steps"]
     return StableDriveConfig.from_dict(values)
 
 

@@ -1,5 +1,6 @@
-"""``stabledrive eval``: the MomAD 6 s protocol on a split, for predictions, references or
-checkpoints; ``stabledrive eval compare DIR ...``: several runs side by side."""
+"""``stabledrive eval``: the MomAD protocol (6 s, or SparseDrive's 3 s) on a split, for
+predictions (ours or SparseDrive/MomAD result pickles), references or checkpoints;
+``stabledrive eval compare DIR ...``: several runs side by side."""
 
 from __future__ import annotations
 
@@ -11,41 +12,61 @@ import numpy as np
 from stabledrive.config import EvalConfig
 from stabledrive.data.cache import PlanningCache
 from stabledrive.evaluation.evaluate import (REFERENCE_PLANNERS, evaluate, evaluated_indices,
-                                    file_sha256, load_predictions, reference_plans)
+                                             file_sha256, load_predictions, reference_plans,
+                                             select_plans)
 from stabledrive.evaluation.reports import write_comparison, write_eval_report
+from stabledrive.evaluation.upstream import UPSTREAM_FORMATS
 
 DESCRIPTION = """\
-Evaluate the selected plans of a split with the MomAD 6 s protocol: L2, collision rate and TPC
-(MomAD-compatible and aligned) at 1-6 s, in both reporting styles (StableDrive paper: value at
-each horizon; MomAD: cumulative mean). Samples without a complete 12-step future are skipped.
+Evaluate the selected plans of a split with the MomAD protocol: L2, collision rate and TPC
+(MomAD-compatible and aligned) at each whole second, in both reporting styles (StableDrive
+paper: value at each horizon; MomAD/SparseDrive: cumulative mean). The horizon is 6 s (12
+steps) by default, or --horizon-s 3 for SparseDrive's 3 s table: the samples evaluated are those
+with a complete GT future over the horizon, and plans are cut to it.
 
 Plans come from exactly one of:
-  --predictions P.npz   your planner: sample_tokens (N,) strings, plans (N, 12, 2) floats, the
-                        selected plan positions in each sample's current LIDAR_TOP frame
-                        (x right, y forward, metres)
+  --predictions P.npz   your planner: sample_tokens (N,) strings, plans (N, T, 2) floats
+                        (T >= the horizon's steps), the selected plan positions in each
+                        sample's current LIDAR_TOP frame (x right, y forward, metres)
+  --predictions R.pkl --format sparsedrive|momad --infos INFOS.pkl
+                        the results pickle of SparseDrive's / MomAD's tools/test.py (--out, or
+                        work_dir/results.pkl), named by the infos pickle it was run on
   --planner NAME        a reference planner: gt, constant-velocity, stationary
   --checkpoint CKPT     a stabledrive checkpoint, run sequentially (memory carried within
                         scenes, reset across them)
 
 Writes DIR/metrics.json, metrics.md, per_sample.csv and curves.png.
+`stabledrive eval compare --help`: one table and one plot of several runs.
+"""
 
-  stabledrive eval compare DIR1 DIR2 ... --out DIR   one table and one plot of several runs
+COMPARE_DESCRIPTION = """\
+Put finished evaluation runs (directories with a metrics.json) side by side: one Markdown table
+in both reporting styles, comparison.json and a per-step plot, written into --out.
 """
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("eval", help="evaluate plans with the 6 s protocol",
+    parser = subparsers.add_parser("eval", help="evaluate plans with the MomAD protocol",
                                    description=DESCRIPTION,
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("compare", nargs="*", metavar="compare DIR",
-                        help="`compare` followed by evaluation run directories")
     parser.add_argument("--cache", type=Path, help="planning cache (stabledrive data build)")
     parser.add_argument("--split", default="mini_val", help="split to evaluate (default "
                         "mini_val; 'all' for every sample)")
     source = parser.add_mutually_exclusive_group()
-    source.add_argument("--predictions", type=Path, help="predictions .npz")
+    source.add_argument("--predictions", type=Path,
+                        help="predictions .npz, or an upstream results .pkl with --format")
     source.add_argument("--planner", choices=REFERENCE_PLANNERS, help="reference planner")
     source.add_argument("--checkpoint", type=Path, help="stabledrive checkpoint")
+    parser.add_argument("--format", default="npz", choices=("npz",) + UPSTREAM_FORMATS,
+                        help="what --predictions is: npz (default) or the results pickle of "
+                             "SparseDrive / MomAD (needs --infos)")
+    parser.add_argument("--infos", type=Path, default=None, metavar="INFOS.pkl",
+                        help="with --format sparsedrive|momad: the infos pickle the test ran on "
+                             "(its ann_file, e.g. nuscenes_infos_val.pkl or _val_6s.pkl); "
+                             "results are in its samples' timestamp order")
+    parser.add_argument("--horizon-s", type=float, default=None, metavar="SECONDS",
+                        help="evaluate over this many seconds (whole seconds, 3 .. the cache's "
+                             "horizon; default: the cache's, 6 s). 3 = SparseDrive's protocol")
     parser.add_argument("--scaffold-on", action="store_true",
                         help="with --checkpoint: keep the MSTS scaffold at inference (T1-on)")
     parser.add_argument("--subset", type=Path, default=None,
@@ -59,24 +80,77 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--track", action="store_true",
                         help="pdms-lite: follow the plan with a kinematic bicycle model first")
     parser.add_argument("--name", default=None, help="run name in reports")
-    parser.add_argument("--out", type=Path, required=True, help="output directory")
+    parser.add_argument("--out", type=Path, default=None, help="output directory (required)")
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no progress bars (they are off anyway when stderr is not a "
+                             "terminal)")
     parser.set_defaults(func=run_eval)
+
+    sub = parser.add_subparsers(dest="eval_command", metavar="{compare}")
+    compare = sub.add_parser("compare", help="several evaluation runs side by side",
+                             description=COMPARE_DESCRIPTION)
+    compare.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR",
+                         help="evaluation run directories (each with a metrics.json)")
+    compare.add_argument("--names", nargs="+", default=None, metavar="NAME",
+                         help="row labels, one per run (default: each run's name)")
+    compare.add_argument("--out", type=Path, required=True, help="output directory")
+    compare.set_defaults(func=run_compare)
+
+
+def run_compare(args: argparse.Namespace) -> int:
+    if args.names is not None and len(args.names) != len(args.runs):
+        raise ValueError(f"--names gives {len(args.names)} labels for {len(args.runs)} runs")
+    print(write_comparison(args.runs, args.out, args.names))
+    print(f"eval compare: wrote {args.out}/comparison.md, comparison.json, comparison.png")
+    return 0
+
+
+def horizon_steps_of(args: argparse.Namespace, cache: PlanningCache) -> int:
+    """The evaluated horizon in steps: --horizon-s, or the cache's."""
+    step_s = cache.data_config.step_s
+    available = cache.data_config.horizon_steps
+    if args.horizon_s is None:
+        return available
+    steps = args.horizon_s / step_s
+    if args.horizon_s != int(args.horizon_s) or not 3 <= args.horizon_s <= available * step_s:
+        raise ValueError(f"--horizon-s must be whole seconds from 3 to the cache's "
+                         f"{available * step_s:g} s, got {args.horizon_s:g}")
+    return int(round(steps))
+
+
+def _upstream_plans(args: argparse.Namespace, cache: PlanningCache, indices: np.ndarray,
+                    horizon_steps: int, meta: dict[str, object]) -> np.ndarray:
+    from stabledrive.evaluation.upstream import check_against_cache, load_upstream_plans
+
+    if args.infos is None:
+        raise ValueError(f"--format {args.format} needs --infos INFOS.pkl (the infos pickle "
+                         f"the results were computed on)")
+    upstream = load_upstream_plans(args.predictions, args.infos, args.format)
+    check_against_cache(upstream, cache)
+    meta.update({"predictions_format": args.format, "infos": str(args.infos),
+                 "infos_sha256": file_sha256(args.infos),
+                 "upstream_plan_steps": int(upstream.plans.shape[1])})
+    return select_plans(upstream.sample_tokens, upstream.plans, cache, indices,
+                        str(args.predictions), horizon_steps)
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    if args.compare:
-        if args.compare[0] != "compare" or len(args.compare) < 2:
-            raise ValueError("usage: stabledrive eval compare DIR1 [DIR2 ...] --out DIR")
-        print(write_comparison([Path(d) for d in args.compare[1:]], args.out))
-        print(f"eval compare: wrote {args.out}/comparison.md, comparison.json, comparison.png")
-        return 0
     if args.cache is None:
         raise ValueError("--cache is required")
+    if args.out is None:
+        raise ValueError("--out is required")
     sources = [s for s in (args.predictions, args.planner, args.checkpoint) if s]
     if len(sources) != 1:
         raise ValueError("give exactly one of --predictions, --planner, --checkpoint")
+    if args.format != "npz" and not args.predictions:
+        raise ValueError(f"--format {args.format} describes --predictions; none was given")
+    if args.predictions and args.format == "npz" and args.predictions.suffix in (".pkl",
+                                                                                  ".pickle"):
+        raise ValueError(f"{args.predictions}: a pickle; name its producer with --format "
+                         f"{'|'.join(UPSTREAM_FORMATS)} and give --infos")
     cache = PlanningCache.open(args.cache)
-    cfg = EvalConfig()
+    horizon = horizon_steps_of(args, cache)
+    cfg = EvalConfig(horizon_steps=horizon)
     scored = None
     if args.subset:
         from stabledrive.data.lt import load_lt_manifest
@@ -84,12 +158,12 @@ def run_eval(args: argparse.Namespace) -> int:
         subset = load_lt_manifest(args.subset, cache)
         frames = np.asarray(subset.frame_indices, dtype=np.int64)
         targets = set(np.asarray(subset.target_indices, dtype=np.int64).tolist())
-        indices = evaluated_indices(cache, frames)
+        indices = evaluated_indices(cache, frames, horizon)
         scored = np.asarray([i in targets for i in indices.tolist()])
         run_frames = frames
     else:
         run_frames = cache.split_indices(args.split)
-        indices = evaluated_indices(cache, run_frames)
+        indices = evaluated_indices(cache, run_frames, horizon)
     meta: dict[str, object] = {"cache": str(cache.root), "split": args.split,
                                "subset": str(args.subset) if args.subset else None}
     if args.planner:
@@ -97,7 +171,10 @@ def run_eval(args: argparse.Namespace) -> int:
         name = args.name or args.planner
         meta["planner"] = args.planner
     elif args.predictions:
-        plans = load_predictions(args.predictions, cache, indices)
+        if args.format == "npz":
+            plans = load_predictions(args.predictions, cache, indices, horizon)
+        else:
+            plans = _upstream_plans(args, cache, indices, horizon, meta)
         name = args.name or args.predictions.stem
         meta["predictions"] = str(args.predictions)
         meta["predictions_sha256"] = file_sha256(args.predictions)
@@ -105,20 +182,23 @@ def run_eval(args: argparse.Namespace) -> int:
         from stabledrive.evaluation.inference import plans_from_checkpoint
 
         plans = plans_from_checkpoint(cache, run_frames, indices, args.checkpoint,
-                                      scaffold_on=args.scaffold_on)
+                                      scaffold_on=args.scaffold_on,
+                                      progress=not args.no_progress)
         name = args.name or args.checkpoint.parent.name
         meta["checkpoint"] = str(args.checkpoint)
         meta["checkpoint_sha256"] = file_sha256(args.checkpoint)
     if args.protocol in ("pdms-lite", "pdm-lite"):
+        if args.horizon_s is not None:
+            raise ValueError("--horizon-s applies to the momad-6s protocol, not pdms-lite")
         return _pdm_lite(args, cache, indices, plans, name, meta)
     per, summary = evaluate(cache, indices, plans, cfg, scored=scored,
                             tpc_needs_predecessor=args.subset is not None)
     write_eval_report(args.out, name, per, summary, meta)
     paper = summary["reporting"]["paper_per_horizon"]
-    print(f"eval {name}: {summary['num_samples']} samples | L2 avg {paper['l2_m']['avg']:.3f} m"
-          f" | Col avg {100 * paper['collision_rate']['avg']:.3f} % | TPC avg "
-          f"{paper['tpc_momad_m']['avg']:.3f} m (aligned {paper['tpc_aligned_m']['avg']:.3f} m)"
-          f" -> {args.out}")
+    print(f"eval {name} ({summary['horizon_s']:g} s): {summary['num_samples']} samples | L2 avg "
+          f"{paper['l2_m']['avg']:.3f} m | Col avg {100 * paper['collision_rate']['avg']:.3f} % "
+          f"| TPC avg {paper['tpc_momad_m']['avg']:.3f} m (aligned "
+          f"{paper['tpc_aligned_m']['avg']:.3f} m) -> {args.out}")
     return 0
 
 

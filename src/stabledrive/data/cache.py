@@ -156,7 +156,8 @@ class EvalArrays:
     Attributes:
         sample_tokens: (N,) str.
         scene_ids: (N,) int64.
-        gt_xy: (N, T, 2) GT future positions [m]; gt_mask (N, T) bool.
+        gt_xy: (N, T, 2) GT future positions [m]; gt_mask (N, T) bool; T = the evaluated
+            horizon (the cache's, or fewer steps when cut by ``eval_arrays``).
         box_offsets: (N*T + 1,) int64 rows of (sample i, step h) in ``boxes``.
         boxes: (M, 5) [x, y, length, width, yaw] future GT boxes in the current frame.
         box_num_lidar_pts: (M,) int64.
@@ -258,8 +259,21 @@ class PlanningCache:
         """Scene names of the given samples in first-appearance order."""
         return list(dict.fromkeys(self.arrays["scene_name"][indices].tolist()))
 
-    def complete_future(self, indices: NDArray[np.int64]) -> NDArray[np.bool_]:
-        return self.arrays["ego_future_mask"][indices].all(axis=1)
+    def complete_future(self, indices: NDArray[np.int64], steps: int | None = None
+                        ) -> NDArray[np.bool_]:
+        """Whether each sample's first ``steps`` GT future steps exist (default: the horizon)."""
+        steps = self._horizon(steps)
+        return self.arrays["ego_future_mask"][indices, :steps].all(axis=1)
+
+    def _horizon(self, steps: int | None) -> int:
+        T = self.data_config.horizon_steps
+        if steps is None:
+            return T
+        if not 1 <= steps <= T:
+            raise DataError(f"{self.root}: a {steps}-step horizon does not fit this cache's "
+                            f"{T} steps (data.horizon_steps); rebuild it with "
+                            f"`data build --set data.horizon_steps={steps}` or evaluate fewer")
+        return steps
 
     # -- batches -------------------------------------------------------------------------------
 
@@ -340,13 +354,16 @@ class PlanningCache:
 
     # -- evaluation ----------------------------------------------------------------------------
 
-    def eval_arrays(self, indices: NDArray[np.int64]) -> EvalArrays:
-        """The evaluation inputs of the given samples (in that order)."""
+    def eval_arrays(self, indices: NDArray[np.int64], horizon_steps: int | None = None
+                    ) -> EvalArrays:
+        """The evaluation inputs of the given samples (in that order), cut to the first
+        ``horizon_steps`` steps (default: the cache's horizon)."""
         a = self.arrays
         idx = np.asarray(indices, dtype=np.int64)
         T = self.data_config.horizon_steps
+        H = self._horizon(horizon_steps)
         box_off = self.offsets["fut_box_counts"]
-        slots = (idx[:, None] * T + np.arange(T)[None]).reshape(-1)  # (N*T,)
+        slots = (idx[:, None] * T + np.arange(H)[None]).reshape(-1)  # (N*H,)
         starts, stops = box_off[slots], box_off[slots + 1]
         counts = stops - starts
         rows = np.repeat(starts - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts) \
@@ -354,8 +371,8 @@ class PlanningCache:
         return EvalArrays(
             sample_tokens=a["sample_token"][idx],
             scene_ids=a["scene_id"][idx],
-            gt_xy=a["ego_future_xy"][idx],
-            gt_mask=a["ego_future_mask"][idx],
+            gt_xy=a["ego_future_xy"][idx, :H],
+            gt_mask=a["ego_future_mask"][idx, :H],
             box_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
             boxes=a["fut_boxes"][rows],
             box_num_lidar_pts=a["fut_box_num_lidar_pts"][rows],

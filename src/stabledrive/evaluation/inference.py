@@ -66,9 +66,10 @@ def run_checkpoint(cache: PlanningCache, run_indices: NDArray[np.int64],
 
 def plans_from_checkpoint(cache: PlanningCache, run_indices: NDArray[np.int64],
                           eval_indices: NDArray[np.int64], checkpoint: str | Path,
-                          scaffold_on: bool = False) -> NDArray[np.float64]:
+                          scaffold_on: bool = False, progress: bool = True
+                          ) -> NDArray[np.float64]:
     """Selected plans (N, T, 2) of ``eval_indices`` after running over all ``run_indices``."""
-    result = run_checkpoint(cache, run_indices, checkpoint, scaffold_on)
+    result = run_checkpoint(cache, run_indices, checkpoint, scaffold_on, progress=progress)
     position = {int(i): k for k, i in enumerate(result.indices)}
     missing = [int(i) for i in eval_indices if int(i) not in position]
     if missing:

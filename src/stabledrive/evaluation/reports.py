@@ -17,6 +17,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from stabledrive.evaluation.evaluate import PerSample
+from stabledrive.provenance import provenance
 
 METRIC_LABELS = {
     "l2_m": "L2 (m)",
@@ -44,8 +45,15 @@ def atomic_write_text(path: Path, text: str) -> None:
         raise
 
 
-def _scale(metric: str, value: float) -> float:
+def _scale(metric: str, value: float | None) -> float:
+    """Collision rates in %; an unavailable value (None, e.g. a MomAD avg without 3 s) as NaN."""
+    if value is None:
+        return float("nan")
     return 100.0 * value if metric == "collision_rate" else value
+
+
+def _cell(metric: str, value: float | None) -> str:
+    return "–" if value is None else f"{_scale(metric, value):.3f}"
 
 
 def metrics_table(runs: Sequence[tuple[str, dict[str, Any]]], style: str) -> str:
@@ -56,12 +64,11 @@ def metrics_table(runs: Sequence[tuple[str, dict[str, Any]]], style: str) -> str
     for metric, label in METRIC_LABELS.items():
         for name, summary in runs:
             values = summary["reporting"][style][metric]
-            cells = [f"{_scale(metric, values.get(h, float('nan'))):.3f}" if h in values else "–"
-                     for h in horizons]
+            cells = [_cell(metric, values.get(h)) for h in horizons]
             count_key = "num_tpc_aligned_samples" if metric == "tpc_aligned_m" else (
                 "num_tpc_samples" if metric == "tpc_momad_m" else "num_samples")
             lines.append(f"| {name} | {label} | " + " | ".join(cells) +
-                         f" | {_scale(metric, values['avg']):.3f} | {summary[count_key]} |")
+                         f" | {_cell(metric, values['avg'])} | {summary[count_key]} |")
     return "\n".join(lines)
 
 
@@ -74,7 +81,9 @@ def markdown_report(name: str, summary: dict[str, Any], meta: dict[str, Any]) ->
               f"excluded: {summary['num_gt_collision_steps_excluded']}", ""]
     for style, label in STYLE_LABELS.items():
         parts += [f"## {label}", "", metrics_table([(name, summary)], style), ""]
-    parts += ["Aligned TPC has 11 steps (5 whole seconds); collision rate in %.", ""]
+    aligned_steps = len(summary["per_step"]["tpc_aligned_m"])
+    parts += [f"Horizon {summary.get('horizon_s', 6.0):g} s; aligned TPC has {aligned_steps} "
+              f"steps ({aligned_steps // 2} whole seconds); collision rate in %.", ""]
     return "\n".join(parts)
 
 
@@ -87,7 +96,7 @@ def per_sample_csv(per: PerSample) -> str:
                     + [f"collision_{h + 1}" for h in range(T)]
                     + [f"gt_collision_{h + 1}" for h in range(T)]
                     + [f"tpc_momad_m_{h + 1}" for h in range(T)]
-                    + [f"tpc_aligned_m_{h + 1}" for h in range(T - 1)])
+                    + [f"tpc_aligned_m_{h + 1}" for h in range(per.tpc_aligned_m.shape[1])])
     for i in range(len(per.sample_tokens)):
         aligned = [f"{v:.6f}" if m else "" for v, m in zip(per.tpc_aligned_m[i],
                                                              per.tpc_aligned_mask[i])]
@@ -135,7 +144,7 @@ def write_eval_report(out_dir: Path, name: str, per: PerSample, summary: dict[st
     stale = out_dir / "metrics.json"
     if stale.exists():
         stale.unlink()  # the directory is incomplete until the new metrics.json lands
-    full = {"name": name, **meta, **summary}
+    full = {"name": name, **provenance(), **meta, **summary}
     atomic_write_text(out_dir / "per_sample.csv", per_sample_csv(per))
     atomic_write_text(out_dir / "metrics.md", markdown_report(name, summary, meta))
     plot_curves([(name, summary)], out_dir / "curves.png")

@@ -556,6 +556,12 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
         raise ValueError(f"stage {stage.value!r} needs model.memory="
                          f"{STAGE_MEMORY[stage].value!r}, the config has "
                          f"{cfg.model.memory.value!r} (use config_for_stage)")
+    if stage == Stage.MSTS and cfg.loss.far_first_step > cfg.model.horizon_steps:
+        # The far-horizon term (steps far_first_step..T) would be empty, i.e. silently off.
+        T = cfg.model.horizon_steps
+        raise ValueError(f"loss.far_first_step ({cfg.loss.far_first_step}) is past "
+                         f"model.horizon_steps ({T}): the MSTS far-horizon loss would cover no "
+                         f"step; set loss.far_first_step <= {T} (e.g. {2 * T // 3}, as 8 of 12)")
     out_dir = Path(out_dir)
     checkpoint_path = out_dir / CHECKPOINT_NAME
     resume = _read_resume(checkpoint_path, cfg, stage, split, context)
