@@ -43,6 +43,8 @@ from typing import IO, Any
 
 import torch
 
+from stabledrive.checkpoint import mmengine
+
 CHECKPOINT_FORMAT = "stabledrive-checkpoint/v1"
 # Wrappers that prefix parameter names: DistributedDataParallel ("module.") and torch.compile
 # ("_orig_mod."). Checkpoints store the bare module so any wrapper can load them.
@@ -92,6 +94,21 @@ class CheckpointError(ValueError):
 
 class UnsafeCheckpointError(CheckpointError):
     """A file holds pickled Python objects that only an unsafe (code-executing) load rebuilds."""
+
+
+class OptionalDependencyError(ValueError):
+    """An optional extra of stabledrive is needed and not installed."""
+
+
+SAFETENSORS_HINT = "pip install 'stabledrive[safetensors]'"
+
+
+def _require_safetensors(action: str) -> None:
+    try:
+        import safetensors  # noqa: F401 - optional dependency, imported lazily
+    except ImportError:
+        raise OptionalDependencyError(
+            f"{action} needs the optional 'safetensors' package: {SAFETENSORS_HINT}") from None
 
 
 class StateDictMismatchError(ValueError):
@@ -325,7 +342,8 @@ def _save_torch_atomically(path: Path, obj: Any) -> None:
 def _save_safetensors_atomically(
     path: Path, tensors: Mapping[str, torch.Tensor], metadata: dict[str, str]
 ) -> None:
-    from safetensors.torch import save as safetensors_bytes  # optional dependency, lazy
+    _require_safetensors(f"writing {path}")
+    from safetensors.torch import save as safetensors_bytes
 
     # safetensors refuses non-contiguous tensors (the merged tensors never share storage).
     contiguous = {name: tensor.contiguous() for name, tensor in tensors.items()}
@@ -387,9 +405,17 @@ def _torch_load_safely(path: Path, map_location: str | torch.device) -> Any:
     """torch.load with weights_only=True, turning its failures into errors that name the file."""
     _require_file(path)
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        with mmengine.allowlisted():  # numpy values and mmengine history buffers, built safely
+            return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as error:
         names = _unsafe_globals(path, error) if "Weights only load failed" in str(error) else []
+        if mmengine.needs_allowlist(names):
+            raise UnsafeCheckpointError(
+                f"refusing to load {path}: it holds numpy values or mmengine history buffers "
+                f"({', '.join(names[:_NAMES_SHOWN])}), which torch {torch.__version__} cannot "
+                "rebuild safely; torch >= 2.5 (torch.serialization.safe_globals) reads them"
+            ) from None
+        names = [name for name in names if name not in mmengine.SAFE_GLOBAL_NAMES]
         if not names:
             # The weights-only unpickler also fails on malformed opcodes: a damaged file.
             details = re.search(r"WeightsUnpickler error:\s*(\S[^\n]*)", str(error))
@@ -466,12 +492,9 @@ class _ModelFile:
 
 
 def _read_safetensors(path: Path) -> _ModelFile:
-    try:
-        from safetensors import safe_open  # optional dependency, imported lazily
-    except ImportError:
-        raise ImportError(
-            f"reading {path} needs the optional 'safetensors' package (pip install safetensors)"
-        ) from None
+    _require_safetensors(f"reading {path}")
+    from safetensors import safe_open
+
     try:
         with safe_open(str(path), framework="pt", device="cpu") as handle:
             metadata = dict(handle.metadata() or {})
@@ -503,7 +526,10 @@ def _read_model_file(path: PathLike) -> _ModelFile:
             problem = (f"{len(not_tensors)} entries are not name -> tensor: "
                        f"{_name_list(not_tensors)}" if not_tensors else "it is empty")
             raise CheckpointError(f"{path}: 'state_dict' must map names to tensors; {problem}")
-        return _ModelFile(CheckpointKind.MMENGINE, dict(state_dict), dict(obj))
+        # meta / message_hub: numpy values and history buffers as builtins (JSON-ready).
+        container = {key: value if key == "state_dict" else mmengine.to_plain(value)
+                     for key, value in obj.items()}
+        return _ModelFile(CheckpointKind.MMENGINE, dict(state_dict), container)
     if type(obj) in _MAPPING_TYPES:
         found = f"a dict with keys {_name_list([str(key) for key in obj])}"
     else:
@@ -530,7 +556,8 @@ def load_state_dict_any(path: PathLike) -> tuple[dict[str, torch.Tensor], Checkp
         FileNotFoundError: `path` does not exist.
         UnsafeCheckpointError: the file holds arbitrary pickled objects (refused, never run).
         CheckpointError: the file is corrupt, truncated or of no accepted layout.
-        ImportError: a .safetensors file and the safetensors package is not installed.
+        OptionalDependencyError: a .safetensors file and the safetensors package is not
+            installed (``pip install 'stabledrive[safetensors]'``).
     """
     model_file = _read_model_file(path)
     return model_file.state_dict, model_file.kind

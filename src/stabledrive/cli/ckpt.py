@@ -18,7 +18,7 @@ from stabledrive.models.planner import Planner
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    ckpt = subparsers.add_parser("ckpt", help="retire, merge or inspect checkpoints",
+    ckpt = subparsers.add_parser("ckpt", help="retire, merge, inspect or export checkpoints",
                                  description="Train-retire (drop the MSTS scaffold), fixed-"
                                              "midpoint merge and inspection of checkpoints.")
     sub = ckpt.add_subparsers(dest="ckpt_command", metavar="CKPT_COMMAND", required=True)
@@ -56,6 +56,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     inspect.add_argument("path", type=Path, metavar="CKPT")
     inspect.add_argument("--json", action="store_true", help="print JSON")
     inspect.set_defaults(func=run_inspect)
+
+    export = sub.add_parser(
+        "export", help="write the model weights as a plain {'state_dict': ...} file",
+        description="Read a stabledrive, plain PyTorch, mmengine (OpenMMLab 2.x) or "
+                    "safetensors file safely and write only its model weights (the planner's "
+                    "for a stabledrive checkpoint) as {'state_dict': name -> tensor}, which "
+                    "torch.load(weights_only=True) and mmengine's load_checkpoint read; OUT "
+                    "ending in .safetensors gets a safetensors file (pip install "
+                    "'stabledrive[safetensors]').")
+    export.add_argument("input", type=Path, metavar="IN")
+    export.add_argument("--out", type=Path, required=True)
+    export.add_argument("--force", action="store_true", help="replace an existing OUT")
+    export.set_defaults(func=run_export)
 
 
 def _check_output(out: Path, inputs: list[Path], force: bool) -> None:
@@ -113,6 +126,15 @@ def _describe(summary: dict[str, Any]) -> str:
             value = json.dumps(_shortened(value), sort_keys=True)
         lines.append(f"{key:>20}: {value}")
     return "\n".join(lines)
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from stabledrive.checkpoint.export import export_state_dict
+
+    _check_output(args.out, [args.input], args.force)
+    kind, count = export_state_dict(args.input, args.out)
+    print(f"ckpt export: {args.input} ({kind.value}) -> {args.out}: {count} tensors")
+    return 0
 
 
 def run_inspect(args: argparse.Namespace) -> int:
