@@ -18,7 +18,7 @@ from typing import Any
 from stabledrive import __version__
 
 #: Subcommand modules, in the order ``--help`` lists them.
-COMMAND_MODULES = ("data", "eval", "train", "ckpt", "reproduce", "cost")
+COMMAND_MODULES = ("data", "eval", "convert", "train", "ckpt", "reproduce", "cost")
 
 
 def build_parser() -> argparse.ArgumentParser:

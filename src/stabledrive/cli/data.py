@@ -38,6 +38,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     build.add_argument("--set", dest="overrides", action="append", default=[],
                        metavar="data.FIELD=VALUE", help="override a data setting (repeatable)")
     build.add_argument("--force", action="store_true", help="replace a cache with other settings")
+    build.add_argument("--no-progress", action="store_true",
+                       help="no progress bar (off anyway when stderr is not a terminal)")
     build.set_defaults(func=run_build)
 
     info = sub.add_parser("info", help="describe a planning cache",
@@ -63,7 +65,8 @@ def run_build(args: argparse.Namespace) -> int:
     cfg = resolve_config(args.preset, args.overrides).data
     dataroot = args.dataroot or dataroot_from_env()
     print(f"data build: dataroot {dataroot} ({args.version}) -> cache {args.out.resolve()}")
-    out = build_cache(dataroot, args.version, args.out, cfg, force=args.force)
+    out = build_cache(dataroot, args.version, args.out, cfg, force=args.force,
+                      show_progress=not args.no_progress)
     manifest = json.loads((out / "manifest.json").read_text())
     print(f"data build: {manifest['num_samples']} samples, {manifest['num_agents']} agents, "
           f"{manifest['num_future_boxes']} future boxes in {len(manifest['scenes'])} scenes "
