@@ -101,7 +101,8 @@ def cache_summary(cache: PlanningCache) -> dict[str, Any]:
     scenes = {name: describe(cache.scene_indices([name])) for name in cache.manifest["scenes"]}
     return {"cache": str(cache.root), "cache_key": cache.manifest["cache_key"],
             "version": cache.manifest["version"], "splits": splits, "scenes": scenes,
-            "scenes_with_map": cache.manifest["scenes_with_map"]}
+            "scenes_with_map": cache.manifest["scenes_with_map"],
+            "map_sources": cache.manifest.get("map_sources", {})}
 
 
 def run_info(args: argparse.Namespace) -> int:
@@ -122,6 +123,13 @@ def run_info(args: argparse.Namespace) -> int:
                 c["straight"], f"{row['agents_per_sample_mean']:.1f}", row["full_history"],
                 row["no_history"])))
     print(f"\nscenes with a map: {len(summary['scenes_with_map'])}/{len(summary['scenes'])}")
+    sources: dict[str, list[str]] = {}
+    for scene, source in summary["map_sources"].items():
+        sources.setdefault(source or "NO MAP", []).append(scene)
+    for source, scenes in sorted(sources.items()):
+        print(f"  {source}: {len(scenes)} scene(s)"
+              + (f" ({', '.join(scenes)}): no map polylines, pdm-lite map terms unavailable"
+                 if source == "NO MAP" else ""))
     return 0
 
 

@@ -207,14 +207,13 @@ def _pdm_lite(args: argparse.Namespace, cache: PlanningCache, indices: np.ndarra
     """The unofficial NAVSIM-style score structure on our data (never called PDMS)."""
     if args.subset:
         raise ValueError("--protocol pdms-lite does not support --subset")
-    from stabledrive.data.maps import LanesJsonMapSource
+    from stabledrive.data.map_expansion import map_source_for_cache
     from stabledrive.navsim.pdm_lite.score import PDMLiteConfig
     from stabledrive.navsim.evaluate import evaluate_pdm_lite, write_pdm_lite_report
 
-    maps_dir = Path(cache.manifest["dataroot"]) / "maps"
-    lane_source = LanesJsonMapSource(maps_dir) if maps_dir.is_dir() else None
-    per, summary = evaluate_pdm_lite(cache, indices, plans, lane_source,
-                                     PDMLiteConfig(track=args.track))
+    per, summary = evaluate_pdm_lite(cache, indices, plans, map_source_for_cache(cache),
+                                     PDMLiteConfig(track=args.track),
+                                     show_progress=not args.no_progress)
     meta["protocol"] = "pdm-lite (unofficial)"
     write_pdm_lite_report(args.out, name, per, summary, meta)
     v1, v2 = summary["v1_lite"]["score"], summary["v2_lite"]["score"]

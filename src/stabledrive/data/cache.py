@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import shutil
 import tempfile
@@ -43,7 +44,8 @@ import torch
 from numpy.typing import NDArray
 
 from stabledrive.config import DataConfig, from_dict, to_dict
-from stabledrive.data.maps import LanesJsonMapSource, MapSource, NoMap
+from stabledrive.data.map_expansion import default_map_source
+from stabledrive.data.maps import MapSource
 from stabledrive.data.nuscenes import (REQUIRED_TABLES, DataError, build_planning_arrays,
                                        default_splits, load_nuscenes)
 from stabledrive.progress import progress_bar, progress_enabled
@@ -51,6 +53,7 @@ from stabledrive.types import SceneBatch, Targets
 
 BUILDER_VERSION = "stabledrive-planning-cache/1"
 MANIFEST = "manifest.json"
+logger = logging.getLogger(__name__)
 SAMPLES = "samples.npz"
 
 #: Per-sample arrays whose ragged rows are counted by the named counts array.
@@ -64,10 +67,12 @@ RAGGED = {
 }
 
 
-def cache_key(cfg: DataConfig, version: str, scenes: Sequence[str]) -> str:
-    """Hash of what decides the cache content: builder version, settings, data version, scenes."""
+def cache_key(cfg: DataConfig, version: str, scenes: Sequence[str],
+              maps: dict[str, str | None] | None = None) -> str:
+    """Hash of what decides the cache content: builder version, settings, data version, scenes
+    and the map each scene's polylines come from (``MapSource.map_name``)."""
     blob = json.dumps({"builder": BUILDER_VERSION, "data": to_dict(cfg), "version": version,
-                       "scenes": list(scenes)}, sort_keys=True)
+                       "scenes": list(scenes), "maps": maps}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -86,16 +91,16 @@ def build_cache(dataroot: str | Path, version: str, out: str | Path,
     # Scenes of the official splits present in this dataroot, then any others (a custom root).
     scenes = [n for names in splits.values() for n in names if n in known]
     scenes += sorted(known - set(scenes))
-    key = cache_key(cfg, version, scenes)
+    if map_source is None:
+        map_source = default_map_source(nusc, dataroot)
+    map_names = {n: map_source.map_name(n) for n in scenes}
+    key = cache_key(cfg, version, scenes, map_names)
     if (out / MANIFEST).is_file() and not force:
         existing = json.loads((out / MANIFEST).read_text())
         if existing.get("cache_key") == key:
             return out
         raise DataError(f"{out}: holds a cache with key {existing.get('cache_key')} built with "
                         f"other settings (this build has key {key}); pass --force to replace it")
-    if map_source is None:
-        maps_dir = Path(dataroot) / "maps"
-        map_source = LanesJsonMapSource(maps_dir) if maps_dir.is_dir() else NoMap()
     progress = None
     if progress_enabled(show_progress):
 
@@ -104,6 +109,13 @@ def build_cache(dataroot: str | Path, version: str, out: str | Path,
     start = time.perf_counter()
     arrays = build_planning_arrays(nusc, scenes, map_source, cfg, progress)
     seconds = time.perf_counter() - start
+    without = [n for n in scenes if map_names[n] is None]
+    if without:
+        logger.warning("data build: %d of %d scenes have no map (neither maps/expansion/"
+                       "<location>.json nor maps/lanes_<scene>.json under %s): %s; the planner "
+                       "sees no map there and pdm-lite's map terms are unavailable",
+                       len(without), len(scenes), dataroot, ", ".join(without[:5])
+                       + (" ..." if len(without) > 5 else ""))
     present = {name: [n for n in names if n in known] for name, names in splits.items()}
     manifest = {
         "builder_version": BUILDER_VERSION,
@@ -113,7 +125,10 @@ def build_cache(dataroot: str | Path, version: str, out: str | Path,
         "data_config": to_dict(cfg),
         "scenes": scenes,
         "splits": present,
-        "scenes_with_map": [n for n in scenes if _has_map(map_source, n)],
+        "scenes_with_map": [n for n in scenes if map_names[n] is not None],
+        "map_sources": map_names,
+        "scene_locations": {s["name"]: nusc.get("log", s["log_token"])["location"]
+                            for s in nusc.scene},
         "num_samples": int(len(arrays["sample_token"])),
         "num_agents": int(len(arrays["agent_xy"])),
         "num_future_boxes": int(len(arrays["fut_boxes"])),
@@ -134,11 +149,6 @@ def build_cache(dataroot: str | Path, version: str, out: str | Path,
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return out
-
-
-def _has_map(source: MapSource, scene: str) -> bool:
-    has = getattr(source, "has_map", None)
-    return bool(has(scene)) if has else False
 
 
 def _source_hashes(dataroot: Path, version: str) -> dict[str, str]:
@@ -206,7 +216,8 @@ class PlanningCache:
             raise DataError(f"{manifest_path}: built by {manifest.get('builder_version')!r}, "
                             f"expected {BUILDER_VERSION!r}; rebuild with `stabledrive data build`")
         if expected is not None:
-            key = cache_key(expected, manifest["version"], manifest["scenes"])
+            key = cache_key(expected, manifest["version"], manifest["scenes"],
+                            manifest.get("map_sources"))
             if key != manifest["cache_key"]:
                 theirs = manifest["data_config"]
                 diff = sorted(k for k, v in to_dict(expected).items() if theirs.get(k) != v)

@@ -1,24 +1,43 @@
-"""Map sources: lane centerlines and road lines near the ego, as fixed-length chunks.
+"""Map sources: lane centerlines, road lines and areas near the ego, as fixed-length chunks.
 
 A ``MapSource`` answers, per scene, a set of global-frame polylines cut into chunks of
-``chunk_length_m`` arc length and resampled to ``points_per_chunk`` points. The bundled data
-carries ``maps/lanes_<scene-name>.json`` (schema ``nuscenes-mini-kf/lanes/v1``); a source for the
-nuScenes map expansion can implement the same protocol later.
+``chunk_length_m`` arc length and resampled to ``points_per_chunk`` points (the cache turns
+them into each sample's lidar frame), plus the scene's lane and drivable-area polygons for
+pdm-lite. Sources:
+
+* ``LanesJsonMapSource``: the bundled ``maps/lanes_<scene-name>.json`` (schema
+  ``nuscenes-mini-kf/lanes/v1``);
+* ``NuScenesExpansionMapSource`` (:mod:`stabledrive.data.map_expansion`): the official nuScenes
+  map expansion ``maps/expansion/<location>.json`` through the devkit;
+* ``MapSourceChain``: the first of several that has a map for the scene (what ``data build``
+  uses: the expansion where present, the bundled lanes otherwise);
+* ``NoMap``.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-#: Polyline kinds, the index stored in the cache and fed to the encoder.
+#: Map element kinds; ``MapChunks.kind`` indexes this tuple. New kinds are appended, never
+#: inserted, so stored indices keep their meaning.
+#:
+#: * ``lane``, ``lane_connector``: centerlines in travel direction;
+#: * ``lane_divider``, ``road_divider``: painted lines (nuScenes ``lane_divider`` /
+#:   ``road_divider`` layers);
+#: * ``road_boundary``: the outline (outer rings and holes) of the road surface;
+#: * ``ped_crossing``: the closed outline of a pedestrian crossing.
 POLYLINE_KINDS: tuple[str, ...] = ("lane", "lane_connector", "lane_divider", "road_divider",
-                                   "road_boundary")
+                                   "road_boundary", "ped_crossing")
+#: The kinds the planner's scene encoder embeds (SPEC §2: lane centerlines and road lines);
+#: the planning cache holds only these. A prefix of ``POLYLINE_KINDS``.
+PLANNER_POLYLINE_KINDS: tuple[str, ...] = POLYLINE_KINDS[:5]
 
 LANES_SCHEMA = "nuscenes-mini-kf/lanes/v1"
 
@@ -36,22 +55,53 @@ class MapChunks:
     kind: NDArray[np.int64]
 
     @staticmethod
-    def empty(points_per_chunk: int) -> "MapChunks":
+    def empty(points_per_chunk: int) -> MapChunks:
         return MapChunks(np.zeros((0, points_per_chunk, 2)), np.zeros((0,), np.int64))
+
+    def only(self, kinds: Sequence[str]) -> MapChunks:
+        """The chunks whose kind is one of ``kinds`` (names from ``POLYLINE_KINDS``)."""
+        keep = np.isin(self.kind, [POLYLINE_KINDS.index(k) for k in kinds])
+        return MapChunks(self.points[keep], self.kind[keep])
+
+
+@dataclass(frozen=True)
+class MapPolygon:
+    """A polygon with holes in the global frame.
+
+    Attributes:
+        exterior: (M, 2) float64 outer ring [m].
+        holes: inner rings, each (M_i, 2) float64 [m].
+    """
+
+    exterior: NDArray[np.float64]
+    holes: tuple[NDArray[np.float64], ...] = ()
 
 
 class MapSource(Protocol):
-    """Anything that gives the polyline chunks of a scene (an empty set when it has none)."""
+    """Anything that gives the map of a scene (empty sets when it has none)."""
+
+    def map_name(self, scene_name: str) -> str | None:
+        """What the scene's map comes from (e.g. ``"nuscenes-map-expansion/boston-seaport"``),
+        None when the scene has no map."""
+        ...
 
     def chunks(self, scene_name: str, chunk_length_m: float, points_per_chunk: int) -> MapChunks:
         ...
 
     def lane_polygons(self, scene_name: str) -> list[NDArray[np.float64]]:
+        """Global-frame polygons (M_i, 2) of the scene's lanes (not lane connectors)."""
+        ...
+
+    def drivable_areas(self, scene_name: str) -> list[MapPolygon]:
+        """Global-frame drivable-area polygons (empty where the map has no such layer)."""
         ...
 
 
 class NoMap:
     """A map source with no map: the planner must still work."""
+
+    def map_name(self, scene_name: str) -> str | None:
+        return None
 
     def chunks(self, scene_name: str, chunk_length_m: float, points_per_chunk: int) -> MapChunks:
         return MapChunks.empty(points_per_chunk)
@@ -59,15 +109,32 @@ class NoMap:
     def lane_polygons(self, scene_name: str) -> list[NDArray[np.float64]]:
         return []
 
+    def drivable_areas(self, scene_name: str) -> list[MapPolygon]:
+        return []
+
+
+def chunks_of(polylines: Sequence[tuple[int, NDArray[np.float64]]], chunk_length_m: float,
+              points_per_chunk: int) -> MapChunks:
+    """Every polyline ``(kind index, (M, 2) points)`` cut by :func:`chunk_polyline`."""
+    points, kinds = [], []
+    for kind, line in polylines:
+        for chunk in chunk_polyline(line, chunk_length_m, points_per_chunk):
+            points.append(chunk)
+            kinds.append(kind)
+    if not points:
+        return MapChunks.empty(points_per_chunk)
+    return MapChunks(np.stack(points), np.asarray(kinds, dtype=np.int64))
+
 
 class LanesJsonMapSource:
     """The bundled per-scene ``lanes_<scene-name>.json`` files under ``maps_dir``.
 
-    A scene without a file has no map (an empty chunk set), which is reported by ``has_map``.
+    A scene without a file has no map (an empty chunk set). Each file is parsed once.
     """
 
     def __init__(self, maps_dir: str | Path) -> None:
         self.maps_dir = Path(maps_dir)
+        self._records: dict[str, dict[str, Any] | None] = {}
 
     def path(self, scene_name: str) -> Path:
         return self.maps_dir / f"lanes_{scene_name}.json"
@@ -75,7 +142,15 @@ class LanesJsonMapSource:
     def has_map(self, scene_name: str) -> bool:
         return self.path(scene_name).is_file()
 
-    def _load(self, scene_name: str) -> dict | None:
+    def map_name(self, scene_name: str) -> str | None:
+        return "lanes-json" if self.has_map(scene_name) else None
+
+    def _load(self, scene_name: str) -> dict[str, Any] | None:
+        if scene_name not in self._records:
+            self._records[scene_name] = self._read(scene_name)
+        return self._records[scene_name]
+
+    def _read(self, scene_name: str) -> dict[str, Any] | None:
         path = self.path(scene_name)
         if not path.is_file():
             return None
@@ -99,14 +174,7 @@ class LanesJsonMapSource:
         for line in record.get("lines", []):
             polylines.append((POLYLINE_KINDS.index(line["kind"]),
                               np.asarray(line["polyline"], dtype=np.float64)[:, :2]))
-        points, kinds = [], []
-        for kind, line in polylines:
-            for chunk in chunk_polyline(line, chunk_length_m, points_per_chunk):
-                points.append(chunk)
-                kinds.append(kind)
-        if not points:
-            return MapChunks.empty(points_per_chunk)
-        return MapChunks(np.stack(points), np.asarray(kinds, dtype=np.int64))
+        return chunks_of(polylines, chunk_length_m, points_per_chunk)
 
     def lane_polygons(self, scene_name: str) -> list[NDArray[np.float64]]:
         """Global-frame lane polygons (M_i, 2) of the scene's ``lane`` records."""
@@ -115,6 +183,40 @@ class LanesJsonMapSource:
             return []
         return [np.asarray(lane["boundary_polygon"], dtype=np.float64)
                 for lane in record.get("lanes", []) if lane.get("boundary_polygon")]
+
+    def drivable_areas(self, scene_name: str) -> list[MapPolygon]:
+        return []  # the bundled files have no drivable-area layer
+
+
+class MapSourceChain:
+    """Per scene, the first of ``sources`` that has a map for it (none: no map)."""
+
+    def __init__(self, sources: Sequence[MapSource]) -> None:
+        self.sources = tuple(sources)
+
+    def _source(self, scene_name: str) -> MapSource | None:
+        return next((s for s in self.sources if s.map_name(scene_name) is not None), None)
+
+    def map_name(self, scene_name: str) -> str | None:
+        source = self._source(scene_name)
+        return None if source is None else source.map_name(scene_name)
+
+    def has_map(self, scene_name: str) -> bool:
+        return self._source(scene_name) is not None
+
+    def chunks(self, scene_name: str, chunk_length_m: float, points_per_chunk: int) -> MapChunks:
+        source = self._source(scene_name)
+        if source is None:
+            return MapChunks.empty(points_per_chunk)
+        return source.chunks(scene_name, chunk_length_m, points_per_chunk)
+
+    def lane_polygons(self, scene_name: str) -> list[NDArray[np.float64]]:
+        source = self._source(scene_name)
+        return [] if source is None else source.lane_polygons(scene_name)
+
+    def drivable_areas(self, scene_name: str) -> list[MapPolygon]:
+        source = self._source(scene_name)
+        return [] if source is None else source.drivable_areas(scene_name)
 
 
 def chunk_polyline(points: NDArray[np.float64], chunk_length_m: float,
@@ -133,9 +235,10 @@ def chunk_polyline(points: NDArray[np.float64], chunk_length_m: float,
         return []
     count = max(1, int(np.ceil(total / chunk_length_m)))
     edges = np.linspace(0.0, total, count + 1)
-    out = []
-    for start, stop in zip(edges[:-1], edges[1:]):
-        s = np.linspace(start, stop, points_per_chunk)
-        out.append(np.stack([np.interp(s, arc, points[:, 0]), np.interp(s, arc, points[:, 1])],
-                            axis=-1))
-    return out
+    # np.linspace(start, stop, n) of every chunk at once, bit for bit: start + i * step, the
+    # last point exactly stop.
+    step = (edges[1:] - edges[:-1]) / (points_per_chunk - 1)
+    s = np.arange(points_per_chunk)[None, :] * step[:, None] + edges[:-1, None]  # (count, N)
+    s[:, -1] = edges[1:]
+    out = np.stack([np.interp(s, arc, points[:, 0]), np.interp(s, arc, points[:, 1])], axis=-1)
+    return list(out)

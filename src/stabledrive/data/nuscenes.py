@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from stabledrive.config import DataConfig
-from stabledrive.data.maps import MapChunks, MapSource
+from stabledrive.data.maps import PLANNER_POLYLINE_KINDS, MapChunks, MapSource
 from stabledrive.geometry import (devkit_yaw, invert_se3, quaternion_conjugate,
                                   quaternion_multiply, rotate_yaw,
                                   se3_from_translation_quaternion, transform_points)
@@ -213,6 +213,7 @@ def build_planning_arrays(nusc: Any, scene_names: Iterable[str], map_source: Map
     for name in iterator:
         frames = _scene_frames(nusc, by_name[name])
         chunks = map_source.chunks(name, cfg.map_chunk_length_m, cfg.map_points_per_polyline)
+        chunks = chunks.only(PLANNER_POLYLINE_KINDS)  # the planner embeds these kinds only
         parts.append(_scene_records(nusc, frames, chunks, cfg, category_index))
     return _concatenate(parts, cfg)
 

@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from stabledrive.config import ModelConfig, NormStyle
-from stabledrive.data.maps import POLYLINE_KINDS
+from stabledrive.data.maps import PLANNER_POLYLINE_KINDS
 from stabledrive.types import SceneBatch
 
 # Input scales: bring metres and m/s to roughly unit range before the first linear layer.
@@ -156,7 +156,7 @@ class SceneEncoder(nn.Module):
         self.agent_encoder = nn.Sequential(mlp(10 + 3 * Hh, D, D), nn.LayerNorm(D))
         self.agent_category = nn.Embedding(cfg.num_agent_categories, D)
         self.map_encoder = nn.Sequential(mlp(2 * N, D, D), nn.LayerNorm(D))
-        self.map_kind = nn.Embedding(len(POLYLINE_KINDS), D)
+        self.map_kind = nn.Embedding(len(PLANNER_POLYLINE_KINDS), D)
         self.self_attention = ResidualSublayer(
             MaskedAttention(D, cfg.num_heads, cfg.dropout), D, cfg.norm, cfg.dropout)
         self.map_attention = ResidualSublayer(

@@ -32,6 +32,7 @@ from stabledrive.navsim.pdm_lite.map import LaneGeometry, LaneMap
 from stabledrive.navsim.pdm_lite.scene import (agents_at_steps, ego_states_from_plan,
                                                 progress_path)
 from stabledrive.navsim.tracking import EgoStates
+from stabledrive.progress import progress_bar
 
 DISCLAIMER = ("pdm-lite is an unofficial local approximation of the NAVSIM PDMS/EPDMS "
               "structure on nuScenes data; its numbers are not NAVSIM scores and must not be "
@@ -81,7 +82,7 @@ def lane_geometry(source: MapSource | None, scene_name: str, cfg: PDMLiteConfig
 
     boundaries = of_kind("road_boundary") if cfg.use_road_boundaries else ()
     return LaneGeometry(LaneMap(tuple(polygons), of_kind("lane"), of_kind("lane_connector"),
-                                boundaries),
+                                boundaries, tuple(source.drivable_areas(scene_name))),
                         connector_half_width_m=cfg.connector_half_width_m)
 
 
@@ -104,8 +105,8 @@ def _check_plans(plans: NDArray, indices: NDArray[np.int64], cfg: PDMLiteConfig)
 
 
 def evaluate_pdm_lite(cache: PlanningCache, indices: NDArray[np.int64], plans: NDArray,
-                      lane_source: MapSource | None, cfg: PDMLiteConfig = PDMLiteConfig()
-                      ) -> tuple[PDMLitePerSample, dict[str, Any]]:
+                      lane_source: MapSource | None, cfg: PDMLiteConfig = PDMLiteConfig(),
+                      show_progress: bool = True) -> tuple[PDMLitePerSample, dict[str, Any]]:
     """pdm-lite of plans (N, T >= 8, 2) of the samples ``indices`` (time-ordered in scenes).
 
     Args:
@@ -113,9 +114,11 @@ def evaluate_pdm_lite(cache: PlanningCache, indices: NDArray[np.int64], plans: N
         indices: (N,) evaluated sample indices (each needs 4 s of GT future and agent futures
             to 4.9 s, e.g. ``evaluation.evaluated_indices``).
         plans: (N, T, 2) selected plans in each sample's current lidar frame [m].
-        lane_source: the lanes of each scene (``LanesJsonMapSource(dataroot / "maps")``), or
-            None: the map terms (DAC, DDC, LK) are then unavailable.
+        lane_source: the map of each scene (``map_expansion.map_source_for_cache(cache)``:
+            the map expansion or the bundled lanes), or None: the map terms (DAC, DDC, LK) are
+            then unavailable.
         cfg: pdm-lite settings.
+        show_progress: a progress bar over the samples (only on a terminal).
 
     Returns:
         (per-sample values, summary dict for ``pdm_lite_metrics.json``).
@@ -136,7 +139,9 @@ def evaluate_pdm_lite(cache: PlanningCache, indices: NDArray[np.int64], plans: N
     plan_rows: list[LiteTerms] = []
     expert_rows: list[LiteTerms] = []
     futures: list[EgoStates] = []
+    bar = progress_bar(show_progress, total=len(idx), desc="pdm-lite (samples)", unit="sample")
     for k, i in enumerate(idx):
+        bar.update(1)
         scene = str(a["scene_name"][i])
         if scene not in lanes_of:
             lanes_of[scene] = lane_geometry(lane_source, scene, cfg)
@@ -145,6 +150,7 @@ def evaluate_pdm_lite(cache: PlanningCache, indices: NDArray[np.int64], plans: N
         plan_rows.append(plan_terms)
         expert_rows.append(expert_terms)
         futures.append(future)
+    bar.close()
     timestamps = a["timestamp_us"][idx]
     v1: dict[str, list[float]] = {name: [] for name in V1_TERMS}
     v2: dict[str, list[float]] = {name: [] for name in V2_TERMS}
@@ -264,8 +270,8 @@ def summarize_pdm_lite(per: PDMLitePerSample, lanes_of: dict[str, LaneGeometry |
                             "the expert's path (NAVSIM: PDM-Closed along the route)",
             "drivable_area": "lane polygons + lane-connector centerlines buffered by "
                              f"{cfg.connector_half_width_m} m + (where it covers the lanes) the "
-                             "region inside the road-boundary rings; no drivable-area layer in "
-                             "the bundled maps",
+                             "region inside the road-boundary rings + the map expansion's "
+                             "drivable-area polygons (the bundled lanes files have none)",
         },
     }
 

@@ -26,6 +26,7 @@ States are rear-axle :class:`~stabledrive.navsim.tracking.EgoStates`; scipy is i
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,17 +83,30 @@ JERK_ACCELERATION_WINDOW = 8
 YAW_WINDOW = 5
 
 
-def _savgol(values: NDArray[np.float64], window: int | None, polynomial: int,
-            derivative: int = 0, step_s: float = 1.0) -> NDArray[np.float64]:
+@functools.lru_cache(maxsize=512)
+def _savgol_operator(n: int, length: int, polynomial: int, derivative: int,
+                     step_s: float) -> NDArray[np.float64]:
+    """(n, n) matrix of scipy's Savitzky-Golay filter (mode "interp") on n samples.
+
+    The filter, edge fits included, is linear in its input, so filtering is one matrix product;
+    column j is the filter applied to the j-th unit vector.
+    """
     from scipy.signal import savgol_filter
 
+    operator = savgol_filter(np.eye(n), window_length=length, polyorder=polynomial,
+                             deriv=derivative, delta=step_s, axis=0)
+    operator.setflags(write=False)
+    return operator
+
+
+def _savgol(values: NDArray[np.float64], window: int | None, polynomial: int,
+            derivative: int = 0, step_s: float = 1.0) -> NDArray[np.float64]:
     n = values.shape[-1]
     length = n if window is None else min(window, n)
     if length <= polynomial:
         raise ValueError(f"comfort: need more than {polynomial} samples for the filter, "
                          f"got {n}")
-    return savgol_filter(values, window_length=length, polyorder=polynomial, deriv=derivative,
-                         delta=step_s, axis=-1)
+    return values @ _savgol_operator(n, length, polynomial, derivative, float(step_s)).T
 
 
 def _yaw_derivative(states: EgoStates, derivative: int, polynomial: int) -> NDArray[np.float64]:

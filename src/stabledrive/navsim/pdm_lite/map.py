@@ -2,7 +2,8 @@
 
 NAVSIM reads drivable area, lanes, lane connectors and intersections from the nuPlan map. The
 bundled nuScenes lanes files carry lane polygons (kind ``lane``) but no polygons for lane
-connectors, no intersections and no drivable-area layer, so pdm-lite builds its stand-ins:
+connectors, no intersections and no drivable-area layer (the nuScenes map expansion has one),
+so pdm-lite builds its stand-ins:
 
 * **lane areas**: every lane polygon, plus every lane-connector centerline buffered by
   ``connector_half_width_m`` (flat caps) — without the buffers an intersection would look
@@ -12,8 +13,9 @@ connectors, no intersections and no drivable-area layer, so pdm-lite builds its 
   even-odd rule so inner rings are holes; used only when it covers the lane polygons (at least
   ``min_road_coverage`` of their area), since rings cut off by the file's query radius would
   invert it;
-* **drivable area**: the union of the lane areas and the road area (NAVSIM: roadblocks,
-  intersections, drivable area and car parks; car parks we do not have);
+* **drivable area**: the union of the lane areas, the road area and the map's drivable-area
+  polygons where it has them (NAVSIM: roadblocks, intersections, drivable area and car parks;
+  car parks we do not have), queried part by part (a point is in a union iff it is in a part);
 * **intersection**: drivable area outside every lane polygon (connectors, junction interiors,
   and also road shoulders — NAVSIM has an intersection layer, we do not);
 * **travel direction**: the local tangent of the nearest lane / connector centerline.
@@ -29,6 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from stabledrive.data.maps import MapPolygon
+
 Array = NDArray[np.float64]
 
 
@@ -42,12 +46,14 @@ class LaneMap:
         connector_centerlines: lane-connector centerlines in travel direction, each (M_i, 2).
         road_boundaries: road-boundary polylines, each (M_i, 2); pieces that join end to end
             into closed rings outline the road area (other pieces are ignored).
+        drivable_areas: drivable-area polygons (with holes), always drivable.
     """
 
     lane_polygons: tuple[Array, ...]
     lane_centerlines: tuple[Array, ...] = ()
     connector_centerlines: tuple[Array, ...] = ()
     road_boundaries: tuple[Array, ...] = ()
+    drivable_areas: tuple[MapPolygon, ...] = ()
 
 
 class LaneGeometry:
@@ -82,15 +88,20 @@ class LaneGeometry:
         self.areas = np.asarray(lanes + connectors, dtype=object)
         self.area_tree = shapely.STRtree(self.areas)
         lane_union = shapely.union_all(lanes)
-        road = _even_odd_region(lane_map.road_boundaries)
-        covered = shapely.intersection(road, lane_union).area
+        road = _even_odd_parts(lane_map.road_boundaries)
+        covered = sum(shapely.intersection(part, lane_union).area for part in road)
         self.uses_road_area = bool(lane_union.area > 0
                                    and covered >= min_road_coverage * lane_union.area)
-        parts = list(self.areas) + ([road] if self.uses_road_area else [])
-        self.drivable = shapely.union_all(parts)
-        self.intersection = shapely.difference(self.drivable, lane_union)
-        shapely.prepare(self.drivable)
-        shapely.prepare(self.intersection)
+        drivable = [shapely.make_valid(shapely.Polygon(area.exterior, area.holes))
+                    for area in lane_map.drivable_areas if len(area.exterior) >= 3]
+        # Point queries against the parts (a point is in a union iff it is in one part), which
+        # spares building the union of hundreds of polygons.
+        self.drivable_parts = np.asarray(list(self.areas) + (road if self.uses_road_area else [])
+                                         + drivable, dtype=object)
+        self.drivable_tree = shapely.STRtree(self.drivable_parts)
+        self.lane_parts = np.asarray(lanes, dtype=object)
+        self.lane_tree = shapely.STRtree(self.lane_parts)
+        shapely.prepare(self.drivable_parts)  # the lanes and connectors are among them
         lines = [shapely.LineString(np.asarray(c, np.float64))
                  for c in (*lane_map.lane_centerlines, *lane_map.connector_centerlines)
                  if len(c) >= 2]
@@ -101,17 +112,12 @@ class LaneGeometry:
 
     def in_drivable(self, xy: Array) -> NDArray[np.bool_]:
         """(...,) bool: points (..., 2) inside the drivable area (boundary counts)."""
-        import shapely
-
-        xy = np.asarray(xy, np.float64)
-        return shapely.intersects_xy(self.drivable, xy[..., 0], xy[..., 1])
+        return _in_any(self.drivable_tree, self.drivable_parts, xy)
 
     def in_intersection(self, xy: Array) -> NDArray[np.bool_]:
-        """(...,) bool: points (..., 2) inside a connector buffer and outside every lane."""
-        import shapely
-
-        xy = np.asarray(xy, np.float64)
-        return shapely.intersects_xy(self.intersection, xy[..., 0], xy[..., 1])
+        """(...,) bool: points (..., 2) of the drivable area outside every lane polygon."""
+        return _in_any(self.drivable_tree, self.drivable_parts, xy) \
+            & ~_in_any(self.lane_tree, self.lane_parts, xy)
 
     def in_multiple_lanes(self, corners: Array) -> NDArray[np.bool_]:
         """NAVSIM's "in multiple lanes" per footprint: corners of more than one lane area, and
@@ -187,16 +193,49 @@ class LaneGeometry:
         return agrees, deviation
 
 
-def _even_odd_region(polylines: tuple[Array, ...]):  # noqa: ANN202 - a shapely geometry
-    """The region inside an odd number of the closed rings the pieces join into."""
+def _in_any(tree, parts: NDArray, xy: Array) -> NDArray[np.bool_]:  # noqa: ANN001 - STRtree
+    """(...,) bool: points (..., 2) in (or on) at least one of the prepared ``parts`` (the
+    geometries of ``tree``, in its order): bounding boxes from the tree, then the exact test."""
+    import shapely
+
+    xy = np.asarray(xy, np.float64)
+    points = shapely.points(xy.reshape(-1, 2))
+    inside = np.zeros(len(points), dtype=bool)
+    if len(points):
+        point_index, part_index = tree.query(points)
+        hit = shapely.intersects(parts[part_index], points[point_index])
+        inside[point_index[hit]] = True
+    return inside.reshape(xy.shape[:-1])
+
+
+def _even_odd_parts(polylines: tuple[Array, ...]) -> list:
+    """The region inside an odd number of the closed rings the pieces join into, as disjoint
+    polygons.
+
+    Road-boundary rings outline a union, so they never cross: a ring at even nesting depth
+    (inside an even number of others) is an outer boundary and the rings one level deeper
+    inside it are its holes.
+    """
     import shapely
 
     lines = [shapely.LineString(np.asarray(p, np.float64)) for p in polylines if len(p) >= 2]
-    region = shapely.Polygon()
     if not lines:
-        return region
-    for ring in shapely.get_parts(shapely.line_merge(shapely.multilinestrings(lines))):
-        if ring.is_closed and len(ring.coords) >= 4:
-            region = shapely.symmetric_difference(region,
-                                                  shapely.make_valid(shapely.Polygon(ring)))
-    return region
+        return []
+    rings = [ring for ring in shapely.get_parts(shapely.line_merge(shapely.multilinestrings(lines)))
+             if ring.is_closed and len(ring.coords) >= 4]
+    if not rings:
+        return []
+    shells = [shapely.make_valid(shapely.Polygon(ring)) for ring in rings]
+    tree = shapely.STRtree(shells)
+    # A vertex of ring i lies within shell j (not on it) iff ring i is nested inside ring j.
+    vertex, container = tree.query(shapely.points([ring.coords[0] for ring in rings]),
+                                   predicate="within")
+    depth = np.bincount(vertex, minlength=len(rings))
+    parts = []
+    for i in np.nonzero(depth % 2 == 0)[0]:
+        holes = vertex[(container == i) & (depth[vertex] == depth[i] + 1)]
+        part = shells[i]
+        if len(holes):
+            part = shapely.difference(part, shapely.union_all([shells[h] for h in holes]))
+        parts.append(part)
+    return parts

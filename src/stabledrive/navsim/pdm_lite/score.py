@@ -50,6 +50,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from stabledrive.geometry import box_corners, rotate_yaw, transform_points
+from stabledrive.metrics.boxes import boxes_overlap
 from stabledrive.navsim.pdm_lite.comfort import V1_FILTERS, V2_FILTERS, comfort_checks
 from stabledrive.navsim.pdm_lite.map import LaneGeometry
 from stabledrive.navsim.pdm_lite.scene import LiteAgents, footprint_centers
@@ -206,14 +207,56 @@ def _ego_geometry(states: EgoStates, lanes: LaneGeometry | None,
                         lanes.in_intersection(rear_global))
 
 
+def _boxes_touch(xy_a: Array, radius_a: Array | float, corners_a: Array, xy_b: Array,
+                 radius_b: Array | float, corners_b: Array) -> NDArray[np.bool_]:
+    """Whether broadcast pairs of boxes overlap or touch (shapely's ``intersects``).
+
+    Args:
+        xy_a, xy_b: (..., 2) box centres [m]; radius_a, radius_b: (...) half diagonals [m];
+        corners_a, corners_b: (..., 4, 2) their corners [m]; leading shapes broadcast.
+
+    Returns:
+        (...) bool. The separating-axis test runs only on pairs whose bounding circles meet.
+    """
+    gap = np.linalg.norm(xy_a - xy_b, axis=-1) - radius_a - radius_b
+    candidate = gap <= 1e-6  # (...,) a margin far above the rounding of the radii
+    out = np.zeros(candidate.shape, dtype=bool)
+    if candidate.any():
+        shape = candidate.shape + (4, 2)
+        out[candidate] = boxes_overlap(np.broadcast_to(corners_a, shape)[candidate],
+                                       np.broadcast_to(corners_b, shape)[candidate])
+    return out
+
+
+def _half_diagonal(cfg: PDMLiteConfig) -> float:
+    return 0.5 * float(np.hypot(cfg.ego_length_m, cfg.ego_width_m))
+
+
+@dataclass(frozen=True)
+class _AgentBoxes:
+    """The agents' boxes at the scoring samples (A agents, S samples), current lidar frame.
+
+    Attributes:
+        corners: (A, S, 4, 2) float64 [m].
+        radius: (A,) float64 half diagonals (bounding-circle radii) [m].
+    """
+
+    corners: Array
+    radius: Array
+
+    @staticmethod
+    def of(agents: LiteAgents) -> _AgentBoxes:
+        return _AgentBoxes(agents.corners(), 0.5 * np.hypot(agents.length, agents.width))
+
+
 def _no_at_fault_collision(states: EgoStates, geometry: _EgoGeometry, agents: LiteAgents,
-                           agent_polygons: NDArray, initially_overlapping: set[int],
+                           boxes: _AgentBoxes, initially_overlapping: set[int],
                            cfg: PDMLiteConfig) -> float:
     import shapely
 
-    ego_polygons = shapely.polygons(geometry.corners)  # (S,)
     S = states.num_steps
-    hits = shapely.intersects(ego_polygons[None, :], agent_polygons[:, :S]) \
+    hits = _boxes_touch(geometry.centers[None], _half_diagonal(cfg), geometry.corners[None],
+                        agents.xy[:, :S], boxes.radius[:, None], boxes.corners[:, :S]) \
         & agents.valid[:, :S]  # (A, S)
     score = 1.0
     ignored = set(initially_overlapping)
@@ -229,7 +272,7 @@ def _no_at_fault_collision(states: EgoStates, geometry: _EgoGeometry, agents: Li
                 > np.deg2rad(cfg.behind_angle_deg):
             at_fault = False  # hit from behind
         elif shapely.intersects(shapely.LineString(geometry.corners[t, [0, 3]]),
-                                agent_polygons[a, t]):
+                                shapely.polygons(boxes.corners[a, t])):
             at_fault = True  # front bumper
         else:  # lateral: the ego's fault only while straddling lanes or off the road
             at_fault = bool(geometry.multiple_lanes[t] or geometry.non_drivable[t])
@@ -240,38 +283,47 @@ def _no_at_fault_collision(states: EgoStates, geometry: _EgoGeometry, agents: Li
     return score
 
 
-def _time_to_collision(states: EgoStates, geometry: _EgoGeometry, agents: LiteAgents,
-                       agent_polygons: NDArray, initially_overlapping: set[int], last_step: int,
-                       cfg: PDMLiteConfig) -> float:
-    import shapely
+def _first_time_to_collision_failure(states: EgoStates, geometry: _EgoGeometry,
+                                     agents: LiteAgents, boxes: _AgentBoxes,
+                                     initially_overlapping: set[int], last_step: int,
+                                     cfg: PDMLiteConfig) -> int | None:
+    """The first sample <= ``last_step`` at which TTC fails, None if it never does.
 
-    ratio_steps = [int(round(p / cfg.step_s)) for p in cfg.ttc_projections_s]
-    available = agent_polygons.shape[1]
-    if last_step + max(ratio_steps) >= available:
+    Samples are visited in time order, projections in order, agents by index (NAVSIM's order),
+    so TTC up to any earlier last sample fails iff this sample is at most that one.
+    """
+    offsets = np.asarray([int(round(p / cfg.step_s)) for p in cfg.ttc_projections_s])
+    available = boxes.corners.shape[1]
+    if last_step + offsets.max() >= available:
         raise ValueError(f"time to collision: agents known for {available} samples, TTC needs "
-                         f"{last_step + max(ratio_steps) + 1}")
-    speed = states.speed
-    push = np.stack([np.cos(states.heading), np.sin(states.heading)], -1) * speed[:, None]
+                         f"{last_step + offsets.max() + 1}")
+    T = last_step + 1
+    speed = states.speed[:T]
+    push = np.stack([np.cos(states.heading[:T]), np.sin(states.heading[:T])], -1) \
+        * speed[:, None]  # (T, 2) [m/s]
+    projections = np.asarray(cfg.ttc_projections_s)
+    shift = projections[None, :, None] * push[:, None]  # (T, P, 2) [m]
+    ego_xy = geometry.centers[:T, None] + shift
+    ego = geometry.corners[:T, None] + shift[:, :, None]  # (T, P, 4, 2)
+    steps = np.arange(T)[:, None] + offsets[None, :]  # (T, P): agent sample of each check
+    hits = _boxes_touch(ego_xy[None], _half_diagonal(cfg), ego[None], agents.xy[:, steps],
+                        boxes.radius[:, None, None], boxes.corners[:, steps]) \
+        & agents.valid[:, steps]
+    hits &= (speed >= cfg.ttc_stopped_speed_mps)[None, :, None]  # (A, T, P)
     ignored = set(initially_overlapping)
-    steps = np.arange(last_step + 1)
-    for t in steps:
-        if speed[t] < cfg.ttc_stopped_speed_mps:
-            continue
-        for projection, offset in zip(cfg.ttc_projections_s, ratio_steps):
-            polygon = shapely.polygons(geometry.corners[t] + projection * push[t])
-            hit = shapely.intersects(polygon, agent_polygons[:, t + offset]) \
-                & agents.valid[:, t + offset]
-            for a in np.nonzero(hit)[0]:
+    ahead, behind = np.deg2rad(cfg.ahead_angle_deg), np.deg2rad(cfg.behind_angle_deg)
+    for t in np.nonzero(hits.any(axis=(0, 2)))[0]:
+        exposed = geometry.multiple_lanes[t] or geometry.non_drivable[t] \
+            or geometry.in_intersection[t]
+        for p in range(len(offsets)):
+            for a in np.nonzero(hits[:, t, p])[0]:
                 if a in ignored:
                     continue
-                angle = _relative_angle(states.xy[t], states.heading[t], agents.xy[a, t + offset])
-                exposed = geometry.multiple_lanes[t] or geometry.non_drivable[t] \
-                    or geometry.in_intersection[t]
-                if angle < np.deg2rad(cfg.ahead_angle_deg) or (
-                        exposed and angle <= np.deg2rad(cfg.behind_angle_deg)):
-                    return 0.0
+                angle = _relative_angle(states.xy[t], states.heading[t], agents.xy[a, steps[t, p]])
+                if angle < ahead or (exposed and angle <= behind):
+                    return int(t)
                 ignored.add(a)
-    return 1.0
+    return None
 
 
 def _driving_direction(states: EgoStates, geometry: _EgoGeometry, lanes: LaneGeometry,
@@ -334,16 +386,18 @@ def score_trajectory(states: EgoStates, history_samples: int, agents: LiteAgents
         raise ValueError(f"score_trajectory: expected {cfg.num_steps} future samples, got "
                          f"{future.num_steps}")
     geometry = _ego_geometry(future, lanes, global_from_current, cfg)
-    agent_polygons = shapely.polygons(agents.corners())  # (A, S_agents)
-    overlapping_now = shapely.intersects(shapely.polygons(geometry.corners[0]),
-                                         agent_polygons[:, 0]) & agents.valid[:, 0]
+    boxes = _AgentBoxes.of(agents)
+    overlapping_now = _boxes_touch(geometry.centers[0], _half_diagonal(cfg), geometry.corners[0],
+                                   agents.xy[:, 0], boxes.radius, boxes.corners[:, 0]) \
+        & agents.valid[:, 0]
     initially = set(np.nonzero(overlapping_now)[0].tolist())
-    nc = _no_at_fault_collision(future, geometry, agents, agent_polygons, initially, cfg)
-    ttc_v1 = _time_to_collision(future, geometry, agents, agent_polygons, initially,
-                                cfg.num_steps - 1, cfg)
+    nc = _no_at_fault_collision(future, geometry, agents, boxes, initially, cfg)
+    # One pass serves both versions: v2 checks a prefix of v1's samples in the same order.
     v2_last = cfg.num_steps - 1 - int(round(max(cfg.ttc_projections_s) / cfg.step_s))
-    ttc_v2 = _time_to_collision(future, geometry, agents, agent_polygons, initially, v2_last,
-                                cfg)
+    failure = _first_time_to_collision_failure(future, geometry, agents, boxes, initially,
+                                               cfg.num_steps - 1, cfg)
+    ttc_v1 = 1.0 if failure is None else 0.0
+    ttc_v2 = 1.0 if failure is None or failure > v2_last else 0.0
     if lanes is None:
         dac = ddc = lk = float("nan")
     else:
