@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import abc
+import dataclasses
 import sys
 import types
 
@@ -187,30 +189,58 @@ def test_missing_navsim_names_what_to_install(monkeypatch):
     nv._agent_class.cache_clear()
 
 
-def _fake_devkit(monkeypatch) -> None:
-    """Just enough of navsim + nuplan for the agent class (shapes of the real API)."""
+def _fake_devkit(monkeypatch, version: str) -> dict:
+    """navsim + nuplan as strict as the real API of NAVSIM ``version`` (v1.1 or v2.2, read in
+    autonomousvision/navsim ``navsim/agents/abstract_agent.py`` and
+    ``navsim/common/dataclasses.py`` at those tags): ``AbstractAgent`` is an ABC with abstract
+    ``name`` / ``get_sensor_config`` / ``initialize`` and the version's constructor, and
+    ``Trajectory`` checks its shape against its sampling."""
     def module(name: str, **attrs) -> None:
         mod = types.ModuleType(name)
         mod.__dict__.update(attrs)
         monkeypatch.setitem(sys.modules, name, mod)
 
-    class AbstractAgent(torch.nn.Module):
-        def __init__(self, trajectory_sampling=None, requires_scene=False):
-            super().__init__()
-            self.requires_scene = requires_scene
+    class TrajectorySampling:
+        def __init__(self, time_horizon, interval_length):
+            self.num_poses = int(round(time_horizon / interval_length))
 
+    class Base(torch.nn.Module, abc.ABC):
+        @abc.abstractmethod
+        def name(self) -> str: ...
+
+        @abc.abstractmethod
+        def get_sensor_config(self): ...
+
+        @abc.abstractmethod
+        def initialize(self) -> None: ...
+
+    if version == "v1.1":
+        class AbstractAgent(Base):
+            def __init__(self, requires_scene: bool = False):
+                super().__init__()
+                self.requires_scene = requires_scene
+    else:
+        class AbstractAgent(Base):  # type: ignore[no-redef]
+            def __init__(self, trajectory_sampling, requires_scene: bool = False):
+                super().__init__()
+                self.requires_scene = requires_scene
+                self._trajectory_sampling = trajectory_sampling
+
+    @dataclasses.dataclass
     class Trajectory:
-        def __init__(self, poses, trajectory_sampling=None):
-            self.poses, self.trajectory_sampling = poses, trajectory_sampling
+        poses: np.ndarray
+        trajectory_sampling: TrajectorySampling = TrajectorySampling(4, 0.5)
+
+        def __post_init__(self):
+            assert self.poses.ndim == 2, "Trajectory poses should have two dimensions"
+            assert self.poses.shape[0] == self.trajectory_sampling.num_poses, \
+                "Trajectory poses and sampling have unequal number of poses."
+            assert self.poses.shape[1] == 3, "Trajectory requires (x, y, heading)"
 
     class SensorConfig:
         @classmethod
         def build_no_sensors(cls):
             return "no sensors"
-
-    class TrajectorySampling:
-        def __init__(self, time_horizon, interval_length):
-            self.num_poses = int(round(time_horizon / interval_length))
 
     class SemanticMapLayer:
         LANE, LANE_CONNECTOR = "lane", "lane_connector"
@@ -229,31 +259,60 @@ def _fake_devkit(monkeypatch) -> None:
            TrajectorySampling=TrajectorySampling)
     module("nuplan.common.actor_state.state_representation", Point2D=Point2D)
     module("nuplan.common.maps.maps_datatypes", SemanticMapLayer=SemanticMapLayer)
+    return {"AbstractAgent": AbstractAgent, "Trajectory": Trajectory,
+            "TrajectorySampling": TrajectorySampling}
 
 
-def test_agent_runs_a_checkpoint_on_a_navsim_scene(monkeypatch):
-    _fake_devkit(monkeypatch)
+class _FutureFrame:
+    """A frame after the current one: NAVSIM's ``Scene.frames`` holds them (history, then
+    ``num_future_frames`` more), and a planner must never read them."""
+
+    def __init__(self, index: int) -> None:
+        self.index = index
+
+    def __getattr__(self, name: str):
+        raise AssertionError(f"the agent read {name!r} of future frame {self.index}")
+
+
+@pytest.mark.parametrize("version", ["v1.1", "v2.2"])
+def test_the_stand_in_is_as_strict_as_navsim(monkeypatch, version):
+    api = _fake_devkit(monkeypatch, version)
+    with pytest.raises(TypeError, match="abstract"):
+        api["AbstractAgent"]() if version == "v1.1" else api["AbstractAgent"](None)
+    sampling = api["TrajectorySampling"](4, 0.5)
+    with pytest.raises(AssertionError, match="unequal number of poses"):
+        api["Trajectory"](np.zeros((7, 3), np.float32), sampling)
+    with pytest.raises(AssertionError, match="x, y, heading"):
+        api["Trajectory"](np.zeros((8, 2), np.float32), sampling)
+
+
+@pytest.mark.parametrize("version", ["v1.1", "v2.2"])
+def test_agent_runs_a_checkpoint_on_a_navsim_scene(monkeypatch, version):
+    api = _fake_devkit(monkeypatch, version)
     nv._agent_class.cache_clear()
     planner = _tiny_planner()
     checkpoint = {"config": MINI_CPU.to_dict(), "planner": planner.state_dict()}
     frames = _frames()
     ns = types.SimpleNamespace
     lane = ns(baseline_path=ns(discrete_path=[ns(x=x, y=50.0) for x in range(50, 250)]))
+    history = [ns(token=f.token, timestamp=f.timestamp_us, ego_status=ns(ego_pose=f.global_ego_pose),
+                  annotations=ns(boxes=f.boxes, track_tokens=list(f.track_tokens),
+                                 names=list(f.names))) for f in frames]
     scene = ns(
-        scene_metadata=ns(num_history_frames=4, scene_token="scene"),
+        scene_metadata=ns(num_history_frames=4, num_future_frames=10, scene_token="scene"),
         map_api=ns(get_proximal_map_objects=lambda point, radius, layers: {"lane": [lane]}),
-        frames=[ns(token=f.token, timestamp=f.timestamp_us,
-                   ego_status=ns(ego_pose=f.global_ego_pose),
-                   annotations=ns(boxes=f.boxes, track_tokens=list(f.track_tokens),
-                                  names=list(f.names))) for f in frames])
+        frames=history + [_FutureFrame(4 + k) for k in range(10)])
     agent_input = ns(ego_statuses=[ns(driving_command=np.array([0, 1, 0, 0]))] * 4)
     agent = nv.StableDriveAgent(checkpoint)
+    assert isinstance(agent, api["AbstractAgent"])
     assert agent.requires_scene and agent.name() == "stabledrive"
+    if version == "v2.2":
+        assert agent._trajectory_sampling.num_poses == 8
     assert agent.get_sensor_config() == "no sensors"
     agent.initialize()
     trajectory = agent.compute_trajectory(agent_input, scene)
+    assert isinstance(trajectory, api["Trajectory"])
     assert trajectory.poses.shape == (8, 3) and trajectory.poses.dtype == np.float32
-    lines, kinds = _lanes()
     expected = nv.lidar_plan_to_navsim(nv.plan_from_frames(
         planner, frames, [np.stack([np.arange(50.0, 250.0), np.full(200, 50.0)], -1)],
         [POLYLINE_KINDS.index("lane")], MINI_CPU.data, "scene"))

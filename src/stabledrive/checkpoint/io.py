@@ -39,7 +39,7 @@ import uuid
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Union
 
 import torch
 
@@ -64,7 +64,8 @@ _SEQUENCE_TYPES = (list, tuple)
 _NAMES_SHOWN = 8
 _HASH_CHUNK_BYTES = 1 << 20
 
-PathLike = str | os.PathLike[str]
+# typing.Union, not `|`: this alias is evaluated at import, and the agent path runs on 3.9.
+PathLike = Union[str, os.PathLike[str]]
 
 
 class Stage(str, enum.Enum):

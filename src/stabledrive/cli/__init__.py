@@ -68,6 +68,12 @@ def configure_logging() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     configure_logging()
+    if sys.version_info < (3, 10):  # the package installs on 3.9 for the NAVSIM agent only
+        print(f"stabledrive: error: the command-line tool needs Python >= 3.10 (this is "
+              f"{sys.version_info[0]}.{sys.version_info[1]}); on 3.9 only the NAVSIM agent "
+              "(stabledrive.navsim.agent.StableDriveAgent) is supported, see docs/navsim.md",
+              file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -11,7 +11,6 @@ sample (ground-truth derived, evaluator-side) only picks the branch.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -61,7 +60,8 @@ def scene_streams(scene_ids: NDArray[np.int64]) -> list[NDArray[np.int64]]:
     if len(ids) == 0:
         return []
     starts = np.concatenate([[0], np.nonzero(ids[1:] != ids[:-1])[0] + 1, [len(ids)]])
-    return [np.arange(a, b) for a, b in itertools.pairwise(starts)]
+    # zip of shifted copies, not itertools.pairwise: the NAVSIM agent path runs on Python 3.9.
+    return [np.arange(a, b) for a, b in zip(starts[:-1], starts[1:])]
 
 
 def _put_rows(full: MemoryState, rows: Tensor, part: MemoryState) -> MemoryState:

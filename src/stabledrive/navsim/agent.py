@@ -31,6 +31,7 @@ NAVSIM scores tokens in arbitrary order and a cache kept across calls would mix 
 from __future__ import annotations
 
 import functools
+import inspect
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -433,9 +434,10 @@ def _agent_class() -> type:
                      map_radius_m: float | None = None, device: str = "cpu") -> None:
             sampling = TrajectorySampling(time_horizon=NAVSIM_NUM_POSES * NAVSIM_STEP_S,
                                           interval_length=NAVSIM_STEP_S)
-            try:  # NAVSIM v2: AbstractAgent(trajectory_sampling, requires_scene)
+            if "trajectory_sampling" in inspect.signature(AbstractAgent.__init__).parameters:
+                # NAVSIM v2.x: AbstractAgent(trajectory_sampling, requires_scene=False)
                 super().__init__(trajectory_sampling=sampling, requires_scene=True)
-            except TypeError:  # NAVSIM v1: AbstractAgent(requires_scene)
+            else:  # NAVSIM v1.x: AbstractAgent(requires_scene=False)
                 super().__init__(requires_scene=True)
             self._sampling = sampling
             self._checkpoint_path = checkpoint_path
