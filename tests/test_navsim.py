@@ -295,7 +295,8 @@ def test_agent_runs_a_checkpoint_on_a_navsim_scene(monkeypatch, version):
     frames = _frames()
     ns = types.SimpleNamespace
     lane = ns(baseline_path=ns(discrete_path=[ns(x=x, y=50.0) for x in range(50, 250)]))
-    history = [ns(token=f.token, timestamp=f.timestamp_us, ego_status=ns(ego_pose=f.global_ego_pose),
+    history = [ns(token=f.token, timestamp=f.timestamp_us,
+                  ego_status=ns(ego_pose=f.global_ego_pose),
                   annotations=ns(boxes=f.boxes, track_tokens=list(f.track_tokens),
                                  names=list(f.names))) for f in frames]
     scene = ns(
