@@ -59,10 +59,10 @@ def configure_logging() -> None:
     handler.setFormatter(logging.Formatter("stabledrive: %(levelname)s: %(message)s"))
     for name in ("stabledrive", "py.warnings"):
         logger = logging.getLogger(name)
-        if not logger.handlers:
+        if not any(isinstance(h, _StderrHandler) for h in logger.handlers):
             logger.addHandler(handler)
-            logger.setLevel(logging.INFO)
-            logger.propagate = False
+        logger.setLevel(logging.INFO)
+        logger.propagate = False
     logging.captureWarnings(True)
 
 

@@ -17,12 +17,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "planning cycle (batch 1, valid memory) of each checkpoint, on real samples "
                     "of the cache. Name a variant with NAME=PATH; append :on to keep the MSTS "
                     "scaffold (T1-on).")
-    parser.add_argument("checkpoints", nargs="+", metavar="[NAME=]CKPT[:on]")
-    parser.add_argument("--cache", type=Path, required=True)
-    parser.add_argument("--split", default="mini_val", help="samples come from this split")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--warmup", type=int, default=10)
-    parser.add_argument("--repeats", type=int, default=50)
+    parser.add_argument("checkpoints", nargs="+", metavar="[NAME=]CKPT[:on]",
+                        help="checkpoints to measure; NAME= labels the row (default: the file "
+                             "stem), :on keeps the MSTS scaffold at inference (T1-on)")
+    parser.add_argument("--cache", type=Path, required=True,
+                        help="planning cache the measured cycles read their samples from")
+    parser.add_argument("--split", default="mini_val",
+                        help="split the samples come from (default mini_val)")
+    parser.add_argument("--device", default="cpu",
+                        help="torch device to run on: cpu (default), cuda, cuda:1, ...")
+    parser.add_argument("--warmup", type=int, default=10,
+                        help="untimed cycles before timing (default 10)")
+    parser.add_argument("--repeats", type=int, default=50,
+                        help="timed cycles; latency = their median, FPS = 1 / median "
+                             "(default 50)")
     parser.add_argument("--threads", type=int, default=0,
                         help="CPU threads for torch (0 = torch's default)")
     parser.add_argument("--json", type=Path, default=None, help="also write the costs here")

@@ -24,7 +24,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "msts (T1, SMM + scaffold), momentum (MomAD-style baseline from the base). "
                     "Under torchrun every rank trains its own scene segments with its own "
                     "memory; rank 0 writes.")
-    parser.add_argument("--stage", required=True, choices=[s.value for s in TRAINABLE_STAGES])
+    parser.add_argument("--stage", required=True, choices=[s.value for s in TRAINABLE_STAGES],
+                        help="protocol stage to train (base, smm-init, smm, msts, momentum)")
     parser.add_argument("--cache", type=Path, required=True, help="planning cache directory")
     parser.add_argument("--init", type=Path, default=None, metavar="CKPT",
                         help="checkpoint to start from (required except for base)")
