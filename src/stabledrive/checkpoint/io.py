@@ -349,7 +349,10 @@ def _save_safetensors_atomically(
     # safetensors refuses non-contiguous tensors (the merged tensors never share storage).
     contiguous = {name: tensor.contiguous() for name, tensor in tensors.items()}
     data = safetensors_bytes(contiguous, metadata)
-    _write_atomically(path, lambda handle: handle.write(data))
+    def write(handle: IO[bytes]) -> None:
+        handle.write(data)
+
+    _write_atomically(path, write)
 
 
 def save_checkpoint(path: PathLike, payload: Mapping[str, Any]) -> None:
