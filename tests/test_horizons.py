@@ -190,6 +190,20 @@ def test_six_step_build_equals_the_cut_of_twelve(mini_cache, mini_cache_dir, tmp
     refused = _cli("eval", "--cache", str(tmp_path / "six"), "--planner", "gt", "--horizon-s",
                    "6", "--out", str(tmp_path / "no"))
     assert refused.returncode == 2 and "from 3 to the cache's 3 s" in refused.stderr
+    # A 3 s planner: the model's horizon follows data.horizon_steps; without it, one clear line.
+    train = ["train", "--stage", "base", "--cache", str(tmp_path / "six"), "--steps", "2",
+             "--threads", "1", "--no-progress"]
+    refused = _cli(*train, "--out", str(tmp_path / "run_no"))
+    assert refused.returncode == 2 and "pass --set data.horizon_steps=6" in refused.stderr
+    trained = _cli(*train, "--set", "data.horizon_steps=6", "--out", str(tmp_path / "run"))
+    assert trained.returncode == 0, trained.stderr
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["model"]["horizon_steps"] == config["eval"]["horizon_steps"] == 6
+    run = _cli("eval", "--cache", str(tmp_path / "six"), "--checkpoint",
+               str(tmp_path / "run" / "checkpoint.pt"), "--no-progress", "--out",
+               str(tmp_path / "ckpt"))
+    assert run.returncode == 0, run.stderr
+    assert _metrics(tmp_path / "ckpt")["num_samples"] == 69
 
 
 def test_data_horizon_carries_model_and_eval():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import torch
@@ -52,6 +53,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run_train)
 
 
+def _check_cache_horizon(cache: Path, horizon_steps: int) -> None:
+    """Name the override when the cache's horizon is not the config's (a 3 s cache, say)."""
+    manifest = cache / "manifest.json"
+    if not manifest.is_file():
+        return  # opening the cache reports it
+    built = json.loads(manifest.read_text()).get("data_config", {}).get("horizon_steps")
+    if built is not None and built != horizon_steps:
+        raise ValueError(f"{cache}: built with data.horizon_steps={built}, the config has "
+                         f"{horizon_steps}; pass --set data.horizon_steps={built} (the model "
+                         f"and evaluation horizons follow it)")
+
+
 def run_train(args: argparse.Namespace) -> int:
     if args.steps is not None and args.steps < 0:
         raise ValueError(f"--steps must be >= 0 (got {args.steps})")
@@ -61,6 +74,7 @@ def run_train(args: argparse.Namespace) -> int:
     if args.steps is not None:
         overrides.append(f"train.steps={args.steps}")
     cfg = config_for_stage(get_preset(args.preset), Stage(args.stage), overrides)
+    _check_cache_horizon(args.cache, cfg.data.horizon_steps)
     threads = args.threads if args.threads is not None else cfg.train.num_threads
     if threads:
         torch.set_num_threads(threads)
