@@ -70,9 +70,13 @@ RAGGED = {
 def cache_key(cfg: DataConfig, version: str, scenes: Sequence[str],
               maps: dict[str, str | None] | None = None) -> str:
     """Hash of what decides the cache content: builder version, settings, data version, scenes
-    and the map each scene's polylines come from (``MapSource.map_name``)."""
-    blob = json.dumps({"builder": BUILDER_VERSION, "data": to_dict(cfg), "version": version,
-                       "scenes": list(scenes), "maps": maps}, sort_keys=True)
+    and the map each scene's polylines come from (``MapSource.map_name``; caches built before
+    maps were recorded have none, and keep their key)."""
+    content = {"builder": BUILDER_VERSION, "data": to_dict(cfg), "version": version,
+               "scenes": list(scenes)}
+    if maps is not None:
+        content["maps"] = maps
+    blob = json.dumps(content, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
