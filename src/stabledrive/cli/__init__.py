@@ -3,16 +3,22 @@
 Each subcommand group lives in its own module of this package and exposes
 ``register(subparsers)``; the parser sets ``func`` to the handler. Handlers return an exit code.
 Errors that are the user's (bad input, missing files) print one line and exit with 2.
+Warnings go through ``logging`` (module loggers under ``stabledrive``; Python ``warnings`` are
+captured too), printed to stderr as ``stabledrive: WARNING: ...``.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
+from typing import Any
+
+from stabledrive import __version__
 
 #: Subcommand modules, in the order ``--help`` lists them.
-COMMAND_MODULES = ("data", "eval", "train", "ckpt", "reproduce", "cost")
+COMMAND_MODULES = ("data", "eval", "convert", "train", "ckpt", "reproduce", "cost")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -22,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "(SMM, MSTS, train-retire, fixed midpoint), the MomAD 6 s evaluation "
                     "protocol, LT-nuScenes curation and inference cost.",
     )
+    parser.add_argument("--version", action="version", version=f"stabledrive {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         try:
@@ -34,7 +41,39 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _StderrHandler(logging.StreamHandler):
+    """A handler on whatever ``sys.stderr`` is when a record is emitted (tests swap it)."""
+
+    @property
+    def stream(self) -> Any:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: Any) -> None:
+        pass
+
+
+def configure_logging() -> None:
+    """Warnings (ours and Python's) as one line each on stderr; once per process."""
+    handler = _StderrHandler()
+    handler.setFormatter(logging.Formatter("stabledrive: %(levelname)s: %(message)s"))
+    for name in ("stabledrive", "py.warnings"):
+        logger = logging.getLogger(name)
+        if not any(isinstance(h, _StderrHandler) for h in logger.handlers):
+            logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+        logger.propagate = False
+    logging.captureWarnings(True)
+
+
 def main(argv: list[str] | None = None) -> int:
+    configure_logging()
+    if sys.version_info < (3, 10):  # the package installs on 3.9 for the NAVSIM agent only
+        print(f"stabledrive: error: the command-line tool needs Python >= 3.10 (this is "
+              f"{sys.version_info[0]}.{sys.version_info[1]}); on 3.9 only the NAVSIM agent "
+              "(stabledrive.navsim.agent.StableDriveAgent) is supported, see docs/navsim.md",
+              file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import shutil
 import tempfile
@@ -43,13 +44,16 @@ import torch
 from numpy.typing import NDArray
 
 from stabledrive.config import DataConfig, from_dict, to_dict
-from stabledrive.data.maps import LanesJsonMapSource, MapSource, NoMap
+from stabledrive.data.map_expansion import default_map_source
+from stabledrive.data.maps import MapSource
 from stabledrive.data.nuscenes import (REQUIRED_TABLES, DataError, build_planning_arrays,
                                        default_splits, load_nuscenes)
+from stabledrive.progress import progress_bar, progress_enabled
 from stabledrive.types import SceneBatch, Targets
 
 BUILDER_VERSION = "stabledrive-planning-cache/1"
 MANIFEST = "manifest.json"
+logger = logging.getLogger(__name__)
 SAMPLES = "samples.npz"
 
 #: Per-sample arrays whose ragged rows are counted by the named counts array.
@@ -63,10 +67,16 @@ RAGGED = {
 }
 
 
-def cache_key(cfg: DataConfig, version: str, scenes: Sequence[str]) -> str:
-    """Hash of what decides the cache content: builder version, settings, data version, scenes."""
-    blob = json.dumps({"builder": BUILDER_VERSION, "data": to_dict(cfg), "version": version,
-                       "scenes": list(scenes)}, sort_keys=True)
+def cache_key(cfg: DataConfig, version: str, scenes: Sequence[str],
+              maps: dict[str, str | None] | None = None) -> str:
+    """Hash of what decides the cache content: builder version, settings, data version, scenes
+    and the map each scene's polylines come from (``MapSource.map_name``; caches built before
+    maps were recorded have none, and keep their key)."""
+    content = {"builder": BUILDER_VERSION, "data": to_dict(cfg), "version": version,
+               "scenes": list(scenes)}
+    if maps is not None:
+        content["maps"] = maps
+    blob = json.dumps(content, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -85,25 +95,31 @@ def build_cache(dataroot: str | Path, version: str, out: str | Path,
     # Scenes of the official splits present in this dataroot, then any others (a custom root).
     scenes = [n for names in splits.values() for n in names if n in known]
     scenes += sorted(known - set(scenes))
-    key = cache_key(cfg, version, scenes)
+    if map_source is None:
+        map_source = default_map_source(nusc, dataroot)
+    map_names = {n: map_source.map_name(n) for n in scenes}
+    key = cache_key(cfg, version, scenes, map_names)
     if (out / MANIFEST).is_file() and not force:
         existing = json.loads((out / MANIFEST).read_text())
         if existing.get("cache_key") == key:
             return out
         raise DataError(f"{out}: holds a cache with key {existing.get('cache_key')} built with "
                         f"other settings (this build has key {key}); pass --force to replace it")
-    if map_source is None:
-        maps_dir = Path(dataroot) / "maps"
-        map_source = LanesJsonMapSource(maps_dir) if maps_dir.is_dir() else NoMap()
     progress = None
-    if show_progress:
-        from tqdm import tqdm
+    if progress_enabled(show_progress):
 
         def progress(items):  # noqa: ANN001, ANN202 - a thin tqdm wrapper
-            return tqdm(items, desc="data build (scenes)", unit="scene")
+            return progress_bar(iterable=items, desc="data build (scenes)", unit="scene")
     start = time.perf_counter()
     arrays = build_planning_arrays(nusc, scenes, map_source, cfg, progress)
     seconds = time.perf_counter() - start
+    without = [n for n in scenes if map_names[n] is None]
+    if without:
+        logger.warning("data build: %d of %d scenes have no map (neither maps/expansion/"
+                       "<location>.json nor maps/lanes_<scene>.json under %s): %s; the planner "
+                       "sees no map there and pdm-lite's map terms are unavailable",
+                       len(without), len(scenes), dataroot, ", ".join(without[:5])
+                       + (" ..." if len(without) > 5 else ""))
     present = {name: [n for n in names if n in known] for name, names in splits.items()}
     manifest = {
         "builder_version": BUILDER_VERSION,
@@ -113,7 +129,10 @@ def build_cache(dataroot: str | Path, version: str, out: str | Path,
         "data_config": to_dict(cfg),
         "scenes": scenes,
         "splits": present,
-        "scenes_with_map": [n for n in scenes if _has_map(map_source, n)],
+        "scenes_with_map": [n for n in scenes if map_names[n] is not None],
+        "map_sources": map_names,
+        "scene_locations": {s["name"]: nusc.get("log", s["log_token"])["location"]
+                            for s in nusc.scene},
         "num_samples": int(len(arrays["sample_token"])),
         "num_agents": int(len(arrays["agent_xy"])),
         "num_future_boxes": int(len(arrays["fut_boxes"])),
@@ -136,11 +155,6 @@ def build_cache(dataroot: str | Path, version: str, out: str | Path,
     return out
 
 
-def _has_map(source: MapSource, scene: str) -> bool:
-    has = getattr(source, "has_map", None)
-    return bool(has(scene)) if has else False
-
-
 def _source_hashes(dataroot: Path, version: str) -> dict[str, str]:
     out = {}
     for table in REQUIRED_TABLES:
@@ -156,7 +170,8 @@ class EvalArrays:
     Attributes:
         sample_tokens: (N,) str.
         scene_ids: (N,) int64.
-        gt_xy: (N, T, 2) GT future positions [m]; gt_mask (N, T) bool.
+        gt_xy: (N, T, 2) GT future positions [m]; gt_mask (N, T) bool; T = the evaluated
+            horizon (the cache's, or fewer steps when cut by ``eval_arrays``).
         box_offsets: (N*T + 1,) int64 rows of (sample i, step h) in ``boxes``.
         boxes: (M, 5) [x, y, length, width, yaw] future GT boxes in the current frame.
         box_num_lidar_pts: (M,) int64.
@@ -205,7 +220,8 @@ class PlanningCache:
             raise DataError(f"{manifest_path}: built by {manifest.get('builder_version')!r}, "
                             f"expected {BUILDER_VERSION!r}; rebuild with `stabledrive data build`")
         if expected is not None:
-            key = cache_key(expected, manifest["version"], manifest["scenes"])
+            key = cache_key(expected, manifest["version"], manifest["scenes"],
+                            manifest.get("map_sources"))
             if key != manifest["cache_key"]:
                 theirs = manifest["data_config"]
                 diff = sorted(k for k, v in to_dict(expected).items() if theirs.get(k) != v)
@@ -258,8 +274,21 @@ class PlanningCache:
         """Scene names of the given samples in first-appearance order."""
         return list(dict.fromkeys(self.arrays["scene_name"][indices].tolist()))
 
-    def complete_future(self, indices: NDArray[np.int64]) -> NDArray[np.bool_]:
-        return self.arrays["ego_future_mask"][indices].all(axis=1)
+    def complete_future(self, indices: NDArray[np.int64], steps: int | None = None
+                        ) -> NDArray[np.bool_]:
+        """Whether each sample's first ``steps`` GT future steps exist (default: the horizon)."""
+        steps = self._horizon(steps)
+        return self.arrays["ego_future_mask"][indices, :steps].all(axis=1)
+
+    def _horizon(self, steps: int | None) -> int:
+        T = self.data_config.horizon_steps
+        if steps is None:
+            return T
+        if not 1 <= steps <= T:
+            raise DataError(f"{self.root}: a {steps}-step horizon does not fit this cache's "
+                            f"{T} steps (data.horizon_steps); rebuild it with "
+                            f"`data build --set data.horizon_steps={steps}` or evaluate fewer")
+        return steps
 
     # -- batches -------------------------------------------------------------------------------
 
@@ -340,13 +369,16 @@ class PlanningCache:
 
     # -- evaluation ----------------------------------------------------------------------------
 
-    def eval_arrays(self, indices: NDArray[np.int64]) -> EvalArrays:
-        """The evaluation inputs of the given samples (in that order)."""
+    def eval_arrays(self, indices: NDArray[np.int64], horizon_steps: int | None = None
+                    ) -> EvalArrays:
+        """The evaluation inputs of the given samples (in that order), cut to the first
+        ``horizon_steps`` steps (default: the cache's horizon)."""
         a = self.arrays
         idx = np.asarray(indices, dtype=np.int64)
         T = self.data_config.horizon_steps
+        H = self._horizon(horizon_steps)
         box_off = self.offsets["fut_box_counts"]
-        slots = (idx[:, None] * T + np.arange(T)[None]).reshape(-1)  # (N*T,)
+        slots = (idx[:, None] * T + np.arange(H)[None]).reshape(-1)  # (N*H,)
         starts, stops = box_off[slots], box_off[slots + 1]
         counts = stops - starts
         rows = np.repeat(starts - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts) \
@@ -354,8 +386,8 @@ class PlanningCache:
         return EvalArrays(
             sample_tokens=a["sample_token"][idx],
             scene_ids=a["scene_id"][idx],
-            gt_xy=a["ego_future_xy"][idx],
-            gt_mask=a["ego_future_mask"][idx],
+            gt_xy=a["ego_future_xy"][idx, :H],
+            gt_mask=a["ego_future_mask"][idx, :H],
             box_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
             boxes=a["fut_boxes"][rows],
             box_num_lidar_pts=a["fut_box_num_lidar_pts"][rows],

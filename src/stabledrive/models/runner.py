@@ -11,7 +11,6 @@ sample (ground-truth derived, evaluator-side) only picks the branch.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -23,6 +22,7 @@ from torch import Tensor
 
 from stabledrive.data.cache import PlanningCache
 from stabledrive.models.planner import Planner
+from stabledrive.progress import progress_bar, progress_enabled
 from stabledrive.types import MemoryState, PlanOutput, SceneBatch
 
 #: (output, batch) -> refined increments (B, C, K, T, 2) [m]; e.g. the MSTS scaffold (T1-on).
@@ -60,7 +60,8 @@ def scene_streams(scene_ids: NDArray[np.int64]) -> list[NDArray[np.int64]]:
     if len(ids) == 0:
         return []
     starts = np.concatenate([[0], np.nonzero(ids[1:] != ids[:-1])[0] + 1, [len(ids)]])
-    return [np.arange(a, b) for a, b in itertools.pairwise(starts)]
+    # zip of shifted copies, not itertools.pairwise: the NAVSIM agent path runs on Python 3.9.
+    return [np.arange(a, b) for a, b in zip(starts[:-1], starts[1:])]
 
 
 def _put_rows(full: MemoryState, rows: Tensor, part: MemoryState) -> MemoryState:
@@ -179,9 +180,7 @@ def run_sequential(planner: Planner, cache: PlanningCache,
 
 
 def _progress_bar(total: int, enabled: bool) -> Any:
-    """A tqdm bar over samples, or None."""
-    if not enabled:
+    """A tqdm bar over samples (only on a terminal), or None."""
+    if not progress_enabled(enabled):
         return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc="planner cycles", unit="sample")
+    return progress_bar(total=total, desc="planner cycles", unit="sample")

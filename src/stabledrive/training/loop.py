@@ -56,7 +56,6 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 import torch
 from torch import Tensor, nn
-from tqdm import tqdm
 
 from stabledrive.checkpoint import (CheckpointError, Stage, capture_rng_state, file_sha256,
                                     load_checkpoint, restore_rng_state, save_checkpoint)
@@ -66,6 +65,7 @@ from stabledrive.data.cache import PlanningCache
 from stabledrive.data.sampler import SceneSequentialSampler, scene_segments
 from stabledrive.models.anchors import training_anchors
 from stabledrive.models.planner import Planner
+from stabledrive.progress import progress_bar
 from stabledrive.training.distributed import (DistributedContext, all_reduce_mean,
                                               average_gradients, broadcast_parameters,
                                               gather_objects)
@@ -558,6 +558,12 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
         raise ValueError(f"stage {stage.value!r} needs model.memory="
                          f"{STAGE_MEMORY[stage].value!r}, the config has "
                          f"{cfg.model.memory.value!r} (use config_for_stage)")
+    if stage == Stage.MSTS and cfg.loss.far_first_step > cfg.model.horizon_steps:
+        # The far-horizon term (steps far_first_step..T) would be empty, i.e. silently off.
+        T = cfg.model.horizon_steps
+        raise ValueError(f"loss.far_first_step ({cfg.loss.far_first_step}) is past "
+                         f"model.horizon_steps ({T}): the MSTS far-horizon loss would cover no "
+                         f"step; set loss.far_first_step <= {T} (e.g. {2 * T // 3}, as 8 of 12)")
     out_dir = Path(out_dir)
     checkpoint_path = out_dir / CHECKPOINT_NAME
     resume = _read_resume(checkpoint_path, cfg, stage, split, context)
@@ -636,8 +642,8 @@ def _loop(run: _Run, cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
     first = last = None
     elapsed, seen = 0.0, 0
     batches = _batches(run, cache, cfg, context.device)
-    progress = tqdm(total=total, initial=start, desc=f"train {stage.value}", unit="step",
-                    disable=not (context.is_main and show_progress), dynamic_ncols=True)
+    progress = progress_bar(context.is_main and show_progress, total=total, initial=start,
+                            desc=f"train {stage.value}", unit="step", dynamic_ncols=True)
     with progress:
         for step in range(start + 1, total + 1):
             began = time.perf_counter()
