@@ -35,7 +35,9 @@ def tile(arrays, plans, count):
         gt_xy=arrays.gt_xy[order], gt_mask=arrays.gt_mask[order],
         box_offsets=np.concatenate([[0], np.cumsum(box_counts)]),
         boxes=arrays.boxes[rows], box_num_lidar_pts=arrays.box_num_lidar_pts[rows],
-        lidar2global=arrays.lidar2global[order], continuous=arrays.continuous[order])
+        lidar2global=arrays.lidar2global[order], continuous=arrays.continuous[order],
+        # Each repetition later in time than the previous one, as another stretch of driving.
+        timestamps_us=arrays.timestamps_us[order] + (np.arange(count) // len(plans)) * 10**12)
     return tiled, plans[order]
 
 

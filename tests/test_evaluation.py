@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -139,3 +140,62 @@ def test_pdms_lite_protocol_through_the_cli(mini_cache_dir, tmp_path):
                 yield from keys(value)
 
     assert not [k for k in keys(metrics) if "pdms" in k.lower()]  # nothing is called PDMS
+
+
+# -- MomAD-compatible TPC: global time order ---------------------------------------------------
+
+
+def _upstream_tpc(dataroot: Path, scene_names: set[str],
+                  plan_of_token: dict[str, np.ndarray], horizon: int = 12
+                  ) -> dict[str, np.ndarray]:
+    """SparseDrive/MomAD ``planning_eval``'s TPC loop, written from the raw tables.
+
+    The split's infos are sorted by timestamp; a sample without a complete 12-step future is
+    skipped before the previous plan is updated; the previous plan starts at zeros and is never
+    reset.
+    """
+    tables = dataroot / "v1.0-mini"
+    names = {s["token"]: s["name"] for s in json.loads((tables / "scene.json").read_text())}
+    rows = json.loads((tables / "sample.json").read_text())
+    by_token = {s["token"]: s for s in rows}
+
+    def complete(sample: dict) -> bool:
+        token = sample["token"]
+        for _ in range(horizon):
+            token = by_token[token]["next"]
+            if not token:
+                return False
+        return True
+
+    previous = np.zeros((horizon, 2))
+    values = {}
+    for sample in sorted((s for s in rows if names[s["scene_token"]] in scene_names),
+                         key=lambda s: s["timestamp"]):
+        if not complete(sample):
+            continue
+        plan = plan_of_token[sample["token"]]
+        values[sample["token"]] = np.sqrt(((plan - previous) ** 2).sum(axis=-1))
+        previous = plan
+    return values
+
+
+@pytest.mark.parametrize("order", ["all split", "scenes shuffled"])
+def test_momad_tpc_equals_the_upstream_loop(mini_cache, dataroot, order):
+    scenes = list(mini_cache.manifest["scenes"])
+    if order == "all split":
+        frames = mini_cache.split_indices("all")
+    else:
+        shuffled = [scenes[i] for i in np.random.default_rng(1).permutation(len(scenes))]
+        frames = np.concatenate([mini_cache.scene_indices([s]) for s in shuffled])
+    indices = evaluated_indices(mini_cache, frames)
+    plans = reference_plans(mini_cache, indices, "constant-velocity")
+    tokens = mini_cache.arrays["sample_token"][indices].astype(str)
+    per, _ = evaluate(mini_cache, indices, plans, EvalConfig())
+    expected = _upstream_tpc(dataroot, set(scenes), dict(zip(tokens, plans)))
+    assert len(expected) == len(tokens) == 284
+    np.testing.assert_allclose(per.tpc_momad_m, np.stack([expected[t] for t in tokens]),
+                               atol=1e-12)
+    # The scene list is not in time order: the array-order predecessor would differ.
+    array_order = np.linalg.norm(plans - np.concatenate([np.zeros_like(plans[:1]), plans[:-1]]),
+                                 axis=-1)
+    assert np.abs(array_order - per.tpc_momad_m).max() > 0.01

@@ -5,10 +5,16 @@ import math
 import numpy as np
 import pytest
 
-from stabledrive.metrics.consistency import current_from_previous, tpc_aligned, tpc_momad
+from stabledrive.metrics.consistency import current_from_previous, tpc_aligned
+from stabledrive.metrics.consistency import tpc_momad as tpc_momad_in_time
 
 T = 12
 STEP_S = 0.5
+
+
+def tpc_momad(plans):
+    """The MomAD TPC of rows already in time order (0.5 s apart)."""
+    return tpc_momad_in_time(plans, np.arange(len(plans)) * 500_000)
 
 
 def lidar_pose(x: float, y: float, heading: float) -> np.ndarray:
@@ -74,6 +80,23 @@ def test_momad_tpc_shape_and_errors():
     assert tpc_momad(np.zeros((4, T, 2))).shape == (4, T)
     with pytest.raises(ValueError, match="plans"):
         tpc_momad(np.zeros((T, 2)))
+    with pytest.raises(ValueError, match="timestamps_us"):
+        tpc_momad_in_time(np.zeros((3, T, 2)), np.zeros(2, dtype=np.int64))
+    with pytest.raises(ValueError, match="timestamps_us"):
+        tpc_momad_in_time(np.zeros((2, T, 2)), np.zeros(2))
+
+
+def test_momad_predecessor_is_the_previous_sample_in_time_not_in_the_array():
+    # Rows: scene B (t = 10 s, 10.5 s) listed before scene A (t = 1 s, 1.5 s).
+    plans = np.zeros((4, T, 2))
+    plans[:, :, 1] = np.array([10.0, 20.0, 1.0, 2.0])[:, None]
+    stamps = np.array([10_000_000, 10_500_000, 1_000_000, 1_500_000])
+    values = tpc_momad_in_time(plans, stamps)
+    # In time: A0 (vs zeros), A1 (vs A0), B0 (vs A1, the last sample before it), B1 (vs B0).
+    np.testing.assert_allclose(values[:, 0], [10.0 - 2.0, 10.0, 1.0, 1.0])
+    # Equal timestamps keep the given order.
+    np.testing.assert_allclose(tpc_momad_in_time(plans, np.zeros(4, dtype=np.int64))[:, 0],
+                               [10.0, 10.0, 19.0, 1.0])
 
 
 # ----------------------------------------------------------------------------- aligned TPC

@@ -161,6 +161,7 @@ class EvalArrays:
         boxes: (M, 5) [x, y, length, width, yaw] future GT boxes in the current frame.
         box_num_lidar_pts: (M,) int64.
         lidar2global: (N, 4, 4); continuous: (N,) bool, i continues i-1 in the same scene.
+        timestamps_us: (N,) int64 sample timestamps [µs] (the MomAD TPC's global time order).
     """
 
     sample_tokens: NDArray[np.str_]
@@ -172,6 +173,7 @@ class EvalArrays:
     box_num_lidar_pts: NDArray[np.int64]
     lidar2global: NDArray[np.float64]
     continuous: NDArray[np.bool_]
+    timestamps_us: NDArray[np.int64]
 
 
 class PlanningCache:
@@ -361,6 +363,7 @@ class PlanningCache:
             box_num_lidar_pts=a["fut_box_num_lidar_pts"][rows],
             lidar2global=a["lidar2global"][idx],
             continuous=_continuity_within(a, idx),
+            timestamps_us=a["timestamp_us"][idx],
         )
 
 

@@ -10,8 +10,9 @@ Protocol choices, each named here once:
   (scene order, time order inside a scene);
 * L2 and collision per step over the evaluated samples; collision rate = collisions / evaluated
   samples;
-* MomAD-compatible TPC: previous *evaluated* sample of the sorted order, no reset at scene
-  boundaries, the first against an all-zero plan (``tpc_momad``);
+* MomAD-compatible TPC: previous *evaluated* sample in global timestamp order over the whole
+  evaluated set (upstream sorts the infos by timestamp), no reset at scene boundaries, the
+  earliest against an all-zero plan (``tpc_momad``); the cache's scene order plays no part;
 * aligned TPC: the continuous predecessor of the same scene moved into the current frame and
   shifted one step (``tpc_aligned``);
 * a subset (LT-nuScenes): the planner runs over all frames of the kept scenes, metrics are
@@ -170,7 +171,7 @@ def compute_per_sample(arrays: EvalArrays, plans: NDArray[np.float64], cfg: Eval
         min_lidar_points=cfg.min_lidar_points, gt_mask=arrays.gt_mask,
         ego_length_m=cfg.ego_length_m, ego_width_m=cfg.ego_width_m,
         forward_shift_m=cfg.forward_shift_m, stationary_threshold_m=cfg.stationary_threshold_m)
-    tpc = tpc_momad(plans)
+    tpc = tpc_momad(plans, arrays.timestamps_us)
     aligned, aligned_mask = tpc_aligned(plans, arrays.lidar2global, arrays.continuous)
     scored = np.ones(N, dtype=bool) if scored is None else np.asarray(scored, dtype=bool)
     tpc_scored = scored & arrays.continuous if tpc_needs_predecessor else scored.copy()

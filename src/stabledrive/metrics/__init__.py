@@ -6,6 +6,7 @@ from stabledrive.metrics.aggregate import (
     momad_cumulative,
     paper_horizons,
 )
+from stabledrive.metrics.bootstrap import PairedDifference, horizon_mean, paired_scene_bootstrap
 from stabledrive.metrics.boxes import TOUCH_TOLERANCE_M, box_corners, boxes_overlap
 from stabledrive.metrics.collision import (
     EGO_LENGTH_M,
@@ -28,14 +29,17 @@ __all__ = [
     "STATIONARY_THRESHOLD_M",
     "TOUCH_TOLERANCE_M",
     "MetricAccumulator",
+    "PairedDifference",
     "box_corners",
     "boxes_overlap",
     "collision_per_step",
     "cumulative_mean",
     "current_from_previous",
     "ego_boxes_from_plan",
+    "horizon_mean",
     "l2_per_step",
     "momad_cumulative",
+    "paired_scene_bootstrap",
     "paper_horizons",
     "plan_yaw",
     "tpc_aligned",

@@ -3,7 +3,8 @@
 Two variants, reported side by side and named apart:
 
 - :func:`tpc_momad` reproduces the released MomAD evaluator: the same step index of the previous
-  evaluated sample's plan, no pose transform, no reset at scene boundaries.
+  evaluated sample's plan in global timestamp order, no pose transform, no reset at scene
+  boundaries.
 - :func:`tpc_aligned` compares plans at the same future time in the same frame: the previous
   plan is moved into the current lidar frame and shifted by one step.
 """
@@ -15,25 +16,38 @@ import numpy as np
 from stabledrive.metrics.l2 import as_positions
 
 
-def tpc_momad(plans: np.ndarray) -> np.ndarray:
-    """MomAD-compatible TPC: ||plan_i,h - plan_{i-1},h|| over the samples in the given order.
+def tpc_momad(plans: np.ndarray, timestamps_us: np.ndarray) -> np.ndarray:
+    """MomAD-compatible TPC: ||plan_i,h - plan_prev,h|| with prev the previous sample in time.
 
-    The predecessor is the previous row of ``plans`` (the previous *evaluated* sample, time order
-    within scenes, scenes consecutive), whatever its scene; row 0 is compared with an all-zero
-    plan. Both plans stay in their own lidar frames.
+    Upstream (SparseDrive/MomAD ``NuScenes3DDataset.load_annotations``) sorts the split's infos
+    by timestamp and its evaluator compares each evaluated sample with the previous *evaluated*
+    one of that order, whatever its scene. So the predecessor here is the previous row in
+    global timestamp order of the given samples (ties keep the given order), not the previous
+    row of the array: a scene's first sample meets the last sample of the scene before it *in
+    time*. The earliest sample is compared with an all-zero plan; both plans stay in their own
+    lidar frames.
 
     Args:
         plans: (N, T, 2) float plan positions, each in its sample's current lidar frame [m].
+        timestamps_us: (N,) int sample timestamps [µs].
 
     Returns:
-        (N, T) float64 per-step distances [m]; every entry is a value (no mask).
+        (N, T) float64 per-step distances [m] in the order of ``plans``; every entry is a value.
     """
     plans = as_positions(plans, "plans")
     if plans.ndim != 3:
         raise ValueError(f"tpc_momad: plans must have shape (N, T, 2), got {plans.shape}")
-    previous = np.concatenate([np.zeros_like(plans[:1]), plans[:-1]], axis=0)  # (N, T, 2)
-    difference = plans - previous
-    return np.sqrt(difference[..., 0] ** 2 + difference[..., 1] ** 2)
+    timestamps_us = np.asarray(timestamps_us)
+    if timestamps_us.shape != (len(plans),) or timestamps_us.dtype.kind not in "iu":
+        raise ValueError(f"tpc_momad: timestamps_us must be an integer array of shape "
+                         f"({len(plans)},), got {timestamps_us.dtype} {timestamps_us.shape}")
+    order = np.argsort(timestamps_us, kind="stable")  # (N,) rows in time order
+    in_time = plans[order]
+    previous = np.concatenate([np.zeros_like(in_time[:1]), in_time[:-1]], axis=0)  # (N, T, 2)
+    difference = in_time - previous
+    values = np.empty(plans.shape[:2])
+    values[order] = np.sqrt(difference[..., 0] ** 2 + difference[..., 1] ** 2)
+    return values
 
 
 def current_from_previous(lidar2global: np.ndarray) -> np.ndarray:
