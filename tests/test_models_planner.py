@@ -513,3 +513,57 @@ def test_velocity_prior_starts_from_constant_velocity(mini_cache, anchors):
                                dtype=torch.float32)
     torch.testing.assert_close(output.positions, expected[:, None, None].expand_as(
         output.positions), atol=1e-5, rtol=0)
+
+
+def test_memory_holds_the_enhanced_query_not_the_raw_one(mini_cache, anchors, scene_a) -> None:
+    planner = _planner(anchors, SMM)
+    with torch.no_grad():
+        planner.memory.alpha.fill_(0.5)  # a large residual: q~ and q differ clearly
+    first, second = scene_a[:2], scene_a[1:3]
+    batch, targets = _batch(mini_cache, first, planner.cfg)
+    with torch.no_grad():
+        _, memory = planner(batch, planner.initial_memory(2), targets.command)
+        batch, targets = _batch(mini_cache, second, planner.cfg)
+        output, memory = planner(batch, memory, targets.command)
+        # The same cycle without history: q~ = q exactly, i.e. the raw query.
+        raw, _ = planner(batch, planner.initial_memory(2), targets.command)
+    assert output.history_valid.all()
+    assert (output.queries - raw.queries).abs().max() > 0.1
+    assert torch.equal(memory.queries[:, -1], output.queries)
+
+
+def test_rescoring_uses_detection_confidence(mini_cache, anchors, scene_a) -> None:
+    planner = _planner(anchors, NONE)
+    batch, targets = _batch(mini_cache, scene_a[:6], planner.cfg)
+    with torch.no_grad():
+        output, _ = planner(batch, planner.initial_memory(6), targets.command)
+        # The nearest real agent's top-1 forecast becomes every plan of the branch but mode 0,
+        # which is 500 m to the side: oracle perception must block the others.
+        top = output.agent_logits.argmax(-1)  # (B, A)
+        nearest = torch.where(batch.agent_mask, batch.agent_xy.norm(dim=-1),
+                              torch.full_like(batch.agent_xy[..., 0], 1e9)).argmin(-1)  # (B,)
+        rows = torch.arange(6)
+        forecast = batch.agent_xy[rows, nearest][:, None] + output.agent_increments[
+            rows, nearest, top[rows, nearest]].cumsum(-2)  # (B, T, 2)
+        positions = forecast[:, None, None].expand_as(output.positions).clone()
+        positions[:, :, 0] = torch.tensor([500.0, 0.0])
+        logits = output.logits.clone()
+        logits[:, :, 0] = -10.0  # mode 0 would never win on its score
+        oracle, oracle_mode = planner.select(positions, logits, targets.command, batch,
+                                             output.agent_increments, output.agent_logits)
+        none_sure, mode = planner.select(
+            positions, logits, targets.command, batch, output.agent_increments,
+            output.agent_logits, detection_confidence=torch.full(batch.agent_mask.shape, 0.4))
+        # Through forward: the confidence reaches the selection; none confident = argmax.
+        seen = []
+        select = planner.select
+        planner.select = lambda *args: seen.append(args[-1]) or select(*args)  # type: ignore
+        confidence = torch.zeros(batch.agent_mask.shape)
+        blind, _ = planner(batch, planner.initial_memory(6), targets.command,
+                           detection_confidence=confidence)
+        del planner.select
+    assert len(seen) == 1 and seen[0] is confidence
+    branch = targets.command.argmax(-1)
+    assert torch.equal(blind.selected_mode, output.logits[rows, branch].argmax(-1))
+    assert oracle_mode.tolist() == [0] * 6 and (oracle[..., 0] == 500.0).all()
+    assert (mode != 0).all()  # nothing reaches the 0.5 detection threshold: plain argmax

@@ -135,20 +135,50 @@ def test_select_plan_takes_branch_and_avoids_collision() -> None:
     assert mode.tolist() == [0]  # every mode collides: plain argmax
 
 
-def test_forecast_agent_boxes_top_mode_and_confidence() -> None:
-    B, A, M = 1, 2, 3
+def test_forecast_agent_boxes_top_mode_and_detection_confidence() -> None:
+    B, A, M = 1, 3, 3
     increments = torch.zeros(B, A, M, T, 2)
     increments[0, 0, 1, :, 0] = 1.0  # agent 0, mode 1: drives +x at 1 m per step
-    logits = torch.tensor([[[-1.0, 0.5, -2.0], [-3.0, -1.0, -0.5]]])  # agent 1: sigmoid < 0.5
-    boxes = forecast_agent_boxes(torch.tensor([[[1.0, 2.0], [5.0, 5.0]]]),
-                                 torch.tensor([[1.0, 1.0]]), torch.tensor([[[4.0, 2.0, 1.5]] * 2]),
-                                 torch.tensor([[True, True]]), increments, logits, 0.5)
+    # Agent 1's motion scores are all low (sigmoid < 0.5): it is still a real, certain box.
+    logits = torch.tensor([[[-1.0, 0.5, -2.0], [-3.0, -1.0, -0.5], [0.0, 0.0, 0.0]]])
+    args = (torch.tensor([[[1.0, 2.0], [5.0, 5.0], [0.0, 0.0]]]), torch.tensor([[1.0, 1.0, 0.0]]),
+            torch.tensor([[[4.0, 2.0, 1.5]] * 3]), torch.tensor([[True, True, False]]),
+            increments, logits)
+    boxes = forecast_agent_boxes(*args)  # oracle perception
     expected_x = 1.0 + torch.arange(1, T + 1.0)
     torch.testing.assert_close(boxes.xy[0, 0, :, 0], expected_x)
     torch.testing.assert_close(boxes.yaw[0, 0], torch.zeros(T))  # heading from the path
     torch.testing.assert_close(boxes.yaw[0, 1], torch.ones(T))  # not moving: current yaw
-    assert boxes.active.tolist() == [[True, False]]
-    assert boxes.length.tolist() == [[4.0, 4.0]] and boxes.width.tolist() == [[2.0, 2.0]]
+    assert boxes.active.tolist() == [[True, True, False]]  # every valid agent, no padding
+    assert boxes.length.tolist() == [[4.0] * 3] and boxes.width.tolist() == [[2.0] * 3]
+    # Camera perception: the detection confidence decides (>= 0.5 counts), padding never.
+    detected = forecast_agent_boxes(*args, detection_confidence=torch.tensor([[0.5, 0.49, 1.0]]),
+                                    confidence_threshold=0.5)
+    assert detected.active.tolist() == [[True, False, False]]
+    with pytest.raises(ValueError, match="detection_confidence"):
+        forecast_agent_boxes(*args, detection_confidence=torch.ones(1, 2))
+
+
+def test_ego_inflation_widens_the_swept_box() -> None:
+    # Defaults of SPEC §3: 4.08 x 1.73 m inflated by 1.1.
+    from stabledrive.config import ModelConfig
+
+    cfg = ModelConfig()
+    assert (cfg.ego_length_m, cfg.ego_width_m, cfg.ego_inflation) == (4.08, 1.73, 1.1)
+    C = 3
+    branch_plans = _straight_plans([0.0, 6.0, -6.0])[0]
+    positions = branch_plans[None, None].expand(1, C, -1, -1, -1).clone()
+    logits = torch.tensor([[[5.0, 1.0, 2.0]] * C])
+    command = torch.tensor([STRAIGHT])
+    # A 2 m wide box beside mode 0's lane: edge gap 1.9 - 1.0 - 1.73 / 2 = 0.035 m without
+    # inflation, overlap 1.9 - 1.0 - 1.1 * 1.73 / 2 = -0.0515 m with it.
+    beside = _boxes([(1.9, 10.0)])  # yaw pi/2: its 2 m width lies along x
+    _, mode = select_plan(positions, logits, command, beside, ego_length_m=4.08,
+                          ego_width_m=1.73, ego_inflation=1.0)
+    assert mode.tolist() == [0]
+    _, mode = select_plan(positions, logits, command, beside, ego_length_m=4.08,
+                          ego_width_m=1.73, ego_inflation=1.1)
+    assert mode.tolist() == [2]
 
 
 def test_command_branch_rejects_non_one_hot() -> None:

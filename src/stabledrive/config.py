@@ -123,7 +123,8 @@ class ModelConfig:
         mamba: the SMM Mamba block shape.
         ego_length_m, ego_width_m, ego_inflation: the swept ego box of collision-aware
             rescoring (4.08 x 1.73 m inflated by 1.1).
-        rescoring_confidence: forecast agents at or above this confidence are obstacles.
+        rescoring_confidence: agents whose *detection* confidence is at or above this are
+            obstacles of collision-aware rescoring (oracle perception: every valid agent).
     """
 
     d_model: int = 256

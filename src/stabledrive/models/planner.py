@@ -71,14 +71,16 @@ class Planner(nn.Module):
                                    cfg.num_modes, cfg.d_model,
                                    device=self.anchors.device if device is None else device)
 
-    def forward(self, batch: SceneBatch, memory: MemoryState, command: Tensor
-                ) -> tuple[PlanOutput, MemoryState]:
+    def forward(self, batch: SceneBatch, memory: MemoryState, command: Tensor,
+                detection_confidence: Tensor | None = None) -> tuple[PlanOutput, MemoryState]:
         """One planning cycle.
 
         Args:
             batch: this cycle's inputs (B rows).
             memory: the state the previous cycle returned (or ``initial_memory(B)``).
             command: (B, C) one-hot [right, left, straight]; selects the branch only.
+            detection_confidence: (B, A) the perception's confidence in each agent, for
+                collision-aware rescoring; None = oracle perception (confidence 1).
 
         Returns:
             The cycle's ``PlanOutput`` and the memory for the next cycle (detached).
@@ -104,7 +106,8 @@ class Planner(nn.Module):
         agent_increments, agent_logits = self.agent_head(
             scene.agents, batch.agent_velocity, batch.agent_velocity_mask)
         selected, selected_mode = self.select(positions, logits, command, batch,
-                                              agent_increments, agent_logits)
+                                              agent_increments, agent_logits,
+                                              detection_confidence)
         previous = torch.where(history_valid[:, None, None, None], memory.queries[:, -1],
                                torch.zeros_like(memory.queries[:, -1]))
         output = PlanOutput(
@@ -116,7 +119,8 @@ class Planner(nn.Module):
         return output, write_memory(memory, readout.queries, logits, batch)
 
     def select(self, positions: Tensor, logits: Tensor, command: Tensor, batch: SceneBatch,
-               agent_increments: Tensor, agent_logits: Tensor) -> tuple[Tensor, Tensor]:
+               agent_increments: Tensor, agent_logits: Tensor,
+               detection_confidence: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Command branch, collision-aware rescoring against the forecast agents, argmax.
 
         Args:
@@ -125,6 +129,7 @@ class Planner(nn.Module):
             command: (B, C) one-hot.
             batch: this cycle's inputs (current agent centres, yaw, size, mask).
             agent_increments: (B, A, M, T, 2) and agent_logits (B, A, M) of the motion head.
+            detection_confidence: (B, A) or None (oracle perception: every valid agent).
 
         Returns:
             selected (B, T, 2) [m] and selected_mode (B,) int64.
@@ -132,7 +137,8 @@ class Planner(nn.Module):
         cfg = self.cfg
         boxes = forecast_agent_boxes(batch.agent_xy, batch.agent_yaw, batch.agent_size,
                                      batch.agent_mask, agent_increments, agent_logits,
-                                     cfg.rescoring_confidence)
+                                     detection_confidence=detection_confidence,
+                                     confidence_threshold=cfg.rescoring_confidence)
         return select_plan(positions, logits, command, boxes, ego_length_m=cfg.ego_length_m,
                            ego_width_m=cfg.ego_width_m, ego_inflation=cfg.ego_inflation)
 

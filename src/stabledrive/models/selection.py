@@ -5,9 +5,12 @@ counter-clockwise from +x, straight ahead pi/2). Nothing here is trained and not
 truth except ``command``, the evaluator-side branch choice.
 
 Rescoring: a mode of the command branch whose ego box (at each plan step, heading from the path)
-overlaps, at the same step, any forecast agent box (top-1 mode of the motion head, confidence
-sigmoid(top logit) >= threshold) gets score -inf, unless every mode of the branch does; then the
-highest score wins. Boxes are tested with the separating-axis theorem in closed form, for all
+overlaps, at the same step, any forecast agent box (top-1 mode of the motion head) of an
+obstacle gets score -inf, unless every mode of the branch does; then the highest score wins.
+An obstacle is a real agent whose *detection* confidence is >= the threshold (SPEC §3, as
+upstream): with oracle perception every valid agent is a certain box (confidence 1,
+``detection_confidence=None``); a camera front end passes its per-agent detection scores. The
+motion head's mode scores only pick the forecast mode, never whether an agent counts. Boxes are tested with the separating-axis theorem in closed form, for all
 (B, K, T, A) pairs at once; touching counts as overlap.
 
 Decisions where the spec is silent: the ego box is centred on the plan point (no forward shift);
@@ -37,7 +40,7 @@ class AgentBoxes:
         yaw: (B, A, T) float headings [rad].
         length: (B, A) float [m].
         width: (B, A) float [m].
-        active: (B, A) bool real agent with forecast confidence >= the threshold.
+        active: (B, A) bool real agent with detection confidence >= the threshold.
     """
 
     xy: Tensor
@@ -103,7 +106,8 @@ def boxes_overlap(center_a: Tensor, yaw_a: Tensor, length_a: Tensor, width_a: Te
 
 def forecast_agent_boxes(agent_xy: Tensor, agent_yaw: Tensor, agent_size: Tensor,
                          agent_mask: Tensor, agent_increments: Tensor, agent_logits: Tensor,
-                         confidence_threshold: float,
+                         *, detection_confidence: Tensor | None = None,
+                         confidence_threshold: float = 0.5,
                          min_step_m: float = MIN_HEADING_STEP_M) -> AgentBoxes:
     """Obstacle boxes from the motion head's top-1 forecast.
 
@@ -113,20 +117,32 @@ def forecast_agent_boxes(agent_xy: Tensor, agent_yaw: Tensor, agent_size: Tensor
         agent_size: (B, A, >=2) length, width (, height) [m].
         agent_mask: (B, A) bool real agent.
         agent_increments: (B, A, M, T, 2) forecast displacements per mode [m].
-        agent_logits: (B, A, M) mode scores before sigmoid.
-        confidence_threshold: an agent is an obstacle iff sigmoid(top logit) >= this.
+        agent_logits: (B, A, M) mode scores before sigmoid; the top one is the forecast.
+        detection_confidence: (B, A) float in [0, 1], the perception's confidence that each
+            agent exists; None = oracle perception (every real agent has confidence 1).
+        confidence_threshold: a real agent is an obstacle iff its detection confidence is >=
+            this.
         min_step_m: see ``path_headings``.
 
     Returns:
         ``AgentBoxes``; yaw from the forecast path, the current yaw until the agent moves.
+
+    Raises:
+        ValueError: ``detection_confidence`` is not (B, A).
     """
     B, A, _, T, _ = agent_increments.shape
-    top_logit, top = agent_logits.max(dim=-1)  # (B, A)
+    top = agent_logits.argmax(dim=-1)  # (B, A)
     index = top[:, :, None, None, None].expand(B, A, 1, T, 2)
     top_increments = agent_increments.gather(2, index)[:, :, 0]  # (B, A, T, 2)
     xy = agent_xy[:, :, None, :] + top_increments.cumsum(dim=-2)  # (B, A, T, 2)
     yaw = path_headings(xy, agent_xy, agent_yaw, min_step_m)
-    active = agent_mask & (torch.sigmoid(top_logit) >= confidence_threshold)
+    if detection_confidence is None:
+        active = agent_mask.clone()
+    else:
+        if tuple(detection_confidence.shape) != (B, A):
+            raise ValueError(f"detection_confidence: expected (B, A) = {(B, A)}, got "
+                             f"{tuple(detection_confidence.shape)}")
+        active = agent_mask & (detection_confidence >= confidence_threshold)
     return AgentBoxes(xy=xy, yaw=yaw, length=agent_size[..., 0], width=agent_size[..., 1],
                       active=active)
 
