@@ -45,7 +45,7 @@ def main() -> None:
     preset = get_preset(args.preset)
     cache = PlanningCache.open(args.cache, expected=preset.data)
     print(f"training throughput, preset {args.preset} (d_model {preset.model.d_model}, batch "
-          f"{preset.train.batch_size}), {args.steps} steps per stage ({args.warmup} warm-up), "
+          f"{preset.train.rows_per_rank(1)}), {args.steps} steps per stage ({args.warmup} warm-up), "
           f"{torch.get_num_threads()} CPU threads, torch {torch.__version__}")
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -66,7 +66,7 @@ def main() -> None:
 
     print(f"{'stage':<8} {'median samples/s':>17} {'mean samples/s':>15} {'ms/step':>9}")
     for stage, (median, mean) in results.items():
-        ms = 1000.0 * preset.train.batch_size / median
+        ms = 1000.0 * preset.train.rows_per_rank(1) / median
         print(f"{stage:<8} {median:>17.1f} {mean:>15.1f} {ms:>9.1f}")
     overhead = results["smm"][0] / results["msts"][0] - 1.0
     print(f"MSTS training-time overhead relative to SMM-only: {100 * overhead:+.1f}% per step "

@@ -211,17 +211,51 @@ class OptimConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """One training run."""
+    """One training run.
+
+    Attributes:
+        steps: optimiser updates.
+        batch_size: rows per rank (0 when ``global_batch_size`` is set).
+        global_batch_size: rows per update over all ranks (0: ``batch_size`` per rank); each
+            rank then takes global_batch_size / world_size rows, which must divide evenly.
+        segments_per_scene: contiguous segments each scene is cut into for sampling.
+        seed: seed of weights, sampling and every random draw.
+        log_every, checkpoint_every: cadence in steps.
+        num_threads: CPU threads for torch (0 = torch's default).
+    """
 
     steps: int = 1000
     batch_size: int = 8
+    global_batch_size: int = 0
     segments_per_scene: int = 2
     seed: int = 0
     log_every: int = 10
     checkpoint_every: int = 200
-    # CPU threads for torch (0 = torch's default). Small models on a shared 2-core CPU run
-    # several times faster on one thread than on two.
+    # Small models on a shared 2-core CPU run several times faster on one thread than on two.
     num_threads: int = 0
+
+    def __post_init__(self) -> None:
+        if (self.batch_size > 0) == (self.global_batch_size > 0) or min(
+                self.batch_size, self.global_batch_size) < 0:
+            raise ValueError(
+                f"set exactly one of TrainConfig.batch_size (per rank, got {self.batch_size}) "
+                f"and TrainConfig.global_batch_size (over all ranks, got "
+                f"{self.global_batch_size}); the other must be 0")
+
+    def rows_per_rank(self, world_size: int) -> int:
+        """Batch rows each of ``world_size`` ranks trains on per update.
+
+        Raises:
+            ValueError: ``global_batch_size`` is not a multiple of ``world_size``.
+        """
+        if self.batch_size:
+            return self.batch_size
+        if self.global_batch_size % world_size:
+            raise ValueError(
+                f"train.global_batch_size={self.global_batch_size} does not divide over "
+                f"{world_size} ranks; use a world size (torchrun --nproc_per_node) that divides "
+                f"it, or set train.global_batch_size=0 and train.batch_size=ROWS_PER_RANK")
+        return self.global_batch_size // world_size
 
 
 @dataclass(frozen=True)
@@ -267,30 +301,36 @@ class ReproduceConfig:
 
     Attributes:
         base_steps: optimiser steps of the base planner (no memory, from scratch).
-        smm_init_steps: steps of the SMM initialisation from the base (0 = the pure
-            initialisation theta_init).
+        smm_init_steps: steps of the SMM initialisation theta_init, trained from the base; T0
+            and T1 of every history length start from it (0 = the untrained initialisation,
+            base weights plus a fresh memory: a shortcut the reports label as such).
         branch_steps: the matched budget B of every branch from theta_init / the base (SMM-only
-            T0, SMM+MSTS T1, no-memory, momentum, SMM 2/4-frame).
+            T0, SMM+MSTS T1, no-memory, momentum; per history length).
         cv_folds: scene-level cross-validation folds over all scenes (0 = none).
-        cv_base_steps, cv_branch_steps: the budgets inside each fold.
+        cv_base_steps, cv_smm_init_steps, cv_branch_steps: the budgets inside each fold.
         alphas: the merge coefficients of the analysis-only alpha sweep (the deployed alpha
             stays ``midpoint_alpha``).
         midpoint_alpha: the fixed midpoint coefficient, decided before evaluation.
         train_split, eval_split: the main comparison's splits.
         cost_repeats: timed cycles per variant in the inference-cost report.
+        bootstrap_resamples, bootstrap_seed: the paired scene bootstrap of the tables'
+            differences (seeded, so reruns give the same intervals).
     """
 
     base_steps: int = 400
-    smm_init_steps: int = 0
+    smm_init_steps: int = 200
     branch_steps: int = 300
     cv_folds: int = 5
     cv_base_steps: int = 300
+    cv_smm_init_steps: int = 100
     cv_branch_steps: int = 200
     alphas: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
     midpoint_alpha: float = 0.5
     train_split: str = "mini_train"
     eval_split: str = "mini_val"
     cost_repeats: int = 50
+    bootstrap_resamples: int = 2000
+    bootstrap_seed: int = 0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.midpoint_alpha <= 1.0:
@@ -298,6 +338,12 @@ class ReproduceConfig:
                              f"(got {self.midpoint_alpha})")
         if self.cv_folds == 1 or self.cv_folds < 0:
             raise ValueError(f"ReproduceConfig.cv_folds must be 0 or >= 2 (got {self.cv_folds})")
+        if self.smm_init_steps < 0 or self.cv_smm_init_steps < 0:
+            raise ValueError("ReproduceConfig.smm_init_steps and cv_smm_init_steps must be >= 0 "
+                             f"(got {self.smm_init_steps}, {self.cv_smm_init_steps})")
+        if self.bootstrap_resamples < 1:
+            raise ValueError(f"ReproduceConfig.bootstrap_resamples must be >= 1 "
+                             f"(got {self.bootstrap_resamples})")
 
 
 @dataclass(frozen=True)
@@ -344,16 +390,27 @@ class StableDriveConfig:
 # Presets
 # ---------------------------------------------------------------------------------------------
 
-#: The paper's hyper-parameters (full nuScenes trainval, torchrun on GPUs).
+#: Full nuScenes trainval on GPUs (torchrun). From the paper (implementation details): 11,720
+#: updates per branch (T0, T1; also MomAD† and the no-memory planner here), a total batch of 24
+#: (4 GPUs x 6; per rank = 24 / world size), AdamW lr 1.5e-4, weight decay 1e-3, 500 linear
+#: warm-up updates, cosine annealing, gradient clipping at L2 norm 25. Ours (the paper gives no
+#: number): the base planner's 23,440 updates (the paper starts from a SparseDrive stage-2
+#: checkpoint instead), the SMM initialisation's 5,860, the cosine floor min_lr_ratio 1e-3
+#: (SparseDrive's), 4 segments per scene, the checkpoint cadence.
 NUSCENES_FULL = StableDriveConfig(
-    train=TrainConfig(steps=40_000, batch_size=8, segments_per_scene=4, checkpoint_every=2000),
-    reproduce=ReproduceConfig(base_steps=60_000, branch_steps=40_000, cv_folds=0,
-                              train_split="train", eval_split="val", cost_repeats=200),
+    optim=OptimConfig(lr=1.5e-4, weight_decay=1e-3, warmup_steps=500, grad_clip_norm=25.0),
+    train=TrainConfig(steps=11_720, batch_size=0, global_batch_size=24, segments_per_scene=4,
+                      checkpoint_every=1000),
+    reproduce=ReproduceConfig(base_steps=23_440, smm_init_steps=5_860, branch_steps=11_720,
+                              cv_folds=0, train_split="train", eval_split="val",
+                              cost_repeats=200),
 )
 
-#: A small model for the bundled 10-scene data on a 2-core CPU.
+#: A small model for the bundled 10-scene data on a 2-core CPU (all budgets ours).
 #: The velocity prior because, on 8 training scenes, the anchor-residual head overfits (mini_val
-#: L2 10.1 m against 7.1 m after a 1000-step base; docs/decisions.md).
+#: L2 10.1 m against 7.1 m after a 1000-step base; docs/decisions.md). The cross-validation
+#: budgets are smaller than the main fold's so that the full history study (three SMM pipelines
+#: per fold) keeps the whole run near a quarter of an hour on 2 cores.
 MINI_CPU = StableDriveConfig(
     model=ModelConfig(d_model=64, num_heads=4, num_blocks=2, ffn_ratio=2, max_agents=32,
                       plan_prior=PlanPrior.VELOCITY),
@@ -361,8 +418,8 @@ MINI_CPU = StableDriveConfig(
     optim=OptimConfig(lr=1e-3, warmup_steps=50),
     train=TrainConfig(steps=300, batch_size=8, segments_per_scene=4, log_every=10,
                       checkpoint_every=100, num_threads=1),
-    reproduce=ReproduceConfig(base_steps=1000, branch_steps=600, cv_base_steps=800,
-                              cv_branch_steps=400),
+    reproduce=ReproduceConfig(base_steps=1000, smm_init_steps=200, branch_steps=600,
+                              cv_base_steps=600, cv_smm_init_steps=100, cv_branch_steps=300),
 )
 
 PRESETS: dict[str, StableDriveConfig] = {"mini-cpu": MINI_CPU, "nuscenes-full": NUSCENES_FULL}

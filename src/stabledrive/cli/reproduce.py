@@ -10,14 +10,25 @@ from stabledrive.data.nuscenes import dataroot_from_env
 
 DESCRIPTION = """\
 Run the whole StableDrive protocol and write the paper's tables and figures for the data at hand:
-data build -> base planner -> SMM initialisation -> SMM-only T0 and SMM+MSTS T1 (same step
-budget) -> retire (T1-off) -> fixed midpoint (StableDrive, alpha 0.5) -> baselines from the same
-base (no-memory, MomAD-style momentum, SMM 2/4-frame) -> evaluation of every variant (main split,
-LT subset, scene-level cross-validation) -> inference cost.
+data build -> base planner -> for each history length n = 1, 2, 4: SMM initialisation (trained
+from the base) -> SMM-only T0 and SMM+MSTS T1 (same step budget) -> retire (T1-off) -> fixed
+midpoint (StableDrive, alpha 0.5) -> baselines from the same base (no-memory, MomAD-style
+momentum) -> evaluation of every variant (main split, LT subset, scene-level cross-validation),
+each comparison table with paired scene-bootstrap 95 % intervals against MomAD† and T0 ->
+inference cost.
 
 Stages that finished are not redone: rerun the same command to continue an interrupted job.
-Presets: mini-cpu (bundled data, 2-core CPU, about 20 minutes), nuscenes-full (trainval, the
-paper's hyper-parameters; GPUs).
+
+Presets:
+  mini-cpu       bundled data, 2-core CPU, about 15-20 minutes; every budget is ours
+                 (base 1000, SMM-init 200, branches 600; CV folds 600 / 100 / 300 steps).
+  nuscenes-full  v1.0-trainval on GPUs. The paper's numbers: 11,720 updates per branch, total
+                 batch 24 (per rank = 24 / world size; an error if it does not divide), AdamW
+                 lr 1.5e-4, weight decay 1e-3, 500 warm-up updates, cosine, gradient clip 25.
+                 Ours: base 23,440 and SMM-init 5,860 updates (the paper starts from a
+                 SparseDrive stage-2 checkpoint and gives no SMM-init budget), cosine floor
+                 1e-3, 4 segments per scene. (The camera front end's backbone lr x 0.1 does not
+                 apply to the oracle planner.)
 """
 
 

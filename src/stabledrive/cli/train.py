@@ -69,9 +69,9 @@ def run_train(args: argparse.Namespace) -> int:
         if context.is_main:
             print(f"train {args.stage}: resolved config (saved to {args.out / 'config.json'}):")
             print(cfg.to_json())
+            rows = cfg.train.rows_per_rank(context.world_size)
             print(f"train {args.stage}: {context.world_size} rank(s), backend "
-                  f"{context.backend}, device {context.device}, batch {cfg.train.batch_size} "
-                  f"per rank")
+                  f"{context.backend}, device {context.device}, batch {rows} per rank")
         result = train(cfg, args.stage, args.cache, args.out, init=args.init, split=args.split,
                        context=context, show_progress=not args.no_progress,
                        log_samples=args.log_samples)

@@ -380,14 +380,15 @@ def _build_run(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
     indices = _split_indices(cache, split)
     segments = scene_segments(cache.arrays["scene_name"][indices], indices,
                               cfg.train.segments_per_scene)
-    sampler = SceneSequentialSampler(segments, cfg.train.batch_size, rank=context.rank,
+    rows = cfg.train.rows_per_rank(context.world_size)
+    sampler = SceneSequentialSampler(segments, rows, rank=context.rank,
                                      world_size=context.world_size, seed=cfg.train.seed)
     # Same seed on every rank: identical initial weights (rank 0's are broadcast anyway).
     torch.manual_seed(cfg.train.seed)
     T, K, C = cfg.model.horizon_steps, cfg.model.num_modes, cfg.model.num_commands
     extra: dict[str, Any] = {"stage": stage.value, "split": _split_record(split),
                              "world_size": context.world_size,
-                             "batch_size_per_rank": cfg.train.batch_size}
+                             "batch_size_per_rank": rows}
     init_checkpoint = None
     if resume is not None:
         anchors = resume["planner"]["anchors"]
@@ -415,7 +416,7 @@ def _build_run(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
     modules = [planner] + ([scaffold] if scaffold is not None else [])
     optimizer = build_optimizer(modules, cfg.optim)
     scheduler = build_scheduler(optimizer, cfg.train.steps, cfg.optim)
-    memory = planner.initial_memory(cfg.train.batch_size, device=context.device)
+    memory = planner.initial_memory(rows, device=context.device)
     run = _Run(planner, scaffold, optimizer, scheduler, sampler, memory, extra)
     if resume is not None:
         _restore(run, resume, context)

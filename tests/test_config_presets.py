@@ -1,0 +1,79 @@
+"""The presets resolve to the numbers they claim; the total batch is split over ranks."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from stabledrive.config import (
+    MINI_CPU,
+    NUSCENES_FULL,
+    PRESETS,
+    TrainConfig,
+    get_preset,
+    with_overrides,
+)
+from stabledrive.reproduce.plan import smm_init_note
+from stabledrive.training.loop import config_for_stage, train
+
+
+def test_nuscenes_full_has_the_papers_numbers() -> None:
+    cfg = get_preset("nuscenes-full")
+    # The paper's implementation details: 11,720 updates per branch at a total batch of 24
+    # (4 GPUs x 6), AdamW 1.5e-4, weight decay 1e-3, 500 warm-up updates, cosine, clip 25.
+    assert cfg.reproduce.branch_steps == 11_720 and cfg.train.steps == 11_720
+    assert cfg.train.global_batch_size == 24 and cfg.train.batch_size == 0
+    assert cfg.train.rows_per_rank(4) == 6
+    assert (cfg.optim.lr, cfg.optim.weight_decay) == (1.5e-4, 1e-3)
+    assert (cfg.optim.warmup_steps, cfg.optim.grad_clip_norm) == (500, 25.0)
+    assert cfg.reproduce.midpoint_alpha == 0.5 and cfg.model.history_frames == 1
+    assert (cfg.reproduce.train_split, cfg.reproduce.eval_split) == ("train", "val")
+
+
+def test_every_preset_trains_its_smm_initialisation() -> None:
+    for name, cfg in PRESETS.items():
+        assert cfg.reproduce.smm_init_steps > 0, name
+        assert cfg.reproduce.cv_smm_init_steps > 0, name
+    assert MINI_CPU.reproduce.smm_init_steps == 200
+    assert "SHORTCUT" in smm_init_note(0) and "SHORTCUT" not in smm_init_note(200)
+
+
+def test_total_batch_is_split_over_ranks_or_a_clear_error() -> None:
+    train_cfg = TrainConfig(batch_size=0, global_batch_size=24)
+    assert [train_cfg.rows_per_rank(n) for n in (1, 2, 3, 4, 8)] == [24, 12, 8, 6, 3]
+    with pytest.raises(ValueError, match="global_batch_size=24 does not divide over 5 ranks"):
+        train_cfg.rows_per_rank(5)
+    assert TrainConfig(batch_size=8).rows_per_rank(4) == 8  # per rank: unchanged
+    with pytest.raises(ValueError, match="exactly one of TrainConfig.batch_size"):
+        TrainConfig(batch_size=8, global_batch_size=24)
+    with pytest.raises(ValueError, match="exactly one of TrainConfig.batch_size"):
+        TrainConfig(batch_size=0)
+    with pytest.raises(ValueError, match="global_batch_size"):
+        with_overrides(NUSCENES_FULL, ["train.batch_size=6"])
+    assert with_overrides(NUSCENES_FULL, ["train.batch_size=6",
+                                          "train.global_batch_size=0"]).train.batch_size == 6
+
+
+def test_training_takes_the_per_rank_share(mini_cache, tmp_path) -> None:
+    from stabledrive.checkpoint import load_checkpoint
+
+    cfg = config_for_stage(MINI_CPU, "base", [
+        "model.d_model=16", "model.num_heads=2", "model.num_blocks=1", "model.max_agents=8",
+        "scaffold.d_model=16", "train.steps=1", "train.batch_size=0",
+        "train.global_batch_size=3", "optim.warmup_steps=1"])
+    result = train(cfg, "base", mini_cache, tmp_path, show_progress=False)
+    checkpoint = load_checkpoint(result.checkpoint)
+    assert checkpoint["extra"]["batch_size_per_rank"] == 3
+    assert checkpoint["scheduler"]["data"][0]["memory"]["valid"].shape[0] == 3
+
+
+def test_reproduce_help_says_which_numbers_are_the_papers() -> None:
+    done = subprocess.run([sys.executable, "-m", "stabledrive", "reproduce", "--help"],
+                          capture_output=True, text=True, timeout=60, check=False)
+    assert done.returncode == 0
+    text = " ".join(done.stdout.split())
+    assert "The paper's numbers: 11,720 updates per branch, total batch 24" in text
+    assert "Ours: base 23,440 and SMM-init 5,860 updates" in text
+    assert "every budget is ours" in text
