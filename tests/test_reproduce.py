@@ -10,13 +10,16 @@ from pathlib import Path
 import pytest
 
 TINY = ["--set", "reproduce.base_steps=3", "--set", "reproduce.branch_steps=2",
+        "--set", "reproduce.smm_init_steps=1", "--set", "reproduce.cv_smm_init_steps=1",
         "--set", "reproduce.cv_base_steps=2", "--set", "reproduce.cv_branch_steps=1",
+        "--set", "reproduce.bootstrap_resamples=50",
         "--set", "reproduce.cost_repeats=2", "--set", "train.batch_size=2",
         "--set", "model.d_model=32", "--set", "scaffold.d_model=32",
         "--set", "model.num_heads=2", "--set", "optim.warmup_steps=1"]
 
 TABLES = ("main_comparison", "component_ablation", "panel_a_train_retire_midpoint",
-          "history_length", "lt_subset", "alpha_sweep", "cross_validation")
+          "history_length", "lt_subset", "alpha_sweep", "cross_validation",
+          "cross_validation_history")
 FIGURES = ("comparison/comparison.png", "cross_cycle_drift.png", "smm_history_weights.png",
            "alpha_sweep.png", "training_dynamics.png")
 
@@ -40,6 +43,29 @@ def test_reproduce_writes_every_table_and_figure_and_resumes(dataroot, tmp_path)
         assert (out / "figures" / figure).stat().st_size > 0, figure
     summary = (out / "summary.md").read_text()
     assert "identical parameters, FLOPs and state-dict keys: True" in summary
+    assert "trained SMM initialisation theta_init (1 steps from the base)" in summary
+    # The history study runs the full pipeline per n, in the main fold and in every CV fold.
+    for fold in ("main", "cv0", "cv1"):
+        for n in ("", "_2f", "_4f"):
+            for stage in ("smm_init", "t0_smm", "t1_msts"):
+                assert (out / fold / "train" / f"{stage}{n}" / "checkpoint.pt").is_file()
+    history = json.loads((out / "tables" / "history_length.json").read_text())
+    assert {"StableDrive, 2-frame history (midpoint)", "StableDrive, 4-frame history (midpoint)",
+            "T0 only, 4-frame history"} <= set(history)
+    # Paired differences against MomAD† and T0 in every comparison table.
+    for table in ("main_comparison", "lt_subset", "cross_validation", "history_length"):
+        payload = json.loads((out / "tables" / f"{table}.json").read_text())
+        pairs = {(d["variant"], d["reference"]) for d in payload["paired_differences"]}
+        assert ("stabledrive", "t0") in pairs, table
+        assert "Paired differences" in (out / "tables" / f"{table}.md").read_text()
+    main = json.loads((out / "tables" / "main_comparison.json").read_text())
+    row = next(d for d in main["paired_differences"]
+               if (d["variant"], d["reference"]) == ("stabledrive", "momad"))
+    table_difference = (main["StableDrive (midpoint)"]["reporting"]["paper_per_horizon"]["l2_m"]
+                        ["avg"] - main["MomAD† (momentum, trained)"]["reporting"]
+                        ["paper_per_horizon"]["l2_m"]["avg"])
+    assert row["l2_m"]["estimate"] == pytest.approx(table_difference, abs=1e-9)
+    assert row["l2_m"]["low"] <= row["l2_m"]["estimate"] <= row["l2_m"]["high"]
     costs = {c["name"]: c for c in json.loads((out / "tables" / "cost.json").read_text())}
     same = {(c["parameters"], c["flops"], c["num_state_dict_keys"])
             for name, c in costs.items() if name.startswith(("SMM planner", "MSTS-trained",

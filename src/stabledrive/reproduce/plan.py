@@ -17,16 +17,45 @@ LABELS = {
     "t1_on": "T1-on (MSTS kept)",
     "t1_off": "MSTS-trained planner (T1-off)",
     "stabledrive": "StableDrive (midpoint)",
-    "smm_2f": "SMM, 2-frame history",
-    "smm_4f": "SMM, 4-frame history",
+    "smm_2f": "T0 only, 2-frame history",
+    "smm_4f": "T0 only, 4-frame history",
+    "stabledrive_2f": "StableDrive, 2-frame history (midpoint)",
+    "stabledrive_4f": "StableDrive, 4-frame history (midpoint)",
     "constant-velocity": "constant velocity (reference)",
     "stationary": "stationary (reference)",
 }
+#: History lengths n of the history study; each runs the full pipeline (SMM-init -> T0, T1 ->
+#: retire -> midpoint). n = 1 is the main pipeline (variants "t0", "stabledrive").
+HISTORY_FRAMES = (1, 2, 4)
 MAIN_VARIANTS = ("no_memory", "momad", "t0", "t1_on", "t1_off", "stabledrive", "smm_2f",
-                 "smm_4f")
-CV_VARIANTS = ("no_memory", "momad", "t0", "t1_off", "stabledrive")
+                 "stabledrive_2f", "smm_4f", "stabledrive_4f")
+CV_VARIANTS = ("no_memory", "momad", "t0", "t1_off", "stabledrive", "smm_2f", "stabledrive_2f",
+               "smm_4f", "stabledrive_4f")
 REFERENCES = ("constant-velocity", "stationary")
 COST_VARIANTS = ("t0", "t1_on", "t1_off", "stabledrive", "no_memory", "momad")
+
+
+def history_suffix(frames: int) -> str:
+    """The name suffix of an n-frame pipeline's stages and variants ("" for n = 1)."""
+    return "" if frames == 1 else f"_{frames}f"
+
+
+@dataclass(frozen=True)
+class Budgets:
+    """Optimiser steps of one fold's stages: base, SMM initialisation, every branch."""
+
+    base: int
+    smm_init: int
+    branch: int
+
+
+def smm_init_note(steps: int) -> str:
+    """How the tables describe theta_init (0 steps is a labelled shortcut, SPEC §4)."""
+    if steps > 0:
+        return (f"T0 and T1 of each history length start from a trained SMM initialisation "
+                f"theta_init ({steps} steps from the base).")
+    return ("SHORTCUT: smm_init_steps = 0, so theta_init is the untrained SMM initialisation "
+            "(base weights plus a fresh memory), not a trained SMM checkpoint as in the paper.")
 
 
 @dataclass(frozen=True)

@@ -9,17 +9,19 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from stabledrive.evaluation.cost import InferenceCost, cost_table
 from stabledrive.data.cache import PlanningCache
+from stabledrive.evaluation.cost import InferenceCost, cost_table
+from stabledrive.evaluation.evaluate import PerSample
+from stabledrive.evaluation.reports import atomic_write_text, both_styles, write_comparison
 from stabledrive.plots.figures import (STAGE_NAMES, plot_alpha_sweep, plot_cross_cycle_drift,
                                        plot_history_weights)
-from stabledrive.evaluation.reports import atomic_write_text, both_styles, write_comparison
-from stabledrive.reproduce.plan import (CV_VARIANTS, LABELS, MAIN_VARIANTS, REFERENCES, Fold,
-                                       mean_and_spread)
+from stabledrive.reproduce.differences import concatenate, differences_table, paired_differences
+from stabledrive.reproduce.plan import (LABELS, MAIN_VARIANTS, REFERENCES, Fold, mean_and_spread,
+                                        smm_init_note)
 
 if TYPE_CHECKING:
     from stabledrive.models.runner import RunResult
-    from stabledrive.reproduce.run import Reproduction
+    from stabledrive.reproduce.run import FoldEvaluation, Reproduction
 
 TABLES = {
     "main_comparison": ("Main comparison on {split}",
@@ -29,8 +31,21 @@ TABLES = {
                            ("momad", "t0", "t1_off", "stabledrive")),
     "panel_a_train_retire_midpoint": ("Train–retire / midpoint (panel A) on {split}",
                                       ("t0", "t1_on", "t1_off", "stabledrive")),
-    "history_length": ("History length (SMM, T0 protocol) on {split}",
-                       ("t0", "smm_2f", "smm_4f")),
+    "history_length": ("History length (full pipeline per n: SMM-init → T0, T1 → retire → "
+                       "midpoint) on {split}",
+                       ("stabledrive", "stabledrive_2f", "stabledrive_4f", "t0", "smm_2f",
+                        "smm_4f")),
+}
+HISTORY_NOTE = ("The midpoint rows (StableDrive, n = 1, 2, 4) are the comparison (paper Table "
+                "VIII); the T0-only rows are the SMM-only endpoint of each n-frame pipeline.")
+#: Cross-validation tables: the main comparison's variants and the history study's.
+CV_TABLES = {
+    "cross_validation": ("Cross-validation (all scenes)",
+                         ("constant-velocity", "stationary", "no_memory", "momad", "t0",
+                          "t1_off", "stabledrive")),
+    "cross_validation_history": ("Cross-validation (all scenes): history length, full pipeline "
+                                 "per n", ("stabledrive", "stabledrive_2f", "stabledrive_4f",
+                                           "t0", "smm_2f", "smm_4f")),
 }
 
 
@@ -39,13 +54,23 @@ def _rows(labels: dict[str, str], summaries: dict[str, dict], names: tuple[str, 
     return [(labels[n], summaries[n]) for n in names if n in summaries]
 
 
-def _write_table(tables: Path, key: str, title: str, rows: list[tuple[str, dict]],
-                 spread: dict | None = None, note: str = "") -> Path:
-    atomic_write_text(tables / f"{key}.md", both_styles(title, rows, spread, note))
-    payload = {label: {"reporting": s["reporting"], "per_step": s["per_step"],
-                       "num_samples": s["num_samples"]} for label, s in rows}
+def _write_table(run: "Reproduction", tables: Path, key: str, title: str,
+                 summaries: dict[str, dict], names: tuple[str, ...],
+                 per_sample: dict[str, PerSample], spread: dict | None = None,
+                 note: str = "") -> Path:
+    """One comparison table (both styles) with its paired bootstrap differences (md + json)."""
+    rc = run.cfg.reproduce
+    rows = _rows(LABELS, summaries, names)
+    differences = paired_differences(per_sample, names, num_resamples=rc.bootstrap_resamples,
+                                     seed=rc.bootstrap_seed)
+    text = both_styles(title, rows, spread, note)
+    block = differences_table(differences, LABELS, rc.bootstrap_resamples, rc.bootstrap_seed)
+    atomic_write_text(tables / f"{key}.md", text + ("\n" + block if block else ""))
+    payload: dict[str, Any] = {label: {"reporting": s["reporting"], "per_step": s["per_step"],
+                                       "num_samples": s["num_samples"]} for label, s in rows}
     if spread:
         payload = {"mean": payload, "std": {k: spread[k] for k in spread}}
+    payload["paired_differences"] = differences
     atomic_write_text(tables / f"{key}.json", json.dumps(payload, indent=2))
     return tables / f"{key}.md"
 
@@ -132,53 +157,68 @@ def _figures(run: "Reproduction", cache: PlanningCache, fold: "Fold",
     return out
 
 
-def _cv_tables(run: "Reproduction", cv: dict[str, Any], tables: Path) -> Path:
-
-    names = [n for n in (*REFERENCES, *CV_VARIANTS)]
-    rows, spread = [], {}
-    for name in names:
-        per = [f["summaries"][name] for f in cv.values() if name in f["summaries"]]
-        if not per:
-            continue
-        mean, std = mean_and_spread(per)
-        rows.append((LABELS[name], mean))
-        spread[LABELS[name]] = std
-    folds = "; ".join(f"{k}: eval {', '.join(v['eval'])}" for k, v in cv.items())
-    note = (f"{len(cv)}-fold scene-level cross-validation over all scenes; each fold trains its "
-            f"own variants. Mean ± sample std over folds. Folds: {folds}.")
-    return _write_table(tables, "cross_validation", "Cross-validation (all scenes)", rows,
-                        spread, note)
+def _cv_tables(run: "Reproduction", cv: dict[str, tuple[Fold, "FoldEvaluation"]],
+               tables: Path, note: str) -> dict[str, Path]:
+    """Fold means ± std, and differences pooled over the held-out scenes of all folds."""
+    written = {}
+    folds = "; ".join(f"{k}: eval {', '.join(fold.eval)}" for k, (fold, _) in cv.items())
+    for key, (title, names) in CV_TABLES.items():
+        means, spread, pooled = {}, {}, {}
+        for name in names:
+            parts = [e for _, e in cv.values() if name in e.summaries]
+            if not parts:
+                continue
+            means[name], spread[LABELS[name]] = mean_and_spread([e.summaries[name]
+                                                                 for e in parts])
+            pooled[name] = concatenate([e.per_sample[name] for e in parts])
+        text = (f"{len(cv)}-fold scene-level cross-validation over all scenes; each fold trains "
+                f"its own variants. Mean ± sample std over folds. Paired differences pool the "
+                f"held-out samples of all folds (each scene once). Folds: {folds}. {note}")
+        written[key] = _write_table(run, tables, key, title, means, names, pooled, spread, text)
+    return written
 
 
 def write_outputs(run: "Reproduction", cache: PlanningCache, fold: "Fold",
-                  variants: dict[str, tuple[Path, bool]], summaries: dict[str, dict],
-                  lt_summaries: dict[str, dict], lt_note: str, results: dict[str, "RunResult"],
-                  costs: list[InferenceCost], cv: dict[str, Any] | None, started: str) -> Path:
+                  variants: dict[str, tuple[Path, bool]], evaluation: "FoldEvaluation",
+                  lt_note: str, costs: list[InferenceCost],
+                  cv: dict[str, tuple[Fold, "FoldEvaluation"]] | None, started: str) -> Path:
     """Write every table (Markdown + JSON), every figure and ``summary.md``; returns it."""
 
     tables = run.run_dir / "tables"
     tables.mkdir(parents=True, exist_ok=True)
     split = fold.eval if isinstance(fold.eval, str) else ", ".join(fold.eval)
+    summaries = evaluation.summaries
+    init_note = smm_init_note(run.cfg.reproduce.smm_init_steps)
     written = {}
     for key, (title, names) in TABLES.items():
-        written[key] = _write_table(tables, key, title.format(split=split),
-                                    _rows(LABELS, summaries, names))
-    lt_rows = _rows(LABELS, lt_summaries, (*REFERENCES, *MAIN_VARIANTS))
-    written["lt_subset"] = _write_table(tables, "lt_subset", f"LT-nuScenes subset of {split}",
-                                        lt_rows, note=f"LT curation: {lt_note}.")
-    alphas = sorted(k for k in summaries if k.startswith("alpha_"))
-    written["alpha_sweep"] = _write_table(
-        tables, "alpha_sweep", "Alpha sweep (analysis only; deployed alpha = "
-        f"{run.cfg.reproduce.midpoint_alpha})", [(k, summaries[k]) for k in alphas])
+        note = f"{HISTORY_NOTE} {init_note}" if key == "history_length" else init_note
+        written[key] = _write_table(run, tables, key, title.format(split=split), summaries,
+                                    names, evaluation.per_sample, note=note)
+    written["lt_subset"] = _write_table(
+        run, tables, "lt_subset", f"LT-nuScenes subset of {split}", evaluation.lt_summaries,
+        (*REFERENCES, *MAIN_VARIANTS), evaluation.lt_per_sample,
+        note=f"LT curation: {lt_note}. {init_note}")
+    alphas = tuple(sorted(k for k in summaries if k.startswith("alpha_")))
+    labels = dict(LABELS, **{k: k for k in alphas})
+    atomic_write_text(tables / "alpha_sweep.md", both_styles(
+        "Alpha sweep (analysis only; deployed alpha = "
+        f"{run.cfg.reproduce.midpoint_alpha})", _rows(labels, summaries, alphas)))
+    atomic_write_text(tables / "alpha_sweep.json", json.dumps(
+        {k: {"reporting": summaries[k]["reporting"], "per_step": summaries[k]["per_step"],
+             "num_samples": summaries[k]["num_samples"]} for k in alphas}, indent=2))
+    written["alpha_sweep"] = tables / "alpha_sweep.md"
     cost_md = ("# Inference cost (panel B)\n\nOne planning cycle at batch 1 on this machine "
                f"({costs[0].device}); memory valid. {costs[0].memory_method}. FLOPs counted by "
                "torch.utils.flop_counter (matmul/conv/attention).\n\n" + cost_table(costs) + "\n")
     atomic_write_text(tables / "cost.md", cost_md)
     written["panel_b_inference_cost"] = tables / "cost.md"
     if cv:
-        written["cross_validation"] = _cv_tables(run, cv, tables)
-        atomic_write_text(tables / "cross_validation_folds.json", json.dumps(cv, indent=2))
-    figures = _figures(run, cache, fold, results, summaries, variants)
+        cv_init = smm_init_note(run.cfg.reproduce.cv_smm_init_steps)
+        written.update(_cv_tables(run, cv, tables, cv_init))
+        atomic_write_text(tables / "cross_validation_folds.json", json.dumps(
+            {name: {"train": list(f.train), "eval": list(f.eval), "summaries": e.summaries}
+             for name, (f, e) in cv.items()}, indent=2))
+    figures = _figures(run, cache, fold, evaluation.results, summaries, variants)
 
     same = {c.name: (c.parameters, c.flops, c.num_state_dict_keys) for c in costs}
     check_names = [LABELS[n] for n in ("t0", "t1_off", "stabledrive")]
@@ -190,6 +230,7 @@ def write_outputs(run: "Reproduction", cache: PlanningCache, fold: "Fold",
         f"- data: {cache.manifest['version']} at `{cache.manifest['dataroot']}` "
         f"(cache key {cache.manifest['cache_key']})",
         f"- main fold: train `{fold.train}`, evaluate `{fold.eval}`",
+        f"- SMM initialisation: {init_note}",
         f"- T0, T1-off and StableDrive have identical parameters, FLOPs and state-dict keys: "
         f"{identical}", "",
         "## Tables", ""]

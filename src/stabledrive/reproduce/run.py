@@ -4,11 +4,12 @@ Per fold (the main one trains on ``reproduce.train_split`` and evaluates on ``ev
 cross-validation folds hold out two scenes each):
 
     base (no memory, from scratch)
-      -> smm-init theta_init -> SMM-only T0 | SMM+MSTS T1 (same step budget)
-      -> T1-off = retire(T1); StableDrive = merge(T0, T1-off, alpha = 0.5)
-      -> baselines from the same base with the same budget: no-memory, MomAD-style momentum,
-         SMM with 2- and 4-frame history (main fold only)
-    -> sequential evaluation of every variant, on the LT subset too, inference cost, alpha sweep.
+      -> for each history length n in 1, 2, 4 (the full pipeline, paper Table VIII):
+         smm-init theta_init (trained from the base) -> SMM-only T0 | SMM+MSTS T1 (same step
+         budget) -> T1-off = retire(T1); StableDrive = merge(T0, T1-off, alpha = 0.5)
+      -> baselines from the same base with the same budget: no-memory, MomAD-style momentum
+    -> sequential evaluation of every variant (on the LT subset too in the main fold),
+       inference cost, alpha sweep (n = 1), paired scene-bootstrap differences.
 
 Every stage writes into its own folder under RUN_DIR and is skipped when its output exists, so an
 interrupted job continues where it stopped (training itself resumes from its last checkpoint).
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -26,14 +28,35 @@ import torch
 
 from stabledrive.checkpoint import load_checkpoint, merge_checkpoints, retire, save_checkpoint
 from stabledrive.config import StableDriveConfig, with_overrides
-from stabledrive.evaluation.cost import InferenceCost, checkpoint_cost_isolated
 from stabledrive.data.cache import PlanningCache, build_cache
-from stabledrive.evaluation.evaluate import (evaluate, evaluated_indices, file_sha256, reference_plans)
+from stabledrive.evaluation.cost import InferenceCost, checkpoint_cost_isolated
+from stabledrive.evaluation.evaluate import (PerSample, evaluate, evaluated_indices,
+                                             file_sha256, reference_plans)
 from stabledrive.evaluation.inference import run_checkpoint
-from stabledrive.models.runner import RunResult
 from stabledrive.evaluation.reports import atomic_write_text, write_eval_report
-from stabledrive.reproduce.plan import (COST_VARIANTS, CV_VARIANTS, LABELS, REFERENCES,
-                                       Fold, cross_validation_folds)
+from stabledrive.models.runner import RunResult
+from stabledrive.reproduce.plan import (COST_VARIANTS, CV_VARIANTS, HISTORY_FRAMES, LABELS,
+                                        REFERENCES, Budgets, Fold, cross_validation_folds,
+                                        history_suffix)
+
+
+@dataclass
+class FoldEvaluation:
+    """What evaluating one fold gave, per variant name.
+
+    Attributes:
+        summaries: the ``metrics.json`` summary of every variant (and reference planner).
+        per_sample: their per-sample values (the paired bootstrap resamples these).
+        lt_summaries, lt_per_sample: the same on the LT subset (main fold only).
+        results: the sequential runs of the trained variants.
+    """
+
+    summaries: dict[str, dict] = field(default_factory=dict)
+    per_sample: dict[str, PerSample] = field(default_factory=dict)
+    lt_summaries: dict[str, dict] = field(default_factory=dict)
+    lt_per_sample: dict[str, PerSample] = field(default_factory=dict)
+    results: dict[str, RunResult] = field(default_factory=dict)
+
 
 class Reproduction:
     """One reproduce run: owns RUN_DIR, the cache and the stage bookkeeping."""
@@ -87,18 +110,20 @@ class Reproduction:
                                   show_progress=self.progress))
         return out / "checkpoint.pt"
 
-    def construct(self, fold: Fold, t0: Path, t1: Path) -> dict[str, Path]:
-        """T1-off = retire(T1) and StableDrive = merge(T0, T1-off, alpha), plus the alpha sweep."""
+    def construct(self, fold: Fold, t0: Path, t1: Path, suffix: str = "",
+                  sweep: bool = True) -> dict[str, Path]:
+        """T1-off = retire(T1) and StableDrive = merge(T0, T1-off, alpha), plus (``sweep``) the
+        alpha sweep; ``suffix`` names an n-frame pipeline's files."""
         ckpt_dir = self.run_dir / fold.name / "checkpoints"
         ckpt_dir.mkdir(parents=True, exist_ok=True)
-        t1_off = ckpt_dir / "t1_off.pt"
+        t1_off = ckpt_dir / f"t1_off{suffix}.pt"
         if not t1_off.is_file():
             save_checkpoint(t1_off, retire(load_checkpoint(t1)))
         out = {"t1_off": t1_off}
         rc = self.cfg.reproduce
-        alphas = sorted(set(rc.alphas) | {rc.midpoint_alpha})
+        alphas = sorted(set(rc.alphas) | {rc.midpoint_alpha}) if sweep else [rc.midpoint_alpha]
         for alpha in alphas:
-            path = ckpt_dir / f"merge_alpha_{alpha:.2f}.pt"
+            path = ckpt_dir / f"merge{suffix}_alpha_{alpha:.2f}.pt"
             if not path.is_file():
                 report = merge_checkpoints(t0, t1_off, alpha, path)
                 atomic_write_text(path.with_suffix(".md"), report.to_markdown())
@@ -106,34 +131,39 @@ class Reproduction:
         out["stabledrive"] = out[f"alpha_{rc.midpoint_alpha:.2f}"]
         return out
 
-    def train_fold(self, cache: PlanningCache, fold: Fold, base_steps: int, branch_steps: int,
-                   history_variants: bool) -> dict[str, tuple[Path, bool]]:
+    def smm_pipeline(self, cache: PlanningCache, fold: Fold, base: Path, budgets: Budgets,
+                     frames: int) -> dict[str, Path]:
+        """SMM-init -> T0 | T1 -> retire -> midpoint at ``frames``-frame history."""
+        suffix = history_suffix(frames)
+        over = (f"model.history_frames={frames}",)
+        smm_init = self.train_stage(cache, fold, f"smm_init{suffix}", "smm-init",
+                                    budgets.smm_init, base, over)
+        t0 = self.train_stage(cache, fold, f"t0_smm{suffix}", "smm", budgets.branch, smm_init,
+                              over)
+        t1 = self.train_stage(cache, fold, f"t1_msts{suffix}", "msts", budgets.branch,
+                              smm_init, over)
+        return {"t0": t0, "t1": t1, **self.construct(fold, t0, t1, suffix, sweep=frames == 1)}
+
+    def train_fold(self, cache: PlanningCache, fold: Fold, budgets: Budgets
+                   ) -> dict[str, tuple[Path, bool]]:
         """Every stage of one fold; returns variant -> (checkpoint, scaffold at inference)."""
-        rc = self.cfg.reproduce
-        base = self.train_stage(cache, fold, "base", "base", base_steps, None)
-        smm_init = self.train_stage(cache, fold, "smm_init", "smm-init", rc.smm_init_steps,
-                                    base)
-        t0 = self.train_stage(cache, fold, "t0_smm", "smm", branch_steps, smm_init)
-        t1 = self.train_stage(cache, fold, "t1_msts", "msts", branch_steps, smm_init)
-        built = self.construct(fold, t0, t1)
+        base = self.train_stage(cache, fold, "base", "base", budgets.base, None)
+        main = self.smm_pipeline(cache, fold, base, budgets, 1)
         variants = {
-            "no_memory": (self.train_stage(cache, fold, "no_memory", "base", branch_steps, base),
-                          False),
-            "momad": (self.train_stage(cache, fold, "momad", "momentum", branch_steps, base),
+            "no_memory": (self.train_stage(cache, fold, "no_memory", "base", budgets.branch,
+                                           base), False),
+            "momad": (self.train_stage(cache, fold, "momad", "momentum", budgets.branch, base),
                       False),
-            "t0": (t0, False), "t1_on": (t1, True), "t1_off": (built["t1_off"], False),
-            "stabledrive": (built["stabledrive"], False),
+            "t0": (main["t0"], False), "t1_on": (main["t1"], True),
+            "t1_off": (main["t1_off"], False), "stabledrive": (main["stabledrive"], False),
         }
-        for key, path in built.items():
+        for key, path in main.items():
             if key.startswith("alpha_"):
                 variants[key] = (path, False)
-        if history_variants:
-            for frames in (2, 4):
-                over = (f"model.history_frames={frames}",)
-                init = self.train_stage(cache, fold, f"smm_init_{frames}f", "smm-init",
-                                        rc.smm_init_steps, base, over)
-                variants[f"smm_{frames}f"] = (self.train_stage(
-                    cache, fold, f"smm_{frames}f", "smm", branch_steps, init, over), False)
+        for frames in HISTORY_FRAMES[1:]:
+            built = self.smm_pipeline(cache, fold, base, budgets, frames)
+            variants[f"smm_{frames}f"] = (built["t0"], False)
+            variants[f"stabledrive_{frames}f"] = (built["stabledrive"], False)
         return variants
 
     # -- evaluation ----------------------------------------------------------------------------
@@ -158,12 +188,14 @@ class Reproduction:
 
     def evaluate_plans(self, cache: PlanningCache, fold: Fold, name: str, frames: np.ndarray,
                        plans_of: Callable[[np.ndarray], np.ndarray], meta: dict[str, Any],
-                       subset: Any = None) -> dict[str, Any]:
-        """Evaluate one variant on the fold (or the LT subset) and write its report."""
+                       subset: Any = None) -> tuple[dict[str, Any], PerSample]:
+        """Evaluate one variant on the fold (or the LT subset); writes its report once.
+
+        The per-sample values are recomputed on every call (cheap, deterministic): the paired
+        bootstrap needs them, and a finished report is not rewritten.
+        """
         folder = "eval_lt" if subset is not None else "eval"
         out = self.run_dir / fold.name / folder / name
-        if (out / "metrics.json").is_file():
-            return json.loads((out / "metrics.json").read_text())
         indices = evaluated_indices(cache, frames)
         scored = None
         if subset is not None:
@@ -171,40 +203,43 @@ class Reproduction:
             scored = np.asarray([int(i) in targets for i in indices])
         per, summary = evaluate(cache, indices, plans_of(indices), self.cfg.eval, scored=scored,
                                 tpc_needs_predecessor=subset is not None)
-        write_eval_report(out, LABELS.get(name, name), per, summary, meta)
-        return json.loads((out / "metrics.json").read_text())
+        if not (out / "metrics.json").is_file():
+            write_eval_report(out, LABELS.get(name, name), per, summary, meta)
+        return json.loads((out / "metrics.json").read_text()), per
 
     def evaluate_fold(self, cache: PlanningCache, fold: Fold,
                       variants: dict[str, tuple[Path, bool]], subset: Any = None
-                      ) -> tuple[dict[str, dict], dict[str, dict], dict[str, RunResult]]:
+                      ) -> FoldEvaluation:
         frames = cache.split_indices(fold.eval)
-        summaries, lt_summaries, results = {}, {}, {}
-        for name in REFERENCES:
-            def plans_of(idx: np.ndarray, name: str = name) -> np.ndarray:
-                return reference_plans(cache, idx, name)
-            summaries[name] = self.evaluate_plans(cache, fold, name, frames, plans_of,
-                                                  {"planner": name})
+        done = FoldEvaluation()
+
+        def record(name: str, plans_of: Callable[[np.ndarray], np.ndarray],
+                   meta: dict[str, Any]) -> None:
+            done.summaries[name], done.per_sample[name] = self.evaluate_plans(
+                cache, fold, name, frames, plans_of, meta)
             if subset is not None:
-                lt_summaries[name] = self.evaluate_plans(
-                    cache, fold, name, np.asarray(subset.frame_indices), plans_of,
-                    {"planner": name}, subset)
+                done.lt_summaries[name], done.lt_per_sample[name] = self.evaluate_plans(
+                    cache, fold, name, np.asarray(subset.frame_indices), plans_of, meta, subset)
+
+        for name in REFERENCES:
+            def reference(idx: np.ndarray, name: str = name) -> np.ndarray:
+                return reference_plans(cache, idx, name)
+            record(name, reference, {"planner": name})
         already: dict[tuple[Path, bool], RunResult] = {}  # the midpoint is also alpha 0.5
         for name, (checkpoint, scaffold_on) in variants.items():
             key = (checkpoint.resolve(), scaffold_on)
             if key not in already:
                 already[key] = self.run_variant(cache, fold, name, checkpoint, scaffold_on)
-            result = results[name] = already[key]
+            result = done.results[name] = already[key]
             position = {int(i): k for k, i in enumerate(result.indices)}
 
-            def plans_of(idx: np.ndarray, result: RunResult = result) -> np.ndarray:
+            def plans_of(idx: np.ndarray, result: RunResult = result,
+                         position: dict[int, int] = position) -> np.ndarray:
                 return result.plans[[position[int(i)] for i in idx]]
-            meta = {"checkpoint": str(checkpoint), "checkpoint_sha256": file_sha256(checkpoint),
-                    "scaffold_at_inference": scaffold_on}
-            summaries[name] = self.evaluate_plans(cache, fold, name, frames, plans_of, meta)
-            if subset is not None:
-                lt_summaries[name] = self.evaluate_plans(
-                    cache, fold, name, np.asarray(subset.frame_indices), plans_of, meta, subset)
-        return summaries, lt_summaries, results
+            record(name, plans_of, {"checkpoint": str(checkpoint),
+                                    "checkpoint_sha256": file_sha256(checkpoint),
+                                    "scaffold_at_inference": scaffold_on})
+        return done
 
     # -- inference cost ------------------------------------------------------------------------
 
@@ -236,15 +271,16 @@ class Reproduction:
         atomic_write_text(self.run_dir / "config.json", self.cfg.to_json() + "\n")
         cache = self.open_cache()
         main = Fold("main", rc.train_split, rc.eval_split)
-        variants = self.train_fold(cache, main, rc.base_steps, rc.branch_steps, True)
+        variants = self.train_fold(cache, main, Budgets(rc.base_steps, rc.smm_init_steps,
+                                                        rc.branch_steps))
         subset, lt_note = self.lt_subset(cache, main)
-        summaries, lt_summaries, results = self.evaluate_fold(cache, main, variants, subset)
+        evaluation = self.evaluate_fold(cache, main, variants, subset)
         costs = self.inference_cost(cache, main, variants)
         cv = self.cross_validation(cache) if rc.cv_folds else None
         from stabledrive.reproduce.report import write_outputs
 
-        return write_outputs(self, cache, main, variants, summaries, lt_summaries, lt_note,
-                             results, costs, cv, started)
+        return write_outputs(self, cache, main, variants, evaluation, lt_note, costs, cv,
+                             started)
 
     def lt_subset(self, cache: PlanningCache, fold: Fold) -> tuple[Any, str]:
         """LT-nuScenes of the evaluation split; the scene rule is dropped if it keeps nothing."""
@@ -263,14 +299,14 @@ class Reproduction:
             atomic_write_text(note_path, note)
         return load_lt_manifest(path, cache), note_path.read_text()
 
-    def cross_validation(self, cache: PlanningCache) -> dict[str, Any]:
+    def cross_validation(self, cache: PlanningCache) -> dict[str, tuple[Fold, FoldEvaluation]]:
+        """Every fold trained and evaluated (the CV variants), by fold name."""
         rc = self.cfg.reproduce
         folds = cross_validation_folds(list(cache.manifest["scenes"]), rc.cv_folds)
+        budgets = Budgets(rc.cv_base_steps, rc.cv_smm_init_steps, rc.cv_branch_steps)
         per_fold = {}
         for fold in folds:
-            variants = self.train_fold(cache, fold, rc.cv_base_steps, rc.cv_branch_steps, False)
+            variants = self.train_fold(cache, fold, budgets)
             keep = {k: v for k, v in variants.items() if k in CV_VARIANTS}
-            summaries, _, _ = self.evaluate_fold(cache, fold, keep)
-            per_fold[fold.name] = {"train": list(fold.train), "eval": list(fold.eval),
-                                   "summaries": summaries}
+            per_fold[fold.name] = (fold, self.evaluate_fold(cache, fold, keep))
         return per_fold
