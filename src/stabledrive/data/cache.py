@@ -34,6 +34,8 @@ import os
 import shutil
 import tempfile
 import time
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -201,8 +203,12 @@ class PlanningCache:
                             f"`stabledrive data build`)")
         try:
             manifest = json.loads(manifest_path.read_text())
-        except json.JSONDecodeError as error:
-            raise DataError(f"{manifest_path}: invalid JSON ({error})") from None
+        except ValueError as error:  # JSONDecodeError, UnicodeDecodeError: truncated/empty
+            raise DataError(f"{manifest_path}: invalid JSON, truncated or empty? ({error})"
+                            ) from None
+        if not isinstance(manifest, dict):
+            raise DataError(f"{manifest_path}: expected a JSON object, got "
+                            f"{type(manifest).__name__}")
         if manifest.get("builder_version") != BUILDER_VERSION or not manifest.get("complete"):
             raise DataError(f"{manifest_path}: built by {manifest.get('builder_version')!r}, "
                             f"expected {BUILDER_VERSION!r}; rebuild with `stabledrive data build`")
@@ -216,8 +222,10 @@ class PlanningCache:
         try:
             with np.load(root / SAMPLES, allow_pickle=False) as data:
                 arrays = {k: data[k] for k in data.files}
-        except (OSError, ValueError) as error:
-            raise DataError(f"{root / SAMPLES}: unreadable cache arrays ({error})") from None
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
+            raise DataError(f"{root / SAMPLES}: unreadable cache arrays, truncated or empty? "
+                            f"({type(error).__name__}: {error}); rebuild with `stabledrive "
+                            f"data build`") from None
         return cls(root, manifest, arrays)
 
     # -- indexing ------------------------------------------------------------------------------

@@ -724,8 +724,9 @@ def load_lt_manifest(path: str | Path, cache: PlanningCache) -> LTSubset:
                                 f"`stabledrive data lt-curate`)")
     try:
         manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{path}: invalid JSON ({error})") from None
+    except ValueError as error:  # JSONDecodeError, UnicodeDecodeError: truncated/empty
+        raise ValueError(f"{path}: not a readable LT manifest, invalid JSON (truncated or "
+                         f"empty? {error})") from None
     if not isinstance(manifest, dict) or manifest.get("schema") != MANIFEST_SCHEMA:
         found = manifest.get("schema") if isinstance(manifest, dict) else type(manifest).__name__
         raise ValueError(f"{path}: not an LT-nuScenes manifest (schema {found!r}, expected "

@@ -23,6 +23,8 @@ Protocol choices, each named here once:
 from __future__ import annotations
 
 import hashlib
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -122,10 +124,14 @@ def load_predictions(path: Path, cache: PlanningCache, indices: NDArray[np.int64
                                       f"(has {sorted(files)})")
             tokens = data["sample_tokens"]
             plans = data["plans"]
-    except (OSError, ValueError) as error:
-        if isinstance(error, PredictionError):
-            raise
-        raise PredictionError(f"{path}: not a readable .npz without pickles ({error})") from None
+    except PredictionError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
+        # np.load: an empty file -> EOFError, a truncated zip -> BadZipFile, a damaged member
+        # -> zlib.error or ValueError.
+        what = "empty file" if path.stat().st_size == 0 else f"{type(error).__name__}: {error}"
+        raise PredictionError(f"{path}: not a readable .npz of plans (truncated or corrupt? "
+                              f"{what})") from None
     T = cache.data_config.horizon_steps
     if tokens.ndim != 1 or tokens.dtype.kind not in "US":
         raise PredictionError(f"{path}: sample_tokens must be a (N,) string array, got "

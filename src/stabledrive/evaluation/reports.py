@@ -146,7 +146,13 @@ def load_report(run_dir: Path) -> dict[str, Any]:
     path = Path(run_dir) / "metrics.json"
     if not path.is_file():
         raise FileNotFoundError(f"{run_dir}: no metrics.json (not a finished evaluation run)")
-    return json.loads(path.read_text())
+    try:
+        report = json.loads(path.read_text())
+    except ValueError as error:  # JSONDecodeError, UnicodeDecodeError: truncated/empty
+        raise ValueError(f"{path}: invalid JSON, truncated or empty? ({error})") from None
+    if not isinstance(report, dict) or "reporting" not in report:
+        raise ValueError(f"{path}: not a stabledrive metrics.json (no 'reporting')")
+    return report
 
 
 def write_comparison(run_dirs: Sequence[Path], out_dir: Path,

@@ -1,0 +1,92 @@
+"""Truncated and empty user files become the CLI's one-line error, never a traceback."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from stabledrive.cli import main as cli_main
+from stabledrive.evaluation.evaluate import evaluated_indices, reference_plans
+
+
+def _damage(path: Path, how: str) -> None:
+    data = path.read_bytes()
+    path.write_bytes(b"" if how == "empty" else data[: len(data) // 2])
+
+
+def _one_line_error(argv: list[str], capsys: pytest.CaptureFixture, *expected: str) -> str:
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    for text in expected:
+        assert text in err, err
+    return err
+
+
+@pytest.fixture(scope="module")
+def predictions(mini_cache, tmp_path_factory) -> Path:
+    idx = evaluated_indices(mini_cache, mini_cache.split_indices("mini_val"))
+    path = tmp_path_factory.mktemp("pred") / "plans.npz"
+    np.savez_compressed(path, sample_tokens=mini_cache.arrays["sample_token"][idx],
+                        plans=reference_plans(mini_cache, idx, "constant-velocity"))
+    return path
+
+
+@pytest.mark.parametrize("how", ["truncated", "empty"])
+def test_predictions(mini_cache_dir, predictions, tmp_path, capsys, how) -> None:
+    bad = tmp_path / "plans.npz"
+    shutil.copy(predictions, bad)
+    _damage(bad, how)
+    _one_line_error(["eval", "--cache", str(mini_cache_dir), "--predictions", str(bad),
+                     "--out", str(tmp_path / "out")], capsys, str(bad), "truncated or corrupt")
+    assert not (tmp_path / "out" / "metrics.json").exists()
+
+
+@pytest.mark.parametrize("name", ["samples.npz", "manifest.json"])
+@pytest.mark.parametrize("how", ["truncated", "empty"])
+def test_cache(mini_cache_dir, tmp_path, capsys, name, how) -> None:
+    cache = tmp_path / "cache"
+    shutil.copytree(mini_cache_dir, cache)
+    _damage(cache / name, how)
+    _one_line_error(["data", "info", "--cache", str(cache)], capsys, str(cache / name),
+                    "truncated or empty")
+
+
+@pytest.mark.parametrize("how", ["truncated", "empty"])
+def test_checkpoint(tmp_path, capsys, how) -> None:
+    path = tmp_path / "model.pt"
+    torch.save({"format": "stabledrive-checkpoint", "planner": {"w": torch.zeros(4096)}}, path)
+    _damage(path, how)
+    _one_line_error(["ckpt", "inspect", str(path)], capsys, str(path), "corrupt or truncated")
+    _one_line_error(["ckpt", "retire", str(path), "--out", str(tmp_path / "r.pt")], capsys,
+                    str(path))
+    assert not (tmp_path / "r.pt").exists()
+
+
+@pytest.mark.parametrize("how", ["truncated", "empty"])
+def test_lt_subset(mini_cache_dir, tmp_path, capsys, how) -> None:
+    manifest = tmp_path / "lt.json"
+    assert cli_main(["data", "lt-curate", "--cache", str(mini_cache_dir), "--split", "mini_val",
+                     "--scene-rule", "off", "--out", str(manifest)]) == 0
+    capsys.readouterr()
+    json.loads(manifest.read_text())
+    _damage(manifest, how)
+    _one_line_error(["eval", "--cache", str(mini_cache_dir), "--planner", "gt", "--subset",
+                     str(manifest), "--out", str(tmp_path / "out")], capsys, str(manifest),
+                    "truncated or empty")
+
+
+@pytest.mark.parametrize("how", ["truncated", "empty"])
+def test_compared_metrics(mini_cache_dir, tmp_path, capsys, how) -> None:
+    for name in ("a", "b"):
+        assert cli_main(["eval", "--cache", str(mini_cache_dir), "--planner", "stationary",
+                         "--out", str(tmp_path / name)]) == 0
+    capsys.readouterr()
+    _damage(tmp_path / "b" / "metrics.json", how)
+    _one_line_error(["eval", "compare", str(tmp_path / "a"), str(tmp_path / "b"), "--out",
+                     str(tmp_path / "cmp")], capsys, "metrics.json", "truncated or empty")
