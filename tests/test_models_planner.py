@@ -551,7 +551,7 @@ def test_rescoring_uses_detection_confidence(mini_cache, anchors, scene_a) -> No
         logits[:, :, 0] = -10.0  # mode 0 would never win on its score
         oracle, oracle_mode = planner.select(positions, logits, targets.command, batch,
                                              output.agent_increments, output.agent_logits)
-        none_sure, mode = planner.select(
+        _, mode = planner.select(
             positions, logits, targets.command, batch, output.agent_increments,
             output.agent_logits, detection_confidence=torch.full(batch.agent_mask.shape, 0.4))
         # Through forward: the confidence reaches the selection; none confident = argmax.
