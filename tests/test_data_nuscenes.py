@@ -169,3 +169,68 @@ def test_continuity_flags(mini_cache):
     first = a["index_in_scene"] == 0
     assert not a["continuous"][first].any()
     assert a["continuous"][~first].all()  # keyframes are ~0.5 s apart inside every scene
+
+
+def test_agent_futures_and_histories_follow_the_annotation_chains(mini_cache, reference, nusc):
+    """Futures/histories against the raw next/prev chains, moved into the current frame."""
+    a = mini_cache.arrays
+    offsets = mini_cache.offsets["agent_counts"]
+    T, Hh = mini_cache.data_config.horizon_steps, mini_cache.data_config.history_steps
+    tokens, poses, _ = reference["scene-0103"]
+    checked = 0
+    for i in (3, 10, 27):
+        k = mini_cache.token_index[tokens[i]]
+        inv = np.linalg.inv(poses[i])
+        by_instance = {nusc.get("sample_annotation", t)["instance_token"]: t
+                       for t in nusc.get("sample", tokens[i])["anns"]}
+        for r in range(offsets[k], offsets[k + 1]):
+            start = by_instance[a["agent_instance"][r]]
+            for link, steps, xy, mask, step_sign in (
+                    ("next", T, a["agent_future_xy"][r], a["agent_future_mask"][r], 1),
+                    ("prev", Hh, a["agent_history_xy"][r], a["agent_history_mask"][r], -1)):
+                ann = nusc.get("sample_annotation", start)
+                for h in range(steps):
+                    token = ann[link]
+                    expected_sample = tokens[i + step_sign * (h + 1)] \
+                        if 0 <= i + step_sign * (h + 1) < len(tokens) else None
+                    if token:
+                        ann = nusc.get("sample_annotation", token)
+                    if not token or ann["sample_token"] != expected_sample:
+                        assert not mask[h:].any(), (r, link, h)
+                        break
+                    assert mask[h], (r, link, h)
+                    centre = inv[:3, :3] @ np.asarray(ann["translation"]) + inv[:3, 3]
+                    np.testing.assert_allclose(xy[h], centre[:2], atol=TOL_M)
+                    checked += 1
+    assert checked > 1000
+
+
+def test_map_points_lie_on_the_scene_lanes(mini_cache, reference, dataroot):
+    """Cached polyline points lie on lanes_<scene>.json moved into the lidar frame.
+
+    The global polylines are points (x, y, 0) moved by the full 3-D inv(lidar2global), x and y
+    kept (the lidar is tilted, so a 2-D transform would be off by centimetres).
+    """
+    from shapely.geometry import LineString, Point
+    from shapely.ops import unary_union
+
+    scene = "scene-0916"
+    record = json.loads((dataroot / "maps" / f"lanes_{scene}.json").read_text())
+    polylines = [np.asarray(lane["centerline"])[:, :2] for lane in record["lanes"]]
+    polylines += [np.asarray(line["polyline"])[:, :2] for line in record["lines"]]
+    tokens, poses, _ = reference[scene]
+    offsets = mini_cache.offsets["map_counts"]
+    for i in (0, 20):
+        k = mini_cache.token_index[tokens[i]]
+        points = mini_cache.arrays["map_points"][offsets[k]:offsets[k + 1]].reshape(-1, 2)
+        assert len(points) > 0 and np.linalg.norm(points, axis=-1).min() < 10.0
+        inv = np.linalg.inv(poses[i])
+        local = []
+        for line in polylines:
+            xyz = np.concatenate([line, np.zeros((len(line), 1))], axis=1)
+            moved = (inv[:3, :3] @ xyz.T).T + inv[:3, 3]
+            if len(moved) >= 2:
+                local.append(LineString(moved[:, :2]))
+        network = unary_union(local)
+        distances = [network.distance(Point(p)) for p in points.astype(np.float64)]
+        assert max(distances) < 2e-3, max(distances)

@@ -199,3 +199,73 @@ def test_momad_tpc_equals_the_upstream_loop(mini_cache, dataroot, order):
     array_order = np.linalg.norm(plans - np.concatenate([np.zeros_like(plans[:1]), plans[:-1]]),
                                  axis=-1)
     assert np.abs(array_order - per.tpc_momad_m).max() > 0.01
+
+
+# -- collision through evaluate() and the CLI against a shapely loop ---------------------------
+
+
+def _shapely_collisions(arrays, plans: np.ndarray) -> np.ndarray:
+    """(N, T) plan collides and the GT trajectory does not: the upstream rule, plain loops.
+
+    Ego box 4.084 m along the heading x 1.85 m, centre 0.5 m ahead of the plan point along the
+    heading; heading from central differences of [0, p_1 .. p_T] (last: backward), pi/2 for a
+    plan that travels < 0.5 m from p_1 to p_T; GT boxes with >= 1 lidar point; touching counts.
+    """
+    from shapely.geometry import Polygon
+
+    def rectangle(x, y, length, width, yaw):
+        c, s = np.cos(yaw), np.sin(yaw)
+        return Polygon([(x + c * a - s * b, y + s * a + c * b)
+                        for a, b in ((length / 2, width / 2), (-length / 2, width / 2),
+                                     (-length / 2, -width / 2), (length / 2, -width / 2))])
+
+    def ego_polygons(path):
+        points = [np.zeros(2)] + list(path)
+        polygons = []
+        for h in range(1, len(points)):
+            step = points[h + 1] - points[h - 1] if h + 1 < len(points) else points[h] - points[h - 1]
+            yaw = np.arctan2(step[1], step[0])
+            if np.hypot(*(path[-1] - path[0])) < 0.5:
+                yaw = np.pi / 2
+            x, y = points[h] + 0.5 * np.array([np.cos(yaw), np.sin(yaw)])
+            polygons.append(rectangle(x, y, 4.084, 1.85, yaw))
+        return polygons
+
+    N, T = plans.shape[:2]
+    out = np.zeros((N, T), dtype=bool)
+    for i in range(N):
+        mine, truth = ego_polygons(plans[i]), ego_polygons(arrays.gt_xy[i])
+        for h in range(T):
+            rows = range(arrays.box_offsets[i * T + h], arrays.box_offsets[i * T + h + 1])
+            boxes = [rectangle(*arrays.boxes[r]) for r in rows
+                     if arrays.box_num_lidar_pts[r] >= 1]
+            hit = any(mine[h].intersects(b) for b in boxes)
+            gt_hit = any(truth[h].intersects(b) for b in boxes)
+            out[i, h] = hit and not gt_hit
+    return out
+
+
+def test_collisions_of_non_gt_planners_match_a_shapely_loop(mini_cache, mini_cache_dir,
+                                                           tmp_path):
+    idx = evaluated_indices(mini_cache, mini_cache.split_indices("mini_val"))
+    arrays = mini_cache.eval_arrays(idx)
+    velocity = reference_plans(mini_cache, idx, "constant-velocity")
+    planners = {"cv": velocity, "cv_right": velocity + np.array([1.2, 0.0]),
+                "cv_left_slow": 0.6 * velocity - np.array([0.9, 0.0])}
+    total = 0
+    for name, plans in planners.items():
+        expected = _shapely_collisions(arrays, plans)
+        per, summary = evaluate(mini_cache, idx, plans, EvalConfig())
+        np.testing.assert_array_equal(per.collision, expected, err_msg=name)
+        np.testing.assert_allclose(summary["per_step"]["collision_rate"], expected.mean(axis=0))
+        total += int(expected.sum())
+    assert total > 20  # the planners do collide: the test can fail
+    # Through the command line, from a predictions file.
+    plans = planners["cv_right"]
+    np.savez(tmp_path / "p.npz", sample_tokens=arrays.sample_tokens, plans=plans)
+    run = _eval("--cache", str(mini_cache_dir), "--predictions", str(tmp_path / "p.npz"),
+                "--out", str(tmp_path / "out"))
+    assert run.returncode == 0, run.stderr
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    np.testing.assert_allclose(metrics["per_step"]["collision_rate"],
+                               _shapely_collisions(arrays, plans).mean(axis=0))
