@@ -148,3 +148,41 @@ def test_interrupted_build_leaves_no_cache(dataroot, tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
     with pytest.raises(DataError, match="not a planning cache"):
         PlanningCache.open(tmp_path / "cache")
+
+
+def test_continuity_flags_follow_the_raw_timestamps(mini_cache, dataroot):
+    """Re-derived from sample.json: same scene and 0 < dt <= 1.0 s (the exact timestamps)."""
+    samples = {s["token"]: s for s in _table(dataroot, "sample")}
+    expected = {}
+    for scene in _table(dataroot, "scene"):
+        token, previous = scene["first_sample_token"], None
+        while token:
+            sample = samples[token]
+            gap_s = None if previous is None else (sample["timestamp"] - previous) * 1e-6
+            expected[token] = gap_s is not None and 0 < gap_s <= 1.0
+            previous, token = sample["timestamp"], sample["next"]
+    tokens = mini_cache.arrays["sample_token"].astype(str)
+    got = dict(zip(tokens, mini_cache.arrays["continuous"].tolist()))
+    assert got == expected
+    # The bundled keyframes are 0.40-0.60 s apart: 404 samples - 10 scene starts.
+    assert sum(expected.values()) == 394
+
+
+@pytest.mark.parametrize("gap_s, continuous", [(1.0, True), (1.000001, False)])
+def test_a_gap_over_one_second_is_a_discontinuity(dataroot, tmp_path, gap_s, continuous):
+    samples = _table(dataroot, "sample")
+    by_token = {s["token"]: s for s in samples}
+    token = _table(dataroot, "scene")[0]["first_sample_token"]
+    chain = []
+    while token:
+        chain.append(by_token[token])
+        token = by_token[token]["next"]
+    shift = round(gap_s * 1e6) - (chain[6]["timestamp"] - chain[5]["timestamp"])
+    for sample in chain[6:]:
+        sample["timestamp"] += shift
+    root = _copy_root(dataroot, tmp_path, {"sample": samples})
+    cache = PlanningCache.open(build_cache(root, VERSION, tmp_path / "cache",
+                                           show_progress=False))
+    flags = dict(zip(cache.arrays["sample_token"].astype(str), cache.arrays["continuous"]))
+    assert bool(flags[chain[6]["token"]]) is continuous
+    assert all(flags[s["token"]] for s in chain[1:6] + chain[7:])

@@ -192,3 +192,28 @@ def test_msts_loss_weights_and_masks() -> None:
     changed[1, 7:] = 1e3
     again = msts_loss(output, refined, changed, targets, AGENT_XY, AGENT_MASK, CFG)
     assert torch.equal(again.terms["phase"], t["phase"])
+
+
+def test_far_loss_covers_steps_8_to_12_only() -> None:
+    generator = torch.Generator().manual_seed(4)
+    targets, output = make_targets(generator), make_output(generator)
+    branch = targets.command.argmax(-1)
+    labels = motion_stage_labels(targets.ego_future_increments, CFG)
+    phase_logits = torch.nn.functional.one_hot(labels, 4).float() * 50.0
+
+    def far_with_position_error_at(step: int) -> float:
+        """L_far when the winner's cumulative x is 1 m off at 1-based ``step`` only (row 0)."""
+        refined = output.increments.clone()
+        for row in range(B):
+            refined[row, branch[row], 1] = targets.ego_future_increments[row]
+        refined[0, branch[0], 1, step - 1, 0] += 1.0
+        if step < T:
+            refined[0, branch[0], 1, step, 0] -= 1.0
+        losses = msts_loss(output, refined, phase_logits, targets, AGENT_XY, AGENT_MASK, CFG)
+        return losses.terms["far"].item()
+
+    # Valid (step, coordinate) elements of steps 8..12: rows 0 and 2 (row 1 ends at step 7).
+    elements = 2 * 5 * 2
+    assert far_with_position_error_at(7) == pytest.approx(0.0, abs=1e-6)
+    assert far_with_position_error_at(8) == pytest.approx(1.0 / elements, abs=1e-6)
+    assert far_with_position_error_at(12) == pytest.approx(1.0 / elements, abs=1e-6)
