@@ -567,3 +567,29 @@ def test_rescoring_uses_detection_confidence(mini_cache, anchors, scene_a) -> No
     assert torch.equal(blind.selected_mode, output.logits[rows, branch].argmax(-1))
     assert oracle_mode.tolist() == [0] * 6 and (oracle[..., 0] == 500.0).all()
     assert (mode != 0).all()  # nothing reaches the 0.5 detection threshold: plain argmax
+
+
+def test_runner_reselection_on_refined_plans_changes_the_mode(mini_cache, anchors,
+                                                             scene_a) -> None:
+    """A refinement that drives every mode but mode 0 into the nearest agent's forecast: the
+    re-selection on the refined plans must pick mode 0."""
+    planner = _planner(anchors, SMM)
+    indices = scene_a[:6]
+
+    def refine(output: PlanOutput, batch) -> torch.Tensor:
+        top = output.agent_logits.argmax(-1)  # (B, A)
+        nearest = torch.where(batch.agent_mask, batch.agent_xy.norm(dim=-1),
+                              torch.full_like(batch.agent_xy[..., 0], 1e9)).argmin(-1)
+        rows = torch.arange(batch.batch_size)
+        forecast = batch.agent_xy[rows, nearest][:, None] + output.agent_increments[
+            rows, nearest, top[rows, nearest]].cumsum(-2)  # (B, T, 2)
+        positions = forecast[:, None, None].expand_as(output.positions).clone()
+        positions[:, :, 0] = torch.tensor([500.0, 0.0])
+        return torch.diff(positions, dim=-2, prepend=torch.zeros_like(positions[..., :1, :]))
+
+    plain = run_sequential(planner, mini_cache, indices, batch_rows=2, progress=False)
+    refined = run_sequential(planner, mini_cache, indices, batch_rows=2, progress=False,
+                             scaffold_refine=refine)
+    assert (plain.selected_mode != 0).any()
+    assert (refined.selected_mode == 0).all()
+    np.testing.assert_allclose(refined.plans[:, -1], np.tile([500.0, 0.0], (6, 1)), atol=1e-3)

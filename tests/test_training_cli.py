@@ -117,3 +117,24 @@ def test_inspect_and_corrupt_input(endpoints, tmp_path, capsys) -> None:
     corrupt.write_bytes(b"\x00garbage")
     assert main(["ckpt", "retire", str(corrupt), "--out", str(tmp_path / "x.pt")]) == 2
     assert "corrupt" in capsys.readouterr().err and not (tmp_path / "x.pt").exists()
+
+
+def test_inference_cost_counts_flops_and_the_scaffold(endpoints, mini_cache, tmp_path) -> None:
+    from stabledrive.checkpoint import retire, save_checkpoint
+    from stabledrive.evaluation.cost import checkpoint_cost
+
+    save_checkpoint(tmp_path / "t1_off.pt", retire(load_checkpoint(endpoints["t1"])))
+    frames = mini_cache.split_indices("mini_val")
+    costs = {name: checkpoint_cost(name, mini_cache, path, frames, scaffold_on=on, repeats=3,
+                                   warmup=1)
+             for name, path, on in (("t0", endpoints["t0"], False),
+                                    ("t1_on", endpoints["t1"], True),
+                                    ("t1_off", tmp_path / "t1_off.pt", False),
+                                    ("base", endpoints["base"], False))}
+    for cost in costs.values():
+        assert cost.flops > 0 and cost.parameters > 0 and cost.latency_ms > 0
+    assert costs["t1_on"].flops > costs["t1_off"].flops
+    assert costs["t1_on"].parameters > costs["t1_off"].parameters
+    assert (costs["t0"].parameters, costs["t0"].flops, costs["t0"].num_state_dict_keys) == (
+        costs["t1_off"].parameters, costs["t1_off"].flops, costs["t1_off"].num_state_dict_keys)
+    assert costs["t0"].flops > costs["base"].flops  # SMM's memory path is counted
