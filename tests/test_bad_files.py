@@ -90,3 +90,29 @@ def test_compared_metrics(mini_cache_dir, tmp_path, capsys, how) -> None:
     _damage(tmp_path / "b" / "metrics.json", how)
     _one_line_error(["eval", "compare", str(tmp_path / "a"), str(tmp_path / "b"), "--out",
                      str(tmp_path / "cmp")], capsys, "metrics.json", "truncated or empty")
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["--planner", "gt"], "--cache is required"),
+    (["--cache", "{cache}"], "give exactly one of --predictions, --planner, --checkpoint"),
+    (["--cache", "{cache}", "--planner", "gt", "--split", "no_such_split"], "unknown split"),
+    (["--cache", "{missing}", "--planner", "gt"], "not a planning cache"),
+    (["--cache", "{cache}", "--predictions", "{missing}"], "predictions file not found"),
+    (["--cache", "{cache}", "--planner", "gt", "--subset", "{missing}"], "no such LT manifest"),
+    (["compare"], "usage: stabledrive eval compare DIR1"),
+])
+def test_eval_argument_errors(mini_cache_dir, tmp_path, capsys, argv, expected) -> None:
+    values = {"cache": str(mini_cache_dir), "missing": str(tmp_path / "missing")}
+    argv = [a.format(**values) for a in argv]
+    _one_line_error(["eval", *argv, "--out", str(tmp_path / "out")], capsys,
+                    "stabledrive eval: error:", expected)
+    assert not (tmp_path / "out").exists()
+
+
+def test_eval_two_sources_are_refused_by_the_parser(mini_cache_dir, tmp_path, capsys) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main(["eval", "--cache", str(mini_cache_dir), "--planner", "gt", "--predictions",
+                  "x.npz", "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2
+    assert "not allowed with argument --planner" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
