@@ -62,3 +62,61 @@ def test_two_rank_gloo_training(mini_cache, mini_cache_dir: Path, tmp_path: Path
         previous[key] = row["sample_token"]
     with open(out / "train_log.csv", newline="") as handle:
         assert [r["step"] for r in csv.DictReader(handle)] == ["1", "2", "3", "4", "5"]
+
+
+KILL_AFTER_SAVE = """
+import sys
+import stabledrive.training.loop as loop
+from stabledrive.cli import main
+
+save = loop._save
+
+
+def save_then_die(run, cfg, stage, step, path, context):
+    save(run, cfg, stage, step, path, context)
+    if step == {step}:
+        raise SystemExit(3)  # a killed job: every rank stops right after this checkpoint
+
+
+loop._save = save_then_die
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_two_rank_run_killed_after_a_checkpoint_resumes_bit_for_bit(
+        mini_cache, mini_cache_dir: Path, tmp_path: Path) -> None:
+    base = tmp_path / "base"
+    train(config_for_stage(MINI_CPU, "base", [*TINY, "train.steps=1"]), "base", mini_cache, base,
+          show_progress=False)
+    args = ["train", "--stage", "smm", "--cache", str(mini_cache_dir), "--init",
+            str(base / "checkpoint.pt"), "--steps", "5", "--device", "cpu", "--no-progress",
+            "--set", "train.checkpoint_every=2"]
+    for item in TINY:
+        args += ["--set", item]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    launch = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
+              "2"]
+
+    def torchrun(program: list[str], out: Path) -> subprocess.CompletedProcess:
+        return subprocess.run([*launch, *program, *args, "--out", str(out)], capture_output=True,
+                              text=True, env=env, timeout=180, check=False)
+
+    straight = torchrun(["-m", "stabledrive"], tmp_path / "straight")
+    assert straight.returncode == 0, straight.stderr[-3000:]
+    script = tmp_path / "killed.py"
+    script.write_text(KILL_AFTER_SAVE.replace("{step}", "4"))
+    killed = torchrun([str(script)], tmp_path / "resumed")
+    assert killed.returncode != 0
+    assert load_checkpoint(tmp_path / "resumed" / "checkpoint.pt")["step"] == 4
+    resumed = torchrun(["-m", "stabledrive"], tmp_path / "resumed")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    a = load_checkpoint(tmp_path / "straight" / "checkpoint.pt")
+    b = load_checkpoint(tmp_path / "resumed" / "checkpoint.pt")
+    assert a["step"] == b["step"] == 5
+    for name, tensor in a["planner"].items():
+        assert torch.equal(tensor, b["planner"][name]), name
+    for rank in range(2):  # each rank's memory and sampler position carried across the kill
+        for key, tensor in a["scheduler"]["data"][rank]["memory"].items():
+            assert torch.equal(tensor, b["scheduler"]["data"][rank]["memory"][key]), key
+    with open(tmp_path / "resumed" / "train_log.csv", newline="") as handle:
+        assert [r["step"] for r in csv.DictReader(handle)] == ["1", "2", "3", "4", "5"]
