@@ -10,8 +10,9 @@ Kinematics (per target, in its current lidar frame: x right, y forward)
     a_h = (v_h - v_{h-1}) / step_s, both attributed to step h, for h = 0 ... T. v_0 and a_0, a_1
     use past poses (allowed: past GT), so that a transition with onset 0.5 s is detectable; a
     value whose poses are missing (the first frames of a scene) is masked, never guessed.
-    ``step_s`` is the nominal 0.5 s keyframe spacing, as in the SPEC §4 motion stages (the
-    bundled timestamps are partly synthesised on a 0.5 s grid). v is the forward component in
+    ``step_s`` is the nominal 0.5 s keyframe spacing, as in the SPEC §4 motion stages and the
+    upstream protocol (real keyframes are 0.40-0.60 s apart; the bundled timestamps are the
+    exact ones), so no timestamp enters the curation. v is the forward component in
     the current frame (SPEC §4: v = dy/dt); for targets that survive the turning exclusion it
     is within cos(15 deg) of the along-path speed.
 
