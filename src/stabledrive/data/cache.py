@@ -35,6 +35,8 @@ import os
 import shutil
 import tempfile
 import time
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -176,6 +178,7 @@ class EvalArrays:
         boxes: (M, 5) [x, y, length, width, yaw] future GT boxes in the current frame.
         box_num_lidar_pts: (M,) int64.
         lidar2global: (N, 4, 4); continuous: (N,) bool, i continues i-1 in the same scene.
+        timestamps_us: (N,) int64 sample timestamps [µs] (the MomAD TPC's global time order).
     """
 
     sample_tokens: NDArray[np.str_]
@@ -187,6 +190,7 @@ class EvalArrays:
     box_num_lidar_pts: NDArray[np.int64]
     lidar2global: NDArray[np.float64]
     continuous: NDArray[np.bool_]
+    timestamps_us: NDArray[np.int64]
 
 
 class PlanningCache:
@@ -214,8 +218,12 @@ class PlanningCache:
                             f"`stabledrive data build`)")
         try:
             manifest = json.loads(manifest_path.read_text())
-        except json.JSONDecodeError as error:
-            raise DataError(f"{manifest_path}: invalid JSON ({error})") from None
+        except ValueError as error:  # JSONDecodeError, UnicodeDecodeError: truncated/empty
+            raise DataError(f"{manifest_path}: invalid JSON, truncated or empty? ({error})"
+                            ) from None
+        if not isinstance(manifest, dict):
+            raise DataError(f"{manifest_path}: expected a JSON object, got "
+                            f"{type(manifest).__name__}")
         if manifest.get("builder_version") != BUILDER_VERSION or not manifest.get("complete"):
             raise DataError(f"{manifest_path}: built by {manifest.get('builder_version')!r}, "
                             f"expected {BUILDER_VERSION!r}; rebuild with `stabledrive data build`")
@@ -230,8 +238,10 @@ class PlanningCache:
         try:
             with np.load(root / SAMPLES, allow_pickle=False) as data:
                 arrays = {k: data[k] for k in data.files}
-        except (OSError, ValueError) as error:
-            raise DataError(f"{root / SAMPLES}: unreadable cache arrays ({error})") from None
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
+            raise DataError(f"{root / SAMPLES}: unreadable cache arrays, truncated or empty? "
+                            f"({type(error).__name__}: {error}); rebuild with `stabledrive "
+                            f"data build`") from None
         return cls(root, manifest, arrays)
 
     # -- indexing ------------------------------------------------------------------------------
@@ -393,6 +403,7 @@ class PlanningCache:
             box_num_lidar_pts=a["fut_box_num_lidar_pts"][rows],
             lidar2global=a["lidar2global"][idx],
             continuous=_continuity_within(a, idx),
+            timestamps_us=a["timestamp_us"][idx],
         )
 
 

@@ -13,8 +13,9 @@ Protocol choices, each named here once:
   scene); every per-sample rule (static-yaw test, GT-collision exclusion) sees the cut plan;
 * L2 and collision per step over the evaluated samples; collision rate = collisions / evaluated
   samples;
-* MomAD-compatible TPC: previous *evaluated* sample of the sorted order, no reset at scene
-  boundaries, the first against an all-zero plan (``tpc_momad``);
+* MomAD-compatible TPC: previous *evaluated* sample in global timestamp order over the whole
+  evaluated set (upstream sorts the infos by timestamp), no reset at scene boundaries, the
+  earliest against an all-zero plan (``tpc_momad``); the cache's scene order plays no part;
 * aligned TPC: the continuous predecessor of the same scene moved into the current frame and
   shifted one step (``tpc_aligned``);
 * a subset (LT-nuScenes): the planner runs over all frames of the kept scenes, metrics are
@@ -25,6 +26,8 @@ Protocol choices, each named here once:
 from __future__ import annotations
 
 import hashlib
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -130,10 +133,14 @@ def load_predictions(path: Path, cache: PlanningCache, indices: NDArray[np.int64
                                       f"(has {sorted(files)})")
             tokens = data["sample_tokens"]
             plans = data["plans"]
-    except (OSError, ValueError) as error:
-        if isinstance(error, PredictionError):
-            raise
-        raise PredictionError(f"{path}: not a readable .npz without pickles ({error})") from None
+    except PredictionError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
+        # np.load: an empty file -> EOFError, a truncated zip -> BadZipFile, a damaged member
+        # -> zlib.error or ValueError.
+        what = "empty file" if path.stat().st_size == 0 else f"{type(error).__name__}: {error}"
+        raise PredictionError(f"{path}: not a readable .npz of plans (truncated or corrupt? "
+                              f"{what})") from None
     return select_plans(tokens, plans, cache, indices, str(path), horizon_steps)
 
 
@@ -203,7 +210,7 @@ def compute_per_sample(arrays: EvalArrays, plans: NDArray[np.float64], cfg: Eval
         min_lidar_points=cfg.min_lidar_points, gt_mask=arrays.gt_mask,
         ego_length_m=cfg.ego_length_m, ego_width_m=cfg.ego_width_m,
         forward_shift_m=cfg.forward_shift_m, stationary_threshold_m=cfg.stationary_threshold_m)
-    tpc = tpc_momad(plans)
+    tpc = tpc_momad(plans, arrays.timestamps_us)
     aligned, aligned_mask = tpc_aligned(full[:, :T + 1], arrays.lidar2global, arrays.continuous)
     scored = np.ones(N, dtype=bool) if scored is None else np.asarray(scored, dtype=bool)
     tpc_scored = scored & arrays.continuous if tpc_needs_predecessor else scored.copy()
