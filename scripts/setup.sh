@@ -11,5 +11,5 @@ PYTHON="${PYTHON:-python3}"
 if ! .venv/bin/python -c "import torch" 2>/dev/null; then
   .venv/bin/pip install --quiet "${TORCH_SPEC:-torch==2.13.0}"
 fi
-.venv/bin/pip install --quiet -e ".[test]"
+.venv/bin/pip install --quiet -e ".[test,camera]"
 .venv/bin/python -c "import stabledrive, torch; print('stabledrive ready, torch', torch.__version__)"

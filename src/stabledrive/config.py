@@ -299,6 +299,119 @@ class ReproduceConfig:
             raise ValueError(f"ReproduceConfig.cv_folds must be 0 or >= 2 (got {self.cv_folds})")
 
 
+class BackboneKind(str, enum.Enum):
+    """Which torchvision ResNet the camera backbone is."""
+
+    RESNET18 = "resnet18"
+    RESNET34 = "resnet34"
+    RESNET50 = "resnet50"
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """The sparse temporal 3D detector (SPEC §9; Sparse4D/SparseDrive sizes by default).
+
+    Attributes:
+        num_anchors: N instances per cycle (the instance bank's k-means anchors).
+        num_temporal_instances: k of them carried into the next cycle (0 = single frame).
+        num_layers: decoder layers; the first is single-frame, the temporal instances join after
+            it.
+        num_heads: self-attention heads.
+        num_groups: channel groups of the deformable aggregation weights.
+        num_learned_points: keypoints predicted per anchor, besides the 7 fixed ones.
+        ffn_ratio: FFN hidden width / D.
+        dropout: attention/FFN dropout (0 keeps small CPU runs deterministic and comparable).
+        confidence_decay: a carried instance's confidence is max(decay * previous, current).
+        min_depth_m: keypoints at or below this camera depth are invisible [m].
+    """
+
+    num_anchors: int = 900
+    num_temporal_instances: int = 600
+    num_layers: int = 6
+    num_heads: int = 8
+    num_groups: int = 8
+    num_learned_points: int = 6
+    ffn_ratio: int = 4
+    dropout: float = 0.1
+    confidence_decay: float = 0.6
+    min_depth_m: float = 0.1
+
+    def __post_init__(self) -> None:
+        _check_positive(self, "num_anchors", "num_layers", "num_heads", "num_groups",
+                        "ffn_ratio")
+        if not 0 <= self.num_temporal_instances < self.num_anchors:
+            raise ValueError(f"DetectorConfig.num_temporal_instances "
+                             f"({self.num_temporal_instances}) must be in [0, "
+                             f"DetectorConfig.num_anchors ({self.num_anchors}))")
+        if self.num_learned_points < 0:
+            raise ValueError(f"DetectorConfig.num_learned_points must be >= 0 "
+                             f"(got {self.num_learned_points})")
+
+
+@dataclass(frozen=True)
+class DetectionLossConfig:
+    """Matching costs and loss weights of the detector (SparseDrive's values by default).
+
+    Attributes:
+        match_class_weight, match_box_weight: Hungarian cost = class * focal cost + box * L1.
+        match_box_terms: per-parameter weights of the L1 matching cost, in the box layout
+            (x, y, z, log w, log l, log h, sin, cos, vx, vy).
+        class_weight: weight of the focal classification loss.
+        focal_alpha, focal_gamma: the focal loss (and focal matching cost).
+        box_weight: weight of the L1 box loss on the decoded parameters.
+        box_terms: per-parameter weights of the L1 box loss (box layout).
+        quality_weight: weight of the centerness and yawness losses.
+    """
+
+    match_class_weight: float = 2.0
+    match_box_weight: float = 0.25
+    match_box_terms: tuple[float, ...] = (2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0)
+    class_weight: float = 2.0
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    box_weight: float = 0.25
+    box_terms: tuple[float, ...] = (2.0, 2.0, 2.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    quality_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("match_box_terms", "box_terms"):
+            if len(getattr(self, name)) != 10:
+                raise ValueError(f"DetectionLossConfig.{name} needs 10 weights (x, y, z, log w, "
+                                 f"log l, log h, sin, cos, vx, vy), got {len(getattr(self, name))}")
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """The camera front end (SPEC §9): backbone, neck, detector and their training.
+
+    Attributes:
+        backbone: the torchvision ResNet (``--set perception.backbone=resnet50``).
+        backbone_weights: ``none``, ``imagenet`` (torchvision's weights enum) or the path of a
+            local ResNet state dict.
+        backbone_lr_mult: the ResNet's learning rate / ``optim.lr`` (the paper: 0.1).
+        d_model: D, the FPN and instance width.
+        detector: the sparse detector.
+        loss: its matching and losses.
+    """
+
+    backbone: BackboneKind = BackboneKind.RESNET50
+    backbone_weights: str = "imagenet"
+    backbone_lr_mult: float = 0.1
+    d_model: int = 256
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    loss: DetectionLossConfig = field(default_factory=DetectionLossConfig)
+
+    def __post_init__(self) -> None:
+        _check_positive(self, "d_model")
+        if not self.backbone_lr_mult >= 0:
+            raise ValueError(f"PerceptionConfig.backbone_lr_mult must be >= 0 "
+                             f"(got {self.backbone_lr_mult})")
+        if self.d_model % self.detector.num_heads or self.d_model % self.detector.num_groups:
+            raise ValueError(f"PerceptionConfig.d_model ({self.d_model}) must be divisible by "
+                             f"perception.detector.num_heads ({self.detector.num_heads}) and "
+                             f"perception.detector.num_groups ({self.detector.num_groups})")
+
+
 @dataclass(frozen=True)
 class StableDriveConfig:
     """The root config: one per run, saved with every checkpoint and report."""
@@ -312,6 +425,7 @@ class StableDriveConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
     lt: LTConfig = field(default_factory=LTConfig)
     reproduce: ReproduceConfig = field(default_factory=ReproduceConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
 
     def __post_init__(self) -> None:
         if self.model.horizon_steps != self.data.horizon_steps:

@@ -1,0 +1,238 @@
+"""Deformable multi-view feature aggregation in pure PyTorch (``grid_sample``), and its reference.
+
+Every query (a detection anchor, a map polyline, ...) brings P 3D keypoints in the current lidar
+frame. Each keypoint is projected with ``lidar2img`` into each of the V cameras, bilinearly sampled
+from each of the L feature-pyramid levels, and the V * L * P samples are summed with learned
+weights (one softmax per channel group over cameras, levels and points). Samples that cannot be
+seen -- behind the camera, outside the image or in a camera the sample lacks -- get weight zero.
+
+Shapes (dimension names of ``stabledrive.types`` plus): Q queries, P keypoints per query, V cameras,
+L feature levels, G channel groups (D = G * D/G), H x W the input image in pixels.
+
+Pixel convention: ``lidar2img`` maps a lidar point to (u * z, v * z, z) with u to the right and v
+down in pixels of the (augmented) network input; u = 0 is the left edge of the image and u = W its
+right edge, so a feature map of stride s covers it exactly (``grid_sample`` with
+``align_corners=False``). A keypoint is visible iff its depth z exceeds ``min_depth_m`` and
+0 <= u <= W, 0 <= v <= H.
+
+``deformable_aggregation_reference`` is the same computation written as a plain loop over every
+query, point, camera and level with hand-written bilinear interpolation; only tests use it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["DeformableAggregation", "aggregate_samples", "deformable_aggregation_reference",
+           "project_points"]
+
+#: Keypoints at or below this depth in a camera are behind it (or on its plane) [m].
+DEFAULT_MIN_DEPTH_M = 0.1
+
+
+def project_points(points: Tensor, lidar2img: Tensor, image_size: tuple[int, int],
+                   min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> tuple[Tensor, Tensor]:
+    """Project lidar-frame points into every camera.
+
+    Args:
+        points: (B, Q, P, 3) keypoints in the current lidar frame [m].
+        lidar2img: (B, V, 4, 4) current lidar frame -> pixels of the network input.
+        image_size: (H, W) of the network input [px].
+        min_depth_m: smallest depth that counts as in front of the camera [m].
+
+    Returns:
+        pixels: (B, V, Q, P, 2) (u, v) [px]; meaningless where not visible.
+        visible: (B, V, Q, P) bool in front of the camera and inside the image.
+    """
+    height, width = image_size
+    homogeneous = torch.cat([points, torch.ones_like(points[..., :1])], dim=-1)  # (B, Q, P, 4)
+    # (B, V, 1, 1, 4, 4) @ (B, 1, Q, P, 4, 1) -> (B, V, Q, P, 4)
+    camera = (lidar2img[:, :, None, None] @ homogeneous[:, None, ..., None]).squeeze(-1)
+    depth = camera[..., 2]
+    pixels = camera[..., :2] / depth.clamp(min=min_depth_m)[..., None]
+    u, v = pixels.unbind(-1)
+    visible = (depth > min_depth_m) & (u >= 0) & (u <= width) & (v >= 0) & (v <= height)
+    return pixels, visible
+
+
+def aggregate_samples(features: Sequence[Tensor], pixels: Tensor, visible: Tensor,
+                      weights: Tensor, image_size: tuple[int, int]) -> Tensor:
+    """Weighted sum of bilinear samples over cameras, levels and points.
+
+    Args:
+        features: L tensors (B, V, D, H_l, W_l), one per pyramid level.
+        pixels: (B, V, Q, P, 2) keypoint pixels (u, v) of the network input [px].
+        visible: (B, V, Q, P) bool; invisible samples are left out.
+        weights: (B, Q, G, V, L, P) combination weights, D divisible by G.
+        image_size: (H, W) of the network input [px].
+
+    Returns:
+        (B, Q, D) aggregated features; channel block g uses weights[:, :, g].
+    """
+    B, V, Q, P, _ = pixels.shape
+    G = weights.shape[2]
+    height, width = image_size
+    scale = pixels.new_tensor([2.0 / width, 2.0 / height])
+    grid = pixels * scale - 1.0  # (B, V, Q, P, 2) in [-1, 1] over the image
+    # Invisible points go to a fixed spot outside the image: no huge coordinates reach
+    # grid_sample and no gradient flows through them (their weight is zero anyway).
+    grid = torch.where(visible[..., None], grid, grid.new_full((), -2.0))
+    grid = grid.flatten(0, 1)  # (B*V, Q, P, 2)
+    masked = weights * visible.permute(0, 2, 1, 3)[:, :, None, :, None, :].to(weights.dtype)
+    output = None
+    for level, feature in enumerate(features):
+        D = feature.shape[2]
+        sampled = F.grid_sample(feature.flatten(0, 1), grid, mode="bilinear",
+                                padding_mode="zeros", align_corners=False)  # (B*V, D, Q, P)
+        sampled = sampled.reshape(B, V, G, D // G, Q, P)
+        # sum over cameras v and points p: (B, Q, G, D/G)
+        part = torch.einsum("bvgcqp,bqgvp->bqgc", sampled, masked[:, :, :, :, level])
+        output = part if output is None else output + part
+    assert output is not None, "aggregate_samples needs at least one feature level"
+    return output.flatten(2)  # (B, Q, D)
+
+
+class DeformableAggregation(nn.Module):
+    """Learned-weight aggregation of multi-camera, multi-level features at 3D keypoints.
+
+    Parameters: ``weight_head`` (Linear D -> G * V * L * P, starts at zero so every visible
+    sample starts equally weighted) and ``output_proj`` (Linear D -> D).
+
+    Args:
+        channels: D, the width of the queries and of every feature level.
+        num_cameras: V.
+        num_levels: L.
+        num_points: P keypoints per query.
+        num_groups: G channel groups with their own weights (D divisible by G).
+        min_depth_m: see `project_points`.
+    """
+
+    def __init__(self, channels: int, num_cameras: int, num_levels: int, num_points: int,
+                 num_groups: int = 8, min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> None:
+        super().__init__()
+        if channels % num_groups:
+            raise ValueError(f"DeformableAggregation: channels ({channels}) must be divisible "
+                             f"by num_groups ({num_groups})")
+        self.channels = channels
+        self.num_cameras = num_cameras
+        self.num_levels = num_levels
+        self.num_points = num_points
+        self.num_groups = num_groups
+        self.min_depth_m = min_depth_m
+        self.weight_head = nn.Linear(channels, num_groups * num_cameras * num_levels * num_points)
+        self.output_proj = nn.Linear(channels, channels)
+        nn.init.zeros_(self.weight_head.weight)
+        nn.init.zeros_(self.weight_head.bias)
+        nn.init.xavier_uniform_(self.output_proj.weight)
+        nn.init.zeros_(self.output_proj.bias)
+
+    def sample_weights(self, instance_feature: Tensor) -> Tensor:
+        """(B, Q, D) -> (B, Q, G, V, L, P) softmax over (V, L, P) per group."""
+        B, Q, _ = instance_feature.shape
+        logits = self.weight_head(instance_feature).reshape(B, Q, self.num_groups, -1)
+        return logits.softmax(dim=-1).reshape(B, Q, self.num_groups, self.num_cameras,
+                                              self.num_levels, self.num_points)
+
+    def forward(self, instance_feature: Tensor, keypoints: Tensor, features: Sequence[Tensor],
+                lidar2img: Tensor, image_size: tuple[int, int],
+                camera_mask: Tensor | None = None) -> Tensor:
+        """Aggregate the features seen at each query's keypoints.
+
+        Args:
+            instance_feature: (B, Q, D) query features (add any positional embedding before:
+                the weights are predicted from this tensor).
+            keypoints: (B, Q, P, 3) keypoints in the current lidar frame [m].
+            features: L tensors (B, V, D, H_l, W_l), the pyramid of the V camera images.
+            lidar2img: (B, V, 4, 4) current lidar frame -> network-input pixels.
+            image_size: (H, W) of the network input [px].
+            camera_mask: (B, V) bool the camera exists in the sample (None: all do).
+
+        Returns:
+            (B, Q, D) ``output_proj`` of the weighted samples (no residual added).
+        """
+        B, Q, P, _ = keypoints.shape
+        if P != self.num_points or len(features) != self.num_levels:
+            raise ValueError(f"DeformableAggregation: expected {self.num_points} keypoints and "
+                             f"{self.num_levels} feature levels, got {P} and {len(features)}")
+        if lidar2img.shape != (B, self.num_cameras, 4, 4):
+            raise ValueError(f"DeformableAggregation: lidar2img must be ({B}, "
+                             f"{self.num_cameras}, 4, 4), got {tuple(lidar2img.shape)}")
+        pixels, visible = project_points(keypoints, lidar2img.to(keypoints.dtype), image_size,
+                                         self.min_depth_m)
+        if camera_mask is not None:
+            visible = visible & camera_mask[:, :, None, None]
+        weights = self.sample_weights(instance_feature)
+        sampled = aggregate_samples(features, pixels, visible, weights, image_size)
+        return self.output_proj(sampled)
+
+
+def _bilinear_zero_padded(feature: Tensor, x: float | Tensor, y: float | Tensor) -> Tensor:
+    """(D, h, w) feature at continuous pixel-centre coordinates (x, y); zero outside."""
+    _, h, w = feature.shape
+    x0, y0 = math.floor(float(x.detach() if isinstance(x, Tensor) else x)), math.floor(float(y.detach() if isinstance(y, Tensor) else y))
+    result = feature.new_zeros(feature.shape[0])
+    for dx in (0, 1):
+        for dy in (0, 1):
+            xi, yi = x0 + dx, y0 + dy
+            if 0 <= xi < w and 0 <= yi < h:
+                wx = (x - x0) if dx else (1 - (x - x0))
+                wy = (y - y0) if dy else (1 - (y - y0))
+                result = result + wx * wy * feature[:, yi, xi]
+    return result
+
+
+def deformable_aggregation_reference(module: DeformableAggregation, instance_feature: Tensor,
+                                     keypoints: Tensor, features: Sequence[Tensor],
+                                     lidar2img: Tensor, image_size: tuple[int, int],
+                                     camera_mask: Tensor | None = None) -> Tensor:
+    """`DeformableAggregation.forward` as a naive loop (tests only; slow, differentiable).
+
+    Every keypoint of every query is projected into every camera on its own, checked for
+    visibility, interpolated at every level by hand and weighted with a softmax computed from
+    the module's ``weight_head`` logits.
+    """
+    B, Q, P, _ = keypoints.shape
+    V, L, G = module.num_cameras, module.num_levels, module.num_groups
+    height, width = image_size
+    D = instance_feature.shape[-1]
+    group = D // G
+    rows = []
+    for b in range(B):
+        queries = []
+        for q in range(Q):
+            logits = F.linear(instance_feature[b, q], module.weight_head.weight,
+                              module.weight_head.bias).reshape(G, V * L * P)
+            total = instance_feature.new_zeros(D)
+            for g in range(G):
+                exp = torch.exp(logits[g] - logits[g].max())
+                softmax = (exp / exp.sum()).reshape(V, L, P)
+                acc = instance_feature.new_zeros(group)
+                for p in range(P):
+                    point = torch.cat([keypoints[b, q, p], keypoints.new_ones(1)])
+                    for v in range(V):
+                        if camera_mask is not None and not bool(camera_mask[b, v]):
+                            continue
+                        cam = lidar2img[b, v].to(point.dtype) @ point
+                        depth = cam[2]
+                        if not float(depth.detach()) > module.min_depth_m:
+                            continue
+                        u, vv = cam[0] / depth, cam[1] / depth
+                        if not (0 <= float(u.detach()) <= width and 0 <= float(vv.detach()) <= height):
+                            continue
+                        for level in range(L):
+                            feature = features[level][b, v, g * group:(g + 1) * group]
+                            h, w = feature.shape[-2:]
+                            # input pixel u (edges at 0 and W) -> feature pixel-centre index
+                            x = u * (w / width) - 0.5
+                            y = vv * (h / height) - 0.5
+                            acc = acc + softmax[v, level, p] * _bilinear_zero_padded(
+                                feature, x, y)
+                total = torch.cat([total[:g * group], acc, total[(g + 1) * group:]])
+            queries.append(F.linear(total, module.output_proj.weight, module.output_proj.bias))
+        rows.append(torch.stack(queries))
+    return torch.stack(rows)
