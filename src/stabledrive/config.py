@@ -381,6 +381,52 @@ class DetectionLossConfig:
 
 
 @dataclass(frozen=True)
+class CameraInputConfig:
+    """The camera image pipeline (SPEC §9; SparseDrive's ``data_aug_conf`` and photometric
+    distortion).
+
+    Attributes:
+        image_width, image_height: network input size [px] (704 x 256: 1600 x 900 resized by
+            0.44 and the top 140 rows cropped).
+        resize_range: training-time resize factor relative to the test-time one, drawn
+            uniformly ((0.40 / 0.44, 0.47 / 0.44) = SparseDrive's absolute 0.40-0.47 at 704 px).
+        rotation_range_deg: training-time image rotation, drawn uniformly [deg].
+        flip: training-time left-right image flip with probability 1/2.
+        photometric: training-time photometric distortion (each step with probability 1/2).
+        brightness_delta: brightness shift range +- this on the 0-255 scale.
+        contrast_range, saturation_range: multiplicative ranges.
+        hue_delta_deg: hue shift range +- this [deg].
+    """
+
+    image_width: int = 704
+    image_height: int = 256
+    resize_range: tuple[float, float] = (0.40 / 0.44, 0.47 / 0.44)
+    rotation_range_deg: tuple[float, float] = (-5.4, 5.4)
+    flip: bool = True
+    photometric: bool = True
+    brightness_delta: float = 32.0
+    contrast_range: tuple[float, float] = (0.5, 1.5)
+    saturation_range: tuple[float, float] = (0.5, 1.5)
+    hue_delta_deg: float = 18.0
+
+    def __post_init__(self) -> None:
+        _check_positive(self, "image_width", "image_height")
+        for name in ("resize_range", "rotation_range_deg", "contrast_range", "saturation_range"):
+            low, high = getattr(self, name)
+            if not low <= high:
+                raise ValueError(f"CameraInputConfig.{name} must be (low, high) with low <= high "
+                                 f"(got {getattr(self, name)})")
+        if not self.resize_range[0] > 0 or not self.contrast_range[0] >= 0 \
+                or not self.saturation_range[0] >= 0:
+            raise ValueError("CameraInputConfig.resize_range must be > 0 and contrast_range / "
+                             "saturation_range >= 0")
+        if not 0 <= self.hue_delta_deg <= 180 or not self.brightness_delta >= 0:
+            raise ValueError(f"CameraInputConfig.hue_delta_deg must be in [0, 180] and "
+                             f"brightness_delta >= 0 (got {self.hue_delta_deg}, "
+                             f"{self.brightness_delta})")
+
+
+@dataclass(frozen=True)
 class PerceptionConfig:
     """The camera front end (SPEC §9): backbone, neck, detector and their training.
 
@@ -392,6 +438,7 @@ class PerceptionConfig:
         d_model: D, the FPN and instance width.
         detector: the sparse detector.
         loss: its matching and losses.
+        images: the camera image pipeline (sizes, train-time augmentation).
     """
 
     backbone: BackboneKind = BackboneKind.RESNET50
@@ -400,6 +447,7 @@ class PerceptionConfig:
     d_model: int = 256
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     loss: DetectionLossConfig = field(default_factory=DetectionLossConfig)
+    images: CameraInputConfig = field(default_factory=CameraInputConfig)
 
     def __post_init__(self) -> None:
         _check_positive(self, "d_model")
