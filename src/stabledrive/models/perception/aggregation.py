@@ -22,7 +22,7 @@ query, point, camera and level with hand-written bilinear interpolation; only te
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -155,7 +155,7 @@ class DeformableAggregation(nn.Module):
         Returns:
             (B, Q, D) ``output_proj`` of the weighted samples (no residual added).
         """
-        B, Q, P, _ = keypoints.shape
+        B, _, P, _ = keypoints.shape
         if P != self.num_points or len(features) != self.num_levels:
             raise ValueError(f"DeformableAggregation: expected {self.num_points} keypoints and "
                              f"{self.num_levels} feature levels, got {P} and {len(features)}")
@@ -171,10 +171,11 @@ class DeformableAggregation(nn.Module):
         return self.output_proj(sampled)
 
 
-def _bilinear_zero_padded(feature: Tensor, x: float | Tensor, y: float | Tensor) -> Tensor:
-    """(D, h, w) feature at continuous pixel-centre coordinates (x, y); zero outside."""
+def _bilinear_zero_padded(feature: Tensor, x: Tensor, y: Tensor) -> Tensor:
+    """(D, h, w) feature at continuous pixel-centre coordinates (x, y) (0-dim tensors, kept in
+    the graph); zero outside."""
     _, h, w = feature.shape
-    x0, y0 = math.floor(float(x.detach() if isinstance(x, Tensor) else x)), math.floor(float(y.detach() if isinstance(y, Tensor) else y))
+    x0, y0 = math.floor(float(x.detach())), math.floor(float(y.detach()))
     result = feature.new_zeros(feature.shape[0])
     for dx in (0, 1):
         for dy in (0, 1):
@@ -222,7 +223,9 @@ def deformable_aggregation_reference(module: DeformableAggregation, instance_fea
                         if not float(depth.detach()) > module.min_depth_m:
                             continue
                         u, vv = cam[0] / depth, cam[1] / depth
-                        if not (0 <= float(u.detach()) <= width and 0 <= float(vv.detach()) <= height):
+                        inside = (0 <= float(u.detach()) <= width
+                                  and 0 <= float(vv.detach()) <= height)
+                        if not inside:
                             continue
                         for level in range(L):
                             feature = features[level][b, v, g * group:(g + 1) * group]
