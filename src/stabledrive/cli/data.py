@@ -42,8 +42,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     info = sub.add_parser("info", help="describe a planning cache",
                           description="Samples per split and scene, samples with a complete "
-                                      "12-step future, command counts, agents per sample and "
-                                      "history availability.")
+                                      "12-step future, command counts, agents per sample, "
+                                      "history availability and samples with all six camera "
+                                      "images.")
     info.add_argument("--cache", type=Path, required=True)
     info.add_argument("--json", action="store_true", help="print JSON instead of tables")
     info.set_defaults(func=run_info)
@@ -72,11 +73,12 @@ def run_build(args: argparse.Namespace) -> int:
 
 
 def cache_summary(cache: PlanningCache) -> dict[str, Any]:
-    """Per split and scene: samples, complete futures, commands, agents, history."""
+    """Per split and scene: samples, complete futures, commands, agents, history, cameras."""
     a = cache.arrays
     complete = a["ego_future_mask"].all(axis=1)
     agents = a["agent_counts"]
     history = a["ego_history_mask"].sum(axis=1)
+    all_cameras = a["camera_present"].all(axis=1)
 
     def describe(idx: np.ndarray) -> dict[str, Any]:
         command_counts = np.bincount(a["command"][idx[complete[idx]]].astype(np.int64),
@@ -90,6 +92,7 @@ def cache_summary(cache: PlanningCache) -> dict[str, Any]:
             "full_history": int((history[idx] == a["ego_history_mask"].shape[1]).sum()),
             "no_history": int((history[idx] == 0).sum()),
             "polylines_per_sample_mean": float(a["map_counts"][idx].mean()) if len(idx) else 0.0,
+            "all_six_cameras": int(all_cameras[idx].sum()),
         }
 
     splits = {"all": describe(np.arange(cache.num_samples))}
@@ -108,7 +111,7 @@ def run_info(args: argparse.Namespace) -> int:
         return 0
     print(f"cache {summary['cache']} (key {summary['cache_key']}, {summary['version']})")
     header = ("name", "samples", "6s-future", "right", "left", "straight", "agents/sample",
-              "full-history", "no-history")
+              "full-history", "no-history", "6-cameras")
     for title, rows in (("splits", summary["splits"]), ("scenes", summary["scenes"])):
         print(f"\n{title}:")
         print(" | ".join(header))
@@ -117,8 +120,10 @@ def run_info(args: argparse.Namespace) -> int:
             print(" | ".join(str(v) for v in (
                 name, row["samples"], row["complete_future"], c["right"], c["left"],
                 c["straight"], f"{row['agents_per_sample_mean']:.1f}", row["full_history"],
-                row["no_history"])))
+                row["no_history"], row["all_six_cameras"])))
     print(f"\nscenes with a map: {len(summary['scenes_with_map'])}/{len(summary['scenes'])}")
+    cameras = summary["splits"]["all"]["all_six_cameras"]
+    print(f"samples with all six camera images: {cameras}/{summary['splits']['all']['samples']}")
     return 0
 
 

@@ -18,7 +18,13 @@ Layout of a cache directory (an explicit root, printed by ``data build``)::
     agent_history_xy (Na, Hh, 2) / _mask, agent_future_xy (Na, T, 2) / _mask;
     fut_box_counts (Ns*T,) int64 and fut_boxes (Nb, 5) float64 [x, y, length, width, yaw],
     fut_box_num_lidar_pts (Nb,) int64: the future GT boxes of (sample, step) in the current frame;
-    map_counts (Ns,) int64 and map_points (Np, N, 2) float32, map_kind (Np,) int8.
+    map_counts (Ns,) int64 and map_points (Np, N, 2) float32, map_kind (Np,) int8;
+    for camera perception (``stabledrive.data.cameras``): per agent agent_z (Na,) [m],
+    agent_box_velocity (Na, 2) / _mask (the devkit's velocity: a target only),
+    agent_num_points (Na,) lidar + radar; per sample and camera (V = 6) camera_present (Ns, V),
+    camera_image_path (Ns, V) str, camera_image_size (Ns, V, 2), camera_timestamp_us (Ns, V),
+    camera_intrinsics (Ns, V, 3, 3), camera_lidar2cam / camera_lidar2img (Ns, V, 4, 4) float64.
+    Pixels are never cached.
 
 The cache key hashes the builder version, the data settings, the nuScenes version and the scene
 list; opening a cache with other settings is an error. A build writes into a temporary sibling
@@ -43,12 +49,13 @@ import torch
 from numpy.typing import NDArray
 
 from stabledrive.config import DataConfig, from_dict, to_dict
+from stabledrive.data.cameras import camera_arrays, detection_box_arrays
 from stabledrive.data.maps import LanesJsonMapSource, MapSource, NoMap
 from stabledrive.data.nuscenes import (REQUIRED_TABLES, DataError, build_planning_arrays,
                                        default_splits, load_nuscenes)
 from stabledrive.types import SceneBatch, Targets
 
-BUILDER_VERSION = "stabledrive-planning-cache/1"
+BUILDER_VERSION = "stabledrive-planning-cache/2"  # 2: camera and 3-D box fields
 MANIFEST = "manifest.json"
 SAMPLES = "samples.npz"
 
@@ -57,7 +64,8 @@ RAGGED = {
     "agent_counts": ("agent_xy", "agent_yaw", "agent_size", "agent_velocity",
                      "agent_velocity_mask", "agent_category", "agent_num_lidar_pts",
                      "agent_instance", "agent_history_xy", "agent_history_mask",
-                     "agent_future_xy", "agent_future_mask"),
+                     "agent_future_xy", "agent_future_mask", "agent_z", "agent_box_velocity",
+                     "agent_box_velocity_mask", "agent_num_points"),
     "fut_box_counts": ("fut_boxes", "fut_box_num_lidar_pts"),
     "map_counts": ("map_points", "map_kind"),
 }
@@ -103,6 +111,8 @@ def build_cache(dataroot: str | Path, version: str, out: str | Path,
             return tqdm(items, desc="data build (scenes)", unit="scene")
     start = time.perf_counter()
     arrays = build_planning_arrays(nusc, scenes, map_source, cfg, progress)
+    arrays.update(camera_arrays(nusc, arrays["sample_token"]))
+    arrays.update(detection_box_arrays(nusc, arrays["sample_token"], arrays["lidar2global"]))
     seconds = time.perf_counter() - start
     present = {name: [n for n in names if n in known] for name, names in splits.items()}
     manifest = {
@@ -117,6 +127,7 @@ def build_cache(dataroot: str | Path, version: str, out: str | Path,
         "num_samples": int(len(arrays["sample_token"])),
         "num_agents": int(len(arrays["agent_xy"])),
         "num_future_boxes": int(len(arrays["fut_boxes"])),
+        "num_samples_with_all_cameras": int(arrays["camera_present"].all(axis=1).sum()),
         "build_seconds": round(seconds, 3),
         "source_sha256": _source_hashes(Path(dataroot), version),
         "complete": True,
