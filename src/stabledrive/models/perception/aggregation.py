@@ -162,12 +162,17 @@ class DeformableAggregation(nn.Module):
         if lidar2img.shape != (B, self.num_cameras, 4, 4):
             raise ValueError(f"DeformableAggregation: lidar2img must be ({B}, "
                              f"{self.num_cameras}, 4, 4), got {tuple(lidar2img.shape)}")
-        pixels, visible = project_points(keypoints, lidar2img.to(keypoints.dtype), image_size,
-                                         self.min_depth_m)
+        # Projection in (at least) float32 even under autocast: in float16 a pixel coordinate of
+        # a few hundred carries an error of a pixel or more.
+        precision = torch.promote_types(keypoints.dtype, torch.float32)
+        with torch.autocast(device_type=keypoints.device.type, enabled=False):
+            pixels, visible = project_points(keypoints.to(precision), lidar2img.to(precision),
+                                             image_size, self.min_depth_m)
         if camera_mask is not None:
             visible = visible & camera_mask[:, :, None, None]
         weights = self.sample_weights(instance_feature)
-        sampled = aggregate_samples(features, pixels, visible, weights, image_size)
+        sampled = aggregate_samples(features, pixels.to(features[0].dtype), visible,
+                                    weights.to(features[0].dtype), image_size)
         return self.output_proj(sampled)
 
 

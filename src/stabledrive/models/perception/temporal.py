@@ -135,13 +135,13 @@ def write_state(final: Detections, carried_confidence: Tensor, valid: Tensor,
             this cycle.
     """
     K = num_instances
-    confidence = final.scores.detach().clone()  # (B, Q)
+    confidence = final.scores.detach().float()  # (B, Q); float32 also under autocast
     decayed = torch.maximum(confidence[:, :K], confidence_decay * carried_confidence)
     confidence[:, :K] = torch.where(valid[:, None], decayed, confidence[:, :K])
     top, index = confidence.topk(K, dim=1)  # (B, K)
-    features = final.features.detach().gather(
+    features = final.features.detach().float().gather(
         1, index[..., None].expand(-1, -1, final.features.shape[-1]))
-    boxes = final.boxes.detach().gather(1, index[..., None].expand(-1, -1, 10))
+    boxes = final.boxes.detach().float().gather(1, index[..., None].expand(-1, -1, 10))
     return PerceptionState(features=features, boxes=boxes, confidence=top,
                            valid=torch.ones_like(valid), scene_ids=scene_ids.clone(),
                            timestamps_us=timestamps_us.clone(),

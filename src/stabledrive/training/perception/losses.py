@@ -62,8 +62,12 @@ def layer_losses(detections: Detections, targets: DetectionTargets, matches: lis
                  cfg: DetectionLossConfig) -> dict[str, Tensor]:
     """The unweighted terms of one decoder layer given its assignment."""
     target_boxes, known = encode_targets(targets)
-    B, Q, NC = detections.class_logits.shape
-    device = detections.boxes.device
+    # losses in float32 also when the detector ran under autocast
+    class_logits = detections.class_logits.float()
+    boxes = detections.boxes.float()
+    quality_logits = detections.quality_logits.float()
+    B, Q, NC = class_logits.shape
+    device = boxes.device
     rows = torch.cat([torch.full_like(m.instances, row) for row, m in enumerate(matches)])
     instances = torch.cat([m.instances for m in matches]).to(device)
     gts = torch.cat([m.targets for m in matches]).to(device)
@@ -72,15 +76,15 @@ def layer_losses(detections: Detections, targets: DetectionTargets, matches: lis
 
     class_target = torch.zeros(B, Q, NC, device=device)
     class_target[rows, instances, targets.label[rows, gts]] = 1.0
-    classification = focal_loss(detections.class_logits, class_target, cfg.focal_alpha,
+    classification = focal_loss(class_logits, class_target, cfg.focal_alpha,
                                 cfg.focal_gamma).sum() / normaliser
 
-    predicted = detections.boxes[rows, instances]  # (S, 10)
+    predicted = boxes[rows, instances]  # (S, 10)
     wanted = target_boxes[rows, gts]
     weights = torch.tensor(cfg.box_terms, device=device) * known[rows, gts]
     box = ((predicted - wanted).abs() * weights).sum() / normaliser
 
-    quality = detections.quality_logits[rows, instances]  # (S, 2)
+    quality = quality_logits[rows, instances]  # (S, 2)
     centre_error = (predicted[:, X:Z + 1] - wanted[:, X:Z + 1]).detach().norm(dim=-1)
     heading = F.cosine_similarity(predicted[:, [SIN, COS]].detach(), wanted[:, [SIN, COS]],
                                   dim=-1)

@@ -83,11 +83,11 @@ class HungarianMatcher(torch.nn.Module):
              target_boxes: Tensor, target_known: Tensor) -> Tensor:
         """One row's (Q, M) cost: ``class_logits`` (Q, NC), ``boxes`` (Q, 10), ``target_labels``
         (M,), ``target_boxes`` (M, 10), ``target_known`` (M, 10)."""
-        probability = class_logits.sigmoid()[:, target_labels]  # (Q, M)
+        probability = class_logits.float().sigmoid()[:, target_labels]  # (Q, M)
         eps = 1e-12
         positive = -self.alpha * (1 - probability) ** self.gamma * (probability + eps).log()
         negative = -(1 - self.alpha) * probability ** self.gamma * (1 - probability + eps).log()
-        box_l1 = ((boxes[:, None] - target_boxes[None]).abs()
+        box_l1 = ((boxes.float()[:, None] - target_boxes[None]).abs()
                   * (self.box_terms * target_known)[None]).sum(-1)  # (Q, M)
         return self.class_weight * (positive - negative) + self.box_weight * box_l1
 
