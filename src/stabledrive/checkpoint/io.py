@@ -75,6 +75,7 @@ class Stage(str, enum.Enum):
     MOMENTUM = "momentum"  # MomAD-style momentum baseline (MomAD†)
     RETIRED = "retired"  # (3) T1-off: T1 with the scaffold dropped
     MERGED = "merged"  # (4) fixed midpoint of two endpoints
+    PERCEPTION = "perception"  # camera detector (backbone, neck, sparse detector), SPEC §9
 
 
 class CheckpointKind(str, enum.Enum):
