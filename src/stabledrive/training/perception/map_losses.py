@@ -1,0 +1,54 @@
+"""Losses of the online map head: sigmoid focal classification and L1 on matched polylines.
+
+Per decoder layer (each layer's output is supervised, as in SparseDrive), after
+``MapHungarianMatcher``: the class targets are one-hot at the matched GT class for matched
+queries and all-zero for the rest; the regression target of a matched query is the GT in the
+point order the matcher chose. Both sums are divided by the number of matched queries in the
+batch (at least 1), so the loss does not depend on how many queries are unmatched.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from stabledrive.training.perception.map_matching import MapMatch, normalise_points
+
+
+def sigmoid_focal_loss(logits: Tensor, targets: Tensor, alpha: float, gamma: float) -> Tensor:
+    """Elementwise sigmoid focal loss (Lin et al.) of logits against {0, 1} targets."""
+    probability = logits.sigmoid()
+    cross_entropy = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    p_true = probability * targets + (1 - probability) * (1 - targets)
+    alpha_true = alpha * targets + (1 - alpha) * (1 - targets)
+    return alpha_true * (1 - p_true) ** gamma * cross_entropy
+
+
+def map_layer_losses(logits: Tensor, points: Tensor, matches: list[MapMatch], target_labels: Tensor,
+                     roi_m: tuple[float, float], alpha: float = 0.25, gamma: float = 2.0
+                     ) -> tuple[Tensor, Tensor]:
+    """Classification and points losses of one decoder layer.
+
+    Args:
+        logits: (B, Q, C) class logits.
+        points: (B, Q, N, 2) predicted polylines [m].
+        matches: one ``MapMatch`` per row (its ``target_points`` in the chosen order).
+        target_labels: (B, G) int64 GT classes.
+        roi_m: (x, y) ROI extent that normalises coordinates [m].
+        alpha, gamma: focal parameters.
+
+    Returns:
+        classification (), points () (unweighted).
+    """
+    class_target = torch.zeros_like(logits)
+    point_terms = []
+    for b, match in enumerate(matches):
+        class_target[b, match.prediction, target_labels[b, match.target]] = 1.0
+        difference = normalise_points(points[b, match.prediction], roi_m) \
+            - normalise_points(match.target_points, roi_m)  # (G', N, 2)
+        point_terms.append(difference.abs().sum(-1).mean(-1).sum())
+    num_matched = max(1, sum(len(m.prediction) for m in matches))
+    classification = sigmoid_focal_loss(logits, class_target, alpha, gamma).sum() / num_matched
+    points_loss = torch.stack(point_terms).sum() / num_matched
+    return classification, points_loss
