@@ -29,6 +29,12 @@ Plans come from exactly one of:
 
 Writes DIR/metrics.json, metrics.md, per_sample.csv and curves.png.
 
+Camera detection (with or without plans): --detections R.json scores a nuScenes detection
+results file (official format, global frame) with the devkit's DetectionEval
+(detection_cvpr_2019) on the split's samples that have all six camera images, and writes
+DIR/detection.json and detection.md next to the planning metrics; --detection-figure [TOKEN]
+adds the BEV + six-camera figure of one of those samples (default: the first).
+
   stabledrive eval compare DIR1 DIR2 ... --out DIR   one table and one plot of several runs
 """
 
@@ -58,6 +64,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "(docs/navsim.md); official NAVSIM numbers come only from NAVSIM")
     parser.add_argument("--track", action="store_true",
                         help="pdms-lite: follow the plan with a kinematic bicycle model first")
+    parser.add_argument("--detections", type=Path, default=None,
+                        help="nuScenes detection results JSON to score (mAP / NDS) on the "
+                             "split's samples with all six camera images")
+    parser.add_argument("--detection-figure", nargs="?", const="first", default=None,
+                        metavar="TOKEN", help="with --detections: BEV + camera figure of this "
+                                              "sample (default: the first with images)")
     parser.add_argument("--name", default=None, help="run name in reports")
     parser.add_argument("--out", type=Path, required=True, help="output directory")
     parser.set_defaults(func=run_eval)
@@ -73,6 +85,10 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.cache is None:
         raise ValueError("--cache is required")
     sources = [s for s in (args.predictions, args.planner, args.checkpoint) if s]
+    if args.detection_figure and not args.detections:
+        raise ValueError("--detection-figure needs --detections")
+    if args.detections and not sources:
+        return _detection(args, PlanningCache.open(args.cache))
     if len(sources) != 1:
         raise ValueError("give exactly one of --predictions, --planner, --checkpoint")
     cache = PlanningCache.open(args.cache)
@@ -119,6 +135,18 @@ def run_eval(args: argparse.Namespace) -> int:
           f" | Col avg {100 * paper['collision_rate']['avg']:.3f} % | TPC avg "
           f"{paper['tpc_momad_m']['avg']:.3f} m (aligned {paper['tpc_aligned_m']['avg']:.3f} m)"
           f" -> {args.out}")
+    return _detection(args, cache) if args.detections else 0
+
+
+def _detection(args: argparse.Namespace, cache: PlanningCache) -> int:
+    """Devkit mAP / NDS of a detection results file, beside the planning metrics."""
+    from stabledrive.evaluation.detection import evaluate_detection_run
+
+    name = args.name or args.detections.stem
+    report = evaluate_detection_run(cache, args.detections, args.split, args.out, name,
+                                    args.detection_figure)
+    print(f"eval {name}: detection on {len(report.sample_tokens)} samples with images | "
+          f"mAP {report.mean_ap:.4f} | NDS {report.nds:.4f} -> {args.out}/detection.json")
     return 0
 
 
