@@ -630,7 +630,37 @@ MINI_CPU = StableDriveConfig(
                               cv_branch_steps=400),
 )
 
-PRESETS: dict[str, StableDriveConfig] = {"mini-cpu": MINI_CPU, "nuscenes-full": NUSCENES_FULL}
+#: The camera front end on a CPU with the bundled real images (scene-0916, scene-0061 k0):
+#: ResNet-18 at 352 x 128 from random weights (nothing can be downloaded there), a small
+#: detector, no augmentation. The backbone trains at the full learning rate: the paper's x 0.1
+#: protects pretrained ImageNet features, which a random initialisation does not have.
+CAMERA_SMOKE = dataclasses.replace(
+    MINI_CPU,
+    perception=PerceptionConfig(
+        backbone=BackboneKind.RESNET18, backbone_weights="none", backbone_lr_mult=1.0,
+        d_model=64,
+        detector=DetectorConfig(num_anchors=200, num_temporal_instances=60, num_layers=2,
+                                num_heads=4, num_groups=4, num_learned_points=2, ffn_ratio=2,
+                                dropout=0.0),
+        images=CameraInputConfig(image_width=352, image_height=128, resize_range=(1.0, 1.0),
+                                 rotation_range_deg=(0.0, 0.0), flip=False, photometric=False)),
+    optim=OptimConfig(lr=1e-3, warmup_steps=20, grad_clip_norm=10.0),
+    train=TrainConfig(steps=250, batch_size=1, segments_per_scene=2, log_every=10,
+                      checkpoint_every=50, num_threads=1),
+)
+
+#: The paper's camera system (SPEC §9): ResNet-50 (ImageNet), 704 x 256, the full detector,
+#: batch 24 over 4 GPUs (6 per rank), AdamW 1.5e-4, wd 1e-3, 500 warm-up steps, cosine, clip 25.
+NUSCENES_FULL_CAMERA = dataclasses.replace(
+    NUSCENES_FULL,
+    optim=OptimConfig(lr=1.5e-4, weight_decay=1e-3, warmup_steps=500, grad_clip_norm=25.0),
+    train=TrainConfig(steps=11_720, batch_size=6, segments_per_scene=4, checkpoint_every=1000),
+)
+
+PRESETS: dict[str, StableDriveConfig] = {
+    "mini-cpu": MINI_CPU, "nuscenes-full": NUSCENES_FULL, "camera-smoke": CAMERA_SMOKE,
+    "nuscenes-full-camera": NUSCENES_FULL_CAMERA,
+}
 
 
 def get_preset(name: str) -> StableDriveConfig:

@@ -24,7 +24,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "msts (T1, SMM + scaffold), momentum (MomAD-style baseline from the base). "
                     "Under torchrun every rank trains its own scene segments with its own "
                     "memory; rank 0 writes.")
-    parser.add_argument("--stage", required=True, choices=[s.value for s in TRAINABLE_STAGES])
+    parser.add_argument("--stage", required=True,
+                        choices=[s.value for s in TRAINABLE_STAGES] + [Stage.PERCEPTION.value],
+                        help="perception: the camera detector alone (one process; use "
+                             "--preset camera-smoke on a CPU), a checkpoint the camera planner "
+                             "stages start from")
     parser.add_argument("--cache", type=Path, required=True, help="planning cache directory")
     parser.add_argument("--init", type=Path, default=None, metavar="CKPT",
                         help="checkpoint to start from (required except for base)")
@@ -47,6 +51,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--log-samples", action="store_true",
                         help="also write DIR/train_samples.csv (rank, row, token, memory "
                              "validity of every row and step)")
+    parser.add_argument("--workers", type=int, default=0,
+                        help="perception: DataLoader workers decoding the JPEGs (default 0)")
+    parser.add_argument("--eval-split", default=None, metavar="SPLIT",
+                        help="perception: afterwards, score the detector with the devkit on "
+                             "this split's samples with images (DIR/detection.md, .json)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run_train)
 
@@ -59,6 +68,8 @@ def run_train(args: argparse.Namespace) -> int:
     overrides = list(args.overrides)
     if args.steps is not None:
         overrides.append(f"train.steps={args.steps}")
+    if args.stage == Stage.PERCEPTION.value:
+        return _run_perception(args, overrides)
     cfg = config_for_stage(get_preset(args.preset), Stage(args.stage), overrides)
     threads = args.threads if args.threads is not None else cfg.train.num_threads
     if threads:
@@ -86,4 +97,39 @@ def run_train(args: argparse.Namespace) -> int:
         finished = True
     finally:
         shutdown_distributed(context, wait=finished)
+    return 0
+
+
+def _run_perception(args: argparse.Namespace, overrides: list[str]) -> int:
+    from stabledrive.config import with_overrides
+    from stabledrive.training.perception.evaluate import evaluate_checkpoint
+    from stabledrive.training.perception.loop import train_perception
+
+    if args.init is not None:
+        raise ValueError("--stage perception starts from its config (perception."
+                         "backbone_weights), not from --init")
+    if args.workers < 0:
+        raise ValueError(f"--workers must be >= 0 (got {args.workers})")
+    cfg = with_overrides(get_preset(args.preset), overrides)
+    threads = args.threads if args.threads is not None else cfg.train.num_threads
+    if threads:
+        torch.set_num_threads(threads)
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    print(f"train perception: resolved config (saved to {args.out / 'config.json'}):")
+    print(cfg.to_json())
+    result = train_perception(cfg, args.cache, args.out, split=args.split, device=device,
+                              num_workers=args.workers, show_progress=not args.no_progress)
+    resumed = "" if result.resumed_from is None else f", resumed from step {result.resumed_from}"
+    losses = ("no step taken" if result.first_loss is None else
+              f"loss {result.first_loss:.4f} -> {result.last_loss:.4f}, "
+              f"{result.samples_per_s:.2f} samples/s")
+    print(f"train perception: step {result.step}{resumed} on {result.num_samples} samples with "
+          f"images; {losses}; checkpoint {result.checkpoint}, log {result.log}")
+    if args.eval_split:
+        report = evaluate_checkpoint(result.checkpoint, args.cache, args.eval_split, args.out,
+                                     device=device)
+        print(f"train perception: detection on {args.eval_split} ({len(report.sample_tokens)} "
+              f"samples with images, {report.num_gt_boxes} GT boxes): mAP {report.mean_ap:.4f}, "
+              f"NDS {report.nds:.4f} (devkit DetectionEval, detection_cvpr_2019; "
+              f"{args.out / 'detection.md'})")
     return 0

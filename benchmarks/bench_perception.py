@@ -1,0 +1,255 @@
+"""Camera perception cost: backbone, FPN neck and sparse detector, and the aggregation kernel.
+
+1. Batch-1 forward of `CameraDetector` (6 cameras, the default detector: N = 900 anchors, K = 600
+   carried, 6 decoder layers, D = 256) for ResNet-18 at 352 x 128 and ResNet-50 at 704 x 256:
+   median latency of the whole model and of each part (ResNet, FPN, detector; the detector on a
+   continuing cycle, so temporal propagation runs), and FLOPs per part counted with
+   ``torch.utils.flop_counter.FlopCounterMode``. That counter has no formula for
+   ``grid_sample`` (the bilinear reads of the aggregation), so the detector's FLOPs cover its
+   matmuls and the weighting einsums only.
+2. The grid_sample aggregation against the naive per-point, per-camera loop it is tested
+   against (`deformable_aggregation_reference`) on one small case, timed in the same run; the
+   ratio is loop time / ours (above 1: ours faster), with their largest difference.
+3. With ``--train-steps N``: throughput of a full training step (forward, matching, losses,
+   backward, AdamW) at ``--train-batch`` rows.
+
+Weights are random (``none``): FLOPs and latency do not depend on them. With ``--device cuda``
+and ``--dtypes fp16,bf16`` the model runs under autocast (the projection stays in fp32).
+
+    python benchmarks/bench_perception.py [--repeats 3] [--threads 1] [--skip-resnet50]
+    python benchmarks/bench_perception.py --device cuda --dtypes fp32,fp16,bf16 --train-steps 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import statistics
+import time
+from collections.abc import Callable, Iterator
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from stabledrive.config import BackboneKind, DetectorConfig, PerceptionConfig
+from stabledrive.models.perception.aggregation import (DeformableAggregation,
+                                                       deformable_aggregation_reference)
+from stabledrive.models.perception.containers import CameraBatch, DetectionTargets
+from stabledrive.models.perception.detector import CameraDetector
+from stabledrive.models.perception.instance_bank import encode_boxes, kmeans_anchors
+
+DTYPES = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
+SETTINGS = ((BackboneKind.RESNET18, 352, 128), (BackboneKind.RESNET50, 704, 256))
+CAMERAS = 6
+
+
+def camera_ring(width: int, height: int, device: torch.device) -> torch.Tensor:
+    """(6, 4, 4) lidar2img of six outward cameras 60 deg apart (nuScenes-like focal length)."""
+    focal = 1266.0 * width / 1600  # CAM_FRONT's focal length, scaled with the resize
+    intrinsics = torch.tensor([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
+    matrices = []
+    for index in range(CAMERAS):
+        angle = math.pi / 2 + index * math.pi / 3
+        rotation = torch.tensor([[math.sin(angle), -math.cos(angle), 0.0], [0.0, 0.0, -1.0],
+                                 [math.cos(angle), math.sin(angle), 0.0]])
+        matrix = torch.eye(4)
+        matrix[:3, :3] = intrinsics @ rotation
+        matrix[:3, 3] = intrinsics @ torch.tensor([0.0, 1.5, 0.0])
+        matrices.append(matrix)
+    return torch.stack(matrices).to(device)
+
+
+def synthetic_batch(rows: int, width: int, height: int, time_us: int,
+                    device: torch.device) -> CameraBatch:
+    return CameraBatch(
+        sample_tokens=tuple(f"bench-{r}" for r in range(rows)),
+        images=torch.randn(rows, CAMERAS, 3, height, width, device=device),
+        lidar2img=camera_ring(width, height, device).expand(rows, -1, -1, -1).contiguous(),
+        camera_mask=torch.ones(rows, CAMERAS, dtype=torch.bool, device=device),
+        scene_ids=torch.zeros(rows, dtype=torch.int64, device=device),
+        timestamps_us=torch.full((rows,), time_us, dtype=torch.int64, device=device),
+        lidar2global=torch.eye(4, dtype=torch.float64, device=device).expand(rows, 4, 4).clone(),
+        reset=torch.zeros(rows, dtype=torch.bool, device=device))
+
+
+def random_boxes(count: int, generator: torch.Generator) -> torch.Tensor:
+    return encode_boxes(torch.randn(count, 3, generator=generator) * torch.tensor([20., 20., 1.]),
+                        torch.rand(count, 3, generator=generator) * 3 + 0.5,
+                        torch.rand(count, generator=generator) * 6.28, torch.zeros(count, 2))
+
+
+def synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def median_seconds(fn: Callable[[], object], repeats: int, device: torch.device) -> float:
+    fn()  # warm-up
+    synchronize(device)
+    times = []
+    for _ in range(repeats):
+        began = time.perf_counter()
+        fn()
+        synchronize(device)
+        times.append(time.perf_counter() - began)
+    return statistics.median(times)
+
+
+def flops(fn: Callable[[], object]) -> int:
+    counter = FlopCounterMode(display=False)
+    with counter:
+        fn()
+    return int(counter.get_total_flops())
+
+
+@contextlib.contextmanager
+def autocast(device: torch.device, dtype: torch.dtype) -> Iterator[None]:
+    if dtype == torch.float32:
+        yield
+    else:
+        with torch.autocast(device_type=device.type, dtype=dtype):
+            yield
+
+
+def bench_model(kind: BackboneKind, width: int, height: int, dtype: torch.dtype,
+                device: torch.device, repeats: int) -> None:
+    cfg = PerceptionConfig(backbone=kind, backbone_weights="none",
+                           detector=DetectorConfig(dropout=0.0))
+    generator = torch.Generator().manual_seed(0)
+    anchors = kmeans_anchors(random_boxes(4000, generator), cfg.detector.num_anchors, seed=0)
+    torch.manual_seed(0)
+    model = CameraDetector(cfg, anchors).to(device).eval()
+    first = synthetic_batch(1, width, height, 0, device)
+    batch = synthetic_batch(1, width, height, 500_000, device)
+    backbone = model.backbone
+    with torch.no_grad(), autocast(device, dtype):
+        _, state = model(first, model.initial_state(1, device))
+
+        def resnet() -> list[torch.Tensor]:
+            x = backbone.stem(batch.images.flatten(0, 1))
+            outputs = []
+            for stage in backbone.stages:
+                x = stage(x)
+                outputs.append(x)
+            return outputs
+
+        stages = resnet()
+        named = {f"c{i + 2}": s for i, s in enumerate(stages)}
+        pyramid = [level.unflatten(0, (1, CAMERAS)) for level in backbone.neck(named).values()]
+        parts: dict[str, Callable[[], object]] = {
+            "resnet": resnet,
+            "fpn": lambda: backbone.neck(named),
+            "detector": lambda: model.detector(pyramid, batch, state),
+            "total": lambda: model(batch, state),
+        }
+        output, _ = model(batch, state)
+        assert bool(output.temporal_valid.all()), "the timed cycle must continue the first"
+        report = []
+        for name, fn in parts.items():
+            seconds = median_seconds(fn, repeats, device)
+            report.append(f"{name} {seconds * 1e3:8.1f} ms {flops(fn) / 1e9:7.1f} GFLOP")
+    label = str(dtype).removeprefix("torch.")
+    print(f"{kind.value} {width}x{height} x{CAMERAS} cams, batch 1, {label}, {device.type}: "
+          + " | ".join(report))
+
+
+def bench_aggregation(device: torch.device, repeats: int) -> None:
+    """grid_sample aggregation vs the naive loop (float64, small case)."""
+    generator = torch.Generator().manual_seed(0)
+    Q, P, V, L, D, G, H, W = 6, 13, CAMERAS, 4, 32, 4, 128, 352
+    module = DeformableAggregation(D, V, L, P, num_groups=G).double()
+    with torch.no_grad():
+        module.weight_head.weight.normal_(0, 0.3, generator=generator)
+    features = [torch.randn(1, V, D, H // s, W // s, generator=generator, dtype=torch.float64)
+                for s in (4, 8, 16, 32)]
+    instance = torch.randn(1, Q, D, generator=generator, dtype=torch.float64)
+    keypoints = torch.randn(1, Q, P, 3, generator=generator, dtype=torch.float64) * 10
+    lidar2img = camera_ring(W, H, torch.device("cpu")).double()[None]
+    with torch.no_grad():
+        fast = median_seconds(lambda: module(instance, keypoints, features, lidar2img, (H, W)),
+                              repeats, torch.device("cpu"))
+        began = time.perf_counter()
+        slow_out = deformable_aggregation_reference(module, instance, keypoints, features,
+                                                    lidar2img, (H, W))
+        slow = time.perf_counter() - began
+        difference = float((module(instance, keypoints, features, lidar2img, (H, W))
+                            - slow_out).abs().max())
+    print(f"aggregation Q={Q} P={P} V={V} L={L} D={D} G={G} (cpu, fp64): ours {fast * 1e3:.2f} ms, "
+          f"naive loop {slow * 1e3:.0f} ms, ratio {slow / fast:.0f}x, max |diff| {difference:.1e}")
+
+
+def bench_training(kind: BackboneKind, width: int, height: int, rows: int, steps: int,
+                   dtype: torch.dtype, device: torch.device) -> None:
+    from stabledrive.training.perception.loop import build_perception_optimizer
+    from stabledrive.training.perception.losses import detection_loss
+    from stabledrive.training.perception.matcher import HungarianMatcher
+
+    cfg = PerceptionConfig(backbone=kind, backbone_weights="none",
+                           detector=DetectorConfig(dropout=0.0))
+    generator = torch.Generator().manual_seed(0)
+    anchors = kmeans_anchors(random_boxes(4000, generator), cfg.detector.num_anchors, seed=0)
+    model = CameraDetector(cfg, anchors).to(device).train()
+    optimizer = build_perception_optimizer(model, cfg, lr=1e-4, weight_decay=1e-3)
+    matcher = HungarianMatcher(cfg.loss)
+    G = 40
+    truth = random_boxes(rows * G, generator).reshape(rows, G, 10)
+    targets = DetectionTargets(
+        center=truth[..., :3], size=truth[..., 3:6].exp(),
+        yaw=torch.atan2(truth[..., 6], truth[..., 7]), velocity=torch.zeros(rows, G, 2),
+        velocity_mask=torch.ones(rows, G, dtype=torch.bool),
+        label=torch.randint(0, 10, (rows, G), generator=generator),
+        mask=torch.ones(rows, G, dtype=torch.bool)).to(device)
+    scaler = torch.amp.GradScaler(device.type, enabled=dtype == torch.float16)
+    state = model.initial_state(rows, device)
+
+    def step(time_us: int) -> None:
+        nonlocal state
+        with autocast(device, dtype):
+            output, state = model(synthetic_batch(rows, width, height, time_us, device), state)
+            loss = detection_loss(output, targets, matcher, cfg.loss).total
+        optimizer.zero_grad()
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
+
+    step(0)
+    synchronize(device)
+    began = time.perf_counter()
+    for index in range(steps):
+        step((index + 1) * 500_000)
+    synchronize(device)
+    seconds = (time.perf_counter() - began) / steps
+    label = str(dtype).removeprefix("torch.")
+    print(f"train step {kind.value} {width}x{height}, batch {rows}, {label}, {device.type}: "
+          f"{seconds * 1e3:.0f} ms/step, {rows / seconds:.2f} samples/s")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    parser.add_argument("--dtypes", default="fp32", help="comma list of fp32, fp16, bf16")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=1, help="CPU threads (0: torch's)")
+    parser.add_argument("--skip-resnet50", action="store_true")
+    parser.add_argument("--train-steps", type=int, default=0)
+    parser.add_argument("--train-batch", type=int, default=1)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    dtypes = [DTYPES[name] for name in args.dtypes.split(",")]
+    settings = SETTINGS[:1] if args.skip_resnet50 else SETTINGS
+    for kind, width, height in settings:
+        for dtype in dtypes:
+            bench_model(kind, width, height, dtype, device, args.repeats)
+    bench_aggregation(device, args.repeats)
+    if args.train_steps:
+        for kind, width, height in settings:
+            for dtype in dtypes:
+                bench_training(kind, width, height, args.train_batch, args.train_steps, dtype,
+                               device)
+
+
+if __name__ == "__main__":
+    main()

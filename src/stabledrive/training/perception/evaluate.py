@@ -1,0 +1,82 @@
+"""Detections of a trained camera detector on a split, scored with the devkit.
+
+`predict_results` plays every scene of the split's image-bearing samples in time order, one
+row, with the detector's `PerceptionState` carried from frame to frame (reset at each scene
+start, as at training time), through the deterministic test-time image pipeline; it keeps the
+``max_boxes`` most confident instances of the last decoder layer of each sample and writes them
+in the official results format (`evaluation.detection.detections_to_results`).
+`evaluate_checkpoint` does that for a perception checkpoint and scores the results with the
+devkit's ``DetectionEval`` (`evaluation.detection.evaluate_detection_run`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from stabledrive.checkpoint import load_checkpoint
+from stabledrive.config import CameraInputConfig, StableDriveConfig
+from stabledrive.data.cache import PlanningCache
+from stabledrive.data.camera_dataset import CameraDataset, collate_camera_items
+from stabledrive.evaluation.detection import (DetectionReport, detections_to_results,
+                                              evaluate_detection_run, results_file)
+from stabledrive.models.perception.detector import CameraDetector
+from stabledrive.models.perception.instance_bank import decode_boxes
+from stabledrive.training.perception.loop import camera_indices, detector_from_checkpoint
+
+__all__ = ["DEFAULT_MAX_BOXES", "evaluate_checkpoint", "predict_results"]
+
+#: Boxes kept per sample (SparseDrive's decoder keeps 300; the devkit allows 500).
+DEFAULT_MAX_BOXES = 300
+
+
+@torch.no_grad()
+def predict_results(model: CameraDetector, cache: PlanningCache, indices: np.ndarray,
+                    images: CameraInputConfig, device: str | torch.device = "cpu",
+                    max_boxes: int = DEFAULT_MAX_BOXES) -> dict[str, list[dict[str, Any]]]:
+    """Official-format results of ``model`` on the samples ``indices`` (time-ordered)."""
+    model.eval()
+    dataset = CameraDataset(cache, images, train=False)
+    scene_names = cache.arrays["scene_name"]
+    state = model.initial_state(1, device)
+    results: dict[str, list[dict[str, Any]]] = {}
+    previous_scene = None
+    for index in indices:
+        cameras, _ = collate_camera_items([dataset[int(index)]])
+        scene = str(scene_names[index])
+        reset = torch.tensor([scene != previous_scene])
+        previous_scene = scene
+        cameras = cameras.to(device)
+        output, state = model(dataclasses.replace(cameras, reset=reset.to(device)), state)
+        final = output.final
+        scores = final.scores[0]
+        keep = scores.topk(min(max_boxes, scores.numel())).indices
+        centre, size, yaw, velocity = (x[0, keep].double().cpu().numpy()
+                                       for x in decode_boxes(final.boxes))
+        results.update(detections_to_results(
+            list(cameras.sample_tokens), cameras.lidar2global.cpu().numpy(), centre[None],
+            size[None], yaw[None], velocity[None], final.labels[0, keep].cpu().numpy()[None],
+            scores[keep].cpu().numpy()[None], np.ones((1, len(keep)), dtype=bool)))
+    return results
+
+
+def evaluate_checkpoint(checkpoint_path: str | Path, cache: PlanningCache | str | Path,
+                        split: str, out_dir: str | Path, device: str = "cpu",
+                        max_boxes: int = DEFAULT_MAX_BOXES) -> DetectionReport:
+    """Predict the split's image-bearing samples with a perception checkpoint, write
+    ``DIR/detection_results.json`` and score it (``DIR/detection.md``, ``detection.json``)."""
+    checkpoint = load_checkpoint(checkpoint_path)
+    if not isinstance(cache, PlanningCache):
+        cache = PlanningCache.open(cache)
+    model = detector_from_checkpoint(checkpoint).to(device)
+    cfg = StableDriveConfig.from_dict(checkpoint["config"])
+    indices = camera_indices(cache, split)
+    results = predict_results(model, cache, indices, cfg.perception.images, device, max_boxes)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = results_file(results, out / "detection_results.json")
+    return evaluate_detection_run(cache, path, split, out, name=f"perception {split}")
