@@ -132,7 +132,8 @@ def join_chunks(chunks: MapChunks) -> ScenePolylines:
     low = np.asarray([line.min(axis=0) for line in lines]).reshape(-1, 2)
     high = np.asarray([line.max(axis=0) for line in lines]).reshape(-1, 2)
     return ScenePolylines(lines=tuple(lines), kinds=np.asarray(kinds, dtype=np.int64),
-                          centres=0.5 * (low + high), radii=0.5 * np.linalg.norm(high - low, axis=1))
+                          centres=0.5 * (low + high),
+                          radii=0.5 * np.linalg.norm(high - low, axis=1))
 
 
 def scene_polylines(source: MapSource, scene_name: str) -> ScenePolylines:
