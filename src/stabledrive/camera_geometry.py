@@ -181,7 +181,7 @@ class ImageAugmentation:
         return self.matrix() @ EDGES_FROM_CENTRES
 
 
-def test_time_augmentation(source_width: int, source_height: int, output_width: int,
+def inference_augmentation(source_width: int, source_height: int, output_width: int,
                            output_height: int) -> ImageAugmentation:
     """The deterministic evaluation pipeline (SparseDrive's test mode): scale so the image covers
     the output (``max(out_w / w, out_h / h)``), keep the horizontal centre and the *bottom* rows

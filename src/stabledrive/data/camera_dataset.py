@@ -13,8 +13,11 @@ applies, per camera:
 3. ImageNet normalisation.
 
 Keys: ``dataset[i]`` is sample ``i`` of the cache; at training time ``dataset[(i, draw)]``
-picks augmentation number ``draw`` of that sample (the trainer passes e.g. its step or the
-row's segment id), so every draw is reproducible from (seed, i, draw) in any worker.
+uses augmentation number ``draw``: the geometric part (shared by the six cameras) depends on
+(seed, draw) only, so a trainer passes its step for a fresh draw every cycle, or the row's
+segment id for SparseDrive's one-draw-per-sequence (``keep_consistent_seq_aug``); the
+photometric part also depends on the sample and camera. Every draw is reproducible in any
+worker.
 Items are ``CameraItem``s; ``collate_camera_items`` turns a list of them into a
 ``CameraBatch`` and padded ``DetectionTargets``.
 """
@@ -33,7 +36,7 @@ from torch import Tensor
 
 from stabledrive.camera_geometry import (ImageAugmentation, image_transform_4x4,
                                          random_augmentation, rotation_matrix,
-                                         test_time_augmentation)
+                                         inference_augmentation)
 from stabledrive.config import CameraInputConfig
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.nuscenes import DataError
@@ -203,7 +206,6 @@ class CameraDataset(torch.utils.data.Dataset):
                             f"camera inputs need all six cameras, which "
                             f"{int(a['camera_present'].all(axis=1).sum())} samples of this "
                             f"cache have")
-        rng = np.random.default_rng([self.seed, index, int(draw)])
         cfg = self.cfg
         images, projections, augmentations = [], [], []
         for v, channel in enumerate(CAMERA_CHANNELS):
@@ -211,13 +213,18 @@ class CameraDataset(torch.utils.data.Dataset):
             image = read_image(self.dataroot / str(a["camera_image_path"][index, v]),
                                (width, height), f"{context} {channel}")
             if self.train:
-                aug = random_augmentation(rng, width, height, cfg.image_width, cfg.image_height,
+                # One geometric draw for all six cameras (a fresh generator per camera gives
+                # the same draw), depending on (seed, draw) only, as SparseDrive draws one per
+                # sample; the photometric draw differs per camera and sample.
+                aug = random_augmentation(np.random.default_rng([self.seed, int(draw)]), width,
+                                          height, cfg.image_width, cfg.image_height,
                                           cfg.resize_range, cfg.rotation_range_deg, cfg.flip)
             else:
-                aug = test_time_augmentation(width, height, cfg.image_width, cfg.image_height)
+                aug = inference_augmentation(width, height, cfg.image_width, cfg.image_height)
             image = apply_geometry(image, aug)
             if self.train and cfg.photometric:
-                image = photometric_distortion(image, rng, cfg)
+                image = photometric_distortion(
+                    image, np.random.default_rng([self.seed, int(draw), index, v]), cfg)
             images.append(normalize_imagenet(image))
             # The cached lidar2img is in calibration pixels of the original image.
             projections.append(image_transform_4x4(aug.network_matrix())

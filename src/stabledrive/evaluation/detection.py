@@ -193,6 +193,16 @@ class DetectionReport:
                 "sample_tokens": list(self.sample_tokens)}
 
 
+def _read_results(path: str | Path) -> dict[str, Any]:
+    try:
+        results = json.loads(Path(path).read_text())["results"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as error:
+        raise DataError(f"{path}: not a nuScenes detection results file ({error!r})") from None
+    if not isinstance(results, dict):
+        raise DataError(f"{path}: 'results' must map sample tokens to lists of boxes")
+    return results
+
+
 def evaluate_results(nusc: Any, result_path: str | Path, sample_tokens: Sequence[str],
                      work_dir: str | Path) -> DetectionReport:
     """Score an official results JSON on exactly ``sample_tokens`` with the devkit.
@@ -205,10 +215,7 @@ def evaluate_results(nusc: Any, result_path: str | Path, sample_tokens: Sequence
     tokens = list(dict.fromkeys(sample_tokens))
     if not tokens:
         raise DataError("detection evaluation: no samples to evaluate")
-    try:
-        results = json.loads(Path(result_path).read_text())["results"]
-    except (OSError, json.JSONDecodeError, KeyError, TypeError) as error:
-        raise DataError(f"{result_path}: not a nuScenes results file ({error!r})") from None
+    results = _read_results(result_path)
     missing = [t for t in tokens if t not in results]
     if missing:
         raise DataError(f"{result_path}: no entry for {len(missing)} of the {len(tokens)} "
@@ -302,12 +309,12 @@ def evaluate_detection_run(cache: Any, result_path: str | Path, split: str, out_
     ``detection.md`` / ``detection.json`` (and with ``figure_sample`` — a sample token or
     ``"first"`` — ``detections_<token>.png``) into ``out_dir``.
 
-    The metrics are computed before anything is written; ``detection.json`` is written last,
-    so a run directory without it is unfinished.
+    The figure's images are read and the metrics computed before anything is written;
+    ``detection.json`` comes last, so a run directory without it is unfinished.
     """
     from stabledrive.data.camera_dataset import detection_targets
     from stabledrive.data.nuscenes import load_nuscenes
-    from stabledrive.plots.detections import BoxSet, plot_sample_detections
+    from stabledrive.plots.detections import BoxSet, sample_detections_figure, save_figure
 
     indices = cache.split_indices(split)
     with_images = indices[cache.arrays["camera_present"][indices].all(axis=1)]
@@ -315,17 +322,15 @@ def evaluate_detection_run(cache: Any, result_path: str | Path, split: str, out_
         raise DataError(f"{cache.root}: no sample of split {split!r} has all six camera images; "
                         f"detection needs them")
     tokens = [str(t) for t in cache.arrays["sample_token"][with_images]]
-    nusc = load_nuscenes(cache.manifest["dataroot"], cache.manifest["version"])
-    out = Path(out_dir)
-    with tempfile.TemporaryDirectory() as work:
-        report = evaluate_results(nusc, result_path, tokens, work)
-    results = json.loads(Path(result_path).read_text())["results"]
+    results = _read_results(result_path)
     figure = None
-    if figure_sample is not None:
+    if figure_sample is not None:  # first, so that a bad image fails before any work is done
         token = tokens[0] if figure_sample == "first" else figure_sample
         if token not in tokens:
             raise DataError(f"--detection-figure: sample {token} is not one of the "
                             f"{len(tokens)} evaluated samples with images")
+        if token not in results:
+            raise DataError(f"{result_path}: no entry for sample {token}")
         index = int(cache.indices_of_tokens([token])[0])
         gt = detection_targets(cache, [index])
         keep = gt.mask[0].numpy()
@@ -333,9 +338,16 @@ def evaluate_detection_run(cache: Any, result_path: str | Path, split: str, out_
                           gt.yaw[0].double().numpy()[keep], np.ones(int(keep.sum())))
         center, size, yaw, score = results_to_lidar(results[token],
                                                     cache.arrays["lidar2global"][index])
-        # Written atomically, after all six images were read; detection.json comes last.
-        figure = plot_sample_detections(cache, index, gt_boxes, BoxSet(center, size, yaw, score),
-                                        out / f"detections_{token}.png")
-    write_detection_report(out, report, name, {"results": str(result_path), "split": split,
-                                               "figure": str(figure) if figure else None})
+        figure = (token, sample_detections_figure(cache, index, gt_boxes,
+                                                  BoxSet(center, size, yaw, score)))
+    nusc = load_nuscenes(cache.manifest["dataroot"], cache.manifest["version"])
+    with tempfile.TemporaryDirectory() as work:
+        report = evaluate_results(nusc, result_path, tokens, work)
+    out = Path(out_dir)
+    figure_path = None
+    if figure is not None:
+        figure_path = save_figure(figure[1], out / f"detections_{figure[0]}.png")
+    write_detection_report(out, report, name, {
+        "results": str(result_path), "split": split,
+        "figure": str(figure_path) if figure_path else None})
     return report

@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from matplotlib.figure import Figure
+
 from stabledrive.camera_geometry import project_points
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.cameras import CAMERA_CHANNELS
@@ -55,12 +57,11 @@ def box_corners_3d(center: NDArray[np.float64], size: NDArray[np.float64],
     return np.concatenate([low, high], axis=1)
 
 
-def plot_sample_detections(cache: PlanningCache, index: int, gt: BoxSet, detections: BoxSet,
-                           out_path: str | Path, score_threshold: float = 0.3,
-                           bev_range_m: float = 50.0, dataroot: str | Path | None = None
-                           ) -> Path:
-    """Save the BEV + six-camera figure of cache sample ``index``; detections below
-    ``score_threshold`` are not drawn."""
+def sample_detections_figure(cache: PlanningCache, index: int, gt: BoxSet, detections: BoxSet,
+                             score_threshold: float = 0.3, bev_range_m: float = 50.0,
+                             dataroot: str | Path | None = None) -> Figure:
+    """The BEV + six-camera figure of cache sample ``index`` (all six images are read here);
+    detections below ``score_threshold`` are not drawn. Save it with ``save_figure``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -126,6 +127,13 @@ def plot_sample_detections(cache: PlanningCache, index: int, gt: BoxSet, detecti
         ax.set_axis_off()
         ax.set_title(channel, fontsize=9)
     fig.tight_layout()
+    return fig
+
+
+def save_figure(fig: Figure, out_path: str | Path) -> Path:
+    """Write a figure as PNG through a temporary file and a rename; closes it."""
+    import matplotlib.pyplot as plt
+
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".png", dir=out.parent)
