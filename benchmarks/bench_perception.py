@@ -10,14 +10,15 @@
 2. The grid_sample aggregation against the naive per-point, per-camera loop it is tested
    against (`deformable_aggregation_reference`) on one small case, timed in the same run; the
    ratio is loop time / ours (above 1: ours faster), with their largest difference.
-3. With ``--train-steps N``: throughput of a full training step (forward, matching, losses,
+3. With ``--parts train``: throughput of a full training step (forward, matching, losses,
    backward, AdamW) at ``--train-batch`` rows.
 
 Weights are random (``none``): FLOPs and latency do not depend on them. With ``--device cuda``
 and ``--dtypes fp16,bf16`` the model runs under autocast (the projection stays in fp32).
 
     python benchmarks/bench_perception.py [--repeats 3] [--threads 1] [--skip-resnet50]
-    python benchmarks/bench_perception.py --device cuda --dtypes fp32,fp16,bf16 --train-steps 10
+    python benchmarks/bench_perception.py --device cuda --dtypes fp32,fp16,bf16 --threads 0
+    python benchmarks/bench_perception.py --device cuda --dtypes bf16 --parts train --train-batch 2
 """
 
 from __future__ import annotations
@@ -232,7 +233,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1, help="CPU threads (0: torch's)")
     parser.add_argument("--skip-resnet50", action="store_true")
-    parser.add_argument("--train-steps", type=int, default=0)
+    parser.add_argument("--parts", default="forward,aggregation",
+                        help="comma list of forward, aggregation, train")
+    parser.add_argument("--train-steps", type=int, default=5, help="timed steps (train part)")
     parser.add_argument("--train-batch", type=int, default=1)
     args = parser.parse_args()
     if args.threads:
@@ -240,11 +243,14 @@ def main() -> None:
     device = torch.device(args.device)
     dtypes = [DTYPES[name] for name in args.dtypes.split(",")]
     settings = SETTINGS[:1] if args.skip_resnet50 else SETTINGS
-    for kind, width, height in settings:
-        for dtype in dtypes:
-            bench_model(kind, width, height, dtype, device, args.repeats)
-    bench_aggregation(device, args.repeats)
-    if args.train_steps:
+    parts = set(args.parts.split(","))
+    if "forward" in parts:
+        for kind, width, height in settings:
+            for dtype in dtypes:
+                bench_model(kind, width, height, dtype, device, args.repeats)
+    if "aggregation" in parts:
+        bench_aggregation(device, args.repeats)
+    if "train" in parts:
         for kind, width, height in settings:
             for dtype in dtypes:
                 bench_training(kind, width, height, args.train_batch, args.train_steps, dtype,

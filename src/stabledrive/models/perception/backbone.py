@@ -16,6 +16,8 @@ tensors of such files are ignored; every other tensor must match.
 
 from __future__ import annotations
 
+import contextlib
+import io
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Callable
@@ -58,7 +60,9 @@ class WeightsError(ValueError):
 def _imagenet_state_dict(kind: BackboneKind) -> dict[str, Tensor]:
     weights = _RESNETS[kind][1]
     try:
-        state = weights.get_state_dict(progress=False, check_hash=True)
+        # torch.hub announces the download on stderr; the error below says all that matters.
+        with contextlib.redirect_stderr(io.StringIO()):
+            state = weights.get_state_dict(progress=False, check_hash=True)
     except Exception as error:  # URLError, HTTPError, hash mismatch, disk full, ...
         raise WeightsError(
             f"perception.backbone_weights=imagenet: cannot download {weights} from "

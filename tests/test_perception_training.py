@@ -1,0 +1,153 @@
+"""The perception stage on the bundled real images: optimiser, learning, checkpoint, resume, CLI."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from stabledrive.checkpoint import Stage, load_checkpoint
+from stabledrive.config import get_preset, with_overrides
+from stabledrive.data.camera_dataset import detection_targets
+from stabledrive.models.perception.backbone import backbone_parameters
+from stabledrive.models.perception.detector import CameraDetector
+from stabledrive.training.loop import read_log
+from stabledrive.training.perception import loop as perception_loop
+from stabledrive.training.perception.loop import (build_perception_optimizer, camera_indices,
+                                                  detector_from_checkpoint, train_perception,
+                                                  training_anchors)
+
+ROOT = Path(__file__).resolve().parents[1]
+#: camera-smoke shrunk further so a step takes a fraction of a second on one core.
+TINY = ["perception.d_model=32", "perception.detector.num_anchors=48",
+        "perception.detector.num_temporal_instances=16", "perception.images.image_width=192",
+        "perception.images.image_height=64", "train.checkpoint_every=2", "train.log_every=1"]
+
+
+def _config(steps: int, *extra: str):
+    return with_overrides(get_preset("camera-smoke"), [*TINY, f"train.steps={steps}", *extra])
+
+
+@pytest.fixture(scope="module")
+def scene_0916_frames(mini_cache):
+    return camera_indices(mini_cache, ["scene-0916"])
+
+
+def test_camera_indices_keep_only_samples_with_images(mini_cache, scene_0916_frames) -> None:
+    assert len(scene_0916_frames) == 41
+    assert len(camera_indices(mini_cache, "all")) == 42  # + scene-0061 k0
+    with pytest.raises(ValueError, match="none of its .* samples has all six camera images"):
+        camera_indices(mini_cache, ["scene-0103"])
+
+
+def test_anchors_are_kmeans_of_the_real_boxes(mini_cache, scene_0916_frames) -> None:
+    anchors = training_anchors(mini_cache, scene_0916_frames, 48, seed=0)
+    targets = detection_targets(mini_cache, [int(i) for i in scene_0916_frames])
+    centres = targets.center[targets.mask]  # (M, 3)
+    # every anchor sits inside the cloud of real centres and close to some of them
+    nearest = torch.cdist(anchors[:, :3], centres).min(dim=1).values
+    assert float(nearest.max()) < 10.0
+    assert float(anchors[:, :2].norm(dim=-1).max()) <= float(centres[:, :2].norm(dim=-1).max())
+
+
+def test_backbone_learning_rate_multiplier(mini_cache, scene_0916_frames) -> None:
+    cfg = _config(1, "perception.backbone_lr_mult=0.1")
+    anchors = training_anchors(mini_cache, scene_0916_frames, 48, seed=0)
+    model = CameraDetector(cfg.perception, anchors)
+    optimizer = build_perception_optimizer(model, cfg.perception, lr=2e-4, weight_decay=1e-3)
+    resnet, _ = backbone_parameters(model)
+    resnet_ids = {id(p) for p in resnet}
+    rates = {}
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            rates[id(p)] = (group["lr"], group["weight_decay"])
+    assert len(rates) == len(list(model.parameters()))
+    for name, p in model.named_parameters():
+        lr, decay = rates[id(p)]
+        assert lr == pytest.approx(2e-5 if id(p) in resnet_ids else 2e-4), name
+        if name.endswith("bank.anchors") or p.dim() < 2:
+            assert decay == 0.0, name
+
+
+@pytest.mark.slow
+def test_stage_learns_on_real_images_and_writes_a_loadable_checkpoint(mini_cache, tmp_path
+                                                                      ) -> None:
+    # Five consecutive scene-0916 frames (one scene segment), 40 steps: the loss must fall.
+    cfg = _config(40, "train.segments_per_scene=8", "train.checkpoint_every=40")
+    result = train_perception(cfg, mini_cache, tmp_path / "run", split=["scene-0916"],
+                              show_progress=False)
+    log = read_log(result.log)
+    assert result.step == 40 and result.num_samples == 41
+    assert log["loss"][-5:].mean() < 0.7 * log["loss"][:5].mean()
+    assert log["temporal_valid"][1:].mean() > 0.5  # most steps continue their row's segment
+    checkpoint = load_checkpoint(result.checkpoint)  # weights_only, validated format
+    assert checkpoint["stage"] == Stage.PERCEPTION.value
+    assert all(name.startswith("perception.") for name in checkpoint["planner"])
+    model = detector_from_checkpoint(checkpoint)
+    for name, tensor in model.state_dict().items():
+        torch.testing.assert_close(tensor, checkpoint["planner"][f"perception.{name}"])
+
+
+@pytest.mark.slow
+def test_resume_continues_exactly(mini_cache, tmp_path, monkeypatch) -> None:
+    cfg = _config(4)
+    straight = train_perception(cfg, mini_cache, tmp_path / "straight", split=["scene-0916"],
+                                show_progress=False)
+
+    class Killed(Exception):
+        pass
+
+    real_save = perception_loop.save_checkpoint
+
+    def save_then_die(path, payload):
+        real_save(path, payload)
+        raise Killed
+
+    monkeypatch.setattr(perception_loop, "save_checkpoint", save_then_die)
+    with pytest.raises(Killed):
+        train_perception(cfg, mini_cache, tmp_path / "resumed", split=["scene-0916"],
+                         show_progress=False)
+    monkeypatch.setattr(perception_loop, "save_checkpoint", real_save)
+    resumed = train_perception(cfg, mini_cache, tmp_path / "resumed", split=["scene-0916"],
+                               show_progress=False)
+    assert resumed.resumed_from == 2 and resumed.step == 4
+    a, b = load_checkpoint(straight.checkpoint), load_checkpoint(resumed.checkpoint)
+    for name, tensor in a["planner"].items():
+        torch.testing.assert_close(b["planner"][name], tensor, atol=0, rtol=0, msg=name)
+    np.testing.assert_array_equal(read_log(straight.log)["loss"], read_log(resumed.log)["loss"])
+    with pytest.raises(ValueError, match="another config"):
+        train_perception(_config(4, "perception.detector.num_layers=3"), mini_cache,
+                         tmp_path / "resumed", split=["scene-0916"], show_progress=False)
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src"), "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "stabledrive", *args], capture_output=True,
+                          text=True, env=env, timeout=600)
+
+
+def test_cli_refuses_unreachable_imagenet_weights_in_one_line(mini_cache_dir, tmp_path) -> None:
+    run = _cli("train", "--stage", "perception", "--preset", "camera-smoke", "--cache",
+               str(mini_cache_dir), "--split", "scene-0916", "--out", str(tmp_path / "x"),
+               "--steps", "1", "--set", "perception.backbone_weights=/no/such/weights.pth",
+               "--no-progress")
+    assert run.returncode != 0
+    lines = [line for line in run.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "/no/such/weights.pth is not a file" in lines[0]
+    assert not (tmp_path / "x" / "checkpoint.pt").exists()
+
+
+@pytest.mark.slow
+def test_cli_trains_and_scores_with_the_devkit(mini_cache_dir, tmp_path) -> None:
+    out = tmp_path / "cli"
+    run = _cli("train", "--stage", "perception", "--preset", "camera-smoke", "--cache",
+               str(mini_cache_dir), "--split", "scene-0916", "--out", str(out), "--steps", "2",
+               *[f"--set={item}" for item in TINY], "--eval-split", "mini_val", "--no-progress")
+    assert run.returncode == 0, run.stderr
+    assert "mAP" in run.stdout and (out / "detection.json").is_file()
+    assert (out / "detection_results.json").is_file() and (out / "checkpoint.pt").is_file()
