@@ -17,12 +17,12 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
-from stabledrive.config import ModelConfig, PlanPrior
+from stabledrive.config import ModelConfig, Perception, PlanPrior
 from stabledrive.models.memory import (build_memory, clear_invalid_rows, history_validity,
                                        write_memory)
 from stabledrive.models.planning_head import (AgentMotionHead, InteractionBlock, PlanHead,
                                               PlanQueryEmbedding)
-from stabledrive.models.scene_encoder import SceneEncoder
+from stabledrive.models.scene_encoder import SceneEncoder, SceneTokens
 from stabledrive.models.selection import forecast_agent_boxes, select_plan
 from stabledrive.types import MemoryState, PlanOutput, SceneBatch
 
@@ -36,8 +36,14 @@ class Planner(nn.Module):
             buffer ``anchors``.
     """
 
-    def __init__(self, cfg: ModelConfig, anchors: Tensor) -> None:
+    def __init__(self, cfg: ModelConfig, anchors: Tensor, encoder: nn.Module | None = None
+                 ) -> None:
         super().__init__()
+        if (encoder is None) != (cfg.perception == Perception.ORACLE):
+            raise ValueError(f"Planner: model.perception={cfg.perception.value} needs "
+                             + ("no encoder argument (the oracle SceneEncoder is built)"
+                                if encoder is not None else
+                                "the camera scene encoder (CameraPlanner builds it)"))
         expected = (cfg.num_commands, cfg.num_modes, cfg.horizon_steps, 2)
         if tuple(anchors.shape) != expected:
             raise ValueError(f"anchors: expected shape (C, K, T, 2) = {expected}, got "
@@ -45,8 +51,10 @@ class Planner(nn.Module):
         if not bool(torch.isfinite(anchors).all()):
             raise ValueError("anchors: contains NaN or inf")
         self.cfg = cfg
+        self.anchors: Tensor
         self.register_buffer("anchors", anchors.detach().to(torch.float32).clone())
-        self.encoder = SceneEncoder(cfg)
+        # The oracle encoder reads SceneBatch; a camera encoder is given (camera_encoder).
+        self.encoder = SceneEncoder(cfg) if encoder is None else encoder
         self.query_embedding = PlanQueryEmbedding(cfg)
         self.interaction = nn.ModuleList(InteractionBlock(cfg) for _ in range(cfg.num_blocks))
         self.plan_head = PlanHead(cfg)
@@ -83,13 +91,32 @@ class Planner(nn.Module):
         Returns:
             The cycle's ``PlanOutput`` and the memory for the next cycle (detached).
         """
+        if not isinstance(self.encoder, SceneEncoder):
+            raise ValueError("Planner.forward: a camera planner plans from the camera scene "
+                             "encoder's tokens; call Planner.plan (see CameraPlanner)")
+        return self.plan(self.encoder(batch), batch, memory, command)
+
+    def plan(self, scene: SceneTokens, batch: SceneBatch, memory: MemoryState, command: Tensor,
+             agent_confidence: Tensor | None = None) -> tuple[PlanOutput, MemoryState]:
+        """One planning cycle from encoded scene tokens (``forward`` after the encoder).
+
+        Args:
+            scene: this cycle's ``SceneTokens`` (oracle or camera encoder).
+            batch: this cycle's inputs; with camera perception the *perceived* batch
+                (``CameraScene.batch``: its agents are the detections the tokens came from).
+            memory, command: as in ``forward``.
+            agent_confidence: (B, A) detection confidence of each agent (camera perception);
+                None = every valid agent is certain (oracle).
+
+        Returns:
+            As ``forward``.
+        """
         cfg = self.cfg
         B, C, K, D = batch.batch_size, cfg.num_commands, cfg.num_modes, cfg.d_model
         self._check_memory(memory, B)
         history_valid = history_validity(memory, batch)  # (B,) r_t
         memory = clear_invalid_rows(memory, history_valid)
 
-        scene = self.encoder(batch)
         queries = self.query_embedding(self.anchors, scene.ego)  # (B, C*K, D)
         for block in self.interaction:
             queries = block(queries, scene)
@@ -104,7 +131,7 @@ class Planner(nn.Module):
         agent_increments, agent_logits = self.agent_head(
             scene.agents, batch.agent_velocity, batch.agent_velocity_mask)
         selected, selected_mode = self.select(positions, logits, command, batch,
-                                              agent_increments, agent_logits)
+                                              agent_increments, agent_logits, agent_confidence)
         previous = torch.where(history_valid[:, None, None, None], memory.queries[:, -1],
                                torch.zeros_like(memory.queries[:, -1]))
         output = PlanOutput(
@@ -116,7 +143,8 @@ class Planner(nn.Module):
         return output, write_memory(memory, readout.queries, logits, batch)
 
     def select(self, positions: Tensor, logits: Tensor, command: Tensor, batch: SceneBatch,
-               agent_increments: Tensor, agent_logits: Tensor) -> tuple[Tensor, Tensor]:
+               agent_increments: Tensor, agent_logits: Tensor,
+               agent_confidence: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Command branch, collision-aware rescoring against the forecast agents, argmax.
 
         Args:
@@ -125,13 +153,20 @@ class Planner(nn.Module):
             command: (B, C) one-hot.
             batch: this cycle's inputs (current agent centres, yaw, size, mask).
             agent_increments: (B, A, M, T, 2) and agent_logits (B, A, M) of the motion head.
+            agent_confidence: (B, A) detection confidence (camera perception): only agents at
+                or above ``rescoring_confidence`` are obstacles. None: every valid agent
+                (oracle perception, confidence 1).
 
         Returns:
             selected (B, T, 2) [m] and selected_mode (B,) int64.
         """
         cfg = self.cfg
+        obstacles = batch.agent_mask
+        if agent_confidence is not None:
+            # Detection confidence gates the obstacles here, before selection's own test.
+            obstacles = obstacles & (agent_confidence >= cfg.rescoring_confidence)
         boxes = forecast_agent_boxes(batch.agent_xy, batch.agent_yaw, batch.agent_size,
-                                     batch.agent_mask, agent_increments, agent_logits,
+                                     obstacles, agent_increments, agent_logits,
                                      cfg.rescoring_confidence)
         return select_plan(positions, logits, command, boxes, ego_length_m=cfg.ego_length_m,
                            ego_width_m=cfg.ego_width_m, ego_inflation=cfg.ego_inflation)
