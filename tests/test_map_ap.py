@@ -12,6 +12,7 @@ from stabledrive.evaluation.map_ap import (
     average_precision,
     chamfer_distances,
     map_average_precision,
+    map_predictions,
     match_sample,
     resample_polyline,
 )
@@ -96,3 +97,15 @@ def test_bad_input_is_one_clear_error() -> None:
         map_average_precision([bad_shape], [gt], ["divider"])
     with pytest.raises(ValueError, match="1 prediction samples but 2"):
         map_average_precision([gt], [gt, gt], ["divider"])
+
+
+def test_map_predictions_take_the_best_instance_class_pairs() -> None:
+    points = np.stack([_line(0, 0, 0, 10), _line(5, 0, 5, 10)])[None]  # (1, 2, 20, 2)
+    logits = np.array([[[2.0, 3.0, -1.0], [0.5, -2.0, 4.0]]])
+    pred, = map_predictions(points, logits)
+    # Pairs by score: (1, 2) 4.0, (0, 1) 3.0; M = 2 of the 6 pairs are kept.
+    assert pred.labels.tolist() == [2, 1]
+    np.testing.assert_allclose(pred.scores, 1 / (1 + np.exp(-np.array([4.0, 3.0]))))
+    np.testing.assert_allclose(pred.points, points[0, [1, 0]])
+    gt = MapPolylines.ground_truth(points[0, [1, 0]], np.array([2, 1]))
+    assert map_average_precision([pred], [gt], ["a", "b", "c"]).mean_ap == 1.0

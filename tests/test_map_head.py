@@ -10,13 +10,13 @@ import pytest
 import torch
 
 from stabledrive.config import MapHeadConfig, MapLossConfig
+from stabledrive.data.map_targets import MapTargets
 from stabledrive.geometry import se3_from_translation_quaternion
 from stabledrive.models.perception.containers import CameraBatch
 from stabledrive.models.perception.ego_instance import FRONT_CAMERA, EgoInstance
 from stabledrive.models.perception.map_head import (MapHead, MapState, compensate_polylines,
                                                     default_map_anchors, kmeans_map_anchors)
-from stabledrive.training.perception.map_losses import map_layer_losses
-from stabledrive.training.perception.map_matching import MapHungarianMatcher
+from stabledrive.training.perception.map_losses import map_loss
 
 D, V, HEIGHT, WIDTH = 16, 6, 64, 176
 CFG = MapHeadConfig(num_instances=12, num_temporal_instances=4, num_layers=2, num_heads=2,
@@ -203,20 +203,12 @@ def test_head_matching_and_losses_learn_a_fixed_map() -> None:
                       torch.stack([t, 0.2 * t + 10.0], -1)])[None]
     labels = torch.tensor([[2, 4, 0]])
     mask = torch.ones(1, 3, dtype=torch.bool)
-    loss_cfg = MapLossConfig()
-    direction_free = torch.tensor([False, False, True, True, True])
-    matcher = MapHungarianMatcher(loss_cfg.match_class_weight, loss_cfg.match_points_weight,
-                                  CFG.roi_m)
+    targets = MapTargets(points=gt, labels=labels, mask=mask)
     optimiser = torch.optim.Adam(head.parameters(), lr=1e-2)
     history = []
     for _ in range(60):
         output, _ = head(pyramid, batch, head.initial_state(1))
-        total = torch.zeros(())
-        for layer in output.layers:
-            matches = matcher(layer.class_logits, layer.points, gt, labels, mask, direction_free)
-            cls, pts = map_layer_losses(layer.class_logits, layer.points, matches, labels,
-                                        CFG.roi_m)
-            total = total + loss_cfg.class_weight * cls + loss_cfg.points_weight * pts
+        total = map_loss(output, targets, CFG, MapLossConfig()).total
         optimiser.zero_grad()
         total.backward()
         optimiser.step()

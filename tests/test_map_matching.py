@@ -2,9 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+import numpy as np
 import torch
 
-from stabledrive.training.perception.map_losses import map_layer_losses
+from stabledrive.config import MapHeadConfig, MapLossConfig
+from stabledrive.data.map_targets import MapTargetBuilder
+from stabledrive.data.maps import LanesJsonMapSource
+from stabledrive.models.perception.map_head import MapHeadOutput, MapInstances
+from stabledrive.training.perception.map_losses import (direction_free_classes,
+                                                        map_layer_losses, map_loss)
 from stabledrive.training.perception.map_matching import (
     MapHungarianMatcher,
     points_cost,
@@ -114,3 +122,43 @@ def test_no_gt_rows_give_a_pure_background_loss() -> None:
     expected = 30 * 0.75 * 0.25 * torch.log(torch.tensor(2.0))
     torch.testing.assert_close(classification, expected)
     assert regression.item() == 0.0
+
+
+def test_a_perfect_prediction_of_the_real_scene_0916_map_has_zero_loss(mini_cache,
+                                                                      dataroot) -> None:
+    """Every layer predicts the real GT (direction-free lines reversed, in shuffled slots) with
+    certain classes: the loss of every term is exactly zero."""
+    head = MapHeadConfig()
+    rows = np.nonzero(mini_cache.arrays["scene_name"] == "scene-0916")[0][::20]
+    targets = MapTargetBuilder(mini_cache, LanesJsonMapSource(dataroot / "maps"), head.classes,
+                               head.roi_m, head.num_points).batch(rows)
+    targets.validate()
+    B, G = targets.mask.shape
+    Q = G + 7
+    g = torch.Generator().manual_seed(0)
+    points = torch.randn(B, Q, head.num_points, 2, generator=g) * 20
+    logits = torch.full((B, Q, len(head.classes)), -100.0)
+    free = direction_free_classes(head)
+    for b in range(B):
+        slots = torch.randperm(Q, generator=g)[:G]
+        for slot, gt, label, real in zip(slots, targets.points[b], targets.labels[b],
+                                         targets.mask[b]):
+            if real:
+                points[b, slot] = gt.flip(0) if free[label] else gt
+                logits[b, slot, label] = 100.0
+    layer = MapInstances(points=points, class_logits=logits, features=torch.zeros(B, Q, 4))
+    output = MapHeadOutput(layers=(layer, layer), temporal_valid=torch.zeros(B, dtype=torch.bool))
+    losses = map_loss(output, targets, head, MapLossConfig())
+    assert int(targets.mask.sum()) > 10
+    assert losses.total.item() == 0.0 and losses.points.item() == 0.0
+    # Reversing the prediction of one directed lane makes it cost something.
+    lanes = torch.nonzero((targets.labels == 0) & targets.mask)
+    assert len(lanes) > 0
+    b, g_index = (int(v) for v in lanes[0])
+    slot = int(torch.nonzero((points[b] == targets.points[b, g_index]).all(-1).all(-1))[0])
+    points = points.clone()
+    points[b, slot] = points[b, slot].flip(0)
+    layer = dataclasses.replace(layer, points=points)
+    reversed_lane = map_loss(dataclasses.replace(output, layers=(layer,)), targets, head,
+                             MapLossConfig())
+    assert reversed_lane.points.item() > 0.0

@@ -18,12 +18,19 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+import torch
 from numpy.typing import NDArray
+from torch import Tensor
 
 from stabledrive.data.maps import POLYLINE_KINDS, MapChunks, MapSource
 from stabledrive.geometry import invert_se3, transform_points
+from stabledrive.types import TensorContainer
+
+if TYPE_CHECKING:
+    from stabledrive.data.cache import PlanningCache
 
 #: The source is asked for chunks of this arc length at ``SOURCE_CHUNK_POINTS`` points (0.5 m
 #: apart), then consecutive chunks are joined back into whole polylines [m].
@@ -202,3 +209,68 @@ def sample_map_targets(polylines: ScenePolylines, lidar2global: NDArray[np.float
     return SampleMapTargets(
         np.stack([resample_polyline(piece, num_points) for piece in pieces]).astype(np.float32),
         np.asarray(labels, dtype=np.int64))
+
+
+@dataclass(frozen=True)
+class MapTargets(TensorContainer):
+    """Map ground truth of a batch (losses and evaluation only), in each row's lidar frame.
+
+    Attributes:
+        points: (B, G, N, 2) float32 polylines [m] (zeros on padding).
+        labels: (B, G) int64 index into the map head's classes.
+        mask: (B, G) bool real polyline (False = padding).
+    """
+
+    points: Tensor
+    labels: Tensor
+    mask: Tensor
+
+    _shapes = {"points": ("B", "G", "N", 2), "labels": ("B", "G"), "mask": ("B", "G")}
+    _dtypes = {"points": torch.float32, "labels": torch.int64, "mask": torch.bool}
+
+    @staticmethod
+    def stack(samples: Sequence[SampleMapTargets], num_points: int) -> MapTargets:
+        """Pad per-sample targets to the largest G of the batch."""
+        G = max([len(s.labels) for s in samples] + [0])
+        points = torch.zeros(len(samples), G, num_points, 2)
+        labels = torch.zeros(len(samples), G, dtype=torch.int64)
+        mask = torch.zeros(len(samples), G, dtype=torch.bool)
+        for b, sample in enumerate(samples):
+            count = len(sample.labels)
+            points[b, :count] = torch.from_numpy(sample.points)
+            labels[b, :count] = torch.from_numpy(sample.labels)
+            mask[b, :count] = True
+        return MapTargets(points=points, labels=labels, mask=mask)
+
+
+class MapTargetBuilder:
+    """Map GT of cache samples from a ``MapSource``, each scene's polylines read once.
+
+    Args:
+        cache: the planning cache (scene names and lidar poses of its samples).
+        source: the map source (``LanesJsonMapSource`` for the bundled data).
+        class_names, roi_m, num_points: the map head's classes, ROI [m] and points (N).
+    """
+
+    def __init__(self, cache: PlanningCache, source: MapSource, class_names: Sequence[str],
+                 roi_m: tuple[float, float], num_points: int) -> None:
+        class_kind_indices(class_names)  # a clear error for an unknown class, now
+        self.cache, self.source = cache, source
+        self.class_names, self.roi_m, self.num_points = tuple(class_names), roi_m, num_points
+        self._scenes: dict[str, ScenePolylines] = {}
+
+    def sample(self, index: int) -> SampleMapTargets:
+        """The GT of cache sample ``index``."""
+        scene = str(self.cache.arrays["scene_name"][index])
+        if scene not in self._scenes:
+            self._scenes[scene] = scene_polylines(self.source, scene)
+        polylines = self._scenes[scene]
+        if not polylines.lines:
+            return SampleMapTargets(np.zeros((0, self.num_points, 2), np.float32),
+                                    np.zeros(0, np.int64))
+        return sample_map_targets(polylines, self.cache.arrays["lidar2global"][index],
+                                  self.class_names, self.roi_m, self.num_points)
+
+    def batch(self, indices: Sequence[int]) -> MapTargets:
+        """``MapTargets`` of the given samples, padded."""
+        return MapTargets.stack([self.sample(int(i)) for i in indices], self.num_points)

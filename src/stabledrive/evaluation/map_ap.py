@@ -246,3 +246,26 @@ def map_average_precision(predictions: Sequence[MapPolylines],
             ap[c, t] = average_precision(tp, scores, int(num_gt[c])) if len(tp) else 0.0
     return MapAPResult(class_names=tuple(class_names), thresholds_m=taus, ap=ap,
                        num_gt=num_gt, num_predictions=num_pred)
+
+
+def map_predictions(points: NDArray[np.floating], class_logits: NDArray[np.floating]
+                    ) -> list[MapPolylines]:
+    """The evaluated predictions of a map head's final layer, SparseDrive's decoding: per row,
+    the M best (instance, class) pairs by sigmoid score over all M x C pairs.
+
+    Args:
+        points: (B, M, N, 2) predicted polylines [m].
+        class_logits: (B, M, C) class logits.
+
+    Returns:
+        One ``MapPolylines`` per row (M entries).
+    """
+    logits = np.asarray(class_logits, dtype=np.float64)
+    B, M, C = logits.shape
+    scores = 1.0 / (1.0 + np.exp(-logits.reshape(B, M * C)))
+    out = []
+    for b in range(B):
+        best = np.argsort(-scores[b], kind="stable")[:M]
+        out.append(MapPolylines(points=np.asarray(points[b])[best // C],
+                                labels=(best % C).astype(np.int64), scores=scores[b, best]))
+    return out

@@ -9,11 +9,17 @@ batch (at least 1), so the loss does not depend on how many queries are unmatche
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from stabledrive.training.perception.map_matching import MapMatch, normalise_points
+from stabledrive.config import MapHeadConfig, MapLossConfig
+from stabledrive.data.map_targets import MapTargets
+from stabledrive.models.perception.map_head import MapHeadOutput
+from stabledrive.training.perception.map_matching import (MapHungarianMatcher, MapMatch,
+                                                          normalise_points)
 
 
 def sigmoid_focal_loss(logits: Tensor, targets: Tensor, alpha: float, gamma: float) -> Tensor:
@@ -52,3 +58,51 @@ def map_layer_losses(logits: Tensor, points: Tensor, matches: list[MapMatch], ta
     classification = sigmoid_focal_loss(logits, class_target, alpha, gamma).sum() / num_matched
     points_loss = torch.stack(point_terms).sum() / num_matched
     return classification, points_loss
+
+
+@dataclass(frozen=True)
+class MapLosses:
+    """The map head's losses of one cycle (summed over decoder layers).
+
+    Attributes:
+        total: () class_weight * classification + points_weight * points.
+        classification: () the focal terms. points: () the L1 terms (unweighted).
+    """
+
+    total: Tensor
+    classification: Tensor
+    points: Tensor
+
+
+def direction_free_classes(cfg: MapHeadConfig, device: torch.device | str = "cpu") -> Tensor:
+    """(C,) bool: the head's classes outside ``cfg.directed_classes``."""
+    return torch.tensor([name not in cfg.directed_classes for name in cfg.classes],
+                        device=device)
+
+
+def map_loss(output: MapHeadOutput, targets: MapTargets, head: MapHeadConfig,
+             cfg: MapLossConfig) -> MapLosses:
+    """Match and supervise every decoder layer of the map head (module docstring).
+
+    Args:
+        output: the head's per-layer instances.
+        targets: the batch's map GT (``data.map_targets.MapTargetBuilder``).
+        head: the head config (classes, directed classes, ROI).
+        cfg: matching and loss weights.
+    """
+    matcher = MapHungarianMatcher(cfg.match_class_weight, cfg.match_points_weight, head.roi_m,
+                                  cfg.focal_alpha, cfg.focal_gamma)
+    direction_free = direction_free_classes(head, targets.points.device)
+    classification = targets.points.new_zeros(())
+    points = targets.points.new_zeros(())
+    for layer in output.layers:
+        logits, predicted = layer.class_logits.float(), layer.points.float()
+        matches = matcher(logits, predicted, targets.points, targets.labels, targets.mask,
+                          direction_free)
+        layer_class, layer_points = map_layer_losses(logits, predicted, matches, targets.labels,
+                                                     head.roi_m, cfg.focal_alpha,
+                                                     cfg.focal_gamma)
+        classification = classification + layer_class
+        points = points + layer_points
+    return MapLosses(total=cfg.class_weight * classification + cfg.points_weight * points,
+                     classification=classification, points=points)
