@@ -77,6 +77,10 @@ def test_average_precision_of_perfect_and_empty_rankings() -> None:
     assert average_precision(np.array([True, True]), np.array([0.9, 0.1]), 2) == 1.0
     assert average_precision(np.array([True]), np.array([0.9]), 2) == 0.5
     assert average_precision(np.zeros(0, bool), np.zeros(0), 3) == 0.0
+    # TP, FP, TP, TP over 3 GT: the precision envelope lifts recall 2/3 to precision 3/4.
+    ranked = average_precision(np.array([True, False, True, True]),
+                               np.array([0.9, 0.8, 0.7, 0.6]), 3)
+    assert ranked == pytest.approx(1 / 3 * 1 + 1 / 3 * 3 / 4 + 1 / 3 * 3 / 4)
 
 
 def test_class_without_gt_has_no_ap_and_is_left_out_of_the_mean() -> None:
