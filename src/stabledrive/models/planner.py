@@ -36,6 +36,8 @@ class Planner(nn.Module):
             buffer ``anchors``.
     """
 
+    anchors: Tensor  # (C, K, T, 2) buffer
+
     def __init__(self, cfg: ModelConfig, anchors: Tensor, encoder: nn.Module | None = None
                  ) -> None:
         super().__init__()
@@ -51,7 +53,6 @@ class Planner(nn.Module):
         if not bool(torch.isfinite(anchors).all()):
             raise ValueError("anchors: contains NaN or inf")
         self.cfg = cfg
-        self.anchors: Tensor
         self.register_buffer("anchors", anchors.detach().to(torch.float32).clone())
         # The oracle encoder reads SceneBatch; a camera encoder is given (camera_encoder).
         self.encoder = SceneEncoder(cfg) if encoder is None else encoder
