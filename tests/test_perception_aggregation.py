@@ -100,9 +100,12 @@ def test_invisible_samples_and_missing_cameras_contribute_nothing() -> None:
 def test_projection_of_a_hand_placed_point() -> None:
     lidar2img = torch.eye(4, dtype=torch.float64)
     lidar2img[:3, :3] = torch.tensor([[10.0, 0, 12], [0, 10.0, 8], [0, 0, 1]])
-    points = torch.tensor([[0.5, -0.2, 2.0], [0.0, 0.0, -1.0], [5.0, 0.0, 1.0]],
-                          dtype=torch.float64)
+    # in view | behind | right of the image | behind, but its clamped-depth pixel is in the
+    # image (only the depth test rejects it)
+    points = torch.tensor([[0.5, -0.2, 2.0], [0.0, 0.0, -1.0], [5.0, 0.0, 1.0],
+                           [0.01, 0.01, -1.0]], dtype=torch.float64)
     pixels, visible = project_points(points[None, None], lidar2img[None, None], (H, W))
     torch.testing.assert_close(pixels[0, 0, 0, 0], torch.tensor([14.5, 7.0],
                                                                 dtype=torch.float64))
-    assert visible[0, 0, 0].tolist() == [True, False, False]  # in view, behind, right of image
+    assert 0 <= float(pixels[0, 0, 0, 3, 0]) <= W and 0 <= float(pixels[0, 0, 0, 3, 1]) <= H
+    assert visible[0, 0, 0].tolist() == [True, False, False, False]

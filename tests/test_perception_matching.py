@@ -18,15 +18,15 @@ CFG = DetectionLossConfig()
 
 
 def _targets() -> DetectionTargets:
-    """One row with 3 GT boxes and one padding slot."""
-    center = torch.tensor([[[10.0, 5.0, -1.0], [-4.0, 20.0, -0.5], [3.0, -8.0, 0.0],
-                            [0.0, 0.0, 0.0]]])
-    size = torch.tensor([[[1.9, 4.5, 1.6], [0.7, 0.8, 1.8], [2.5, 11.0, 3.4], [1.0, 1.0, 1.0]]])
+    """One row with 3 GT boxes (slots 0, 2, 3) and a padding slot in between (slot 1)."""
+    center = torch.tensor([[[10.0, 5.0, -1.0], [0.0, 0.0, 0.0], [-4.0, 20.0, -0.5],
+                            [3.0, -8.0, 0.0]]])
+    size = torch.tensor([[[1.9, 4.5, 1.6], [1.0, 1.0, 1.0], [0.7, 0.8, 1.8], [2.5, 11.0, 3.4]]])
     return DetectionTargets(
-        center=center, size=size, yaw=torch.tensor([[0.3, -2.0, math.pi / 2, 0.0]]),
-        velocity=torch.tensor([[[1.0, 0.5], [0.0, 1.2], [0.0, 0.0], [0.0, 0.0]]]),
-        velocity_mask=torch.tensor([[True, True, False, False]]),
-        label=torch.tensor([[0, 8, 3, 0]]), mask=torch.tensor([[True, True, True, False]]))
+        center=center, size=size, yaw=torch.tensor([[0.3, 0.0, -2.0, math.pi / 2]]),
+        velocity=torch.tensor([[[1.0, 0.5], [0.0, 0.0], [0.0, 1.2], [0.0, 0.0]]]),
+        velocity_mask=torch.tensor([[True, False, True, False]]),
+        label=torch.tensor([[0, 0, 8, 3]]), mask=torch.tensor([[True, False, True, True]]))
 
 
 def test_hand_built_cost_matrix_gives_the_known_assignment() -> None:
@@ -42,31 +42,39 @@ def test_hand_built_cost_matrix_gives_the_known_assignment() -> None:
     assert cols.tolist() == [1, 0]
 
 
-def _perfect_detections(targets: DetectionTargets, order: list[int], queries: int
+def _perfect_detections(targets: DetectionTargets, planted: dict[int, int], queries: int
                         ) -> Detections:
-    """``queries`` instances: instance order[m] is GT m exactly (confident, right class)."""
+    """``queries`` instances; instance ``planted[m]`` is GT slot m exactly (confident, right
+    class). Instance 0 is a decoy of GT slot 0: its class, slightly more confident, 5 m off."""
     boxes_gt, _ = encode_targets(targets)
     generator = torch.Generator().manual_seed(0)
     boxes = torch.randn(1, queries, 10, generator=generator) * 5
     logits = torch.full((1, queries, 10), -6.0)
-    for m, q in enumerate(order):
+    for m, q in planted.items():
         boxes[0, q] = boxes_gt[0, m]
         logits[0, q, targets.label[0, m]] = 6.0
+    boxes[0, 0] = boxes_gt[0, 0] + torch.tensor([5.0] + [0.0] * 9)
+    logits[0, 0, targets.label[0, 0]] = 6.5
     return Detections(boxes=boxes, class_logits=logits, quality_logits=torch.zeros(1, queries, 2),
                       features=torch.zeros(1, queries, 4))
 
 
+PLANTED = {0: 7, 2: 2, 3: 5}
+
+
 def test_matcher_finds_the_planted_instances() -> None:
     targets = _targets()
-    detections = _perfect_detections(targets, order=[7, 2, 5], queries=9)
+    detections = _perfect_detections(targets, PLANTED, queries=9)
     matches = HungarianMatcher(CFG)(detections.class_logits, detections.boxes, targets)
     pairs = sorted(zip(matches[0].targets.tolist(), matches[0].instances.tolist()))
-    assert pairs == [(0, 7), (1, 2), (2, 5)]  # the padding target is never matched
+    # GT slots (never the padding slot 1) to the planted instances; the box cost beats the
+    # decoy's higher confidence
+    assert pairs == sorted(PLANTED.items())
 
 
 def test_perfect_prediction_has_zero_box_loss() -> None:
     targets = _targets()
-    detections = _perfect_detections(targets, order=[7, 2, 5], queries=9)
+    detections = _perfect_detections(targets, PLANTED, queries=9)
     output = DetectorOutput(layers=(detections,), temporal_valid=torch.tensor([False]))
     losses = detection_loss(output, targets, HungarianMatcher(CFG), CFG)
     assert float(losses.terms["box"]) == 0.0
@@ -91,7 +99,7 @@ def test_focal_loss_equals_torchvision() -> None:
 def test_unknown_velocity_is_not_supervised() -> None:
     targets = _targets()
     _, known = encode_targets(targets)
-    assert known[0, 2, 8:].tolist() == [False, False] and bool(known[0, 2, :8].all())
-    assert not bool(known[0, 3].any())
+    assert known[0, 3, 8:].tolist() == [False, False] and bool(known[0, 3, :8].all())
+    assert bool(known[0, 2].all()) and not bool(known[0, 1].any())
     boxes = encode_boxes(targets.center, targets.size, targets.yaw, targets.velocity)
     assert torch.allclose(boxes[0, 0, 6:8], torch.tensor([math.sin(0.3), math.cos(0.3)]))
