@@ -111,8 +111,9 @@ def build_cache(dataroot: str | Path, version: str, out: str | Path,
             return tqdm(items, desc="data build (scenes)", unit="scene")
     start = time.perf_counter()
     arrays = build_planning_arrays(nusc, scenes, map_source, cfg, progress)
-    arrays.update(camera_arrays(nusc, arrays["sample_token"]))
-    arrays.update(detection_box_arrays(nusc, arrays["sample_token"], arrays["lidar2global"]))
+    tokens = [str(t) for t in arrays["sample_token"]]
+    arrays.update(camera_arrays(nusc, tokens))
+    arrays.update(detection_box_arrays(nusc, tokens, arrays["lidar2global"]))
     seconds = time.perf_counter() - start
     present = {name: [n for n in names if n in known] for name, names in splits.items()}
     manifest = {
