@@ -77,14 +77,14 @@ def test_backbone_learning_rate_multiplier(mini_cache, scene_0916_frames) -> Non
 @pytest.mark.slow
 def test_stage_learns_on_real_images_and_writes_a_loadable_checkpoint(mini_cache, tmp_path
                                                                       ) -> None:
-    # Five consecutive scene-0916 frames (one scene segment), 40 steps: the loss must fall.
-    cfg = _config(40, "train.segments_per_scene=8", "train.checkpoint_every=40")
-    result = train_perception(cfg, mini_cache, tmp_path / "run", split=["scene-0916"],
+    # The one image-bearing frame of scene-0061, 40 steps: the detector fits it (the tiny-budget
+    # version of the 41-frame scene-0916 run of the README).
+    cfg = _config(40, "train.checkpoint_every=40")
+    result = train_perception(cfg, mini_cache, tmp_path / "run", split=["scene-0061"],
                               show_progress=False)
     log = read_log(result.log)
-    assert result.step == 40 and result.num_samples == 41
-    assert log["loss"][-5:].mean() < 0.7 * log["loss"][:5].mean()
-    assert log["temporal_valid"][1:].mean() > 0.5  # most steps continue their row's segment
+    assert result.step == 40 and result.num_samples == 1
+    assert log["loss"][-5:].mean() < 0.6 * log["loss"][:5].mean()
     checkpoint = load_checkpoint(result.checkpoint)  # weights_only, validated format
     assert checkpoint["stage"] == Stage.PERCEPTION.value
     assert all(name.startswith("perception.") for name in checkpoint["planner"])

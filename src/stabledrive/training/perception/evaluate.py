@@ -6,12 +6,13 @@ start, as at training time), through the deterministic test-time image pipeline;
 ``max_boxes`` most confident instances of the last decoder layer of each sample and writes them
 in the official results format (`evaluation.detection.detections_to_results`).
 `evaluate_checkpoint` does that for a perception checkpoint and scores the results with the
-devkit's ``DetectionEval`` (`evaluation.detection.evaluate_detection_run`).
+devkit's ``DetectionEval`` on exactly those samples (`evaluation.detection.evaluate_results`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -22,8 +23,10 @@ from stabledrive.checkpoint import load_checkpoint
 from stabledrive.config import CameraInputConfig, StableDriveConfig
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.camera_dataset import CameraDataset, collate_camera_items
+from stabledrive.data.nuscenes import load_nuscenes
 from stabledrive.evaluation.detection import (DetectionReport, detections_to_results,
-                                              evaluate_detection_run, results_file)
+                                              evaluate_results, results_file,
+                                              write_detection_report)
 from stabledrive.models.perception.detector import CameraDetector
 from stabledrive.models.perception.instance_bank import decode_boxes
 from stabledrive.training.perception.loop import camera_indices, detector_from_checkpoint
@@ -79,4 +82,11 @@ def evaluate_checkpoint(checkpoint_path: str | Path, cache: PlanningCache | str 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = results_file(results, out / "detection_results.json")
-    return evaluate_detection_run(cache, path, split, out, name=f"perception {split}")
+    tokens = [str(t) for t in cache.arrays["sample_token"][indices]]
+    nusc = load_nuscenes(cache.manifest["dataroot"], cache.manifest["version"])
+    with tempfile.TemporaryDirectory() as work:
+        report = evaluate_results(nusc, path, tokens, work)
+    write_detection_report(out, report, f"perception {split}",
+                           {"results": str(path), "split": split,
+                            "checkpoint": str(checkpoint_path)})
+    return report
