@@ -120,7 +120,8 @@ def bench_model(kind: BackboneKind, width: int, height: int, dtype: torch.dtype,
     generator = torch.Generator().manual_seed(0)
     anchors = kmeans_anchors(random_boxes(4000, generator), cfg.detector.num_anchors, seed=0)
     torch.manual_seed(0)
-    model = CameraDetector(cfg, anchors).to(device).eval()
+    # no parameter needs a gradient here (and FlopCounterMode's module hooks expect none)
+    model = CameraDetector(cfg, anchors).to(device).eval().requires_grad_(False)
     first = synthetic_batch(1, width, height, 0, device)
     batch = synthetic_batch(1, width, height, 500_000, device)
     backbone = model.backbone

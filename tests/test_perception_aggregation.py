@@ -103,7 +103,7 @@ def test_projection_of_a_hand_placed_point() -> None:
     # in view | behind | right of the image | behind, but its clamped-depth pixel is in the
     # image (only the depth test rejects it)
     points = torch.tensor([[0.5, -0.2, 2.0], [0.0, 0.0, -1.0], [5.0, 0.0, 1.0],
-                           [0.01, 0.01, -1.0]], dtype=torch.float64)
+                           [1.32, 0.88, -1.0]], dtype=torch.float64)
     pixels, visible = project_points(points[None, None], lidar2img[None, None], (H, W))
     torch.testing.assert_close(pixels[0, 0, 0, 0], torch.tensor([14.5, 7.0],
                                                                 dtype=torch.float64))
