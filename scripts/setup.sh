@@ -16,5 +16,5 @@ elif ! .venv/bin/python -c "import torchvision" 2>/dev/null; then
   TORCH_VERSION="$(.venv/bin/python -c 'import torch; print(torch.__version__.split("+")[0])')"
   .venv/bin/pip install --quiet torchvision "torch==${TORCH_VERSION}"
 fi
-.venv/bin/pip install --quiet -e ".[test]"
+.venv/bin/pip install --quiet -e ".[test,camera]"
 .venv/bin/python -c "import stabledrive, torch, torchvision; print('stabledrive ready, torch', torch.__version__, 'torchvision', torchvision.__version__)"

@@ -39,6 +39,13 @@ class PlanPrior(str, enum.Enum):
     VELOCITY = "velocity"  # the ego's last keyframe displacement (an input), repeated
 
 
+class Perception(str, enum.Enum):
+    """Where the planner's scene tokens come from."""
+
+    ORACLE = "oracle"  # the current GT boxes, their past and the map polylines (the default)
+    CAMERA = "camera"  # the camera front end: detections, online map, ego instance (SPEC §9)
+
+
 class NormStyle(str, enum.Enum):
     """Where LayerNorm sits in the scene-interaction blocks."""
 
@@ -125,6 +132,8 @@ class ModelConfig:
             rescoring (4.08 x 1.73 m inflated by 1.1).
         rescoring_confidence: agents whose *detection* confidence is at or above this are
             obstacles of collision-aware rescoring (oracle perception: every valid agent).
+        perception: ``oracle`` (scene tokens from the GT boxes and map, the default) or
+            ``camera`` (from the camera front end's detections, map and ego instance).
     """
 
     d_model: int = 256
@@ -151,6 +160,7 @@ class ModelConfig:
     ego_width_m: float = 1.73
     ego_inflation: float = 1.1
     rescoring_confidence: float = 0.5
+    perception: Perception = Perception.ORACLE
 
     def __post_init__(self) -> None:
         _check_positive(self, "d_model", "num_heads", "num_blocks", "num_commands", "num_modes",
@@ -346,6 +356,261 @@ class ReproduceConfig:
                              f"(got {self.bootstrap_resamples})")
 
 
+class BackboneKind(str, enum.Enum):
+    """Which torchvision ResNet the camera backbone is."""
+
+    RESNET18 = "resnet18"
+    RESNET34 = "resnet34"
+    RESNET50 = "resnet50"
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """The sparse temporal 3D detector (SPEC §9; Sparse4D/SparseDrive sizes by default).
+
+    Attributes:
+        num_anchors: N instances per cycle (the instance bank's k-means anchors).
+        num_temporal_instances: k of them carried into the next cycle (0 = single frame).
+        num_layers: decoder layers; the first is single-frame, the temporal instances join after
+            it.
+        num_heads: self-attention heads.
+        num_groups: channel groups of the deformable aggregation weights.
+        num_learned_points: keypoints predicted per anchor, besides the 7 fixed ones.
+        ffn_ratio: FFN hidden width / D.
+        dropout: attention/FFN dropout (0 keeps small CPU runs deterministic and comparable).
+        confidence_decay: a carried instance's confidence is max(decay * previous, current).
+        min_depth_m: keypoints at or below this camera depth are invisible [m].
+    """
+
+    num_anchors: int = 900
+    num_temporal_instances: int = 600
+    num_layers: int = 6
+    num_heads: int = 8
+    num_groups: int = 8
+    num_learned_points: int = 6
+    ffn_ratio: int = 4
+    dropout: float = 0.1
+    confidence_decay: float = 0.6
+    min_depth_m: float = 0.1
+
+    def __post_init__(self) -> None:
+        _check_positive(self, "num_anchors", "num_layers", "num_heads", "num_groups",
+                        "ffn_ratio")
+        if not 0 <= self.num_temporal_instances < self.num_anchors:
+            raise ValueError(f"DetectorConfig.num_temporal_instances "
+                             f"({self.num_temporal_instances}) must be in [0, "
+                             f"DetectorConfig.num_anchors ({self.num_anchors}))")
+        if self.num_learned_points < 0:
+            raise ValueError(f"DetectorConfig.num_learned_points must be >= 0 "
+                             f"(got {self.num_learned_points})")
+
+
+@dataclass(frozen=True)
+class DetectionLossConfig:
+    """Matching costs and loss weights of the detector (SparseDrive's values by default).
+
+    Attributes:
+        match_class_weight, match_box_weight: Hungarian cost = class * focal cost + box * L1.
+        match_box_terms: per-parameter weights of the L1 matching cost, in the box layout
+            (x, y, z, log w, log l, log h, sin, cos, vx, vy).
+        class_weight: weight of the focal classification loss.
+        focal_alpha, focal_gamma: the focal loss (and focal matching cost).
+        box_weight: weight of the L1 box loss on the decoded parameters.
+        box_terms: per-parameter weights of the L1 box loss (box layout).
+        quality_weight: weight of the centerness and yawness losses.
+    """
+
+    match_class_weight: float = 2.0
+    match_box_weight: float = 0.25
+    match_box_terms: tuple[float, ...] = (2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0)
+    class_weight: float = 2.0
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    box_weight: float = 0.25
+    box_terms: tuple[float, ...] = (2.0, 2.0, 2.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    quality_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("match_box_terms", "box_terms"):
+            if len(getattr(self, name)) != 10:
+                raise ValueError(f"DetectionLossConfig.{name} needs 10 weights (x, y, z, log w, "
+                                 f"log l, log h, sin, cos, vx, vy), got {len(getattr(self, name))}")
+
+
+@dataclass(frozen=True)
+class CameraInputConfig:
+    """The camera image pipeline (SPEC §9; SparseDrive's ``data_aug_conf`` and photometric
+    distortion).
+
+    Attributes:
+        image_width, image_height: network input size [px] (704 x 256: 1600 x 900 resized by
+            0.44 and the top 140 rows cropped).
+        resize_range: training-time resize factor relative to the test-time one, drawn
+            uniformly ((0.40 / 0.44, 0.47 / 0.44) = SparseDrive's absolute 0.40-0.47 at 704 px).
+        rotation_range_deg: training-time image rotation, drawn uniformly [deg].
+        flip: training-time left-right image flip with probability 1/2.
+        photometric: training-time photometric distortion (each step with probability 1/2).
+        brightness_delta: brightness shift range +- this on the 0-255 scale.
+        contrast_range, saturation_range: multiplicative ranges.
+        hue_delta_deg: hue shift range +- this [deg].
+    """
+
+    image_width: int = 704
+    image_height: int = 256
+    resize_range: tuple[float, float] = (0.40 / 0.44, 0.47 / 0.44)
+    rotation_range_deg: tuple[float, float] = (-5.4, 5.4)
+    flip: bool = True
+    photometric: bool = True
+    brightness_delta: float = 32.0
+    contrast_range: tuple[float, float] = (0.5, 1.5)
+    saturation_range: tuple[float, float] = (0.5, 1.5)
+    hue_delta_deg: float = 18.0
+
+    def __post_init__(self) -> None:
+        _check_positive(self, "image_width", "image_height")
+        for name in ("resize_range", "rotation_range_deg", "contrast_range", "saturation_range"):
+            low, high = getattr(self, name)
+            if not low <= high:
+                raise ValueError(f"CameraInputConfig.{name} must be (low, high) with low <= high "
+                                 f"(got {getattr(self, name)})")
+        if not self.resize_range[0] > 0 or not self.contrast_range[0] >= 0 \
+                or not self.saturation_range[0] >= 0:
+            raise ValueError("CameraInputConfig.resize_range must be > 0 and contrast_range / "
+                             "saturation_range >= 0")
+        if not 0 <= self.hue_delta_deg <= 180 or not self.brightness_delta >= 0:
+            raise ValueError(f"CameraInputConfig.hue_delta_deg must be in [0, 180] and "
+                             f"brightness_delta >= 0 (got {self.hue_delta_deg}, "
+                             f"{self.brightness_delta})")
+
+
+@dataclass(frozen=True)
+class MapHeadConfig:
+    """The online map head (SPEC §9; SparseDrive's sizes by default, its 30 x 60 m BEV region).
+
+    Attributes:
+        classes: map element classes, names of ``MapSource`` kinds
+            (``stabledrive.data.maps.POLYLINE_KINDS``); the label of a class is its position.
+            The default is the bundled lane kinds; with a map-expansion source use e.g.
+            ``lane_divider,road_boundary,ped_crossing``.
+        directed_classes: classes whose point order means something (a lane centreline runs in
+            the traffic direction); every other class matches a polyline and its reverse alike.
+        num_instances: M polyline queries per cycle.
+        num_temporal_instances: K of them carried into the next cycle (0 = single frame).
+        num_points: N points per polyline.
+        num_layers: decoder layers (the carried instances join after the first).
+        num_heads: self-attention heads. num_groups: aggregation weight groups.
+        ffn_ratio: FFN hidden width / D. dropout: attention/FFN dropout.
+        keypoint_heights_m: each point is sampled at these heights above the ground [m].
+        num_learned_offsets: learned BEV offsets per point and height (keypoints per query =
+            N * heights * offsets).
+        ground_height_m: the ground's z in the lidar frame [m] (the lidar is ~1.84 m up).
+        roi_m: (x, y) extent of the BEV region, centred on the lidar origin [m].
+        confidence_decay: a carried instance's confidence is max(decay * previous, current).
+        min_depth_m: keypoints at or below this camera depth are invisible [m].
+    """
+
+    classes: tuple[str, ...] = ("lane", "lane_connector", "lane_divider", "road_divider",
+                                "road_boundary")
+    directed_classes: tuple[str, ...] = ("lane", "lane_connector")
+    num_instances: int = 100
+    num_temporal_instances: int = 33
+    num_points: int = 20
+    num_layers: int = 6
+    num_heads: int = 8
+    num_groups: int = 8
+    ffn_ratio: int = 4
+    dropout: float = 0.1
+    keypoint_heights_m: tuple[float, ...] = (0.0, 0.5, -0.5, 1.0, -1.0)
+    num_learned_offsets: int = 3
+    ground_height_m: float = -1.84
+    roi_m: tuple[float, float] = (30.0, 60.0)
+    confidence_decay: float = 0.6
+    min_depth_m: float = 0.1
+
+    def __post_init__(self) -> None:
+        _check_positive(self, "num_instances", "num_layers", "num_heads", "num_groups",
+                        "ffn_ratio", "num_learned_offsets")
+        if not self.classes or len(set(self.classes)) != len(self.classes):
+            raise ValueError(f"MapHeadConfig.classes must be distinct and non-empty "
+                             f"(got {self.classes})")
+        unknown = sorted(set(self.directed_classes) - set(self.classes))
+        if unknown:
+            raise ValueError(f"MapHeadConfig.directed_classes {unknown} are not in "
+                             f"MapHeadConfig.classes {self.classes}")
+        if not 0 <= self.num_temporal_instances < self.num_instances:
+            raise ValueError(f"MapHeadConfig.num_temporal_instances "
+                             f"({self.num_temporal_instances}) must be in [0, "
+                             f"MapHeadConfig.num_instances ({self.num_instances}))")
+        if self.num_points < 2 or not self.keypoint_heights_m:
+            raise ValueError("MapHeadConfig.num_points must be >= 2 and keypoint_heights_m "
+                             "non-empty")
+        if len(self.roi_m) != 2 or min(self.roi_m) <= 0:
+            raise ValueError(f"MapHeadConfig.roi_m must be two positive extents (got "
+                             f"{self.roi_m})")
+
+    @property
+    def num_keypoints(self) -> int:
+        """Keypoints per query: N points x heights x learned offsets."""
+        return self.num_points * len(self.keypoint_heights_m) * self.num_learned_offsets
+
+
+@dataclass(frozen=True)
+class MapLossConfig:
+    """Matching costs and loss weights of the map head (SparseDrive's values by default).
+
+    Attributes:
+        match_class_weight, match_points_weight: Hungarian cost = class * focal cost + points *
+            mean per-point L1 of ROI-normalised coordinates (minimised over equivalent orders).
+        class_weight: weight of the focal classification loss.
+        points_weight: weight of the L1 points loss (same normalisation).
+        focal_alpha, focal_gamma: the focal loss (and focal matching cost).
+    """
+
+    match_class_weight: float = 1.0
+    match_points_weight: float = 10.0
+    class_weight: float = 1.0
+    points_weight: float = 10.0
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """The camera front end (SPEC §9): backbone, neck, detector and their training.
+
+    Attributes:
+        backbone: the torchvision ResNet (``--set perception.backbone=resnet50``).
+        backbone_weights: ``none``, ``imagenet`` (torchvision's weights enum) or the path of a
+            local ResNet state dict.
+        backbone_lr_mult: the ResNet's learning rate / ``optim.lr`` (the paper: 0.1).
+        d_model: D, the FPN and instance width.
+        detector: the sparse detector.
+        loss: its matching and losses.
+        images: the camera image pipeline (sizes, train-time augmentation).
+        map: the online map head. map_loss: its matching and losses.
+    """
+
+    backbone: BackboneKind = BackboneKind.RESNET50
+    backbone_weights: str = "imagenet"
+    backbone_lr_mult: float = 0.1
+    d_model: int = 256
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    loss: DetectionLossConfig = field(default_factory=DetectionLossConfig)
+    images: CameraInputConfig = field(default_factory=CameraInputConfig)
+    map: MapHeadConfig = field(default_factory=MapHeadConfig)
+    map_loss: MapLossConfig = field(default_factory=MapLossConfig)
+
+    def __post_init__(self) -> None:
+        _check_positive(self, "d_model")
+        if not self.backbone_lr_mult >= 0:
+            raise ValueError(f"PerceptionConfig.backbone_lr_mult must be >= 0 "
+                             f"(got {self.backbone_lr_mult})")
+        if self.d_model % self.detector.num_heads or self.d_model % self.detector.num_groups:
+            raise ValueError(f"PerceptionConfig.d_model ({self.d_model}) must be divisible by "
+                             f"perception.detector.num_heads ({self.detector.num_heads}) and "
+                             f"perception.detector.num_groups ({self.detector.num_groups})")
+
+
 @dataclass(frozen=True)
 class StableDriveConfig:
     """The root config: one per run, saved with every checkpoint and report."""
@@ -359,6 +624,7 @@ class StableDriveConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
     lt: LTConfig = field(default_factory=LTConfig)
     reproduce: ReproduceConfig = field(default_factory=ReproduceConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
 
     def __post_init__(self) -> None:
         if self.model.horizon_steps != self.data.horizon_steps:
@@ -427,7 +693,37 @@ MINI_CPU = StableDriveConfig(
                               cv_base_steps=600, cv_smm_init_steps=100, cv_branch_steps=300),
 )
 
-PRESETS: dict[str, StableDriveConfig] = {"mini-cpu": MINI_CPU, "nuscenes-full": NUSCENES_FULL}
+#: The camera front end on a CPU with the bundled real images (scene-0916, scene-0061 k0):
+#: ResNet-18 at 352 x 128 from random weights (nothing can be downloaded there), a small
+#: detector, no augmentation. The backbone trains at the full learning rate: the paper's x 0.1
+#: protects pretrained ImageNet features, which a random initialisation does not have.
+CAMERA_SMOKE = dataclasses.replace(
+    MINI_CPU,
+    perception=PerceptionConfig(
+        backbone=BackboneKind.RESNET18, backbone_weights="none", backbone_lr_mult=1.0,
+        d_model=64,
+        detector=DetectorConfig(num_anchors=200, num_temporal_instances=60, num_layers=2,
+                                num_heads=4, num_groups=4, num_learned_points=2, ffn_ratio=2,
+                                dropout=0.0),
+        images=CameraInputConfig(image_width=352, image_height=128, resize_range=(1.0, 1.0),
+                                 rotation_range_deg=(0.0, 0.0), flip=False, photometric=False)),
+    optim=OptimConfig(lr=1e-3, warmup_steps=20, grad_clip_norm=10.0),
+    train=TrainConfig(steps=250, batch_size=1, segments_per_scene=2, log_every=10,
+                      checkpoint_every=50, num_threads=1),
+)
+
+#: The paper's camera system (SPEC §9): ResNet-50 (ImageNet), 704 x 256, the full detector,
+#: batch 24 over 4 GPUs (6 per rank), AdamW 1.5e-4, wd 1e-3, 500 warm-up steps, cosine, clip 25.
+NUSCENES_FULL_CAMERA = dataclasses.replace(
+    NUSCENES_FULL,
+    optim=OptimConfig(lr=1.5e-4, weight_decay=1e-3, warmup_steps=500, grad_clip_norm=25.0),
+    train=TrainConfig(steps=11_720, batch_size=6, segments_per_scene=4, checkpoint_every=1000),
+)
+
+PRESETS: dict[str, StableDriveConfig] = {
+    "mini-cpu": MINI_CPU, "nuscenes-full": NUSCENES_FULL, "camera-smoke": CAMERA_SMOKE,
+    "nuscenes-full-camera": NUSCENES_FULL_CAMERA,
+}
 
 
 def get_preset(name: str) -> StableDriveConfig:

@@ -44,8 +44,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     info = sub.add_parser("info", help="describe a planning cache",
                           description="Samples per split and scene, samples with a complete "
-                                      "12-step future, command counts, agents per sample and "
-                                      "history availability.")
+                                      "12-step future, command counts, agents per sample, "
+                                      "history availability and samples with all six camera "
+                                      "images.")
     info.add_argument("--cache", type=Path, required=True)
     info.add_argument("--json", action="store_true", help="print JSON instead of tables")
     info.set_defaults(func=run_info)
@@ -75,11 +76,12 @@ def run_build(args: argparse.Namespace) -> int:
 
 
 def cache_summary(cache: PlanningCache) -> dict[str, Any]:
-    """Per split and scene: samples, complete futures, commands, agents, history."""
+    """Per split and scene: samples, complete futures, commands, agents, history, cameras."""
     a = cache.arrays
     complete = a["ego_future_mask"].all(axis=1)
     agents = a["agent_counts"]
     history = a["ego_history_mask"].sum(axis=1)
+    all_cameras = a["camera_present"].all(axis=1)
 
     def describe(idx: np.ndarray) -> dict[str, Any]:
         command_counts = np.bincount(a["command"][idx[complete[idx]]].astype(np.int64),
@@ -93,6 +95,7 @@ def cache_summary(cache: PlanningCache) -> dict[str, Any]:
             "full_history": int((history[idx] == a["ego_history_mask"].shape[1]).sum()),
             "no_history": int((history[idx] == 0).sum()),
             "polylines_per_sample_mean": float(a["map_counts"][idx].mean()) if len(idx) else 0.0,
+            "all_six_cameras": int(all_cameras[idx].sum()),
         }
 
     splits = {"all": describe(np.arange(cache.num_samples))}
@@ -112,7 +115,7 @@ def run_info(args: argparse.Namespace) -> int:
         return 0
     print(f"cache {summary['cache']} (key {summary['cache_key']}, {summary['version']})")
     header = ("name", "samples", "6s-future", "right", "left", "straight", "agents/sample",
-              "full-history", "no-history")
+              "full-history", "no-history", "6-cameras")
     for title, rows in (("splits", summary["splits"]), ("scenes", summary["scenes"])):
         print(f"\n{title}:")
         print(" | ".join(header))
@@ -121,7 +124,7 @@ def run_info(args: argparse.Namespace) -> int:
             print(" | ".join(str(v) for v in (
                 name, row["samples"], row["complete_future"], c["right"], c["left"],
                 c["straight"], f"{row['agents_per_sample_mean']:.1f}", row["full_history"],
-                row["no_history"])))
+                row["no_history"], row["all_six_cameras"])))
     print(f"\nscenes with a map: {len(summary['scenes_with_map'])}/{len(summary['scenes'])}")
     sources: dict[str, list[str]] = {}
     for scene, source in summary["map_sources"].items():
@@ -130,6 +133,9 @@ def run_info(args: argparse.Namespace) -> int:
         print(f"  {source}: {len(scenes)} scene(s)"
               + (f" ({', '.join(scenes)}): no map polylines, pdm-lite map terms unavailable"
                  if source == "NO MAP" else ""))
+
+    cameras = summary["splits"]["all"]["all_six_cameras"]
+    print(f"samples with all six camera images: {cameras}/{summary['splits']['all']['samples']}")
     return 0
 
 

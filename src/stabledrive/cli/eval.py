@@ -37,6 +37,12 @@ Plans come from exactly one of:
 
 Writes DIR/metrics.json, metrics.md, per_sample.csv and curves.png.
 `stabledrive eval compare --help`: one table and one plot of several runs.
+
+Camera detection (with or without plans): --detections R.json scores a nuScenes detection
+results file (official format, global frame) with the devkit's DetectionEval
+(detection_cvpr_2019) on the split's samples that have all six camera images, and writes
+DIR/detection.json and detection.md next to the planning metrics; --detection-figure [TOKEN]
+adds the BEV + six-camera figure of one of those samples (default: the first).
 """
 
 COMPARE_DESCRIPTION = """\
@@ -79,6 +85,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "(docs/navsim.md); official NAVSIM numbers come only from NAVSIM")
     parser.add_argument("--track", action="store_true",
                         help="pdms-lite: follow the plan with a kinematic bicycle model first")
+    parser.add_argument("--detections", type=Path, default=None,
+                        help="nuScenes detection results JSON to score (mAP / NDS) on the "
+                             "split's samples with all six camera images")
+    parser.add_argument("--detection-figure", nargs="?", const="first", default=None,
+                        metavar="TOKEN", help="with --detections: BEV + camera figure of this "
+                                              "sample (default: the first with images)")
     parser.add_argument("--name", default=None, help="run name in reports")
     parser.add_argument("--out", type=Path, default=None, help="output directory (required)")
     parser.add_argument("--no-progress", action="store_true",
@@ -140,6 +152,10 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.out is None:
         raise ValueError("--out is required")
     sources = [s for s in (args.predictions, args.planner, args.checkpoint) if s]
+    if args.detection_figure and not args.detections:
+        raise ValueError("--detection-figure needs --detections")
+    if args.detections and not sources:
+        return _detection(args, PlanningCache.open(args.cache))
     if len(sources) != 1:
         raise ValueError("give exactly one of --predictions, --planner, --checkpoint")
     if args.format != "npz" and not args.predictions:
@@ -199,6 +215,18 @@ def run_eval(args: argparse.Namespace) -> int:
           f"{paper['l2_m']['avg']:.3f} m | Col avg {100 * paper['collision_rate']['avg']:.3f} % "
           f"| TPC avg {paper['tpc_momad_m']['avg']:.3f} m (aligned "
           f"{paper['tpc_aligned_m']['avg']:.3f} m) -> {args.out}")
+    return _detection(args, cache) if args.detections else 0
+
+
+def _detection(args: argparse.Namespace, cache: PlanningCache) -> int:
+    """Devkit mAP / NDS of a detection results file, beside the planning metrics."""
+    from stabledrive.evaluation.detection import evaluate_detection_run
+
+    name = args.name or args.detections.stem
+    report = evaluate_detection_run(cache, args.detections, args.split, args.out, name,
+                                    args.detection_figure)
+    print(f"eval {name}: detection on {len(report.sample_tokens)} samples with images | "
+          f"mAP {report.mean_ap:.4f} | NDS {report.nds:.4f} -> {args.out}/detection.json")
     return 0
 
 
