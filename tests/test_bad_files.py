@@ -99,7 +99,6 @@ def test_compared_metrics(mini_cache_dir, tmp_path, capsys, how) -> None:
     (["--cache", "{missing}", "--planner", "gt"], "not a planning cache"),
     (["--cache", "{cache}", "--predictions", "{missing}"], "predictions file not found"),
     (["--cache", "{cache}", "--planner", "gt", "--subset", "{missing}"], "no such LT manifest"),
-    (["compare"], "usage: stabledrive eval compare DIR1"),
 ])
 def test_eval_argument_errors(mini_cache_dir, tmp_path, capsys, argv, expected) -> None:
     values = {"cache": str(mini_cache_dir), "missing": str(tmp_path / "missing")}
@@ -107,6 +106,15 @@ def test_eval_argument_errors(mini_cache_dir, tmp_path, capsys, argv, expected) 
     _one_line_error(["eval", *argv, "--out", str(tmp_path / "out")], capsys,
                     "stabledrive eval: error:", expected)
     assert not (tmp_path / "out").exists()
+
+
+def test_eval_compare_without_runs_is_a_usage_error(tmp_path, capsys) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main(["eval", "compare", "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "stabledrive eval compare: error: the following arguments are required: RUN_DIR" in err
+    assert "Traceback" not in err and not (tmp_path / "out").exists()
 
 
 def test_eval_two_sources_are_refused_by_the_parser(mini_cache_dir, tmp_path, capsys) -> None:
