@@ -140,6 +140,6 @@ def test_gt_as_prediction_has_map_ap_one_on_real_data(scene_0916) -> None:
 
 
 def test_unknown_class_is_a_clear_error(scene_0916, mini_cache) -> None:
-    with pytest.raises(ValueError, match=r"\['ped_crossing'\] are not map-source kinds"):
+    with pytest.raises(ValueError, match=r"\['stop_line'\] are not map-source kinds"):
         sample_map_targets(scene_polylines(LanesJsonMapSource("/nonexistent"), "x"),
-                           mini_cache.arrays["lidar2global"][0], ("ped_crossing",), ROI, 20)
+                           mini_cache.arrays["lidar2global"][0], ("stop_line",), ROI, 20)
