@@ -75,15 +75,22 @@ def main() -> None:
     old_map_s, old_maps = _best(maps(reference), args.repeats)
     new_map_s, new_maps = _best(maps(fast), args.repeats)
 
-    def per_sample(module, lanes):  # noqa: ANN001, ANN202
-        a = cache.arrays
-        agent_steps = cfg.num_steps + int(round(max(cfg.ttc_projections_s) / cfg.step_s))
-        return lambda: [module._sample_terms(cache, int(i), plans[k].astype(np.float64),
-                                             lanes[str(a["scene_name"][i])], agent_steps, cfg)
-                        for k, i in enumerate(indices)]
+    a = cache.arrays
+    agent_steps = cfg.num_steps + int(round(max(cfg.ttc_projections_s) / cfg.step_s))
+    scene_of = a["scene_name"][indices].astype(str)
 
-    old_sample_s, _ = _best(per_sample(reference, old_maps), args.repeats)
-    new_sample_s, _ = _best(per_sample(fast, new_maps), args.repeats)
+    def old_samples():  # noqa: ANN202 - the reference scores sample by sample
+        return [reference._sample_terms(cache, int(i), plans[k].astype(np.float64),
+                                        old_maps[scene_of[k]], agent_steps, cfg)
+                for k, i in enumerate(indices)]
+
+    def new_samples():  # noqa: ANN202 - today's scores a scene's samples together
+        return [fast._scene_terms(cache, indices[scene_of == s], plans[scene_of == s]
+                                  .astype(np.float64), new_maps[s], agent_steps, cfg)
+                for s in scenes]
+
+    old_sample_s, _ = _best(old_samples, args.repeats)
+    new_sample_s, _ = _best(new_samples, args.repeats)
     old_total_s, (old, _) = _best(lambda: reference.evaluate_pdm_lite_reference(
         cache, indices, plans, source, cfg), args.repeats)
     new_total_s, (new, _) = _best(lambda: fast.evaluate_pdm_lite(

@@ -115,15 +115,81 @@ class NoMap:
 
 def chunks_of(polylines: Sequence[tuple[int, NDArray[np.float64]]], chunk_length_m: float,
               points_per_chunk: int) -> MapChunks:
-    """Every polyline ``(kind index, (M, 2) points)`` cut by :func:`chunk_polyline`."""
-    points, kinds = [], []
-    for kind, line in polylines:
-        for chunk in chunk_polyline(line, chunk_length_m, points_per_chunk):
-            points.append(chunk)
-            kinds.append(kind)
-    if not points:
+    """Every polyline ``(kind index, (M, 2) points)`` cut by :func:`chunk_polyline`.
+
+    The polylines are cut together on padded arrays (a map has thousands), in groups of
+    similar length so a few long ones do not pad the rest; the arithmetic is
+    :func:`chunk_polyline`'s, numpy's ``linspace`` and ``interp`` written out, so the chunks are
+    the same bit for bit (``tests/test_map_chunks.py`` checks it on the bundled maps).
+    """
+    lines = [(kind, np.asarray(line, np.float64)[:, :2]) for kind, line in polylines
+             if len(line) >= 2]
+    if not lines:
         return MapChunks.empty(points_per_chunk)
-    return MapChunks(np.stack(points), np.asarray(kinds, dtype=np.int64))
+    group = np.floor(np.log2([len(line) for _, line in lines])).astype(np.int64)
+    owners, pieces = [], []
+    for g in np.unique(group):
+        members = np.nonzero(group == g)[0]
+        owner, points = _cut_polylines([lines[m][1] for m in members], chunk_length_m,
+                                       points_per_chunk)
+        owners.append(members[owner])
+        pieces.append(points)
+    owner = np.concatenate(owners)
+    order = np.argsort(owner, kind="stable")  # polyline order, chunks in order within each
+    if not len(order):
+        return MapChunks.empty(points_per_chunk)
+    kinds = np.asarray([kind for kind, _ in lines], np.int64)
+    return MapChunks(np.concatenate(pieces)[order], kinds[owner[order]])
+
+
+def _cut_polylines(lines: list[NDArray[np.float64]], chunk_length_m: float, N: int
+                   ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """:func:`chunk_polyline` of each polyline (M_i >= 2, 2): (polyline of each chunk (K,),
+    chunk points (K, N, 2)), chunks in polyline order."""
+    sizes = np.asarray([len(line) for line in lines])
+    L, M = len(lines), int(sizes.max())
+    # Points padded with their last one (zero-length segments leave the arc length as it is).
+    flat = np.concatenate(lines)
+    start = np.cumsum(sizes) - sizes
+    points = flat[np.minimum(np.arange(M)[None], sizes[:, None] - 1) + start[:, None]]
+    segment = np.linalg.norm(np.diff(points, axis=1), axis=2)
+    arc = np.concatenate([np.zeros((L, 1)), np.cumsum(segment, axis=1)], axis=1)  # (L, M)
+    total = arc[:, -1]
+    count = np.where(total > 0, np.maximum(1, np.ceil(total / chunk_length_m)), 0
+                     ).astype(np.int64)
+    if not count.any():
+        return np.zeros(0, np.int64), np.zeros((0, N, 2))
+    # np.linspace(0, total, count + 1): j * (total / count), the last exactly total.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        edges = np.arange(count.max() + 1)[None] * (total / count)[:, None] + 0.0
+    edges[np.arange(L), count] = total
+    step = (edges[:, 1:] - edges[:, :-1]) / (N - 1)
+    s = np.arange(N)[None, None] * step[..., None] + edges[:, :-1, None]  # (L, C, N)
+    s[..., -1] = edges[:, 1:]
+    line, chunk = np.nonzero(np.arange(count.max())[None] < count[:, None])  # real chunks
+    x = s[line, chunk]  # (K, N) arc lengths to sample
+    # np.interp: j = the last knot <= x (searchsorted right - 1), found by sorting knots and
+    # queries together per polyline (knots first on ties).
+    query_line = np.repeat(line, N)
+    is_query = np.concatenate([np.zeros(L * M, bool), np.ones(x.size, bool)])
+    order = np.lexsort((is_query, np.concatenate([arc.reshape(-1), x.reshape(-1)]),
+                        np.concatenate([np.repeat(np.arange(L), M), query_line])))
+    knots_up_to = np.cumsum(~is_query[order])
+    queries = order[is_query[order]] - L * M
+    j = np.empty(x.size, np.int64)
+    j[queries] = knots_up_to[is_query[order]] - 1 - query_line[queries] * M
+    j = np.minimum(j, sizes[query_line] - 1).reshape(x.shape)
+    rows = line[:, None]
+    at_knot = (j == (sizes[line] - 1)[:, None]) | (arc[rows, j] == x)
+    upper = np.minimum(j + 1, M - 1)
+    dx = arc[rows, upper] - arc[rows, j]
+    out = np.empty(x.shape + (2,))
+    for axis in range(2):
+        dy = points[rows, upper, axis] - points[rows, j, axis]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            value = dy / dx * (x - arc[rows, j]) + points[rows, j, axis]
+        out[..., axis] = np.where(at_knot, points[rows, j, axis], value)
+    return line, out
 
 
 class LanesJsonMapSource:

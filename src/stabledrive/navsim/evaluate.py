@@ -25,12 +25,12 @@ from stabledrive.config import to_dict
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.maps import POLYLINE_KINDS, MapSource
 from stabledrive.data.nuscenes import CATEGORIES
-from stabledrive.navsim.pdm_lite.score import LiteTerms, PDMLiteConfig, score_trajectory
+from stabledrive.navsim.pdm_lite.score import LiteTerms, PDMLiteConfig, score_trajectories
 from stabledrive.navsim.pdm_lite.aggregate import combine_scores
 from stabledrive.navsim.pdm_lite.comfort import extended_comfort
 from stabledrive.navsim.pdm_lite.map import LaneGeometry, LaneMap
-from stabledrive.navsim.pdm_lite.scene import (agents_at_steps, ego_states_from_plan,
-                                                progress_path)
+from stabledrive.navsim.pdm_lite.scene import (LiteAgents, agents_at_steps,
+                                                ego_states_from_plan, progress_path)
 from stabledrive.navsim.tracking import EgoStates
 from stabledrive.progress import progress_bar
 
@@ -136,21 +136,19 @@ def evaluate_pdm_lite(cache: PlanningCache, indices: NDArray[np.int64], plans: N
                          f"future keyframes pdm-lite needs, e.g. "
                          f"{a['sample_token'][idx][short][:3].tolist()}")
     lanes_of: dict[str, LaneGeometry | None] = {}
-    plan_rows: list[LiteTerms] = []
-    expert_rows: list[LiteTerms] = []
-    futures: list[EgoStates] = []
+    scored: dict[int, tuple[LiteTerms, LiteTerms, EgoStates]] = {}
+    scene_of = a["scene_name"][idx].astype(str)
     bar = progress_bar(show_progress, total=len(idx), desc="pdm-lite (samples)", unit="sample")
-    for k, i in enumerate(idx):
-        bar.update(1)
-        scene = str(a["scene_name"][i])
-        if scene not in lanes_of:
-            lanes_of[scene] = lane_geometry(lane_source, scene, cfg)
-        plan_terms, expert_terms, future = _sample_terms(cache, int(i), plans[k],
-                                                         lanes_of[scene], agent_steps, cfg)
-        plan_rows.append(plan_terms)
-        expert_rows.append(expert_terms)
-        futures.append(future)
+    for scene in dict.fromkeys(scene_of.tolist()):  # scenes in order of first appearance
+        ks = np.nonzero(scene_of == scene)[0]
+        lanes_of[scene] = lane_geometry(lane_source, scene, cfg)
+        scored.update(zip(ks.tolist(), _scene_terms(cache, idx[ks], plans[ks], lanes_of[scene],
+                                                    agent_steps, cfg)))
+        bar.update(len(ks))
     bar.close()
+    plan_rows = [scored[k][0] for k in range(len(idx))]
+    expert_rows = [scored[k][1] for k in range(len(idx))]
+    futures = [scored[k][2] for k in range(len(idx))]
     timestamps = a["timestamp_us"][idx]
     v1: dict[str, list[float]] = {name: [] for name in V1_TERMS}
     v2: dict[str, list[float]] = {name: [] for name in V2_TERMS}
@@ -175,32 +173,41 @@ def evaluate_pdm_lite(cache: PlanningCache, indices: NDArray[np.int64], plans: N
     return per, summarize_pdm_lite(per, lanes_of, cfg)
 
 
-def _sample_terms(cache: PlanningCache, i: int, plan: NDArray[np.float64],
-                  lanes: LaneGeometry | None, agent_steps: int, cfg: PDMLiteConfig
-                  ) -> tuple[LiteTerms, LiteTerms, EgoStates]:
-    """The plan's and the logged expert's terms on sample ``i``, and the plan's future states
-    (for extended comfort)."""
+def _scene_terms(cache: PlanningCache, indices: NDArray[np.int64], plans: NDArray[np.float64],
+                 lanes: LaneGeometry | None, agent_steps: int, cfg: PDMLiteConfig
+                 ) -> list[tuple[LiteTerms, LiteTerms, EgoStates]]:
+    """Per sample of one scene (``indices``, plans (N, T, 2)): the plan's and the logged
+    expert's terms and the plan's future states (for extended comfort), scored together."""
     a = cache.arrays
-    future_times, history_times = _keyframe_times(cache, i, cfg)
-    rows = slice(cache.offsets["agent_counts"][i], cache.offsets["agent_counts"][i + 1])
-    keep = a["agent_num_lidar_pts"][rows] >= cfg.min_agent_lidar_points
-    agents = agents_at_steps(
-        a["agent_xy"][rows][keep], a["agent_yaw"][rows][keep], a["agent_size"][rows][keep],
-        a["agent_future_xy"][rows][keep], a["agent_future_mask"][rows][keep],
-        _is_road_user(a["agent_category"][rows][keep]), future_times, cfg.step_s, agent_steps)
-    expert_plan = a["ego_future_xy"][i][a["ego_future_mask"][i]]
-    line = progress_path(expert_plan, cfg.lidar_to_center_m)
+    states: list[EgoStates] = []
+    past: list[int] = []
+    agents: list[LiteAgents] = []
+    lines: list[NDArray[np.float64]] = []
     tracking = cfg.tracking if cfg.track else None
-    out = []
-    for positions in (plan, expert_plan):
-        steps = _steps_to_horizon(future_times[:len(positions)], cfg.horizon_s)
-        states, past = ego_states_from_plan(
-            positions[:steps], future_times[:steps], a["ego_history_xy"][i], history_times,
-            a["ego_history_mask"][i], cfg.horizon_s, cfg.step_s, cfg.rear_axle_to_lidar_m,
-            cfg.min_moving_speed_mps, tracking)
-        out.append((score_trajectory(states, past, agents, lanes, a["lidar2global"][i], line,
-                                     cfg), states.slice_steps(past)))
-    return out[0][0], out[1][0], out[0][1]
+    for i, plan in zip(indices, plans):
+        future_times, history_times = _keyframe_times(cache, int(i), cfg)
+        rows = slice(cache.offsets["agent_counts"][i], cache.offsets["agent_counts"][i + 1])
+        keep = a["agent_num_lidar_pts"][rows] >= cfg.min_agent_lidar_points
+        agents.append(agents_at_steps(
+            a["agent_xy"][rows][keep], a["agent_yaw"][rows][keep], a["agent_size"][rows][keep],
+            a["agent_future_xy"][rows][keep], a["agent_future_mask"][rows][keep],
+            _is_road_user(a["agent_category"][rows][keep]), future_times, cfg.step_s,
+            agent_steps))
+        expert_plan = a["ego_future_xy"][i][a["ego_future_mask"][i]]
+        lines.append(progress_path(expert_plan, cfg.lidar_to_center_m))
+        for positions in (plan, expert_plan):
+            steps = _steps_to_horizon(future_times[:len(positions)], cfg.horizon_s)
+            trajectory, history = ego_states_from_plan(
+                positions[:steps], future_times[:steps], a["ego_history_xy"][i], history_times,
+                a["ego_history_mask"][i], cfg.horizon_s, cfg.step_s, cfg.rear_axle_to_lidar_m,
+                cfg.min_moving_speed_mps, tracking)
+            states.append(trajectory)
+            past.append(history)
+    sample_of = np.repeat(np.arange(len(indices)), 2)  # plan, expert of each sample
+    terms = score_trajectories(states, past, sample_of, agents, lanes,
+                               a["lidar2global"][np.asarray(indices)], lines, cfg)
+    return [(terms[2 * n], terms[2 * n + 1], states[2 * n].slice_steps(past[2 * n]))
+            for n in range(len(indices))]
 
 
 def _keyframe_times(cache: PlanningCache, i: int, cfg: PDMLiteConfig

@@ -80,44 +80,64 @@ class LaneGeometry:
 
         if not lane_map.lane_polygons:
             raise ValueError("LaneGeometry: the lane map has no lane polygons")
-        lanes = [shapely.make_valid(shapely.Polygon(np.asarray(p, np.float64)))
-                 for p in lane_map.lane_polygons if len(p) >= 3]
-        connectors = [shapely.LineString(np.asarray(c, np.float64)).buffer(
-            connector_half_width_m, cap_style="flat")
-            for c in lane_map.connector_centerlines if len(c) >= 2]
-        self.areas = np.asarray(lanes + connectors, dtype=object)
-        self.area_tree = shapely.STRtree(self.areas)
-        lane_union = shapely.union_all(lanes)
+        # Geometries are made by shapely's array functions (one call per layer, not one
+        # Python object construction per record).
+        lanes = shapely.make_valid(shapely.polygons(_rings(
+            [p for p in lane_map.lane_polygons if len(p) >= 3])))
+        connectors = shapely.buffer(_linestrings(lane_map.connector_centerlines),
+                                    connector_half_width_m, cap_style="flat")
+        self.areas = np.concatenate([lanes, connectors])
+        self.area_index = _BoxIndex(shapely.bounds(self.areas))
         road = _even_odd_parts(lane_map.road_boundaries)
-        covered = sum(shapely.intersection(part, lane_union).area for part in road)
-        self.uses_road_area = bool(lane_union.area > 0
-                                   and covered >= min_road_coverage * lane_union.area)
+        self.uses_road_area = _road_covers_lanes(road, lanes, min_road_coverage)
         drivable = [shapely.make_valid(shapely.Polygon(area.exterior, area.holes))
                     for area in lane_map.drivable_areas if len(area.exterior) >= 3]
-        # Point queries against the parts (a point is in a union iff it is in one part), which
-        # spares building the union of hundreds of polygons.
-        self.drivable_parts = np.asarray(list(self.areas) + (road if self.uses_road_area else [])
-                                         + drivable, dtype=object)
-        self.drivable_tree = shapely.STRtree(self.drivable_parts)
-        self.lane_parts = np.asarray(lanes, dtype=object)
-        self.lane_tree = shapely.STRtree(self.lane_parts)
+        # The road area (when used) answers most drivable-area queries in one prepared test;
+        # the points outside it go to the other parts (a point is in a union iff it is in one
+        # part, which spares building the union of hundreds of polygons).
+        self.road_parts = np.asarray(road if self.uses_road_area else [], dtype=object)
+        self.drivable_parts = np.asarray(list(self.areas) + drivable, dtype=object)
+        self.drivable_index = _BoxIndex(shapely.bounds(self.drivable_parts))
+        self.lane_parts = lanes
+        self.lane_index = _BoxIndex(shapely.bounds(self.lane_parts))
         shapely.prepare(self.drivable_parts)  # the lanes and connectors are among them
-        lines = [shapely.LineString(np.asarray(c, np.float64))
-                 for c in (*lane_map.lane_centerlines, *lane_map.connector_centerlines)
-                 if len(c) >= 2]
-        self.centerlines = np.asarray(lines, dtype=object)
-        self.centerline_tree = shapely.STRtree(self.centerlines) if lines else None
+        shapely.prepare(self.road_parts)
+        self.centerlines = _Polylines(
+            [np.asarray(c, np.float64) for c in (*lane_map.lane_centerlines,
+                                                 *lane_map.connector_centerlines)
+             if len(c) >= 2])
         self.direction_search_radius_m = direction_search_radius_m
         self.direction_tie_m = direction_tie_m
 
     def in_drivable(self, xy: Array) -> NDArray[np.bool_]:
         """(...,) bool: points (..., 2) inside the drivable area (boundary counts)."""
-        return _in_any(self.drivable_tree, self.drivable_parts, xy)
+        xy = np.asarray(xy, np.float64)
+        return self._in_drivable(xy.reshape(-1, 2)).reshape(xy.shape[:-1])
+
+    def _in_drivable(self, xy: Array) -> NDArray[np.bool_]:
+        import shapely
+
+        inside = np.zeros(len(xy), dtype=bool)
+        for part in self.road_parts:
+            inside |= shapely.intersects_xy(part, xy[:, 0], xy[:, 1])
+        rest = np.nonzero(~inside)[0]
+        if len(rest):
+            inside[rest] = _in_any(self.drivable_index, self.drivable_parts, xy[rest])
+        return inside
 
     def in_intersection(self, xy: Array) -> NDArray[np.bool_]:
         """(...,) bool: points (..., 2) of the drivable area outside every lane polygon."""
-        return _in_any(self.drivable_tree, self.drivable_parts, xy) \
-            & ~_in_any(self.lane_tree, self.lane_parts, xy)
+        xy = np.asarray(xy, np.float64)
+        flat = xy.reshape(-1, 2)
+        out = self._in_drivable(flat) & ~_in_any(self.lane_index, self.lane_parts, flat)
+        return out.reshape(xy.shape[:-1])
+
+    def footprint_flags(self, corners: Array) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+        """Per footprint (S, 4, 2): (every corner in the drivable area, NAVSIM's "in multiple
+        lanes"; see :meth:`in_multiple_lanes`), each (S,) bool."""
+        flat = np.asarray(corners, np.float64).reshape(-1, 2)
+        drivable = self._in_drivable(flat).reshape(-1, 4).all(axis=-1)
+        return drivable, self._in_multiple_lanes(flat)
 
     def in_multiple_lanes(self, corners: Array) -> NDArray[np.bool_]:
         """NAVSIM's "in multiple lanes" per footprint: corners of more than one lane area, and
@@ -129,12 +149,17 @@ class LaneGeometry:
         Returns:
             (S,) bool.
         """
+        return self._in_multiple_lanes(np.asarray(corners, np.float64).reshape(-1, 2))
+
+    def _in_multiple_lanes(self, xy: Array) -> NDArray[np.bool_]:
+        """:meth:`in_multiple_lanes` of footprints given as their corners (4 S, 2)."""
         import shapely
 
-        corners = np.asarray(corners, np.float64)
-        S = corners.shape[0]
-        points = shapely.points(corners.reshape(-1, 2))
-        point_index, area_index = self.area_tree.query(points, predicate="intersects")
+        S = len(xy) // 4
+        point_index, area_index = self.area_index.candidates(xy)
+        hit = shapely.intersects_xy(self.areas[area_index], xy[point_index, 0],
+                                    xy[point_index, 1])
+        point_index, area_index = point_index[hit], area_index[hit]
         step = point_index // 4
         # Count corners per (step, area) pair.
         pairs, counts = np.unique(np.stack([step, area_index], axis=1), axis=0,
@@ -144,25 +169,6 @@ class LaneGeometry:
         if len(pairs):
             holds_all[pairs[counts == 4, 0]] = True
         return (areas_touched > 1) & ~holds_all
-
-    def _nearest_directions(self, xy: Array) -> tuple[NDArray[np.int64], Array, Array]:
-        """Candidate centerlines near points (P, 2): (point index, tangent heading, distance)."""
-        import shapely
-
-        if self.centerline_tree is None:
-            return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
-        points = shapely.points(np.asarray(xy, np.float64))
-        point_index, line_index = self.centerline_tree.query(
-            points, predicate="dwithin", distance=self.direction_search_radius_m)
-        lines = self.centerlines[line_index]
-        located = points[point_index]
-        distance = shapely.distance(lines, located)
-        along = shapely.line_locate_point(lines, located)
-        # Tangent from two points 0.5 m either side of the projection (clamped to the line).
-        behind = shapely.line_interpolate_point(lines, np.maximum(along - 0.5, 0.0))
-        ahead = shapely.line_interpolate_point(lines, along + 0.5)
-        delta = shapely.get_coordinates(ahead) - shapely.get_coordinates(behind)
-        return point_index, np.arctan2(delta[:, 1], delta[:, 0]), distance
 
     def direction_deviation(self, xy: Array, heading: Array,
                             max_angle_rad: float = np.pi / 2) -> tuple[NDArray[np.bool_], Array]:
@@ -180,7 +186,8 @@ class LaneGeometry:
         """
         xy = np.asarray(xy, np.float64)
         P = xy.shape[0]
-        point_index, tangent, distance = self._nearest_directions(xy)
+        point_index, tangent, distance = self.centerlines.near(
+            xy, self.direction_search_radius_m)
         nearest = np.full(P, np.inf)
         np.minimum.at(nearest, point_index, distance)
         angle = np.abs(np.angle(np.exp(1j * (tangent - np.asarray(heading)[point_index]))))
@@ -193,19 +200,182 @@ class LaneGeometry:
         return agrees, deviation
 
 
-def _in_any(tree, parts: NDArray, xy: Array) -> NDArray[np.bool_]:  # noqa: ANN001 - STRtree
-    """(...,) bool: points (..., 2) in (or on) at least one of the prepared ``parts`` (the
-    geometries of ``tree``, in its order): bounding boxes from the tree, then the exact test."""
+class _BoxIndex:
+    """Which of Q bounding boxes (xmin, ymin, xmax, ymax) contain query points, in numpy.
+
+    A uniform grid of ``cell_m`` cells lists the boxes overlapping each cell; a point's
+    candidates are the boxes of its cell, kept where the point lies in the box (grown by
+    ``margin_m``). It answers what an STRtree bounding-box query of points would, without
+    making a shapely point per query point.
+    """
+
+    def __init__(self, bounds: Array, margin_m: float = 0.0, cell_m: float = 10.0) -> None:
+        bounds = np.asarray(bounds, np.float64).reshape(-1, 4)
+        self.bounds = bounds + np.array([-margin_m, -margin_m, margin_m, margin_m])
+        self.cell_m = cell_m
+        self.origin = self.bounds[:, :2].min(axis=0) if len(bounds) else np.zeros(2)
+        low = np.floor((self.bounds[:, :2] - self.origin) / cell_m).astype(np.int64)
+        high = np.floor((self.bounds[:, 2:] - self.origin) / cell_m).astype(np.int64)
+        self.cells_y = int(high[:, 1].max()) + 1 if len(bounds) else 1
+        self.cells_x = int(high[:, 0].max()) + 1 if len(bounds) else 1
+        span = high - low + 1  # (Q, 2) cells per box along x, y
+        count = span[:, 0] * span[:, 1]
+        box = np.repeat(np.arange(len(bounds)), count)
+        within = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+        cell_x = low[box, 0] + within % span[box, 0]
+        cell_y = low[box, 1] + within // span[box, 0]
+        cell = cell_x * self.cells_y + cell_y
+        order = np.argsort(cell, kind="stable")
+        self.cell_sorted, self.box_of = cell[order], box[order]
+
+    def candidates(self, xy: Array) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """(point index, box index) of every box holding one of the points (P, 2)."""
+        cell_xy = np.floor((xy - self.origin) / self.cell_m).astype(np.int64)
+        on_grid = ((cell_xy >= 0) & (cell_xy < [self.cells_x, self.cells_y])).all(axis=1)
+        cell = np.where(on_grid, cell_xy[:, 0] * self.cells_y + cell_xy[:, 1], -1)
+        first = np.searchsorted(self.cell_sorted, cell, side="left")
+        count = np.searchsorted(self.cell_sorted, cell, side="right") - first
+        point = np.repeat(np.arange(len(xy)), count)
+        position = np.repeat(first - np.cumsum(count) + count, count) + np.arange(count.sum())
+        box = self.box_of[position]
+        b = self.bounds[box]
+        x, y = xy[point, 0], xy[point, 1]
+        keep = (x >= b[:, 0]) & (x <= b[:, 2]) & (y >= b[:, 1]) & (y <= b[:, 3])
+        return point[keep], box[keep]
+
+
+class _Polylines:
+    """Polylines (in travel direction) with the distance to, and the tangent at the nearest
+    point of, each one near a query point, in numpy.
+
+    GEOS's ``line_locate_point`` / ``line_interpolate_point`` would create two point objects
+    per (point, line) pair; here the pairs come from one STRtree query and the projections
+    are computed on the padded vertex arrays: the first segment at the smallest distance
+    (GEOS's rule), the arc length of the projection, and the tangent from the positions
+    0.5 m behind and ahead of it (clamped to the line).
+    """
+
+    def __init__(self, lines: list[Array]) -> None:
+        import shapely
+
+        self.geometries = _linestrings(lines)
+        self.bounds = shapely.bounds(self.geometries)
+        self.indices: dict[float, _BoxIndex] = {}  # by search radius
+        width = max((len(line) for line in lines), default=2)
+        padded = np.zeros((len(lines), width, 2))
+        valid = np.zeros((len(lines), width - 1), dtype=bool)
+        for k, line in enumerate(lines):
+            padded[k, :len(line)] = line
+            padded[k, len(line):] = line[-1]  # zero-length padding segments
+            valid[k, :len(line) - 1] = True
+        self.start = padded[:, :-1]  # (Q, M-1, 2) segment starts
+        self.delta = padded[:, 1:] - padded[:, :-1]
+        self.length_sq = (self.delta ** 2).sum(axis=-1)  # (Q, M-1)
+        self.length = np.sqrt(self.length_sq)
+        self.valid = valid
+        # Arc length at each segment start, accumulated segment by segment as GEOS does.
+        self.measure = np.concatenate([np.zeros((len(lines), 1)),
+                                       np.cumsum(self.length, axis=1)], axis=1)  # (Q, M)
+
+    def near(self, xy: Array, radius_m: float) -> tuple[NDArray[np.int64], Array, Array]:
+        """Lines within ``radius_m`` of points (P, 2): (point index, tangent heading [rad],
+        distance [m]) per pair."""
+        if not len(self.geometries):
+            return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+        if radius_m not in self.indices:
+            self.indices[radius_m] = _BoxIndex(self.bounds, margin_m=radius_m)
+        point_index, line_index = self.indices[radius_m].candidates(xy)
+        distance, along = self._project(xy[point_index], line_index)
+        near = distance <= radius_m
+        point_index, line_index, distance, along = (point_index[near], line_index[near],
+                                                    distance[near], along[near])
+        behind = self._position(line_index, np.maximum(along - 0.5, 0.0))
+        ahead = self._position(line_index, along + 0.5)
+        delta = ahead - behind
+        return point_index, np.arctan2(delta[:, 1], delta[:, 0]), distance
+
+    def _project(self, xy: Array, line: NDArray[np.int64]) -> tuple[Array, Array]:
+        """Distance from points (K, 2) to lines (K,) and the arc length of the projection."""
+        start, delta, length_sq = self.start[line], self.delta[line], self.length_sq[line]
+        offset = xy[:, None] - start  # (K, M-1, 2)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            fraction = np.where(length_sq > 0, (offset * delta).sum(-1) / length_sq, 0.0)
+        fraction = np.clip(fraction, 0.0, 1.0)
+        gap = offset - fraction[..., None] * delta
+        distance_sq = np.where(self.valid[line], (gap ** 2).sum(-1), np.inf)
+        segment = np.argmin(distance_sq, axis=1)  # the first of equal minima
+        rows = np.arange(len(line))
+        along = self.measure[line, segment] + fraction[rows, segment] * self.length[line, segment]
+        return np.sqrt(distance_sq[rows, segment]), along
+
+    def _position(self, line: NDArray[np.int64], along: Array) -> Array:
+        """Points (K, 2) at arc lengths ``along`` (K,) on lines (K,), clamped to the ends."""
+        measure = self.measure[line]  # (K, M)
+        along = np.minimum(along, measure[:, -1])
+        segment = (measure[:, 1:-1] <= along[:, None]).sum(axis=1)  # last start <= along
+        rows = np.arange(len(line))
+        length = self.length[line, segment]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            fraction = np.where(length > 0, (along - measure[rows, segment]) / length, 0.0)
+        fraction = np.clip(fraction, 0.0, 1.0)
+        return self.start[line, segment] + fraction[:, None] * self.delta[line, segment]
+
+
+def _rings(polygons: list[Array]) -> NDArray:
+    """Linear rings (closed where open) of polygon outlines (M_i, 2), one array call."""
     import shapely
 
-    xy = np.asarray(xy, np.float64)
-    points = shapely.points(xy.reshape(-1, 2))
-    inside = np.zeros(len(points), dtype=bool)
-    if len(points):
-        point_index, part_index = tree.query(points)
-        hit = shapely.intersects(parts[part_index], points[point_index])
+    if not polygons:
+        return np.zeros(0, dtype=object)
+    coords = np.concatenate([np.asarray(p, np.float64) for p in polygons])
+    return shapely.linearrings(coords, indices=np.repeat(np.arange(len(polygons)),
+                                                          [len(p) for p in polygons]))
+
+
+def _linestrings(lines: tuple[Array, ...] | list[Array]) -> NDArray:
+    """Line strings of polylines (M_i >= 2, 2), one array call (shorter ones are left out)."""
+    import shapely
+
+    lines = [np.asarray(line, np.float64) for line in lines if len(line) >= 2]
+    if not lines:
+        return np.zeros(0, dtype=object)
+    coords = np.concatenate(lines)
+    return shapely.linestrings(coords, indices=np.repeat(np.arange(len(lines)),
+                                                          [len(line) for line in lines]))
+
+
+def _road_covers_lanes(road: list, lanes: NDArray, min_coverage: float) -> bool:
+    """Whether the road parts cover at least ``min_coverage`` of the union of the lanes.
+
+    Where every lane polygon lies inside one road part the union is covered whole (one
+    prepared test per lane); otherwise the covered area is computed exactly.
+    """
+    import shapely
+
+    if not road or not len(lanes):
+        return False
+    parts = np.asarray(road, dtype=object)
+    shapely.prepare(parts)
+    _, covered_lane = shapely.STRtree(lanes).query(parts, predicate="covers")
+    if len(np.unique(covered_lane)) == len(lanes):
+        return bool(shapely.area(lanes).max() > 0)
+    lane_union = shapely.union_all(lanes)
+    covered = sum(shapely.intersection(part, lane_union).area for part in road)
+    return bool(lane_union.area > 0 and covered >= min_coverage * lane_union.area)
+
+
+def _in_any(index: _BoxIndex, parts: NDArray, xy: Array) -> NDArray[np.bool_]:
+    """(P,) bool: points (P, 2) in (or on) at least one of the prepared ``parts`` (whose
+    bounding boxes ``index`` holds, in their order): bounding boxes first, then the exact
+    test."""
+    import shapely
+
+    inside = np.zeros(len(xy), dtype=bool)
+    if len(xy):
+        point_index, part_index = index.candidates(xy)
+        hit = shapely.intersects_xy(parts[part_index], xy[point_index, 0], xy[point_index, 1])
         inside[point_index[hit]] = True
-    return inside.reshape(xy.shape[:-1])
+    return inside
 
 
 def _even_odd_parts(polylines: tuple[Array, ...]) -> list:
@@ -218,24 +388,31 @@ def _even_odd_parts(polylines: tuple[Array, ...]) -> list:
     """
     import shapely
 
-    lines = [shapely.LineString(np.asarray(p, np.float64)) for p in polylines if len(p) >= 2]
-    if not lines:
+    lines = _linestrings(polylines)
+    if not len(lines):
         return []
     rings = [ring for ring in shapely.get_parts(shapely.line_merge(shapely.multilinestrings(lines)))
              if ring.is_closed and len(ring.coords) >= 4]
     if not rings:
         return []
-    shells = [shapely.make_valid(shapely.Polygon(ring)) for ring in rings]
-    tree = shapely.STRtree(shells)
-    # A vertex of ring i lies within shell j (not on it) iff ring i is nested inside ring j.
-    vertex, container = tree.query(shapely.points([ring.coords[0] for ring in rings]),
-                                   predicate="within")
+    coords, ring_index = shapely.get_coordinates(np.asarray(rings, dtype=object),
+                                                 return_index=True)
+    shells = shapely.make_valid(shapely.polygons(shapely.linearrings(coords,
+                                                                     indices=ring_index)))
+    shapely.prepare(shells)
+    first_vertices = shapely.points([ring.coords[0] for ring in rings])
+    # A vertex of ring i lies inside shell j (not on it) iff ring i is nested inside ring j;
+    # the shells are the (prepared) query side.
+    container, vertex = shapely.STRtree(first_vertices).query(shells,
+                                                              predicate="contains_properly")
+    order = np.lexsort((container, vertex))
+    vertex, container = vertex[order], container[order]
     depth = np.bincount(vertex, minlength=len(rings))
     parts = []
     for i in np.nonzero(depth % 2 == 0)[0]:
         holes = vertex[(container == i) & (depth[vertex] == depth[i] + 1)]
         part = shells[i]
         if len(holes):
-            part = shapely.difference(part, shapely.union_all([shells[h] for h in holes]))
+            part = shapely.difference(part, shapely.union_all(shells[holes]))
         parts.append(part)
     return parts

@@ -126,18 +126,84 @@ def _geometric_path(knots: Array, knot_times: Array, times: Array) -> Array:
     but not the geometry, a stop stays a stop (no spline ringing drives the ego back and
     forth), and headings do not swing while the ego stands.
     """
-    from scipy.interpolate import CubicSpline, PchipInterpolator
-
     chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(knots, axis=0), axis=1))])
-    distance = PchipInterpolator(knot_times, chord, extrapolate=True)(times)
+    distance = _hermite(knot_times, chord[:, None], _pchip_slopes(knot_times, chord[:, None]),
+                        times)[:, 0]
     distinct = np.concatenate([[True], np.diff(chord) > 1e-6])
     if distinct.sum() < 2:
         return np.repeat(knots[:1], len(times), axis=0)
     if distinct.sum() == 2:  # a straight segment
         points, lengths = knots[distinct], chord[distinct]
         return points[0] + (distance / lengths[1])[:, None] * (points[1] - points[0])
-    shape = CubicSpline(chord[distinct], knots[distinct], axis=0, bc_type="natural")
-    return shape(distance)
+    x, y = chord[distinct], knots[distinct]
+    return _hermite(x, y, _natural_spline_slopes(x, y), distance)
+
+
+# The interpolants of the ego path are written out in numpy rather than built as scipy
+# objects (whose construction costs ~1 ms per plan): the formulas are scipy's
+# (``PchipInterpolator``, ``CubicSpline(bc_type="natural")``, ``PPoly`` evaluation, extrapolating
+# with the end pieces), so PCHIP agrees bit for bit and the spline to rounding (scipy solves its
+# tridiagonal system with LAPACK, this with the Thomas algorithm).
+
+def _pchip_slopes(x: Array, y: Array) -> Array:
+    """PCHIP knot derivatives (K, D) of values y (K, D) at increasing x (K,) (scipy's)."""
+    h = np.diff(x)[:, None]
+    m = np.diff(y, axis=0) / h
+    if len(x) == 2:
+        return np.concatenate([m, m])
+    sign = np.sign(m)
+    flat = (sign[1:] != sign[:-1]) | (m[1:] == 0) | (m[:-1] == 0)
+    w1 = 2 * h[1:] + h[:-1]
+    w2 = h[1:] + 2 * h[:-1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        harmonic = (w1 / m[:-1] + w2 / m[1:]) / (w1 + w2)
+        inner = np.where(flat, 0.0, 1.0 / harmonic)
+    return np.concatenate([_pchip_end(h[0], h[1], m[0], m[1])[None], inner,
+                           _pchip_end(h[-1], h[-2], m[-1], m[-2])[None]])
+
+
+def _pchip_end(h0: Array, h1: Array, m0: Array, m1: Array) -> Array:
+    """One-sided three-point end derivative, limited to preserve the shape."""
+    d = ((2 * h0 + h1) * m0 - h0 * m1) / (h0 + h1)
+    opposite = np.sign(d) != np.sign(m0)
+    steep = (np.sign(m0) != np.sign(m1)) & (np.abs(d) > 3.0 * np.abs(m0))
+    return np.where(opposite, 0.0, np.where(steep, 3.0 * m0, d))
+
+
+def _natural_spline_slopes(x: Array, y: Array) -> Array:
+    """Knot derivatives (K, D) of the natural cubic spline through y (K, D) at x (K,)."""
+    n = len(x)
+    dx = np.diff(x)
+    slope = np.diff(y, axis=0) / dx[:, None]
+    lower, diagonal, upper = np.zeros(n), np.empty(n), np.zeros(n)  # row i: (i, i-1/i/i+1)
+    rhs = np.empty_like(y)
+    diagonal[1:-1] = 2 * (dx[:-1] + dx[1:])
+    upper[1:-1] = dx[:-1]
+    lower[1:-1] = dx[1:]
+    rhs[1:-1] = 3 * (dx[1:, None] * slope[:-1] + dx[:-1, None] * slope[1:])
+    diagonal[0], upper[0], rhs[0] = 2 * dx[0], dx[0], 3 * (y[1] - y[0])
+    diagonal[-1], lower[-1], rhs[-1] = 2 * dx[-1], dx[-1], 3 * (y[-1] - y[-2])
+    for i in range(1, n):  # forward elimination (diagonally dominant: no pivoting)
+        factor = lower[i] / diagonal[i - 1]
+        diagonal[i] -= factor * upper[i - 1]
+        rhs[i] -= factor * rhs[i - 1]
+    out = np.empty_like(y)
+    out[-1] = rhs[-1] / diagonal[-1]
+    for i in range(n - 2, -1, -1):
+        out[i] = (rhs[i] - upper[i] * out[i + 1]) / diagonal[i]
+    return out
+
+
+def _hermite(x: Array, y: Array, slopes: Array, at: Array) -> Array:
+    """The piecewise cubic Hermite interpolant (values y (K, D), derivatives ``slopes`` at
+    increasing x (K,)) at ``at`` (Q,), the end pieces extended beyond the knots: (Q, D)."""
+    dx = np.diff(x)[:, None]
+    slope = np.diff(y, axis=0) / dx
+    t = (slopes[:-1] + slopes[1:] - 2 * slope) / dx
+    c0, c1, c2, c3 = t / dx, (slope - slopes[:-1]) / dx - t, slopes[:-1], y[:-1]
+    piece = np.clip(np.searchsorted(x, at, side="right") - 1, 0, len(x) - 2)
+    s = (at - x[piece])[:, None]
+    return c3[piece] + c2[piece] * s + c1[piece] * (s * s) + c0[piece] * (s * s * s)
 
 
 def ego_states_from_plan(plan: Array, plan_times_s: Array, history_xy: Array,

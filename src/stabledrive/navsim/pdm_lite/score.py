@@ -44,6 +44,7 @@ expert fails does not count against the plan); see
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -175,8 +176,8 @@ class LiteTerms:
     history_comfort: float
 
 
-def _relative_angle(origin: Array, heading: float, target: Array) -> Array:
-    """Angle (...,) between the heading and the direction from ``origin`` (2,) to targets."""
+def _relative_angle(origin: Array, heading: Array | float, target: Array) -> Array:
+    """Angle (...,) between the heading and the direction from ``origin`` (..., 2) to targets."""
     delta = np.asarray(target) - origin
     angle = np.arctan2(delta[..., 1], delta[..., 0]) - heading
     return np.abs(np.angle(np.exp(1j * angle)))
@@ -184,48 +185,36 @@ def _relative_angle(origin: Array, heading: float, target: Array) -> Array:
 
 @dataclass(frozen=True)
 class _EgoGeometry:
-    corners: Array  # (S, 4, 2) current lidar frame
-    centers: Array  # (S, 2)
-    non_drivable: NDArray[np.bool_]  # (S,)
+    """The ego boxes of B trajectories at S samples and their map flags.
+
+    Attributes:
+        corners: (B, S, 4, 2) current lidar frame [m].
+        centers: (B, S, 2) box centres, current lidar frame [m].
+        non_drivable, multiple_lanes, in_intersection: (B, S) bool.
+    """
+
+    corners: Array
+    centers: Array
+    non_drivable: NDArray[np.bool_]
     multiple_lanes: NDArray[np.bool_]
     in_intersection: NDArray[np.bool_]
 
 
-def _ego_geometry(states: EgoStates, lanes: LaneGeometry | None,
-                  global_from_current: Array, cfg: PDMLiteConfig) -> _EgoGeometry:
+def _ego_geometry(states: EgoStates, lanes: LaneGeometry | None, global_from_current: Array,
+                  cfg: PDMLiteConfig) -> _EgoGeometry:
+    """Boxes and map flags of (B, S) states; ``global_from_current`` (B, 4, 4)."""
     centers = footprint_centers(states, cfg.rear_axle_to_center_m)
     corners = box_corners(centers, cfg.ego_length_m, cfg.ego_width_m, states.heading)
-    S = states.num_steps
+    B, S = states.heading.shape
     if lanes is None:
-        none = np.zeros(S, dtype=bool)
+        none = np.zeros((B, S), dtype=bool)
         return _EgoGeometry(corners, centers, none, none, none)
-    corners_global = transform_points(global_from_current, corners.reshape(-1, 2))
+    # One map query per flag for every trajectory of the scene (the map is the scene's).
+    corners_global = transform_points(global_from_current, corners.reshape(B, S * 4, 2))
     rear_global = transform_points(global_from_current, states.xy)
-    non_drivable = ~lanes.in_drivable(corners_global).reshape(S, 4).all(axis=-1)
-    return _EgoGeometry(corners, centers, non_drivable,
-                        lanes.in_multiple_lanes(corners_global.reshape(S, 4, 2)),
+    drivable, multiple_lanes = lanes.footprint_flags(corners_global.reshape(B * S, 4, 2))
+    return _EgoGeometry(corners, centers, ~drivable.reshape(B, S), multiple_lanes.reshape(B, S),
                         lanes.in_intersection(rear_global))
-
-
-def _boxes_touch(xy_a: Array, radius_a: Array | float, corners_a: Array, xy_b: Array,
-                 radius_b: Array | float, corners_b: Array) -> NDArray[np.bool_]:
-    """Whether broadcast pairs of boxes overlap or touch (shapely's ``intersects``).
-
-    Args:
-        xy_a, xy_b: (..., 2) box centres [m]; radius_a, radius_b: (...) half diagonals [m];
-        corners_a, corners_b: (..., 4, 2) their corners [m]; leading shapes broadcast.
-
-    Returns:
-        (...) bool. The separating-axis test runs only on pairs whose bounding circles meet.
-    """
-    gap = np.linalg.norm(xy_a - xy_b, axis=-1) - radius_a - radius_b
-    candidate = gap <= 1e-6  # (...,) a margin far above the rounding of the radii
-    out = np.zeros(candidate.shape, dtype=bool)
-    if candidate.any():
-        shape = candidate.shape + (4, 2)
-        out[candidate] = boxes_overlap(np.broadcast_to(corners_a, shape)[candidate],
-                                       np.broadcast_to(corners_b, shape)[candidate])
-    return out
 
 
 def _half_diagonal(cfg: PDMLiteConfig) -> float:
@@ -233,122 +222,215 @@ def _half_diagonal(cfg: PDMLiteConfig) -> float:
 
 
 @dataclass(frozen=True)
-class _AgentBoxes:
-    """The agents' boxes at the scoring samples (A agents, S samples), current lidar frame.
+class _SceneAgents:
+    """The agents of every sample of a batch, concatenated (A agents, S samples), and the
+    (trajectory, agent of its sample) pairs the collision checks run over (Q pairs).
 
     Attributes:
-        corners: (A, S, 4, 2) float64 [m].
-        radius: (A,) float64 half diagonals (bounding-circle radii) [m].
+        agents: the concatenated agents.
+        radius: (A,) half diagonals (bounding-circle radii) [m].
+        pair_trajectory, pair_agent: (Q,) int, trajectory-major, agents in index order.
     """
 
-    corners: Array
+    agents: LiteAgents
     radius: Array
+    pair_trajectory: NDArray[np.int64]
+    pair_agent: NDArray[np.int64]
 
     @staticmethod
-    def of(agents: LiteAgents) -> _AgentBoxes:
-        return _AgentBoxes(agents.corners(), 0.5 * np.hypot(agents.length, agents.width))
+    def of(agents: Sequence[LiteAgents], sample_of: NDArray[np.int64]) -> _SceneAgents:
+        fields = ("xy", "heading", "speed", "valid", "length", "width", "is_agent")
+        joined = LiteAgents(*(np.concatenate([getattr(a, f) for a in agents]) for f in fields))
+        counts = np.asarray([a.num_agents for a in agents], np.int64)
+        offset = np.concatenate([[0], np.cumsum(counts)])
+        per_trajectory = counts[sample_of]
+        pair_trajectory = np.repeat(np.arange(len(sample_of)), per_trajectory)
+        first_pair = np.concatenate([[0], np.cumsum(per_trajectory)])
+        pair_agent = (np.arange(len(pair_trajectory)) - first_pair[pair_trajectory]
+                      + offset[sample_of][pair_trajectory])
+        return _SceneAgents(joined, 0.5 * np.hypot(joined.length, joined.width),
+                            pair_trajectory, pair_agent)
+
+    def corners(self, agent: NDArray[np.int64], step: NDArray[np.int64]) -> Array:
+        """(K, 4, 2) boxes of agents (K,) at samples (K,) (made only where needed)."""
+        a = self.agents
+        return box_corners(a.xy[agent, step], a.length[agent], a.width[agent],
+                           a.heading[agent, step])
 
 
-def _no_at_fault_collision(states: EgoStates, geometry: _EgoGeometry, agents: LiteAgents,
-                           boxes: _AgentBoxes, initially_overlapping: set[int],
-                           cfg: PDMLiteConfig) -> float:
+def _contacts(ego_xy: Array, ego_corners: Callable[[tuple[NDArray[np.int64], ...]], Array],
+              agent_xy: Array, agent_corners: Callable[[tuple[NDArray[np.int64], ...]], Array],
+              agent_radius: Array, cfg: PDMLiteConfig) -> NDArray[np.bool_]:
+    """Whether pairs of ego and agent boxes overlap or touch (shapely's ``intersects``).
+
+    Args:
+        ego_xy, agent_xy: (Q, *X, 2) box centres [m].
+        ego_corners, agent_corners: the (K, 4, 2) corners of the boxes at K index tuples
+            (q, *x) (so only the candidates' corners are made).
+        agent_radius: (Q,) half diagonals [m].
+
+    Returns:
+        (Q, *X) bool. The separating-axis test runs only on pairs whose bounding circles meet.
+    """
+    extra = (1,) * (ego_xy.ndim - 2)
+    gap = np.linalg.norm(ego_xy - agent_xy, axis=-1) - _half_diagonal(cfg) \
+        - agent_radius.reshape((-1,) + extra)
+    candidate = gap <= 1e-6  # a margin far above the rounding of the radii
+    out = np.zeros(candidate.shape, dtype=bool)
+    where = np.nonzero(candidate)
+    if len(where[0]):
+        out[where] = boxes_overlap(ego_corners(where), agent_corners(where))
+    return out
+
+
+def _no_at_fault_collision(xy: Array, heading: Array, speed: Array, corners: Array,
+                           multiple_lanes: NDArray[np.bool_], non_drivable: NDArray[np.bool_],
+                           hits: NDArray[np.bool_], agent_ids: NDArray[np.int64],
+                           scene: _SceneAgents, cfg: PDMLiteConfig) -> float:
+    """NC of one trajectory (rear-axle ``xy`` (S, 2), ``heading``, ``speed`` (S,), box
+    ``corners`` (S, 4, 2), map flags (S,)) from its contacts ``hits`` (R, S) with the agents
+    ``agent_ids`` (R,) of ``scene`` (in index order)."""
     import shapely
 
-    S = states.num_steps
-    hits = _boxes_touch(geometry.centers[None], _half_diagonal(cfg), geometry.corners[None],
-                        agents.xy[:, :S], boxes.radius[:, None], boxes.corners[:, :S]) \
-        & agents.valid[:, :S]  # (A, S)
+    agents = scene.agents
     score = 1.0
-    ignored = set(initially_overlapping)
-    speed = states.speed
-    for t, a in zip(*np.nonzero(hits.T)):  # time-major, as NAVSIM
-        if a in ignored:
+    ignored = set(np.nonzero(hits[:, 0])[0].tolist())  # overlapping the ego already now
+    for t, row in zip(*np.nonzero(hits.T)):  # time-major, as NAVSIM
+        if row in ignored:
             continue
+        a = agent_ids[row]
         if speed[t] <= cfg.stopped_speed_mps:
             at_fault = False  # the ego stood still
         elif agents.speed[a, t] <= cfg.stopped_speed_mps:
             at_fault = True  # the ego ran into a stopped track
-        elif _relative_angle(states.xy[t], states.heading[t], agents.xy[a, t]) \
+        elif _relative_angle(xy[t], heading[t], agents.xy[a, t]) \
                 > np.deg2rad(cfg.behind_angle_deg):
             at_fault = False  # hit from behind
-        elif shapely.intersects(shapely.LineString(geometry.corners[t, [0, 3]]),
-                                shapely.polygons(boxes.corners[a, t])):
+        elif shapely.intersects(shapely.LineString(corners[t, [0, 3]]),
+                                shapely.polygons(scene.corners(np.array([a]),
+                                                               np.array([t]))[0])):
             at_fault = True  # front bumper
         else:  # lateral: the ego's fault only while straddling lanes or off the road
-            at_fault = bool(geometry.multiple_lanes[t] or geometry.non_drivable[t])
+            at_fault = bool(multiple_lanes[t] or non_drivable[t])
         if at_fault:
             score = min(score, 0.0 if agents.is_agent[a] else cfg.static_collision_score)
         else:
-            ignored.add(a)
+            ignored.add(row)
     return score
 
 
-def _first_time_to_collision_failure(states: EgoStates, geometry: _EgoGeometry,
-                                     agents: LiteAgents, boxes: _AgentBoxes,
-                                     initially_overlapping: set[int], last_step: int,
-                                     cfg: PDMLiteConfig) -> int | None:
-    """The first sample <= ``last_step`` at which TTC fails, None if it never does.
+def _collisions(states: EgoStates, geometry: _EgoGeometry, scene: _SceneAgents,
+                cfg: PDMLiteConfig) -> tuple[Array, list[int | None]]:
+    """NC (B,) and the first TTC failure of each of the (B, S) trajectories (see
+    :func:`_first_failure`), every (trajectory, agent) pair checked in one pass."""
+    S = cfg.num_steps
+    agents = scene.agents
+    if agents.xy.shape[1] < S:
+        raise ValueError(f"collisions: agents known for {agents.xy.shape[1]} samples, "
+                         f"NC needs {S}")
+    ego_xy, ego, steps = _ttc_boxes(states, geometry, agents.xy.shape[1], S - 1, cfg)
+    B = len(states.heading)
+    # Pairs whose bounding boxes over the whole horizon (ego: every box centre, pushed ahead
+    # or not; agent: every sample) stay apart by more than both radii never touch.
+    pt, pa = scene.pair_trajectory, scene.pair_agent
+    ego_all = np.concatenate([geometry.centers, ego_xy.reshape(B, -1, 2)], axis=1)
+    with np.errstate(invalid="ignore"):
+        agent_low, agent_high = np.nanmin(agents.xy, axis=1), np.nanmax(agents.xy, axis=1)
+    reach = (_half_diagonal(cfg) + scene.radius[pa] + 1e-3)[:, None]
+    near = ((agent_low[pa] - reach <= ego_all.max(axis=1)[pt])
+            & (ego_all.min(axis=1)[pt] <= agent_high[pa] + reach)).all(axis=1)
+    pt, pa = pt[near], pa[near]
+    hits = _contacts(geometry.centers[pt], lambda w: geometry.corners[pt[w[0]], w[1]],
+                     agents.xy[pa, :S], lambda w: scene.corners(pa[w[0]], w[1]),
+                     scene.radius[pa], cfg) & agents.valid[pa, :S]  # (Q', S)
+    ttc_hits = _contacts(ego_xy[pt], lambda w: ego[pt[w[0]], w[1], w[2]],
+                         agents.xy[pa][:, steps],
+                         lambda w: scene.corners(pa[w[0]], steps[w[1], w[2]]),
+                         scene.radius[pa], cfg) & agents.valid[pa][:, steps]
+    ttc_hits &= (states.speed[:, :S] >= cfg.ttc_stopped_speed_mps)[pt][:, :, None]
+    speed = states.speed
+    bounds = np.searchsorted(pt, np.arange(B + 1))  # the pairs of b: bounds[b]:bounds[b + 1]
+    nc = np.empty(B)
+    failures: list[int | None] = []
+    ahead, behind = np.deg2rad(cfg.ahead_angle_deg), np.deg2rad(cfg.behind_angle_deg)
+    for b in range(B):
+        mine = slice(bounds[b], bounds[b + 1])
+        nc[b] = _no_at_fault_collision(states.xy[b], states.heading[b], speed[b],
+                                       geometry.corners[b], geometry.multiple_lanes[b],
+                                       geometry.non_drivable[b], hits[mine], pa[mine], scene,
+                                       cfg)
+        exposed = geometry.multiple_lanes[b] | geometry.non_drivable[b] \
+            | geometry.in_intersection[b]
+        failures.append(_first_failure(states.xy[b], states.heading[b], exposed, ttc_hits[mine],
+                                       set(np.nonzero(hits[mine, 0])[0].tolist()), agents,
+                                       pa[mine], steps, ahead, behind))
+    return nc, failures
 
-    Samples are visited in time order, projections in order, agents by index (NAVSIM's order),
-    so TTC up to any earlier last sample fails iff this sample is at most that one.
-    """
+
+def _ttc_boxes(states: EgoStates, geometry: _EgoGeometry, available: int, last_step: int,
+               cfg: PDMLiteConfig) -> tuple[Array, Array, NDArray[np.int64]]:
+    """The ego boxes pushed ahead at their speed by each TTC projection at samples
+    0 .. ``last_step``: centres (B, T, P, 2), corners (B, T, P, 4, 2) [m], and the agent
+    sample (T, P) each check uses (agents known for ``available`` samples)."""
     offsets = np.asarray([int(round(p / cfg.step_s)) for p in cfg.ttc_projections_s])
-    available = boxes.corners.shape[1]
     if last_step + offsets.max() >= available:
         raise ValueError(f"time to collision: agents known for {available} samples, TTC needs "
                          f"{last_step + offsets.max() + 1}")
     T = last_step + 1
-    speed = states.speed[:T]
-    push = np.stack([np.cos(states.heading[:T]), np.sin(states.heading[:T])], -1) \
-        * speed[:, None]  # (T, 2) [m/s]
+    speed = states.speed[:, :T]  # (B, T)
+    push = np.stack([np.cos(states.heading[:, :T]), np.sin(states.heading[:, :T])], -1) \
+        * speed[..., None]  # (B, T, 2) [m/s]
     projections = np.asarray(cfg.ttc_projections_s)
-    shift = projections[None, :, None] * push[:, None]  # (T, P, 2) [m]
-    ego_xy = geometry.centers[:T, None] + shift
-    ego = geometry.corners[:T, None] + shift[:, :, None]  # (T, P, 4, 2)
-    steps = np.arange(T)[:, None] + offsets[None, :]  # (T, P): agent sample of each check
-    hits = _boxes_touch(ego_xy[None], _half_diagonal(cfg), ego[None], agents.xy[:, steps],
-                        boxes.radius[:, None, None], boxes.corners[:, steps]) \
-        & agents.valid[:, steps]
-    hits &= (speed >= cfg.ttc_stopped_speed_mps)[None, :, None]  # (A, T, P)
-    ignored = set(initially_overlapping)
-    ahead, behind = np.deg2rad(cfg.ahead_angle_deg), np.deg2rad(cfg.behind_angle_deg)
+    shift = projections[None, None, :, None] * push[:, :, None]  # (B, T, P, 2) [m]
+    steps = np.arange(T)[:, None] + offsets[None, :]
+    return (geometry.centers[:, :T, None] + shift,
+            geometry.corners[:, :T, None] + shift[..., None, :], steps)
+
+
+def _first_failure(xy: Array, heading: Array, exposed: NDArray[np.bool_],
+                   hits: NDArray[np.bool_], ignored: set[int], agents: LiteAgents,
+                   agent_ids: NDArray[np.int64], steps: NDArray[np.int64], ahead: float,
+                   behind: float) -> int | None:
+    """The first sample at which TTC fails for one trajectory (contacts ``hits`` (R, T, P)
+    with the agents ``agent_ids`` (R,), in index order; ``ignored``: rows of agents that
+    overlap the ego now; ``exposed`` (S,): straddling lanes, off the road or in an
+    intersection), None if it never does.
+
+    Samples are visited in time order, projections in order, agents by index (NAVSIM's order),
+    so TTC up to any earlier last sample fails iff this sample is at most that one.
+    """
     for t in np.nonzero(hits.any(axis=(0, 2)))[0]:
-        exposed = geometry.multiple_lanes[t] or geometry.non_drivable[t] \
-            or geometry.in_intersection[t]
-        for p in range(len(offsets)):
-            for a in np.nonzero(hits[:, t, p])[0]:
-                if a in ignored:
+        for p in range(steps.shape[1]):
+            for row in np.nonzero(hits[:, t, p])[0]:
+                if row in ignored:
                     continue
-                angle = _relative_angle(states.xy[t], states.heading[t], agents.xy[a, steps[t, p]])
-                if angle < ahead or (exposed and angle <= behind):
+                angle = _relative_angle(xy[t], heading[t], agents.xy[agent_ids[row], steps[t, p]])
+                if angle < ahead or (exposed[t] and angle <= behind):
                     return int(t)
-                ignored.add(a)
+                ignored.add(row)
     return None
 
 
 def _driving_direction(states: EgoStates, geometry: _EgoGeometry, lanes: LaneGeometry,
                        global_from_current: Array, cfg: PDMLiteConfig
-                       ) -> tuple[float, Array, NDArray[np.bool_]]:
-    """DDC, the centre's deviation from the travel-direction centerline, and the intersection
-    flags of the centre (for LK)."""
-    centers_global = transform_points(global_from_current, geometry.centers)
-    heading_global = rotate_yaw(global_from_current, states.heading)
+                       ) -> tuple[Array, Array, NDArray[np.bool_]]:
+    """DDC (B,), the centre's deviation from the travel-direction centerline (B, S), and the
+    intersection flags of the centre (B, S, for LK) of (B, S) states."""
+    B, S = states.heading.shape
+    centers_global = transform_points(global_from_current, geometry.centers).reshape(-1, 2)
+    heading_global = rotate_yaw(global_from_current[:, None], states.heading).reshape(-1)
     agrees, deviation = lanes.direction_deviation(centers_global, heading_global)
-    with_traffic = agrees & lanes.in_drivable(centers_global)
-    travel = np.zeros(states.num_steps)
-    travel[1:] = np.linalg.norm(np.diff(geometry.centers, axis=0), axis=-1)
+    with_traffic = (agrees & lanes.in_drivable(centers_global)).reshape(B, S)
+    travel = np.zeros((B, S))
+    travel[:, 1:] = np.linalg.norm(np.diff(geometry.centers, axis=1), axis=-1)
     travel[with_traffic] = 0.0
     window = int(round(cfg.driving_direction_window_s / cfg.step_s))
-    cumulative = np.concatenate([[0.0], np.cumsum(travel)])
-    worst = max(cumulative[t + 1] - cumulative[max(0, t - window)]
-                for t in range(states.num_steps))
-    if worst < cfg.driving_direction_compliance_m:
-        ddc = 1.0
-    elif worst < cfg.driving_direction_violation_m:
-        ddc = 0.5
-    else:
-        ddc = 0.0
-    return ddc, deviation, lanes.in_intersection(centers_global)
+    cumulative = np.concatenate([np.zeros((B, 1)), np.cumsum(travel, axis=1)], axis=1)
+    t = np.arange(S)
+    worst = (cumulative[:, t + 1] - cumulative[:, np.maximum(0, t - window)]).max(axis=1)
+    ddc = np.where(worst < cfg.driving_direction_compliance_m, 1.0,
+                   np.where(worst < cfg.driving_direction_violation_m, 0.5, 0.0))
+    return ddc, deviation.reshape(B, S), lanes.in_intersection(centers_global).reshape(B, S)
 
 
 def _lane_keeping(deviation: Array, in_intersection: NDArray[np.bool_],
@@ -364,10 +446,90 @@ def _lane_keeping(deviation: Array, in_intersection: NDArray[np.bool_],
     return 1.0
 
 
+def _stack(states: Sequence[EgoStates]) -> EgoStates:
+    """(B, S) states of B equally long (S,) ones."""
+    return EgoStates(np.stack([s.xy for s in states]), np.stack([s.heading for s in states]),
+                     np.stack([s.velocity for s in states]),
+                     np.stack([s.acceleration for s in states]), states[0].step_s)
+
+
+def _history_comfort(states: Sequence[EgoStates]) -> Array:
+    """HC (B,) of trajectories of any lengths, filtered in groups of equal length."""
+    out = np.empty(len(states))
+    lengths = np.asarray([s.num_steps for s in states])
+    for length in np.unique(lengths):
+        rows = np.nonzero(lengths == length)[0]
+        out[rows] = comfort_checks(_stack([states[r] for r in rows]), V2_FILTERS).all(axis=-1)
+    return out
+
+
+def score_trajectories(states: Sequence[EgoStates], history_samples: Sequence[int],
+                       sample_of: NDArray[np.int64], agents: Sequence[LiteAgents],
+                       lanes: LaneGeometry | None, global_from_current: Array,
+                       progress_lines: Sequence[Array], cfg: PDMLiteConfig) -> list[LiteTerms]:
+    """All pdm-lite terms of B ego trajectories on N samples of one scene (one map).
+
+    Map queries, box geometry, comfort filters and progress run once over all B trajectories;
+    collisions once per sample over its trajectories (they share the agents).
+
+    Args:
+        states: per trajectory, rear-axle states from ``history_samples`` before now to the
+            horizon, every ``cfg.step_s`` (:func:`~stabledrive.navsim.pdm_lite.scene.
+            ego_states_from_plan`).
+        history_samples: (B,) samples before t = 0 in each of ``states``.
+        sample_of: (B,) int, the sample (index into the per-sample arguments) of each.
+        agents: per sample, the agents, sample 0 = now, at least ``num_steps`` + the TTC
+            look-ahead.
+        lanes: the scene's lane geometry (global frame), or None (map terms unavailable).
+        global_from_current: (N, 4, 4) pose of each sample's current lidar frame.
+        progress_lines: per sample, the (M, 2) polyline progress is measured along (its
+            current lidar frame).
+        cfg: settings.
+
+    Returns:
+        B terms, in the order of ``states``.
+    """
+    import shapely
+
+    sample_of = np.asarray(sample_of, np.int64)
+    futures = [s.slice_steps(h) for s, h in zip(states, history_samples)]
+    for future in futures:
+        if future.num_steps != cfg.num_steps:
+            raise ValueError(f"score_trajectory: expected {cfg.num_steps} future samples, got "
+                             f"{future.num_steps}")
+    future = _stack(futures)  # (B, S)
+    poses = np.asarray(global_from_current, np.float64)[sample_of]  # (B, 4, 4)
+    geometry = _ego_geometry(future, lanes, poses, cfg)
+    B = future.heading.shape[0]
+    # One pass serves both TTC versions: v2 checks a prefix of v1's samples in the same order.
+    v2_last = cfg.num_steps - 1 - int(round(max(cfg.ttc_projections_s) / cfg.step_s))
+    nc, failures = _collisions(future, geometry, _SceneAgents.of(agents, sample_of), cfg)
+    ttc_v1 = np.asarray([1.0 if f is None else 0.0 for f in failures])
+    ttc_v2 = np.asarray([1.0 if f is None or f > v2_last else 0.0 for f in failures])
+    if lanes is None:
+        dac = ddc = lk = np.full(B, np.nan)
+    else:
+        dac = np.where(geometry.non_drivable.any(axis=1), 0.0, 1.0)
+        ddc, deviation, centre_in_intersection = _driving_direction(future, geometry, lanes,
+                                                                    poses, cfg)
+        lk = np.asarray([_lane_keeping(deviation[b], centre_in_intersection[b], cfg)
+                         for b in range(B)])
+    lines = np.asarray([shapely.LineString(np.asarray(line, np.float64))
+                        for line in progress_lines], dtype=object)
+    start, end = shapely.line_locate_point(lines[sample_of][:, None],
+                                           shapely.points(geometry.centers[:, [0, -1]])).T
+    progress = np.maximum(end - start, 0.0)
+    comfort = comfort_checks(future, V1_FILTERS).all(axis=-1)
+    history_comfort = _history_comfort(states)
+    return [LiteTerms(float(nc[b]), float(dac[b]), float(ddc[b]), float(progress[b]),
+                      float(ttc_v1[b]), float(ttc_v2[b]), float(lk[b]), float(comfort[b]),
+                      float(history_comfort[b])) for b in range(B)]
+
+
 def score_trajectory(states: EgoStates, history_samples: int, agents: LiteAgents,
                      lanes: LaneGeometry | None, global_from_current: Array,
                      progress_line: Array, cfg: PDMLiteConfig) -> LiteTerms:
-    """All pdm-lite terms of one ego trajectory.
+    """All pdm-lite terms of one ego trajectory (:func:`score_trajectories` of one).
 
     Args:
         states: rear-axle states from ``history_samples`` before now to the horizon, every
@@ -379,35 +541,6 @@ def score_trajectory(states: EgoStates, history_samples: int, agents: LiteAgents
         progress_line: (M, 2) polyline progress is measured along (current lidar frame).
         cfg: settings.
     """
-    import shapely
-
-    future = states.slice_steps(history_samples)
-    if future.num_steps != cfg.num_steps:
-        raise ValueError(f"score_trajectory: expected {cfg.num_steps} future samples, got "
-                         f"{future.num_steps}")
-    geometry = _ego_geometry(future, lanes, global_from_current, cfg)
-    boxes = _AgentBoxes.of(agents)
-    overlapping_now = _boxes_touch(geometry.centers[0], _half_diagonal(cfg), geometry.corners[0],
-                                   agents.xy[:, 0], boxes.radius, boxes.corners[:, 0]) \
-        & agents.valid[:, 0]
-    initially = set(np.nonzero(overlapping_now)[0].tolist())
-    nc = _no_at_fault_collision(future, geometry, agents, boxes, initially, cfg)
-    # One pass serves both versions: v2 checks a prefix of v1's samples in the same order.
-    v2_last = cfg.num_steps - 1 - int(round(max(cfg.ttc_projections_s) / cfg.step_s))
-    failure = _first_time_to_collision_failure(future, geometry, agents, boxes, initially,
-                                               cfg.num_steps - 1, cfg)
-    ttc_v1 = 1.0 if failure is None else 0.0
-    ttc_v2 = 1.0 if failure is None or failure > v2_last else 0.0
-    if lanes is None:
-        dac = ddc = lk = float("nan")
-    else:
-        dac = 0.0 if geometry.non_drivable.any() else 1.0
-        ddc, deviation, centre_in_intersection = _driving_direction(
-            future, geometry, lanes, global_from_current, cfg)
-        lk = _lane_keeping(deviation, centre_in_intersection, cfg)
-    line = shapely.LineString(progress_line)
-    start, end = shapely.line_locate_point(line, shapely.points(geometry.centers[[0, -1]]))
-    comfort = float(comfort_checks(future, V1_FILTERS).all())
-    history_comfort = float(comfort_checks(states, V2_FILTERS).all())
-    return LiteTerms(nc, dac, ddc, max(float(end - start), 0.0), ttc_v1, ttc_v2, lk, comfort,
-                     history_comfort)
+    return score_trajectories([states], [history_samples], np.zeros(1, np.int64), [agents],
+                              lanes, np.asarray(global_from_current)[None], [progress_line],
+                              cfg)[0]
