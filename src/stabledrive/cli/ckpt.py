@@ -28,8 +28,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Drop exactly the scaffold tensors (and optimiser, scheduler and RNG "
                     "state) of an MSTS-trained checkpoint. The planner tensors are unchanged, "
                     "and the result is checked to load strict=True into the deployed planner.")
-    retire_parser.add_argument("input", type=Path, metavar="IN")
-    retire_parser.add_argument("--out", type=Path, required=True)
+    retire_parser.add_argument("input", type=Path, metavar="IN",
+                               help="MSTS-trained stabledrive checkpoint (T1) to retire")
+    retire_parser.add_argument("--out", type=Path, required=True, metavar="OUT",
+                               help="where to write the retired checkpoint (T1-off)")
     retire_parser.add_argument("--force", action="store_true", help="replace an existing OUT")
     retire_parser.set_defaults(func=run_retire)
 
@@ -41,10 +43,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "and scheduler state are excluded. Mismatched names, shapes or dtypes and "
                     "unequal integer buffers are an error naming them. Also reads plain, "
                     "mmengine-style and safetensors files.")
-    merge.add_argument("a", type=Path, metavar="A")
-    merge.add_argument("b", type=Path, metavar="B")
+    merge.add_argument("a", type=Path, metavar="A",
+                       help="first checkpoint, weight 1 - alpha (StableDrive: T0)")
+    merge.add_argument("b", type=Path, metavar="B",
+                       help="second checkpoint, weight alpha (StableDrive: T1-off)")
     merge.add_argument("--alpha", type=float, default=0.5, help="weight of B (default 0.5)")
-    merge.add_argument("--out", type=Path, required=True, metavar="C")
+    merge.add_argument("--out", type=Path, required=True, metavar="C",
+                       help="where to write the merged checkpoint")
     merge.add_argument("--report", type=Path, default=None,
                        help="also write the merge report as JSON here")
     merge.add_argument("--force", action="store_true", help="replace an existing C")
@@ -53,7 +58,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     inspect = sub.add_parser("inspect", help="summarise a checkpoint",
                              description="Layout, stage, step, tensor and parameter counts of "
                                          "planner and scaffold, training state, config.")
-    inspect.add_argument("path", type=Path, metavar="CKPT")
+    inspect.add_argument("path", type=Path, metavar="CKPT",
+                         help="checkpoint to summarise (stabledrive, plain PyTorch, mmengine "
+                              "or .safetensors)")
     inspect.add_argument("--json", action="store_true", help="print JSON")
     inspect.set_defaults(func=run_inspect)
 
@@ -65,8 +72,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "torch.load(weights_only=True) and mmengine's load_checkpoint read; OUT "
                     "ending in .safetensors gets a safetensors file (pip install "
                     "'stabledrive[safetensors]').")
-    export.add_argument("input", type=Path, metavar="IN")
-    export.add_argument("--out", type=Path, required=True)
+    export.add_argument("input", type=Path, metavar="IN",
+                        help="checkpoint to export (stabledrive, plain PyTorch, mmengine or "
+                             ".safetensors)")
+    export.add_argument("--out", type=Path, required=True, metavar="OUT",
+                        help="file to write: {'state_dict': ...} for torch.load, or a "
+                             "safetensors file when it ends in .safetensors")
     export.add_argument("--force", action="store_true", help="replace an existing OUT")
     export.set_defaults(func=run_export)
 

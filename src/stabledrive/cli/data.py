@@ -47,7 +47,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                       "12-step future, command counts, agents per sample, "
                                       "history availability and samples with all six camera "
                                       "images.")
-    info.add_argument("--cache", type=Path, required=True)
+    info.add_argument("--cache", type=Path, required=True,
+                      help="planning cache directory to describe (written by "
+                           "'stabledrive data build')")
     info.add_argument("--json", action="store_true", help="print JSON instead of tables")
     info.set_defaults(func=run_info)
 
