@@ -29,8 +29,8 @@ from stabledrive.navsim.pdm_lite.score import LiteTerms, PDMLiteConfig, score_tr
 from stabledrive.navsim.pdm_lite.aggregate import combine_scores
 from stabledrive.navsim.pdm_lite.comfort import extended_comfort
 from stabledrive.navsim.pdm_lite.map import LaneGeometry, LaneMap
-from stabledrive.navsim.pdm_lite.scene import (LiteAgents, agents_at_steps,
-                                                ego_states_from_plan, progress_path)
+from stabledrive.navsim.pdm_lite.scene import (LiteAgents, agents_at_steps, lidar_path,
+                                                progress_path, states_of_paths)
 from stabledrive.navsim.tracking import EgoStates
 from stabledrive.progress import progress_bar
 
@@ -179,35 +179,48 @@ def _scene_terms(cache: PlanningCache, indices: NDArray[np.int64], plans: NDArra
     """Per sample of one scene (``indices``, plans (N, T, 2)): the plan's and the logged
     expert's terms and the plan's future states (for extended comfort), scored together."""
     a = cache.arrays
-    states: list[EgoStates] = []
-    past: list[int] = []
+    paths: list[tuple[NDArray[np.float64], int]] = []
     agents: list[LiteAgents] = []
     lines: list[NDArray[np.float64]] = []
     tracking = cfg.tracking if cfg.track else None
-    for i, plan in zip(indices, plans):
-        future_times, history_times = _keyframe_times(cache, int(i), cfg)
-        rows = slice(cache.offsets["agent_counts"][i], cache.offsets["agent_counts"][i + 1])
-        keep = a["agent_num_lidar_pts"][rows] >= cfg.min_agent_lidar_points
-        agents.append(agents_at_steps(
-            a["agent_xy"][rows][keep], a["agent_yaw"][rows][keep], a["agent_size"][rows][keep],
-            a["agent_future_xy"][rows][keep], a["agent_future_mask"][rows][keep],
-            _is_road_user(a["agent_category"][rows][keep]), future_times, cfg.step_s,
-            agent_steps))
+    # Every agent of the scene at once, each with its sample's keyframe times.
+    offsets = cache.offsets["agent_counts"]
+    rows = np.concatenate([np.arange(offsets[i], offsets[i + 1]) for i in indices])
+    owner = np.repeat(np.arange(len(indices)), offsets[indices + 1] - offsets[indices])
+    keep = a["agent_num_lidar_pts"][rows] >= cfg.min_agent_lidar_points
+    rows, owner = rows[keep], owner[keep]
+    times = [_keyframe_times(cache, int(i), cfg) for i in indices]
+    everyone = agents_at_steps(
+        a["agent_xy"][rows], a["agent_yaw"][rows], a["agent_size"][rows],
+        a["agent_future_xy"][rows], a["agent_future_mask"][rows],
+        _is_road_user(a["agent_category"][rows]),
+        np.stack([future for future, _ in times])[owner], cfg.step_s, agent_steps)
+    bounds = np.searchsorted(owner, np.arange(len(indices) + 1))
+    for n, (i, plan) in enumerate(zip(indices, plans)):
+        future_times, history_times = times[n]
+        agents.append(_agent_rows(everyone, slice(bounds[n], bounds[n + 1])))
         expert_plan = a["ego_future_xy"][i][a["ego_future_mask"][i]]
         lines.append(progress_path(expert_plan, cfg.lidar_to_center_m))
         for positions in (plan, expert_plan):
             steps = _steps_to_horizon(future_times[:len(positions)], cfg.horizon_s)
-            trajectory, history = ego_states_from_plan(
-                positions[:steps], future_times[:steps], a["ego_history_xy"][i], history_times,
-                a["ego_history_mask"][i], cfg.horizon_s, cfg.step_s, cfg.rear_axle_to_lidar_m,
-                cfg.min_moving_speed_mps, tracking)
-            states.append(trajectory)
-            past.append(history)
+            paths.append(lidar_path(positions[:steps], future_times[:steps],
+                                    a["ego_history_xy"][i], history_times,
+                                    a["ego_history_mask"][i], cfg.horizon_s, cfg.step_s))
+    trajectories = states_of_paths(paths, cfg.step_s, cfg.rear_axle_to_lidar_m,
+                                   cfg.min_moving_speed_mps, tracking)
+    states = [trajectory for trajectory, _ in trajectories]
+    past = [history for _, history in trajectories]
     sample_of = np.repeat(np.arange(len(indices)), 2)  # plan, expert of each sample
     terms = score_trajectories(states, past, sample_of, agents, lanes,
                                a["lidar2global"][np.asarray(indices)], lines, cfg)
     return [(terms[2 * n], terms[2 * n + 1], states[2 * n].slice_steps(past[2 * n]))
             for n in range(len(indices))]
+
+
+def _agent_rows(agents: LiteAgents, rows: slice) -> LiteAgents:
+    return LiteAgents(agents.xy[rows], agents.heading[rows], agents.speed[rows],
+                      agents.valid[rows], agents.length[rows], agents.width[rows],
+                      agents.is_agent[rows])
 
 
 def _keyframe_times(cache: PlanningCache, i: int, cfg: PDMLiteConfig

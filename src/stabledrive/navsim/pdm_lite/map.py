@@ -413,6 +413,11 @@ def _even_odd_parts(polylines: tuple[Array, ...]) -> list:
         holes = vertex[(container == i) & (depth[vertex] == depth[i] + 1)]
         part = shells[i]
         if len(holes):
-            part = shapely.difference(part, shapely.union_all(shells[holes]))
+            # Nested rings of a union's outline neither cross nor overlap: the shell with its
+            # holes is the difference, made without an overlay (which only a touching ring
+            # still needs).
+            part = shapely.Polygon(rings[i], [rings[h] for h in holes])
+            if not part.is_valid:
+                part = shapely.difference(shells[i], shapely.union_all(shells[holes]))
         parts.append(part)
     return parts

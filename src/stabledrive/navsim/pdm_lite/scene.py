@@ -14,6 +14,7 @@ straight ahead is pi/2). Times: seconds from the current sample.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,7 +65,8 @@ def agents_at_steps(xy: Array, yaw: Array, size: Array, future_xy: Array,
                     future_mask: NDArray[np.bool_], is_agent: NDArray[np.bool_],
                     keyframe_times_s: Array, step_s: float, num_steps: int,
                     min_moving_speed_mps: float = 0.5) -> LiteAgents:
-    """Agents of one sample at ``num_steps`` samples every ``step_s`` from now.
+    """Agents (of one sample, or of several with their own keyframe times) at ``num_steps``
+    samples every ``step_s`` from now.
 
     Centres are interpolated linearly in time between keyframes; the heading of a sample is the
     direction of its keyframe segment while the agent moves, else the last one (the annotated
@@ -76,7 +78,8 @@ def agents_at_steps(xy: Array, yaw: Array, size: Array, future_xy: Array,
         future_xy: (A, T, 2) centres at the next T keyframes [m].
         future_mask: (A, T) bool.
         is_agent: (A,) bool (see :class:`LiteAgents`).
-        keyframe_times_s: (T,) increasing times of the next T keyframes after now [s].
+        keyframe_times_s: (T,) increasing times of the next T keyframes after now [s], or
+            (A, T) for each agent its own.
         step_s: sample spacing [s].
         num_steps: S; the last sample must not lie beyond the last keyframe.
         min_moving_speed_mps: below this speed the heading is held [m/s].
@@ -84,20 +87,24 @@ def agents_at_steps(xy: Array, yaw: Array, size: Array, future_xy: Array,
     xy, yaw, size = (np.asarray(v, np.float64) for v in (xy, yaw, size))
     future_xy, future_mask = np.asarray(future_xy, np.float64), np.asarray(future_mask, bool)
     A, T = future_mask.shape
-    knot_times = np.concatenate([[0.0], np.asarray(keyframe_times_s, np.float64)])
-    if knot_times.shape != (T + 1,) or not (np.diff(knot_times) > 0).all():
-        raise ValueError(f"agents_at_steps: keyframe_times_s must be ({T},) increasing and "
-                         f"positive, got {np.asarray(keyframe_times_s)}")
+    given = np.asarray(keyframe_times_s, np.float64)
+    if given.shape not in ((T,), (A, T)):
+        raise ValueError(f"agents_at_steps: keyframe_times_s must be ({T},) or ({A}, {T}), "
+                         f"got shape {given.shape}")
+    knot_times = np.concatenate([np.zeros((A, 1)), np.broadcast_to(given, (A, T))], axis=1)
+    if not (np.diff(knot_times, axis=1) > 0).all():
+        raise ValueError(f"agents_at_steps: keyframe_times_s must be increasing and positive, "
+                         f"got {given}")
     times = step_s * np.arange(num_steps)
-    if times[-1] > knot_times[-1] + 1e-9:
+    if A and times[-1] > knot_times[:, -1].min() + 1e-9:
         raise ValueError(f"agents_at_steps: {num_steps} samples of {step_s} s exceed the "
-                         f"agent futures ({knot_times[-1]:.2f} s)")
+                         f"agent futures ({knot_times[:, -1].min():.2f} s)")
     knots = np.concatenate([xy[:, None], future_xy], axis=1)  # (A, T+1, 2)
     knot_valid = np.concatenate([np.ones((A, 1), bool), future_mask], axis=1)
     segment = knots[:, 1:] - knots[:, :-1]  # (A, T, 2)
     segment_valid = knot_valid[:, 1:] & knot_valid[:, :-1]
     segment_speed = np.where(segment_valid, np.linalg.norm(segment, axis=-1)
-                             / np.diff(knot_times)[None], 0.0)
+                             / np.diff(knot_times, axis=1), 0.0)
     direction = np.arctan2(segment[..., 1], segment[..., 0])
     heading = np.empty((A, T))
     held = yaw.copy()
@@ -107,14 +114,17 @@ def agents_at_steps(xy: Array, yaw: Array, size: Array, future_xy: Array,
         candidate = np.where(flip, wrap_angle(direction[:, k] + np.pi), direction[:, k])
         held = np.where(moving, candidate, held)
         heading[:, k] = held
-    seg = np.clip(np.searchsorted(knot_times, times, side="right") - 1, 0, T - 1)  # (S,)
-    fraction = (times - knot_times[seg]) / (knot_times[seg + 1] - knot_times[seg])
-    positions = knots[:, seg] + fraction[None, :, None] * segment[:, seg]
-    at_start = np.isclose(fraction, 0.0)[None]
-    at_end = np.isclose(fraction, 1.0)[None]
-    valid = (segment_valid[:, seg] | (at_start & knot_valid[:, seg])
-             | (at_end & knot_valid[:, seg + 1]))
-    return LiteAgents(positions, heading[:, seg], segment_speed[:, seg], valid,
+    # The keyframe segment of each sample: the last knot at or before it (searchsorted right).
+    seg = np.clip((knot_times[:, None, :] <= times[None, :, None]).sum(axis=-1) - 1, 0, T - 1)
+    agent = np.arange(A)[:, None]  # (A, 1) with seg (A, S)
+    fraction = (times - knot_times[agent, seg]) \
+        / (knot_times[agent, seg + 1] - knot_times[agent, seg])
+    positions = knots[agent, seg] + fraction[..., None] * segment[agent, seg]
+    at_start = np.isclose(fraction, 0.0)
+    at_end = np.isclose(fraction, 1.0)
+    valid = (segment_valid[agent, seg] | (at_start & knot_valid[agent, seg])
+             | (at_end & knot_valid[agent, seg + 1]))
+    return LiteAgents(positions, heading[agent, seg], segment_speed[agent, seg], valid,
                       size[:, 0].copy(), size[:, 1].copy(), np.asarray(is_agent, bool))
 
 
@@ -206,6 +216,35 @@ def _hermite(x: Array, y: Array, slopes: Array, at: Array) -> Array:
     return c3[piece] + c2[piece] * s + c1[piece] * (s * s) + c0[piece] * (s * s * s)
 
 
+def lidar_path(plan: Array, plan_times_s: Array, history_xy: Array, history_times_s: Array,
+               history_mask: NDArray[np.bool_], horizon_s: float, step_s: float
+               ) -> tuple[Array, int]:
+    """The lidar origin's path through past, present and plan every ``step_s`` (see
+    :func:`ego_states_from_plan` for the arguments): (S, 2) positions [m] from the first
+    sample after the earliest usable past position to ``horizon_s``, and the number of samples
+    before t = 0."""
+    plan = np.asarray(plan, np.float64)
+    plan_times = np.asarray(plan_times_s, np.float64)
+    if plan.ndim != 2 or plan.shape[1] != 2 or plan_times.shape != plan.shape[:1]:
+        raise ValueError(f"plan: expected (T, 2) positions and (T,) times, got {plan.shape} "
+                         f"and {plan_times.shape}")
+    if not len(plan) or plan_times[-1] < horizon_s - 0.25:
+        reach = plan_times[-1] if len(plan) else 0.0
+        raise ValueError(f"plan: pdm-lite scores {horizon_s} s; this plan reaches {reach:.2f} s "
+                         f"({len(plan)} steps)")
+    mask = np.asarray(history_mask, bool)
+    past = int(np.argmin(mask)) if not mask.all() else len(mask)  # leading valid run
+    knots = np.concatenate([np.asarray(history_xy, np.float64)[:past][::-1], np.zeros((1, 2)),
+                            plan])
+    knot_times = np.concatenate([np.asarray(history_times_s, np.float64)[:past][::-1], [0.0],
+                                 plan_times])
+    if not (np.diff(knot_times) > 0).all():
+        raise ValueError(f"ego path: knot times must increase, got {knot_times}")
+    history_samples = int(np.floor(-knot_times[0] / step_s + 1e-9))
+    times = step_s * np.arange(-history_samples, int(round(horizon_s / step_s)) + 1)
+    return _geometric_path(knots, knot_times, times), history_samples
+
+
 def ego_states_from_plan(plan: Array, plan_times_s: Array, history_xy: Array,
                          history_times_s: Array, history_mask: NDArray[np.bool_],
                          horizon_s: float, step_s: float, rear_axle_to_lidar_m: float,
@@ -230,42 +269,48 @@ def ego_states_from_plan(plan: Array, plan_times_s: Array, history_xy: Array,
         (states on the grid ``k * step_s`` from the first one after the earliest usable past
         position to ``horizon_s``, the number of samples before t = 0).
     """
-    plan = np.asarray(plan, np.float64)
-    plan_times = np.asarray(plan_times_s, np.float64)
-    if plan.ndim != 2 or plan.shape[1] != 2 or plan_times.shape != plan.shape[:1]:
-        raise ValueError(f"plan: expected (T, 2) positions and (T,) times, got {plan.shape} "
-                         f"and {plan_times.shape}")
-    if not len(plan) or plan_times[-1] < horizon_s - 0.25:
-        reach = plan_times[-1] if len(plan) else 0.0
-        raise ValueError(f"plan: pdm-lite scores {horizon_s} s; this plan reaches {reach:.2f} s "
-                         f"({len(plan)} steps)")
-    mask = np.asarray(history_mask, bool)
-    past = int(np.argmin(mask)) if not mask.all() else len(mask)  # leading valid run
-    knots = np.concatenate([np.asarray(history_xy, np.float64)[:past][::-1], np.zeros((1, 2)),
-                            plan])
-    knot_times = np.concatenate([np.asarray(history_times_s, np.float64)[:past][::-1], [0.0],
-                                 plan_times])
-    if not (np.diff(knot_times) > 0).all():
-        raise ValueError(f"ego_states_from_plan: knot times must increase, got {knot_times}")
-    history_samples = int(np.floor(-knot_times[0] / step_s + 1e-9))
-    times = step_s * np.arange(-history_samples, int(round(horizon_s / step_s)) + 1)
-    lidar_xy = _geometric_path(knots, knot_times, times)
-    # The heading is the lidar path's tangent (no rear-axle fixed point): the rear-axle
-    # tangent depends on the path's curvature, whose derivative jumps at every knot of a cubic
-    # spline, and its second time derivative (the yaw acceleration bound) would see spikes.
-    # The heading error this leaves is atan(offset * curvature), 2.7 deg on a 20 m radius.
-    rear, heading = rear_axle_poses(lidar_xy, step_s, rear_axle_to_lidar_m, FORWARD_HEADING,
-                                    min_moving_speed_mps, iterations=0)
-    states = states_from_poses(rear, heading, step_s)
-    if tracking is None:
-        return states, history_samples
+    path = lidar_path(plan, plan_times_s, history_xy, history_times_s, history_mask, horizon_s,
+                      step_s)
+    return states_of_paths([path], step_s, rear_axle_to_lidar_m, min_moving_speed_mps,
+                           tracking)[0]
+
+
+def states_of_paths(paths: Sequence[tuple[Array, int]], step_s: float,
+                    rear_axle_to_lidar_m: float, min_moving_speed_mps: float = 0.2,
+                    tracking: TrackingConfig | None = None) -> list[tuple[EgoStates, int]]:
+    """Rear-axle states of lidar paths (:func:`lidar_path`: (S_i, 2) positions every ``step_s``
+    and the samples before t = 0), paths of equal length differentiated together."""
+    out: list[tuple[EgoStates, int] | None] = [None] * len(paths)
+    lengths = np.asarray([len(xy) for xy, _ in paths])
+    for length in np.unique(lengths):
+        rows = np.nonzero(lengths == length)[0]
+        lidar_xy = np.stack([paths[r][0] for r in rows])  # (k, S, 2)
+        # The heading is the lidar path's tangent (no rear-axle fixed point): the rear-axle
+        # tangent depends on the path's curvature, whose derivative jumps at every knot of a
+        # cubic spline, and its second time derivative (the yaw acceleration bound) would see
+        # spikes. The heading error this leaves is atan(offset * curvature), 2.7 deg on a
+        # 20 m radius.
+        rear, heading = rear_axle_poses(lidar_xy, step_s, rear_axle_to_lidar_m, FORWARD_HEADING,
+                                        min_moving_speed_mps, iterations=0)
+        states = states_from_poses(rear, heading, step_s)
+        for j, r in enumerate(rows):
+            history_samples = paths[r][1]
+            one = EgoStates(states.xy[j], states.heading[j], states.velocity[j],
+                            states.acceleration[j], step_s)
+            out[r] = (one if tracking is None else _tracked(one, history_samples, tracking),
+                      history_samples)
+    return [item for item in out if item is not None]
+
+
+def _tracked(states: EgoStates, history_samples: int, tracking: TrackingConfig) -> EgoStates:
+    """The states with their future part replaced by what the tracked bicycle does."""
     future = track_states(states.slice_steps(history_samples), tracking)
     past_states = states.slice_steps(0, history_samples)
     return EgoStates(np.concatenate([past_states.xy, future.xy], axis=-2),
                      np.concatenate([past_states.heading, future.heading], axis=-1),
                      np.concatenate([past_states.velocity, future.velocity], axis=-2),
                      np.concatenate([past_states.acceleration, future.acceleration], axis=-2),
-                     step_s), history_samples
+                     states.step_s)
 
 
 def footprint_centers(states: EgoStates, rear_axle_to_center_m: float) -> Array:
