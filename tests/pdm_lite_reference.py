@@ -2,8 +2,9 @@
 per call, boolean unions of the scene map), frozen as the reference of the fast one.
 
 Used only by ``tests/test_pdm_lite_reference.py`` (new scores == these on the bundled data) and
-``benchmarks/bench_pdm_lite.py`` (the speed ratio, both measured in one run). The unchanged pieces
-(config, agents, ego states, aggregation) are imported from the package.
+``benchmarks/bench_pdm_lite.py`` (the speed ratio, both measured in one run). The agents and the ego
+states are the versions of that time too (scipy interpolant objects, one sample at a time); the
+unchanged pieces (config, aggregation, the tracker) are imported from the package.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from numpy.typing import NDArray
 
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.maps import POLYLINE_KINDS, MapSource
-from stabledrive.geometry import box_corners, rotate_yaw, transform_points
+from stabledrive.geometry import box_corners, rotate_yaw, transform_points, wrap_angle
 from stabledrive.navsim.evaluate import (CENTERLINE_CHUNK_M, CENTERLINE_POINTS, V1_TERMS,
                                          V2_TERMS, PDMLitePerSample, _check_plans, _columns,
                                          _is_road_user, _keyframe_times, _steps_to_horizon)
@@ -25,12 +26,158 @@ from stabledrive.navsim.pdm_lite.comfort import (JERK_ACCELERATION_WINDOW, V1_FI
                                                  V2_FILTERS, YAW_WINDOW, ComfortBounds,
                                                  ComfortFilters, ExtendedComfortThresholds)
 from stabledrive.navsim.pdm_lite.map import LaneMap
-from stabledrive.navsim.pdm_lite.scene import (LiteAgents, agents_at_steps, ego_states_from_plan,
-                                               footprint_centers, progress_path)
+from stabledrive.navsim.pdm_lite.scene import (FORWARD_HEADING, LiteAgents, footprint_centers,
+                                               progress_path)
 from stabledrive.navsim.pdm_lite.score import LiteTerms, PDMLiteConfig
-from stabledrive.navsim.tracking import EgoStates
+from stabledrive.navsim.tracking import (EgoStates, TrackingConfig, rear_axle_poses,
+                                         states_from_poses, track_states)
 
 Array = NDArray[np.float64]
+
+
+# --- agents and ego states (scipy interpolant objects, one sample at a time) ------------------
+
+
+def agents_at_steps(xy: Array, yaw: Array, size: Array, future_xy: Array,
+                    future_mask: NDArray[np.bool_], is_agent: NDArray[np.bool_],
+                    keyframe_times_s: Array, step_s: float, num_steps: int,
+                    min_moving_speed_mps: float = 0.5) -> LiteAgents:
+    """Agents of one sample at ``num_steps`` samples every ``step_s`` from now.
+
+    Centres are interpolated linearly in time between keyframes; the heading of a sample is the
+    direction of its keyframe segment while the agent moves, else the last one (the annotated
+    yaw at first), turned by pi when the agent backs up; the speed is the segment's.
+
+    Args:
+        xy: (A, 2) current centres [m]; yaw: (A,) current yaw [rad]; size: (A, >=2) length,
+            width [m].
+        future_xy: (A, T, 2) centres at the next T keyframes [m].
+        future_mask: (A, T) bool.
+        is_agent: (A,) bool (see :class:`LiteAgents`).
+        keyframe_times_s: (T,) increasing times of the next T keyframes after now [s].
+        step_s: sample spacing [s].
+        num_steps: S; the last sample must not lie beyond the last keyframe.
+        min_moving_speed_mps: below this speed the heading is held [m/s].
+    """
+    xy, yaw, size = (np.asarray(v, np.float64) for v in (xy, yaw, size))
+    future_xy, future_mask = np.asarray(future_xy, np.float64), np.asarray(future_mask, bool)
+    A, T = future_mask.shape
+    knot_times = np.concatenate([[0.0], np.asarray(keyframe_times_s, np.float64)])
+    if knot_times.shape != (T + 1,) or not (np.diff(knot_times) > 0).all():
+        raise ValueError(f"agents_at_steps: keyframe_times_s must be ({T},) increasing and "
+                         f"positive, got {np.asarray(keyframe_times_s)}")
+    times = step_s * np.arange(num_steps)
+    if times[-1] > knot_times[-1] + 1e-9:
+        raise ValueError(f"agents_at_steps: {num_steps} samples of {step_s} s exceed the "
+                         f"agent futures ({knot_times[-1]:.2f} s)")
+    knots = np.concatenate([xy[:, None], future_xy], axis=1)  # (A, T+1, 2)
+    knot_valid = np.concatenate([np.ones((A, 1), bool), future_mask], axis=1)
+    segment = knots[:, 1:] - knots[:, :-1]  # (A, T, 2)
+    segment_valid = knot_valid[:, 1:] & knot_valid[:, :-1]
+    segment_speed = np.where(segment_valid, np.linalg.norm(segment, axis=-1)
+                             / np.diff(knot_times)[None], 0.0)
+    direction = np.arctan2(segment[..., 1], segment[..., 0])
+    heading = np.empty((A, T))
+    held = yaw.copy()
+    for k in range(T):  # forward fill while standing; a reversing agent keeps its orientation
+        moving = segment_valid[:, k] & (segment_speed[:, k] >= min_moving_speed_mps)
+        flip = np.abs(wrap_angle(direction[:, k] - held)) > np.pi / 2
+        candidate = np.where(flip, wrap_angle(direction[:, k] + np.pi), direction[:, k])
+        held = np.where(moving, candidate, held)
+        heading[:, k] = held
+    seg = np.clip(np.searchsorted(knot_times, times, side="right") - 1, 0, T - 1)  # (S,)
+    fraction = (times - knot_times[seg]) / (knot_times[seg + 1] - knot_times[seg])
+    positions = knots[:, seg] + fraction[None, :, None] * segment[:, seg]
+    at_start = np.isclose(fraction, 0.0)[None]
+    at_end = np.isclose(fraction, 1.0)[None]
+    valid = (segment_valid[:, seg] | (at_start & knot_valid[:, seg])
+             | (at_end & knot_valid[:, seg + 1]))
+    return LiteAgents(positions, heading[:, seg], segment_speed[:, seg], valid,
+                      size[:, 0].copy(), size[:, 1].copy(), np.asarray(is_agent, bool))
+
+
+def _geometric_path(knots: Array, knot_times: Array, times: Array) -> Array:
+    """Positions at ``times`` on a path through ``knots`` (K, 2) reached at ``knot_times``.
+
+    The shape of the path is a natural cubic spline in chord length and the distance along it
+    a monotone (PCHIP) function of time: keyframe timing jitter then changes the speed profile
+    but not the geometry, a stop stays a stop (no spline ringing drives the ego back and
+    forth), and headings do not swing while the ego stands.
+    """
+    from scipy.interpolate import CubicSpline, PchipInterpolator
+
+    chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(knots, axis=0), axis=1))])
+    distance = PchipInterpolator(knot_times, chord, extrapolate=True)(times)
+    distinct = np.concatenate([[True], np.diff(chord) > 1e-6])
+    if distinct.sum() < 2:
+        return np.repeat(knots[:1], len(times), axis=0)
+    if distinct.sum() == 2:  # a straight segment
+        points, lengths = knots[distinct], chord[distinct]
+        return points[0] + (distance / lengths[1])[:, None] * (points[1] - points[0])
+    shape = CubicSpline(chord[distinct], knots[distinct], axis=0, bc_type="natural")
+    return shape(distance)
+
+
+def ego_states_from_plan(plan: Array, plan_times_s: Array, history_xy: Array,
+                         history_times_s: Array, history_mask: NDArray[np.bool_],
+                         horizon_s: float, step_s: float, rear_axle_to_lidar_m: float,
+                         min_moving_speed_mps: float = 0.2,
+                         tracking: TrackingConfig | None = None) -> tuple[EgoStates, int]:
+    """Rear-axle states of a plan, every ``step_s`` from the earliest usable past position
+    to ``horizon_s``.
+
+    Args:
+        plan: (T, 2) lidar-origin positions [m].
+        plan_times_s: (T,) increasing times at which the plan reaches them [s]; the last must
+            reach ``horizon_s`` (a quarter second short is extrapolated).
+        history_xy: (Hh, 2) past lidar-origin positions, index 0 the latest [m].
+        history_times_s: (Hh,) their (negative) times [s].
+        history_mask: (Hh,) bool; the leading run of valid entries is used.
+        horizon_s, step_s: scored horizon and output spacing [s].
+        rear_axle_to_lidar_m: the lidar sits this far ahead of the rear axle [m].
+        min_moving_speed_mps: headings are held below this speed [m/s].
+        tracking: when given, the future part is what a kinematic bicycle following it does.
+
+    Returns:
+        (states on the grid ``k * step_s`` from the first one after the earliest usable past
+        position to ``horizon_s``, the number of samples before t = 0).
+    """
+    plan = np.asarray(plan, np.float64)
+    plan_times = np.asarray(plan_times_s, np.float64)
+    if plan.ndim != 2 or plan.shape[1] != 2 or plan_times.shape != plan.shape[:1]:
+        raise ValueError(f"plan: expected (T, 2) positions and (T,) times, got {plan.shape} "
+                         f"and {plan_times.shape}")
+    if not len(plan) or plan_times[-1] < horizon_s - 0.25:
+        reach = plan_times[-1] if len(plan) else 0.0
+        raise ValueError(f"plan: pdm-lite scores {horizon_s} s; this plan reaches {reach:.2f} s "
+                         f"({len(plan)} steps)")
+    mask = np.asarray(history_mask, bool)
+    past = int(np.argmin(mask)) if not mask.all() else len(mask)  # leading valid run
+    knots = np.concatenate([np.asarray(history_xy, np.float64)[:past][::-1], np.zeros((1, 2)),
+                            plan])
+    knot_times = np.concatenate([np.asarray(history_times_s, np.float64)[:past][::-1], [0.0],
+                                 plan_times])
+    if not (np.diff(knot_times) > 0).all():
+        raise ValueError(f"ego_states_from_plan: knot times must increase, got {knot_times}")
+    history_samples = int(np.floor(-knot_times[0] / step_s + 1e-9))
+    times = step_s * np.arange(-history_samples, int(round(horizon_s / step_s)) + 1)
+    lidar_xy = _geometric_path(knots, knot_times, times)
+    # The heading is the lidar path's tangent (no rear-axle fixed point): the rear-axle
+    # tangent depends on the path's curvature, whose derivative jumps at every knot of a cubic
+    # spline, and its second time derivative (the yaw acceleration bound) would see spikes.
+    # The heading error this leaves is atan(offset * curvature), 2.7 deg on a 20 m radius.
+    rear, heading = rear_axle_poses(lidar_xy, step_s, rear_axle_to_lidar_m, FORWARD_HEADING,
+                                    min_moving_speed_mps, iterations=0)
+    states = states_from_poses(rear, heading, step_s)
+    if tracking is None:
+        return states, history_samples
+    future = track_states(states.slice_steps(history_samples), tracking)
+    past_states = states.slice_steps(0, history_samples)
+    return EgoStates(np.concatenate([past_states.xy, future.xy], axis=-2),
+                     np.concatenate([past_states.heading, future.heading], axis=-1),
+                     np.concatenate([past_states.velocity, future.velocity], axis=-2),
+                     np.concatenate([past_states.acceleration, future.acceleration], axis=-2),
+                     step_s), history_samples
 
 
 # --- comfort (scipy's savgol_filter on every call) ---------------------------------------------
