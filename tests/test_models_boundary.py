@@ -25,3 +25,24 @@ def test_models_do_not_import_training() -> None:
                             timeout=120, check=False)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "clean", result.stdout
+
+
+def test_perception_does_not_import_the_planner() -> None:
+    """``stabledrive.models`` resolves its names lazily: the camera front end alone loads no
+    planner, runner or memory module."""
+    script = textwrap.dedent("""
+        import sys
+        import stabledrive.models.perception.detector
+        import stabledrive.models.perception.map_head
+        loaded = sorted(m for m in sys.modules if m in (
+            "stabledrive.models.planner", "stabledrive.models.runner",
+            "stabledrive.models.memory", "stabledrive.models.ssm"))
+        print(",".join(loaded) or "clean")
+        from stabledrive.models import Planner, run_sequential
+        assert Planner.__module__ == "stabledrive.models.planner"
+        assert run_sequential.__module__ == "stabledrive.models.runner"
+    """)
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                            timeout=120, check=False)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "clean", result.stdout
