@@ -19,14 +19,17 @@ from stabledrive.models.perception.detector import CameraDetector
 from stabledrive.training.loop import read_log
 from stabledrive.training.perception import loop as perception_loop
 from stabledrive.training.perception.loop import (build_perception_optimizer, camera_indices,
-                                                  detector_from_checkpoint, train_perception,
+                                                  detector_from_checkpoint,
+                                                  perception_from_checkpoint, train_perception,
                                                   training_anchors)
 
 ROOT = Path(__file__).resolve().parents[1]
 #: camera-smoke shrunk further so a step takes a fraction of a second on one core.
 TINY = ["perception.d_model=32", "perception.detector.num_anchors=48",
         "perception.detector.num_temporal_instances=16", "perception.images.image_width=192",
-        "perception.images.image_height=64", "train.checkpoint_every=2", "train.log_every=1"]
+        "perception.images.image_height=64", "perception.map.num_instances=16",
+        "perception.map.num_temporal_instances=4", "train.checkpoint_every=2",
+        "train.log_every=1"]
 
 
 def _config(steps: int, *extra: str):
@@ -87,10 +90,16 @@ def test_stage_learns_on_real_images_and_writes_a_loadable_checkpoint(mini_cache
     assert log["loss"][-5:].mean() < 0.6 * log["loss"][:5].mean()
     checkpoint = load_checkpoint(result.checkpoint)  # weights_only, validated format
     assert checkpoint["stage"] == Stage.PERCEPTION.value
-    assert all(name.startswith("perception.") for name in checkpoint["planner"])
+    # the names of the same parts of a camera planner
+    assert {name.partition(".")[0] for name in checkpoint["planner"]} == {
+        "backbone", "detector", "map_head"}
+    assert log["map_points"][-5:].mean() < 0.6 * log["map_points"][:5].mean()
     model = detector_from_checkpoint(checkpoint)
     for name, tensor in model.state_dict().items():
-        torch.testing.assert_close(tensor, checkpoint["planner"][f"perception.{name}"])
+        torch.testing.assert_close(tensor, checkpoint["planner"][name])
+    front_end = perception_from_checkpoint(checkpoint)
+    for name, tensor in front_end.state_dict().items():
+        torch.testing.assert_close(tensor, checkpoint["planner"][name])
 
 
 @pytest.mark.slow
@@ -119,6 +128,10 @@ def test_resume_continues_exactly(mini_cache, tmp_path, monkeypatch) -> None:
     a, b = load_checkpoint(straight.checkpoint), load_checkpoint(resumed.checkpoint)
     for name, tensor in a["planner"].items():
         torch.testing.assert_close(b["planner"][name], tensor, atol=0, rtol=0, msg=name)
+    for part in ("state", "map_state"):  # the carried detector and map instances
+        for name, tensor in a["scheduler"]["data"][0][part].items():
+            assert torch.equal(b["scheduler"]["data"][0][part][name], tensor), (part, name)
+    assert a["scheduler"]["data"][0]["map_state"]["valid"].all()
     np.testing.assert_array_equal(read_log(straight.log)["loss"], read_log(resumed.log)["loss"])
     with pytest.raises(ValueError, match="another config"):
         train_perception(_config(4, "perception.detector.num_layers=3"), mini_cache,

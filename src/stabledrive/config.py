@@ -712,6 +712,14 @@ CAMERA_SMOKE = dataclasses.replace(
                       checkpoint_every=50, num_threads=1),
 )
 
+#: The smoke run's online map head: 40 polyline queries (12 carried), 2 layers, one keypoint
+#: height and one learned offset per point -- the default head (100 queries, 6 layers, 300
+#: keypoints each) would dominate a CPU step.
+CAMERA_SMOKE = dataclasses.replace(CAMERA_SMOKE, perception=dataclasses.replace(
+    CAMERA_SMOKE.perception, map=MapHeadConfig(
+        num_instances=40, num_temporal_instances=12, num_layers=2, num_heads=4, num_groups=4,
+        ffn_ratio=2, dropout=0.0, keypoint_heights_m=(0.0,), num_learned_offsets=1)))
+
 #: The paper's camera system (SPEC §9): ResNet-50 (ImageNet), 704 x 256, the full detector,
 #: batch 24 over 4 GPUs (6 per rank), AdamW 1.5e-4, wd 1e-3, 500 warm-up steps, cosine, clip 25.
 NUSCENES_FULL_CAMERA = dataclasses.replace(

@@ -25,51 +25,19 @@ import dataclasses
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from stabledrive.config import ModelConfig, Perception, PerceptionConfig
-from stabledrive.models.perception.backbone import CameraBackbone
 from stabledrive.models.perception.camera_encoder import CameraScene, CameraSceneEncoder
-from stabledrive.models.perception.containers import CAMERA_CHANNELS, CameraBatch
-from stabledrive.models.perception.detector import SparseDetector
+from stabledrive.models.perception.containers import CameraBatch
 from stabledrive.models.perception.ego_instance import EgoInstance
-from stabledrive.models.perception.map_head import MapHead, MapHeadOutput, MapState
-from stabledrive.models.perception.state import DetectorOutput, PerceptionState
+from stabledrive.models.perception.front_end import CameraPerception, CameraState
+from stabledrive.models.perception.map_head import MapHeadOutput
+from stabledrive.models.perception.state import DetectorOutput
 from stabledrive.models.planner import Planner
 from stabledrive.types import MemoryState, PlanOutput, SceneBatch
 
 __all__ = ["CameraPlanOutput", "CameraPlanner", "CameraState"]
-
-
-@dataclass(frozen=True)
-class CameraState:
-    """The perception instances carried between cycles (beside the planner's ``MemoryState``).
-
-    Attributes:
-        detection: the detector's carried instances.
-        map: the map head's carried instances.
-    """
-
-    detection: PerceptionState
-    map: MapState
-
-    def detach(self) -> CameraState:
-        return CameraState(self.detection.detach(), self.map.detach())
-
-    def select_rows(self, rows: Tensor) -> CameraState:
-        return CameraState(self.detection.select_rows(rows), self.map.select_rows(rows))
-
-    def put_rows(self, rows: Tensor, part: CameraState) -> CameraState:
-        """A new state with ``rows`` replaced by ``part`` (inputs untouched)."""
-        def put(full: object, new: object) -> object:
-            changes = {}
-            for f in dataclasses.fields(full):  # type: ignore[arg-type]
-                value = getattr(full, f.name).clone()
-                value[rows] = getattr(new, f.name)
-                changes[f.name] = value
-            return dataclasses.replace(full, **changes)  # type: ignore[type-var]
-        return CameraState(put(self.detection, part.detection),  # type: ignore[arg-type]
-                           put(self.map, part.map))  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
@@ -89,8 +57,11 @@ class CameraPlanOutput:
     scene: CameraScene
 
 
-class CameraPlanner(nn.Module):
+class CameraPlanner(CameraPerception):
     """Camera perception + the StableDrive planner (module docstring).
+
+    The backbone, detector and map head (and ``initial_state``, ``perceive``) come from
+    ``front_end.CameraPerception``, so a perception checkpoint's tensors load by name.
 
     Args:
         model: the planner config (``perception`` must be ``camera``).
@@ -107,26 +78,16 @@ class CameraPlanner(nn.Module):
     def __init__(self, model: ModelConfig, perception: PerceptionConfig, plan_anchors: Tensor,
                  detection_anchors: Tensor, map_anchors: Tensor, max_gap_s: float = 1.0,
                  load_backbone_weights: bool = True) -> None:
-        super().__init__()
         if model.perception != Perception.CAMERA:
             raise ValueError("CameraPlanner: needs model.perception=camera (got "
                              f"{model.perception.value})")
-        D, V = perception.d_model, len(CAMERA_CHANNELS)
-        self.model_cfg, self.perception_cfg = model, perception
-        self.backbone = CameraBackbone(perception.backbone, D, perception.backbone_weights
-                                       if load_backbone_weights else "none")
-        self.detector = SparseDetector(perception.detector, D, detection_anchors, V, max_gap_s)
-        self.map_head = MapHead(perception.map, D, map_anchors, V, max_gap_s)
+        super().__init__(perception, detection_anchors, map_anchors, max_gap_s,
+                         load_backbone_weights)
+        D = perception.d_model
+        self.model_cfg = model
         self.ego_instance = EgoInstance(D)
         encoder = CameraSceneEncoder(model, D, perception.map.classes, perception.map.num_points)
         self.planner = Planner(model, plan_anchors, encoder=encoder)
-
-    def initial_state(self, batch_size: int, device: torch.device | str | None = None
-                      ) -> CameraState:
-        """Empty perception state of ``batch_size`` rows (every row invalid)."""
-        where = self.planner.anchors.device if device is None else device
-        return CameraState(self.detector.initial_state(batch_size, where),
-                           self.map_head.initial_state(batch_size, where))
 
     def initial_memory(self, batch_size: int, device: torch.device | str | None = None
                        ) -> MemoryState:
@@ -159,12 +120,11 @@ class CameraPlanner(nn.Module):
         # A reset asked of either drops both the perception state and the planner memory.
         camera = dataclasses.replace(camera, reset=camera.reset | batch.reset)
         batch = dataclasses.replace(batch, reset=camera.reset)
-        pyramid = self.backbone(camera.images)
-        detections, detection_state = self.detector(pyramid, camera, state.detection)
-        polylines, map_state = self.map_head(pyramid, camera, state.map)
-        ego = self.ego_instance(pyramid, camera.camera_mask)
-        scene = self.planner.encoder(batch, detections.final, polylines.final, ego)
+        cycle = self.perceive(camera, state)
+        ego = self.ego_instance(cycle.pyramid, camera.camera_mask)
+        scene = self.planner.encoder(batch, cycle.detections.final, cycle.map.final, ego)
         plan, new_memory = self.planner.plan(scene.tokens, scene.batch, memory, command,
                                              scene.agent_confidence)
-        output = CameraPlanOutput(plan=plan, detections=detections, map=polylines, scene=scene)
-        return output, new_memory, CameraState(detection_state, map_state).detach()
+        output = CameraPlanOutput(plan=plan, detections=cycle.detections, map=cycle.map,
+                                  scene=scene)
+        return output, new_memory, cycle.state

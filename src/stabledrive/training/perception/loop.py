@@ -1,19 +1,27 @@
-"""The perception stage: ``stabledrive train --stage perception`` trains the camera detector.
+"""The perception stage: ``stabledrive train --stage perception`` trains the camera detector and
+the online map head together (the camera front end, `front_end.CameraPerception`).
 
 What a run does:
 
 - samples: the split's samples that have all six camera images (the bundled data: the 41
   keyframes of scene-0916 and scene-0061 k0);
 - anchors: k-means of those samples' GT boxes (`instance_bank.kmeans_anchors`, seed
-  ``train.seed``), stored in the checkpoint as the parameter ``detector.bank.anchors``;
+  ``train.seed``), stored in the checkpoint as the parameter ``detector.bank.anchors``; the map
+  head's: k-means of their map GT polylines (`map_head.kmeans_map_anchors`), the parameter
+  ``map_head.anchors``;
+- map GT: the scene's ``MapSource`` polylines (`map_expansion.map_source_for_cache`: the map
+  expansion when present, else the bundled lanes) in each sample's lidar frame, clipped to the
+  head's ROI (`data.map_targets.MapTargetBuilder`), computed once per sample;
 - batches: scene-sequential rows (`data.sampler.SceneSequentialSampler`, as for the planner), so
-  each row's carried instances (`PerceptionState`, detached between steps) come from its real
-  previous frame; the step where a row starts a new segment resets it. JPEGs are decoded and
-  augmented by `data.camera_dataset.CameraDataset` in DataLoader workers (augmentation draw =
-  the step number, so a run is reproducible);
-- loss: `losses.detection_loss` over every decoder layer; AdamW with the ResNet at
-  ``perception.backbone_lr_mult`` times the learning rate (`build_perception_optimizer`), the
-  planner's linear warm-up + cosine schedule (``optim``), gradient clipping;
+  each row's carried instances (`CameraState`: the detector's and the map head's, detached
+  between steps) come from its real previous frame; the step where a row starts a new segment
+  resets both. `stream.CameraStream` decodes and augments the JPEGs in DataLoader workers
+  (augmentation draw = the step number, so a run is reproducible);
+- loss: `perception_losses` = `losses.detection_loss` + `map_losses.map_loss`, each over every
+  decoder layer of its head and with its own weights (``perception.loss``,
+  ``perception.map_loss``); AdamW with the ResNet at ``perception.backbone_lr_mult`` times the
+  learning rate (`build_perception_optimizer`), the planner's linear warm-up + cosine schedule
+  (``optim``), gradient clipping;
 - one process (no torchrun for this stage yet).
 
 Output directory:
@@ -22,23 +30,22 @@ Output directory:
     DIR/checkpoint.pt    every ``train.checkpoint_every`` steps and at the end (atomic); an
                          existing one of the same config is resumed (model, optimiser, schedule,
                          sampler position, carried instances, RNG: exact on CPU)
-    DIR/train_log.csv    step, lr, loss, the four unweighted terms, grad_norm, temporal_valid
-                         (fraction of rows that used carried instances), samples_per_s
+    DIR/train_log.csv    step, lr, loss, the four unweighted detection terms, the two map terms
+                         (map_classification, map_points), grad_norm, temporal_valid (fraction
+                         of rows that used carried instances), samples_per_s
 
 Checkpoint (`stabledrive.checkpoint` format, stage ``perception``): "planner" holds the
-`CameraDetector` state dict with every name prefixed ``perception.`` -- the name a camera
-planner gives its detector submodule, so a planner stage starts from this file by loading the
-``perception.*`` tensors (`load_perception_weights`) -- "config" the resolved config, and the
-training state under "optimizer", "scheduler" (with the sampler and carried instances under
-"data") and "rng".
+`CameraPerception` state dict -- ``backbone.*``, ``detector.*``, ``map_head.*``, the names of the
+same parts of a `CameraPlanner`, so a planner stage starts from this file by loading them
+(`load_perception_weights`) -- "config" the resolved config, and the training state under
+"optimizer", "scheduler" (with the sampler, the carried detector instances "state" and map
+instances "map_state" under "data") and "rng".
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import time
-from collections import deque
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -51,28 +58,39 @@ from tqdm import tqdm
 
 from stabledrive.checkpoint import (CheckpointError, Stage, capture_rng_state, load_checkpoint,
                                     restore_rng_state, save_checkpoint)
-from stabledrive.config import CameraInputConfig, PerceptionConfig, StableDriveConfig
+from stabledrive.config import PerceptionConfig, StableDriveConfig
 from stabledrive.data.cache import PlanningCache
-from stabledrive.data.camera_dataset import (CameraDataset, collate_camera_items,
-                                             detection_targets)
+from stabledrive.data.camera_dataset import detection_targets
+from stabledrive.data.map_targets import MapTargetBuilder
 from stabledrive.data.sampler import SceneSequentialSampler, scene_segments
 from stabledrive.models.perception.backbone import backbone_parameters
 from stabledrive.models.perception.detector import CameraDetector
+from stabledrive.models.perception.front_end import CameraPerception, CameraState
 from stabledrive.models.perception.instance_bank import encode_boxes, kmeans_anchors
-from stabledrive.models.perception.state import PerceptionState
+from stabledrive.models.perception.map_head import MapHeadOutput, MapState, kmeans_map_anchors
+from stabledrive.models.perception.state import DetectorOutput, PerceptionState
 from stabledrive.training.loop import RESUME_IGNORED, _config_differences, _StepLog, lr_factor
 from stabledrive.training.perception.losses import DETECTION_TERMS, detection_loss
-from stabledrive.training.perception.matcher import HungarianMatcher
+from stabledrive.training.perception.map_losses import map_loss
+from stabledrive.training.perception.matcher import HungarianMatcher, Match
+from stabledrive.training.perception.stream import (CameraStep, CameraStream, augments,
+                                                    map_target_builder)
 
-__all__ = ["CHECKPOINT_NAME", "LOG_NAME", "PERCEPTION_PREFIX", "PerceptionTrainResult",
-           "augments", "build_perception_optimizer", "camera_indices", "detector_from_checkpoint",
-           "load_perception_weights", "resolve_split", "train_perception", "training_anchors"]
+__all__ = ["CHECKPOINT_NAME", "LOG_NAME", "MAP_TERMS", "PERCEPTION_PARTS",
+           "PerceptionTrainResult", "augments", "build_perception_optimizer", "camera_indices",
+           "detector_from_checkpoint", "load_perception_weights", "perception_from_checkpoint",
+           "resolve_split", "train_perception", "training_anchors", "training_map_anchors"]
 
 CHECKPOINT_NAME = "checkpoint.pt"
 CONFIG_NAME = "config.json"
 LOG_NAME = "train_log.csv"
-#: The name of the detector submodule in a camera planner; prefix of the checkpoint tensors.
-PERCEPTION_PREFIX = "perception."
+#: The front end's submodules, named as in `CameraPerception` and `CameraPlanner`.
+PERCEPTION_PARTS = ("backbone", "detector", "map_head")
+#: Checkpoints written before the map head held ``perception.backbone.*`` and
+#: ``perception.detector.*``; they still load (their map head stays at initialisation).
+_LEGACY_PREFIX = "perception."
+#: The map head's unweighted loss terms, as logged.
+MAP_TERMS = ("map_classification", "map_points")
 #: Config sections that decide a perception run's weights: a resume must match them.
 RESUME_SECTIONS = ("data", "perception", "optim", "train")
 
@@ -132,6 +150,17 @@ def training_anchors(cache: PlanningCache, indices: Sequence[int] | np.ndarray, 
     return kmeans_anchors(boxes[targets.mask], num_anchors, seed)
 
 
+def training_map_anchors(builder: MapTargetBuilder, indices: Sequence[int] | np.ndarray,
+                         num_instances: int, seed: int) -> Tensor:
+    """(M, N, 2) k-means map anchors of the GT polylines of the given samples (lidar frames).
+
+    Raises:
+        ValueError: fewer distinct GT polylines than ``num_instances`` (names the setting).
+    """
+    polylines = [builder.sample(int(i)).points for i in indices]
+    return kmeans_map_anchors(np.concatenate(polylines), num_instances, seed)
+
+
 def build_perception_optimizer(model: nn.Module, cfg: PerceptionConfig, lr: float,
                                weight_decay: float, betas: tuple[float, float] = (0.9, 0.999)
                                ) -> torch.optim.AdamW:
@@ -149,77 +178,68 @@ def build_perception_optimizer(model: nn.Module, cfg: PerceptionConfig, lr: floa
     return torch.optim.AdamW([g for g in groups if g["params"]], lr=lr, betas=betas)
 
 
-def load_perception_weights(module: nn.Module, checkpoint: dict[str, Any]) -> int:
-    """Load the ``perception.*`` tensors of a perception checkpoint into ``module``
-    (a `CameraDetector`), strictly. Returns the number of tensors loaded."""
-    state = {name[len(PERCEPTION_PREFIX):]: tensor
-             for name, tensor in checkpoint["planner"].items()
-             if name.startswith(PERCEPTION_PREFIX)}
-    if not state:
-        raise CheckpointError(f"checkpoint of stage {checkpoint.get('stage')!r} has no "
-                              f"'{PERCEPTION_PREFIX}*' tensors (not a perception checkpoint)")
-    module.load_state_dict(state, strict=True)
-    return len(state)
+def _front_end_tensors(checkpoint: dict[str, Any]) -> dict[str, Tensor]:
+    """The checkpoint's ``backbone.*`` / ``detector.*`` / ``map_head.*`` tensors (legacy
+    ``perception.``-prefixed names unprefixed)."""
+    state = {}
+    for name, tensor in checkpoint["planner"].items():
+        name = name[len(_LEGACY_PREFIX):] if name.startswith(_LEGACY_PREFIX) else name
+        if name.partition(".")[0] in PERCEPTION_PARTS:
+            state[name] = tensor
+    return state
+
+
+def load_perception_weights(module: nn.Module, checkpoint: dict[str, Any],
+                            parts: Sequence[str] = PERCEPTION_PARTS) -> int:
+    """Load the front-end tensors of a checkpoint into ``module`` (a `CameraPerception`,
+    `CameraPlanner` or, with ``parts=("backbone", "detector")``, a `CameraDetector`): each of
+    ``parts`` strictly, by name. A checkpoint without map head tensors (written before the map
+    head) leaves ``map_head`` at initialisation. Returns the number of tensors loaded.
+
+    Raises:
+        CheckpointError: the checkpoint has no backbone or detector tensors.
+        RuntimeError: a part's tensors do not fit (torch names the keys).
+    """
+    state = _front_end_tensors(checkpoint)
+    loaded = 0
+    for part in parts:
+        prefix = f"{part}."
+        tensors = {name[len(prefix):]: t for name, t in state.items() if name.startswith(prefix)}
+        if not tensors:
+            if part == "map_head":
+                continue
+            raise CheckpointError(f"checkpoint of stage {checkpoint.get('stage')!r} has no "
+                                  f"'{prefix}*' tensors (not a camera checkpoint)")
+        getattr(module, part).load_state_dict(tensors, strict=True)
+        loaded += len(tensors)
+    return loaded
+
+
+def _anchor(checkpoint: dict[str, Any], name: str) -> Tensor:
+    anchors = _front_end_tensors(checkpoint).get(name)
+    if anchors is None:
+        raise CheckpointError(f"checkpoint of stage {checkpoint.get('stage')!r} has no {name!r}")
+    return anchors
 
 
 def detector_from_checkpoint(checkpoint: dict[str, Any]) -> CameraDetector:
-    """Rebuild the `CameraDetector` of a perception checkpoint (its config and weights)."""
+    """Rebuild the `CameraDetector` (backbone + detector) of a perception or camera planner
+    checkpoint (its config and weights)."""
     cfg = StableDriveConfig.from_dict(checkpoint["config"])
-    anchors = checkpoint["planner"].get(f"{PERCEPTION_PREFIX}detector.bank.anchors")
-    if anchors is None:
-        raise CheckpointError("perception checkpoint has no 'perception.detector.bank.anchors'")
-    model = CameraDetector(cfg.perception, anchors, max_gap_s=cfg.data.max_continuity_gap_s,
-                           load_backbone_weights=False)
-    load_perception_weights(model, checkpoint)
+    model = CameraDetector(cfg.perception, _anchor(checkpoint, "detector.bank.anchors"),
+                           max_gap_s=cfg.data.max_continuity_gap_s, load_backbone_weights=False)
+    load_perception_weights(model, checkpoint, parts=("backbone", "detector"))
     return model
 
 
-def augments(images: CameraInputConfig) -> bool:
-    """Whether the train-time pipeline changes anything (else every draw is the test one)."""
-    return (images.flip or images.photometric or tuple(images.resize_range) != (1.0, 1.0)
-            or tuple(images.rotation_range_deg) != (0.0, 0.0))
-
-
-class _MemoizedItems(torch.utils.data.Dataset):
-    """A `CameraDataset` whose items are decoded once and kept (in the process that reads it).
-
-    Used when the pipeline has no augmentation, so every draw of a sample is the same: on a
-    CPU the JPEG decode and resize of six 1600 x 900 images then costs once per sample, not
-    once per step (the bundled 41 frames take ~0.1 GB at 352 x 128).
-    """
-
-    def __init__(self, dataset: CameraDataset) -> None:
-        self.dataset = dataset
-        self.items: dict[int, Any] = {}
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def __getitem__(self, key: tuple[int, int]) -> Any:
-        index = int(key[0])
-        if index not in self.items:
-            self.items[index] = self.dataset[key]
-        return self.items[index]
-
-
-class _StepKeys:
-    """The DataLoader's batch sampler: each step's (index, draw) keys, from the main process.
-
-    DataLoader workers run ahead of the training step, so the reset flags and the sampler
-    position after each step are queued here and read back in step order.
-    """
-
-    def __init__(self, sampler: SceneSequentialSampler, step: int) -> None:
-        self.sampler = sampler
-        self.step = step
-        self.records: deque[tuple[np.ndarray, dict[str, Any]]] = deque()
-
-    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
-        while True:
-            indices, reset = next(self.sampler)
-            self.step += 1
-            self.records.append((reset, self.sampler.state_dict()))
-            yield [(int(i), self.step) for i in indices]
+def perception_from_checkpoint(checkpoint: dict[str, Any]) -> CameraPerception:
+    """Rebuild the `CameraPerception` of a perception checkpoint (its config and weights)."""
+    cfg = StableDriveConfig.from_dict(checkpoint["config"])
+    model = CameraPerception(cfg.perception, _anchor(checkpoint, "detector.bank.anchors"),
+                             _anchor(checkpoint, "map_head.anchors"),
+                             max_gap_s=cfg.data.max_continuity_gap_s, load_backbone_weights=False)
+    load_perception_weights(model, checkpoint)
+    return model
 
 
 @contextlib.contextmanager
@@ -232,8 +252,20 @@ def _deterministic(enabled: bool) -> Iterator[None]:
         torch.use_deterministic_algorithms(before)
 
 
-def _state_tensors(state: PerceptionState) -> dict[str, Tensor]:
+def _state_tensors(state: PerceptionState | MapState) -> dict[str, Tensor]:
     return {f.name: getattr(state, f.name).detach().cpu() for f in fields(state)}
+
+
+def camera_state_tensors(state: CameraState) -> dict[str, dict[str, Tensor]]:
+    """The tensors of a `CameraState` as a checkpoint stores them ("state": the detector's,
+    "map_state": the map head's)."""
+    return {"state": _state_tensors(state.detection), "map_state": _state_tensors(state.map)}
+
+
+def camera_state_from(data: dict[str, Any], device: torch.device) -> CameraState:
+    """The `CameraState` of a checkpoint's per-rank "data" (`camera_state_tensors`)."""
+    return CameraState(PerceptionState(**data["state"]),
+                       MapState(**data["map_state"])).to(device)
 
 
 def _read_resume(path: Path, cfg: StableDriveConfig, split: str | list[str]
@@ -295,15 +327,20 @@ def _train(cfg: StableDriveConfig, cache: PlanningCache, out_dir: Path,
                               train_cfg.segments_per_scene)
     sampler = SceneSequentialSampler(segments, train_cfg.batch_size, seed=train_cfg.seed)
     torch.manual_seed(train_cfg.seed)
+    maps = map_target_builder(cache, perception.map)
     extra: dict[str, Any] = {"stage": Stage.PERCEPTION.value, "split": split,
                              "num_samples": len(indices), "batch_size": train_cfg.batch_size}
     if resume is not None:
-        model = detector_from_checkpoint(resume)
+        model = perception_from_checkpoint(resume)
     else:
         anchors = training_anchors(cache, indices, perception.detector.num_anchors,
                                    train_cfg.seed)
+        map_anchors = training_map_anchors(maps, indices, perception.map.num_instances,
+                                           train_cfg.seed)
         extra["anchors"] = f"k-means of the GT boxes of {len(indices)} samples of {split}"
-        model = CameraDetector(perception, anchors, max_gap_s=cfg.data.max_continuity_gap_s)
+        extra["map_anchors"] = f"k-means of the map GT of {len(indices)} samples of {split}"
+        model = CameraPerception(perception, anchors, map_anchors,
+                                 max_gap_s=cfg.data.max_continuity_gap_s)
     model.to(device).train()
     optimizer = build_perception_optimizer(model, perception, cfg.optim.lr,
                                            cfg.optim.weight_decay,
@@ -318,60 +355,54 @@ def _train(cfg: StableDriveConfig, cache: PlanningCache, out_dir: Path,
         scheduler.load_state_dict(resume["scheduler"]["lr"])
         data = resume["scheduler"]["data"][0]
         sampler.load_state_dict(data["sampler"])
-        state = PerceptionState(**data["state"]).to(device)
+        state = camera_state_from(data, device)
         extra = dict(resume.get("extra", {}))
         restore_rng_state(resume["rng"]["ranks"][0])
         start = int(resume["step"])
 
-    dataset: torch.utils.data.Dataset = CameraDataset(cache, perception.images, train=True,
-                                                      seed=train_cfg.seed)
-    if not augments(perception.images) and num_workers == 0:
-        dataset = _MemoizedItems(dataset)  # type: ignore[arg-type]
-    keys = _StepKeys(sampler, start)
-    loader = torch.utils.data.DataLoader(dataset, batch_sampler=keys, num_workers=num_workers,
-                                         collate_fn=collate_camera_items)
+    stream = CameraStream(cache, sampler, perception.images, train_cfg.seed, start, maps,
+                          device, num_workers)
     matcher = HungarianMatcher(perception.loss)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / CONFIG_NAME).write_text(cfg.to_json() + "\n")
-    columns = ["step", "lr", "loss", *DETECTION_TERMS, "grad_norm", "temporal_valid",
-               "samples_per_s"]
+    columns = ["step", "lr", "loss", *DETECTION_TERMS, *MAP_TERMS, "grad_norm",
+               "temporal_valid", "samples_per_s"]
     log = _StepLog(out_dir, columns, start if resume is not None else None, log_samples=False)
     parameters = [p for p in model.parameters() if p.requires_grad]
     first = last = None
     elapsed, seen = 0.0, 0
-    batches = iter(loader)
     progress = tqdm(total=total, initial=start, desc="train perception", unit="step",
                     disable=not show_progress, dynamic_ncols=True)
     try:
         with progress:
             for step in range(start + 1, total + 1):
                 began = time.perf_counter()
-                cameras, targets = next(batches)
-                reset, sampler_state = keys.records.popleft()
-                cameras = dataclasses.replace(cameras, reset=torch.from_numpy(reset)).to(device)
-                targets = targets.to(device)
-                output, new_state = model(cameras, state)
-                losses = detection_loss(output, targets, matcher, perception.loss)
+                rows = next(stream)
+                cycle = model.perceive(rows.cameras, state)
+                losses = perception_losses(cycle.detections, cycle.map, rows, matcher,
+                                           perception)
                 if not bool(torch.isfinite(losses.total.detach())):
                     raise ValueError(f"non-finite perception loss at step {step} (samples "
-                                     f"{list(cameras.sample_tokens)}); stopped without saving")
+                                     f"{list(rows.cameras.sample_tokens)}); stopped without "
+                                     "saving")
                 optimizer.zero_grad(set_to_none=True)
                 losses.total.backward()
                 grad_norm = torch.nn.utils.clip_grad_norm_(parameters, cfg.optim.grad_clip_norm)
                 lr = optimizer.param_groups[-1]["lr"]
                 optimizer.step()
                 scheduler.step()
-                state = new_state.detach()
+                state = cycle.state
                 seconds = time.perf_counter() - began
-                elapsed, seen = elapsed + seconds, seen + cameras.batch_size
+                batch_size = rows.cameras.batch_size
+                elapsed, seen = elapsed + seconds, seen + batch_size
                 loss_value = float(losses.total.detach())
                 first = loss_value if first is None else first
                 last = loss_value
                 row = {"step": step, "lr": lr, "loss": loss_value,
-                       **{name: float(losses.terms[name].detach()) for name in DETECTION_TERMS},
+                       **{name: float(value) for name, value in losses.terms.items()},
                        "grad_norm": float(grad_norm),
-                       "temporal_valid": float(output.temporal_valid.float().mean()),
-                       "samples_per_s": cameras.batch_size / seconds}
+                       "temporal_valid": float(cycle.detections.temporal_valid.float().mean()),
+                       "samples_per_s": batch_size / seconds}
                 log.write(row, None, tensorboard=step % train_cfg.log_every == 0)
                 if step % train_cfg.log_every == 0:
                     progress.set_postfix(loss=f"{loss_value:.3f}", refresh=False)
@@ -379,7 +410,7 @@ def _train(cfg: StableDriveConfig, cache: PlanningCache, out_dir: Path,
                 if step % train_cfg.checkpoint_every == 0 or step == total:
                     extra["last_loss"] = loss_value
                     _save(out_dir / CHECKPOINT_NAME, cfg, step, model, optimizer, scheduler,
-                          sampler_state, state, extra)
+                          rows.sampler_state, state, extra)
     finally:
         log.close()
     return PerceptionTrainResult(checkpoint=out_dir / CHECKPOINT_NAME, log=out_dir / LOG_NAME,
@@ -390,16 +421,42 @@ def _train(cfg: StableDriveConfig, cache: PlanningCache, out_dir: Path,
                                  num_samples=len(indices))
 
 
-def _save(path: Path, cfg: StableDriveConfig, step: int, model: CameraDetector,
+@dataclass(frozen=True)
+class PerceptionLosses:
+    """The front end's loss of one cycle.
+
+    Attributes:
+        total: () the detection total + the map total, each with its own weights.
+        terms: the unweighted ``DETECTION_TERMS`` and ``MAP_TERMS`` -> () (detached).
+        matches: the detector's last-layer assignment per row (``DetectionLosses.matches``).
+    """
+
+    total: Tensor
+    terms: dict[str, Tensor]
+    matches: list[Match]
+
+
+def perception_losses(detections: DetectorOutput, polylines: MapHeadOutput, rows: CameraStep,
+                      matcher: HungarianMatcher, cfg: PerceptionConfig) -> PerceptionLosses:
+    """Detection loss + map loss of one cycle (every decoder layer of both heads)."""
+    detection = detection_loss(detections, rows.detection, matcher, cfg.loss)
+    mapping = map_loss(polylines, rows.map, cfg.map, cfg.map_loss)
+    terms = {name: value.detach() for name, value in detection.terms.items()}
+    terms.update({"map_classification": mapping.classification.detach(),
+                  "map_points": mapping.points.detach()})
+    return PerceptionLosses(total=detection.total + mapping.total, terms=terms,
+                            matches=detection.matches)
+
+
+def _save(path: Path, cfg: StableDriveConfig, step: int, model: CameraPerception,
           optimizer: torch.optim.Optimizer, scheduler: torch.optim.lr_scheduler.LambdaLR,
-          sampler_state: dict[str, Any], state: PerceptionState, extra: dict[str, Any]) -> None:
+          sampler_state: dict[str, Any], state: CameraState, extra: dict[str, Any]) -> None:
     save_checkpoint(path, {
         "config": cfg.to_dict(), "stage": Stage.PERCEPTION.value, "step": step,
-        "planner": {PERCEPTION_PREFIX + name: tensor.detach().cpu()
-                    for name, tensor in model.state_dict().items()},
+        "planner": {name: tensor.detach().cpu() for name, tensor in model.state_dict().items()},
         "optimizer": optimizer.state_dict(),
         "scheduler": {"lr": scheduler.state_dict(),
-                      "data": [{"sampler": sampler_state, "state": _state_tensors(state)}]},
+                      "data": [{"sampler": sampler_state, **camera_state_tensors(state)}]},
         "rng": {"ranks": [capture_rng_state()]},
         "extra": extra,
     })
