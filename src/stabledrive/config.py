@@ -46,6 +46,14 @@ class Perception(str, enum.Enum):
     CAMERA = "camera"  # the camera front end: detections, online map, ego instance (SPEC §9)
 
 
+class Precision(str, enum.Enum):
+    """Mixed precision of the camera planner's training steps (``train.amp``)."""
+
+    NONE = "none"  # float32 throughout
+    BF16 = "bf16"  # bfloat16 autocast (CUDA, and CPU)
+    FP16 = "fp16"  # float16 autocast with a gradient scaler (CUDA only)
+
+
 class NormStyle(str, enum.Enum):
     """Where LayerNorm sits in the scene-interaction blocks."""
 
@@ -232,6 +240,9 @@ class TrainConfig:
         seed: seed of weights, sampling and every random draw.
         log_every, checkpoint_every: cadence in steps.
         num_threads: CPU threads for torch (0 = torch's default).
+        amp: mixed precision of the camera planner stages (``none``, ``bf16``, ``fp16``): the
+            forward pass under ``torch.autocast``, losses in float32; the oracle planner and
+            the perception stage train in float32 only.
     """
 
     steps: int = 1000
@@ -243,6 +254,7 @@ class TrainConfig:
     checkpoint_every: int = 200
     # Small models on a shared 2-core CPU run several times faster on one thread than on two.
     num_threads: int = 0
+    amp: Precision = Precision.NONE
 
     def __post_init__(self) -> None:
         if (self.batch_size > 0) == (self.global_batch_size > 0) or min(

@@ -24,7 +24,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "checkpoint; --steps 0 is the pure initialisation), smm (T0, SMM only), "
                     "msts (T1, SMM + scaffold), momentum (MomAD-style baseline from the base). "
                     "Under torchrun every rank trains its own scene segments with its own "
-                    "memory; rank 0 writes.")
+                    "memory; rank 0 writes. With --set model.perception=camera every stage "
+                    "trains the camera planner end to end on the samples with images "
+                    "(perception losses kept; --init of base: a perception checkpoint).")
     parser.add_argument("--stage", required=True,
                         choices=[s.value for s in TRAINABLE_STAGES] + [Stage.PERCEPTION.value],
                         help="protocol stage to train (base, smm-init, smm, msts, momentum); "
@@ -54,7 +56,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="also write DIR/train_samples.csv (rank, row, token, memory "
                              "validity of every row and step)")
     parser.add_argument("--workers", type=int, default=0,
-                        help="perception: DataLoader workers decoding the JPEGs (default 0)")
+                        help="perception and camera planner stages: DataLoader workers "
+                             "decoding the JPEGs (default 0)")
     parser.add_argument("--eval-split", default=None, metavar="SPLIT",
                         help="perception: afterwards, score the detector with the devkit on "
                              "this split's samples with images (DIR/detection.md, .json)")
@@ -79,6 +82,8 @@ def run_train(args: argparse.Namespace) -> int:
         raise ValueError(f"--steps must be >= 0 (got {args.steps})")
     if args.threads is not None and args.threads < 1:
         raise ValueError(f"--threads must be >= 1 (got {args.threads})")
+    if args.workers < 0:
+        raise ValueError(f"--workers must be >= 0 (got {args.workers})")
     overrides = list(args.overrides)
     if args.steps is not None:
         overrides.append(f"train.steps={args.steps}")
@@ -100,7 +105,7 @@ def run_train(args: argparse.Namespace) -> int:
                   f"{context.backend}, device {context.device}, batch {rows} per rank")
         result = train(cfg, args.stage, args.cache, args.out, init=args.init, split=args.split,
                        context=context, show_progress=not args.no_progress,
-                       log_samples=args.log_samples)
+                       log_samples=args.log_samples, num_workers=args.workers)
         if context.is_main:
             resumed = ("" if result.resumed_from is None
                        else f", resumed from step {result.resumed_from}")

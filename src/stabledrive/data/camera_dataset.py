@@ -252,6 +252,20 @@ def collate_camera_items(items: Sequence[CameraItem]) -> tuple[CameraBatch, Dete
     return cameras, DetectionTargets.collate(padded)
 
 
+def detection_rows(cache: PlanningCache, indices: Sequence[int]) -> list[np.ndarray]:
+    """Per sample, the cache agent rows that are detection targets, in target order: the ten
+    detection classes with at least one lidar or radar point."""
+    a = cache.arrays
+    offsets = cache.offsets["agent_counts"]
+    rows: list[np.ndarray] = []
+    for i in indices:
+        start, stop = int(offsets[i]), int(offsets[i + 1])
+        _, is_class = detection_labels(a["agent_category"][start:stop])
+        keep = is_class & (a["agent_num_points"][start:stop] > 0)
+        rows.append(start + np.nonzero(keep)[0])
+    return rows
+
+
 def detection_targets(cache: PlanningCache, indices: Sequence[int]) -> DetectionTargets:
     """GT boxes of the given cache samples, padded to the largest count.
 
@@ -259,13 +273,7 @@ def detection_targets(cache: PlanningCache, indices: Sequence[int]) -> Detection
     (what the devkit evaluator keeps); boxes are in each sample's LIDAR_TOP frame.
     """
     a = cache.arrays
-    offsets = cache.offsets["agent_counts"]
-    rows: list[np.ndarray] = []
-    for i in indices:
-        start, stop = int(offsets[i]), int(offsets[i + 1])
-        labels, is_class = detection_labels(a["agent_category"][start:stop])
-        keep = is_class & (a["agent_num_points"][start:stop] > 0)
-        rows.append(start + np.nonzero(keep)[0])
+    rows = detection_rows(cache, indices)
     B, G = len(rows), max((len(r) for r in rows), default=0)
     centre = np.zeros((B, G, 3))
     size = np.zeros((B, G, 3))

@@ -59,8 +59,8 @@ from torch import Tensor, nn
 
 from stabledrive.checkpoint import (CheckpointError, Stage, capture_rng_state, file_sha256,
                                     load_checkpoint, restore_rng_state, save_checkpoint)
-from stabledrive.config import (MemoryKind, ModelConfig, OptimConfig, StableDriveConfig,
-                                to_dict, with_overrides)
+from stabledrive.config import (MemoryKind, ModelConfig, OptimConfig, Perception, Precision,
+                                StableDriveConfig, to_dict, with_overrides)
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.sampler import SceneSequentialSampler, scene_segments
 from stabledrive.models.anchors import training_anchors
@@ -166,9 +166,14 @@ def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: list(tree) if isinstance(tree, tuple) else tree}
 
 
+#: Fields added after checkpoints were written: absent from an older one means this value.
+_ADDED_FIELDS = {"train.amp": "none"}
+
+
 def _config_differences(mine: dict[str, Any], theirs: dict[str, Any],
                         ignore: tuple[str, ...] = ()) -> list[str]:
-    a, b = _flatten(mine), _flatten(theirs)
+    a = {**_ADDED_FIELDS, **_flatten(mine)}
+    b = {**_ADDED_FIELDS, **_flatten(theirs)}
     return [f"{key}: {b.get(key, '<absent>')!r} in the checkpoint, {a.get(key, '<absent>')!r} "
             "here" for key in sorted(set(a) | set(b))
             if key not in ignore and a.get(key) != b.get(key)]
@@ -220,9 +225,10 @@ def build_scheduler(optimizer: torch.optim.Optimizer, total_steps: int,
 # ---------------------------------------------------------------------------------------------
 
 
-def load_initial_weights(planner: Planner, checkpoint: dict[str, Any],
+def load_initial_weights(planner: nn.Module, checkpoint: dict[str, Any],
                          cfg: ModelConfig, source: str) -> dict[str, Any]:
-    """Load every planner tensor of ``checkpoint`` into ``planner``; tensors it lacks stay fresh.
+    """Load every planner tensor of ``checkpoint`` into ``planner`` (a `Planner` or a
+    `CameraPlanner`); tensors it lacks stay fresh.
 
     This is how a memory planner starts from a base checkpoint: the shared tensors come from
     the base, the memory tensors keep their initialisation. The model configs must agree except
@@ -344,7 +350,7 @@ def _write_text_atomically(path: Path, text: str) -> None:
 class _Run:
     """Everything one rank trains with."""
 
-    planner: Planner
+    planner: nn.Module  # a Planner, or a CameraPlanner (camera_loop)
     scaffold: MotionStageScaffold | None
     optimizer: torch.optim.AdamW
     scheduler: torch.optim.lr_scheduler.LambdaLR
@@ -358,6 +364,10 @@ class _Run:
 
     def parameters(self) -> list[nn.Parameter]:
         return [p for module in self.modules for p in module.parameters() if p.requires_grad]
+
+    def rank_state(self) -> dict[str, Any]:
+        """This rank's loop state a checkpoint keeps: sampler position, carried memory."""
+        return {"sampler": self.sampler.state_dict(), "memory": _memory_tensors(self.memory)}
 
 
 def _memory_tensors(memory: MemoryState) -> dict[str, Tensor]:
@@ -446,8 +456,7 @@ def _restore(run: _Run, checkpoint: dict[str, Any], context: DistributedContext)
 def _payload(run: _Run, cfg: StableDriveConfig, stage: Stage, step: int,
              context: DistributedContext) -> dict[str, Any] | None:
     """The checkpoint (on rank 0; None elsewhere). Collective: every rank must call it."""
-    rank_state = {"sampler": run.sampler.state_dict(), "memory": _memory_tensors(run.memory)}
-    states = gather_objects(rank_state, context)
+    states = gather_objects(run.rank_state(), context)
     rngs = gather_objects(capture_rng_state(), context)
     if not context.is_main:
         return None
@@ -464,12 +473,13 @@ def _payload(run: _Run, cfg: StableDriveConfig, stage: Stage, step: int,
 
 
 def _read_resume(path: Path, cfg: StableDriveConfig, stage: Stage, split: str | Sequence[str],
-                 context: DistributedContext) -> dict[str, Any] | None:
+                 context: DistributedContext, sections: tuple[str, ...] = RESUME_SECTIONS
+                 ) -> dict[str, Any] | None:
     if not path.exists():
         return None
     checkpoint = load_checkpoint(path, map_location="cpu")
-    mine = {k: v for k, v in cfg.to_dict().items() if k in RESUME_SECTIONS}
-    theirs = {k: v for k, v in checkpoint["config"].items() if k in RESUME_SECTIONS}
+    mine = {k: v for k, v in cfg.to_dict().items() if k in sections}
+    theirs = {k: v for k, v in checkpoint["config"].items() if k in sections}
     differences = _config_differences(mine, theirs, ignore=RESUME_IGNORED)
     if differences:
         raise ValueError(f"cannot resume from {path}: it was written with another config "
@@ -528,8 +538,12 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
           out_dir: str | Path, init: str | Path | None = None,
           split: str | Sequence[str] = "mini_train",
           context: DistributedContext | None = None, show_progress: bool = True,
-          log_samples: bool = False) -> TrainResult:
+          log_samples: bool = False, num_workers: int = 0) -> TrainResult:
     """Train one protocol stage for ``cfg.train.steps`` optimiser steps (module docstring).
+
+    With ``cfg.model.perception == camera`` the stage trains the camera planner end to end
+    (`camera_loop.train_camera`: images in, perception losses kept); otherwise the oracle
+    planner.
 
     Args:
         cfg: the resolved config (see `config_for_stage`); its ``model.memory`` must be the
@@ -545,6 +559,8 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
             when None.
         show_progress: a tqdm bar on rank 0.
         log_samples: also write ``DIR/train_samples.csv``.
+        num_workers: camera perception: DataLoader workers decoding the JPEGs (0: this
+            process); unused by the oracle planner.
 
     Raises:
         ValueError: a bad stage/config combination, a missing ``init``, a resume checkpoint of
@@ -559,6 +575,10 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
         raise ValueError(f"stage {stage.value!r} needs model.memory="
                          f"{STAGE_MEMORY[stage].value!r}, the config has "
                          f"{cfg.model.memory.value!r} (use config_for_stage)")
+    if cfg.train.amp != Precision.NONE and cfg.model.perception != Perception.CAMERA:
+        raise ValueError(f"train.amp={cfg.train.amp.value}: mixed precision is for the camera "
+                         "planner (model.perception=camera); the oracle planner trains in "
+                         "float32 (train.amp=none)")
     if stage == Stage.MSTS and cfg.loss.far_first_step > cfg.model.horizon_steps:
         # The far-horizon term (steps far_first_step..T) would be empty, i.e. silently off.
         T = cfg.model.horizon_steps
@@ -567,7 +587,9 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
                          f"step; set loss.far_first_step <= {T} (e.g. {2 * T // 3}, as 8 of 12)")
     out_dir = Path(out_dir)
     checkpoint_path = out_dir / CHECKPOINT_NAME
-    resume = _read_resume(checkpoint_path, cfg, stage, split, context)
+    sections = RESUME_SECTIONS + (("perception",) if cfg.model.perception == Perception.CAMERA
+                                  else ())
+    resume = _read_resume(checkpoint_path, cfg, stage, split, context, sections)
     if resume is None and init is None and stage != Stage.BASE:
         raise ValueError(f"stage {stage.value!r} starts from a checkpoint: pass init (--init), "
                          "e.g. the base run's checkpoint.pt")
@@ -577,6 +599,11 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
         raise ValueError(f"cache {cache.root} was built with data settings "
                          f"{to_dict(cache.data_config)}, the config has {to_dict(cfg.data)}")
     with _deterministic(context.device.type == "cpu"):
+        if cfg.model.perception == Perception.CAMERA:
+            from stabledrive.training.camera_loop import train_camera
+
+            return train_camera(cfg, stage, cache, out_dir, Path(init) if init else None, split,
+                                context, resume, show_progress, log_samples, num_workers)
         return _train(cfg, stage, cache, out_dir, Path(init) if init else None, split, context,
                       resume, show_progress, log_samples)
 
@@ -632,16 +659,8 @@ def _loop(run: _Run, cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
           context: DistributedContext, log: _StepLog | None, show_progress: bool,
           log_samples: bool, resumed: bool) -> tuple[float | None, float | None, float | None]:
     total = cfg.train.steps
-    parameters = run.parameters()
-    # Every parameter gets a gradient tensor (zero where a step does not use it), so all ranks
-    # reduce the same layout and AdamW treats used and unused parameters alike on every rank.
-    for parameter in parameters:
-        if parameter.grad is None:
-            parameter.grad = torch.zeros_like(parameter)
-    for module in run.modules:
-        module.train()
-    first = last = None
-    elapsed, seen = 0.0, 0
+    parameters = _prepare_parameters(run)
+    meter = _Meter()
     batches = _batches(run, cache, cfg, context.device)
     progress = progress_bar(context.is_main and show_progress, total=total, initial=start,
                             desc=f"train {stage.value}", unit="step", dynamic_ncols=True)
@@ -658,44 +677,118 @@ def _loop(run: _Run, cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
             else:
                 losses = base_loss(output, targets, batch.agent_xy, batch.agent_mask, cfg.loss)
             tokens = list(batch.sample_tokens)
-            _check_finite(losses.total.detach(), "loss", step, tokens, context)
-
-            run.optimizer.zero_grad(set_to_none=False)
-            losses.total.backward()
-            average_gradients(parameters, context)
-            grad_norm = torch.nn.utils.clip_grad_norm_(parameters, cfg.optim.grad_clip_norm)
-            _check_finite(grad_norm.detach(), "gradient norm", step, tokens, context)
-            lr = run.optimizer.param_groups[0]["lr"]
-            run.optimizer.step()
-            run.scheduler.step()
+            grad_norm, lr = _optimise(run, losses, parameters, cfg, step, tokens, context)
             run.memory = new_memory.detach()
-
             valid = output.history_valid.detach()
-            reduced = all_reduce_mean(torch.cat([_terms_vector(losses, names),
-                                                 valid.float().mean()[None]]), context).cpu()
-            samples = (_sample_rows(step, tokens, reset, valid.cpu(), context)
-                       if log_samples else None)
-            seconds = time.perf_counter() - began
-            rate = len(tokens) * context.world_size / seconds
-            elapsed, seen = elapsed + seconds, seen + len(tokens) * context.world_size
-            loss_value = float(reduced[0])
-            first = loss_value if first is None else first
-            last = loss_value
-            if log is not None:
-                row = {"step": step, "lr": lr, "loss": loss_value,
-                       **{n: float(v) for n, v in zip(names, reduced[1:-1], strict=True)},
-                       "grad_norm": float(grad_norm), "history_valid": float(reduced[-1]),
-                       "samples_per_s": rate}
-                log.write(row, samples, tensorboard=step % cfg.train.log_every == 0)
-                if step % cfg.train.log_every == 0:
-                    progress.set_postfix(loss=f"{loss_value:.3f}", refresh=False)
-            progress.update(1)
-            if step % cfg.train.checkpoint_every == 0 or step == total:
-                run.extra.update({"last_loss": loss_value})
-                _save(run, cfg, stage, step, checkpoint_path, context)
+            _finish_step(run, cfg, stage, step, names, losses, {"history_valid": valid},
+                         valid, tokens, reset, grad_norm, lr, began, checkpoint_path, context,
+                         log, progress, log_samples, meter)
     if total == 0 and not resumed:  # smm-init with 0 steps: the initialisation theta_init
         _save(run, cfg, stage, 0, checkpoint_path, context)
-    return first, last, (seen / elapsed if elapsed > 0 else None)
+    return meter.first, meter.last, meter.throughput
+
+
+def _prepare_parameters(run: _Run) -> list[nn.Parameter]:
+    """The run's trainable parameters, each with a gradient tensor, modules in train mode.
+
+    Every parameter gets a gradient tensor (zero where a step does not use it), so all ranks
+    reduce the same layout and AdamW treats used and unused parameters alike on every rank.
+    """
+    parameters = run.parameters()
+    for parameter in parameters:
+        if parameter.grad is None:
+            parameter.grad = torch.zeros_like(parameter)
+    for module in run.modules:
+        module.train()
+    return parameters
+
+
+def _optimise(run: _Run, losses: Losses, parameters: list[nn.Parameter],
+              cfg: StableDriveConfig, step: int, tokens: list[str],
+              context: DistributedContext, average: bool = True,
+              scaler: Any = None) -> tuple[Tensor, float]:
+    """Backward, gradient average over ranks (``average``: not under DDP, which averages during
+    the backward pass), clipping and one AdamW + schedule step. With a ``GradScaler`` (fp16) the
+    loss is scaled and a step with an overflowed gradient is skipped by the scaler.
+
+    Returns:
+        the gradient norm before clipping and the step's learning rate.
+
+    Raises:
+        NonFiniteLossError: on every rank, when any rank's loss (or, without a scaler, gradient
+            norm) is not finite.
+    """
+    _check_finite(losses.total.detach(), "loss", step, tokens, context)
+    run.optimizer.zero_grad(set_to_none=False)
+    if scaler is not None:
+        scaler.scale(losses.total).backward()
+        scaler.unscale_(run.optimizer)
+    else:
+        losses.total.backward()
+    if average:
+        average_gradients(parameters, context)
+    grad_norm = torch.nn.utils.clip_grad_norm_(parameters, cfg.optim.grad_clip_norm)
+    if scaler is None:
+        _check_finite(grad_norm.detach(), "gradient norm", step, tokens, context)
+    lr = run.optimizer.param_groups[-1]["lr"]  # the camera planner's first groups: the ResNet
+    if scaler is not None:
+        scaler.step(run.optimizer)
+        scaler.update()
+    else:
+        run.optimizer.step()
+    run.scheduler.step()
+    return grad_norm, lr
+
+
+@dataclass
+class _Meter:
+    """First and last logged loss and the mean throughput of one training call."""
+
+    first: float | None = None
+    last: float | None = None
+    elapsed: float = 0.0
+    seen: int = 0
+
+    def add(self, loss: float, seconds: float, samples: int) -> None:
+        self.first = loss if self.first is None else self.first
+        self.last = loss
+        self.elapsed, self.seen = self.elapsed + seconds, self.seen + samples
+
+    @property
+    def throughput(self) -> float | None:
+        return self.seen / self.elapsed if self.elapsed > 0 else None
+
+
+def _finish_step(run: _Run, cfg: StableDriveConfig, stage: Stage, step: int,
+                 names: tuple[str, ...], losses: Losses, fractions: dict[str, Tensor],
+                 valid: Tensor, tokens: list[str], reset: np.ndarray, grad_norm: Tensor,
+                 lr: float, began: float, checkpoint_path: Path,
+                 context: DistributedContext, log: _StepLog | None, progress: Any,
+                 log_samples: bool, meter: _Meter) -> None:
+    """Reduce and log a finished step (``fractions``: (B,) bool per-row flags logged as their
+    rank mean, e.g. history_valid), advance the progress bar, checkpoint on cadence."""
+    reduced = all_reduce_mean(torch.cat([_terms_vector(losses, names)] + [
+        flag.detach().float().mean()[None] for flag in fractions.values()]), context).cpu()
+    samples = (_sample_rows(step, tokens, reset, valid.cpu(), context)
+               if log_samples else None)
+    seconds = time.perf_counter() - began
+    rate = len(tokens) * context.world_size / seconds
+    loss_value = float(reduced[0])
+    meter.add(loss_value, seconds, len(tokens) * context.world_size)
+    if log is not None:
+        count = len(names)
+        row = {"step": step, "lr": lr, "loss": loss_value,
+               **{n: float(v) for n, v in zip(names, reduced[1:1 + count], strict=True)},
+               "grad_norm": float(grad_norm),
+               **{n: float(v) for n, v in zip(fractions, reduced[1 + count:], strict=True)},
+               "samples_per_s": rate}
+        log.write(row, samples, tensorboard=step % cfg.train.log_every == 0)
+        if step % cfg.train.log_every == 0:
+            progress.set_postfix(loss=f"{loss_value:.3f}", refresh=False)
+    progress.update(1)
+    if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps:
+        run.extra.update({"last_loss": loss_value})
+        _save(run, cfg, stage, step, checkpoint_path, context)
 
 
 def _save(run: _Run, cfg: StableDriveConfig, stage: Stage, step: int, path: Path,

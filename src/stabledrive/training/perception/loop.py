@@ -58,7 +58,7 @@ from tqdm import tqdm
 
 from stabledrive.checkpoint import (CheckpointError, Stage, capture_rng_state, load_checkpoint,
                                     restore_rng_state, save_checkpoint)
-from stabledrive.config import PerceptionConfig, StableDriveConfig
+from stabledrive.config import PerceptionConfig, Precision, StableDriveConfig
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.camera_dataset import detection_targets
 from stabledrive.data.map_targets import MapTargetBuilder
@@ -78,8 +78,10 @@ from stabledrive.training.perception.stream import (CameraStep, CameraStream, au
 
 __all__ = ["CHECKPOINT_NAME", "LOG_NAME", "MAP_TERMS", "PERCEPTION_PARTS",
            "PerceptionTrainResult", "augments", "build_perception_optimizer", "camera_indices",
-           "detector_from_checkpoint", "load_perception_weights", "perception_from_checkpoint",
-           "resolve_split", "train_perception", "training_anchors", "training_map_anchors"]
+           "camera_state_from", "camera_state_tensors", "detector_from_checkpoint",
+           "front_end_tensors", "load_perception_weights", "perception_from_checkpoint",
+           "perception_losses", "resolve_split", "train_perception", "training_anchors",
+           "training_map_anchors"]
 
 CHECKPOINT_NAME = "checkpoint.pt"
 CONFIG_NAME = "config.json"
@@ -171,14 +173,17 @@ def build_perception_optimizer(model: nn.Module, cfg: PerceptionConfig, lr: floa
     groups = []
     for parameters, rate in ((resnet, lr * cfg.backbone_lr_mult), (rest, lr)):
         trainable = [p for p in parameters if p.requires_grad]
-        decay = [p for p in trainable if p.dim() >= 2 and id(p) not in anchors]
-        no_decay = [p for p in trainable if p.dim() < 2 or id(p) in anchors]
+        # as build_optimizer: none on vectors, anchors and the SSM's A_log / D
+        exempt = {id(p) for p in trainable
+                  if p.dim() < 2 or id(p) in anchors or getattr(p, "_no_weight_decay", False)}
+        decay = [p for p in trainable if id(p) not in exempt]
+        no_decay = [p for p in trainable if id(p) in exempt]
         groups += [{"params": decay, "lr": rate, "weight_decay": weight_decay},
                    {"params": no_decay, "lr": rate, "weight_decay": 0.0}]
     return torch.optim.AdamW([g for g in groups if g["params"]], lr=lr, betas=betas)
 
 
-def _front_end_tensors(checkpoint: dict[str, Any]) -> dict[str, Tensor]:
+def front_end_tensors(checkpoint: dict[str, Any]) -> dict[str, Tensor]:
     """The checkpoint's ``backbone.*`` / ``detector.*`` / ``map_head.*`` tensors (legacy
     ``perception.``-prefixed names unprefixed)."""
     state = {}
@@ -200,7 +205,7 @@ def load_perception_weights(module: nn.Module, checkpoint: dict[str, Any],
         CheckpointError: the checkpoint has no backbone or detector tensors.
         RuntimeError: a part's tensors do not fit (torch names the keys).
     """
-    state = _front_end_tensors(checkpoint)
+    state = front_end_tensors(checkpoint)
     loaded = 0
     for part in parts:
         prefix = f"{part}."
@@ -216,7 +221,7 @@ def load_perception_weights(module: nn.Module, checkpoint: dict[str, Any],
 
 
 def _anchor(checkpoint: dict[str, Any], name: str) -> Tensor:
-    anchors = _front_end_tensors(checkpoint).get(name)
+    anchors = front_end_tensors(checkpoint).get(name)
     if anchors is None:
         raise CheckpointError(f"checkpoint of stage {checkpoint.get('stage')!r} has no {name!r}")
     return anchors
@@ -306,6 +311,10 @@ def train_perception(cfg: StableDriveConfig, cache: PlanningCache | str | Path,
         num_workers: DataLoader workers decoding the JPEGs (0: in this process).
         show_progress: a tqdm bar.
     """
+    if cfg.train.amp != Precision.NONE:
+        raise ValueError(f"train.amp={cfg.train.amp.value}: the perception stage trains in "
+                         "float32 (train.amp=none); mixed precision is for the camera planner "
+                         "stages")
     if not isinstance(cache, PlanningCache):
         cache = PlanningCache.open(cache, expected=cfg.data)
     device = torch.device(device)
