@@ -33,7 +33,12 @@ Plans come from exactly one of:
                         work_dir/results.pkl), named by the infos pickle it was run on
   --planner NAME        a reference planner: gt, constant-velocity, stationary
   --checkpoint CKPT     a stabledrive checkpoint, run sequentially (memory carried within
-                        scenes, reset across them)
+                        scenes, reset across them). A camera planner's checkpoint
+                        (model.perception=camera) runs on the split's samples with all six
+                        camera images, its perception state carried and reset like the memory,
+                        and its detections (devkit mAP / NDS) and online map (Chamfer AP at
+                        0.5 / 1.0 / 1.5 m) are scored on those samples too: DIR/detection.*,
+                        map.*, and a perception block in metrics.json / metrics.md
 
 Writes DIR/metrics.json, metrics.md, per_sample.csv and curves.png.
 `stabledrive eval compare --help`: one table and one plot of several runs.
@@ -73,6 +78,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--horizon-s", type=float, default=None, metavar="SECONDS",
                         help="evaluate over this many seconds (whole seconds, 3 .. the cache's "
                              "horizon; default: the cache's, 6 s). 3 = SparseDrive's protocol")
+    parser.add_argument("--perception", default=None, choices=["oracle", "camera"],
+                        help="with --checkpoint: the planner kind it must be (default: whatever "
+                             "it is); a checkpoint of the other kind is refused")
     parser.add_argument("--scaffold-on", action="store_true",
                         help="with --checkpoint: keep the MSTS scaffold at inference (T1-on)")
     parser.add_argument("--subset", type=Path, default=None,
@@ -164,22 +172,28 @@ def run_eval(args: argparse.Namespace) -> int:
                                                                                   ".pickle"):
         raise ValueError(f"{args.predictions}: a pickle; name its producer with --format "
                          f"{'|'.join(UPSTREAM_FORMATS)} and give --infos")
+    if args.perception and not args.checkpoint:
+        raise ValueError("--perception describes --checkpoint; none was given")
     cache = PlanningCache.open(args.cache)
     horizon = horizon_steps_of(args, cache)
     cfg = EvalConfig(horizon_steps=horizon)
+    camera = args.checkpoint is not None and _is_camera(args)
     scored = None
     if args.subset:
         from stabledrive.data.lt import load_lt_manifest
 
         subset = load_lt_manifest(args.subset, cache)
-        frames = np.asarray(subset.frame_indices, dtype=np.int64)
+        run_frames = np.asarray(subset.frame_indices, dtype=np.int64)
         targets = set(np.asarray(subset.target_indices, dtype=np.int64).tolist())
-        indices = evaluated_indices(cache, frames, horizon)
-        scored = np.asarray([i in targets for i in indices.tolist()])
-        run_frames = frames
     else:
         run_frames = cache.split_indices(args.split)
-        indices = evaluated_indices(cache, run_frames, horizon)
+    if camera:
+        from stabledrive.evaluation.inference import camera_run_indices
+
+        run_frames = camera_run_indices(cache, run_frames, args.checkpoint)
+    indices = evaluated_indices(cache, run_frames, horizon)
+    if args.subset:
+        scored = np.asarray([i in targets for i in indices.tolist()])
     meta: dict[str, object] = {"cache": str(cache.root), "split": args.split,
                                "subset": str(args.subset) if args.subset else None}
     if args.planner:
@@ -195,12 +209,20 @@ def run_eval(args: argparse.Namespace) -> int:
         meta["predictions"] = str(args.predictions)
         meta["predictions_sha256"] = file_sha256(args.predictions)
     else:
-        from stabledrive.evaluation.inference import plans_from_checkpoint
+        from stabledrive.evaluation.inference import (plans_of_run, run_camera_checkpoint,
+                                                      run_checkpoint)
 
-        plans = plans_from_checkpoint(cache, run_frames, indices, args.checkpoint,
-                                      scaffold_on=args.scaffold_on,
-                                      progress=not args.no_progress)
         name = args.name or args.checkpoint.parent.name
+        if camera:
+            camera_run = run_camera_checkpoint(cache, run_frames, args.checkpoint,
+                                               args.scaffold_on, progress=not args.no_progress)
+            result = camera_run.run
+            meta["perception"] = (f"camera: {len(run_frames)} samples with all six images "
+                                  "(planned, and perception scored, on these only)")
+        else:
+            result = run_checkpoint(cache, run_frames, args.checkpoint, args.scaffold_on,
+                                    progress=not args.no_progress)
+        plans = plans_of_run(result, indices)
         meta["checkpoint"] = str(args.checkpoint)
         meta["checkpoint_sha256"] = file_sha256(args.checkpoint)
     if args.protocol in ("pdms-lite", "pdm-lite"):
@@ -209,13 +231,56 @@ def run_eval(args: argparse.Namespace) -> int:
         return _pdm_lite(args, cache, indices, plans, name, meta)
     per, summary = evaluate(cache, indices, plans, cfg, scored=scored,
                             tpc_needs_predecessor=args.subset is not None)
+    if camera:
+        summary["perception"] = _camera_perception(args, cache, camera_run, name)
     write_eval_report(args.out, name, per, summary, meta)
     paper = summary["reporting"]["paper_per_horizon"]
     print(f"eval {name} ({summary['horizon_s']:g} s): {summary['num_samples']} samples | L2 avg "
           f"{paper['l2_m']['avg']:.3f} m | Col avg {100 * paper['collision_rate']['avg']:.3f} % "
           f"| TPC avg {paper['tpc_momad_m']['avg']:.3f} m (aligned "
           f"{paper['tpc_aligned_m']['avg']:.3f} m) -> {args.out}")
+    if camera:
+        block = summary["perception"]
+        print(f"eval {name}: perception on {block['num_samples']} samples with images | "
+              f"detection mAP {block['detection']['mean_ap']:.4f} NDS "
+              f"{block['detection']['nd_score']:.4f} | map mAP {block['map']['mean_ap']:.4f} "
+              f"-> {args.out}/detection.json, map.json")
     return _detection(args, cache) if args.detections else 0
+
+
+def _is_camera(args: argparse.Namespace) -> bool:
+    """Whether --checkpoint is a camera planner; refuses a kind other than --perception's."""
+    from stabledrive.config import Perception
+    from stabledrive.evaluation.inference import checkpoint_perception
+
+    kind = checkpoint_perception(args.checkpoint)
+    if args.perception and kind.value != args.perception:
+        what = ("an oracle planner (model.perception=oracle, no camera front end)"
+                if kind == Perception.ORACLE else
+                "a camera planner (model.perception=camera)")
+        raise ValueError(f"checkpoint {args.checkpoint} is {what}; --perception "
+                         f"{args.perception} needs a {args.perception} checkpoint")
+    if kind == Perception.CAMERA and args.detections:
+        raise ValueError(f"--detections with camera checkpoint {args.checkpoint}: its own "
+                         "detections are scored (DIR/detection.json); score a results file "
+                         "in a separate run")
+    return kind == Perception.CAMERA
+
+
+def _camera_perception(args: argparse.Namespace, cache: PlanningCache, camera_run: object,
+                       name: str) -> dict[str, object]:
+    """Detection and map metrics of the camera run, written beside the planning metrics."""
+    from stabledrive.config import StableDriveConfig
+    from stabledrive.checkpoint import load_checkpoint
+    from stabledrive.evaluation.perception import evaluate_camera_perception
+    from stabledrive.models.camera_runner import CameraRunResult
+
+    assert isinstance(camera_run, CameraRunResult)
+    stale = args.out / "metrics.json"
+    if stale.exists():
+        stale.unlink()  # the directory is incomplete until the new metrics.json lands
+    cfg = StableDriveConfig.from_dict(load_checkpoint(args.checkpoint)["config"])
+    return evaluate_camera_perception(cache, camera_run, cfg.perception.map, args.out, name)
 
 
 def _detection(args: argparse.Namespace, cache: PlanningCache) -> int:

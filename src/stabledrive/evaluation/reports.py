@@ -84,7 +84,30 @@ def markdown_report(name: str, summary: dict[str, Any], meta: dict[str, Any]) ->
     aligned_steps = len(summary["per_step"]["tpc_aligned_m"])
     parts += [f"Horizon {summary.get('horizon_s', 6.0):g} s; aligned TPC has {aligned_steps} "
               f"steps ({aligned_steps // 2} whole seconds); collision rate in %.", ""]
+    if summary.get("perception"):
+        parts += perception_markdown(summary["perception"])
     return "\n".join(parts)
+
+
+def perception_markdown(perception: dict[str, Any]) -> list[str]:
+    """The perception section of a camera planner's ``metrics.md`` (the ``perception`` block
+    of ``evaluation.perception.evaluate_camera_perception``), as lines."""
+    detection, map_block = perception["detection"], perception["map"]
+    lines = ["## Perception (camera planner)", "",
+             f"On {perception['num_samples']} samples ({perception['samples']}).", "",
+             "| task | metric | value |", "|---|---|---|",
+             f"| detection | mAP | {detection['mean_ap']:.4f} |",
+             f"| detection | NDS | {detection['nd_score']:.4f} |"]
+    for cls, values in map_block["per_class"].items():
+        if values["num_gt"]:
+            lines.append(f"| map | AP {cls} | {values['AP']:.4f} |")
+    lines += [f"| map | mAP | {map_block['mean_ap']:.4f} |", "",
+              f"Detection: {detection['protocol']} ({detection['num_gt_boxes']} GT boxes; "
+              f"`{detection['report']}`). Map: {map_block['protocol']} (`{map_block['report']}`)."
+              f" Carried state used on {perception['temporal']['detection_carried']} "
+              f"(detector) / {perception['temporal']['map_carried']} (map) / "
+              f"{perception['temporal']['memory_valid']} (planner memory) cycles.", ""]
+    return lines
 
 
 def per_sample_csv(per: PerSample) -> str:

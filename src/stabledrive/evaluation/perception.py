@@ -1,0 +1,161 @@
+"""Perception metrics of a camera planner's sequential run: detection mAP / NDS and map AP.
+
+Both are computed on the samples the camera run played (the split's samples with all six
+camera images), from what the run recorded per sample (``CameraRunResult``), so they describe
+the same cycles the plans came from, with the perception state carried as at deployment:
+
+* detection: the run's ``max_boxes`` most confident final-layer boxes per sample, in the
+  official results format (``detection_results.json``), scored by the devkit's
+  ``DetectionEval`` (``evaluation.detection.evaluate_results``) -> ``detection.md``/``.json``;
+* map: the final layer's polylines decoded as SparseDrive does (``map_ap.map_predictions``)
+  against the map GT of the cache's ``MapSource`` (``data.map_expansion.map_source_for_cache``:
+  the map expansion where present, else the bundled lane polylines), i.e. every polyline of a
+  head class clipped to the head's ROI in the sample's lidar frame, pieces shorter than 1 m
+  dropped (``data.map_targets.clipped_pieces``, as the training targets) and kept at full
+  resolution (resampled to the AP's 200 points, not to the head's N) -> Chamfer AP at 0.5 / 1.0
+  / 1.5 m (``evaluation.map_ap``) -> ``map.md`` / ``map.json``.
+
+``evaluate_camera_perception`` writes those files (each through a temporary file and a rename)
+and returns the summary block that ``metrics.json`` carries under ``perception`` (and
+``metrics.md`` shows, ``reports.perception_markdown``).
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from stabledrive.config import MapHeadConfig
+from stabledrive.data.cache import PlanningCache
+from stabledrive.data.map_targets import (ScenePolylines, clipped_pieces, resample_polyline,
+                                          scene_polylines)
+from stabledrive.data.maps import MapSource
+from stabledrive.evaluation.detection import (DetectionReport, detections_to_results,
+                                              evaluate_results, results_file,
+                                              write_detection_report)
+from stabledrive.evaluation.map_ap import (INTERP_POINTS, MapAPResult, MapPolylines,
+                                           map_average_precision, map_predictions)
+from stabledrive.models.camera_runner import CameraRunResult
+
+__all__ = ["evaluate_camera_perception", "map_ground_truth", "map_markdown"]
+
+
+def map_ground_truth(cache: PlanningCache, indices: Sequence[int] | NDArray[np.int64],
+                     source: MapSource, head: MapHeadConfig) -> list[MapPolylines]:
+    """The map GT of the cache samples ``indices`` for the AP (module docstring)."""
+    scenes: dict[str, ScenePolylines] = {}
+    out = []
+    for index in np.asarray(indices, dtype=np.int64):
+        scene = str(cache.arrays["scene_name"][index])
+        if scene not in scenes:
+            scenes[scene] = scene_polylines(source, scene)
+        pieces, labels = ([], []) if not scenes[scene].lines else clipped_pieces(
+            scenes[scene], cache.arrays["lidar2global"][index], head.classes, head.roi_m)
+        points = (np.stack([resample_polyline(p, INTERP_POINTS) for p in pieces]) if pieces
+                  else np.zeros((0, INTERP_POINTS, 2)))
+        out.append(MapPolylines.ground_truth(points, np.asarray(labels, dtype=np.int64)))
+    return out
+
+
+def _detection(cache: PlanningCache, run: CameraRunResult, out: Path, name: str
+               ) -> DetectionReport:
+    from stabledrive.data.nuscenes import load_nuscenes
+
+    idx = run.run.indices
+    tokens = [str(t) for t in run.run.sample_tokens]
+    Q = run.box_score.shape[1]
+    results = detections_to_results(tokens, cache.arrays["lidar2global"][idx], run.box_center,
+                                    run.box_size, run.box_yaw, run.box_velocity, run.box_label,
+                                    run.box_score, np.ones((len(idx), Q), dtype=bool))
+    path = results_file(results, out / "detection_results.json")
+    nusc = load_nuscenes(cache.manifest["dataroot"], cache.manifest["version"])
+    with tempfile.TemporaryDirectory() as work:
+        report = evaluate_results(nusc, path, tokens, work)
+    write_detection_report(out, report, name, {"results": str(path)})
+    return report
+
+
+def map_markdown(result: MapAPResult, name: str, num_samples: int) -> str:
+    """Per-class AP at each threshold and the mAP as Markdown."""
+    taus = [f"{t:g}" for t in result.thresholds_m]
+    lines = [f"# Online map: {name}", "",
+             f"Map AP by Chamfer distance (MapTR / SparseDrive protocol: thresholds "
+             f"{', '.join(taus)} m, 200-point resampling) on the {num_samples} samples with all "
+             f"six camera images. A class without GT polylines has no AP (n/a) and is left out "
+             f"of the mean.", "", f"**mAP {result.mean_ap:.4f}**", "",
+             "| class | " + " | ".join(f"AP@{t}" for t in taus) + " | AP | GT | predictions |",
+             "|---|" + "---|" * (len(taus) + 3)]
+    for c, cls in enumerate(result.class_names):
+        cells = [("n/a" if np.isnan(v) else f"{v:.4f}") for v in result.ap[c]]
+        mean = result.class_ap[c]
+        lines.append(f"| {cls} | " + " | ".join(cells) + f" | "
+                     f"{'n/a' if np.isnan(mean) else f'{mean:.4f}'} | {result.num_gt[c]} | "
+                     f"{result.num_predictions[c]} |")
+    return "\n".join(lines) + "\n"
+
+
+def evaluate_camera_perception(cache: PlanningCache, run: CameraRunResult, head: MapHeadConfig,
+                               out_dir: str | Path, name: str,
+                               source: MapSource | None = None) -> dict[str, Any]:
+    """Detection and map metrics of a camera run; writes ``detection_results.json``,
+    ``detection.md`` / ``.json`` and ``map.md`` / ``.json`` into ``out_dir``.
+
+    Args:
+        cache: the cache the run played.
+        run: the camera run (its samples all have images).
+        head: the map head's config (classes, ROI).
+        out_dir: the evaluation run's directory.
+        name: the run's name in the reports.
+        source: the map GT source (default: the cache's, ``map_source_for_cache``).
+
+    Returns:
+        The ``perception`` block of ``metrics.json``.
+    """
+    from stabledrive.evaluation.reports import atomic_write_text
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if source is None:
+        from stabledrive.data.map_expansion import map_source_for_cache
+
+        source = map_source_for_cache(cache)
+    idx = run.run.indices
+    ground_truth = map_ground_truth(cache, idx, source, head)
+    predictions = map_predictions(run.map_points, run.map_class_logits)
+    map_ap = map_average_precision(predictions, ground_truth, head.classes)
+    detection = _detection(cache, run, out, name)
+    map_block = {"protocol": "Chamfer-distance AP (MapTR / SparseDrive), thresholds "
+                             + "/".join(f"{t:g}" for t in map_ap.thresholds_m) + " m",
+                 "mean_ap": map_ap.mean_ap,
+                 "per_class": {cls: {**{f"AP@{t:g}": float(map_ap.ap[c, k])
+                                        for k, t in enumerate(map_ap.thresholds_m)},
+                                     "AP": float(map_ap.class_ap[c]),
+                                     "num_gt": int(map_ap.num_gt[c]),
+                                     "num_predictions": int(map_ap.num_predictions[c])}
+                               for c, cls in enumerate(map_ap.class_names)},
+                 "num_samples": len(idx)}
+    atomic_write_text(out / "map.md", map_markdown(map_ap, name, len(idx)))
+    atomic_write_text(out / "map.json", json.dumps(
+        {"name": name, **map_block, "sample_tokens": [str(t) for t in run.run.sample_tokens]},
+        indent=2))
+    return {
+        "num_samples": len(idx),
+        "samples": "the split's samples with all six camera images (the frames the camera "
+                   "planner ran on)",
+        "detection": {"protocol": detection.to_json()["protocol"],
+                      "mean_ap": detection.mean_ap, "nd_score": detection.nds,
+                      "num_gt_boxes": detection.num_gt_boxes,
+                      "classes_in_gt": list(detection.classes_in_gt),
+                      "report": "detection.json"},
+        "map": {**{k: v for k, v in map_block.items() if k != "num_samples"},
+                "report": "map.json"},
+        "temporal": {"detection_carried": int(run.detection_valid.sum()),
+                     "map_carried": int(run.map_valid.sum()),
+                     "memory_valid": int(run.run.history_valid.sum())},
+    }

@@ -1,0 +1,172 @@
+"""``stabledrive eval --checkpoint`` on a camera planner, on the bundled real images (scene-0916):
+the sequential run carries and resets the perception state exactly where the oracle planner's
+memory resets, equals a naive one-row loop, and the report gets detection and map metrics;
+checkpoints of the wrong kind, or samples without images, are refused in one line."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from camera_checkpoints import (CONFIG, camera_planner, oracle_planner, save_camera_checkpoint,
+                                save_oracle_checkpoint)
+
+from stabledrive.cli import main
+from stabledrive.data.cache import PlanningCache
+from stabledrive.data.camera_dataset import CameraDataset, collate_camera_items
+from stabledrive.evaluation.evaluate import evaluated_indices
+from stabledrive.models.camera_runner import run_camera_sequential
+from stabledrive.models.runner import run_sequential
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def camera_ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return save_camera_checkpoint(tmp_path_factory.mktemp("camera") / "checkpoint.pt")
+
+
+def _frames(cache: PlanningCache, scene: str) -> np.ndarray:
+    return np.nonzero(cache.arrays["scene_name"] == scene)[0]
+
+
+def test_camera_run_resets_where_the_oracle_memory_resets(mini_cache) -> None:
+    """scene-0916 k0-k4, then k7-k9 (a 1.5 s gap: the continuity rule resets), then scene-0061
+    k0 (a scene change and a new stream: the reset flag). Every cycle's detector, map head and
+    planner memory validity equal the oracle planner's memory validity on the same samples."""
+    scene = _frames(mini_cache, "scene-0916")
+    order = np.concatenate([scene[0:5], scene[7:10], _frames(mini_cache, "scene-0061")[:1]])
+    gaps = np.diff(mini_cache.arrays["timestamp_us"][scene[[4, 7]]]) / 1e6
+    assert 1.0 < gaps[0] < 2.0
+    for rows in (1, 2):
+        camera = run_camera_sequential(camera_planner(), mini_cache, order, batch_rows=rows,
+                                       progress=False)
+        oracle = run_sequential(oracle_planner(), mini_cache, order, batch_rows=rows,
+                                progress=False)
+        expected = [False, True, True, True, True, False, True, True, False]
+        assert oracle.history_valid.tolist() == expected
+        assert camera.run.history_valid.tolist() == expected
+        assert camera.detection_valid.tolist() == expected
+        assert camera.map_valid.tolist() == expected
+        assert np.isfinite(camera.run.plans).all()
+
+
+def test_camera_run_equals_a_naive_loop(mini_cache) -> None:
+    """Two scenes' streams on two rows give the plans and boxes of one row played sample by
+    sample with the states carried by hand (reset at the scene change)."""
+    order = np.concatenate([_frames(mini_cache, "scene-0916")[:4],
+                            _frames(mini_cache, "scene-0061")[:1]])
+    planner = camera_planner()
+    result = run_camera_sequential(planner, mini_cache, order, batch_rows=2, progress=False,
+                                   max_boxes=5)
+    dataset = CameraDataset(mini_cache, CONFIG.perception.images)
+    cfg = CONFIG.model
+    with torch.no_grad():
+        previous = None
+        for k, index in enumerate(order.tolist()):
+            scene = mini_cache.arrays["scene_id"][index]
+            if scene != previous:
+                state, memory = planner.initial_state(1), planner.initial_memory(1)
+            batch, targets = mini_cache.batch([index], cfg.max_agents, cfg.max_polylines,
+                                              reset=[scene != previous])
+            previous = scene
+            cameras, _ = collate_camera_items([dataset[index]])
+            output, memory, state = planner(batch, cameras, state, memory, targets.command)
+            np.testing.assert_allclose(result.run.plans[k], output.plan.selected[0].double(),
+                                       rtol=1e-5, atol=1e-5)
+            scores = output.detections.final.scores[0]
+            np.testing.assert_allclose(result.box_score[k],
+                                       scores.sort(descending=True).values[:5], rtol=1e-5)
+            np.testing.assert_allclose(result.map_points[k], output.map.final.points[0],
+                                       rtol=1e-5, atol=1e-5)
+
+
+def test_eval_checkpoint_on_a_camera_checkpoint(mini_cache_dir: Path, mini_cache,
+                                                camera_ckpt: Path, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "eval"
+    code = main(["eval", "--cache", str(mini_cache_dir), "--split", "mini_val",
+                 "--checkpoint", str(camera_ckpt), "--perception", "camera", "--out", str(out),
+                 "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    metrics = json.loads((out / "metrics.json").read_text())
+    # Planned on scene-0916 only (mini_val's other scene has no images), 6 s protocol.
+    frames = _frames(mini_cache, "scene-0916")
+    assert metrics["num_samples"] == len(evaluated_indices(mini_cache, frames)) == 29
+    perception = metrics["perception"]
+    assert perception["num_samples"] == len(frames) == 41
+    detection = json.loads((out / "detection.json").read_text())
+    assert detection["num_samples"] == 41
+    assert perception["detection"]["mean_ap"] == detection["mean_ap"]
+    assert 0.0 <= detection["mean_ap"] <= 1.0 and 0.0 <= detection["nd_score"] <= 1.0
+    map_report = json.loads((out / "map.json").read_text())
+    assert set(map_report["per_class"]) == set(CONFIG.perception.map.classes)
+    assert sum(c["num_gt"] for c in map_report["per_class"].values()) > 0
+    assert perception["map"]["mean_ap"] == map_report["mean_ap"]
+    # 41 cycles of one scene: the first resets, the other 40 carry all three states.
+    assert perception["temporal"] == {"detection_carried": 40, "map_carried": 40,
+                                      "memory_valid": 40}
+    text = (out / "metrics.md").read_text()
+    assert "## Perception (camera planner)" in text and "| detection | NDS |" in text
+    assert "| map | mAP |" in text and (out / "map.md").is_file()
+    results = json.loads((out / "detection_results.json").read_text())["results"]
+    assert len(results) == 41
+
+
+def _refused(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
+    code = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "Traceback" not in err and len(err.splitlines()) == 1, err
+    return err
+
+
+def _cache_without_images(src: Path, dst: Path, drop_fields: bool) -> Path:
+    shutil.copytree(src, dst)
+    samples = next(p for p in dst.iterdir() if p.suffix == ".npz")
+    with np.load(samples, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    if drop_fields:
+        arrays = {k: v for k, v in arrays.items() if not k.startswith("camera_")}
+    else:
+        arrays["camera_present"] = np.zeros_like(arrays["camera_present"])
+    np.savez(samples, **arrays)
+    return dst
+
+
+def test_refusals_name_the_checkpoint_and_what_is_missing(
+        mini_cache_dir: Path, camera_ckpt: Path, tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    base = ["eval", "--split", "mini_val", "--out", str(tmp_path / "out"), "--no-progress"]
+    # A camera checkpoint on a cache whose samples have no images, or no camera fields at all.
+    no_images = _cache_without_images(mini_cache_dir, tmp_path / "no_images", False)
+    err = _refused(base + ["--cache", str(no_images), "--checkpoint", str(camera_ckpt)], capsys)
+    assert str(camera_ckpt) in err and "none of the 81 samples" in err and "images" in err
+    no_fields = _cache_without_images(mini_cache_dir, tmp_path / "no_fields", True)
+    err = _refused(base + ["--cache", str(no_fields), "--checkpoint", str(camera_ckpt)], capsys)
+    assert str(camera_ckpt) in err and "no camera fields" in err
+    # An oracle checkpoint asked to run the camera path, and the reverse.
+    oracle = save_oracle_checkpoint(tmp_path / "oracle.pt")
+    cache = ["--cache", str(mini_cache_dir)]
+    err = _refused(base + cache + ["--checkpoint", str(oracle), "--perception", "camera"],
+                   capsys)
+    assert str(oracle) in err and "oracle planner" in err and "camera checkpoint" in err
+    err = _refused(base + cache + ["--checkpoint", str(camera_ckpt), "--perception", "oracle"],
+                   capsys)
+    assert str(camera_ckpt) in err and "is a camera planner" in err
+    # A camera checkpoint whose config says oracle (weights and config disagree), and the reverse.
+    ckpt = torch.load(camera_ckpt, weights_only=True)
+    ckpt["config"]["model"]["perception"] = "oracle"
+    mislabelled = tmp_path / "mislabelled.pt"
+    torch.save(ckpt, mislabelled)
+    err = _refused(base + cache + ["--checkpoint", str(mislabelled)], capsys)
+    assert str(mislabelled) in err and "model.perception=oracle" in err
+    assert "camera planner's" in err
+    ckpt = torch.load(oracle, weights_only=True)
+    ckpt["config"]["model"]["perception"] = "camera"
+    torch.save(ckpt, mislabelled)
+    err = _refused(base + cache + ["--checkpoint", str(mislabelled)], capsys)
+    assert "model.perception=camera" in err and "oracle planner's" in err
