@@ -1,4 +1,6 @@
-"""``stabledrive cost``: inference cost of checkpoints (parameters, FLOPs, latency, memory)."""
+"""``stabledrive cost``: inference cost of checkpoints (parameters, FLOPs, latency, memory);
+for a camera planner also per part (backbone+neck, detection, map, planner, memory) with each
+part's share of the camera cycle."""
 
 from __future__ import annotations
 
@@ -6,7 +8,8 @@ import argparse
 import json
 from pathlib import Path
 
-from stabledrive.evaluation.cost import checkpoint_cost, cost_table
+from stabledrive.evaluation.cost import InferenceCost, checkpoint_cost, cost_table
+from stabledrive.evaluation.reports import atomic_write_text
 from stabledrive.data.cache import PlanningCache
 
 
@@ -16,7 +19,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Parameters, FLOPs (counted), median latency, FPS and peak memory of one "
                     "planning cycle (batch 1, valid memory) of each checkpoint, on real samples "
                     "of the cache. Name a variant with NAME=PATH; append :on to keep the MSTS "
-                    "scaffold (T1-on).")
+                    "scaffold (T1-on). A camera planner's checkpoint runs on the split's "
+                    "samples with images and is also measured per part (backbone+neck, "
+                    "detection, map, planner, memory), each with its share of the cycle's "
+                    "parameters, FLOPs and latency (a few repeats suffice on a CPU: "
+                    "--warmup 1 --repeats 3).")
     parser.add_argument("checkpoints", nargs="+", metavar="[NAME=]CKPT[:on]",
                         help="checkpoints to measure; NAME= labels the row (default: the file "
                              "stem), :on keeps the MSTS scaffold at inference (T1-on)")
@@ -42,16 +49,34 @@ def run(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
+    from stabledrive.config import Perception
+    from stabledrive.evaluation.camera_cost import camera_checkpoint_cost, camera_cost_table
+    from stabledrive.evaluation.inference import camera_run_indices, checkpoint_perception
+
+    if args.warmup < 0 or args.repeats < 1:
+        raise ValueError(f"--warmup must be >= 0 and --repeats >= 1 (got {args.warmup}, "
+                         f"{args.repeats})")
     cache = PlanningCache.open(args.cache)
     frames = cache.split_indices(args.split)
-    costs = []
+    costs: list = []
     for item in args.checkpoints:
         name, _, path = item.rpartition("=")
         scaffold_on = path.endswith(":on")
         path = path[:-3] if scaffold_on else path
-        costs.append(checkpoint_cost(name or Path(path).stem, cache, Path(path), frames,
-                                     scaffold_on, args.device, args.warmup, args.repeats))
-    print(cost_table(costs))
+        name = name or Path(path).stem
+        if checkpoint_perception(Path(path)) == Perception.CAMERA:
+            costs.append(camera_checkpoint_cost(
+                name, cache, Path(path), camera_run_indices(cache, frames, Path(path)),
+                scaffold_on, args.device, args.warmup, args.repeats))
+        else:
+            costs.append(checkpoint_cost(name, cache, Path(path), frames, scaffold_on,
+                                         args.device, args.warmup, args.repeats))
+    oracle = [c for c in costs if isinstance(c, InferenceCost)]
+    camera = [c for c in costs if not isinstance(c, InferenceCost)]
+    if oracle:
+        print(cost_table(oracle))
+    if camera:
+        print(camera_cost_table(camera))
     if args.json:
-        args.json.write_text(json.dumps([c.to_dict() for c in costs], indent=2))
+        atomic_write_text(args.json, json.dumps([c.to_dict() for c in costs], indent=2))
     return 0
