@@ -19,8 +19,8 @@ loop's (`training.loop`, whose pieces this module reuses); what differs:
   future *displacements* (from the GT box's current centre, as SparseDrive's motion targets),
   added to the detection's centre, and its future mask; an unmatched detection gets no motion
   loss;
-- initialisation: ``base`` from scratch (k-means plan, box and map anchors on the training
-  samples) or from a perception checkpoint (``--init``: backbone, detector and map head loaded
+- initialisation: ``base`` from scratch (k-means plan anchors on the split's trajectories, box
+  and map anchors on its samples with images) or from a perception checkpoint (``--init``: backbone, detector and map head loaded
   by name, `perception.loop.load_perception_weights`); the later stages from a camera planner
   checkpoint (`loop.load_initial_weights`: every tensor it has, the new memory fresh);
 - optimiser: AdamW with the ResNet at ``perception.backbone_lr_mult`` x the learning rate
@@ -217,10 +217,10 @@ def _check_init(cfg: StableDriveConfig, stage: Stage, init: Path,
     theirs = {k: v for k, v in checkpoint["config"].get("perception", {}).items()
               if k in ARCHITECTURE_SECTIONS}
     mine = {k: v for k, v in to_dict(cfg.perception).items() if k in ARCHITECTURE_SECTIONS}
-    differences = _config_differences(mine, theirs)
+    differences = _config_differences({"perception": mine}, {"perception": theirs})
     if differences:
         raise ValueError(f"--init {init}: its camera front end differs from this run's in "
-                         f"{len(differences)} perception fields: {differences[:8]}")
+                         f"{len(differences)} fields: {differences[:8]}")
 
 
 def _build_camera_run(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
@@ -246,9 +246,11 @@ def _build_camera_run(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache
     if source is not None and source["stage"] != Stage.PERCEPTION.value:
         anchors = source["planner"]["planner.anchors"]
     else:
-        anchors = plan_anchors(cache, indices, model_cfg.num_modes, cfg.train.seed,
+        # The plan anchors need trajectories, not images: every sample of the split.
+        every = cache.split_indices(resolve_split(cache, split))
+        anchors = plan_anchors(cache, every, model_cfg.num_modes, cfg.train.seed,
                                model_cfg.num_commands)
-        extra["anchors"] = f"k-means on {len(indices)} samples of {split} (seed {cfg.train.seed})"
+        extra["anchors"] = f"k-means on {split} (seed {cfg.train.seed})"
     detection = tensors.get("detector.bank.anchors")
     if detection is None:
         detection = box_anchors(cache, indices, perception.detector.num_anchors, cfg.train.seed)
