@@ -220,7 +220,7 @@ def test_bad_initialisations_are_one_clear_error(chain, mini_cache, tmp_path) ->
     with pytest.raises(ValueError, match="a perception checkpoint starts the camera 'base'"):
         train(_config("smm-init", 1), "smm-init", mini_cache, tmp_path / "a",
               init=chain["perception"], split=SCENE, show_progress=False)
-    with pytest.raises(ValueError, match="camera front end differs .*perception.detector.num_layers"):
+    with pytest.raises(ValueError, match="front end differs .*perception.detector.num_layers"):
         train(_config("smm-init", 1, "perception.detector.num_layers=3"), "smm-init",
               mini_cache, tmp_path / "b", init=chain["base"], split=SCENE, show_progress=False)
     oracle = train(config_for_stage(get_preset("camera-smoke"), "base",

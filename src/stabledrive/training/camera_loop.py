@@ -20,9 +20,10 @@ loop's (`training.loop`, whose pieces this module reuses); what differs:
   added to the detection's centre, and its future mask; an unmatched detection gets no motion
   loss;
 - initialisation: ``base`` from scratch (k-means plan anchors on the split's trajectories, box
-  and map anchors on its samples with images) or from a perception checkpoint (``--init``: backbone, detector and map head loaded
-  by name, `perception.loop.load_perception_weights`); the later stages from a camera planner
-  checkpoint (`loop.load_initial_weights`: every tensor it has, the new memory fresh);
+  and map anchors on its samples with images) or from a perception checkpoint (``--init``:
+  backbone, detector and map head loaded by name, `perception.loop.load_perception_weights`);
+  the later stages from a camera planner checkpoint (`loop.load_initial_weights`: every
+  tensor it has, the new memory fresh);
 - optimiser: AdamW with the ResNet at ``perception.backbone_lr_mult`` x the learning rate
   (`perception.loop.build_perception_optimizer`), the oracle's warm-up + cosine schedule;
 - mixed precision: ``train.amp`` = bf16 or fp16 runs the forward pass under
