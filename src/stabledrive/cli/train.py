@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 
 from stabledrive.checkpoint import Stage
-from stabledrive.config import get_preset
+from stabledrive.config import Perception, get_preset
 from stabledrive.training.distributed import init_distributed, shutdown_distributed
 from stabledrive.training.loop import TRAINABLE_STAGES, config_for_stage, train
 
@@ -59,8 +59,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="perception and camera planner stages: DataLoader workers "
                              "decoding the JPEGs (default 0)")
     parser.add_argument("--eval-split", default=None, metavar="SPLIT",
-                        help="perception: afterwards, score the detector with the devkit on "
-                             "this split's samples with images (DIR/detection.md, .json)")
+                        help="perception and camera planner stages: afterwards, score the "
+                             "detector with the devkit on this split's samples with images "
+                             "(a split or scene names; DIR/detection.md, .json)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run_train)
 
@@ -90,6 +91,9 @@ def run_train(args: argparse.Namespace) -> int:
     if args.stage == Stage.PERCEPTION.value:
         return _run_perception(args, overrides)
     cfg = config_for_stage(get_preset(args.preset), Stage(args.stage), overrides)
+    if args.eval_split and cfg.model.perception != Perception.CAMERA:
+        raise ValueError("--eval-split scores a camera detector: it needs --stage perception "
+                         "or --set model.perception=camera")
     _check_cache_horizon(args.cache, cfg.data.horizon_steps)
     threads = args.threads if args.threads is not None else cfg.train.num_threads
     if threads:
@@ -114,6 +118,8 @@ def run_train(args: argparse.Namespace) -> int:
                       f"{result.samples_per_s:.1f} samples/s")
             print(f"train {args.stage}: step {result.step}{resumed}; {losses}; "
                   f"checkpoint {result.checkpoint}, log {result.log}")
+            if args.eval_split:
+                _score_detector(args, result.checkpoint, str(context.device), args.stage)
         finished = True
     finally:
         shutdown_distributed(context, wait=finished)
@@ -122,7 +128,6 @@ def run_train(args: argparse.Namespace) -> int:
 
 def _run_perception(args: argparse.Namespace, overrides: list[str]) -> int:
     from stabledrive.config import with_overrides
-    from stabledrive.training.perception.evaluate import evaluate_checkpoint
     from stabledrive.training.perception.loop import train_perception
 
     if args.init is not None:
@@ -146,10 +151,17 @@ def _run_perception(args: argparse.Namespace, overrides: list[str]) -> int:
     print(f"train perception: step {result.step}{resumed} on {result.num_samples} samples with "
           f"images; {losses}; checkpoint {result.checkpoint}, log {result.log}")
     if args.eval_split:
-        report = evaluate_checkpoint(result.checkpoint, args.cache, args.eval_split, args.out,
-                                     device=device)
-        print(f"train perception: detection on {args.eval_split} ({len(report.sample_tokens)} "
-              f"samples with images, {report.num_gt_boxes} GT boxes): mAP {report.mean_ap:.4f}, "
-              f"NDS {report.nds:.4f} (devkit DetectionEval, detection_cvpr_2019; "
-              f"{args.out / 'detection.md'})")
+        _score_detector(args, result.checkpoint, device, "perception")
     return 0
+
+
+def _score_detector(args: argparse.Namespace, checkpoint: Path, device: str, stage: str) -> None:
+    """``--eval-split``: the checkpoint's detector on the split, scored with the devkit."""
+    from stabledrive.training.perception.evaluate import evaluate_checkpoint
+
+    report = evaluate_checkpoint(checkpoint, args.cache, args.eval_split, args.out,
+                                 device=device)
+    print(f"train {stage}: detection on {args.eval_split} ({len(report.sample_tokens)} "
+          f"samples with images, {report.num_gt_boxes} GT boxes): mAP {report.mean_ap:.4f}, "
+          f"NDS {report.nds:.4f} (devkit DetectionEval, detection_cvpr_2019; "
+          f"{args.out / 'detection.md'})")
