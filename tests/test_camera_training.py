@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 import torch
 
-from stabledrive.checkpoint import load_checkpoint, merge_checkpoints, retire, save_checkpoint
+from stabledrive.checkpoint import (CheckpointError, load_checkpoint, merge_checkpoints, retire,
+                                    save_checkpoint)
 from stabledrive.config import get_preset, with_overrides
 from stabledrive.models.camera_planner import CameraPlanner
 from stabledrive.training import camera_loop
@@ -185,7 +186,7 @@ def test_rows_carry_memory_and_perception_state_until_their_segment_ends(chain) 
 
 
 @pytest.mark.slow
-def test_retire_and_midpoint_of_camera_checkpoints(chain) -> None:
+def test_retire_and_midpoint_of_camera_checkpoints(chain, tmp_path) -> None:
     t0, t1 = load_checkpoint(chain["smm"]), load_checkpoint(chain["msts"])
     t1_off, midpoint = load_checkpoint(chain["t1_off"]), load_checkpoint(chain["midpoint"])
     assert t1["scaffold"]  # T1 trained a scaffold ...
@@ -206,6 +207,13 @@ def test_retire_and_midpoint_of_camera_checkpoints(chain) -> None:
         else:
             assert torch.equal(c, a) and torch.equal(a, b), name
     assert merged_some
+    # endpoints whose front ends are configured differently are not merged
+    other = {**t1_off, "config": {**t1_off["config"], "perception": {
+        **t1_off["config"]["perception"],
+        "detector": {**t1_off["config"]["perception"]["detector"], "confidence_decay": 0.9}}}}
+    save_checkpoint(tmp_path / "other.pt", other)
+    with pytest.raises(CheckpointError, match="perception.detector.confidence_decay"):
+        merge_checkpoints(chain["smm"], tmp_path / "other.pt", 0.5, tmp_path / "no.pt")
     # the midpoint loads into a camera planner of the config, strictly
     cfg = _config("smm", 0)
     p = cfg.perception

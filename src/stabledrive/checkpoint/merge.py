@@ -222,12 +222,32 @@ def _flatten(tree: Mapping[str, Any], prefix: str) -> dict[str, Any]:
     return flat
 
 
+#: Perception sub-configs that shape a camera planner's tensors (the rest is training only).
+_CAMERA_ARCHITECTURE = ("backbone", "d_model", "detector", "map")
+
+
+def _architecture(config: Mapping[str, Any], model: Mapping[str, Any]) -> dict[str, Any]:
+    """The flattened "model" sub-config, plus for a camera planner (model.perception camera)
+    the perception fields that shape its front end."""
+    flat = _flatten(model, "model.")
+    perception = config.get("perception")
+    if model.get("perception") == "camera" and isinstance(perception, Mapping):
+        for key in _CAMERA_ARCHITECTURE:
+            value = perception.get(key)
+            if isinstance(value, Mapping):
+                flat.update(_flatten(value, f"perception.{key}."))
+            else:
+                flat[f"perception.{key}"] = value
+    return flat
+
+
 def _check_same_architecture(config_a: Mapping[str, Any], config_b: Mapping[str, Any]) -> None:
-    """Raise unless the "model" sub-configs agree (skipped when either config lacks one)."""
+    """Raise unless the "model" sub-configs (and a camera planner's front-end sub-configs)
+    agree (skipped when either config lacks "model")."""
     model_a, model_b = config_a.get("model"), config_b.get("model")
     if not isinstance(model_a, Mapping) or not isinstance(model_b, Mapping):
         return
-    flat_a, flat_b = _flatten(model_a, "model."), _flatten(model_b, "model.")
+    flat_a, flat_b = _architecture(config_a, model_a), _architecture(config_b, model_b)
 
     def describe(flat: dict[str, Any], key: str) -> str:
         return repr(flat[key]) if key in flat else "absent"
