@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 import torch
 
+from killed_runs import kill_after_first_checkpoint
 from stabledrive.checkpoint import (CheckpointError, load_checkpoint, merge_checkpoints, retire,
                                     save_checkpoint)
 from stabledrive.config import get_preset, with_overrides
 from stabledrive.models.camera_planner import CameraPlanner
-from stabledrive.training import camera_loop
+from stabledrive.training import camera_loop, loop
 from stabledrive.training.camera_loop import (DetectionFutures, detected_agent_targets,
                                               detection_futures)
 from stabledrive.training.loop import config_for_stage, read_log, train
@@ -246,22 +247,8 @@ def test_resume_continues_exactly(mini_cache, tmp_path, monkeypatch) -> None:
     cfg = _config("base", 4, "train.checkpoint_every=2")
     straight = train(cfg, "base", mini_cache, tmp_path / "straight", split=SCENE,
                      show_progress=False)
-
-    class Killed(Exception):
-        pass
-
-    from stabledrive.training import loop
-
-    real_save = loop.save_checkpoint
-
-    def save_then_die(path, payload):
-        real_save(path, payload)
-        raise Killed
-
-    monkeypatch.setattr(loop, "save_checkpoint", save_then_die)
-    with pytest.raises(Killed):
-        train(cfg, "base", mini_cache, tmp_path / "resumed", split=SCENE, show_progress=False)
-    monkeypatch.setattr(loop, "save_checkpoint", real_save)
+    kill_after_first_checkpoint(monkeypatch, loop, lambda: train(
+        cfg, "base", mini_cache, tmp_path / "resumed", split=SCENE, show_progress=False))
     resumed = train(cfg, "base", mini_cache, tmp_path / "resumed", split=SCENE,
                     show_progress=False)
     assert resumed.resumed_from == 2 and resumed.step == 4

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from killed_runs import kill_after_first_checkpoint
 from stabledrive.checkpoint import Stage, load_checkpoint
 from stabledrive.config import get_preset, with_overrides
 from stabledrive.data.camera_dataset import detection_targets
@@ -107,21 +108,8 @@ def test_resume_continues_exactly(mini_cache, tmp_path, monkeypatch) -> None:
     cfg = _config(4)
     straight = train_perception(cfg, mini_cache, tmp_path / "straight", split=["scene-0916"],
                                 show_progress=False)
-
-    class Killed(Exception):
-        pass
-
-    real_save = perception_loop.save_checkpoint
-
-    def save_then_die(path, payload):
-        real_save(path, payload)
-        raise Killed
-
-    monkeypatch.setattr(perception_loop, "save_checkpoint", save_then_die)
-    with pytest.raises(Killed):
-        train_perception(cfg, mini_cache, tmp_path / "resumed", split=["scene-0916"],
-                         show_progress=False)
-    monkeypatch.setattr(perception_loop, "save_checkpoint", real_save)
+    kill_after_first_checkpoint(monkeypatch, perception_loop, lambda: train_perception(
+        cfg, mini_cache, tmp_path / "resumed", split=["scene-0916"], show_progress=False))
     resumed = train_perception(cfg, mini_cache, tmp_path / "resumed", split=["scene-0916"],
                                show_progress=False)
     assert resumed.resumed_from == 2 and resumed.step == 4

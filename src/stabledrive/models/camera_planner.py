@@ -65,14 +65,9 @@ class CameraPlanner(CameraPerception):
 
     Args:
         model: the planner config (``perception`` must be ``camera``).
-        perception: the camera front end's config.
         plan_anchors: (C, K, T, 2) plan anchors [m] (``compute_anchors``).
-        detection_anchors: (N, 10) instance-bank anchors (``kmeans_anchors``).
-        map_anchors: (M, N, 2) map anchors [m] (``kmeans_map_anchors`` /
-            ``default_map_anchors``).
-        max_gap_s: the continuity rule's largest time step [s] (``data.max_continuity_gap_s``).
-        load_backbone_weights: load ``perception.backbone_weights`` (False when a checkpoint's
-            weights follow anyway).
+        perception, detection_anchors, map_anchors, max_gap_s, load_backbone_weights: the
+            front end's (``CameraPerception``).
     """
 
     def __init__(self, model: ModelConfig, perception: PerceptionConfig, plan_anchors: Tensor,
