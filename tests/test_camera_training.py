@@ -19,6 +19,7 @@ from stabledrive.checkpoint import (CheckpointError, load_checkpoint, merge_chec
                                     save_checkpoint)
 from stabledrive.config import get_preset, with_overrides
 from stabledrive.models.camera_planner import CameraPlanner
+from stabledrive.models.perception.backbone import backbone_parameters
 from stabledrive.training import camera_loop, loop
 from stabledrive.training.camera_loop import (DetectionFutures, detected_agent_targets,
                                               detection_futures)
@@ -35,7 +36,8 @@ TINY = ["model.perception=camera", "perception.d_model=32", "perception.detector
         "perception.images.image_height=64", "perception.map.num_instances=16",
         "perception.map.num_temporal_instances=4", "model.d_model=32", "scaffold.d_model=32",
         "model.num_heads=2", "model.num_blocks=1", "model.max_agents=8", "model.max_polylines=4",
-        "model.mamba.d_state=8", "train.batch_size=2", "train.log_every=1",
+        "model.mamba.d_state=8", "perception.backbone_lr_mult=0.5", "train.batch_size=2",
+        "train.log_every=1",
         "train.checkpoint_every=100", "optim.warmup_steps=2"]
 
 
@@ -164,6 +166,17 @@ def test_base_starts_from_the_perception_checkpoint_and_trains_all_losses(chain)
              if t.is_floating_point() and not torch.equal(t, base["planner"][name])]
     assert any(name.startswith("backbone.") for name in moved)
     assert any(name.startswith("map_head.") for name in moved)
+    # the ResNet trains at backbone_lr_mult x the learning rate, everything else at 1 x
+    cfg = _config("base", 0)
+    groups = base["optimizer"]["param_groups"]
+    rates = sorted({group["initial_lr"] for group in groups})
+    assert rates == pytest.approx([0.5 * cfg.optim.lr, cfg.optim.lr])
+    resnet = sum(len(g["params"]) for g in groups if g["initial_lr"] == rates[0])
+    model = CameraPlanner(cfg.model, cfg.perception,
+                          base["planner"]["planner.anchors"],
+                          base["planner"]["detector.bank.anchors"],
+                          base["planner"]["map_head.anchors"], load_backbone_weights=False)
+    assert resnet == len(backbone_parameters(model)[0]) > 0
     # the camera planner's own layout, nothing else
     prefixes = {name.split(".")[0] for name in base["planner"]}
     assert prefixes == {"backbone", "detector", "map_head", "ego_instance", "planner"}
