@@ -337,6 +337,9 @@ class ReproduceConfig:
         cost_repeats: timed cycles per variant in the inference-cost report.
         bootstrap_resamples, bootstrap_seed: the paired scene bootstrap of the tables'
             differences (seeded, so reruns give the same intervals).
+        perception_steps: camera planner only (``model.perception=camera``): steps of the
+            perception stage (detector + map head) the camera base starts from (0 = the base
+            trains its front end from scratch).
     """
 
     base_steps: int = 400
@@ -353,6 +356,7 @@ class ReproduceConfig:
     cost_repeats: int = 50
     bootstrap_resamples: int = 2000
     bootstrap_seed: int = 0
+    perception_steps: int = 0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.midpoint_alpha <= 1.0:
@@ -366,6 +370,9 @@ class ReproduceConfig:
         if self.bootstrap_resamples < 1:
             raise ValueError(f"ReproduceConfig.bootstrap_resamples must be >= 1 "
                              f"(got {self.bootstrap_resamples})")
+        if self.perception_steps < 0:
+            raise ValueError(f"ReproduceConfig.perception_steps must be >= 0 "
+                             f"(got {self.perception_steps})")
 
 
 class BackboneKind(str, enum.Enum):
@@ -731,6 +738,14 @@ CAMERA_SMOKE = dataclasses.replace(CAMERA_SMOKE, perception=dataclasses.replace(
     CAMERA_SMOKE.perception, map=MapHeadConfig(
         num_instances=40, num_temporal_instances=12, num_layers=2, num_heads=4, num_groups=4,
         ffn_ratio=2, dropout=0.0, keypoint_heights_m=(0.0,), num_learned_offsets=1)))
+
+#: ``reproduce --preset camera-smoke`` (the camera planner): the protocol's stages at smoke
+#: budgets on the scenes whose every frame has images (scene-0916 here, so train = eval frames):
+#: perception 200 steps, base 100, SMM-init 20, every branch 60, the main pipeline only (no
+#: history study), no cross-validation, 5 timed cost cycles. All budgets are ours.
+CAMERA_SMOKE = dataclasses.replace(CAMERA_SMOKE, reproduce=ReproduceConfig(
+    perception_steps=200, base_steps=100, smm_init_steps=20, branch_steps=60, cv_folds=0,
+    cost_repeats=5))
 
 #: The paper's camera system (SPEC §9): ResNet-50 (ImageNet), 704 x 256, the full detector,
 #: batch 24 over 4 GPUs (6 per rank), AdamW 1.5e-4, wd 1e-3, 500 warm-up steps, cosine, clip 25.

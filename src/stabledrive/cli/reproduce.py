@@ -29,14 +29,24 @@ Presets:
                  SparseDrive stage-2 checkpoint and gives no SMM-init budget), cosine floor
                  1e-3, 4 segments per scene. (The camera front end's backbone lr x 0.1 does not
                  apply to the oracle planner.)
+  camera-smoke   the camera planner (model.perception=camera, ResNet-18 at 352 x 128, random
+                 init) on the bundled images: perception 200 steps -> base 100 -> SMM-init 20
+                 -> branches 60 each, main pipeline only, no cross-validation; plus detection
+                 mAP / NDS, map AP and the per-part cost. It trains and evaluates on scene-0916
+                 (the only scene with all images), so train = eval frames: a smoke test of the
+                 pipeline, not a result.
 """
+
+#: Presets of the camera planner: reproduce runs them with model.perception=camera.
+CAMERA_PRESETS = ("camera-smoke", "nuscenes-full-camera")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("reproduce", help="the full protocol end to end",
                                    description=DESCRIPTION,
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--preset", default="mini-cpu", help="mini-cpu | nuscenes-full")
+    parser.add_argument("--preset", default="mini-cpu",
+                        help="mini-cpu | nuscenes-full | camera-smoke")
     parser.add_argument("--out", type=Path, required=True, help="run directory RUN_DIR")
     parser.add_argument("--dataroot", type=Path, default=None,
                         help="nuScenes dataroot (default: the bundled data)")
@@ -51,12 +61,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from stabledrive.config import Perception
     from stabledrive.reproduce import Reproduction
+    from stabledrive.reproduce.camera import CameraReproduction
 
-    cfg = with_overrides(get_preset(args.preset), args.overrides)
-    version = args.version or ("v1.0-mini" if args.preset == "mini-cpu" else "v1.0-trainval")
+    camera = ["model.perception=camera"] if args.preset in CAMERA_PRESETS else []
+    cfg = with_overrides(get_preset(args.preset), camera + args.overrides)
+    version = args.version or ("v1.0-mini" if args.preset in ("mini-cpu", "camera-smoke")
+                               else "v1.0-trainval")
     print("reproduce: resolved config\n" + cfg.to_json())
-    summary = Reproduction(cfg, args.out, args.dataroot or dataroot_from_env(), version,
-                           progress=not args.no_progress).run()
+    kind = CameraReproduction if cfg.model.perception == Perception.CAMERA else Reproduction
+    summary = kind(cfg, args.out, args.dataroot or dataroot_from_env(), version,
+                   progress=not args.no_progress).run()
     print(f"reproduce: done -> {summary}")
     return 0

@@ -14,7 +14,7 @@ the checkpoint. ``run_checkpoint`` runs either (the camera planner on samples wi
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -180,12 +180,14 @@ def camera_run_indices(cache: PlanningCache, frames: NDArray[np.int64],
 
 def run_camera_checkpoint(cache: PlanningCache, run_indices: NDArray[np.int64],
                           checkpoint: str | Path | dict, scaffold_on: bool = False,
-                          device: str = "cpu", progress: bool = True) -> CameraRunResult:
-    """Sequential inference of a camera checkpoint over ``run_indices`` (all with images)."""
+                          device: str = "cpu", progress: bool = True, dataset: Any = None
+                          ) -> CameraRunResult:
+    """Sequential inference of a camera checkpoint over ``run_indices`` (all with images);
+    ``dataset``: the camera items, as in ``run_camera_sequential``."""
     planner, cfg, ckpt = load_camera_planner(checkpoint)
     refine = scaffold_refiner(ckpt, cfg)[1] if scaffold_on else None
     return run_camera_sequential(planner, cache, run_indices, scaffold_refine=refine,
-                                 device=device, progress=progress)
+                                 device=device, progress=progress, dataset=dataset)
 
 
 def plans_of_run(result: RunResult, eval_indices: NDArray[np.int64]) -> NDArray[np.float64]:

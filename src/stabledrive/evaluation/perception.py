@@ -63,8 +63,8 @@ def map_ground_truth(cache: PlanningCache, indices: Sequence[int] | NDArray[np.i
     return out
 
 
-def _detection(cache: PlanningCache, run: CameraRunResult, out: Path, name: str
-               ) -> DetectionReport:
+def _detection(cache: PlanningCache, run: CameraRunResult, out: Path, name: str,
+               nusc: Any = None) -> DetectionReport:
     from stabledrive.data.nuscenes import load_nuscenes
 
     idx = run.run.indices
@@ -74,7 +74,8 @@ def _detection(cache: PlanningCache, run: CameraRunResult, out: Path, name: str
                                     run.box_size, run.box_yaw, run.box_velocity, run.box_label,
                                     run.box_score, np.ones((len(idx), Q), dtype=bool))
     path = results_file(results, out / "detection_results.json")
-    nusc = load_nuscenes(cache.manifest["dataroot"], cache.manifest["version"])
+    if nusc is None:
+        nusc = load_nuscenes(cache.manifest["dataroot"], cache.manifest["version"])
     with tempfile.TemporaryDirectory() as work:
         report = evaluate_results(nusc, path, tokens, work)
     write_detection_report(out, report, name, {"results": str(path)})
@@ -102,7 +103,8 @@ def map_markdown(result: MapAPResult, name: str, num_samples: int) -> str:
 
 def evaluate_camera_perception(cache: PlanningCache, run: CameraRunResult, head: MapHeadConfig,
                                out_dir: str | Path, name: str,
-                               source: MapSource | None = None) -> dict[str, Any]:
+                               source: MapSource | None = None, nusc: Any = None
+                               ) -> dict[str, Any]:
     """Detection and map metrics of a camera run; writes ``detection_results.json``,
     ``detection.md`` / ``.json`` and ``map.md`` / ``.json`` into ``out_dir``.
 
@@ -113,6 +115,8 @@ def evaluate_camera_perception(cache: PlanningCache, run: CameraRunResult, head:
         out_dir: the evaluation run's directory.
         name: the run's name in the reports.
         source: the map GT source (default: the cache's, ``map_source_for_cache``).
+        nusc: the devkit's ``NuScenes`` of the cache's dataroot (default: loaded here); a
+            caller scoring several runs passes one.
 
     Returns:
         The ``perception`` block of ``metrics.json``.
@@ -129,7 +133,7 @@ def evaluate_camera_perception(cache: PlanningCache, run: CameraRunResult, head:
     ground_truth = map_ground_truth(cache, idx, source, head)
     predictions = map_predictions(run.map_points, run.map_class_logits)
     map_ap = map_average_precision(predictions, ground_truth, head.classes)
-    detection = _detection(cache, run, out, name)
+    detection = _detection(cache, run, out, name, nusc)
     map_block = {"protocol": "Chamfer-distance AP (MapTR / SparseDrive), thresholds "
                              + "/".join(f"{t:g}" for t in map_ap.thresholds_m) + " m",
                  "mean_ap": map_ap.mean_ap,

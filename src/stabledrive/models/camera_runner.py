@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -83,7 +84,8 @@ def run_camera_sequential(planner: CameraPlanner, cache: PlanningCache,
                           scaffold_refine: ScaffoldRefine | None = None,
                           device: torch.device | str = "cpu", progress: bool = True,
                           images: CameraInputConfig | None = None,
-                          max_boxes: int = DEFAULT_MAX_BOXES) -> CameraRunResult:
+                          max_boxes: int = DEFAULT_MAX_BOXES,
+                          dataset: Any = None) -> CameraRunResult:
     """Run the camera planner online over time-ordered samples with images.
 
     Args:
@@ -93,6 +95,9 @@ def run_camera_sequential(planner: CameraPlanner, cache: PlanningCache,
         batch_rows, scaffold_refine, device, progress: as in ``run_sequential``.
         images: the image pipeline (default: the planner's ``perception.images``).
         max_boxes: boxes kept per sample for the detection evaluation.
+        dataset: where the camera items come from (``dataset[index]`` -> ``CameraItem``);
+            default ``CameraDataset(cache, images)``. A caller running several planners on
+            the same frames passes one that keeps its decoded items.
 
     Returns:
         ``CameraRunResult`` in the order of ``indices``.
@@ -108,7 +113,8 @@ def run_camera_sequential(planner: CameraPlanner, cache: PlanningCache,
         raise DataError(f"{cache.root}: {len(missing)} of the {len(idx)} samples to run have "
                         f"no complete set of six camera images (e.g. {missing[0]}); the camera "
                         f"planner needs them")
-    dataset = CameraDataset(cache, images or planner.perception_cfg.images, train=False)
+    if dataset is None:
+        dataset = CameraDataset(cache, images or planner.perception_cfg.images, train=False)
     N = len(idx)
     Q = min(max_boxes, int(planner.detector.bank.anchors.shape[0]))
     M, Np = planner.map_head.anchors.shape[:2]

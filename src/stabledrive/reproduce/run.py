@@ -62,6 +62,9 @@ class FoldEvaluation:
 class Reproduction:
     """One reproduce run: owns RUN_DIR, the cache and the stage bookkeeping."""
 
+    #: History lengths whose full pipeline each fold trains (the first is the main pipeline).
+    history_frames: tuple[int, ...] = HISTORY_FRAMES
+
     def __init__(self, cfg: StableDriveConfig, run_dir: Path, dataroot: Path, version: str,
                  progress: bool = True, log: Callable[[str], None] = print) -> None:
         self.cfg = cfg
@@ -145,10 +148,14 @@ class Reproduction:
                               smm_init, over)
         return {"t0": t0, "t1": t1, **self.construct(fold, t0, t1, suffix, sweep=frames == 1)}
 
+    def train_base(self, cache: PlanningCache, fold: Fold, budgets: Budgets) -> Path:
+        """The base planner (no memory, from scratch)."""
+        return self.train_stage(cache, fold, "base", "base", budgets.base, None)
+
     def train_fold(self, cache: PlanningCache, fold: Fold, budgets: Budgets
                    ) -> dict[str, tuple[Path, bool]]:
         """Every stage of one fold; returns variant -> (checkpoint, scaffold at inference)."""
-        base = self.train_stage(cache, fold, "base", "base", budgets.base, None)
+        base = self.train_base(cache, fold, budgets)
         main = self.smm_pipeline(cache, fold, base, budgets, 1)
         variants = {
             "no_memory": (self.train_stage(cache, fold, "no_memory", "base", budgets.branch,
@@ -161,7 +168,7 @@ class Reproduction:
         for key, path in main.items():
             if key.startswith("alpha_"):
                 variants[key] = (path, False)
-        for frames in HISTORY_FRAMES[1:]:
+        for frames in self.history_frames[1:]:
             built = self.smm_pipeline(cache, fold, base, budgets, frames)
             variants[f"smm_{frames}f"] = (built["t0"], False)
             variants[f"stabledrive_{frames}f"] = (built["stabledrive"], False)
@@ -178,14 +185,19 @@ class Reproduction:
             with np.load(out, allow_pickle=False) as data:
                 if data["checkpoint_sha256"].item() == file_sha256(checkpoint):
                     return RunResult(**{k: data[k] for k in RunResult.__dataclass_fields__})
-        result = self._timed(f"{fold.name}/run/{name}", lambda: run_checkpoint(
-            cache, frames, checkpoint, scaffold_on, progress=self.progress))
+        result = self._timed(f"{fold.name}/run/{name}", lambda: self.infer(
+            cache, fold, name, frames, checkpoint, scaffold_on))
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_suffix(".tmp.npz")
         np.savez(tmp, checkpoint_sha256=np.asarray(file_sha256(checkpoint)),
                  **{k: getattr(result, k) for k in RunResult.__dataclass_fields__})
         tmp.replace(out)
         return result
+
+    def infer(self, cache: PlanningCache, fold: Fold, name: str, frames: np.ndarray,
+              checkpoint: Path, scaffold_on: bool) -> RunResult:
+        """The sequential run of one variant over ``frames`` (``run_variant`` keeps it)."""
+        return run_checkpoint(cache, frames, checkpoint, scaffold_on, progress=self.progress)
 
     def evaluate_plans(self, cache: PlanningCache, fold: Fold, name: str, frames: np.ndarray,
                        plans_of: Callable[[np.ndarray], np.ndarray], meta: dict[str, Any],
