@@ -139,8 +139,10 @@ def chain(mini_cache, tmp_path_factory) -> dict[str, Path]:
     paths = {"perception": train_perception(cfg, mini_cache, root / "perception", split=SCENE,
                                             show_progress=False).checkpoint}
     previous = paths["perception"]
-    for stage, steps in (("base", 3), ("smm-init", 1), ("smm", 2), ("msts", 2)):
-        init = paths["smm-init"] if stage in ("smm", "msts") else previous
+    for stage, steps in (("base", 3), ("smm-init", 1), ("smm", 2), ("msts", 2),
+                         ("momentum", 1)):
+        init = {"smm": paths.get("smm-init"), "msts": paths.get("smm-init"),
+                "momentum": paths.get("base")}.get(stage, previous)
         result = train(_config(stage, steps), stage, mini_cache, root / stage, init=init,
                        split=SCENE, show_progress=False, log_samples=stage == "base")
         paths[stage] = previous = result.checkpoint
@@ -202,6 +204,9 @@ def test_rows_carry_memory_and_perception_state_until_their_segment_ends(chain) 
 @pytest.mark.slow
 def test_retire_and_midpoint_of_camera_checkpoints(chain, tmp_path) -> None:
     t0, t1 = load_checkpoint(chain["smm"]), load_checkpoint(chain["msts"])
+    momentum = load_checkpoint(chain["momentum"])  # MomAD-style baseline from the camera base
+    assert momentum["config"]["model"]["memory"] == "momentum"
+    assert momentum["extra"]["init"]["stage"] == "base"
     t1_off, midpoint = load_checkpoint(chain["t1_off"]), load_checkpoint(chain["midpoint"])
     assert t1["scaffold"]  # T1 trained a scaffold ...
     for checkpoint in (t0, t1, t1_off, midpoint):  # ... which never enters a planner
@@ -345,3 +350,12 @@ def test_two_gloo_ranks_train_the_camera_planner_with_ddp(mini_cache_dir, tmp_pa
         rows = list(csv.DictReader(handle))
     tokens = {rank: {r["sample_token"] for r in rows if r["rank"] == rank} for rank in "01"}
     assert len(rows) == 2 * 2 and tokens["0"] and tokens["1"] and not tokens["0"] & tokens["1"]
+
+
+def test_a_checkpoint_written_before_train_amp_resumes_as_float32() -> None:
+    from stabledrive.training.loop import _config_differences
+
+    old = {"train": {"steps": 3}}  # no amp field
+    assert _config_differences({"train": {"amp": "none", "steps": 3}}, old) == []
+    assert _config_differences({"train": {"amp": "bf16"}}, {"train": {}}) == [
+        "train.amp: 'none' in the checkpoint, 'bf16' here"]
