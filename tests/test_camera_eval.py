@@ -99,6 +99,7 @@ def test_eval_checkpoint_on_a_camera_checkpoint(mini_cache_dir: Path, mini_cache
     assert metrics["num_samples"] == len(evaluated_indices(mini_cache, frames)) == 29
     perception = metrics["perception"]
     assert perception["num_samples"] == len(frames) == 41
+    assert metrics["camera_samples"].startswith("41 samples with all six images")
     detection = json.loads((out / "detection.json").read_text())
     assert detection["num_samples"] == 41
     assert perception["detection"]["mean_ap"] == detection["mean_ap"]
@@ -170,3 +171,27 @@ def test_refusals_name_the_checkpoint_and_what_is_missing(
     torch.save(ckpt, mislabelled)
     err = _refused(base + cache + ["--checkpoint", str(mislabelled)], capsys)
     assert "model.perception=camera" in err and "oracle planner's" in err
+
+
+def test_map_ground_truth_is_the_training_targets_at_full_resolution(mini_cache) -> None:
+    """The map AP's GT: per sample the same polylines (count, class, shape) as the map head's
+    training targets, but resampled straight to the AP's 200 points."""
+    from stabledrive.data.map_expansion import map_source_for_cache
+    from stabledrive.data.map_targets import MapTargetBuilder, resample_polyline
+    from stabledrive.evaluation.map_ap import INTERP_POINTS
+    from stabledrive.evaluation.perception import map_ground_truth
+
+    head = CONFIG.perception.map
+    frames = _frames(mini_cache, "scene-0916")[::10]
+    source = map_source_for_cache(mini_cache)
+    ours = map_ground_truth(mini_cache, frames, source, head)
+    builder = MapTargetBuilder(mini_cache, source, head.classes, head.roi_m, head.num_points)
+    for gt, index in zip(ours, frames.tolist()):
+        targets = builder.sample(index)
+        assert len(targets.labels) > 0
+        assert gt.points.shape == (len(targets.labels), INTERP_POINTS, 2)
+        assert gt.labels.tolist() == targets.labels.tolist()
+        # 20 points through the 200-point version cut the polylines' corners a little.
+        coarse = np.stack([resample_polyline(line, head.num_points) for line in gt.points])
+        np.testing.assert_allclose(coarse, targets.points, atol=0.25)
+        np.testing.assert_allclose(gt.points[:, [0, -1]], targets.points[:, [0, -1]], atol=1e-4)

@@ -217,8 +217,8 @@ def run_eval(args: argparse.Namespace) -> int:
             camera_run = run_camera_checkpoint(cache, run_frames, args.checkpoint,
                                                args.scaffold_on, progress=not args.no_progress)
             result = camera_run.run
-            meta["perception"] = (f"camera: {len(run_frames)} samples with all six images "
-                                  "(planned, and perception scored, on these only)")
+            meta["camera_samples"] = (f"{len(run_frames)} samples with all six images "
+                                      "(planned, and perception scored, on these only)")
         else:
             result = run_checkpoint(cache, run_frames, args.checkpoint, args.scaffold_on,
                                     progress=not args.no_progress)
