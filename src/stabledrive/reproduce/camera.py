@@ -227,7 +227,7 @@ class CameraReproduction(Reproduction):
                   "detection mAP / NDS and map AP of every variant",
                   f"- [cost_parts]({(tables / 'cost_parts.md').relative_to(self.run_dir)}): "
                   "per-part inference cost and the memory's share of the cycle", "",
-                  perception, ""]
+                  "#" + perception, ""]  # its title one level down
         atomic_write_text(summary, "\n".join(camera) + rest)
         return summary
 
