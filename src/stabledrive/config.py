@@ -46,6 +46,14 @@ class Perception(str, enum.Enum):
     CAMERA = "camera"  # the camera front end: detections, online map, ego instance (SPEC §9)
 
 
+class Precision(str, enum.Enum):
+    """Mixed precision of the camera planner's training steps (``train.amp``)."""
+
+    NONE = "none"  # float32 throughout
+    BF16 = "bf16"  # bfloat16 autocast (CUDA, and CPU)
+    FP16 = "fp16"  # float16 autocast with a gradient scaler (CUDA only)
+
+
 class NormStyle(str, enum.Enum):
     """Where LayerNorm sits in the scene-interaction blocks."""
 
@@ -232,6 +240,9 @@ class TrainConfig:
         seed: seed of weights, sampling and every random draw.
         log_every, checkpoint_every: cadence in steps.
         num_threads: CPU threads for torch (0 = torch's default).
+        amp: mixed precision of the camera planner stages (``none``, ``bf16``, ``fp16``): the
+            forward pass under ``torch.autocast``, losses in float32; the oracle planner and
+            the perception stage train in float32 only.
     """
 
     steps: int = 1000
@@ -243,6 +254,7 @@ class TrainConfig:
     checkpoint_every: int = 200
     # Small models on a shared 2-core CPU run several times faster on one thread than on two.
     num_threads: int = 0
+    amp: Precision = Precision.NONE
 
     def __post_init__(self) -> None:
         if (self.batch_size > 0) == (self.global_batch_size > 0) or min(
@@ -325,6 +337,9 @@ class ReproduceConfig:
         cost_repeats: timed cycles per variant in the inference-cost report.
         bootstrap_resamples, bootstrap_seed: the paired scene bootstrap of the tables'
             differences (seeded, so reruns give the same intervals).
+        perception_steps: camera planner only (``model.perception=camera``): steps of the
+            perception stage (detector + map head) the camera base starts from (0 = the base
+            trains its front end from scratch).
     """
 
     base_steps: int = 400
@@ -341,6 +356,7 @@ class ReproduceConfig:
     cost_repeats: int = 50
     bootstrap_resamples: int = 2000
     bootstrap_seed: int = 0
+    perception_steps: int = 0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.midpoint_alpha <= 1.0:
@@ -354,6 +370,9 @@ class ReproduceConfig:
         if self.bootstrap_resamples < 1:
             raise ValueError(f"ReproduceConfig.bootstrap_resamples must be >= 1 "
                              f"(got {self.bootstrap_resamples})")
+        if self.perception_steps < 0:
+            raise ValueError(f"ReproduceConfig.perception_steps must be >= 0 "
+                             f"(got {self.perception_steps})")
 
 
 class BackboneKind(str, enum.Enum):
@@ -711,6 +730,22 @@ CAMERA_SMOKE = dataclasses.replace(
     train=TrainConfig(steps=250, batch_size=1, segments_per_scene=2, log_every=10,
                       checkpoint_every=50, num_threads=1),
 )
+
+#: The smoke run's online map head: 40 polyline queries (12 carried), 2 layers, one keypoint
+#: height and one learned offset per point -- the default head (100 queries, 6 layers, 300
+#: keypoints each) would dominate a CPU step.
+CAMERA_SMOKE = dataclasses.replace(CAMERA_SMOKE, perception=dataclasses.replace(
+    CAMERA_SMOKE.perception, map=MapHeadConfig(
+        num_instances=40, num_temporal_instances=12, num_layers=2, num_heads=4, num_groups=4,
+        ffn_ratio=2, dropout=0.0, keypoint_heights_m=(0.0,), num_learned_offsets=1)))
+
+#: ``reproduce --preset camera-smoke`` (the camera planner): the protocol's stages at smoke
+#: budgets on the scenes whose every frame has images (scene-0916 here, so train = eval frames):
+#: perception 200 steps, base 100, SMM-init 20, every branch 60, the main pipeline only (no
+#: history study), no cross-validation, 5 timed cost cycles. All budgets are ours.
+CAMERA_SMOKE = dataclasses.replace(CAMERA_SMOKE, reproduce=ReproduceConfig(
+    perception_steps=200, base_steps=100, smm_init_steps=20, branch_steps=60, cv_folds=0,
+    cost_repeats=5))
 
 #: The paper's camera system (SPEC §9): ResNet-50 (ImageNet), 704 x 256, the full detector,
 #: batch 24 over 4 GPUs (6 per rank), AdamW 1.5e-4, wd 1e-3, 500 warm-up steps, cosine, clip 25.
