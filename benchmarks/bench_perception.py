@@ -11,12 +11,17 @@
    against (`deformable_aggregation_reference`) on one small case, timed in the same run; the
    ratio is loop time / ours (above 1: ours faster), with their largest difference.
 3. With ``--parts train``: throughput of a full training step (forward, matching, losses,
-   backward, AdamW) at ``--train-batch`` rows.
+   backward, AdamW) at ``--train-batch`` rows, against the same step with the ResNet in the
+   contiguous (NCHW) layout, timed in the same run (ratio above 1: channels-last faster).
 
-Weights are random (``none``): FLOPs and latency do not depend on them. With ``--device cuda``
-and ``--dtypes fp16,bf16`` the model runs under autocast (the projection stays in fp32).
+``--preset camera-smoke`` measures that preset's perception config (ResNet-18 at its image
+size, its small detector) instead of the two default settings. Weights are random (``none``,
+so the ResNet has GroupNorm): FLOPs and latency do not depend on their values. With
+``--device cuda`` and ``--dtypes fp16,bf16`` the model runs under autocast (the projection stays
+in fp32).
 
     python benchmarks/bench_perception.py [--repeats 3] [--threads 1] [--skip-resnet50]
+    python benchmarks/bench_perception.py --preset camera-smoke --parts forward,train --threads 2
     python benchmarks/bench_perception.py --device cuda --dtypes fp32,fp16,bf16 --threads 0
     python benchmarks/bench_perception.py --device cuda --dtypes bf16 --parts train --train-batch 2
 """
@@ -25,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import math
 import statistics
 import time
@@ -33,7 +39,7 @@ from collections.abc import Callable, Iterator
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from stabledrive.config import BackboneKind, DetectorConfig, PerceptionConfig
+from stabledrive.config import BackboneKind, DetectorConfig, PerceptionConfig, get_preset
 from stabledrive.models.perception.aggregation import (DeformableAggregation,
                                                        deformable_aggregation_reference)
 from stabledrive.models.perception.containers import CameraBatch, DetectionTargets
@@ -41,6 +47,7 @@ from stabledrive.models.perception.detector import CameraDetector
 from stabledrive.models.perception.instance_bank import encode_boxes, kmeans_anchors
 
 DTYPES = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
+#: The default settings: (backbone, width, height), each with the full default detector.
 SETTINGS = ((BackboneKind.RESNET18, 352, 128), (BackboneKind.RESNET50, 704, 256))
 CAMERAS = 6
 
@@ -113,10 +120,17 @@ def autocast(device: torch.device, dtype: torch.dtype) -> Iterator[None]:
             yield
 
 
-def bench_model(kind: BackboneKind, width: int, height: int, dtype: torch.dtype,
-                device: torch.device, repeats: int) -> None:
+def default_config(kind: BackboneKind, width: int, height: int) -> PerceptionConfig:
+    """The full default detector (N = 900, 6 layers, D = 256) on ``kind`` at width x height."""
     cfg = PerceptionConfig(backbone=kind, backbone_weights="none",
                            detector=DetectorConfig(dropout=0.0))
+    return dataclasses.replace(cfg, images=dataclasses.replace(cfg.images, image_width=width,
+                                                               image_height=height))
+
+
+def bench_model(cfg: PerceptionConfig, dtype: torch.dtype, device: torch.device, repeats: int
+                ) -> None:
+    kind, width, height = cfg.backbone, cfg.images.image_width, cfg.images.image_height
     generator = torch.Generator().manual_seed(0)
     anchors = kmeans_anchors(random_boxes(4000, generator), cfg.detector.num_anchors, seed=0)
     torch.manual_seed(0)
@@ -128,16 +142,10 @@ def bench_model(kind: BackboneKind, width: int, height: int, dtype: torch.dtype,
     with torch.no_grad(), autocast(device, dtype):
         _, state = model(first, model.initial_state(1, device))
 
-        def resnet() -> list[torch.Tensor]:
-            x = backbone.stem(batch.images.flatten(0, 1))
-            outputs = []
-            for stage in backbone.stages:
-                x = stage(x)
-                outputs.append(x)
-            return outputs
+        def resnet() -> dict[str, torch.Tensor]:
+            return backbone.resnet_features(batch.images.flatten(0, 1))
 
-        stages = resnet()
-        named = {f"c{i + 2}": s for i, s in enumerate(stages)}
+        named = resnet()
         pyramid = [level.unflatten(0, (1, CAMERAS)) for level in backbone.neck(named).values()]
         parts: dict[str, Callable[[], object]] = {
             "resnet": resnet,
@@ -152,7 +160,8 @@ def bench_model(kind: BackboneKind, width: int, height: int, dtype: torch.dtype,
             seconds = median_seconds(fn, repeats, device)
             report.append(f"{name} {seconds * 1e3:8.1f} ms {flops(fn) / 1e9:7.1f} GFLOP")
     label = str(dtype).removeprefix("torch.")
-    print(f"{kind.value} {width}x{height} x{CAMERAS} cams, batch 1, {label}, {device.type}: "
+    print(f"{kind.value} {width}x{height} x{CAMERAS} cams, N={cfg.detector.num_anchors} "
+          f"{cfg.detector.num_layers} layers D={cfg.d_model}, batch 1, {label}, {device.type}: "
           + " | ".join(report))
 
 
@@ -181,17 +190,19 @@ def bench_aggregation(device: torch.device, repeats: int) -> None:
           f"naive loop {slow * 1e3:.0f} ms, ratio {slow / fast:.0f}x, max |diff| {difference:.1e}")
 
 
-def bench_training(kind: BackboneKind, width: int, height: int, rows: int, steps: int,
-                   dtype: torch.dtype, device: torch.device) -> None:
+def training_seconds(cfg: PerceptionConfig, rows: int, steps: int, dtype: torch.dtype,
+                     device: torch.device, channels_last: bool) -> float:
+    """Mean seconds of a training step of ``cfg`` on synthetic rows (after one warm-up step)."""
     from stabledrive.training.perception.loop import build_perception_optimizer
     from stabledrive.training.perception.losses import detection_loss
     from stabledrive.training.perception.matcher import HungarianMatcher
 
-    cfg = PerceptionConfig(backbone=kind, backbone_weights="none",
-                           detector=DetectorConfig(dropout=0.0))
+    width, height = cfg.images.image_width, cfg.images.image_height
     generator = torch.Generator().manual_seed(0)
     anchors = kmeans_anchors(random_boxes(4000, generator), cfg.detector.num_anchors, seed=0)
+    torch.manual_seed(0)
     model = CameraDetector(cfg, anchors).to(device).train()
+    model.backbone.channels_last = channels_last
     optimizer = build_perception_optimizer(model, cfg, lr=1e-4, weight_decay=1e-3)
     matcher = HungarianMatcher(cfg.loss)
     G = 40
@@ -221,13 +232,23 @@ def bench_training(kind: BackboneKind, width: int, height: int, rows: int, steps
     for index in range(steps):
         step((index + 1) * 500_000)
     synchronize(device)
-    seconds = (time.perf_counter() - began) / steps
+    return (time.perf_counter() - began) / steps
+
+
+def bench_training(cfg: PerceptionConfig, rows: int, steps: int, dtype: torch.dtype,
+                   device: torch.device) -> None:
+    ours = training_seconds(cfg, rows, steps, dtype, device, channels_last=True)
+    baseline = training_seconds(cfg, rows, steps, dtype, device, channels_last=False)
     label = str(dtype).removeprefix("torch.")
-    print(f"train step {kind.value} {width}x{height}, batch {rows}, {label}, {device.type}: "
-          f"{seconds * 1e3:.0f} ms/step, {rows / seconds:.2f} samples/s")
+    print(f"train step {cfg.backbone.value} {cfg.images.image_width}x{cfg.images.image_height} "
+          f"N={cfg.detector.num_anchors} {cfg.detector.num_layers} layers D={cfg.d_model} "
+          f"({cfg.resolved_backbone_norm.value}), batch {rows}, {label}, {device.type}: "
+          f"{ours * 1e3:.0f} ms/step, {rows / ours:.2f} samples/s; contiguous-layout ResNet "
+          f"{baseline * 1e3:.0f} ms/step, "
+          f"ratio {baseline / ours:.2f}x")
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--dtypes", default="fp32", help="comma list of fp32, fp16, bf16")
@@ -238,24 +259,37 @@ def main() -> None:
                         help="comma list of forward, aggregation, train")
     parser.add_argument("--train-steps", type=int, default=5, help="timed steps (train part)")
     parser.add_argument("--train-batch", type=int, default=1)
-    args = parser.parse_args()
+    parser.add_argument("--preset", default=None,
+                        help="measure this preset's perception config (e.g. camera-smoke) "
+                             "instead of the default settings")
+    return parser
+
+
+def main() -> None:
+    args = build_parser().parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     dtypes = [DTYPES[name] for name in args.dtypes.split(",")]
-    settings = SETTINGS[:1] if args.skip_resnet50 else SETTINGS
+    if args.preset:
+        # random weights of the preset's architecture and normalisation (nothing downloaded)
+        preset = get_preset(args.preset).perception
+        configs = [dataclasses.replace(preset, backbone_weights="none",
+                                       backbone_norm=preset.resolved_backbone_norm)]
+    else:
+        configs = [default_config(*setting)
+                   for setting in (SETTINGS[:1] if args.skip_resnet50 else SETTINGS)]
     parts = set(args.parts.split(","))
     if "forward" in parts:
-        for kind, width, height in settings:
+        for cfg in configs:
             for dtype in dtypes:
-                bench_model(kind, width, height, dtype, device, args.repeats)
+                bench_model(cfg, dtype, device, args.repeats)
     if "aggregation" in parts:
         bench_aggregation(device, args.repeats)
     if "train" in parts:
-        for kind, width, height in settings:
+        for cfg in configs:
             for dtype in dtypes:
-                bench_training(kind, width, height, args.train_batch, args.train_steps, dtype,
-                               device)
+                bench_training(cfg, args.train_batch, args.train_steps, dtype, device)
 
 
 if __name__ == "__main__":

@@ -11,11 +11,12 @@ import torch
 import torchvision
 from torchvision.ops import FrozenBatchNorm2d
 
-from stabledrive.config import BackboneKind, DetectorConfig, PerceptionConfig
+from stabledrive.config import BackboneKind, BackboneNorm, DetectorConfig, PerceptionConfig
 from stabledrive.models.perception.backbone import (CameraBackbone, WeightsError,
                                                     backbone_parameters)
 from stabledrive.models.perception.containers import CameraBatch
-from stabledrive.models.perception.detector import CameraDetector, KeypointGenerator
+from stabledrive.models.perception.detector import (CLASS_PRIOR, CameraDetector,
+                                                    KeypointGenerator)
 from stabledrive.models.perception.instance_bank import (decode_boxes, encode_boxes,
                                                          kmeans_anchors)
 
@@ -59,7 +60,7 @@ def model() -> CameraDetector:
 
 
 def test_backbone_pyramid_strides_and_frozen_batch_norm() -> None:
-    backbone = CameraBackbone(BackboneKind.RESNET18, 32, "none")
+    backbone = CameraBackbone(BackboneKind.RESNET18, 32, "none", BackboneNorm.FROZEN_BN)
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in backbone.modules())
     frozen = [m for m in backbone.modules() if isinstance(m, FrozenBatchNorm2d)]
     assert frozen and all(not b.requires_grad for m in frozen for b in m.buffers())
@@ -67,6 +68,44 @@ def test_backbone_pyramid_strides_and_frozen_batch_norm() -> None:
     pyramid = backbone.train()(torch.randn(2, 3, 3, H, W))
     assert [tuple(p.shape) for p in pyramid] == [(2, 3, 32, H // s, W // s) for s in (4, 8, 16, 32)]
     torch.testing.assert_close(frozen[0].running_mean, before)  # statistics never update
+
+
+def test_random_init_backbone_uses_trainable_group_norm() -> None:
+    # auto + no weights -> GroupNorm: 20 norm layers of ResNet-18, each with trainable affine
+    # terms, no batch norm of any kind
+    backbone = CameraBackbone(BackboneKind.RESNET18, 32, "none")
+    assert backbone.norm == BackboneNorm.GROUP_NORM
+    norms = [m for m in backbone.modules() if isinstance(m, torch.nn.GroupNorm)]
+    assert len(norms) == 20 and all(m.num_groups == 32 for m in norms)
+    assert all(p.requires_grad for m in norms for p in m.parameters())
+    assert not any(isinstance(m, (torch.nn.BatchNorm2d, FrozenBatchNorm2d))
+                   for m in backbone.modules())
+    torch.manual_seed(0)
+    images = torch.randn(1, 2, 3, H, W)
+    # batch independent: a sample's output does not depend on the other rows of its batch
+    both = backbone(torch.cat([images, torch.randn(1, 2, 3, H, W)]))
+    alone = backbone(images)
+    for level_both, level_alone in zip(both, alone):
+        torch.testing.assert_close(level_both[:1], level_alone, atol=1e-5, rtol=1e-5)
+    # config: auto means group norm without weights, frozen batch norm with them
+    assert PerceptionConfig(backbone_weights="none").resolved_backbone_norm == \
+        BackboneNorm.GROUP_NORM
+    assert PerceptionConfig(backbone_weights="imagenet").resolved_backbone_norm == \
+        BackboneNorm.FROZEN_BN
+    assert PerceptionConfig(backbone_weights="none", backbone_norm=BackboneNorm.FROZEN_BN
+                            ).resolved_backbone_norm == BackboneNorm.FROZEN_BN
+
+
+def test_channels_last_layout_computes_the_same_pyramid() -> None:
+    torch.manual_seed(0)
+    fast = CameraBackbone(BackboneKind.RESNET18, 32, "none")
+    plain = CameraBackbone(BackboneKind.RESNET18, 32, "none", channels_last=False)
+    plain.load_state_dict(fast.state_dict())
+    images = torch.randn(1, 2, 3, H, W)
+    assert fast.resnet_features(images[0])["c2"].is_contiguous(
+        memory_format=torch.channels_last)
+    for a, b in zip(fast(images), plain(images)):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
 
 
 def test_backbone_learning_rate_split(model: CameraDetector) -> None:
@@ -98,6 +137,8 @@ def test_local_weights_file(tmp_path: Path) -> None:
                                source.layer4[1].bn2.running_var)
     with pytest.raises(WeightsError, match="does not fit the backbone"):
         CameraBackbone(BackboneKind.RESNET50, 32, str(path))
+    with pytest.raises(WeightsError, match=r"group_norm layers.*unknown \['bn1.running_mean'"):
+        CameraBackbone(BackboneKind.RESNET18, 32, str(path), BackboneNorm.GROUP_NORM)
     with pytest.raises(WeightsError, match="is not a file"):
         CameraBackbone(BackboneKind.RESNET18, 32, str(tmp_path / "missing.pth"))
     evil = tmp_path / "evil.pth"
@@ -145,6 +186,18 @@ def test_detector_output_shapes_and_determinism(model: CameraDetector) -> None:
     torch.testing.assert_close(final.boxes, second.final.boxes, atol=0, rtol=0)
     state.validate()
     assert bool(state.valid.all()) and state.boxes.shape == (1, 8, 10)
+
+
+def test_fresh_detector_starts_at_the_anchors(model: CameraDetector) -> None:
+    # untrained, the refinement is the identity: the first matches and box losses are those of
+    # the k-means anchors themselves (the class bias is the focal prior)
+    with torch.no_grad():
+        output, _ = model(_batch(), model.initial_state(1))
+    anchors = model.detector.bank.anchors[None]
+    for layer in output.layers:
+        torch.testing.assert_close(layer.boxes, anchors, atol=0, rtol=0)
+    bias = model.detector.layers[0].classify[-1].bias
+    torch.testing.assert_close(bias.sigmoid(), torch.full_like(bias, CLASS_PRIOR))
 
 
 def test_temporal_instances_only_in_a_continuous_cycle(model: CameraDetector) -> None:

@@ -85,6 +85,8 @@ def test_stage_learns_on_real_images_and_writes_a_loadable_checkpoint(mini_cache
     log = read_log(result.log)
     assert result.step == 40 and result.num_samples == 1
     assert log["loss"][-5:].mean() < 0.6 * log["loss"][:5].mean()
+    # the box regression learns too, not only the classifier's background prior
+    assert log["box"][-5:].mean() < 0.8 * log["box"][:5].mean()
     checkpoint = load_checkpoint(result.checkpoint)  # weights_only, validated format
     assert checkpoint["stage"] == Stage.PERCEPTION.value
     assert all(name.startswith("perception.") for name in checkpoint["planner"])

@@ -364,6 +364,23 @@ class BackboneKind(str, enum.Enum):
     RESNET50 = "resnet50"
 
 
+class BackboneNorm(str, enum.Enum):
+    """The ResNet's normalisation layers (``perception.backbone_norm``).
+
+    ``frozen_bn``: batch norm with frozen statistics and affine terms (torchvision's
+    ``FrozenBatchNorm2d``), right for pretrained weights, whose ImageNet statistics it keeps.
+    ``group_norm``: trainable GroupNorm (32 groups), right for a random initialisation: frozen
+    statistics of a fresh network are mean 0 / variance 1, i.e. no normalisation at all, and
+    batch statistics of one sample's six correlated cameras are noise (He et al., "Rethinking
+    ImageNet Pre-training", train detectors from scratch with GroupNorm). ``auto``: frozen_bn
+    with pretrained weights (``imagenet`` or a file), group_norm with ``none``.
+    """
+
+    AUTO = "auto"
+    FROZEN_BN = "frozen_bn"
+    GROUP_NORM = "group_norm"
+
+
 @dataclass(frozen=True)
 class DetectorConfig:
     """The sparse temporal 3D detector (SPEC §9; Sparse4D/SparseDrive sizes by default).
@@ -582,6 +599,8 @@ class PerceptionConfig:
         backbone: the torchvision ResNet (``--set perception.backbone=resnet50``).
         backbone_weights: ``none``, ``imagenet`` (torchvision's weights enum) or the path of a
             local ResNet state dict.
+        backbone_norm: the ResNet's normalisation (`BackboneNorm`; ``resolved_backbone_norm``
+            is what ``auto`` means for ``backbone_weights``).
         backbone_lr_mult: the ResNet's learning rate / ``optim.lr`` (the paper: 0.1).
         d_model: D, the FPN and instance width.
         detector: the sparse detector.
@@ -592,6 +611,7 @@ class PerceptionConfig:
 
     backbone: BackboneKind = BackboneKind.RESNET50
     backbone_weights: str = "imagenet"
+    backbone_norm: BackboneNorm = BackboneNorm.AUTO
     backbone_lr_mult: float = 0.1
     d_model: int = 256
     detector: DetectorConfig = field(default_factory=DetectorConfig)
@@ -609,6 +629,15 @@ class PerceptionConfig:
             raise ValueError(f"PerceptionConfig.d_model ({self.d_model}) must be divisible by "
                              f"perception.detector.num_heads ({self.detector.num_heads}) and "
                              f"perception.detector.num_groups ({self.detector.num_groups})")
+
+    @property
+    def resolved_backbone_norm(self) -> BackboneNorm:
+        """``backbone_norm`` with ``auto`` decided by ``backbone_weights`` (`BackboneNorm`)."""
+        if self.backbone_norm != BackboneNorm.AUTO:
+            return self.backbone_norm
+        if self.backbone_weights == "none":
+            return BackboneNorm.GROUP_NORM
+        return BackboneNorm.FROZEN_BN
 
 
 @dataclass(frozen=True)
@@ -694,9 +723,12 @@ MINI_CPU = StableDriveConfig(
 )
 
 #: The camera front end on a CPU with the bundled real images (scene-0916, scene-0061 k0):
-#: ResNet-18 at 352 x 128 from random weights (nothing can be downloaded there), a small
-#: detector, no augmentation. The backbone trains at the full learning rate: the paper's x 0.1
-#: protects pretrained ImageNet features, which a random initialisation does not have.
+#: ResNet-18 at 352 x 128 from random weights (nothing can be downloaded there), so with
+#: trainable GroupNorm (``backbone_norm`` auto), a small detector, no augmentation. The backbone
+#: trains at the full learning rate: the paper's x 0.1 protects pretrained ImageNet features,
+#: which a random initialisation does not have. lr 3e-3 (not the paper's 1.5e-4 at batch 24):
+#: a few hundred batch-1 CPU steps must move the box regression by metres; on one real frame
+#: 40 steps bring the loss to 0.63 / 0.39 / 0.29 of its start at lr 1e-3 / 3e-3 / 1e-2.
 CAMERA_SMOKE = dataclasses.replace(
     MINI_CPU,
     perception=PerceptionConfig(
@@ -707,7 +739,7 @@ CAMERA_SMOKE = dataclasses.replace(
                                 dropout=0.0),
         images=CameraInputConfig(image_width=352, image_height=128, resize_range=(1.0, 1.0),
                                  rotation_range_deg=(0.0, 0.0), flip=False, photometric=False)),
-    optim=OptimConfig(lr=1e-3, warmup_steps=20, grad_clip_norm=10.0),
+    optim=OptimConfig(lr=3e-3, warmup_steps=20, grad_clip_norm=10.0),
     train=TrainConfig(steps=250, batch_size=1, segments_per_scene=2, log_every=10,
                       checkpoint_every=50, num_threads=1),
 )

@@ -114,7 +114,8 @@ class CameraPlanner(nn.Module):
         D, V = perception.d_model, len(CAMERA_CHANNELS)
         self.model_cfg, self.perception_cfg = model, perception
         self.backbone = CameraBackbone(perception.backbone, D, perception.backbone_weights
-                                       if load_backbone_weights else "none")
+                                       if load_backbone_weights else "none",
+                                       perception.resolved_backbone_norm)
         self.detector = SparseDetector(perception.detector, D, detection_anchors, V, max_gap_s)
         self.map_head = MapHead(perception.map, D, map_anchors, V, max_gap_s)
         self.ego_instance = EgoInstance(D)

@@ -2,9 +2,21 @@
 
 ``CameraBackbone`` maps the V camera images of each sample to a feature pyramid of D channels at
 strides 4, 8, 16 and 32 (ResNet stages C2..C5 -> FPN levels P2..P5), the input of the deformable
-aggregation. Batch-norm statistics (and affine terms) are frozen (``torchvision.ops.
-FrozenBatchNorm2d``, as torchvision's detection models do): camera batches are small and highly
-correlated, so batch statistics would be noise; the ImageNet statistics are kept.
+aggregation.
+
+Normalisation (``PerceptionConfig.backbone_norm``, `BackboneNorm`): with pretrained weights the
+batch-norm statistics and affine terms are frozen (``torchvision.ops.FrozenBatchNorm2d``, as
+torchvision's detection models do): camera batches are small and highly correlated, so batch
+statistics would be noise, and the ImageNet statistics are kept. From a random initialisation
+(``none``) the ResNet uses trainable GroupNorm with 32 groups instead, independent of the batch
+(so training and evaluation compute the same function): frozen statistics of a fresh network
+(mean 0, variance 1) normalise nothing, so nothing holds the activation scale while the weights
+move (camera-smoke, one real frame: FPN outputs of standard deviation ~500 after three AdamW
+steps at lr 1e-3 with frozen statistics, ~5 with GroupNorm).
+
+The ResNet runs in the channels-last memory layout, which the CPU (oneDNN) and cuDNN
+convolutions are fastest in (about 1.7x for a training step of ResNet-18 on the CPU here);
+values are the same up to floating-point summation order.
 
 Weights (``PerceptionConfig.backbone_weights``): ``none`` (random initialisation; tests and
 CPU smoke runs), ``imagenet`` (torchvision's ``IMAGENET1K_V1`` weights enum, downloaded into the
@@ -32,12 +44,14 @@ except ImportError as error:  # the camera front end is an optional extra
     raise ImportError("the camera front end needs torchvision: pip install "
                       "'stabledrive[camera]' (the torchvision matching your torch)") from error
 
-from stabledrive.config import BackboneKind
+from stabledrive.config import BackboneKind, BackboneNorm
 
 __all__ = ["BACKBONE_LEVEL_STRIDES", "CameraBackbone", "WeightsError", "backbone_parameters"]
 
 #: Strides of the four pyramid levels with respect to the input image [px].
 BACKBONE_LEVEL_STRIDES = (4, 8, 16, 32)
+#: GroupNorm groups of ``BackboneNorm.GROUP_NORM`` (every ResNet width is a multiple of 32).
+GROUP_NORM_GROUPS = 32
 
 _RESNETS: dict[BackboneKind, tuple[Callable[..., torchvision.models.ResNet], Any,
                                    tuple[int, int, int, int]]] = {
@@ -91,7 +105,8 @@ def _local_state_dict(path: Path) -> dict[str, Tensor]:
     return {name.removeprefix("backbone."): tensor for name, tensor in state.items()}
 
 
-def _load_resnet_weights(resnet: nn.Module, state: dict[str, Tensor], source: str) -> None:
+def _load_resnet_weights(resnet: nn.Module, state: dict[str, Tensor], source: str,
+                         norm: BackboneNorm) -> None:
     state = {k: v for k, v in state.items()
              if not k.startswith("fc.") and not k.endswith("num_batches_tracked")}
     target = {k: v for k, v in resnet.state_dict().items() if not k.startswith("fc.")}
@@ -99,10 +114,15 @@ def _load_resnet_weights(resnet: nn.Module, state: dict[str, Tensor], source: st
     unknown = sorted(set(state) - set(target))
     shapes = sorted(k for k in set(target) & set(state) if target[k].shape != state[k].shape)
     if missing or unknown or shapes:
-        raise WeightsError(f"perception.backbone_weights={source}: does not fit the backbone: "
+        raise WeightsError(f"perception.backbone_weights={source}: does not fit the backbone "
+                           f"(ResNet with {norm.value} layers): "
                            f"{len(missing)} missing {missing[:5]}, {len(unknown)} unknown "
                            f"{unknown[:5]}, {len(shapes)} of another shape {shapes[:5]}")
     resnet.load_state_dict(state, strict=False)
+
+
+def _group_norm(num_channels: int) -> nn.GroupNorm:
+    return nn.GroupNorm(GROUP_NORM_GROUPS, num_channels)
 
 
 class CameraBackbone(nn.Module):
@@ -112,32 +132,53 @@ class CameraBackbone(nn.Module):
         kind: resnet18, resnet34 or resnet50.
         channels: D, the FPN output width.
         weights: ``"none"``, ``"imagenet"`` or the path of a local ResNet state dict.
+        norm: the normalisation layers, ``frozen_bn`` or ``group_norm`` (``auto``: decided by
+            ``weights``; pass the config's ``resolved_backbone_norm`` when the weights given
+            here are not the ones the model was configured with, e.g. before loading a
+            checkpoint).
+        channels_last: run the ResNet in the channels-last layout (module docstring; False only
+            for the benchmark's baseline).
 
     Input ``images`` (B, V, 3, H, W) float32, ImageNet-normalised; output 4 tensors
     (B, V, D, ceil(H / s), ceil(W / s)) for s in `BACKBONE_LEVEL_STRIDES`.
     """
 
-    def __init__(self, kind: BackboneKind, channels: int, weights: str = "none") -> None:
+    def __init__(self, kind: BackboneKind, channels: int, weights: str = "none",
+                 norm: BackboneNorm = BackboneNorm.AUTO, channels_last: bool = True) -> None:
         super().__init__()
         build, _, stage_channels = _RESNETS[kind]
-        resnet = build(weights=None, norm_layer=FrozenBatchNorm2d)
+        if norm == BackboneNorm.AUTO:
+            norm = BackboneNorm.GROUP_NORM if weights == "none" else BackboneNorm.FROZEN_BN
+        if norm == BackboneNorm.GROUP_NORM:
+            resnet = build(weights=None, norm_layer=_group_norm)
+        else:
+            resnet = build(weights=None, norm_layer=FrozenBatchNorm2d)
+        self.norm = norm
+        self.channels_last = channels_last
         if weights == "imagenet":
-            _load_resnet_weights(resnet, _imagenet_state_dict(kind), "imagenet")
+            _load_resnet_weights(resnet, _imagenet_state_dict(kind), "imagenet", norm)
         elif weights != "none":
-            _load_resnet_weights(resnet, _local_state_dict(Path(weights)), weights)
+            _load_resnet_weights(resnet, _local_state_dict(Path(weights)), weights, norm)
         self.stem = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool)
         self.stages = nn.ModuleList([resnet.layer1, resnet.layer2, resnet.layer3, resnet.layer4])
         self.neck = FeaturePyramidNetwork(list(stage_channels), channels)
         self.channels = channels
 
-    def forward(self, images: Tensor) -> list[Tensor]:
-        B, V = images.shape[:2]
-        x = self.stem(images.flatten(0, 1))  # (B*V, 64, H/4, W/4)
+    def resnet_features(self, images: Tensor) -> OrderedDict[str, Tensor]:
+        """(B*V, 3, H, W) images -> the ResNet stages ``c2``..``c5`` (B*V, C_l, H_l, W_l)."""
+        x = images
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        x = self.stem(x)  # (B*V, 64, H/4, W/4)
         stages: OrderedDict[str, Tensor] = OrderedDict()
         for index, stage in enumerate(self.stages):
             x = stage(x)
             stages[f"c{index + 2}"] = x
-        pyramid = self.neck(stages)  # 4 x (B*V, D, H_l, W_l)
+        return stages
+
+    def forward(self, images: Tensor) -> list[Tensor]:
+        B, V = images.shape[:2]
+        pyramid = self.neck(self.resnet_features(images.flatten(0, 1)))  # 4 x (B*V, D, H_l, W_l)
         return [level.unflatten(0, (B, V)) for level in pyramid.values()]
 
 

@@ -145,6 +145,13 @@ class DecoderLayer(nn.Module):
         assert isinstance(last, nn.Linear)
         nn.init.constant_(last.bias, float(-torch.log(torch.tensor((1 - CLASS_PRIOR)
                                                                    / CLASS_PRIOR))))
+        # The refinement starts as the identity (its output layer at zero, as Deformable DETR's
+        # box head): the first matches and box losses are those of the k-means anchors, not of
+        # anchors moved by a random residual (about +-0.5 on every parameter, log sizes included).
+        step = self.refine[-1]
+        assert isinstance(step, nn.Linear)
+        nn.init.zeros_(step.weight)
+        nn.init.zeros_(step.bias)
 
     def forward(self, features: Tensor, anchors: Tensor, anchor_embed: Tensor,
                 pyramid: Sequence[Tensor], batch: CameraBatch) -> Detections:
@@ -262,7 +269,8 @@ class CameraDetector(nn.Module):
                  max_gap_s: float = 1.0, load_backbone_weights: bool = True) -> None:
         super().__init__()
         self.backbone = CameraBackbone(cfg.backbone, cfg.d_model,
-                                       cfg.backbone_weights if load_backbone_weights else "none")
+                                       cfg.backbone_weights if load_backbone_weights else "none",
+                                       cfg.resolved_backbone_norm)
         self.detector = SparseDetector(cfg.detector, cfg.d_model, anchors, num_cameras,
                                        max_gap_s)
 
