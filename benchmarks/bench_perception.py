@@ -11,8 +11,8 @@
    against (`deformable_aggregation_reference`) on one small case, timed in the same run; the
    ratio is loop time / ours (above 1: ours faster), with their largest difference.
 3. With ``--parts train``: throughput of a full training step (forward, matching, losses,
-   backward, AdamW) at ``--train-batch`` rows, against the same step with the ResNet in the
-   contiguous (NCHW) layout, timed in the same run (ratio above 1: channels-last faster).
+   backward, AdamW) at ``--train-batch`` rows, and the same step with the ResNet in the
+   channels-last layout, timed in the same run (ratio above 1: channels-last faster).
 
 ``--preset camera-smoke`` measures that preset's perception config (ResNet-18 at its image
 size, its small detector) instead of the two default settings. Weights are random (``none``,
@@ -237,15 +237,15 @@ def training_seconds(cfg: PerceptionConfig, rows: int, steps: int, dtype: torch.
 
 def bench_training(cfg: PerceptionConfig, rows: int, steps: int, dtype: torch.dtype,
                    device: torch.device) -> None:
-    ours = training_seconds(cfg, rows, steps, dtype, device, channels_last=True)
-    baseline = training_seconds(cfg, rows, steps, dtype, device, channels_last=False)
+    ours = training_seconds(cfg, rows, steps, dtype, device, channels_last=False)
+    alternative = training_seconds(cfg, rows, steps, dtype, device, channels_last=True)
     label = str(dtype).removeprefix("torch.")
     print(f"train step {cfg.backbone.value} {cfg.images.image_width}x{cfg.images.image_height} "
           f"N={cfg.detector.num_anchors} {cfg.detector.num_layers} layers D={cfg.d_model} "
           f"({cfg.resolved_backbone_norm.value}), batch {rows}, {label}, {device.type}: "
-          f"{ours * 1e3:.0f} ms/step, {rows / ours:.2f} samples/s; contiguous-layout ResNet "
-          f"{baseline * 1e3:.0f} ms/step, "
-          f"ratio {baseline / ours:.2f}x")
+          f"{ours * 1e3:.0f} ms/step, {rows / ours:.2f} samples/s; channels-last ResNet "
+          f"{alternative * 1e3:.0f} ms/step, ratio {ours / alternative:.2f}x (above 1: "
+          "channels-last faster)")
 
 
 def build_parser() -> argparse.ArgumentParser:

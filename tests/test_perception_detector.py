@@ -98,8 +98,8 @@ def test_random_init_backbone_uses_trainable_group_norm() -> None:
 
 def test_channels_last_layout_computes_the_same_pyramid() -> None:
     torch.manual_seed(0)
-    fast = CameraBackbone(BackboneKind.RESNET18, 32, "none")
-    plain = CameraBackbone(BackboneKind.RESNET18, 32, "none", channels_last=False)
+    fast = CameraBackbone(BackboneKind.RESNET18, 32, "none", channels_last=True)
+    plain = CameraBackbone(BackboneKind.RESNET18, 32, "none")
     plain.load_state_dict(fast.state_dict())
     images = torch.randn(1, 2, 3, H, W)
     assert fast.resnet_features(images[0])["c2"].is_contiguous(

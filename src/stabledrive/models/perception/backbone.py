@@ -14,9 +14,11 @@ statistics would be noise, and the ImageNet statistics are kept. From a random i
 move (camera-smoke, one real frame: FPN outputs of standard deviation ~500 after three AdamW
 steps at lr 1e-3 with frozen statistics, ~5 with GroupNorm).
 
-The ResNet runs in the channels-last memory layout, which the CPU (oneDNN) and cuDNN
-convolutions are fastest in (about 1.7x for a training step of ResNet-18 on the CPU here);
-values are the same up to floating-point summation order.
+``channels_last=True`` runs the ResNet in the channels-last memory layout (values equal up to
+floating-point summation order). It is off by default: on the shared CPU here the evidence was
+mixed (a training step of camera-smoke took 0.67x as long contiguous in ``bench_perception.py
+--parts train``, a bare ResNet-18 step ~1.7x shorter channels-last in a separate timing);
+``--parts train`` times both layouts in one run, so a GPU user can decide from numbers.
 
 Weights (``PerceptionConfig.backbone_weights``): ``none`` (random initialisation; tests and
 CPU smoke runs), ``imagenet`` (torchvision's ``IMAGENET1K_V1`` weights enum, downloaded into the
@@ -136,15 +138,14 @@ class CameraBackbone(nn.Module):
             ``weights``; pass the config's ``resolved_backbone_norm`` when the weights given
             here are not the ones the model was configured with, e.g. before loading a
             checkpoint).
-        channels_last: run the ResNet in the channels-last layout (module docstring; False only
-            for the benchmark's baseline).
+        channels_last: run the ResNet in the channels-last layout (module docstring).
 
     Input ``images`` (B, V, 3, H, W) float32, ImageNet-normalised; output 4 tensors
     (B, V, D, ceil(H / s), ceil(W / s)) for s in `BACKBONE_LEVEL_STRIDES`.
     """
 
     def __init__(self, kind: BackboneKind, channels: int, weights: str = "none",
-                 norm: BackboneNorm = BackboneNorm.AUTO, channels_last: bool = True) -> None:
+                 norm: BackboneNorm = BackboneNorm.AUTO, channels_last: bool = False) -> None:
         super().__init__()
         build, _, stage_channels = _RESNETS[kind]
         if norm == BackboneNorm.AUTO:
