@@ -20,7 +20,8 @@ inference cost.
 Stages that finished are not redone: rerun the same command to continue an interrupted job.
 
 Presets:
-  mini-cpu       bundled data, 2-core CPU, about 15-20 minutes; every budget is ours
+  mini-cpu       bundled data, 2-core CPU (79 minutes measured on one shared with four other
+                 jobs; less on an idle one); every budget is ours
                  (base 1000, SMM-init 200, branches 600; CV folds 600 / 100 / 300 steps).
   nuscenes-full  v1.0-trainval on GPUs. The paper's numbers: 11,720 updates per branch, total
                  batch 24 (per rank = 24 / world size; an error if it does not divide), AdamW
