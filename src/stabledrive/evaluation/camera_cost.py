@@ -24,7 +24,6 @@ FLOPs, not in latency.
 from __future__ import annotations
 
 import statistics
-import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -37,7 +36,8 @@ from torch import nn
 
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.camera_dataset import CameraDataset, collate_camera_items
-from stabledrive.evaluation.cost import InferenceCost, count_flops, count_parameters, measure_cost
+from stabledrive.evaluation.cost import (InferenceCost, count_flops, count_parameters,
+                                         cycle_times_s, measure_cost)
 
 __all__ = ["CameraCost", "PartCost", "camera_checkpoint_cost", "camera_cost_table"]
 
@@ -98,21 +98,8 @@ class CameraCost:
 
 
 def _median_ms(fn: Callable[[], Any], warmup: int, repeats: int, device: torch.device) -> float:
-    def synchronize() -> None:
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-
     with torch.no_grad():
-        for _ in range(warmup):
-            fn()
-        synchronize()
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            fn()
-            synchronize()
-            times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
+        return 1e3 * statistics.median(cycle_times_s(fn, warmup, repeats, device))
 
 
 def camera_checkpoint_cost(name: str, cache: PlanningCache, checkpoint: str | Path | dict,

@@ -91,17 +91,33 @@ def _reset_rss_peak() -> bool:
         return False
 
 
+def cycle_times_s(cycle: Callable[[], Any], warmup: int, repeats: int,
+                  device: torch.device) -> list[float]:
+    """Wall times [s] of ``repeats`` calls of ``cycle`` after ``warmup`` untimed ones, each
+    closed by a CUDA synchronisation on a GPU (kernels run asynchronously)."""
+
+    def synchronize() -> None:
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+
+    for _ in range(warmup):
+        cycle()
+    synchronize()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        cycle()
+        synchronize()
+        times.append(time.perf_counter() - start)
+    return times
+
+
 def measure_cost(name: str, cycle: Callable[[], Any], modules: Iterable[nn.Module],
                  num_state_dict_keys: int, device: torch.device | str = "cpu",
                  batch_size: int = 1, warmup: int = 10, repeats: int = 50) -> InferenceCost:
     """Measure one variant's cycle (``cycle`` runs one full planning cycle)."""
     modules = list(modules)
     device = torch.device(device)
-
-    def synchronize() -> None:
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-
     with torch.no_grad():
         # Peak memory covers the warm-up too: the first cycles are where buffers get allocated.
         if device.type == "cuda":
@@ -116,15 +132,7 @@ def measure_cost(name: str, cycle: Callable[[], Any], modules: Iterable[nn.Modul
             tracemalloc.start()
             base = 0
             method = "cpu tracemalloc peak (python allocations only)"
-        for _ in range(warmup):
-            cycle()
-        synchronize()
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            cycle()
-            synchronize()
-            times.append(time.perf_counter() - start)
+        times = cycle_times_s(cycle, warmup, repeats, device)
         if device.type == "cuda":
             peak = torch.cuda.max_memory_allocated(device) - base
         elif method.startswith("cpu peak RSS"):
