@@ -96,6 +96,7 @@ class LaneGeometry:
         # the points outside it go to the other parts (a point is in a union iff it is in one
         # part, which spares building the union of hundreds of polygons).
         self.road_parts = np.asarray(road if self.uses_road_area else [], dtype=object)
+        self.road_bounds = shapely.bounds(self.road_parts).reshape(-1, 4)
         self.drivable_parts = np.asarray(list(self.areas) + drivable, dtype=object)
         self.drivable_index = _BoxIndex(shapely.bounds(self.drivable_parts))
         self.lane_parts = lanes
@@ -118,8 +119,11 @@ class LaneGeometry:
         import shapely
 
         inside = np.zeros(len(xy), dtype=bool)
-        for part in self.road_parts:
-            inside |= shapely.intersects_xy(part, xy[:, 0], xy[:, 1])
+        for part, (x0, y0, x1, y1) in zip(self.road_parts, self.road_bounds):
+            # Only points not yet inside and within the part's bounding box are tested.
+            test = np.nonzero(~inside & (xy[:, 0] >= x0) & (xy[:, 0] <= x1)
+                              & (xy[:, 1] >= y0) & (xy[:, 1] <= y1))[0]
+            inside[test] = shapely.intersects_xy(part, xy[test, 0], xy[test, 1])
         rest = np.nonzero(~inside)[0]
         if len(rest):
             inside[rest] = _in_any(self.drivable_index, self.drivable_parts, xy[rest])
@@ -127,10 +131,17 @@ class LaneGeometry:
 
     def in_intersection(self, xy: Array) -> NDArray[np.bool_]:
         """(...,) bool: points (..., 2) of the drivable area outside every lane polygon."""
+        return self.drivable_and_intersection(xy)[1]
+
+    def drivable_and_intersection(self, xy: Array
+                                  ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+        """(:meth:`in_drivable`, :meth:`in_intersection`) of points (..., 2), the drivable
+        test made once."""
         xy = np.asarray(xy, np.float64)
         flat = xy.reshape(-1, 2)
-        out = self._in_drivable(flat) & ~_in_any(self.lane_index, self.lane_parts, flat)
-        return out.reshape(xy.shape[:-1])
+        drivable = self._in_drivable(flat)
+        out = drivable & ~_in_any(self.lane_index, self.lane_parts, flat)
+        return drivable.reshape(xy.shape[:-1]), out.reshape(xy.shape[:-1])
 
     def footprint_flags(self, corners: Array) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
         """Per footprint (S, 4, 2): (every corner in the drivable area, NAVSIM's "in multiple
@@ -161,13 +172,12 @@ class LaneGeometry:
                                     xy[point_index, 1])
         point_index, area_index = point_index[hit], area_index[hit]
         step = point_index // 4
-        # Count corners per (step, area) pair.
-        pairs, counts = np.unique(np.stack([step, area_index], axis=1), axis=0,
-                                  return_counts=True)
-        areas_touched = np.bincount(pairs[:, 0], minlength=S) if len(pairs) else np.zeros(S, int)
+        # Count corners per (step, area) pair (one integer key per pair: a 1-d unique).
+        keys, counts = np.unique(step * len(self.areas) + area_index, return_counts=True)
+        pair_step = keys // len(self.areas)
+        areas_touched = np.bincount(pair_step, minlength=S)
         holds_all = np.zeros(S, dtype=bool)
-        if len(pairs):
-            holds_all[pairs[counts == 4, 0]] = True
+        holds_all[pair_step[counts == 4]] = True
         return (areas_touched > 1) & ~holds_all
 
     def direction_deviation(self, xy: Array, heading: Array,
@@ -271,6 +281,8 @@ class _Polylines:
         self.start = padded[:, :-1]  # (Q, M-1, 2) segment starts
         self.delta = padded[:, 1:] - padded[:, :-1]
         self.length_sq = (self.delta ** 2).sum(axis=-1)  # (Q, M-1)
+        self.start_x, self.start_y = (np.ascontiguousarray(self.start[..., k]) for k in (0, 1))
+        self.delta_x, self.delta_y = (np.ascontiguousarray(self.delta[..., k]) for k in (0, 1))
         self.length = np.sqrt(self.length_sq)
         self.valid = valid
         # Arc length at each segment start, accumulated segment by segment as GEOS does.
@@ -296,13 +308,16 @@ class _Polylines:
 
     def _project(self, xy: Array, line: NDArray[np.int64]) -> tuple[Array, Array]:
         """Distance from points (K, 2) to lines (K,) and the arc length of the projection."""
-        start, delta, length_sq = self.start[line], self.delta[line], self.length_sq[line]
-        offset = xy[:, None] - start  # (K, M-1, 2)
+        # x and y apart (contiguous (K, M-1) arrays): the same sums as over a last axis of 2,
+        # with half the temporaries.
+        dx, dy, length_sq = self.delta_x[line], self.delta_y[line], self.length_sq[line]
+        ox = xy[:, 0, None] - self.start_x[line]  # (K, M-1)
+        oy = xy[:, 1, None] - self.start_y[line]
         with np.errstate(invalid="ignore", divide="ignore"):
-            fraction = np.where(length_sq > 0, (offset * delta).sum(-1) / length_sq, 0.0)
+            fraction = np.where(length_sq > 0, (ox * dx + oy * dy) / length_sq, 0.0)
         fraction = np.clip(fraction, 0.0, 1.0)
-        gap = offset - fraction[..., None] * delta
-        distance_sq = np.where(self.valid[line], (gap ** 2).sum(-1), np.inf)
+        gx, gy = ox - fraction * dx, oy - fraction * dy
+        distance_sq = np.where(self.valid[line], gx ** 2 + gy ** 2, np.inf)
         segment = np.argmin(distance_sq, axis=1)  # the first of equal minima
         rows = np.arange(len(line))
         along = self.measure[line, segment] + fraction[rows, segment] * self.length[line, segment]
@@ -391,16 +406,16 @@ def _even_odd_parts(polylines: tuple[Array, ...]) -> list:
     lines = _linestrings(polylines)
     if not len(lines):
         return []
-    rings = [ring for ring in shapely.get_parts(shapely.line_merge(shapely.multilinestrings(lines)))
-             if ring.is_closed and len(ring.coords) >= 4]
-    if not rings:
+    merged = shapely.get_parts(shapely.line_merge(shapely.multilinestrings(lines)))
+    rings = merged[shapely.is_closed(merged) & (shapely.get_num_coordinates(merged) >= 4)]
+    if not len(rings):
         return []
-    coords, ring_index = shapely.get_coordinates(np.asarray(rings, dtype=object),
-                                                 return_index=True)
+    coords, ring_index = shapely.get_coordinates(rings, return_index=True)
     shells = shapely.make_valid(shapely.polygons(shapely.linearrings(coords,
                                                                      indices=ring_index)))
     shapely.prepare(shells)
-    first_vertices = shapely.points([ring.coords[0] for ring in rings])
+    first = np.searchsorted(ring_index, np.arange(len(rings)))  # each ring's first vertex
+    first_vertices = shapely.points(coords[first])
     # A vertex of ring i lies inside shell j (not on it) iff ring i is nested inside ring j;
     # the shells are the (prepared) query side.
     container, vertex = shapely.STRtree(first_vertices).query(shells,

@@ -115,7 +115,11 @@ def agents_at_steps(xy: Array, yaw: Array, size: Array, future_xy: Array,
         held = np.where(moving, candidate, held)
         heading[:, k] = held
     # The keyframe segment of each sample: the last knot at or before it (searchsorted right).
-    seg = np.clip((knot_times[:, None, :] <= times[None, :, None]).sum(axis=-1) - 1, 0, T - 1)
+    # Counted knot by knot: (A, S) passes, not a reduction over a short last axis.
+    reached = np.zeros((A, num_steps), np.int64)
+    for k in range(T + 1):
+        reached += knot_times[:, k, None] <= times[None, :]
+    seg = np.clip(reached - 1, 0, T - 1)
     agent = np.arange(A)[:, None]  # (A, 1) with seg (A, S)
     fraction = (times - knot_times[agent, seg]) \
         / (knot_times[agent, seg + 1] - knot_times[agent, seg])

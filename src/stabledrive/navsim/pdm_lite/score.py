@@ -420,7 +420,8 @@ def _driving_direction(states: EgoStates, geometry: _EgoGeometry, lanes: LaneGeo
     centers_global = transform_points(global_from_current, geometry.centers).reshape(-1, 2)
     heading_global = rotate_yaw(global_from_current[:, None], states.heading).reshape(-1)
     agrees, deviation = lanes.direction_deviation(centers_global, heading_global)
-    with_traffic = (agrees & lanes.in_drivable(centers_global)).reshape(B, S)
+    drivable, in_intersection = lanes.drivable_and_intersection(centers_global)
+    with_traffic = (agrees & drivable).reshape(B, S)
     travel = np.zeros((B, S))
     travel[:, 1:] = np.linalg.norm(np.diff(geometry.centers, axis=1), axis=-1)
     travel[with_traffic] = 0.0
@@ -430,7 +431,7 @@ def _driving_direction(states: EgoStates, geometry: _EgoGeometry, lanes: LaneGeo
     worst = (cumulative[:, t + 1] - cumulative[:, np.maximum(0, t - window)]).max(axis=1)
     ddc = np.where(worst < cfg.driving_direction_compliance_m, 1.0,
                    np.where(worst < cfg.driving_direction_violation_m, 0.5, 0.0))
-    return ddc, deviation.reshape(B, S), lanes.in_intersection(centers_global).reshape(B, S)
+    return ddc, deviation.reshape(B, S), in_intersection.reshape(B, S)
 
 
 def _lane_keeping(deviation: Array, in_intersection: NDArray[np.bool_],
