@@ -197,15 +197,18 @@ def _natural_spline_slopes(x: Array, y: Array) -> Array:
     rhs[1:-1] = 3 * (dx[1:, None] * slope[:-1] + dx[:-1, None] * slope[1:])
     diagonal[0], upper[0], rhs[0] = 2 * dx[0], dx[0], 3 * (y[1] - y[0])
     diagonal[-1], lower[-1], rhs[-1] = 2 * dx[-1], dx[-1], 3 * (y[-1] - y[-2])
+    # The sweeps run on Python floats (the same IEEE operations as on numpy scalars, without
+    # their per-operation overhead; a plan has ~15 knots).
+    low, diag, up, r = lower.tolist(), diagonal.tolist(), upper.tolist(), rhs.tolist()
     for i in range(1, n):  # forward elimination (diagonally dominant: no pivoting)
-        factor = lower[i] / diagonal[i - 1]
-        diagonal[i] -= factor * upper[i - 1]
-        rhs[i] -= factor * rhs[i - 1]
-    out = np.empty_like(y)
-    out[-1] = rhs[-1] / diagonal[-1]
+        factor = low[i] / diag[i - 1]
+        diag[i] -= factor * up[i - 1]
+        r[i] = [a - factor * b for a, b in zip(r[i], r[i - 1])]
+    out: list[list[float]] = [[] for _ in range(n)]
+    out[-1] = [a / diag[-1] for a in r[-1]]
     for i in range(n - 2, -1, -1):
-        out[i] = (rhs[i] - upper[i] * out[i + 1]) / diagonal[i]
-    return out
+        out[i] = [(a - up[i] * b) / diag[i] for a, b in zip(r[i], out[i + 1])]
+    return np.asarray(out, dtype=y.dtype).reshape(y.shape)
 
 
 def _hermite(x: Array, y: Array, slopes: Array, at: Array) -> Array:

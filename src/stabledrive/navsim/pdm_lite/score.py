@@ -273,8 +273,8 @@ def _contacts(ego_xy: Array, ego_corners: Callable[[tuple[NDArray[np.int64], ...
         (Q, *X) bool. The separating-axis test runs only on pairs whose bounding circles meet.
     """
     extra = (1,) * (ego_xy.ndim - 2)
-    gap = np.linalg.norm(ego_xy - agent_xy, axis=-1) - _half_diagonal(cfg) \
-        - agent_radius.reshape((-1,) + extra)
+    dx, dy = ego_xy[..., 0] - agent_xy[..., 0], ego_xy[..., 1] - agent_xy[..., 1]
+    gap = np.sqrt(dx * dx + dy * dy) - _half_diagonal(cfg) - agent_radius.reshape((-1,) + extra)
     candidate = gap <= 1e-6  # a margin far above the rounding of the radii
     out = np.zeros(candidate.shape, dtype=bool)
     where = np.nonzero(candidate)
