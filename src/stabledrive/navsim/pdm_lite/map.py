@@ -271,13 +271,14 @@ class _Polylines:
         self.geometries = _linestrings(lines)
         self.bounds = shapely.bounds(self.geometries)
         self.indices: dict[float, _BoxIndex] = {}  # by search radius
-        width = max((len(line) for line in lines), default=2)
-        padded = np.zeros((len(lines), width, 2))
-        valid = np.zeros((len(lines), width - 1), dtype=bool)
-        for k, line in enumerate(lines):
-            padded[k, :len(line)] = line
-            padded[k, len(line):] = line[-1]  # zero-length padding segments
-            valid[k, :len(line) - 1] = True
+        sizes = np.asarray([len(line) for line in lines], np.int64)
+        width = int(sizes.max()) if len(lines) else 2
+        # Each line padded with its last point (zero-length padding segments), in one gather.
+        flat = np.concatenate(lines) if lines else np.zeros((0, 2))
+        first = np.cumsum(sizes) - sizes
+        padded = flat[np.minimum(np.arange(width)[None], sizes[:, None] - 1) + first[:, None]] \
+            if lines else np.zeros((0, width, 2))
+        valid = np.arange(width - 1)[None] < (sizes - 1)[:, None]
         self.start = padded[:, :-1]  # (Q, M-1, 2) segment starts
         self.delta = padded[:, 1:] - padded[:, :-1]
         self.length_sq = (self.delta ** 2).sum(axis=-1)  # (Q, M-1)
