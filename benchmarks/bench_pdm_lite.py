@@ -1,7 +1,7 @@
 """Benchmark: pdm-lite (unofficial NAVSIM-style score) against its pre-vectorisation version.
 
     .venv/bin/python benchmarks/bench_pdm_lite.py [--cache DIR] [--planner constant-velocity]
-                                                  [--repeats 1]
+                                                  [--repeats 3]
 
 Both scorers run in this process on the same plans: the package's ``evaluate_pdm_lite`` and the
 frozen reference ``tests/pdm_lite_reference.py`` (shapely per box pair, scipy filters per call,
@@ -18,6 +18,7 @@ The run also checks that both give the same terms (max absolute difference print
 from __future__ import annotations
 
 import argparse
+import gc
 import sys
 import tempfile
 import time
@@ -32,6 +33,7 @@ sys.path.insert(0, str(ROOT / "tests"))  # the frozen reference lives beside the
 def _best(function, repeats: int) -> tuple[float, object]:
     best, result = np.inf, None
     for _ in range(repeats):
+        gc.collect()  # neither side pays for the other's garbage
         start = time.perf_counter()
         result = function()
         best = min(best, time.perf_counter() - start)
@@ -44,7 +46,9 @@ def main() -> None:
                         help="planning cache of the bundled data (default: built in a temp dir)")
     parser.add_argument("--planner", default="constant-velocity",
                         help="reference planner whose plans are scored")
-    parser.add_argument("--repeats", type=int, default=1, help="best of this many runs")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="best of this many runs (the machine is shared: the minimum is "
+                             "the least disturbed run of each side)")
     args = parser.parse_args()
 
     import pdm_lite_reference as reference
