@@ -154,3 +154,40 @@ def test_cli_trains_and_scores_with_the_devkit(mini_cache_dir, tmp_path) -> None
     assert run.returncode == 0, run.stderr
     assert "mAP" in run.stdout and (out / "detection.json").is_file()
     assert (out / "detection_results.json").is_file() and (out / "checkpoint.pt").is_file()
+
+
+def test_evaluation_loss_is_the_mean_over_the_played_sequence(mini_cache) -> None:
+    """`predict_results`' loss equals a hand-played sequence: state carried within a scene,
+    reset at the scene change, the training objective averaged over samples."""
+    import dataclasses
+
+    from stabledrive.data.camera_dataset import CameraDataset, collate_camera_items
+    from stabledrive.training.perception.evaluate import predict_results
+    from stabledrive.training.perception.losses import detection_loss
+    from stabledrive.training.perception.matcher import HungarianMatcher
+
+    cfg = _config(1)
+    # three scene-0916 frames, then scene-0061 k0 (a new scene: its state must restart)
+    indices = np.concatenate([camera_indices(mini_cache, ["scene-0916"])[:3],
+                              camera_indices(mini_cache, ["scene-0061"])])
+    torch.manual_seed(0)
+    model = CameraDetector(cfg.perception, training_anchors(mini_cache, indices, 48, 0)).eval()
+    predictions = predict_results(model, mini_cache, indices, cfg.perception.images,
+                                  cfg.perception.loss)
+    dataset = CameraDataset(mini_cache, cfg.perception.images, train=False)
+    matcher = HungarianMatcher(cfg.perception.loss)
+    state, totals, boxes = model.initial_state(1), [], []
+    with torch.no_grad():
+        for position, index in enumerate(indices):
+            cameras, targets = collate_camera_items([dataset[int(index)]])
+            new_scene = position in (0, 3)
+            output, state = model(dataclasses.replace(cameras, reset=torch.tensor([new_scene])),
+                                  state)
+            assert bool(output.temporal_valid[0]) == (not new_scene)
+            losses = detection_loss(output, targets, matcher, cfg.perception.loss)
+            totals.append(float(losses.total))
+            boxes.append(float(losses.terms["box"]))
+    assert len(predictions.results) == 4
+    assert predictions.loss["total"] == pytest.approx(np.mean(totals), rel=1e-5)
+    assert predictions.loss["box"] == pytest.approx(np.mean(boxes), rel=1e-5)
+    assert set(predictions.loss) == {"total", "classification", "box", "centerness", "yawness"}

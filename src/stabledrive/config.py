@@ -454,6 +454,9 @@ class DetectionLossConfig:
         box_weight: weight of the L1 box loss on the decoded parameters.
         box_terms: per-parameter weights of the L1 box loss (box layout).
         quality_weight: weight of the centerness and yawness losses.
+        heatmap_weight: weight of the training-only centre-heatmap loss of the perception
+            stage (`models.perception.heatmap`; 0 = no heatmap head, SparseDrive's setting).
+        heatmap_level: the FPN level that head reads (0 = stride 4).
     """
 
     match_class_weight: float = 2.0
@@ -465,8 +468,14 @@ class DetectionLossConfig:
     box_weight: float = 0.25
     box_terms: tuple[float, ...] = (2.0, 2.0, 2.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
     quality_weight: float = 1.0
+    heatmap_weight: float = 0.0
+    heatmap_level: int = 1
 
     def __post_init__(self) -> None:
+        if not self.heatmap_weight >= 0 or self.heatmap_level not in range(4):
+            raise ValueError(f"DetectionLossConfig: heatmap_weight must be >= 0 and "
+                             f"heatmap_level in 0..3 (got {self.heatmap_weight}, "
+                             f"{self.heatmap_level})")
         for name in ("match_box_terms", "box_terms"):
             if len(getattr(self, name)) != 10:
                 raise ValueError(f"DetectionLossConfig.{name} needs 10 weights (x, y, z, log w, "

@@ -159,9 +159,9 @@ def _score_detector(args: argparse.Namespace, checkpoint: Path, device: str, sta
     """``--eval-split``: the checkpoint's detector on the split, scored with the devkit."""
     from stabledrive.training.perception.evaluate import evaluate_checkpoint
 
-    report = evaluate_checkpoint(checkpoint, args.cache, args.eval_split, args.out,
-                                 device=device)
+    report, loss = evaluate_checkpoint(checkpoint, args.cache, args.eval_split, args.out,
+                                       device=device)
     print(f"train {stage}: detection on {args.eval_split} ({len(report.sample_tokens)} "
           f"samples with images, {report.num_gt_boxes} GT boxes): mAP {report.mean_ap:.4f}, "
-          f"NDS {report.nds:.4f} (devkit DetectionEval, detection_cvpr_2019; "
-          f"{args.out / 'detection.md'})")
+          f"NDS {report.nds:.4f} (devkit DetectionEval, detection_cvpr_2019), mean detection "
+          f"loss {loss['total']:.3f}; {args.out / 'detection.md'}")

@@ -247,8 +247,10 @@ def results_file(results: Mapping[str, list[dict[str, Any]]], path: str | Path) 
     return path
 
 
-def markdown_report(report: DetectionReport, name: str) -> str:
-    """The headline numbers and the per-class APs / TP errors as Markdown."""
+def markdown_report(report: DetectionReport, name: str,
+                    loss: Mapping[str, float] | None = None) -> str:
+    """The headline numbers and the per-class APs / TP errors as Markdown (and the model's mean
+    detection loss on the samples, where given)."""
     m = report.metrics
     lines = [f"# Detection: {name}", "",
              f"nuScenes detection (devkit `DetectionEval`, `{DETECTION_CONFIG}`) on the "
@@ -256,8 +258,13 @@ def markdown_report(report: DetectionReport, name: str) -> str:
              f"{report.num_gt_boxes} GT boxes after the devkit's filters. Classes with GT "
              f"boxes here: {', '.join(report.classes_in_gt) or 'none'} (a class without GT "
              f"scores AP 0 and TP errors 1 in the official means).", "",
-             f"**mAP {report.mean_ap:.4f}, NDS {report.nds:.4f}**", "",
-             "| class | AP | ATE | ASE | AOE | AVE | AAE |", "|---|---|---|---|---|---|---|"]
+             f"**mAP {report.mean_ap:.4f}, NDS {report.nds:.4f}**", ""]
+    if loss:
+        terms = ", ".join(f"{k} {v:.3f}" for k, v in loss.items() if k != "total")
+        lines += [f"Mean detection loss on these samples (the training objective, test-time "
+                  f"images, instances carried as at test time): **{loss['total']:.3f}** "
+                  f"({terms}; terms unweighted, summed over decoder layers).", ""]
+    lines += ["| class | AP | ATE | ASE | AOE | AVE | AAE |", "|---|---|---|---|---|---|---|"]
     for name_ in DETECTION_CLASSES:
         errors = m["label_tp_errors"][name_]
         lines.append(f"| {name_} | {m['mean_dist_aps'][name_]:.4f} | " + " | ".join(
@@ -277,7 +284,8 @@ def write_detection_report(out_dir: str | Path, report: DetectionReport, name: s
     from stabledrive.evaluation.reports import atomic_write_text
 
     out = Path(out_dir)
-    atomic_write_text(out / "detection.md", markdown_report(report, name))
+    atomic_write_text(out / "detection.md",
+                      markdown_report(report, name, (meta or {}).get("detection_loss")))
     atomic_write_text(out / "detection.json",
                       json.dumps({"name": name, **(meta or {}), **report.to_json()}, indent=2))
 

@@ -22,8 +22,10 @@ from torch import Tensor, nn
 
 from stabledrive.config import PerceptionConfig
 from stabledrive.models.perception.backbone import CameraBackbone
-from stabledrive.models.perception.containers import CAMERA_CHANNELS, CameraBatch
+from stabledrive.models.perception.containers import (CAMERA_CHANNELS, DETECTION_CLASSES,
+                                                      CameraBatch)
 from stabledrive.models.perception.detector import SparseDetector
+from stabledrive.models.perception.heatmap import HeatmapHead
 from stabledrive.models.perception.map_head import MapHead, MapHeadOutput, MapState
 from stabledrive.models.perception.state import DetectorOutput, PerceptionState
 
@@ -92,11 +94,13 @@ class CameraPerception(nn.Module):
         max_gap_s: the continuity rule's largest time step [s] (``data.max_continuity_gap_s``).
         load_backbone_weights: load ``perception.backbone_weights`` (False when a checkpoint's
             weights follow anyway).
+        with_heatmap: add the training-only centre-heatmap head ``heatmap``
+            (`heatmap.HeatmapHead`; the perception stage with ``loss.heatmap_weight > 0``).
     """
 
     def __init__(self, perception: PerceptionConfig, detection_anchors: Tensor,
                  map_anchors: Tensor, max_gap_s: float = 1.0,
-                 load_backbone_weights: bool = True) -> None:
+                 load_backbone_weights: bool = True, with_heatmap: bool = False) -> None:
         super().__init__()
         D, V = perception.d_model, len(CAMERA_CHANNELS)
         self.perception_cfg = perception
@@ -105,6 +109,9 @@ class CameraPerception(nn.Module):
                                        perception.resolved_backbone_norm)
         self.detector = SparseDetector(perception.detector, D, detection_anchors, V, max_gap_s)
         self.map_head = MapHead(perception.map, D, map_anchors, V, max_gap_s)
+        # training-only: the perception stage's auxiliary loss, never part of the front end
+        self.heatmap = (HeatmapHead(D, len(DETECTION_CLASSES), perception.loss.heatmap_level)
+                        if with_heatmap else None)
 
     def initial_state(self, batch_size: int, device: torch.device | str | None = None
                       ) -> CameraState:

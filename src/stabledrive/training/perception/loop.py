@@ -63,13 +63,15 @@ from stabledrive.data.cache import PlanningCache
 from stabledrive.data.camera_dataset import detection_targets
 from stabledrive.data.map_targets import MapTargetBuilder
 from stabledrive.data.sampler import SceneSequentialSampler, scene_segments
-from stabledrive.models.perception.backbone import backbone_parameters
+from stabledrive.models.perception.backbone import BACKBONE_LEVEL_STRIDES, backbone_parameters
 from stabledrive.models.perception.detector import CameraDetector
-from stabledrive.models.perception.front_end import CameraPerception, CameraState
+from stabledrive.models.perception.front_end import (CameraPerception, CameraState,
+                                                     PerceptionCycle)
 from stabledrive.models.perception.instance_bank import encode_boxes, kmeans_anchors
 from stabledrive.models.perception.map_head import MapHeadOutput, MapState, kmeans_map_anchors
 from stabledrive.models.perception.state import DetectorOutput, PerceptionState
 from stabledrive.training.loop import RESUME_IGNORED, _config_differences, _StepLog, lr_factor
+from stabledrive.training.perception.heatmap import heatmap_loss, heatmap_targets
 from stabledrive.training.perception.losses import DETECTION_TERMS, detection_loss
 from stabledrive.training.perception.map_losses import map_loss
 from stabledrive.training.perception.matcher import HungarianMatcher, Match
@@ -242,8 +244,13 @@ def perception_from_checkpoint(checkpoint: dict[str, Any]) -> CameraPerception:
     cfg = StableDriveConfig.from_dict(checkpoint["config"])
     model = CameraPerception(cfg.perception, _anchor(checkpoint, "detector.bank.anchors"),
                              _anchor(checkpoint, "map_head.anchors"),
-                             max_gap_s=cfg.data.max_continuity_gap_s, load_backbone_weights=False)
+                             max_gap_s=cfg.data.max_continuity_gap_s, load_backbone_weights=False,
+                             with_heatmap=cfg.perception.loss.heatmap_weight > 0)
     load_perception_weights(model, checkpoint)
+    if model.heatmap is not None:
+        model.heatmap.load_state_dict({name[len("heatmap."):]: tensor for name, tensor
+                                       in checkpoint["planner"].items()
+                                       if name.startswith("heatmap.")}, strict=True)
     return model
 
 
@@ -349,7 +356,8 @@ def _train(cfg: StableDriveConfig, cache: PlanningCache, out_dir: Path,
         extra["anchors"] = f"k-means of the GT boxes of {len(indices)} samples of {split}"
         extra["map_anchors"] = f"k-means of the map GT of {len(indices)} samples of {split}"
         model = CameraPerception(perception, anchors, map_anchors,
-                                 max_gap_s=cfg.data.max_continuity_gap_s)
+                                 max_gap_s=cfg.data.max_continuity_gap_s,
+                                 with_heatmap=perception.loss.heatmap_weight > 0)
     model.to(device).train()
     optimizer = build_perception_optimizer(model, perception, cfg.optim.lr,
                                            cfg.optim.weight_decay,
@@ -374,7 +382,8 @@ def _train(cfg: StableDriveConfig, cache: PlanningCache, out_dir: Path,
     matcher = HungarianMatcher(perception.loss)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / CONFIG_NAME).write_text(cfg.to_json() + "\n")
-    columns = ["step", "lr", "loss", *DETECTION_TERMS, *MAP_TERMS, "grad_norm",
+    columns = ["step", "lr", "loss", *DETECTION_TERMS, *MAP_TERMS,
+               *(["heatmap"] if model.heatmap is not None else []), "grad_norm",
                "temporal_valid", "samples_per_s"]
     log = _StepLog(out_dir, columns, start if resume is not None else None, log_samples=False)
     parameters = [p for p in model.parameters() if p.requires_grad]
@@ -389,7 +398,7 @@ def _train(cfg: StableDriveConfig, cache: PlanningCache, out_dir: Path,
                 rows = next(stream)
                 cycle = model.perceive(rows.cameras, state)
                 losses = perception_losses(cycle.detections, cycle.map, rows, matcher,
-                                           perception)
+                                           perception, heatmap_logits(model, cycle))
                 if not bool(torch.isfinite(losses.total.detach())):
                     raise ValueError(f"non-finite perception loss at step {step} (samples "
                                      f"{list(rows.cameras.sample_tokens)}); stopped without "
@@ -445,16 +454,34 @@ class PerceptionLosses:
     matches: list[Match]
 
 
+def heatmap_logits(model: CameraPerception, cycle: PerceptionCycle) -> Tensor | None:
+    """The training-only heatmap head on the cycle's pyramid (None without the head)."""
+    return None if model.heatmap is None else model.heatmap(cycle.pyramid)
+
+
 def perception_losses(detections: DetectorOutput, polylines: MapHeadOutput, rows: CameraStep,
-                      matcher: HungarianMatcher, cfg: PerceptionConfig) -> PerceptionLosses:
-    """Detection loss + map loss of one cycle (every decoder layer of both heads)."""
+                      matcher: HungarianMatcher, cfg: PerceptionConfig,
+                      heatmap: Tensor | None = None) -> PerceptionLosses:
+    """Detection loss + map loss of one cycle (every decoder layer of both heads), plus
+    ``loss.heatmap_weight`` x the centre-heatmap loss where the (B, V, NC, h, w) ``heatmap``
+    logits are given (the perception stage's auxiliary head)."""
     detection = detection_loss(detections, rows.detection, matcher, cfg.loss)
     mapping = map_loss(polylines, rows.map, cfg.map, cfg.map_loss)
     terms = {name: value.detach() for name, value in detection.terms.items()}
     terms.update({"map_classification": mapping.classification.detach(),
                   "map_points": mapping.points.detach()})
-    return PerceptionLosses(total=detection.total + mapping.total, terms=terms,
-                            matches=detection.matches)
+    total = detection.total + mapping.total
+    if heatmap is not None:
+        cameras = rows.cameras
+        level = cfg.loss.heatmap_level
+        target = heatmap_targets(rows.detection, cameras.lidar2img, cameras.image_size,
+                                 (heatmap.shape[-2], heatmap.shape[-1]),
+                                 BACKBONE_LEVEL_STRIDES[level], heatmap.shape[2],
+                                 cameras.camera_mask, cfg.detector.min_depth_m)
+        auxiliary = heatmap_loss(heatmap, target, cameras.camera_mask)
+        terms["heatmap"] = auxiliary.detach()
+        total = total + cfg.loss.heatmap_weight * auxiliary
+    return PerceptionLosses(total=total, terms=terms, matches=detection.matches)
 
 
 def _save(path: Path, cfg: StableDriveConfig, step: int, model: CameraPerception,
