@@ -27,7 +27,8 @@ loop's (`training.loop`, whose pieces this module reuses); what differs:
 - optimiser: AdamW with the ResNet at ``perception.backbone_lr_mult`` x the learning rate
   (`perception.loop.build_perception_optimizer`), the oracle's warm-up + cosine schedule;
 - mixed precision: ``train.amp`` = bf16 or fp16 runs the forward pass under
-  ``torch.autocast`` (fp16 on CUDA only, with a ``GradScaler``); losses in float32;
+  ``torch.autocast`` (fp16 on CUDA only, with a ``GradScaler``); losses in float32
+  (`training.precision`, shared with the perception stage);
 - torchrun: the planner (and the scaffold) in one ``DistributedDataParallel`` module, so
   gradient all-reduce overlaps the backward pass; each rank keeps its own memory and
   perception state.
@@ -40,19 +41,18 @@ exact on CPU (model, optimiser, schedule, sampler, both states, RNG).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from stabledrive.checkpoint import Stage, file_sha256, load_checkpoint, restore_rng_state
-from stabledrive.config import Perception, Precision, StableDriveConfig, to_dict
+from stabledrive.config import Perception, StableDriveConfig, to_dict
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.camera_dataset import detection_rows
 from stabledrive.data.sampler import SceneSequentialSampler, scene_segments
@@ -78,6 +78,7 @@ from stabledrive.training.perception.loop import training_anchors as box_anchors
 from stabledrive.training.perception.losses import DETECTION_TERMS
 from stabledrive.training.perception.matcher import HungarianMatcher, Match
 from stabledrive.training.perception.stream import CameraStep, CameraStream, map_target_builder
+from stabledrive.training.precision import autocast, grad_scaler, in_float32
 from stabledrive.training.scaffold import MotionStageScaffold, ScaffoldOutput
 from stabledrive.types import Targets
 
@@ -307,27 +308,6 @@ def _restore_camera(run: _CameraRun, checkpoint: dict[str, Any],
     run.sampler_state = data["sampler"]
 
 
-@contextlib.contextmanager
-def _autocast(amp: Precision, device: torch.device) -> Iterator[None]:
-    """The forward pass's precision (``train.amp``)."""
-    if amp == Precision.NONE:
-        yield
-        return
-    if amp == Precision.FP16 and device.type != "cuda":
-        raise ValueError("train.amp=fp16 needs CUDA (float16 autocast with a gradient scaler); "
-                         "on a CPU use train.amp=bf16 or none")
-    dtype = torch.bfloat16 if amp == Precision.BF16 else torch.float16
-    with torch.autocast(device.type, dtype=dtype):
-        yield
-
-
-def _float32(plan: Any) -> Any:
-    """A container with its floating tensors in float32 (losses after an autocast forward)."""
-    return dataclasses.replace(plan, **{
-        f.name: getattr(plan, f.name).float() for f in dataclasses.fields(plan)
-        if isinstance(getattr(plan, f.name), Tensor) and getattr(plan, f.name).is_floating_point()})
-
-
 def camera_losses(output: CameraPlanOutput, refined: ScaffoldOutput | None, targets: Targets,
                   rows: CameraStep, futures: DetectionFutures, matcher: HungarianMatcher,
                   cfg: StableDriveConfig) -> Losses:
@@ -340,7 +320,7 @@ def camera_losses(output: CameraPlanOutput, refined: ScaffoldOutput | None, targ
                                    cfg.perception)
     motion = detected_agent_targets(targets, output.scene, perception.matches, futures,
                                     output.detections.final.boxes.shape[1])
-    plan, agents = _float32(output.plan), output.scene.batch
+    plan, agents = in_float32(output.plan), output.scene.batch
     if refined is not None:
         planning = msts_loss(plan, refined.increments.float(), refined.phase_logits.float(),
                              motion, agents.agent_xy, agents.agent_mask, cfg.loss)
@@ -396,7 +376,7 @@ def _camera_loop(run: _CameraRun, cfg: StableDriveConfig, stage: Stage, cache: P
     parameters = _prepare_parameters(run)
     meter = _Meter()
     matcher = HungarianMatcher(cfg.perception.loss)
-    scaler = torch.amp.GradScaler(device.type) if amp == Precision.FP16 else None
+    scaler = grad_scaler(amp, device)
     ddp = isinstance(run.cycle, nn.parallel.DistributedDataParallel)
     A, P = cfg.model.max_agents, cfg.model.max_polylines
     progress = progress_bar(context.is_main and show_progress, total=cfg.train.steps,
@@ -410,7 +390,7 @@ def _camera_loop(run: _CameraRun, cfg: StableDriveConfig, stage: Stage, cache: P
             batch, targets = batch.to(device), targets.to(device)
             futures = detection_futures(cache, rows.indices, rows.detection.mask.shape[1],
                                         device)
-            with _autocast(amp, device):
+            with autocast(amp, device):
                 output, memory, state, refined = run.cycle(batch, rows.cameras, run.state,
                                                            run.memory, targets.command)
             losses = camera_losses(output, refined, targets, rows, futures, matcher, cfg)
