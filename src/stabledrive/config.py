@@ -47,7 +47,7 @@ class Perception(str, enum.Enum):
 
 
 class Precision(str, enum.Enum):
-    """Mixed precision of the camera planner's training steps (``train.amp``)."""
+    """Mixed precision of the camera training steps (``train.amp``): perception and planner."""
 
     NONE = "none"  # float32 throughout
     BF16 = "bf16"  # bfloat16 autocast (CUDA, and CPU)
@@ -240,9 +240,10 @@ class TrainConfig:
         seed: seed of weights, sampling and every random draw.
         log_every, checkpoint_every: cadence in steps.
         num_threads: CPU threads for torch (0 = torch's default).
-        amp: mixed precision of the camera planner stages (``none``, ``bf16``, ``fp16``): the
-            forward pass under ``torch.autocast``, losses in float32; the oracle planner and
-            the perception stage train in float32 only.
+        amp: mixed precision of the camera stages (perception and the camera planner;
+            ``none``, ``bf16``, ``fp16`` = CUDA only): the forward pass under
+            ``torch.autocast``, matching and losses in float32; the oracle planner trains in
+            float32 only.
     """
 
     steps: int = 1000

@@ -24,15 +24,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "checkpoint; --steps 0 is the pure initialisation), smm (T0, SMM only), "
                     "msts (T1, SMM + scaffold), momentum (MomAD-style baseline from the base). "
                     "Under torchrun every rank trains its own scene segments with its own "
-                    "memory; rank 0 writes. With --set model.perception=camera every stage "
+                    "memory; rank 0 writes. Camera stages (perception, and every stage "
+                    "with model.perception=camera) train in DistributedDataParallel under "
+                    "torchrun and take --set train.amp=bf16|fp16 (fp16: CUDA only). With "
+                    "--set model.perception=camera every stage "
                     "trains the camera planner end to end on the samples with images "
                     "(perception losses kept; --init of base: a perception checkpoint).")
     parser.add_argument("--stage", required=True,
                         choices=[s.value for s in TRAINABLE_STAGES] + [Stage.PERCEPTION.value],
                         help="protocol stage to train (base, smm-init, smm, msts, momentum); "
-                             "perception: the camera detector alone (one process; use "
-                             "--preset camera-smoke on a CPU), a checkpoint the camera planner "
-                             "stages start from")
+                             "perception: the camera front end alone (detector + map head; "
+                             "use --preset camera-smoke on a CPU), a checkpoint the camera "
+                             "planner stages start from")
     parser.add_argument("--cache", type=Path, required=True, help="planning cache directory")
     parser.add_argument("--init", type=Path, default=None, metavar="CKPT",
                         help="checkpoint to start from (required except for base)")
@@ -133,25 +136,36 @@ def _run_perception(args: argparse.Namespace, overrides: list[str]) -> int:
     if args.init is not None:
         raise ValueError("--stage perception starts from its config (perception."
                          "backbone_weights), not from --init")
-    if args.workers < 0:
-        raise ValueError(f"--workers must be >= 0 (got {args.workers})")
     cfg = with_overrides(get_preset(args.preset), overrides)
     threads = args.threads if args.threads is not None else cfg.train.num_threads
     if threads:
         torch.set_num_threads(threads)
-    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    print(f"train perception: resolved config (saved to {args.out / 'config.json'}):")
-    print(cfg.to_json())
-    result = train_perception(cfg, args.cache, args.out, split=args.split, device=device,
-                              num_workers=args.workers, show_progress=not args.no_progress)
-    resumed = "" if result.resumed_from is None else f", resumed from step {result.resumed_from}"
-    losses = ("no step taken" if result.first_loss is None else
-              f"loss {result.first_loss:.4f} -> {result.last_loss:.4f}, "
-              f"{result.samples_per_s:.2f} samples/s")
-    print(f"train perception: step {result.step}{resumed} on {result.num_samples} samples with "
-          f"images; {losses}; checkpoint {result.checkpoint}, log {result.log}")
-    if args.eval_split:
-        _score_detector(args, result.checkpoint, device, "perception")
+    context = init_distributed(args.device)
+    finished = False
+    try:
+        if context.is_main:
+            print(f"train perception: resolved config (saved to {args.out / 'config.json'}):")
+            print(cfg.to_json())
+            print(f"train perception: {context.world_size} rank(s), backend {context.backend}, "
+                  f"device {context.device}, batch {cfg.train.rows_per_rank(context.world_size)}"
+                  " per rank")
+        result = train_perception(cfg, args.cache, args.out, split=args.split,
+                                  num_workers=args.workers, show_progress=not args.no_progress,
+                                  context=context, log_samples=args.log_samples)
+        if context.is_main:
+            resumed = ("" if result.resumed_from is None
+                       else f", resumed from step {result.resumed_from}")
+            losses = ("no step taken" if result.first_loss is None else
+                      f"loss {result.first_loss:.4f} -> {result.last_loss:.4f}, "
+                      f"{result.samples_per_s:.2f} samples/s")
+            print(f"train perception: step {result.step}{resumed} on {result.num_samples} "
+                  f"samples with images; {losses}; checkpoint {result.checkpoint}, "
+                  f"log {result.log}")
+            if args.eval_split:
+                _score_detector(args, result.checkpoint, str(context.device), "perception")
+        finished = True
+    finally:
+        shutdown_distributed(context, wait=finished)
     return 0
 
 

@@ -51,7 +51,7 @@ import os
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterator, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -703,7 +703,18 @@ def _prepare_parameters(run: _Run) -> list[nn.Parameter]:
     return parameters
 
 
-def _optimise(run: _Run, losses: Losses, parameters: list[nn.Parameter],
+class _Stepped(Protocol):
+    """What `_optimise` steps: an optimiser and its schedule (a `_Run`, or the perception
+    stage's run)."""
+
+    @property
+    def optimizer(self) -> torch.optim.Optimizer: ...
+
+    @property
+    def scheduler(self) -> torch.optim.lr_scheduler.LRScheduler: ...
+
+
+def _optimise(run: _Stepped, losses: Losses, parameters: list[nn.Parameter],
               cfg: StableDriveConfig, step: int, tokens: list[str],
               context: DistributedContext, average: bool = True,
               scaler: Any = None) -> tuple[Tensor, float]:

@@ -22,31 +22,41 @@ What a run does:
   ``perception.map_loss``); AdamW with the ResNet at ``perception.backbone_lr_mult`` times the
   learning rate (`build_perception_optimizer`), the planner's linear warm-up + cosine schedule
   (``optim``), gradient clipping;
-- one process (no torchrun for this stage yet).
+- mixed precision: ``train.amp`` = bf16 (CPU or CUDA) or fp16 (CUDA, with a ``GradScaler``)
+  runs the forward pass under ``torch.autocast``; matching and losses in float32
+  (`training.precision`, as the camera planner stages);
+- torchrun: ``torchrun --nproc_per_node N -m stabledrive train --stage perception ...``
+  trains the front end in ``DistributedDataParallel`` (gloo on CPU, nccl on CUDA; gradient
+  all-reduce overlaps the backward pass). Each rank draws its own scene segments and keeps
+  its own carried instances (never reduced); losses are logged as their mean over ranks;
+  rank 0 writes the directory.
 
 Output directory:
 
     DIR/config.json      the resolved config
     DIR/checkpoint.pt    every ``train.checkpoint_every`` steps and at the end (atomic); an
-                         existing one of the same config is resumed (model, optimiser, schedule,
-                         sampler position, carried instances, RNG: exact on CPU)
+                         existing one of the same config, split and number of ranks is resumed
+                         (model, optimiser, schedule, each rank's sampler position, carried
+                         instances and RNG: exact on CPU)
     DIR/train_log.csv    step, lr, loss, the four unweighted detection terms, the two map terms
                          (map_classification, map_points), grad_norm, temporal_valid (fraction
-                         of rows that used carried instances), samples_per_s
+                         of rows that used carried instances), samples_per_s (all ranks)
+    DIR/train_samples.csv with ``log_samples``: step, rank, row, sample_token, reset and
+                         history_valid (the row used carried instances) of every row
 
 Checkpoint (`stabledrive.checkpoint` format, stage ``perception``): "planner" holds the
 `CameraPerception` state dict -- ``backbone.*``, ``detector.*``, ``map_head.*``, the names of the
 same parts of a `CameraPlanner`, so a planner stage starts from this file by loading them
 (`load_perception_weights`) -- "config" the resolved config, and the training state under
-"optimizer", "scheduler" (with the sampler, the carried detector instances "state" and map
-instances "map_state" under "data") and "rng".
+"optimizer", "scheduler" (with, per rank, the sampler, the carried detector instances "state"
+and map instances "map_state" under "data") and "rng" (per rank).
 """
 
 from __future__ import annotations
 
-import contextlib
+import dataclasses
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -54,27 +64,35 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor, nn
-from tqdm import tqdm
 
-from stabledrive.checkpoint import (CheckpointError, Stage, capture_rng_state, load_checkpoint,
-                                    restore_rng_state, save_checkpoint)
-from stabledrive.config import PerceptionConfig, Precision, StableDriveConfig
+from stabledrive.checkpoint import (CheckpointError, Stage, capture_rng_state, restore_rng_state,
+                                    save_checkpoint)
+from stabledrive.config import PerceptionConfig, StableDriveConfig
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.camera_dataset import detection_targets
 from stabledrive.data.map_targets import MapTargetBuilder
 from stabledrive.data.sampler import SceneSequentialSampler, scene_segments
 from stabledrive.models.perception.backbone import backbone_parameters
+from stabledrive.models.perception.containers import CameraBatch
 from stabledrive.models.perception.detector import CameraDetector
-from stabledrive.models.perception.front_end import CameraPerception, CameraState
+from stabledrive.models.perception.front_end import (CameraPerception, CameraState,
+                                                     PerceptionCycle)
 from stabledrive.models.perception.instance_bank import encode_boxes, kmeans_anchors
 from stabledrive.models.perception.map_head import MapHeadOutput, MapState, kmeans_map_anchors
 from stabledrive.models.perception.state import DetectorOutput, PerceptionState
-from stabledrive.training.loop import RESUME_IGNORED, _config_differences, _StepLog, lr_factor
+from stabledrive.progress import progress_bar
+from stabledrive.training.distributed import (DistributedContext, all_reduce_mean,
+                                              gather_objects)
+from stabledrive.training.loop import (_deterministic, _Meter, _optimise, _read_resume,
+                                       _sample_rows, _StepLog, _write_text_atomically,
+                                       build_scheduler)
+from stabledrive.training.losses import Losses
 from stabledrive.training.perception.losses import DETECTION_TERMS, detection_loss
 from stabledrive.training.perception.map_losses import map_loss
 from stabledrive.training.perception.matcher import HungarianMatcher, Match
 from stabledrive.training.perception.stream import (CameraStep, CameraStream, augments,
                                                     map_target_builder)
+from stabledrive.training.precision import autocast, check_precision, grad_scaler, in_float32
 
 __all__ = ["CHECKPOINT_NAME", "LOG_NAME", "MAP_TERMS", "PERCEPTION_PARTS",
            "PerceptionTrainResult", "augments", "build_perception_optimizer", "camera_indices",
@@ -93,6 +111,8 @@ PERCEPTION_PARTS = ("backbone", "detector", "map_head")
 _LEGACY_PREFIX = "perception."
 #: The map head's unweighted loss terms, as logged.
 MAP_TERMS = ("map_classification", "map_points")
+#: The unweighted terms of ``DIR/train_log.csv``.
+LOGGED_TERMS = DETECTION_TERMS + MAP_TERMS
 #: Config sections that decide a perception run's weights: a resume must match them.
 RESUME_SECTIONS = ("data", "perception", "optim", "train")
 
@@ -247,16 +267,6 @@ def perception_from_checkpoint(checkpoint: dict[str, Any]) -> CameraPerception:
     return model
 
 
-@contextlib.contextmanager
-def _deterministic(enabled: bool) -> Iterator[None]:
-    before = torch.are_deterministic_algorithms_enabled()
-    torch.use_deterministic_algorithms(enabled or before)
-    try:
-        yield
-    finally:
-        torch.use_deterministic_algorithms(before)
-
-
 def _state_tensors(state: PerceptionState | MapState) -> dict[str, Tensor]:
     return {f.name: getattr(state, f.name).detach().cpu() for f in fields(state)}
 
@@ -273,72 +283,93 @@ def camera_state_from(data: dict[str, Any], device: torch.device) -> CameraState
                        MapState(**data["map_state"])).to(device)
 
 
-def _read_resume(path: Path, cfg: StableDriveConfig, split: str | list[str]
-                 ) -> dict[str, Any] | None:
-    if not path.exists():
-        return None
-    checkpoint = load_checkpoint(path)
-    mine = {k: v for k, v in cfg.to_dict().items() if k in RESUME_SECTIONS}
-    theirs = {k: v for k, v in checkpoint["config"].items() if k in RESUME_SECTIONS}
-    differences = _config_differences(mine, theirs, ignore=RESUME_IGNORED)
-    if differences:
-        raise ValueError(f"cannot resume from {path}: it was written with another config "
-                         f"({len(differences)} differences: {differences[:8]}); use another "
-                         "--out directory or the same settings")
-    if checkpoint["stage"] != Stage.PERCEPTION.value:
-        raise ValueError(f"cannot resume from {path}: it is a {checkpoint['stage']!r} run")
-    if checkpoint.get("extra", {}).get("split") != split:
-        raise ValueError(f"cannot resume from {path}: it trained on "
-                         f"{checkpoint.get('extra', {}).get('split')!r}, this run on {split!r}")
-    for key in ("optimizer", "scheduler", "rng"):
-        if not checkpoint.get(key):
-            raise CheckpointError(f"cannot resume from {path}: it has no {key!r} state")
-    return checkpoint
-
-
 def train_perception(cfg: StableDriveConfig, cache: PlanningCache | str | Path,
                      out_dir: str | Path, split: str | Sequence[str] = "mini_train",
                      device: str | torch.device = "cpu", num_workers: int = 0,
-                     show_progress: bool = True) -> PerceptionTrainResult:
-    """Train the camera detector for ``cfg.train.steps`` steps (module docstring).
+                     show_progress: bool = True, context: DistributedContext | None = None,
+                     log_samples: bool = False) -> PerceptionTrainResult:
+    """Train the camera front end for ``cfg.train.steps`` steps (module docstring).
 
     Args:
         cfg: the resolved config (``perception``, ``optim``, ``train`` and ``data`` are read).
         cache: an open planning cache (builder version with camera fields) or its root.
-        out_dir: DIR; a ``DIR/checkpoint.pt`` of the same config and split is resumed.
+        out_dir: DIR; a ``DIR/checkpoint.pt`` of the same config, split and number of ranks is
+            resumed.
         split: a cache split, ``all``, or scene names (a list or a comma-separated string).
-        device: where the model trains.
+        device: where the model trains, for one process (``context`` None).
         num_workers: DataLoader workers decoding the JPEGs (0: in this process).
-        show_progress: a tqdm bar.
+        show_progress: a tqdm bar (rank 0).
+        context: the torchrun process context (`distributed.init_distributed`); its device
+            replaces ``device``. None: one process.
+        log_samples: also write ``DIR/train_samples.csv`` (every rank's rows; its
+            ``history_valid`` column says whether the row used carried instances).
+
+    Raises:
+        ValueError: train.amp=fp16 off CUDA, a resume checkpoint of another config, split or
+            number of ranks, or a non-finite loss (`loop.NonFiniteLossError`, on every rank).
     """
-    if cfg.train.amp != Precision.NONE:
-        raise ValueError(f"train.amp={cfg.train.amp.value}: the perception stage trains in "
-                         "float32 (train.amp=none); mixed precision is for the camera planner "
-                         "stages")
+    context = context or DistributedContext(device=torch.device(device))
+    check_precision(cfg.train.amp, context.device)
     if not isinstance(cache, PlanningCache):
         cache = PlanningCache.open(cache, expected=cfg.data)
-    device = torch.device(device)
     out_dir = Path(out_dir)
     split_record = resolve_split(cache, split)
-    checkpoint_path = out_dir / CHECKPOINT_NAME
-    resume = _read_resume(checkpoint_path, cfg, split_record)
-    with _deterministic(device.type == "cpu"):
-        return _train(cfg, cache, out_dir, split_record, device, num_workers, show_progress,
-                      resume)
+    resume = _read_resume(out_dir / CHECKPOINT_NAME, cfg, Stage.PERCEPTION, split_record,
+                          context, RESUME_SECTIONS)
+    with _deterministic(context.device.type == "cpu"):
+        return _train(cfg, cache, out_dir, split_record, context, num_workers, show_progress,
+                      log_samples, resume)
 
 
-def _train(cfg: StableDriveConfig, cache: PlanningCache, out_dir: Path,
-           split: str | list[str], device: torch.device, num_workers: int,
-           show_progress: bool, resume: dict[str, Any] | None) -> PerceptionTrainResult:
+class _PerceptionCycle(nn.Module):
+    """`CameraPerception.perceive` as a forward: DistributedDataParallel hooks ``forward``."""
+
+    def __init__(self, model: CameraPerception) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, camera: CameraBatch, state: CameraState) -> PerceptionCycle:
+        return self.model.perceive(camera, state)
+
+
+@dataclass
+class _PerceptionRun:
+    """Everything one rank trains with.
+
+    Attributes:
+        model: the front end (its state dict is the checkpoint's "planner").
+        cycle: ``model`` as a module, wrapped in DistributedDataParallel under torchrun.
+        state: this rank's carried instances, into the next step.
+        sampler_state: the rank's sampler position after the last finished step (DataLoader
+            workers draw ahead of it).
+    """
+
+    model: CameraPerception
+    cycle: nn.Module
+    optimizer: torch.optim.AdamW
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    state: CameraState
+    sampler_state: dict[str, Any]
+    extra: dict[str, Any]
+
+
+def _build_run(cfg: StableDriveConfig, cache: PlanningCache, split: str | list[str],
+               context: DistributedContext, maps: MapTargetBuilder,
+               resume: dict[str, Any] | None
+               ) -> tuple[_PerceptionRun, SceneSequentialSampler, np.ndarray]:
     train_cfg, perception = cfg.train, cfg.perception
     indices = camera_indices(cache, split)
     segments = scene_segments(cache.arrays["scene_name"][indices], indices,
                               train_cfg.segments_per_scene)
-    sampler = SceneSequentialSampler(segments, train_cfg.batch_size, seed=train_cfg.seed)
-    torch.manual_seed(train_cfg.seed)
-    maps = map_target_builder(cache, perception.map)
+    rows = train_cfg.rows_per_rank(context.world_size)
+    # Each rank its own segments (the planner stages' sharding), so its carried instances
+    # follow its own rows' previous frames.
+    sampler = SceneSequentialSampler(segments, rows, rank=context.rank,
+                                     world_size=context.world_size, seed=train_cfg.seed)
+    torch.manual_seed(train_cfg.seed)  # the same initial weights on every rank
     extra: dict[str, Any] = {"stage": Stage.PERCEPTION.value, "split": split,
-                             "num_samples": len(indices), "batch_size": train_cfg.batch_size}
+                             "num_samples": len(indices), "world_size": context.world_size,
+                             "batch_size_per_rank": rows}
     if resume is not None:
         model = perception_from_checkpoint(resume)
     else:
@@ -350,84 +381,106 @@ def _train(cfg: StableDriveConfig, cache: PlanningCache, out_dir: Path,
         extra["map_anchors"] = f"k-means of the map GT of {len(indices)} samples of {split}"
         model = CameraPerception(perception, anchors, map_anchors,
                                  max_gap_s=cfg.data.max_continuity_gap_s)
-    model.to(device).train()
+    model.to(context.device).train()
     optimizer = build_perception_optimizer(model, perception, cfg.optim.lr,
                                            cfg.optim.weight_decay,
                                            (cfg.optim.betas[0], cfg.optim.betas[1]))
-    total = train_cfg.steps
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda step: lr_factor(step, total, cfg.optim))
-    state = model.initial_state(train_cfg.batch_size, device)
-    start = 0
+    scheduler = build_scheduler(optimizer, train_cfg.steps, cfg.optim)
+    state = model.initial_state(rows, context.device)
     if resume is not None:
         optimizer.load_state_dict(resume["optimizer"])
         scheduler.load_state_dict(resume["scheduler"]["lr"])
-        data = resume["scheduler"]["data"][0]
+        data = resume["scheduler"]["data"][context.rank]
         sampler.load_state_dict(data["sampler"])
-        state = camera_state_from(data, device)
+        state = camera_state_from(data, context.device)
         extra = dict(resume.get("extra", {}))
-        restore_rng_state(resume["rng"]["ranks"][0])
-        start = int(resume["step"])
+    cycle: nn.Module = _PerceptionCycle(model)
+    if context.is_distributed:
+        # Every parameter gets a gradient on every step (both heads' losses cover every
+        # decoder layer), so DDP needs no unused-parameter search; it broadcasts rank 0's
+        # weights here and averages gradients during the backward pass.
+        cycle = nn.parallel.DistributedDataParallel(cycle)
+    run = _PerceptionRun(model, cycle, optimizer, scheduler, state, sampler.state_dict(), extra)
+    return run, sampler, indices
 
-    stream = CameraStream(cache, sampler, perception.images, train_cfg.seed, start, maps,
-                          device, num_workers)
-    matcher = HungarianMatcher(perception.loss)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / CONFIG_NAME).write_text(cfg.to_json() + "\n")
-    columns = ["step", "lr", "loss", *DETECTION_TERMS, *MAP_TERMS, "grad_norm",
-               "temporal_valid", "samples_per_s"]
-    log = _StepLog(out_dir, columns, start if resume is not None else None, log_samples=False)
-    parameters = [p for p in model.parameters() if p.requires_grad]
-    first = last = None
-    elapsed, seen = 0.0, 0
-    progress = tqdm(total=total, initial=start, desc="train perception", unit="step",
-                    disable=not show_progress, dynamic_ncols=True)
+
+def _train(cfg: StableDriveConfig, cache: PlanningCache, out_dir: Path, split: str | list[str],
+           context: DistributedContext, num_workers: int, show_progress: bool,
+           log_samples: bool, resume: dict[str, Any] | None) -> PerceptionTrainResult:
+    maps = map_target_builder(cache, cfg.perception.map)
+    run, sampler, indices = _build_run(cfg, cache, split, context, maps, resume)
+    start = int(resume["step"]) if resume is not None else 0
+    stream = CameraStream(cache, sampler, cfg.perception.images, cfg.train.seed, start, maps,
+                          context.device, num_workers)
+    if resume is not None:  # after the stream: its DataLoader drew a seed
+        restore_rng_state(resume["rng"]["ranks"][context.rank])
+    log = None
+    if context.is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        _write_text_atomically(out_dir / CONFIG_NAME, cfg.to_json() + "\n")
+        columns = ["step", "lr", "loss", *LOGGED_TERMS, "grad_norm", "temporal_valid",
+                   "samples_per_s"]
+        log = _StepLog(out_dir, columns, start if resume is not None else None, log_samples)
     try:
-        with progress:
-            for step in range(start + 1, total + 1):
-                began = time.perf_counter()
-                rows = next(stream)
-                cycle = model.perceive(rows.cameras, state)
-                losses = perception_losses(cycle.detections, cycle.map, rows, matcher,
-                                           perception)
-                if not bool(torch.isfinite(losses.total.detach())):
-                    raise ValueError(f"non-finite perception loss at step {step} (samples "
-                                     f"{list(rows.cameras.sample_tokens)}); stopped without "
-                                     "saving")
-                optimizer.zero_grad(set_to_none=True)
-                losses.total.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(parameters, cfg.optim.grad_clip_norm)
-                lr = optimizer.param_groups[-1]["lr"]
-                optimizer.step()
-                scheduler.step()
-                state = cycle.state
-                seconds = time.perf_counter() - began
-                batch_size = rows.cameras.batch_size
-                elapsed, seen = elapsed + seconds, seen + batch_size
-                loss_value = float(losses.total.detach())
-                first = loss_value if first is None else first
-                last = loss_value
-                row = {"step": step, "lr": lr, "loss": loss_value,
-                       **{name: float(value) for name, value in losses.terms.items()},
-                       "grad_norm": float(grad_norm),
-                       "temporal_valid": float(cycle.detections.temporal_valid.float().mean()),
-                       "samples_per_s": batch_size / seconds}
-                log.write(row, None, tensorboard=step % train_cfg.log_every == 0)
-                if step % train_cfg.log_every == 0:
-                    progress.set_postfix(loss=f"{loss_value:.3f}", refresh=False)
-                progress.update(1)
-                if step % train_cfg.checkpoint_every == 0 or step == total:
-                    extra["last_loss"] = loss_value
-                    _save(out_dir / CHECKPOINT_NAME, cfg, step, model, optimizer, scheduler,
-                          rows.sampler_state, state, extra)
+        meter = _loop(run, cfg, stream, start, out_dir / CHECKPOINT_NAME, context, log,
+                      show_progress, log_samples)
     finally:
-        log.close()
+        if log is not None:
+            log.close()
     return PerceptionTrainResult(checkpoint=out_dir / CHECKPOINT_NAME, log=out_dir / LOG_NAME,
-                                 step=max(start, total),
+                                 step=max(start, cfg.train.steps),
                                  resumed_from=start if resume is not None else None,
-                                 first_loss=first, last_loss=last,
-                                 samples_per_s=seen / elapsed if elapsed > 0 else None,
-                                 num_samples=len(indices))
+                                 first_loss=meter.first, last_loss=meter.last,
+                                 samples_per_s=meter.throughput, num_samples=len(indices))
+
+
+def _loop(run: _PerceptionRun, cfg: StableDriveConfig, stream: CameraStream, start: int,
+          checkpoint_path: Path, context: DistributedContext, log: _StepLog | None,
+          show_progress: bool, log_samples: bool) -> _Meter:
+    device, amp, total = context.device, cfg.train.amp, cfg.train.steps
+    scaler = grad_scaler(amp, device)
+    matcher = HungarianMatcher(cfg.perception.loss)
+    parameters = [p for p in run.model.parameters() if p.requires_grad]
+    meter = _Meter()
+    progress = progress_bar(context.is_main and show_progress, total=total, initial=start,
+                            desc="train perception", unit="step", dynamic_ncols=True)
+    with progress:
+        for step in range(start + 1, total + 1):
+            began = time.perf_counter()
+            rows = next(stream)
+            with autocast(amp, device):
+                cycle = run.cycle(rows.cameras, run.state)
+            losses = perception_losses(cycle.detections, cycle.map, rows, matcher,
+                                       cfg.perception)
+            tokens = list(rows.cameras.sample_tokens)
+            # average=False: one process, or DDP, which averaged during the backward pass.
+            grad_norm, lr = _optimise(run, Losses(losses.total, losses.terms), parameters, cfg,
+                                      step, tokens, context, average=False, scaler=scaler)
+            run.state, run.sampler_state = cycle.state, rows.sampler_state
+            temporal_valid = cycle.detections.temporal_valid.detach()
+            reduced = all_reduce_mean(torch.stack(
+                [losses.total.detach(), *(losses.terms[name] for name in LOGGED_TERMS),
+                 temporal_valid.float().mean()]), context).cpu()
+            samples = (_sample_rows(step, tokens, rows.reset, temporal_valid.cpu(), context)
+                       if log_samples else None)
+            seconds = time.perf_counter() - began
+            seen = len(tokens) * context.world_size
+            loss_value = float(reduced[0])
+            meter.add(loss_value, seconds, seen)
+            if log is not None:
+                row = {"step": step, "lr": lr, "loss": loss_value,
+                       **{name: float(value) for name, value in zip(LOGGED_TERMS, reduced[1:-1],
+                                                                    strict=True)},
+                       "grad_norm": float(grad_norm), "temporal_valid": float(reduced[-1]),
+                       "samples_per_s": seen / seconds}
+                log.write(row, samples, tensorboard=step % cfg.train.log_every == 0)
+                if step % cfg.train.log_every == 0:
+                    progress.set_postfix(loss=f"{loss_value:.3f}", refresh=False)
+            progress.update(1)
+            if step % cfg.train.checkpoint_every == 0 or step == total:
+                run.extra["last_loss"] = loss_value
+                _save(checkpoint_path, cfg, step, run, context)
+    return meter
 
 
 @dataclass(frozen=True)
@@ -447,7 +500,18 @@ class PerceptionLosses:
 
 def perception_losses(detections: DetectorOutput, polylines: MapHeadOutput, rows: CameraStep,
                       matcher: HungarianMatcher, cfg: PerceptionConfig) -> PerceptionLosses:
-    """Detection loss + map loss of one cycle (every decoder layer of both heads)."""
+    """Detection loss + map loss of one cycle (every decoder layer of both heads), in float32.
+
+    The predictions may come from an autocast forward (``train.amp``); they are cast to
+    float32 before the Hungarian costs and the losses. In bfloat16 (8 significant bits) the
+    costs of neighbouring candidates round to the same value, so the assignment would change
+    with rounding, and the focal terms' log(p) and (1 - p)^gamma lose the small probabilities
+    that most of the Q x NC background terms consist of; float16 would also overflow.
+    """
+    detections = dataclasses.replace(
+        detections, layers=tuple(in_float32(layer) for layer in detections.layers))
+    polylines = dataclasses.replace(
+        polylines, layers=tuple(in_float32(layer) for layer in polylines.layers))
     detection = detection_loss(detections, rows.detection, matcher, cfg.loss)
     mapping = map_loss(polylines, rows.map, cfg.map, cfg.map_loss)
     terms = {name: value.detach() for name, value in detection.terms.items()}
@@ -457,15 +521,21 @@ def perception_losses(detections: DetectorOutput, polylines: MapHeadOutput, rows
                             matches=detection.matches)
 
 
-def _save(path: Path, cfg: StableDriveConfig, step: int, model: CameraPerception,
-          optimizer: torch.optim.Optimizer, scheduler: torch.optim.lr_scheduler.LambdaLR,
-          sampler_state: dict[str, Any], state: CameraState, extra: dict[str, Any]) -> None:
+def _save(path: Path, cfg: StableDriveConfig, step: int, run: _PerceptionRun,
+          context: DistributedContext) -> None:
+    """Rank 0 writes the checkpoint (atomically) with every rank's sampler position, carried
+    instances and RNG. Collective: every rank must call it."""
+    states = gather_objects({"sampler": run.sampler_state, **camera_state_tensors(run.state)},
+                            context)
+    rngs = gather_objects(capture_rng_state(), context)
+    if not context.is_main:
+        return
     save_checkpoint(path, {
         "config": cfg.to_dict(), "stage": Stage.PERCEPTION.value, "step": step,
-        "planner": {name: tensor.detach().cpu() for name, tensor in model.state_dict().items()},
-        "optimizer": optimizer.state_dict(),
-        "scheduler": {"lr": scheduler.state_dict(),
-                      "data": [{"sampler": sampler_state, **camera_state_tensors(state)}]},
-        "rng": {"ranks": [capture_rng_state()]},
-        "extra": extra,
+        "planner": {name: tensor.detach().cpu()
+                    for name, tensor in run.model.state_dict().items()},
+        "optimizer": run.optimizer.state_dict(),
+        "scheduler": {"lr": run.scheduler.state_dict(), "data": states},
+        "rng": {"ranks": rngs},
+        "extra": run.extra,
     })
