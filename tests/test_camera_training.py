@@ -5,15 +5,13 @@ midpoint, exact resume, carried state, bad initialisations, mixed precision, two
 from __future__ import annotations
 
 import dataclasses
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from ddp_runs import assert_same_weights, torchrun
 from killed_runs import kill_after_first_checkpoint
 from stabledrive.checkpoint import (CheckpointError, load_checkpoint, merge_checkpoints, retire,
                                     save_checkpoint)
@@ -28,7 +26,6 @@ from stabledrive.training.perception.loop import train_perception
 from stabledrive.training.perception.matcher import Match
 from stabledrive.types import Targets
 
-ROOT = Path(__file__).resolve().parents[1]
 SCENE = ["scene-0916"]
 #: camera-smoke shrunk so a step takes about a second on one core.
 TINY = ["model.perception=camera", "perception.d_model=32", "perception.detector.num_anchors=48",
@@ -323,19 +320,20 @@ def test_bf16_autocast_trains_on_cpu(mini_cache, tmp_path, monkeypatch) -> None:
 @pytest.mark.slow
 def test_two_gloo_ranks_train_the_camera_planner_with_ddp(mini_cache_dir, tmp_path) -> None:
     out = tmp_path / "ddp"
-    command = [sys.executable, "-m", "torch.distributed.run", "--standalone",
-               "--nproc_per_node", "2", "-m", "stabledrive", "train", "--stage", "base",
-               "--preset", "camera-smoke", "--cache", str(mini_cache_dir), "--split",
-               "scene-0916", "--steps", "2", "--out", str(out), "--device", "cpu",
-               "--log-samples", "--no-progress", "--set", "train.batch_size=1"]
+    args = ["train", "--stage", "base", "--preset", "camera-smoke", "--cache",
+            str(mini_cache_dir), "--split", "scene-0916", "--steps", "2", "--out", str(out),
+            "--device", "cpu", "--log-samples", "--no-progress", "--set", "train.batch_size=1"]
     for item in TINY:
         if not item.startswith("train.batch_size"):
-            command += ["--set", item]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT / "src")}
-    result = subprocess.run(command, capture_output=True, text=True, env=env, timeout=240)
+            args += ["--set", item]
+    # every rank's weights after the last step, beside rank 0's checkpoint
+    result = torchrun(tmp_path, "stabledrive.training.loop", args, dump=tmp_path / "weights")
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
     assert result.stdout.count("train base: step 2") == 1
     checkpoint = load_checkpoint(out / "checkpoint.pt")
+    weights = assert_same_weights(tmp_path / "weights", 2)  # DDP kept the ranks in step
+    for name, tensor in weights.items():
+        assert torch.equal(checkpoint["planner"][name], tensor), name
     assert checkpoint["extra"]["world_size"] == 2
     data = checkpoint["scheduler"]["data"]
     assert len(data) == 2 and len(checkpoint["rng"]["ranks"]) == 2

@@ -154,3 +154,57 @@ def test_cli_trains_and_scores_with_the_devkit(mini_cache_dir, tmp_path) -> None
     assert run.returncode == 0, run.stderr
     assert "mAP" in run.stdout and (out / "detection.json").is_file()
     assert (out / "detection_results.json").is_file() and (out / "checkpoint.pt").is_file()
+
+
+@pytest.mark.slow
+def test_bf16_autocast_on_cpu_with_matching_and_losses_in_float32(mini_cache, tmp_path,
+                                                                  monkeypatch) -> None:
+    forward, matched, scored = [], [], []
+    real_losses = perception_loop.perception_losses
+    real_detection, real_map = perception_loop.detection_loss, perception_loop.map_loss
+
+    def spy_losses(detections, polylines, *args):
+        forward.append((detections.final.class_logits.dtype, polylines.final.points.dtype))
+        return real_losses(detections, polylines, *args)
+
+    def spy_detection(output, *args):
+        matched.append({layer.class_logits.dtype for layer in output.layers}
+                       | {layer.boxes.dtype for layer in output.layers})
+        return real_detection(output, *args)
+
+    def spy_map(output, *args):
+        scored.append({layer.class_logits.dtype for layer in output.layers}
+                      | {layer.points.dtype for layer in output.layers})
+        return real_map(output, *args)
+
+    monkeypatch.setattr(perception_loop, "perception_losses", spy_losses)
+    monkeypatch.setattr(perception_loop, "detection_loss", spy_detection)
+    monkeypatch.setattr(perception_loop, "map_loss", spy_map)
+    steps = 3
+    cfg = _config(steps, "train.amp=bf16", "train.batch_size=1", f"train.checkpoint_every={steps}")
+    result = train_perception(cfg, mini_cache, tmp_path / "bf16", split=["scene-0916"],
+                              show_progress=False)
+    # the forward ran under bfloat16 autocast (the class logits come out of a Linear) ...
+    assert [dtype for dtype, _ in forward] == [torch.bfloat16] * steps
+    # ... matching and both heads' losses saw float32 predictions
+    assert matched == scored == [{torch.float32}] * steps
+    log = read_log(result.log)
+    assert len(log["loss"]) == steps and np.isfinite(log["loss"]).all()
+    assert np.isfinite(log["grad_norm"]).all()
+    checkpoint = load_checkpoint(result.checkpoint)  # weights and carried state stay float32
+    assert {t.dtype for t in checkpoint["planner"].values() if t.is_floating_point()} == {
+        torch.float32}
+    for part in ("state", "map_state"):
+        assert checkpoint["scheduler"]["data"][0][part]["features"].dtype == torch.float32
+    # bf16 computes the same loss as float32, to bf16's precision
+    fp32 = train_perception(_config(1, "train.batch_size=1"), mini_cache, tmp_path / "fp32",
+                            split=["scene-0916"], show_progress=False)
+    assert result.first_loss == pytest.approx(fp32.first_loss, rel=0.05)
+    assert result.first_loss != fp32.first_loss
+
+
+def test_fp16_on_a_cpu_is_refused_before_anything_is_written(mini_cache, tmp_path) -> None:
+    with pytest.raises(ValueError, match=r"train.amp=fp16 needs CUDA .* use train.amp=bf16"):
+        train_perception(_config(1, "train.amp=fp16"), mini_cache, tmp_path / "fp16",
+                         split=["scene-0916"], show_progress=False)
+    assert not (tmp_path / "fp16").exists()
