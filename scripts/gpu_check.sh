@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # GPU checks of the camera front end (issue #11), sized for <= 8 minutes on one H100/H200:
 #   1. the CUDA-only tests (tests/test_perception_cuda.py: aggregation on CUDA == the naive loop,
-#      autocast fp16/bf16 forward close to fp32 with fp32 state, a training step under autocast);
+#      autocast fp16/bf16 forward close to fp32 with fp32 state, a training step under autocast,
+#      and 3 steps of the perception stage itself under bf16 and fp16 on the bundled images);
 #   2. bench_perception.py on the GPU: batch-1 forward of ResNet-18 @ 352x128 and ResNet-50 @
 #      704x256 + the full detector at fp32, fp16 and bf16 (latency and FLOPs per part);
 #   3. training-step throughput (forward, matching, losses, backward, AdamW) at batch 2 under

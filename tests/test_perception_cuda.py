@@ -76,3 +76,27 @@ def test_training_step_under_autocast(dtype: torch.dtype) -> None:
     scaler.update()
     changed = sum(not torch.equal(a, b) for a, b in zip(before, model.parameters()))
     assert changed > 0.9 * len(before)
+
+
+@pytest.mark.parametrize("amp", ["bf16", "fp16"])
+def test_perception_stage_trains_under_autocast_on_cuda(amp: str, mini_cache, tmp_path) -> None:
+    # the stage itself (stream, autocast forward, float32 matching and losses, fp16 through the
+    # GradScaler, checkpoint) on the bundled scene-0916 images at the tiny test sizes
+    from stabledrive.checkpoint import load_checkpoint
+    from stabledrive.config import get_preset, with_overrides
+    from stabledrive.training.loop import read_log
+    from stabledrive.training.perception.loop import train_perception
+
+    cfg = with_overrides(get_preset("camera-smoke"), [
+        "perception.d_model=32", "perception.detector.num_anchors=48",
+        "perception.detector.num_temporal_instances=16", "perception.images.image_width=192",
+        "perception.images.image_height=64", "perception.map.num_instances=16",
+        "perception.map.num_temporal_instances=4", "train.steps=3", "train.batch_size=2",
+        f"train.amp={amp}"])
+    result = train_perception(cfg, mini_cache, tmp_path / amp, split=["scene-0916"],
+                              device="cuda", show_progress=False)
+    log = read_log(result.log)
+    assert len(log["loss"]) == 3 and bool(torch.isfinite(torch.from_numpy(log["loss"])).all())
+    checkpoint = load_checkpoint(result.checkpoint)
+    assert {t.dtype for t in checkpoint["planner"].values() if t.is_floating_point()} == {
+        torch.float32}
