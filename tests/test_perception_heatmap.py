@@ -131,3 +131,32 @@ def test_loss_is_zero_for_the_target_and_grows_when_shifted() -> None:
     assert float(heatmap_loss(garbage, heat, mask)) == pytest.approx(
         float(heatmap_loss(perfect, heat, mask)), abs=1e-6)
     assert float(heatmap_loss(garbage, heat)) > 100.0
+
+
+def test_the_stage_trains_and_restores_the_head_but_a_planner_never_loads_it(
+        mini_cache, tmp_path) -> None:
+    from stabledrive.checkpoint import load_checkpoint
+    from stabledrive.training.loop import read_log
+    from stabledrive.training.perception.loop import (front_end_tensors,
+                                                      perception_from_checkpoint,
+                                                      train_perception)
+
+    cfg = with_overrides(get_preset("camera-smoke"), [
+        "perception.d_model=32", "perception.detector.num_anchors=48",
+        "perception.detector.num_temporal_instances=16", "perception.images.image_width=192",
+        "perception.images.image_height=64", "perception.map.num_instances=16",
+        "perception.map.num_temporal_instances=4", "train.steps=2", "train.log_every=1",
+        "perception.loss.heatmap_weight=1.0"])
+    result = train_perception(cfg, mini_cache, tmp_path / "run", split=["scene-0916"],
+                              show_progress=False)
+    log = read_log(result.log)
+    assert np.isfinite(log["heatmap"]).all() and (log["heatmap"] > 0).all()
+    checkpoint = load_checkpoint(result.checkpoint)
+    stored = {k: v for k, v in checkpoint["planner"].items() if k.startswith("heatmap.")}
+    assert stored  # trained with the rest ...
+    restored = perception_from_checkpoint(checkpoint)
+    assert restored.heatmap is not None
+    for name, tensor in restored.heatmap.state_dict().items():
+        assert torch.equal(tensor, stored[f"heatmap.{name}"])
+    # ... but not part of the front end a camera planner starts from
+    assert not any(name.startswith("heatmap.") for name in front_end_tensors(checkpoint))
