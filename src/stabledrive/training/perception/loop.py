@@ -493,6 +493,8 @@ def _loop(run: _PerceptionRun, cfg: StableDriveConfig, stream: CameraStream, sta
             if step % cfg.train.checkpoint_every == 0 or step == total:
                 run.extra["last_loss"] = loss_value
                 _save(checkpoint_path, cfg, step, run, context)
+    if total == 0 and start == 0:  # --steps 0: the initialisation, e.g. as an untrained baseline
+        _save(checkpoint_path, cfg, 0, run, context)
     return meter
 
 
