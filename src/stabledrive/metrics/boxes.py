@@ -18,8 +18,9 @@ __all__ = ["TOUCH_TOLERANCE_M", "box_corners", "boxes_overlap"]
 TOUCH_TOLERANCE_M = 1e-9
 
 # Overlap tests run on flattened chunks of this many pairs to bound the temporaries
-# (~30 float64 values of 8 projections per pair).
+# (~100 float64 values per pair).
 _CHUNK_PAIRS = 1 << 16
+_NEXT_CORNER = [1, 2, 3, 0]
 
 
 def boxes_overlap(
@@ -60,23 +61,45 @@ def boxes_overlap(
 
 
 def _overlap_flat(corners_a: np.ndarray, corners_b: np.ndarray, tolerance_m: float) -> np.ndarray:
-    """SAT on (P, 4, 2) corner pairs -> (P,) bool."""
-    axes = np.concatenate([_edge_normals(corners_a), _edge_normals(corners_b)], axis=1)  # (P, 8, 2)
-    projection_a = axes @ corners_a.transpose(0, 2, 1)  # (P, 8, 4)
-    projection_b = axes @ corners_b.transpose(0, 2, 1)  # (P, 8, 4)
-    separated = (projection_a.max(axis=2) < projection_b.min(axis=2) - tolerance_m) | (
-        projection_b.max(axis=2) < projection_a.min(axis=2) - tolerance_m
-    )  # (P, 8)
-    return ~separated.any(axis=1)
+    """SAT on (P, 4, 2) corner pairs -> (P,) bool.
+
+    Coordinates go corner-major, (4, P) per axis, so every step is one elementwise operation on
+    contiguous (8, P) rows (no small batched matrix products, no reductions over short axes).
+    """
+    x_a, y_a = (np.ascontiguousarray(corners_a[..., k].T) for k in (0, 1))  # (4, P)
+    x_b, y_b = (np.ascontiguousarray(corners_b[..., k].T) for k in (0, 1))
+    normals_a, normals_b = _edge_normals(x_a, y_a), _edge_normals(x_b, y_b)
+    axis_x = np.concatenate([normals_a[0], normals_b[0]])  # (8, P)
+    axis_y = np.concatenate([normals_a[1], normals_b[1]])
+    low_a, high_a = _projection_extent(axis_x, axis_y, x_a, y_a)
+    low_b, high_b = _projection_extent(axis_x, axis_y, x_b, y_b)
+    separated = (high_a < low_b - tolerance_m) | (high_b < low_a - tolerance_m)  # (8, P)
+    return ~separated.any(axis=0)
 
 
-def _edge_normals(corners: np.ndarray) -> np.ndarray:
-    """Unit normals of the 4 edges of (P, 4, 2) polygons -> (P, 4, 2).
+def _projection_extent(axis_x: np.ndarray, axis_y: np.ndarray, x: np.ndarray, y: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """(min, max) over the 4 corners (x, y (4, P)) of their projections onto the axes
+    (8, P) -> each (8, P)."""
+    low = axis_x * x[0] + axis_y * y[0]
+    high = low.copy()
+    for corner in range(1, 4):
+        projection = axis_x * x[corner] + axis_y * y[corner]
+        np.minimum(low, projection, out=low)
+        np.maximum(high, projection, out=high)
+    return low, high
+
+
+def _edge_normals(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals (x, y components, each (4, P)) of the 4 edges of polygons given by their
+    corner coordinates x, y (4, P); edge k runs from corner k to corner k + 1.
 
     Unit length makes the tolerance a distance in metres. A zero-length edge gets a zero axis,
     on which nothing is ever separated, so degenerate boxes fall back to their other edges.
     """
-    edges = np.roll(corners, -1, axis=1) - corners  # (P, 4, 2)
-    normals = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)
-    norms = np.sqrt((normals**2).sum(axis=-1, keepdims=True))
-    return np.divide(normals, norms, out=np.zeros_like(normals), where=norms > 0)
+    edge_x, edge_y = x[_NEXT_CORNER] - x, y[_NEXT_CORNER] - y
+    norm = np.sqrt(edge_x * edge_x + edge_y * edge_y)
+    nonzero = norm > 0
+    normal_x = np.divide(-edge_y, norm, out=np.zeros_like(norm), where=nonzero)
+    normal_y = np.divide(edge_x, norm, out=np.zeros_like(norm), where=nonzero)
+    return normal_x, normal_y

@@ -222,6 +222,9 @@ class _BoxIndex:
     def __init__(self, bounds: Array, margin_m: float = 0.0, cell_m: float = 10.0) -> None:
         bounds = np.asarray(bounds, np.float64).reshape(-1, 4)
         self.bounds = bounds + np.array([-margin_m, -margin_m, margin_m, margin_m])
+        # Each bound apart (contiguous (Q,) arrays: the per-candidate gathers are 1-d).
+        self.low_x, self.low_y, self.high_x, self.high_y = (self.bounds[:, k].copy()
+                                                            for k in range(4))
         self.cell_m = cell_m
         self.origin = self.bounds[:, :2].min(axis=0) if len(bounds) else np.zeros(2)
         low = np.floor((self.bounds[:, :2] - self.origin) / cell_m).astype(np.int64)
@@ -248,9 +251,9 @@ class _BoxIndex:
         point = np.repeat(np.arange(len(xy)), count)
         position = np.repeat(first - np.cumsum(count) + count, count) + np.arange(count.sum())
         box = self.box_of[position]
-        b = self.bounds[box]
-        x, y = xy[point, 0], xy[point, 1]
-        keep = (x >= b[:, 0]) & (x <= b[:, 2]) & (y >= b[:, 1]) & (y <= b[:, 3])
+        x, y = xy[:, 0][point], xy[:, 1][point]
+        keep = ((x >= self.low_x[box]) & (x <= self.high_x[box]) & (y >= self.low_y[box])
+                & (y <= self.high_y[box]))
         return point[keep], box[keep]
 
 
@@ -310,15 +313,16 @@ class _Polylines:
     def _project(self, xy: Array, line: NDArray[np.int64]) -> tuple[Array, Array]:
         """Distance from points (K, 2) to lines (K,) and the arc length of the projection."""
         # x and y apart (contiguous (K, M-1) arrays): the same sums as over a last axis of 2,
-        # with half the temporaries.
-        dx, dy, length_sq = self.delta_x[line], self.delta_y[line], self.length_sq[line]
-        ox = xy[:, 0, None] - self.start_x[line]  # (K, M-1)
-        oy = xy[:, 1, None] - self.start_y[line]
+        # with half the temporaries; rows gathered by np.take (faster than fancy indexing).
+        dx, dy, length_sq = (np.take(a, line, axis=0)
+                             for a in (self.delta_x, self.delta_y, self.length_sq))
+        ox = xy[:, 0, None] - np.take(self.start_x, line, axis=0)  # (K, M-1)
+        oy = xy[:, 1, None] - np.take(self.start_y, line, axis=0)
         with np.errstate(invalid="ignore", divide="ignore"):
             fraction = np.where(length_sq > 0, (ox * dx + oy * dy) / length_sq, 0.0)
-        fraction = np.clip(fraction, 0.0, 1.0)
+        np.clip(fraction, 0.0, 1.0, out=fraction)
         gx, gy = ox - fraction * dx, oy - fraction * dy
-        distance_sq = np.where(self.valid[line], gx ** 2 + gy ** 2, np.inf)
+        distance_sq = np.where(np.take(self.valid, line, axis=0), gx * gx + gy * gy, np.inf)
         segment = np.argmin(distance_sq, axis=1)  # the first of equal minima
         rows = np.arange(len(line))
         along = self.measure[line, segment] + fraction[rows, segment] * self.length[line, segment]
@@ -326,7 +330,7 @@ class _Polylines:
 
     def _position(self, line: NDArray[np.int64], along: Array) -> Array:
         """Points (K, 2) at arc lengths ``along`` (K,) on lines (K,), clamped to the ends."""
-        measure = self.measure[line]  # (K, M)
+        measure = np.take(self.measure, line, axis=0)  # (K, M)
         along = np.minimum(along, measure[:, -1])
         segment = (measure[:, 1:-1] <= along[:, None]).sum(axis=1)  # last start <= along
         rows = np.arange(len(line))

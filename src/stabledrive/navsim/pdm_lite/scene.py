@@ -115,21 +115,28 @@ def agents_at_steps(xy: Array, yaw: Array, size: Array, future_xy: Array,
         held = np.where(moving, candidate, held)
         heading[:, k] = held
     # The keyframe segment of each sample: the last knot at or before it (searchsorted right).
-    # Counted knot by knot: (A, S) passes, not a reduction over a short last axis.
-    reached = np.zeros((A, num_steps), np.int64)
-    for k in range(T + 1):
-        reached += knot_times[:, k, None] <= times[None, :]
+    # Knot k is reached from the first sample at or after it on: those first samples are
+    # counted per agent and summed up along the samples.
+    first = np.searchsorted(times, knot_times, side="left")  # (A, T + 1) in 0 .. S
+    starts = np.bincount((np.arange(A)[:, None] * (num_steps + 1) + first).ravel(),
+                         minlength=A * (num_steps + 1)).reshape(A, num_steps + 1)
+    reached = np.cumsum(starts[:, :num_steps], axis=1)
     seg = np.clip(reached - 1, 0, T - 1)
-    agent = np.arange(A)[:, None]  # (A, 1) with seg (A, S)
-    fraction = (times - knot_times[agent, seg]) \
-        / (knot_times[agent, seg + 1] - knot_times[agent, seg])
-    positions = knots[agent, seg] + fraction[..., None] * segment[agent, seg]
-    at_start = np.isclose(fraction, 0.0)
-    at_end = np.isclose(fraction, 1.0)
-    valid = (segment_valid[agent, seg] | (at_start & knot_valid[agent, seg])
-             | (at_end & knot_valid[agent, seg + 1]))
-    return LiteAgents(positions, heading[agent, seg], segment_speed[agent, seg], valid,
-                      size[:, 0].copy(), size[:, 1].copy(), np.asarray(is_agent, bool))
+    # Gathers through flat indices into the raveled (A, T) and (A, T + 1) arrays (np.take:
+    # rows of (A * T, 2) arrays too, far faster than 2-d fancy indexing).
+    of_segment = np.arange(A)[:, None] * T + seg  # (A, S)
+    of_knot = of_segment + np.arange(A)[:, None]  # knot ``seg`` of each agent's T + 1
+    start_time = knot_times.ravel()[of_knot]
+    fraction = (times - start_time) / (knot_times.ravel()[of_knot + 1] - start_time)
+    positions = np.take(knots.reshape(-1, 2), of_knot, axis=0) \
+        + fraction[..., None] * np.take(segment.reshape(-1, 2), of_segment, axis=0)
+    # np.isclose's test (atol 1e-8, rtol 1e-5) written out.
+    at_start = np.abs(fraction) <= 1e-8
+    at_end = np.abs(fraction - 1.0) <= 1e-8 + 1e-5
+    valid = (segment_valid.ravel()[of_segment] | (at_start & knot_valid.ravel()[of_knot])
+             | (at_end & knot_valid.ravel()[of_knot + 1]))
+    return LiteAgents(positions, heading.ravel()[of_segment], segment_speed.ravel()[of_segment],
+                      valid, size[:, 0].copy(), size[:, 1].copy(), np.asarray(is_agent, bool))
 
 
 def _geometric_path(knots: Array, knot_times: Array, times: Array) -> Array:

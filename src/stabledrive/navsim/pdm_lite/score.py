@@ -217,6 +217,14 @@ def _ego_geometry(states: EgoStates, lanes: LaneGeometry | None, global_from_cur
                         lanes.in_intersection(rear_global))
 
 
+def _take(array: NDArray, *index: NDArray[np.int64]) -> NDArray:
+    """``array[index]`` for integer arrays indexing its leading axes (broadcast together), as
+    one ``np.take`` of rows of the flattened leading axes: the same values, many times faster
+    than numpy's fancy indexing when the rows are short."""
+    flat = np.ravel_multi_index(index, array.shape[:len(index)])
+    return np.take(array.reshape((-1,) + array.shape[len(index):]), flat, axis=0)
+
+
 def _half_diagonal(cfg: PDMLiteConfig) -> float:
     return 0.5 * float(np.hypot(cfg.ego_length_m, cfg.ego_width_m))
 
@@ -254,8 +262,8 @@ class _SceneAgents:
     def corners(self, agent: NDArray[np.int64], step: NDArray[np.int64]) -> Array:
         """(K, 4, 2) boxes of agents (K,) at samples (K,) (made only where needed)."""
         a = self.agents
-        return box_corners(a.xy[agent, step], a.length[agent], a.width[agent],
-                           a.heading[agent, step])
+        return box_corners(_take(a.xy, agent, step), a.length[agent], a.width[agent],
+                           _take(a.heading, agent, step))
 
 
 def _contacts(ego_xy: Array, ego_corners: Callable[[tuple[NDArray[np.int64], ...]], Array],
@@ -274,8 +282,10 @@ def _contacts(ego_xy: Array, ego_corners: Callable[[tuple[NDArray[np.int64], ...
     """
     extra = (1,) * (ego_xy.ndim - 2)
     dx, dy = ego_xy[..., 0] - agent_xy[..., 0], ego_xy[..., 1] - agent_xy[..., 1]
-    gap = np.sqrt(dx * dx + dy * dy) - _half_diagonal(cfg) - agent_radius.reshape((-1,) + extra)
-    candidate = gap <= 1e-6  # a margin far above the rounding of the radii
+    # Centres at most both radii + 1e-6 m apart (compared squared): a margin far above the
+    # rounding of the radii, and far below the gap of boxes the test would call touching.
+    reach = _half_diagonal(cfg) + agent_radius.reshape((-1,) + extra) + 1e-6
+    candidate = dx * dx + dy * dy <= reach * reach
     out = np.zeros(candidate.shape, dtype=bool)
     where = np.nonzero(candidate)
     if len(where[0]):
@@ -334,20 +344,23 @@ def _collisions(states: EgoStates, geometry: _EgoGeometry, scene: _SceneAgents,
     # or not; agent: every sample) stay apart by more than both radii never touch.
     pt, pa = scene.pair_trajectory, scene.pair_agent
     ego_all = np.concatenate([geometry.centers, ego_xy.reshape(B, -1, 2)], axis=1)
-    with np.errstate(invalid="ignore"):
-        agent_low, agent_high = np.nanmin(agents.xy, axis=1), np.nanmax(agents.xy, axis=1)
+    # np.nanmin / np.nanmax over the samples (fmin / fmax skip NaN), reduced over the leading
+    # axis of a (samples, A, 2) copy: row by row, not along a strided middle axis.
+    by_sample = np.ascontiguousarray(agents.xy.transpose(1, 0, 2))
+    agent_low, agent_high = np.fmin.reduce(by_sample), np.fmax.reduce(by_sample)
     reach = (_half_diagonal(cfg) + scene.radius[pa] + 1e-3)[:, None]
     near = ((agent_low[pa] - reach <= ego_all.max(axis=1)[pt])
             & (ego_all.min(axis=1)[pt] <= agent_high[pa] + reach)).all(axis=1)
     pt, pa = pt[near], pa[near]
-    hits = _contacts(geometry.centers[pt], lambda w: geometry.corners[pt[w[0]], w[1]],
-                     agents.xy[pa, :S], lambda w: scene.corners(pa[w[0]], w[1]),
-                     scene.radius[pa], cfg) & agents.valid[pa, :S]  # (Q', S)
-    ttc_hits = _contacts(ego_xy[pt], lambda w: ego[pt[w[0]], w[1], w[2]],
-                         agents.xy[pa][:, steps],
+    agent_xy, agent_valid = _take(agents.xy, pa), _take(agents.valid, pa)
+    hits = _contacts(_take(geometry.centers, pt), lambda w: _take(geometry.corners, pt[w[0]], w[1]),
+                     agent_xy[:, :S], lambda w: scene.corners(pa[w[0]], w[1]),
+                     scene.radius[pa], cfg) & agent_valid[:, :S]  # (Q', S)
+    ttc_hits = _contacts(_take(ego_xy, pt), lambda w: _take(ego, pt[w[0]], w[1], w[2]),
+                         np.take(agent_xy, steps, axis=1),
                          lambda w: scene.corners(pa[w[0]], steps[w[1], w[2]]),
-                         scene.radius[pa], cfg) & agents.valid[pa][:, steps]
-    ttc_hits &= (states.speed[:, :S] >= cfg.ttc_stopped_speed_mps)[pt][:, :, None]
+                         scene.radius[pa], cfg) & np.take(agent_valid, steps, axis=1)
+    ttc_hits &= _take(states.speed[:, :S] >= cfg.ttc_stopped_speed_mps, pt)[:, :, None]
     speed = states.speed
     bounds = np.searchsorted(pt, np.arange(B + 1))  # the pairs of b: bounds[b]:bounds[b + 1]
     nc = np.empty(B)
