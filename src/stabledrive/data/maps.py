@@ -192,15 +192,37 @@ def _cut_polylines(lines: list[NDArray[np.float64]], chunk_length_m: float, N: i
     return line, out
 
 
+@dataclass(frozen=True)
+class _LanesFile:
+    """One parsed ``lanes_<scene-name>.json`` (global frame, metres; read-only arrays).
+
+    Attributes:
+        polylines: (kind name, (M, 2) float64 points) of every lane centerline, then of every
+            line, in file order.
+        lane_polygons: the lanes' boundary polygons, each (M_i, 2) float64.
+    """
+
+    polylines: tuple[tuple[str, NDArray[np.float64]], ...]
+    lane_polygons: tuple[NDArray[np.float64], ...]
+
+
+def _read_only(points: Any, columns: slice = slice(None)) -> NDArray[np.float64]:
+    array = np.asarray(points, dtype=np.float64)[:, columns]
+    array.setflags(write=False)
+    return array
+
+
 class LanesJsonMapSource:
     """The bundled per-scene ``lanes_<scene-name>.json`` files under ``maps_dir``.
 
-    A scene without a file has no map (an empty chunk set). Each file is parsed once.
+    A scene without a file has no map (an empty chunk set). Each file is parsed once, into
+    arrays: the JSON's nested lists are not kept (hundreds of thousands of small objects per
+    scene that every garbage collection would walk).
     """
 
     def __init__(self, maps_dir: str | Path) -> None:
         self.maps_dir = Path(maps_dir)
-        self._records: dict[str, dict[str, Any] | None] = {}
+        self._files: dict[str, _LanesFile | None] = {}
 
     def path(self, scene_name: str) -> Path:
         return self.maps_dir / f"lanes_{scene_name}.json"
@@ -211,12 +233,12 @@ class LanesJsonMapSource:
     def map_name(self, scene_name: str) -> str | None:
         return "lanes-json" if self.has_map(scene_name) else None
 
-    def _load(self, scene_name: str) -> dict[str, Any] | None:
-        if scene_name not in self._records:
-            self._records[scene_name] = self._read(scene_name)
-        return self._records[scene_name]
+    def _load(self, scene_name: str) -> _LanesFile | None:
+        if scene_name not in self._files:
+            self._files[scene_name] = self._read(scene_name)
+        return self._files[scene_name]
 
-    def _read(self, scene_name: str) -> dict[str, Any] | None:
+    def _read(self, scene_name: str) -> _LanesFile | None:
         path = self.path(scene_name)
         if not path.is_file():
             return None
@@ -227,28 +249,26 @@ class LanesJsonMapSource:
         if record.get("schema") != LANES_SCHEMA:
             raise ValueError(f"{path}: expected schema {LANES_SCHEMA!r}, "
                              f"got {record.get('schema')!r}")
-        return record
+        lanes, lines = record.get("lanes", []), record.get("lines", [])
+        return _LanesFile(
+            polylines=tuple((lane["kind"], _read_only(lane["centerline"], slice(2)))
+                            for lane in lanes)
+            + tuple((line["kind"], _read_only(line["polyline"], slice(2))) for line in lines),
+            lane_polygons=tuple(_read_only(lane["boundary_polygon"]) for lane in lanes
+                                if lane.get("boundary_polygon")))
 
     def chunks(self, scene_name: str, chunk_length_m: float, points_per_chunk: int) -> MapChunks:
-        record = self._load(scene_name)
-        if record is None:
+        lanes_file = self._load(scene_name)
+        if lanes_file is None:
             return MapChunks.empty(points_per_chunk)
-        polylines: list[tuple[int, NDArray[np.float64]]] = []
-        for lane in record.get("lanes", []):
-            polylines.append((POLYLINE_KINDS.index(lane["kind"]),
-                              np.asarray(lane["centerline"], dtype=np.float64)[:, :2]))
-        for line in record.get("lines", []):
-            polylines.append((POLYLINE_KINDS.index(line["kind"]),
-                              np.asarray(line["polyline"], dtype=np.float64)[:, :2]))
-        return chunks_of(polylines, chunk_length_m, points_per_chunk)
+        return chunks_of([(POLYLINE_KINDS.index(kind), points)
+                          for kind, points in lanes_file.polylines],
+                         chunk_length_m, points_per_chunk)
 
     def lane_polygons(self, scene_name: str) -> list[NDArray[np.float64]]:
-        """Global-frame lane polygons (M_i, 2) of the scene's ``lane`` records."""
-        record = self._load(scene_name)
-        if record is None:
-            return []
-        return [np.asarray(lane["boundary_polygon"], dtype=np.float64)
-                for lane in record.get("lanes", []) if lane.get("boundary_polygon")]
+        """Global-frame lane polygons (M_i, 2) of the scene's ``lane`` records (read-only)."""
+        lanes_file = self._load(scene_name)
+        return [] if lanes_file is None else list(lanes_file.lane_polygons)
 
     def drivable_areas(self, scene_name: str) -> list[MapPolygon]:
         return []  # the bundled files have no drivable-area layer

@@ -17,9 +17,10 @@ __all__ = ["TOUCH_TOLERANCE_M", "box_corners", "boxes_overlap"]
 # (~1e-14 m at nuScenes coordinates), far below any physical distance.
 TOUCH_TOLERANCE_M = 1e-9
 
-# Overlap tests run on flattened chunks of this many pairs to bound the temporaries
-# (~100 float64 values per pair).
-_CHUNK_PAIRS = 1 << 16
+# Overlap tests run on flattened chunks of this many pairs: their temporaries (~100 float64
+# values per pair, ~0.8 MB) stay in a core's L2 cache, which makes the test twice as fast as on
+# chunks of 10^4 pairs or more.
+_CHUNK_PAIRS = 1 << 10
 _NEXT_CORNER = [1, 2, 3, 0]
 
 

@@ -35,6 +35,10 @@ from stabledrive.data.maps import MapPolygon
 
 Array = NDArray[np.float64]
 
+# (point, line) pairs projected at a time: their (pairs, segments) temporaries (~2 MB for
+# lines of 10 segments) stay in a core's L2 cache, twice as fast as all pairs at once.
+_PROJECT_CHUNK = 2048
+
 
 @dataclass(frozen=True)
 class LaneMap:
@@ -301,7 +305,10 @@ class _Polylines:
         if radius_m not in self.indices:
             self.indices[radius_m] = _BoxIndex(self.bounds, margin_m=radius_m)
         point_index, line_index = self.indices[radius_m].candidates(xy)
-        distance, along = self._project(xy[point_index], line_index)
+        distance, along = np.empty(len(point_index)), np.empty(len(point_index))
+        for start in range(0, len(point_index), _PROJECT_CHUNK):
+            part = slice(start, start + _PROJECT_CHUNK)
+            distance[part], along[part] = self._project(xy[point_index[part]], line_index[part])
         near = distance <= radius_m
         point_index, line_index, distance, along = (point_index[near], line_index[near],
                                                     distance[near], along[near])
@@ -416,8 +423,8 @@ def _even_odd_parts(polylines: tuple[Array, ...]) -> list:
     if not len(rings):
         return []
     coords, ring_index = shapely.get_coordinates(rings, return_index=True)
-    shells = shapely.make_valid(shapely.polygons(shapely.linearrings(coords,
-                                                                     indices=ring_index)))
+    linear_rings = shapely.linearrings(coords, indices=ring_index)
+    shells = shapely.make_valid(shapely.polygons(linear_rings))
     shapely.prepare(shells)
     first = np.searchsorted(ring_index, np.arange(len(rings)))  # each ring's first vertex
     first_vertices = shapely.points(coords[first])
@@ -436,7 +443,7 @@ def _even_odd_parts(polylines: tuple[Array, ...]) -> list:
             # Nested rings of a union's outline neither cross nor overlap: the shell with its
             # holes is the difference, made without an overlay (which only a touching ring
             # still needs).
-            part = shapely.Polygon(rings[i], [rings[h] for h in holes])
+            part = shapely.polygons(linear_rings[i], holes=linear_rings[holes])
             if not part.is_valid:
                 part = shapely.difference(shells[i], shapely.union_all(shells[holes]))
         parts.append(part)
