@@ -12,7 +12,9 @@ boolean unions of the map). Printed, each with its ratio old / new:
 * ``per sample``: scoring (plan + logged expert, both versions' terms), maps prebuilt;
 * ``end to end``: ``evaluate_pdm_lite`` on every evaluable sample of the bundled data.
 
-The run also checks that both give the same terms (max absolute difference printed).
+Each is the best of ``--repeats`` runs per side, the two sides alternating run by run so a
+burst of load on a shared machine slows one run of each rather than every run of one. The
+run also checks that both give the same terms (max absolute difference printed).
 """
 
 from __future__ import annotations
@@ -30,14 +32,17 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the frozen reference lives beside the tests
 
 
-def _best(function, repeats: int) -> tuple[float, object]:
-    best, result = np.inf, None
+def _best(before, now, repeats: int) -> tuple[float, object, float, object]:  # noqa: ANN001
+    """(best time, result) of ``before`` and of ``now``, the two run alternately: a burst of
+    load on the shared machine then slows a run of each side, not all runs of one."""
+    best, results = [np.inf, np.inf], [None, None]
     for _ in range(repeats):
-        gc.collect()  # neither side pays for the other's garbage
-        start = time.perf_counter()
-        result = function()
-        best = min(best, time.perf_counter() - start)
-    return best, result
+        for side, function in enumerate((before, now)):
+            gc.collect()  # neither side pays for the other's garbage
+            start = time.perf_counter()
+            results[side] = function()
+            best[side] = min(best[side], time.perf_counter() - start)
+    return best[0], results[0], best[1], results[1]
 
 
 def main() -> None:
@@ -47,8 +52,8 @@ def main() -> None:
     parser.add_argument("--planner", default="constant-velocity",
                         help="reference planner whose plans are scored")
     parser.add_argument("--repeats", type=int, default=3,
-                        help="best of this many runs (the machine is shared: the minimum is "
-                             "the least disturbed run of each side)")
+                        help="best of this many runs of each side, the sides alternating (the "
+                             "machine is shared: the minimum is the least disturbed run)")
     args = parser.parse_args()
 
     import pdm_lite_reference as reference
@@ -76,8 +81,7 @@ def main() -> None:
     def maps(module):  # noqa: ANN001, ANN202
         return lambda: {s: module.lane_geometry(source, s, cfg) for s in scenes}
 
-    old_map_s, old_maps = _best(maps(reference), args.repeats)
-    new_map_s, new_maps = _best(maps(fast), args.repeats)
+    old_map_s, old_maps, new_map_s, new_maps = _best(maps(reference), maps(fast), args.repeats)
 
     a = cache.arrays
     agent_steps = cfg.num_steps + int(round(max(cfg.ttc_projections_s) / cfg.step_s))
@@ -93,12 +97,11 @@ def main() -> None:
                                   .astype(np.float64), new_maps[s], agent_steps, cfg)
                 for s in scenes]
 
-    old_sample_s, _ = _best(old_samples, args.repeats)
-    new_sample_s, _ = _best(new_samples, args.repeats)
-    old_total_s, (old, _) = _best(lambda: reference.evaluate_pdm_lite_reference(
-        cache, indices, plans, source, cfg), args.repeats)
-    new_total_s, (new, _) = _best(lambda: fast.evaluate_pdm_lite(
-        cache, indices, plans, source, cfg, show_progress=False), args.repeats)
+    old_sample_s, _, new_sample_s, _ = _best(old_samples, new_samples, args.repeats)
+    old_total_s, (old, _), new_total_s, (new, _) = _best(
+        lambda: reference.evaluate_pdm_lite_reference(cache, indices, plans, source, cfg),
+        lambda: fast.evaluate_pdm_lite(cache, indices, plans, source, cfg,
+                                       show_progress=False), args.repeats)
 
     difference = max(float(np.nanmax(np.abs(getattr(new, g)[n] - getattr(old, g)[n])))
                      for g in ("plan_terms_lite", "expert_terms_lite", "v1_lite", "v2_lite")
