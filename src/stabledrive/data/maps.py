@@ -207,6 +207,7 @@ class _LanesFile:
 
 
 def _read_only(points: Any, columns: slice = slice(None)) -> NDArray[np.float64]:
+    """The (M, >=2) JSON point list as a read-only float64 array of the given columns."""
     array = np.asarray(points, dtype=np.float64)[:, columns]
     array.setflags(write=False)
     return array
