@@ -1,5 +1,6 @@
 """``chunks_of`` (all polylines at once) against ``chunk_polyline`` one polyline at a time:
-the same chunks bit for bit, on every bundled lanes file and on awkward random polylines."""
+the same chunks bit for bit, on every bundled lanes file and on awkward random polylines; and
+``LanesJsonMapSource`` (the files parsed into arrays once) against the raw JSON."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from stabledrive.data.maps import POLYLINE_KINDS, chunk_polyline, chunks_of
+from stabledrive.data.maps import (POLYLINE_KINDS, LanesJsonMapSource, chunk_polyline,
+                                   chunks_of)
 
 
 def _one_by_one(polylines, length_m: float, points: int) -> tuple[np.ndarray, np.ndarray]:
@@ -51,3 +53,21 @@ def test_chunks_equal_the_per_polyline_cut_on_random_polylines():
     assert np.array_equal(chunks.points, expected_points)
     assert np.array_equal(chunks.kind, expected_kinds)
     assert chunks_of([(0, np.zeros((3, 2)))], 10.0, 11).points.shape == (0, 11, 2)
+
+
+def test_lanes_source_gives_the_files_chunks_and_polygons(dataroot):
+    source = LanesJsonMapSource(dataroot / "maps")
+    for path in sorted((dataroot / "maps").glob("lanes_*.json"))[:3]:
+        scene_name = path.stem.removeprefix("lanes_")
+        expected_points, expected_kinds = _one_by_one(_bundled_polylines(path), 10.0, 11)
+        for _ in range(2):  # parsed on the first call, the same arrays on the second
+            chunks = source.chunks(scene_name, 10.0, 11)
+            assert np.array_equal(chunks.points, expected_points), path.name
+            assert np.array_equal(chunks.kind, expected_kinds), path.name
+        polygons = [np.asarray(lane["boundary_polygon"], np.float64)
+                    for lane in json.loads(path.read_text())["lanes"]
+                    if lane.get("boundary_polygon")]
+        found = source.lane_polygons(scene_name)
+        assert len(found) == len(polygons) > 10
+        assert all(np.array_equal(a, b) for a, b in zip(found, polygons))
+        assert not found[0].flags.writeable  # shared between calls: read-only
