@@ -134,3 +134,23 @@ def test_eval_cli_writes_detection_beside_the_planning_metrics(mini_cache, mini_
     assert report["num_samples"] == 41 and report["mean_ap"] == pytest.approx(0.6, abs=1e-3)
     figure = Path(report["figure"])
     assert figure.parent == out and figure.stat().st_size > 10_000
+
+
+def test_figure_shows_every_camera_image_whole(mini_cache) -> None:
+    """Each camera panel spans its full image (1600 x 900) and shows its pixels; the boxes'
+    line widths once overwrote the image width, squeezing every panel to a sliver."""
+    from stabledrive.plots.detections import BoxSet, sample_detections_figure
+
+    index = int(image_indices(mini_cache, "mini_val")[0])
+    targets = detection_targets(mini_cache, [index])
+    keep = targets.mask[0].numpy()
+    gt = BoxSet(targets.center[0].double().numpy()[keep], targets.size[0].double().numpy()[keep],
+                targets.yaw[0].double().numpy()[keep], np.ones(int(keep.sum())))
+    figure = sample_detections_figure(mini_cache, index, gt, gt)
+    cameras = figure.axes[1:]
+    assert len(cameras) == 6
+    for ax in cameras:
+        assert ax.get_xlim() == (0, 1600) and ax.get_ylim() == (900, 0)
+        assert ax.get_images()[0].get_array().shape[:2] == (900, 1600)
+    # some GT box is drawn over some camera image
+    assert sum(len(ax.get_lines()) for ax in cameras) > 12

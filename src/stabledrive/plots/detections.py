@@ -81,14 +81,14 @@ def sample_detections_figure(cache: PlanningCache, index: int, gt: BoxSet, detec
     # where they coincide.
     styles = ((gt, np.ones(len(gt.yaw), bool), GT_COLOUR, "GT", 2.0, "-"),
               (detections, shown, DETECTION_COLOUR, "detections", 0.8, "--"))
-    for boxes, keep, colour, label, width, line in styles:
+    for boxes, keep, colour, label, line_width, line in styles:
         corners = box_corners(boxes.center[keep, :2], boxes.size[keep, 1], boxes.size[keep, 0],
                               boxes.yaw[keep])
         for k, c in enumerate(corners):
             closed = np.vstack([c, c[:1]])
-            bev.plot(closed[:, 0], closed[:, 1], color=colour, lw=width, ls=line,
+            bev.plot(closed[:, 0], closed[:, 1], color=colour, lw=line_width, ls=line,
                      label=label if k == 0 else None)
-            bev.plot(c[[0, 3], 0], c[[0, 3], 1], color=colour, lw=2 * width)  # front edge
+            bev.plot(c[[0, 3], 0], c[[0, 3], 1], color=colour, lw=2 * line_width)  # front
         if colour == DETECTION_COLOUR:
             for centre, score in zip(boxes.center[keep], boxes.score[keep]):
                 bev.text(centre[0], centre[1], f"{score:.2f}", fontsize=6, color=colour)
@@ -107,7 +107,7 @@ def sample_detections_figure(cache: PlanningCache, index: int, gt: BoxSet, detec
         image = read_image(root / str(a["camera_image_path"][index, v]), (width, height),
                            f"{context} {channel}")
         ax.imshow(image.permute(1, 2, 0).numpy().astype(np.uint8))
-        for boxes, keep, colour, _, width, line in styles:
+        for boxes, keep, colour, _, line_width, line in styles:
             if not keep.any():
                 continue
             corners = box_corners_3d(boxes.center[keep], boxes.size[keep], boxes.yaw[keep])
@@ -120,8 +120,8 @@ def sample_detections_figure(cache: PlanningCache, index: int, gt: BoxSet, detec
                         or box_uv[:, 1].max() < 0 or box_uv[:, 1].min() > height):
                     continue
                 for i, j in _EDGES:
-                    ax.plot(box_uv[[i, j], 0], box_uv[[i, j], 1], color=colour, lw=width / 2,
-                            ls=line)
+                    ax.plot(box_uv[[i, j], 0], box_uv[[i, j], 1], color=colour,
+                            lw=line_width / 2, ls=line)
         ax.set_xlim(0, width)
         ax.set_ylim(height, 0)
         ax.set_axis_off()
