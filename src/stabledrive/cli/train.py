@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from stabledrive.checkpoint import Stage
-from stabledrive.config import Perception, get_preset
-from stabledrive.training.distributed import init_distributed, shutdown_distributed
+from stabledrive.config import Perception, StableDriveConfig, get_preset
+from stabledrive.training.distributed import (DistributedContext, init_distributed,
+                                              shutdown_distributed)
 from stabledrive.training.loop import TRAINABLE_STAGES, config_for_stage, train
 
 
@@ -98,35 +100,46 @@ def run_train(args: argparse.Namespace) -> int:
         raise ValueError("--eval-split scores a camera detector: it needs --stage perception "
                          "or --set model.perception=camera")
     _check_cache_horizon(args.cache, cfg.data.horizon_steps)
-    threads = args.threads if args.threads is not None else cfg.train.num_threads
-    if threads:
-        torch.set_num_threads(threads)
-    context = init_distributed(args.device)
+    context = _start(args.stage, args, cfg)
     finished = False
     try:
-        if context.is_main:
-            print(f"train {args.stage}: resolved config (saved to {args.out / 'config.json'}):")
-            print(cfg.to_json())
-            rows = cfg.train.rows_per_rank(context.world_size)
-            print(f"train {args.stage}: {context.world_size} rank(s), backend "
-                  f"{context.backend}, device {context.device}, batch {rows} per rank")
         result = train(cfg, args.stage, args.cache, args.out, init=args.init, split=args.split,
                        context=context, show_progress=not args.no_progress,
                        log_samples=args.log_samples, num_workers=args.workers)
         if context.is_main:
-            resumed = ("" if result.resumed_from is None
-                       else f", resumed from step {result.resumed_from}")
-            losses = ("no step taken" if result.first_loss is None else
-                      f"loss {result.first_loss:.4f} -> {result.last_loss:.4f}, "
-                      f"{result.samples_per_s:.1f} samples/s")
-            print(f"train {args.stage}: step {result.step}{resumed}; {losses}; "
-                  f"checkpoint {result.checkpoint}, log {result.log}")
+            print(_result_line(args.stage, result))
             if args.eval_split:
                 _score_detector(args, result.checkpoint, str(context.device), args.stage)
         finished = True
     finally:
         shutdown_distributed(context, wait=finished)
     return 0
+
+
+def _start(stage: str, args: argparse.Namespace, cfg: StableDriveConfig) -> DistributedContext:
+    """Set the thread count, join the torchrun group (if any) and, on rank 0, print the
+    resolved config and the ranks."""
+    threads = args.threads if args.threads is not None else cfg.train.num_threads
+    if threads:
+        torch.set_num_threads(threads)
+    context = init_distributed(args.device)
+    if context.is_main:
+        print(f"train {stage}: resolved config (saved to {args.out / 'config.json'}):")
+        print(cfg.to_json())
+        print(f"train {stage}: {context.world_size} rank(s), backend {context.backend}, "
+              f"device {context.device}, batch {cfg.train.rows_per_rank(context.world_size)} "
+              "per rank")
+    return context
+
+
+def _result_line(stage: str, result: Any, where: str = "") -> str:
+    """The closing line of a training run (a `TrainResult` or `PerceptionTrainResult`)."""
+    resumed = "" if result.resumed_from is None else f", resumed from step {result.resumed_from}"
+    losses = ("no step taken" if result.first_loss is None else
+              f"loss {result.first_loss:.4f} -> {result.last_loss:.4f}, "
+              f"{result.samples_per_s:.2f} samples/s")
+    return (f"train {stage}: step {result.step}{resumed}{where}; {losses}; "
+            f"checkpoint {result.checkpoint}, log {result.log}")
 
 
 def _run_perception(args: argparse.Namespace, overrides: list[str]) -> int:
@@ -137,30 +150,15 @@ def _run_perception(args: argparse.Namespace, overrides: list[str]) -> int:
         raise ValueError("--stage perception starts from its config (perception."
                          "backbone_weights), not from --init")
     cfg = with_overrides(get_preset(args.preset), overrides)
-    threads = args.threads if args.threads is not None else cfg.train.num_threads
-    if threads:
-        torch.set_num_threads(threads)
-    context = init_distributed(args.device)
+    context = _start("perception", args, cfg)
     finished = False
     try:
-        if context.is_main:
-            print(f"train perception: resolved config (saved to {args.out / 'config.json'}):")
-            print(cfg.to_json())
-            print(f"train perception: {context.world_size} rank(s), backend {context.backend}, "
-                  f"device {context.device}, batch {cfg.train.rows_per_rank(context.world_size)}"
-                  " per rank")
         result = train_perception(cfg, args.cache, args.out, split=args.split,
                                   num_workers=args.workers, show_progress=not args.no_progress,
                                   context=context, log_samples=args.log_samples)
         if context.is_main:
-            resumed = ("" if result.resumed_from is None
-                       else f", resumed from step {result.resumed_from}")
-            losses = ("no step taken" if result.first_loss is None else
-                      f"loss {result.first_loss:.4f} -> {result.last_loss:.4f}, "
-                      f"{result.samples_per_s:.2f} samples/s")
-            print(f"train perception: step {result.step}{resumed} on {result.num_samples} "
-                  f"samples with images; {losses}; checkpoint {result.checkpoint}, "
-                  f"log {result.log}")
+            print(_result_line("perception", result,
+                               f" on {result.num_samples} samples with images"))
             if args.eval_split:
                 _score_detector(args, result.checkpoint, str(context.device), "perception")
         finished = True
