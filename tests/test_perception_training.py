@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import os
 import subprocess
 import sys
@@ -76,6 +78,36 @@ def test_backbone_learning_rate_multiplier(mini_cache, scene_0916_frames) -> Non
         assert lr == pytest.approx(2e-5 if id(p) in resnet_ids else 2e-4), name
         if name.endswith("bank.anchors") or p.dim() < 2:
             assert decay == 0.0, name
+
+
+def test_fused_optimizer_steps_equal_the_reference_loop(mini_cache, scene_0916_frames) -> None:
+    cfg = _config(1, "perception.backbone_lr_mult=0.1")
+    anchors = training_anchors(mini_cache, scene_0916_frames, 48, seed=0)
+    torch.manual_seed(0)
+    model = CameraDetector(cfg.perception, anchors)
+    reference, initial = copy.deepcopy(model), copy.deepcopy(model)
+    fused = build_perception_optimizer(model, cfg.perception, lr=2e-3, weight_decay=1e-2)
+    assert all(group["fused"] for group in fused.param_groups)  # torch >= 2.4 on CPU
+    named = dict(reference.named_parameters())
+    loop = torch.optim.AdamW([{**group, "params": [named[name] for name in _names(model, group)],
+                               "fused": False, "foreach": False}
+                              for group in fused.param_groups])
+    generator = torch.Generator().manual_seed(1)
+    for _ in range(2):  # the second step also uses the moment estimates of the first
+        for p, q in zip(model.parameters(), reference.parameters(), strict=True):
+            p.grad = torch.randn(p.shape, generator=generator)
+            q.grad = p.grad.clone()
+        fused.step()
+        loop.step()
+    for (name, p), q, p0 in zip(model.named_parameters(), reference.parameters(),
+                                initial.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=name)
+        assert not torch.equal(p, p0), name
+
+
+def _names(model: torch.nn.Module, group: dict) -> list[str]:
+    ids = {id(p): name for name, p in model.named_parameters()}
+    return [ids[id(p)] for p in group["params"]]
 
 
 @pytest.mark.slow
