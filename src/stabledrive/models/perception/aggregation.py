@@ -15,6 +15,20 @@ right edge, so a feature map of stride s covers it exactly (``grid_sample`` with
 ``align_corners=False``). A keypoint is visible iff its depth z exceeds ``min_depth_m`` and
 0 <= u <= W, 0 <= v <= H.
 
+Two implementations of the weighted sum (`aggregate_samples`), equal to rounding:
+
+* dense: ``grid_sample`` of every keypoint in every camera and level, then one einsum with the
+  visibility-masked weights. Its shapes do not depend on the data, so it needs no host
+  synchronisation and suits ``torch.compile`` and CUDA graphs; it is the default on CUDA, where
+  ``index_add`` would also make the sum nondeterministic.
+* sparse: only the visible (sample, camera, query, point) tuples -- a keypoint lands in about one
+  of the six cameras, so about 80 % of the dense samples carry weight zero -- are gathered
+  (``nonzero``), interpolated by hand from each level flattened to rows of D channels (four
+  corner gathers, zero outside, ``grid_sample``'s ``align_corners=False`` convention) and summed
+  into their query with ``index_add`` (deterministic on CPU). It is the default on CPU, where
+  work scales with the samples and a profile of a training step at learning-check sizes showed
+  the dense path's ``grid_sample`` backward and its einsum's copies as half of the step.
+
 ``deformable_aggregation_reference`` is the same computation written as a plain loop over every
 query, point, camera and level with hand-written bilinear interpolation; only tests use it.
 """
@@ -61,7 +75,8 @@ def project_points(points: Tensor, lidar2img: Tensor, image_size: tuple[int, int
 
 
 def aggregate_samples(features: Sequence[Tensor], pixels: Tensor, visible: Tensor,
-                      weights: Tensor, image_size: tuple[int, int]) -> Tensor:
+                      weights: Tensor, image_size: tuple[int, int],
+                      sparse: bool | None = None) -> Tensor:
     """Weighted sum of bilinear samples over cameras, levels and points.
 
     Args:
@@ -70,10 +85,25 @@ def aggregate_samples(features: Sequence[Tensor], pixels: Tensor, visible: Tenso
         visible: (B, V, Q, P) bool; invisible samples are left out.
         weights: (B, Q, G, V, L, P) combination weights, D divisible by G.
         image_size: (H, W) of the network input [px].
+        sparse: the sparse (True) or the dense ``grid_sample`` (False) path; None: sparse on
+            CPU, dense elsewhere (see the module docstring).
 
     Returns:
-        (B, Q, D) aggregated features; channel block g uses weights[:, :, g].
+        (B, Q, D) aggregated features in the dtype of ``features``; channel block g uses
+        weights[:, :, g].
     """
+    if not features:
+        raise ValueError("aggregate_samples needs at least one feature level")
+    if sparse is None:
+        sparse = features[0].device.type == "cpu"
+    if sparse:
+        return _aggregate_visible(features, pixels, visible, weights, image_size)
+    return _aggregate_dense(features, pixels, visible, weights, image_size)
+
+
+def _aggregate_dense(features: Sequence[Tensor], pixels: Tensor, visible: Tensor,
+                     weights: Tensor, image_size: tuple[int, int]) -> Tensor:
+    """`aggregate_samples` with ``grid_sample`` over every camera, level and point."""
     B, V, Q, P, _ = pixels.shape
     G = weights.shape[2]
     height, width = image_size
@@ -82,7 +112,7 @@ def aggregate_samples(features: Sequence[Tensor], pixels: Tensor, visible: Tenso
     # Invisible points go to a fixed spot outside the image: no huge coordinates reach
     # grid_sample and no gradient flows through them (their weight is zero anyway).
     grid = torch.where(visible[..., None], grid, grid.new_full((), -2.0))
-    grid = grid.flatten(0, 1)  # (B*V, Q, P, 2)
+    grid = grid.flatten(0, 1).to(features[0].dtype)  # (B*V, Q, P, 2)
     masked = weights * visible.permute(0, 2, 1, 3)[:, :, None, :, None, :].to(weights.dtype)
     output = None
     for level, feature in enumerate(features):
@@ -93,8 +123,52 @@ def aggregate_samples(features: Sequence[Tensor], pixels: Tensor, visible: Tenso
         # sum over cameras v and points p: (B, Q, G, D/G)
         part = torch.einsum("bvgcqp,bqgvp->bqgc", sampled, masked[:, :, :, :, level])
         output = part if output is None else output + part
-    assert output is not None, "aggregate_samples needs at least one feature level"
+    assert output is not None
     return output.flatten(2)  # (B, Q, D)
+
+
+def _aggregate_visible(features: Sequence[Tensor], pixels: Tensor, visible: Tensor,
+                       weights: Tensor, image_size: tuple[int, int]) -> Tensor:
+    """`aggregate_samples` over the visible samples only (gathers and ``index_add``)."""
+    B, V, Q, P, _ = pixels.shape
+    G = weights.shape[2]
+    D = features[0].shape[2]
+    dtype = features[0].dtype
+    height, width = image_size
+    # S visible samples; nonzero lists them in (b, v, q, p) order, so the result is
+    # deterministic.
+    b, v, q, p = visible.nonzero().unbind(1)  # (S,) each
+    u_px, v_px = pixels[b, v, q, p].unbind(-1)  # (S,) [px of the network input]
+    # Corner coordinates and bilinear factors in (at least) float32 whatever the feature dtype.
+    precision = torch.promote_types(pixels.dtype, torch.float32)
+    u_px, v_px = u_px.to(precision), v_px.to(precision)
+    sample_weights = weights[b, q, :, v, :, p]  # (S, G, L)
+    camera_row = b * V + v  # (S,) index into the B*V images
+    total = None
+    for level, feature in enumerate(features):
+        h, w = feature.shape[-2:]
+        # (B*V*h*w, D): one row of channels per feature pixel, so a corner is one row gather
+        rows = feature.permute(0, 1, 3, 4, 2).reshape(-1, D)
+        # feature pixel-centre coordinates: the input image's edges 0 and W are -0.5 and w - 0.5
+        x = u_px * (w / width) - 0.5
+        y = v_px * (h / height) - 0.5
+        x0, y0 = x.detach().floor(), y.detach().floor()
+        fx, fy = x - x0, y - y0  # (S,) distance to the top-left corner, in [0, 1)
+        x0i, y0i = x0.long(), y0.long()
+        sampled = None
+        for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
+            xi, yi = x0i + dx, y0i + dy
+            inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)  # zero padding outside
+            index = (camera_row * h + yi.clamp(0, h - 1)) * w + xi.clamp(0, w - 1)
+            factor = (fx if dx else 1 - fx) * (fy if dy else 1 - fy) * inside
+            corner = rows.index_select(0, index) * factor.to(dtype)[:, None]  # (S, D)
+            sampled = corner if sampled is None else sampled + corner
+        assert sampled is not None
+        part = sampled.reshape(-1, G, D // G) * sample_weights[:, :, level, None]
+        total = part if total is None else total + part
+    assert total is not None
+    output = total.new_zeros(B * Q, G, D // G).index_add(0, b * Q + q, total)
+    return output.reshape(B, Q, D)
 
 
 class DeformableAggregation(nn.Module):
@@ -110,10 +184,13 @@ class DeformableAggregation(nn.Module):
         num_points: P keypoints per query.
         num_groups: G channel groups with their own weights (D divisible by G).
         min_depth_m: see `project_points`.
+        sparse: the `aggregate_samples` path (None: sparse on CPU, dense on CUDA); a plain
+            attribute, so a benchmark or test may switch it on a built model.
     """
 
     def __init__(self, channels: int, num_cameras: int, num_levels: int, num_points: int,
-                 num_groups: int = 8, min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> None:
+                 num_groups: int = 8, min_depth_m: float = DEFAULT_MIN_DEPTH_M,
+                 sparse: bool | None = None) -> None:
         super().__init__()
         if channels % num_groups:
             raise ValueError(f"DeformableAggregation: channels ({channels}) must be divisible "
@@ -124,6 +201,7 @@ class DeformableAggregation(nn.Module):
         self.num_points = num_points
         self.num_groups = num_groups
         self.min_depth_m = min_depth_m
+        self.sparse = sparse
         self.weight_head = nn.Linear(channels, num_groups * num_cameras * num_levels * num_points)
         self.output_proj = nn.Linear(channels, channels)
         nn.init.zeros_(self.weight_head.weight)
@@ -171,8 +249,9 @@ class DeformableAggregation(nn.Module):
         if camera_mask is not None:
             visible = visible & camera_mask[:, :, None, None]
         weights = self.sample_weights(instance_feature)
-        sampled = aggregate_samples(features, pixels.to(features[0].dtype), visible,
-                                    weights.to(features[0].dtype), image_size)
+        # pixels stay in float32: each path casts what it needs to the feature dtype
+        sampled = aggregate_samples(features, pixels, visible, weights.to(features[0].dtype),
+                                    image_size, self.sparse)
         return self.output_proj(sampled)
 
 
