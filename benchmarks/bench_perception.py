@@ -7,15 +7,22 @@
    ``torch.utils.flop_counter.FlopCounterMode``. That counter has no formula for
    ``grid_sample`` (the bilinear reads of the aggregation), so the detector's FLOPs cover its
    matmuls and the weighting einsums only.
-2. The grid_sample aggregation against the naive per-point, per-camera loop it is tested
-   against (`deformable_aggregation_reference`) on one small case, timed in the same run; the
-   ratio is loop time / ours (above 1: ours faster), with their largest difference.
+2. The aggregation (its default path: sparse on CPU) against the naive per-point, per-camera
+   loop it is tested against (`deformable_aggregation_reference`) on one small case, timed in
+   the same run; the ratio is loop time / ours (above 1: ours faster), with their largest
+   difference. Then the sparse path (visible samples only) against the dense ``grid_sample``
+   path, forward and forward + backward, best of ``--repeats``, on that small case, at the
+   learning-check sizes (192 x 64, N = 900, 9 keypoints, D = 64, G = 4) and at the default
+   detector's (352 x 128, N = 900, 13 keypoints, D = 256, G = 8); keypoints spread like boxes
+   around the car, so each is seen by about one of the six cameras (printed).
 3. With ``--parts train``: throughput of a full training step (forward, matching, losses,
-   backward, AdamW) at ``--train-batch`` rows, and the same step with the ResNet in the
-   channels-last layout, timed in the same run (ratio above 1: channels-last faster).
+   backward, AdamW) at ``--train-batch`` rows, then the same step with the dense aggregation and
+   with the ResNet in the channels-last layout, timed in the same run (ratios above 1: the
+   alternative is faster).
 
 ``--preset camera-smoke`` measures that preset's perception config (ResNet-18 at its image
-size, its small detector) instead of the two default settings. Weights are random (``none``,
+size, its small detector) instead of the two default settings, with ``--set`` overrides as the
+CLI's. Weights are random (``none``,
 so the ResNet has GroupNorm): FLOPs and latency do not depend on their values. With
 ``--device cuda`` and ``--dtypes fp16,bf16`` the model runs under autocast (the projection stays
 in fp32).
@@ -24,6 +31,10 @@ in fp32).
     python benchmarks/bench_perception.py --preset camera-smoke --parts forward,train --threads 2
     python benchmarks/bench_perception.py --device cuda --dtypes fp32,fp16,bf16 --threads 0
     python benchmarks/bench_perception.py --device cuda --dtypes bf16 --parts train --train-batch 2
+    python benchmarks/bench_perception.py --parts aggregation --repeats 5
+    python benchmarks/bench_perception.py --preset camera-smoke --parts train \
+        --set perception.images.image_width=192 --set perception.images.image_height=64 \
+        --set perception.detector.num_anchors=900 --set perception.detector.num_temporal_instances=0
 """
 
 from __future__ import annotations
@@ -39,9 +50,11 @@ from collections.abc import Callable, Iterator
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from stabledrive.config import BackboneKind, DetectorConfig, PerceptionConfig, get_preset
+from stabledrive.config import (BackboneKind, DetectorConfig, PerceptionConfig, get_preset,
+                                with_overrides)
 from stabledrive.models.perception.aggregation import (DeformableAggregation,
-                                                       deformable_aggregation_reference)
+                                                       deformable_aggregation_reference,
+                                                       project_points)
 from stabledrive.models.perception.containers import CameraBatch, DetectionTargets
 from stabledrive.models.perception.detector import CameraDetector
 from stabledrive.models.perception.instance_bank import encode_boxes, kmeans_anchors
@@ -102,6 +115,20 @@ def median_seconds(fn: Callable[[], object], repeats: int, device: torch.device)
         synchronize(device)
         times.append(time.perf_counter() - began)
     return statistics.median(times)
+
+
+def best_seconds(fn: Callable[[], object], repeats: int, device: torch.device) -> float:
+    """Fastest of ``repeats`` calls after a warm-up (the machine is shared: the minimum is the
+    least disturbed)."""
+    fn()
+    synchronize(device)
+    times = []
+    for _ in range(repeats):
+        began = time.perf_counter()
+        fn()
+        synchronize(device)
+        times.append(time.perf_counter() - began)
+    return min(times)
 
 
 def flops(fn: Callable[[], object]) -> int:
@@ -190,8 +217,65 @@ def bench_aggregation(device: torch.device, repeats: int) -> None:
           f"naive loop {slow * 1e3:.0f} ms, ratio {slow / fast:.0f}x, max |diff| {difference:.1e}")
 
 
+#: (label, Q, P, D, G, H, W) of the sparse-vs-dense comparison.
+PATH_CASES = (("small case", 6, 13, 32, 4, 128, 352),
+              ("learning check", 900, 9, 64, 4, 64, 192),
+              ("default detector", 900, 13, 256, 8, 128, 352))
+
+
+def bench_aggregation_paths(device: torch.device, repeats: int) -> None:
+    """Sparse (visible samples) vs dense (grid_sample) aggregation, fp32, batch 1."""
+    for case in PATH_CASES:
+        bench_aggregation_case(*case, device=device, repeats=repeats)
+
+
+def bench_aggregation_case(label: str, Q: int, P: int, D: int, G: int, H: int, W: int,
+                           device: torch.device, repeats: int) -> None:
+    """One `PATH_CASES` row: Q queries of P keypoints, D channels in G groups, H x W input."""
+    generator = torch.Generator().manual_seed(0)
+    V, L = CAMERAS, 4
+    module = DeformableAggregation(D, V, L, P, num_groups=G).to(device)
+    with torch.no_grad():
+        module.weight_head.weight.normal_(0, 0.3, generator=generator)
+    features = [torch.randn(1, V, D, H // s, W // s, generator=generator).to(device)
+                .requires_grad_() for s in (4, 8, 16, 32)]
+    instance = torch.randn(1, Q, D, generator=generator).to(device).requires_grad_()
+    # box centres around the car (as the k-means anchors), keypoints within 2 m of them
+    centres = torch.randn(1, Q, 1, 3, generator=generator) * torch.tensor([20.0, 20.0, 1.0])
+    keypoints = (centres + torch.randn(1, Q, P, 3, generator=generator)).to(device)
+    keypoints.requires_grad_()
+    lidar2img = camera_ring(W, H, device)[None]
+    _, visible = project_points(keypoints.detach(), lidar2img, (H, W))
+    seen_by = float(visible.sum(1).float().mean())  # cameras per keypoint
+    upstream = torch.randn(1, Q, D, generator=generator).to(device)
+    times = {}
+    outputs = {}
+    for sparse in (True, False):
+        module.sparse = sparse
+
+        def forward() -> torch.Tensor:
+            return module(instance, keypoints, features, lidar2img, (H, W))
+
+        def forward_backward() -> None:
+            (forward() * upstream).sum().backward()
+
+        with torch.no_grad():
+            times[sparse, "fwd"] = best_seconds(forward, repeats, device)
+            outputs[sparse] = forward()
+        times[sparse, "fwd+bwd"] = best_seconds(forward_backward, repeats, device)
+    difference = float((outputs[True] - outputs[False]).abs().max())
+    report = " | ".join(
+        f"{part} sparse {times[True, part] * 1e3:.1f} ms dense {times[False, part] * 1e3:.1f}"
+        f" ms ratio {times[False, part] / times[True, part]:.2f}x"
+        for part in ("fwd", "fwd+bwd"))
+    print(f"aggregation paths, {label}: Q={Q} P={P} V={V} L={L} D={D} G={G} {W}x{H} "
+          f"({device.type}, fp32, best of {repeats}, {seen_by:.2f} cameras/keypoint): "
+          f"{report} (above 1: sparse faster), max |diff| {difference:.1e}")
+
+
 def training_seconds(cfg: PerceptionConfig, rows: int, steps: int, dtype: torch.dtype,
-                     device: torch.device, channels_last: bool) -> float:
+                     device: torch.device, channels_last: bool, sparse: bool | None = None
+                     ) -> float:
     """Mean seconds of a training step of ``cfg`` on synthetic rows (after one warm-up step)."""
     from stabledrive.training.perception.loop import build_perception_optimizer
     from stabledrive.training.perception.losses import detection_loss
@@ -203,6 +287,9 @@ def training_seconds(cfg: PerceptionConfig, rows: int, steps: int, dtype: torch.
     torch.manual_seed(0)
     model = CameraDetector(cfg, anchors).to(device).train()
     model.backbone.channels_last = channels_last
+    for module in model.modules():
+        if isinstance(module, DeformableAggregation):
+            module.sparse = sparse
     optimizer = build_perception_optimizer(model, cfg, lr=1e-4, weight_decay=1e-3)
     matcher = HungarianMatcher(cfg.loss)
     G = 40
@@ -238,14 +325,17 @@ def training_seconds(cfg: PerceptionConfig, rows: int, steps: int, dtype: torch.
 def bench_training(cfg: PerceptionConfig, rows: int, steps: int, dtype: torch.dtype,
                    device: torch.device) -> None:
     ours = training_seconds(cfg, rows, steps, dtype, device, channels_last=False)
+    dense = training_seconds(cfg, rows, steps, dtype, device, channels_last=False, sparse=False)
     alternative = training_seconds(cfg, rows, steps, dtype, device, channels_last=True)
     label = str(dtype).removeprefix("torch.")
+    path = "sparse" if device.type == "cpu" else "dense"
     print(f"train step {cfg.backbone.value} {cfg.images.image_width}x{cfg.images.image_height} "
           f"N={cfg.detector.num_anchors} {cfg.detector.num_layers} layers D={cfg.d_model} "
           f"({cfg.resolved_backbone_norm.value}), batch {rows}, {label}, {device.type}: "
-          f"{ours * 1e3:.0f} ms/step, {rows / ours:.2f} samples/s; channels-last ResNet "
-          f"{alternative * 1e3:.0f} ms/step, ratio {ours / alternative:.2f}x (above 1: "
-          "channels-last faster)")
+          f"{ours * 1e3:.0f} ms/step ({path} aggregation), {rows / ours:.2f} samples/s; dense "
+          f"aggregation {dense * 1e3:.0f} ms/step, ratio {dense / ours:.2f}x (above 1: the "
+          f"default faster); channels-last ResNet {alternative * 1e3:.0f} ms/step, ratio "
+          f"{ours / alternative:.2f}x (above 1: channels-last faster)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -262,6 +352,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--preset", default=None,
                         help="measure this preset's perception config (e.g. camera-smoke) "
                              "instead of the default settings")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override the preset's config (as `stabledrive train --set`)")
     return parser
 
 
@@ -273,7 +365,7 @@ def main() -> None:
     dtypes = [DTYPES[name] for name in args.dtypes.split(",")]
     if args.preset:
         # random weights of the preset's architecture and normalisation (nothing downloaded)
-        preset = get_preset(args.preset).perception
+        preset = with_overrides(get_preset(args.preset), args.set).perception
         configs = [dataclasses.replace(preset, backbone_weights="none",
                                        backbone_norm=preset.resolved_backbone_norm)]
     else:
@@ -286,6 +378,7 @@ def main() -> None:
                 bench_model(cfg, dtype, device, args.repeats)
     if "aggregation" in parts:
         bench_aggregation(device, args.repeats)
+        bench_aggregation_paths(device, args.repeats)
     if "train" in parts:
         for cfg in configs:
             for dtype in dtypes:

@@ -1,4 +1,4 @@
-"""Deformable multi-view feature aggregation in pure PyTorch (``grid_sample``), and its reference.
+"""Deformable multi-view feature aggregation in pure PyTorch (two paths), and its reference.
 
 Every query (a detection anchor, a map polyline, ...) brings P 3D keypoints in the current lidar
 frame. Each keypoint is projected with ``lidar2img`` into each of the V cameras, bilinearly sampled
@@ -15,7 +15,9 @@ right edge, so a feature map of stride s covers it exactly (``grid_sample`` with
 ``align_corners=False``). A keypoint is visible iff its depth z exceeds ``min_depth_m`` and
 0 <= u <= W, 0 <= v <= H.
 
-Two implementations of the weighted sum (`aggregate_samples`), equal to rounding:
+Two implementations of the weighted sum (`aggregate_samples`), equal to rounding (their
+keypoint gradients may differ where a coordinate falls exactly on a feature-pixel centre, a
+kink of bilinear interpolation, since each rounds the coordinate its own way):
 
 * dense: ``grid_sample`` of every keypoint in every camera and level, then one einsum with the
   visibility-masked weights. Its shapes do not depend on the data, so it needs no host
@@ -24,10 +26,12 @@ Two implementations of the weighted sum (`aggregate_samples`), equal to rounding
 * sparse: only the visible (sample, camera, query, point) tuples -- a keypoint lands in about one
   of the six cameras, so about 80 % of the dense samples carry weight zero -- are gathered
   (``nonzero``), interpolated by hand from each level flattened to rows of D channels (four
-  corner gathers, zero outside, ``grid_sample``'s ``align_corners=False`` convention) and summed
-  into their query with ``index_add`` (deterministic on CPU). It is the default on CPU, where
-  work scales with the samples and a profile of a training step at learning-check sizes showed
-  the dense path's ``grid_sample`` backward and its einsum's copies as half of the step.
+  corner row gathers, zero outside, ``grid_sample``'s ``align_corners=False`` convention),
+  weighted and summed into their query with ``index_add`` (deterministic on CPU). It is the
+  default on CPU, where the cost is per sample: a profile of a training step at learning-check
+  sizes showed the dense path's ``grid_sample`` backward and its einsum's copies as half of the
+  step (``benchmarks/bench_perception.py --parts aggregation`` times both paths). It syncs
+  with the host (``nonzero``) and its shapes change with the data.
 
 ``deformable_aggregation_reference`` is the same computation written as a plain loop over every
 query, point, camera and level with hand-written bilinear interpolation; only tests use it.
@@ -129,43 +133,42 @@ def _aggregate_dense(features: Sequence[Tensor], pixels: Tensor, visible: Tensor
 
 def _aggregate_visible(features: Sequence[Tensor], pixels: Tensor, visible: Tensor,
                        weights: Tensor, image_size: tuple[int, int]) -> Tensor:
-    """`aggregate_samples` over the visible samples only (gathers and ``index_add``)."""
+    """`aggregate_samples` over the visible samples only (row gathers and ``index_add``)."""
     B, V, Q, P, _ = pixels.shape
     G = weights.shape[2]
     D = features[0].shape[2]
-    dtype = features[0].dtype
     height, width = image_size
-    # S visible samples; nonzero lists them in (b, v, q, p) order, so the result is
-    # deterministic.
+    # S visible samples, listed by nonzero in (b, v, q, p) order: the sums below always add in
+    # the same order, so the result is deterministic.
     b, v, q, p = visible.nonzero().unbind(1)  # (S,) each
-    u_px, v_px = pixels[b, v, q, p].unbind(-1)  # (S,) [px of the network input]
-    # Corner coordinates and bilinear factors in (at least) float32 whatever the feature dtype.
+    # corner positions and bilinear factors in (at least) float32 whatever the feature dtype
     precision = torch.promote_types(pixels.dtype, torch.float32)
-    u_px, v_px = u_px.to(precision), v_px.to(precision)
+    u_px, v_px = pixels[b, v, q, p].to(precision).unbind(-1)  # (S,) [px of the network input]
     sample_weights = weights[b, q, :, v, :, p]  # (S, G, L)
-    camera_row = b * V + v  # (S,) index into the B*V images
-    total = None
+    camera = b * V + v  # (S,) which of the B*V images
+    total = None  # (S, G, D/G) weighted sum over levels and corners
     for level, feature in enumerate(features):
         h, w = feature.shape[-2:]
         # (B*V*h*w, D): one row of channels per feature pixel, so a corner is one row gather
         rows = feature.permute(0, 1, 3, 4, 2).reshape(-1, D)
-        # feature pixel-centre coordinates: the input image's edges 0 and W are -0.5 and w - 0.5
+        # feature pixel-centre coordinates: the input image's edges 0 and W are -0.5, w - 0.5
         x = u_px * (w / width) - 0.5
         y = v_px * (h / height) - 0.5
         x0, y0 = x.detach().floor(), y.detach().floor()
-        fx, fy = x - x0, y - y0  # (S,) distance to the top-left corner, in [0, 1)
+        fx, fy = x - x0, y - y0  # (S,) offset from the top-left corner, in [0, 1)
         x0i, y0i = x0.long(), y0.long()
-        sampled = None
+        level_weights = sample_weights[:, :, level, None]  # (S, G, 1)
         for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
             xi, yi = x0i + dx, y0i + dy
             inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)  # zero padding outside
-            index = (camera_row * h + yi.clamp(0, h - 1)) * w + xi.clamp(0, w - 1)
+            index = (camera * h + yi.clamp(0, h - 1)) * w + xi.clamp(0, w - 1)
             factor = (fx if dx else 1 - fx) * (fy if dy else 1 - fy) * inside
-            corner = rows.index_select(0, index) * factor.to(dtype)[:, None]  # (S, D)
-            sampled = corner if sampled is None else sampled + corner
-        assert sampled is not None
-        part = sampled.reshape(-1, G, D // G) * sample_weights[:, :, level, None]
-        total = part if total is None else total + part
+            coefficient = level_weights * factor.to(level_weights.dtype)[:, None, None]
+            corner = rows.index_select(0, index).reshape(-1, G, D // G)
+            # one fused multiply-add per corner: a single (S, 4L, D) gather with a broadcast
+            # multiply and sum, or a bmm of S*G tiny matrices, measured slower on CPU
+            total = (corner * coefficient if total is None
+                     else torch.addcmul(total, corner, coefficient))
     assert total is not None
     output = total.new_zeros(B * Q, G, D // G).index_add(0, b * Q + q, total)
     return output.reshape(B, Q, D)
