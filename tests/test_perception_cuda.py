@@ -24,8 +24,10 @@ CFG = PerceptionConfig(
                             num_heads=4, num_groups=4, dropout=0.0))
 
 
-def test_cuda_aggregation_equals_the_naive_loop() -> None:
+@pytest.mark.parametrize("sparse", [None, True], ids=["default-dense", "sparse"])
+def test_cuda_aggregation_equals_the_naive_loop(sparse: bool | None) -> None:
     module, instance, keypoints, features, lidar2img, camera_mask = _case(torch.float64)
+    module.sparse = sparse
     reference = deformable_aggregation_reference(module, instance, keypoints, features,
                                                  lidar2img, (H, W), camera_mask)
     moved = [t.detach().to(CUDA).requires_grad_() for t in (instance, keypoints, *features)]
