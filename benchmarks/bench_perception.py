@@ -15,10 +15,10 @@
    learning-check sizes (192 x 64, N = 900, 9 keypoints, D = 64, G = 4) and at the default
    detector's (352 x 128, N = 900, 13 keypoints, D = 256, G = 8); keypoints spread like boxes
    around the car, so each is seen by about one of the six cameras (printed).
-3. With ``--parts train``: throughput of a full training step (forward, matching, losses,
-   backward, AdamW) at ``--train-batch`` rows, then the same step with the dense aggregation and
-   with the ResNet in the channels-last layout, timed in the same run (ratios above 1: the
-   alternative is faster).
+3. With ``--parts train``: the fastest of ``--train-steps`` full training steps (forward,
+   matching, losses, backward, AdamW) at ``--train-batch`` rows, against the same model with
+   the other aggregation path (dense on CPU, sparse on CUDA; the two take turns step by step)
+   and with the ResNet in the channels-last layout, timed in the same run.
 
 ``--preset camera-smoke`` measures that preset's perception config (ResNet-18 at its image
 size, its small detector) instead of the two default settings, with ``--set`` overrides as the
@@ -274,9 +274,11 @@ def bench_aggregation_case(label: str, Q: int, P: int, D: int, G: int, H: int, W
 
 
 def training_seconds(cfg: PerceptionConfig, rows: int, steps: int, dtype: torch.dtype,
-                     device: torch.device, channels_last: bool, sparse: bool | None = None
-                     ) -> float:
-    """Mean seconds of a training step of ``cfg`` on synthetic rows (after one warm-up step)."""
+                     device: torch.device, channels_last: bool,
+                     paths: tuple[bool | None, ...] = (None,)) -> dict[bool | None, float]:
+    """Fastest of ``steps`` training steps of ``cfg`` on synthetic rows, per aggregation path in
+    ``paths`` (`DeformableAggregation.sparse`; None: the default), after a warm-up step of each.
+    The paths take turns step by step, so load changes of the shared machine hit them alike."""
     from stabledrive.training.perception.loop import build_perception_optimizer
     from stabledrive.training.perception.losses import detection_loss
     from stabledrive.training.perception.matcher import HungarianMatcher
@@ -287,9 +289,7 @@ def training_seconds(cfg: PerceptionConfig, rows: int, steps: int, dtype: torch.
     torch.manual_seed(0)
     model = CameraDetector(cfg, anchors).to(device).train()
     model.backbone.channels_last = channels_last
-    for module in model.modules():
-        if isinstance(module, DeformableAggregation):
-            module.sparse = sparse
+    aggregations = [m for m in model.modules() if isinstance(m, DeformableAggregation)]
     optimizer = build_perception_optimizer(model, cfg, lr=1e-4, weight_decay=1e-3)
     matcher = HungarianMatcher(cfg.loss)
     G = 40
@@ -313,29 +313,36 @@ def training_seconds(cfg: PerceptionConfig, rows: int, steps: int, dtype: torch.
         scaler.step(optimizer)
         scaler.update()
 
-    step(0)
-    synchronize(device)
-    began = time.perf_counter()
-    for index in range(steps):
-        step((index + 1) * 500_000)
-    synchronize(device)
-    return (time.perf_counter() - began) / steps
+    times: dict[bool | None, list[float]] = {path: [] for path in paths}
+    for index in range((steps + 1) * len(paths)):
+        path = paths[index % len(paths)]
+        for module in aggregations:
+            module.sparse = path
+        synchronize(device)
+        began = time.perf_counter()
+        step(index * 500_000)
+        synchronize(device)
+        if index >= len(paths):  # the first step of each path warms it up
+            times[path].append(time.perf_counter() - began)
+    return {path: min(seconds) for path, seconds in times.items()}
 
 
 def bench_training(cfg: PerceptionConfig, rows: int, steps: int, dtype: torch.dtype,
                    device: torch.device) -> None:
-    ours = training_seconds(cfg, rows, steps, dtype, device, channels_last=False)
-    dense = training_seconds(cfg, rows, steps, dtype, device, channels_last=False, sparse=False)
-    alternative = training_seconds(cfg, rows, steps, dtype, device, channels_last=True)
+    other = device.type != "cpu"  # the path that is not the device's default
+    both = training_seconds(cfg, rows, steps, dtype, device, False, paths=(None, other))
+    ours, theirs = both[None], both[other]
+    alternative = training_seconds(cfg, rows, steps, dtype, device, channels_last=True)[None]
     label = str(dtype).removeprefix("torch.")
-    path = "sparse" if device.type == "cpu" else "dense"
+    path, other_path = ("dense", "sparse") if other else ("sparse", "dense")
     print(f"train step {cfg.backbone.value} {cfg.images.image_width}x{cfg.images.image_height} "
           f"N={cfg.detector.num_anchors} {cfg.detector.num_layers} layers D={cfg.d_model} "
           f"({cfg.resolved_backbone_norm.value}), batch {rows}, {label}, {device.type}: "
-          f"{ours * 1e3:.0f} ms/step ({path} aggregation), {rows / ours:.2f} samples/s; dense "
-          f"aggregation {dense * 1e3:.0f} ms/step, ratio {dense / ours:.2f}x (above 1: the "
-          f"default faster); channels-last ResNet {alternative * 1e3:.0f} ms/step, ratio "
-          f"{ours / alternative:.2f}x (above 1: channels-last faster)")
+          f"best of {steps}: {ours * 1e3:.0f} ms/step ({path} aggregation, the default), "
+          f"{rows / ours:.2f} samples/s; {other_path} aggregation {theirs * 1e3:.0f} ms/step, "
+          f"ratio {theirs / ours:.2f}x (above 1: the default faster); channels-last ResNet "
+          f"{alternative * 1e3:.0f} ms/step, ratio {ours / alternative:.2f}x (above 1: "
+          "channels-last faster)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -347,7 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--skip-resnet50", action="store_true")
     parser.add_argument("--parts", default="forward,aggregation",
                         help="comma list of forward, aggregation, train")
-    parser.add_argument("--train-steps", type=int, default=5, help="timed steps (train part)")
+    parser.add_argument("--train-steps", type=int, default=5,
+                        help="timed steps per variant (train part; the best is printed)")
     parser.add_argument("--train-batch", type=int, default=1)
     parser.add_argument("--preset", default=None,
                         help="measure this preset's perception config (e.g. camera-smoke) "
