@@ -3,9 +3,7 @@ future leakage, and one clear error for every kind of bad input."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import math
 import os
 import re
 import subprocess
@@ -119,46 +117,6 @@ def test_training_draws_are_reproducible_and_photometric_leaves_geometry(mini_ca
     # shares it (SparseDrive's one draw per sequence when the trainer passes a segment id).
     j = scene_index(mini_cache, "scene-0916", 11)
     assert dataset[(j, 0)].augmentations == first.augmentations
-
-
-def test_decoded_image_cache_returns_the_pipeline_values_and_evicts(mini_cache, monkeypatch
-                                                                    ) -> None:
-    import stabledrive.data.camera_dataset as camera_dataset
-
-    reads: list[Path] = []
-    read_image = camera_dataset.read_image
-
-    def counting_read(path: Path, *args):  # noqa: ANN002, ANN202 - a pass-through spy
-        reads.append(path)
-        return read_image(path, *args)
-
-    monkeypatch.setattr(camera_dataset, "read_image", counting_read)
-    i, j = (scene_index(mini_cache, "scene-0916", k) for k in (3, 4))
-    fresh = CameraDataset(mini_cache, SMALL)
-    # One image after the geometric step: 3 x 128 x 352 float32.
-    one_mib = 3 * SMALL.image_height * SMALL.image_width * 4 / 2**20
-    cfg = dataclasses.replace(SMALL, cache_mb=math.ceil(6 * one_mib))
-    cached = CameraDataset(mini_cache, cfg)
-    for index in (i, i):
-        torch.testing.assert_close(cached[index].cameras.images, fresh[i].cameras.images,
-                                   rtol=0, atol=0)
-    assert len(reads) == 6 + 6 + 6  # fresh twice, the cache once
-    reads.clear()
-    cached[j]  # six more images: the budget holds six, so sample i's are evicted
-    assert len(reads) == 6
-    cached[j]
-    assert len(reads) == 6
-    cached[i]
-    assert len(reads) == 12
-    # Random geometry: the key includes the draw; photometric distortion and normalisation
-    # on top of cached images leave the cache untouched.
-    augmented = dataclasses.replace(SMALL, photometric=True)
-    reference = CameraDataset(mini_cache, augmented, train=True, seed=0)
-    draws = CameraDataset(mini_cache, dataclasses.replace(augmented, cache_mb=64), train=True,
-                          seed=0)
-    for key in ((i, 0), (i, 1), (i, 0), (i, 1)):
-        torch.testing.assert_close(draws[key].cameras.images, reference[key].cameras.images,
-                                   rtol=0, atol=0)
 
 
 def test_detection_targets_equal_the_devkit_lidar_boxes(nusc, mini_cache) -> None:

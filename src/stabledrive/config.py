@@ -499,12 +499,6 @@ class CameraInputConfig:
         brightness_delta: brightness shift range +- this on the 0-255 scale.
         contrast_range, saturation_range: multiplicative ranges.
         hue_delta_deg: hue shift range +- this [deg].
-        cache_mb: memory for images after decoding and the geometric step, kept per process
-            (each DataLoader worker has its own) and evicted least recently used [MiB]; 0: off.
-            Values are unchanged (a hit returns the tensor the pipeline computed). It pays
-            only where an (image, geometry) pair recurs: the test-time pipeline, or training
-            without random resize, rotation and flip (camera-smoke); with random geometry no
-            draw repeats.
     """
 
     image_width: int = 704
@@ -517,12 +511,9 @@ class CameraInputConfig:
     contrast_range: tuple[float, float] = (0.5, 1.5)
     saturation_range: tuple[float, float] = (0.5, 1.5)
     hue_delta_deg: float = 18.0
-    cache_mb: int = 0
 
     def __post_init__(self) -> None:
         _check_positive(self, "image_width", "image_height")
-        if self.cache_mb < 0:
-            raise ValueError(f"CameraInputConfig.cache_mb must be >= 0 (got {self.cache_mb})")
         for name in ("resize_range", "rotation_range_deg", "contrast_range", "saturation_range"):
             low, high = getattr(self, name)
             if not low <= high:
@@ -781,10 +772,8 @@ CAMERA_SMOKE = dataclasses.replace(
         map=MapHeadConfig(num_instances=40, num_temporal_instances=12, num_layers=2,
                           num_heads=4, num_groups=4, ffn_ratio=2, dropout=0.0,
                           keypoint_heights_m=(0.0,), num_learned_offsets=1),
-        # 256 MiB hold the 42 real frames' 6 images at 352 x 128 (0.5 MiB each) in float32.
         images=CameraInputConfig(image_width=352, image_height=128, resize_range=(1.0, 1.0),
-                                 rotation_range_deg=(0.0, 0.0), flip=False, photometric=False,
-                                 cache_mb=256)),
+                                 rotation_range_deg=(0.0, 0.0), flip=False, photometric=False)),
     optim=OptimConfig(lr=3e-3, warmup_steps=20, grad_clip_norm=10.0),
     train=TrainConfig(steps=250, batch_size=1, segments_per_scene=2, log_every=10,
                       checkpoint_every=50, num_threads=1),

@@ -18,16 +18,12 @@ uses augmentation number ``draw``: the geometric part (shared by the six cameras
 segment id for SparseDrive's one-draw-per-sequence (``keep_consistent_seq_aug``); the
 photometric part also depends on the sample and camera. Every draw is reproducible in any
 worker.
-
-``cfg.cache_mb`` > 0 keeps images after the geometric step in a least-recently-used memory
-cache keyed by (file, geometry), so a recurring pair is decoded and resized once (per process).
 Items are ``CameraItem``s; ``collate_camera_items`` turns a list of them into a
 ``CameraBatch`` and padded ``DetectionTargets``.
 """
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -188,8 +184,6 @@ class CameraDataset(torch.utils.data.Dataset):
         self.train = train
         self.seed = seed
         self.dataroot = Path(dataroot if dataroot is not None else cache.manifest["dataroot"])
-        self._decoded: OrderedDict[tuple[Path, ImageAugmentation], Tensor] = OrderedDict()
-        self._decoded_bytes = 0
 
     def __len__(self) -> int:
         return self.cache.num_samples
@@ -216,6 +210,8 @@ class CameraDataset(torch.utils.data.Dataset):
         images, projections, augmentations = [], [], []
         for v, channel in enumerate(CAMERA_CHANNELS):
             width, height = (int(x) for x in a["camera_image_size"][index, v])
+            image = read_image(self.dataroot / str(a["camera_image_path"][index, v]),
+                               (width, height), f"{context} {channel}")
             if self.train:
                 # One geometric draw for all six cameras (a fresh generator per camera gives
                 # the same draw), depending on (seed, draw) only, as SparseDrive draws one per
@@ -225,8 +221,7 @@ class CameraDataset(torch.utils.data.Dataset):
                                           cfg.resize_range, cfg.rotation_range_deg, cfg.flip)
             else:
                 aug = inference_augmentation(width, height, cfg.image_width, cfg.image_height)
-            image = self._geometric(self.dataroot / str(a["camera_image_path"][index, v]),
-                                    (width, height), f"{context} {channel}", aug)
+            image = apply_geometry(image, aug)
             if self.train and cfg.photometric:
                 image = photometric_distortion(
                     image, np.random.default_rng([self.seed, int(draw), index, v]), cfg)
@@ -247,26 +242,6 @@ class CameraDataset(torch.utils.data.Dataset):
             reset=torch.zeros(1, dtype=torch.bool),
         )
         return CameraItem(cameras, detection_targets(self.cache, [index]), tuple(augmentations))
-
-    def _geometric(self, path: Path, size: tuple[int, int], context: str,
-                   augmentation: ImageAugmentation) -> Tensor:
-        """``apply_geometry(read_image(...))``, through the ``cache_mb`` cache. The result is
-        shared with the cache: callers build new tensors from it, never modify it in place."""
-        key = (path, augmentation)
-        image = self._decoded.get(key)
-        if image is not None:
-            self._decoded.move_to_end(key)
-            return image
-        image = apply_geometry(read_image(path, size, context), augmentation)
-        budget = self.cfg.cache_mb * 2**20
-        size_bytes = image.numel() * image.element_size()
-        if size_bytes <= budget:
-            while self._decoded_bytes + size_bytes > budget:
-                _, evicted = self._decoded.popitem(last=False)
-                self._decoded_bytes -= evicted.numel() * evicted.element_size()
-            self._decoded[key] = image
-            self._decoded_bytes += size_bytes
-        return image
 
 
 def collate_camera_items(items: Sequence[CameraItem]) -> tuple[CameraBatch, DetectionTargets]:

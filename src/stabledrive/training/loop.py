@@ -96,7 +96,7 @@ MSTS_TERMS = BASE_TERMS + ("phase", "far", "long", "long_y", "long_vy", "long_ay
 #: Config sections that decide a training run's result: a resume must match them exactly.
 RESUME_SECTIONS = ("data", "model", "scaffold", "loss", "optim", "train")
 #: Fields that do not change the trained weights and may differ on resume.
-RESUME_IGNORED = ("train.log_every", "train.checkpoint_every", "perception.images.cache_mb")
+RESUME_IGNORED = ("train.log_every", "train.checkpoint_every")
 # Model fields a stage may change relative to its initialisation checkpoint: the memory (a
 # base planner has none, so its memory Mamba shape is free too).
 _MEMORY_FIELDS = ("memory", "history_frames", "memory_alpha_init", "mamba.d_state",
