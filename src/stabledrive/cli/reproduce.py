@@ -57,6 +57,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="SECTION.FIELD=VALUE",
                         help="override a config value, e.g. reproduce.cv_folds=0 (repeatable)")
+    parser.add_argument("--device", default=None, choices=["cpu", "cuda"],
+                        help="where every stage trains, runs and is costed (one process; "
+                             "default: cuda when available)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.set_defaults(func=run)
 
@@ -65,14 +68,16 @@ def run(args: argparse.Namespace) -> int:
     from stabledrive.config import Perception
     from stabledrive.reproduce import Reproduction
     from stabledrive.reproduce.camera import CameraReproduction
+    from stabledrive.training.distributed import resolve_device
 
     camera = ["model.perception=camera"] if args.preset in CAMERA_PRESETS else []
     cfg = with_overrides(get_preset(args.preset), camera + args.overrides)
     version = args.version or ("v1.0-mini" if args.preset in ("mini-cpu", "camera-smoke")
                                else "v1.0-trainval")
-    print("reproduce: resolved config\n" + cfg.to_json())
+    device = resolve_device(args.device)
+    print(f"reproduce: device {device}, resolved config\n" + cfg.to_json())
     kind = CameraReproduction if cfg.model.perception == Perception.CAMERA else Reproduction
     summary = kind(cfg, args.out, args.dataroot or dataroot_from_env(), version,
-                   progress=not args.no_progress).run()
+                   progress=not args.no_progress, device=device).run()
     print(f"reproduce: done -> {summary}")
     return 0

@@ -99,14 +99,15 @@ class CameraReproduction(Reproduction):
     history_frames = (1,)
 
     def __init__(self, cfg: StableDriveConfig, run_dir: Path, dataroot: Path, version: str,
-                 progress: bool = True, log: Callable[[str], None] = print) -> None:
+                 progress: bool = True, log: Callable[[str], None] = print,
+                 device: torch.device = torch.device("cpu")) -> None:
         if cfg.model.perception != Perception.CAMERA:
             raise ValueError("CameraReproduction: needs model.perception=camera")
         if cfg.reproduce.cv_folds:
             raise ValueError(f"reproduce.cv_folds={cfg.reproduce.cv_folds}: the camera "
                              "reproduce run has no cross-validation (it needs scenes with "
                              "images; the bundled data has one); set reproduce.cv_folds=0")
-        super().__init__(cfg, run_dir, dataroot, version, progress, log)
+        super().__init__(cfg, run_dir, dataroot, version, progress, log, device)
         self._items: KeptItems | None = None
         self._nusc: Any = None  # the devkit's NuScenes, loaded once for every variant
 
@@ -126,7 +127,8 @@ class CameraReproduction(Reproduction):
         out = self.run_dir / fold.name / "train" / "perception"
         cfg = with_overrides(self.cfg, [f"train.steps={steps}"])
         self._timed(f"{fold.name}/train/perception", lambda: train_perception(
-            cfg, cache, out, split=list(fold.train), show_progress=self.progress))
+            cfg, cache, out, split=list(fold.train), device=self.device,
+            show_progress=self.progress))
         return out / "checkpoint.pt"
 
     def items(self, cache: PlanningCache, frames: np.ndarray) -> Any:
@@ -146,7 +148,7 @@ class CameraReproduction(Reproduction):
         from stabledrive.evaluation.perception import evaluate_camera_perception
 
         camera_run = run_camera_checkpoint(cache, frames, checkpoint, scaffold_on,
-                                           progress=self.progress,
+                                           device=str(self.device), progress=self.progress,
                                            dataset=self.items(cache, frames))
         out = self.run_dir / fold.name / "perception" / name
         if self._nusc is None:
@@ -173,7 +175,7 @@ class CameraReproduction(Reproduction):
                             scaffold_on: bool = scaffold_on) -> CameraCost:
                     return camera_checkpoint_cost(
                         LABELS[name], cache, checkpoint, frames, scaffold_on,
-                        warmup=1 if repeats > 1 else 0, repeats=repeats,
+                        device=str(self.device), warmup=1 if repeats > 1 else 0, repeats=repeats,
                         dataset=self.items(cache, frames))
                 costs.append(self._timed(f"cost/{name}", measure))
             out.parent.mkdir(parents=True, exist_ok=True)

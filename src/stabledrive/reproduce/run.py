@@ -66,8 +66,11 @@ class Reproduction:
     history_frames: tuple[int, ...] = HISTORY_FRAMES
 
     def __init__(self, cfg: StableDriveConfig, run_dir: Path, dataroot: Path, version: str,
-                 progress: bool = True, log: Callable[[str], None] = print) -> None:
+                 progress: bool = True, log: Callable[[str], None] = print,
+                 device: torch.device = torch.device("cpu")) -> None:
+        """``device``: where every stage trains, runs and is costed (one process)."""
         self.cfg = cfg
+        self.device = device
         self.run_dir = Path(run_dir)
         self.dataroot = Path(dataroot)
         self.version = version
@@ -104,6 +107,7 @@ class Reproduction:
 
     def train_stage(self, cache: PlanningCache, fold: Fold, name: str, stage: str, steps: int,
                     init: Path | None, overrides: tuple[str, ...] = ()) -> Path:
+        from stabledrive.training.distributed import DistributedContext
         from stabledrive.training.loop import config_for_stage, train
 
         out = self.run_dir / fold.name / "train" / name
@@ -111,6 +115,7 @@ class Reproduction:
                                list(overrides))
         self._timed(f"{fold.name}/train/{name}",
                     lambda: train(cfg, stage, cache, out, init=init, split=fold.train,
+                                  context=DistributedContext(device=self.device),
                                   show_progress=self.progress))
         return out / "checkpoint.pt"
 
@@ -197,7 +202,8 @@ class Reproduction:
     def infer(self, cache: PlanningCache, fold: Fold, name: str, frames: np.ndarray,
               checkpoint: Path, scaffold_on: bool) -> RunResult:
         """The sequential run of one variant over ``frames`` (``run_variant`` keeps it)."""
-        return run_checkpoint(cache, frames, checkpoint, scaffold_on, progress=self.progress)
+        return run_checkpoint(cache, frames, checkpoint, scaffold_on, device=str(self.device),
+                              progress=self.progress)
 
     def evaluate_plans(self, cache: PlanningCache, fold: Fold, name: str, frames: np.ndarray,
                        plans_of: Callable[[np.ndarray], np.ndarray], meta: dict[str, Any],
@@ -268,7 +274,7 @@ class Reproduction:
             checkpoint, scaffold_on = variants[name]
             measure = functools.partial(
                 checkpoint_cost_isolated, LABELS[name], cache.root, checkpoint, fold.eval,
-                scaffold_on, repeats=self.cfg.reproduce.cost_repeats,
+                scaffold_on, device=str(self.device), repeats=self.cfg.reproduce.cost_repeats,
                 threads=self.cfg.train.num_threads)
             costs.append(self._timed(f"cost/{name}", measure))
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -24,7 +24,7 @@ import torch.distributed as dist
 from torch import nn
 
 __all__ = ["DistributedContext", "all_reduce_mean", "average_gradients", "broadcast_parameters",
-           "gather_objects", "init_distributed", "shutdown_distributed"]
+           "gather_objects", "init_distributed", "resolve_device", "shutdown_distributed"]
 
 
 @dataclass(frozen=True)
@@ -65,6 +65,25 @@ def _env_int(name: str, default: int) -> int:
         raise ValueError(f"environment variable {name}={value!r} is not an integer") from None
 
 
+def resolve_device(device: str | None, local_rank: int = 0) -> torch.device:
+    """The device one process runs on (and, for CUDA, makes current).
+
+    Args:
+        device: "cpu", "cuda" or None (CUDA when available).
+        local_rank: the CUDA device index (a torchrun rank's ``LOCAL_RANK``).
+
+    Raises:
+        ValueError: CUDA requested but not available.
+    """
+    use_cuda = torch.cuda.is_available() if device is None else device.startswith("cuda")
+    if use_cuda and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} requested but CUDA is not available")
+    if not use_cuda:
+        return torch.device("cpu")
+    torch.cuda.set_device(local_rank)
+    return torch.device("cuda", local_rank)
+
+
 def init_distributed(device: str | None = None) -> DistributedContext:
     """Read the torchrun environment and open the process group when there are several ranks.
 
@@ -79,17 +98,10 @@ def init_distributed(device: str | None = None) -> DistributedContext:
     local_rank = _env_int("LOCAL_RANK", 0)
     if not 0 <= rank < world_size:
         raise ValueError(f"RANK={rank} is not in [0, WORLD_SIZE={world_size})")
-    use_cuda = torch.cuda.is_available() if device is None else device.startswith("cuda")
-    if use_cuda and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r} requested but CUDA is not available")
-    if use_cuda:
-        torch.cuda.set_device(local_rank)
-        chosen = torch.device("cuda", local_rank)
-    else:
-        chosen = torch.device("cpu")
+    chosen = resolve_device(device, local_rank)
     if world_size == 1:
         return DistributedContext(device=chosen)
-    backend = "nccl" if use_cuda else "gloo"
+    backend = "nccl" if chosen.type == "cuda" else "gloo"
     if not dist.is_initialized():
         dist.init_process_group(backend=backend, rank=rank, world_size=world_size)
     return DistributedContext(rank=rank, world_size=world_size, local_rank=local_rank,
