@@ -26,60 +26,54 @@ class _Stop(Exception):
     """Raised by a recorder: the stage got as far as its worker."""
 
 
-def _recorder(seen: dict[str, Any], key: str, pick: Any) -> Any:
-    def record(*args: Any, **kwargs: Any) -> Any:
-        seen[key] = pick(args, kwargs)
-        raise _Stop(key)
-    return record
+def _devices_seen(monkeypatch: pytest.MonkeyPatch, rep: Reproduction, cache: PlanningCache,
+                  fold: Fold, workers: dict[str, str]) -> dict[str, Any]:
+    """Run each stage of ``rep`` up to its worker; the device each worker was given, by stage.
 
-
-def _stages(rep: Reproduction, cache: PlanningCache, fold: Fold) -> None:
-    """Run each stage up to its worker."""
+    ``workers``: stage -> the dotted name of the function that does its work."""
+    seen: dict[str, Any] = {}
+    for key, target in workers.items():
+        def record(*args: Any, key: str = key, **kwargs: Any) -> Any:
+            seen[key] = kwargs["context"].device if key == "train" else kwargs["device"]
+            raise _Stop(key)
+        monkeypatch.setattr(target, record)
     variants = {name: (Path("unused.pt"), False) for name in COST_VARIANTS}
-    work = [lambda: rep.train_stage(cache, fold, "base", "base", 1, None),
-            lambda: rep.infer(cache, fold, "t0", cache.split_indices(fold.eval),
-                              Path("unused.pt"), False),
-            lambda: rep.inference_cost(cache, fold, variants)]
+    stages = [lambda: rep.train_stage(cache, fold, "base", "base", 1, None),
+              lambda: rep.infer(cache, fold, "t0", cache.split_indices(fold.eval),
+                                Path("unused.pt"), False),
+              lambda: rep.inference_cost(cache, fold, variants)]
     if isinstance(rep, CameraReproduction):
-        work.append(lambda: rep.train_perception(cache, fold))
-    for stage in work:
+        stages.append(lambda: rep.train_perception(cache, fold))
+    for stage in stages:
         with pytest.raises(_Stop):
             stage()
+    return seen
 
 
 def test_oracle_reproduce_passes_its_device_to_every_stage(
         mini_cache: PlanningCache, dataroot: Path, tmp_path: Path,
         monkeypatch: pytest.MonkeyPatch) -> None:
-    seen: dict[str, Any] = {}
-    monkeypatch.setattr("stabledrive.training.loop.train", _recorder(
-        seen, "train", lambda a, k: k["context"].device))
-    monkeypatch.setattr("stabledrive.reproduce.run.run_checkpoint", _recorder(
-        seen, "run", lambda a, k: k["device"]))
-    monkeypatch.setattr("stabledrive.reproduce.run.checkpoint_cost_isolated", _recorder(
-        seen, "cost", lambda a, k: k["device"]))
     rep = Reproduction(get_preset("mini-cpu"), tmp_path, dataroot, "v1.0-mini",
                        progress=False, log=lambda _: None, device=CUDA)
-    _stages(rep, mini_cache, Fold("main", "mini_train", "mini_val"))
+    seen = _devices_seen(monkeypatch, rep, mini_cache, Fold("main", "mini_train", "mini_val"), {
+        "train": "stabledrive.training.loop.train",
+        "run": "stabledrive.reproduce.run.run_checkpoint",
+        "cost": "stabledrive.reproduce.run.checkpoint_cost_isolated"})
     assert seen == {"train": CUDA, "run": "cuda:0", "cost": "cuda:0"}
 
 
 def test_camera_reproduce_passes_its_device_to_every_stage(
         mini_cache: PlanningCache, dataroot: Path, tmp_path: Path,
         monkeypatch: pytest.MonkeyPatch) -> None:
-    seen: dict[str, Any] = {}
-    monkeypatch.setattr("stabledrive.training.perception.loop.train_perception", _recorder(
-        seen, "perception", lambda a, k: k["device"]))
-    monkeypatch.setattr("stabledrive.training.loop.train", _recorder(
-        seen, "train", lambda a, k: k["context"].device))
-    monkeypatch.setattr("stabledrive.evaluation.inference.run_camera_checkpoint", _recorder(
-        seen, "run", lambda a, k: k["device"]))
-    monkeypatch.setattr("stabledrive.reproduce.camera.camera_checkpoint_cost", _recorder(
-        seen, "cost", lambda a, k: k["device"]))
     cfg = with_overrides(get_preset("camera-smoke"), ["model.perception=camera"])
     rep = CameraReproduction(cfg, tmp_path, dataroot, "v1.0-mini", progress=False,
                              log=lambda _: None, device=CUDA)
     scenes = ("scene-0916",)
-    _stages(rep, mini_cache, Fold("main", scenes, scenes))
+    seen = _devices_seen(monkeypatch, rep, mini_cache, Fold("main", scenes, scenes), {
+        "perception": "stabledrive.training.perception.loop.train_perception",
+        "train": "stabledrive.training.loop.train",
+        "run": "stabledrive.evaluation.inference.run_camera_checkpoint",
+        "cost": "stabledrive.reproduce.camera.camera_checkpoint_cost"})
     assert seen == {"perception": CUDA, "train": CUDA, "run": "cuda:0", "cost": "cuda:0"}
 
 
