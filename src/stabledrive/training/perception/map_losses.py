@@ -4,7 +4,10 @@ Per decoder layer (each layer's output is supervised, as in SparseDrive), after
 ``MapHungarianMatcher``: the class targets are one-hot at the matched GT class for matched
 queries and all-zero for the rest; the regression target of a matched query is the GT in the
 point order the matcher chose. Both sums are divided by the number of matched queries in the
-batch (at least 1), so the loss does not depend on how many queries are unmatched.
+batch (at least 1), so the loss does not depend on how many queries are unmatched. The focal
+terms are the detector's (`losses.focal_loss`, same alpha / gamma defaults); the detector divides
+by its number of GT boxes, which is the number of matched instances as here whenever the queries
+outnumber the GT.
 """
 
 from __future__ import annotations
@@ -12,23 +15,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from stabledrive.config import MapHeadConfig, MapLossConfig
 from stabledrive.data.map_targets import MapTargets
 from stabledrive.models.perception.map_head import MapHeadOutput
+from stabledrive.training.perception.losses import focal_loss
 from stabledrive.training.perception.map_matching import (MapHungarianMatcher, MapMatch,
                                                           normalise_points)
-
-
-def sigmoid_focal_loss(logits: Tensor, targets: Tensor, alpha: float, gamma: float) -> Tensor:
-    """Elementwise sigmoid focal loss (Lin et al.) of logits against {0, 1} targets."""
-    probability = logits.sigmoid()
-    cross_entropy = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
-    p_true = probability * targets + (1 - probability) * (1 - targets)
-    alpha_true = alpha * targets + (1 - alpha) * (1 - targets)
-    return alpha_true * (1 - p_true) ** gamma * cross_entropy
 
 
 def map_layer_losses(logits: Tensor, points: Tensor, matches: list[MapMatch], target_labels: Tensor,
@@ -55,7 +49,7 @@ def map_layer_losses(logits: Tensor, points: Tensor, matches: list[MapMatch], ta
             - normalise_points(match.target_points, roi_m)  # (G', N, 2)
         point_terms.append(difference.abs().sum(-1).mean(-1).sum())
     num_matched = max(1, sum(len(m.prediction) for m in matches))
-    classification = sigmoid_focal_loss(logits, class_target, alpha, gamma).sum() / num_matched
+    classification = focal_loss(logits, class_target, alpha, gamma).sum() / num_matched
     points_loss = torch.stack(point_terms).sum() / num_matched
     return classification, points_loss
 

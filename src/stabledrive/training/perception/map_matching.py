@@ -10,7 +10,8 @@ describes.
 
 Costs (DETR's ``HungarianMatcher`` pattern: weighted terms, ``linear_sum_assignment`` on a
 detached matrix):
-    class: the sigmoid focal cost of the GT class, pos - neg (mmdet's ``FocalLossCost``);
+    class: the sigmoid focal cost of the GT class, pos - neg (`matcher.focal_class_cost`, the
+        detector's);
     points: mean over points of the L1 distance of ROI-normalised coordinates (x / roi_x,
         y / roi_y), minimised over the GT's equivalent orders.
 """
@@ -22,6 +23,8 @@ from dataclasses import dataclass
 import torch
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
+
+from stabledrive.training.perception.matcher import focal_class_cost
 
 #: A polyline is closed when its first and last points are this close [m].
 CLOSED_TOLERANCE_M = 1e-3
@@ -88,15 +91,6 @@ def points_cost(pred_points: Tensor, orders: Tensor, valid: Tensor, roi_m: tuple
     distance = (p[:, None, None] - g[None]).abs().sum(-1).mean(-1)  # (Q, G, S)
     distance = distance.masked_fill(~valid[None], float("inf"))
     return distance.min(dim=-1)
-
-
-def focal_class_cost(logits: Tensor, labels: Tensor, alpha: float = 0.25, gamma: float = 2.0,
-                     eps: float = 1e-12) -> Tensor:
-    """Focal matching cost (Q, G) of predicting each GT's class: pos - neg at that class."""
-    p = logits.sigmoid()[:, labels]  # (Q, G)
-    positive = -(p + eps).log() * alpha * (1 - p) ** gamma
-    negative = -(1 - p + eps).log() * (1 - alpha) * p ** gamma
-    return positive - negative
 
 
 @dataclass(frozen=True)

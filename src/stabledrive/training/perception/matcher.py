@@ -22,7 +22,7 @@ from stabledrive.config import DetectionLossConfig
 from stabledrive.models.perception.containers import DetectionTargets
 from stabledrive.models.perception.instance_bank import VX, VY, encode_boxes
 
-__all__ = ["HungarianMatcher", "Match", "assign", "encode_targets"]
+__all__ = ["HungarianMatcher", "Match", "assign", "encode_targets", "focal_class_cost"]
 
 #: Stand-in for non-finite costs (never chosen while a finite alternative exists).
 _LARGE_COST = 1e8
@@ -34,6 +34,21 @@ class Match:
 
     instances: Tensor
     targets: Tensor
+
+
+def focal_class_cost(logits: Tensor, labels: Tensor, alpha: float, gamma: float,
+                     eps: float = 1e-12) -> Tensor:
+    """Focal matching cost (Q, M) of each instance predicting each GT's class: the focal loss of
+    a positive minus that of a negative at that class (mmdet's ``FocalLossCost``).
+
+    Args:
+        logits: (Q, NC) class logits. labels: (M,) int64 GT classes.
+        alpha, gamma: focal parameters. eps: keeps the logarithms finite.
+    """
+    probability = logits.sigmoid()[:, labels]  # (Q, M)
+    positive = -alpha * (1 - probability) ** gamma * (probability + eps).log()
+    negative = -(1 - alpha) * probability ** gamma * (1 - probability + eps).log()
+    return positive - negative
 
 
 def assign(cost: Tensor) -> tuple[Tensor, Tensor]:
@@ -83,13 +98,11 @@ class HungarianMatcher(torch.nn.Module):
              target_boxes: Tensor, target_known: Tensor) -> Tensor:
         """One row's (Q, M) cost: ``class_logits`` (Q, NC), ``boxes`` (Q, 10), ``target_labels``
         (M,), ``target_boxes`` (M, 10), ``target_known`` (M, 10)."""
-        probability = class_logits.float().sigmoid()[:, target_labels]  # (Q, M)
-        eps = 1e-12
-        positive = -self.alpha * (1 - probability) ** self.gamma * (probability + eps).log()
-        negative = -(1 - self.alpha) * probability ** self.gamma * (1 - probability + eps).log()
         box_l1 = ((boxes.float()[:, None] - target_boxes[None]).abs()
                   * (self.box_terms * target_known)[None]).sum(-1)  # (Q, M)
-        return self.class_weight * (positive - negative) + self.box_weight * box_l1
+        classification = focal_class_cost(class_logits.float(), target_labels, self.alpha,
+                                          self.gamma)
+        return self.class_weight * classification + self.box_weight * box_l1
 
     @torch.no_grad()
     def forward(self, class_logits: Tensor, boxes: Tensor, targets: DetectionTargets
