@@ -169,7 +169,7 @@ def bench_aggregation(device: torch.device, repeats: int) -> None:
     """grid_sample aggregation vs the naive loop (float64, small case)."""
     generator = torch.Generator().manual_seed(0)
     Q, P, V, L, D, G, H, W = 6, 13, CAMERAS, 4, 32, 4, 128, 352
-    module = DeformableAggregation(D, V, L, P, num_groups=G).double()
+    module = DeformableAggregation(D, V, L, P, num_groups=G, camera_embedding=False).double()
     with torch.no_grad():
         module.weight_head.weight.normal_(0, 0.3, generator=generator)
     features = [torch.randn(1, V, D, H // s, W // s, generator=generator, dtype=torch.float64)

@@ -195,3 +195,31 @@ def test_map_ground_truth_is_the_training_targets_at_full_resolution(mini_cache)
         coarse = np.stack([resample_polyline(line, head.num_points) for line in gt.points])
         np.testing.assert_allclose(coarse, targets.points, atol=0.25)
         np.testing.assert_allclose(gt.points[:, [0, -1]], targets.points[:, [0, -1]], atol=1e-4)
+
+
+def test_tensors_of_another_version_are_refused_in_one_line(
+        mini_cache_dir: Path, camera_ckpt: Path, tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """A camera checkpoint whose map head predates the shared aggregation weights (a weight head
+    with one output block per camera, no camera encoder): eval and the perception-weight loader
+    (`train --init`) name the file or stage and what does not fit, in one line."""
+    from stabledrive.checkpoint import CheckpointError
+    from stabledrive.training.perception.loop import load_perception_weights
+
+    ckpt = torch.load(camera_ckpt, weights_only=True)
+    layer = "map_head.layers.0.aggregation."
+    weight = ckpt["planner"][layer + "weight_head.weight"]
+    ckpt["planner"][layer + "weight_head.weight"] = weight.repeat(6, 1)
+    del ckpt["planner"][layer + "camera_encoder.0.weight"]
+    old = tmp_path / "old.pt"
+    torch.save(ckpt, old)
+    err = _refused(["eval", "--split", "mini_val", "--out", str(tmp_path / "out"),
+                    "--no-progress", "--cache", str(mini_cache_dir), "--checkpoint", str(old)],
+                   capsys)
+    assert str(old) in err and "1 missing" in err and "camera_encoder.0.weight" in err
+    assert f"1 of another shape ['{layer}weight_head.weight {tuple(weight.repeat(6, 1).shape)}" \
+        in err
+    with pytest.raises(CheckpointError, match=r"map_head of the checkpoint of stage 'base'.*"
+                                              r"1 missing.*1 of another shape"):
+        load_perception_weights(camera_planner(), ckpt)
+    assert not (tmp_path / "out").exists()

@@ -214,3 +214,41 @@ def test_head_matching_and_losses_learn_a_fixed_map() -> None:
         optimiser.step()
         history.append(float(total.detach()))
     assert history[-1] < 0.1 * history[0]
+
+
+def test_paper_size_parameter_count_matches_the_architecture() -> None:
+    """The nuscenes-full-camera map head (D 256, 100 queries x 20 points, 6 layers, 5 heights x
+    3 offsets = 300 keypoints per query, 6 cameras x 4 levels, 8 groups) has the parameters its
+    parts add up to, counted here by hand. The aggregation weights are one Linear shared by the
+    cameras (SparseDrive's camera embedding); one head output per camera would be 6 x 2.47 M
+    more a layer (95.6 M in all)."""
+    from stabledrive.config import get_preset
+
+    cfg = get_preset("nuscenes-full-camera").perception
+    head_cfg = cfg.map
+    assert (cfg.d_model, head_cfg.num_instances, head_cfg.num_points, head_cfg.num_layers,
+            len(head_cfg.keypoint_heights_m), head_cfg.num_learned_offsets,
+            head_cfg.num_groups, len(head_cfg.classes)) == (256, 100, 20, 6, 5, 3, 8, 5)
+    d, m, n, layers, groups, levels, classes = 256, 100, 20, 6, 8, 4, 5
+    keypoints = n * 5 * 3
+
+    def linear(i: int, o: int) -> int:
+        return i * o + o
+
+    norm = 2 * d
+    mlp = linear(d, d) + norm  # Linear + ReLU + LayerNorm
+    bank = m * n * 2 + m * d  # anchors + query features
+    anchor_encoder = linear(2 * n, d) + norm + mlp
+    layer = (linear(d, 2 * keypoints)  # learned BEV offsets
+             + linear(d, groups * levels * keypoints)  # aggregation weights: no camera factor
+             + linear(12, d) + norm + mlp  # camera embedding
+             + linear(d, d) + norm  # aggregation output projection + its norm
+             + linear(d, 4 * d) + linear(4 * d, d) + norm  # FFN
+             + mlp + linear(d, 2 * n)  # point refinement
+             + mlp + linear(d, classes))  # classification
+    attention = linear(d, 3 * d) + linear(d, d) + norm  # every layer but the first
+    expected = bank + anchor_encoder + layers * layer + (layers - 1) * attention
+    assert expected == 21_993_918
+    anchors = default_map_anchors(head_cfg.num_instances, head_cfg.num_points, head_cfg.roi_m)
+    head = MapHead(head_cfg, cfg.d_model, anchors, num_cameras=6)
+    assert sum(p.numel() for p in head.parameters()) == expected

@@ -30,10 +30,11 @@ def _lidar2img(generator: torch.Generator, dtype: torch.dtype) -> torch.Tensor:
     return matrix
 
 
-def _case(dtype: torch.dtype, seed: int = 0):
+def _case(dtype: torch.dtype, seed: int = 0, camera_embedding: bool = False):
     generator = torch.Generator().manual_seed(seed)
     B, Q, P, V, D, G = 2, 4, 5, 3, 8, 2
-    module = DeformableAggregation(D, V, len(STRIDES), P, num_groups=G).to(dtype)
+    module = DeformableAggregation(D, V, len(STRIDES), P, num_groups=G,
+                                   camera_embedding=camera_embedding).to(dtype)
     with torch.no_grad():  # non-trivial weights (the module starts uniform)
         module.weight_head.weight.normal_(0, 0.5, generator=generator)
         module.weight_head.bias.normal_(0, 1.0, generator=generator)
@@ -60,10 +61,13 @@ def test_case_covers_behind_outside_and_visible_points() -> None:
     assert int(behind.sum()) > 10 and int(outside.sum()) > 10 and int(visible.sum()) > 10
 
 
+@pytest.mark.parametrize("camera_embedding", [False, True])
 @pytest.mark.parametrize("dtype,tolerance", [(torch.float64, 1e-10), (torch.float32, 1e-5)])
 def test_aggregation_equals_naive_loop_forward_and_gradient(dtype: torch.dtype,
-                                                            tolerance: float) -> None:
-    module, instance, keypoints, features, lidar2img, camera_mask = _case(dtype)
+                                                            tolerance: float,
+                                                            camera_embedding: bool) -> None:
+    module, instance, keypoints, features, lidar2img, camera_mask = _case(
+        dtype, camera_embedding=camera_embedding)
     fast = module(instance, keypoints, features, lidar2img, (H, W), camera_mask)
     slow = deformable_aggregation_reference(module, instance, keypoints, features, lidar2img,
                                             (H, W), camera_mask)
@@ -74,10 +78,13 @@ def test_aggregation_equals_naive_loop_forward_and_gradient(dtype: torch.dtype,
     upstream = torch.randn(fast.shape, generator=torch.Generator().manual_seed(1), dtype=dtype)
     inputs = [instance, keypoints, *features, module.weight_head.weight,
               module.output_proj.weight]
+    names = ["instance", "keypoints", "level0", "level1", "weight_head", "output_proj"]
+    if module.camera_encoder is not None:
+        inputs.append(module.camera_encoder[0].weight)
+        names.append("camera_encoder")
     fast_grads = torch.autograd.grad((fast * upstream).sum(), inputs)
     slow_grads = torch.autograd.grad((slow * upstream).sum(), inputs)
-    for name, a, b in zip(["instance", "keypoints", "level0", "level1", "weight_head",
-                           "output_proj"], fast_grads, slow_grads):
+    for name, a, b in zip(names, fast_grads, slow_grads):
         assert float(b.abs().max()) > 0, name  # every input really receives a gradient
         torch.testing.assert_close(a, b, atol=tolerance, rtol=0, msg=name)
 

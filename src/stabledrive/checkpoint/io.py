@@ -137,6 +137,32 @@ def _name_list(names: Sequence[str]) -> str:
     return f"[{shown}{f', ... and {hidden} more' if hidden > 0 else ''}]"
 
 
+def check_state_dict_fits(expected: Mapping[str, Any], found: Mapping[str, Any],
+                          source: str) -> None:
+    """Refuse, in one line, tensors that ``load_state_dict(strict=True)`` would reject.
+
+    Args:
+        expected: the receiving module's ``state_dict()``.
+        found: the tensors to load.
+        source: what they come from (the message starts with it).
+
+    Raises:
+        CheckpointError: names missing or unexpected, or shapes that differ (counted, the first
+            few named), e.g. a checkpoint of another version of a module.
+    """
+    missing = [name for name in expected if name not in found]
+    unexpected = [name for name in found if name not in expected]
+    shapes = [f"{name} {tuple(found[name].shape)} (expected {tuple(expected[name].shape)})"
+              for name in expected
+              if name in found and tuple(found[name].shape) != tuple(expected[name].shape)]
+    problems = [f"{len(names)} {what} {_name_list(names)}" for what, names in
+                (("missing", missing), ("unexpected", unexpected), ("of another shape", shapes))
+                if names]
+    if problems:
+        raise CheckpointError(f"{source}: the tensors do not fit the model of its config "
+                              f"(another version of the code?): {'; '.join(problems)}")
+
+
 def _type_name(value: Any) -> str:
     kind = type(value)
     if kind.__module__ == "builtins":

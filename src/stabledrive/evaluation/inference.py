@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from stabledrive.checkpoint import CheckpointError, load_checkpoint
+from stabledrive.checkpoint import CheckpointError, check_state_dict_fits, load_checkpoint
 from stabledrive.config import Perception, StableDriveConfig
 from stabledrive.data.cache import PlanningCache
 from stabledrive.models.camera_planner import CameraPlanner
@@ -86,18 +86,25 @@ def load_planner(checkpoint: str | Path | dict, map_location: str = "cpu"
     return planner, cfg, ckpt
 
 
-def camera_planner_from_state_dict(cfg: StableDriveConfig, state_dict: dict) -> CameraPlanner:
+def camera_planner_from_state_dict(cfg: StableDriveConfig, state_dict: dict,
+                                   source: str = "camera planner state dict") -> CameraPlanner:
     """A ``CameraPlanner`` of ``cfg`` with the anchors and weights of ``state_dict``
-    (``strict=True``; no backbone weights are fetched)."""
+    (``strict=True``; no backbone weights are fetched).
+
+    Raises:
+        CheckpointError: the tensors do not fit the planner of ``cfg`` (one line naming
+            ``source``: `check_state_dict_fits`).
+    """
     anchors = {}
     for key in ("planner.anchors", "detector.bank.anchors", "map_head.anchors"):
         if key not in state_dict:
-            raise CheckpointError(f"camera planner state dict: no {key!r} entry")
+            raise CheckpointError(f"{source}: no {key!r} entry")
         anchors[key] = state_dict[key]
     planner = CameraPlanner(cfg.model, cfg.perception, anchors["planner.anchors"],
                             anchors["detector.bank.anchors"], anchors["map_head.anchors"],
                             max_gap_s=cfg.data.max_continuity_gap_s,
                             load_backbone_weights=False)
+    check_state_dict_fits(planner.state_dict(), state_dict, source)
     planner.load_state_dict(state_dict, strict=True)
     return planner
 
@@ -115,7 +122,7 @@ def load_camera_planner(checkpoint: str | Path | dict, map_location: str = "cpu"
                               "oracle, no camera front end); the camera path needs a camera "
                               "checkpoint (train with --set model.perception=camera)")
     cfg = StableDriveConfig.from_dict(ckpt["config"])
-    planner = camera_planner_from_state_dict(cfg, ckpt["planner"])
+    planner = camera_planner_from_state_dict(cfg, ckpt["planner"], _name(checkpoint))
     planner.eval()
     return planner, cfg, ckpt
 

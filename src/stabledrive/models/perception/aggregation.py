@@ -6,6 +6,17 @@ from each of the L feature-pyramid levels, and the V * L * P samples are summed 
 weights (one softmax per channel group over cameras, levels and points). Samples that cannot be
 seen -- behind the camera, outside the image or in a camera the sample lacks -- get weight zero.
 
+The weights come from the query feature in one of two ways (``camera_embedding``):
+
+* per camera (off): one Linear D -> G * V * L * P predicts every camera's weights;
+* from a camera embedding (on; SparseDrive's configuration, ``use_camera_embed``): the query
+  feature plus an embedding of each camera's projection goes through one Linear D -> G * L * P
+  shared by the cameras. The weight head is V times smaller, which matters where P is large
+  (the map head samples 20 points x 5 heights x 3 offsets = 300 keypoints: 14.8 M parameters a
+  layer per camera, 2.5 M shared). The embedding reads the first three rows of ``lidar2img`` with
+  the pixel rows divided by the input width and height (so its scale does not depend on the
+  input resolution; upstream feeds the pixel matrix as it is).
+
 Shapes (dimension names of ``stabledrive.types`` plus): Q queries, P keypoints per query, V cameras,
 L feature levels, G channel groups (D = G * D/G), H x W the input image in pixels.
 
@@ -100,8 +111,10 @@ def aggregate_samples(features: Sequence[Tensor], pixels: Tensor, visible: Tenso
 class DeformableAggregation(nn.Module):
     """Learned-weight aggregation of multi-camera, multi-level features at 3D keypoints.
 
-    Parameters: ``weight_head`` (Linear D -> G * V * L * P, starts at zero so every visible
-    sample starts equally weighted) and ``output_proj`` (Linear D -> D).
+    Parameters: ``weight_head`` (Linear D -> G * V * L * P, or D -> G * L * P with the camera
+    embedding; it starts at zero so every visible sample starts equally weighted),
+    ``camera_encoder`` (with the camera embedding: 12 -> D -> D, each Linear followed by ReLU
+    and LayerNorm) and ``output_proj`` (Linear D -> D).
 
     Args:
         channels: D, the width of the queries and of every feature level.
@@ -110,10 +123,13 @@ class DeformableAggregation(nn.Module):
         num_points: P keypoints per query.
         num_groups: G channel groups with their own weights (D divisible by G).
         min_depth_m: see `project_points`.
+        camera_embedding: predict the weights from the query plus a camera embedding, with one
+            head shared by the cameras (module docstring); False: one head output per camera.
     """
 
     def __init__(self, channels: int, num_cameras: int, num_levels: int, num_points: int,
-                 num_groups: int = 8, min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> None:
+                 num_groups: int = 8, min_depth_m: float = DEFAULT_MIN_DEPTH_M, *,
+                 camera_embedding: bool) -> None:
         super().__init__()
         if channels % num_groups:
             raise ValueError(f"DeformableAggregation: channels ({channels}) must be divisible "
@@ -124,19 +140,40 @@ class DeformableAggregation(nn.Module):
         self.num_points = num_points
         self.num_groups = num_groups
         self.min_depth_m = min_depth_m
-        self.weight_head = nn.Linear(channels, num_groups * num_cameras * num_levels * num_points)
+        per_camera = num_groups * num_levels * num_points
+        self.camera_encoder = (nn.Sequential(
+            nn.Linear(12, channels), nn.ReLU(), nn.LayerNorm(channels),
+            nn.Linear(channels, channels), nn.ReLU(), nn.LayerNorm(channels))
+            if camera_embedding else None)
+        self.weight_head = nn.Linear(channels, per_camera if camera_embedding
+                                     else num_cameras * per_camera)
         self.output_proj = nn.Linear(channels, channels)
         nn.init.zeros_(self.weight_head.weight)
         nn.init.zeros_(self.weight_head.bias)
         nn.init.xavier_uniform_(self.output_proj.weight)
         nn.init.zeros_(self.output_proj.bias)
 
-    def sample_weights(self, instance_feature: Tensor) -> Tensor:
+    def camera_inputs(self, lidar2img: Tensor, image_size: tuple[int, int]) -> Tensor:
+        """(B, V, 4, 4) -> (B, V, 12): the camera encoder's input, the first three rows of
+        ``lidar2img`` with the pixel rows divided by the input width and height."""
+        height, width = image_size
+        scale = lidar2img.new_tensor([1.0 / width, 1.0 / height, 1.0])
+        return (lidar2img[:, :, :3] * scale[:, None]).flatten(2)
+
+    def sample_weights(self, instance_feature: Tensor, lidar2img: Tensor,
+                       image_size: tuple[int, int]) -> Tensor:
         """(B, Q, D) -> (B, Q, G, V, L, P) softmax over (V, L, P) per group."""
         B, Q, _ = instance_feature.shape
-        logits = self.weight_head(instance_feature).reshape(B, Q, self.num_groups, -1)
-        return logits.softmax(dim=-1).reshape(B, Q, self.num_groups, self.num_cameras,
-                                              self.num_levels, self.num_points)
+        G, V, L, P = self.num_groups, self.num_cameras, self.num_levels, self.num_points
+        if self.camera_encoder is None:
+            logits = self.weight_head(instance_feature).reshape(B, Q, G, V * L * P)
+        else:
+            camera = self.camera_encoder(
+                self.camera_inputs(lidar2img, image_size).to(instance_feature.dtype))
+            per_camera = self.weight_head(instance_feature[:, :, None] + camera[:, None])
+            logits = per_camera.reshape(B, Q, V, G, L * P).transpose(2, 3).reshape(
+                B, Q, G, V * L * P)
+        return logits.softmax(dim=-1).reshape(B, Q, G, V, L, P)
 
     def forward(self, instance_feature: Tensor, keypoints: Tensor, features: Sequence[Tensor],
                 lidar2img: Tensor, image_size: tuple[int, int],
@@ -170,7 +207,7 @@ class DeformableAggregation(nn.Module):
                                              image_size, self.min_depth_m)
         if camera_mask is not None:
             visible = visible & camera_mask[:, :, None, None]
-        weights = self.sample_weights(instance_feature)
+        weights = self.sample_weights(instance_feature, lidar2img, image_size)
         sampled = aggregate_samples(features, pixels.to(features[0].dtype), visible,
                                     weights.to(features[0].dtype), image_size)
         return self.output_proj(sampled)
@@ -200,7 +237,8 @@ def deformable_aggregation_reference(module: DeformableAggregation, instance_fea
 
     Every keypoint of every query is projected into every camera on its own, checked for
     visibility, interpolated at every level by hand and weighted with a softmax computed from
-    the module's ``weight_head`` logits.
+    the module's ``weight_head`` logits (with the camera embedding: of the query plus each
+    camera's embedding, one camera at a time).
     """
     B, Q, P, _ = keypoints.shape
     V, L, G = module.num_cameras, module.num_levels, module.num_groups
@@ -211,8 +249,20 @@ def deformable_aggregation_reference(module: DeformableAggregation, instance_fea
     for b in range(B):
         queries = []
         for q in range(Q):
-            logits = F.linear(instance_feature[b, q], module.weight_head.weight,
-                              module.weight_head.bias).reshape(G, V * L * P)
+            if module.camera_encoder is None:
+                logits = F.linear(instance_feature[b, q], module.weight_head.weight,
+                                  module.weight_head.bias).reshape(G, V * L * P)
+            else:
+                per_camera = []
+                for v in range(V):
+                    rows_uv = lidar2img[b, v, :3].clone()
+                    rows_uv[0] = rows_uv[0] / width
+                    rows_uv[1] = rows_uv[1] / height
+                    embedded = module.camera_encoder(rows_uv.flatten().to(instance_feature.dtype))
+                    per_camera.append(F.linear(instance_feature[b, q] + embedded,
+                                               module.weight_head.weight,
+                                               module.weight_head.bias).reshape(G, L * P))
+                logits = torch.stack(per_camera, dim=1).reshape(G, V * L * P)
             total = instance_feature.new_zeros(D)
             for g in range(G):
                 exp = torch.exp(logits[g] - logits[g].max())

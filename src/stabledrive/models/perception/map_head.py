@@ -287,7 +287,7 @@ class MapDecoderLayer(nn.Module):
                                       cfg.num_learned_offsets, cfg.ground_height_m)
         self.aggregation = DeformableAggregation(D, num_cameras, len(BACKBONE_LEVEL_STRIDES),
                                                  self.keypoints.num_keypoints, cfg.num_groups,
-                                                 cfg.min_depth_m)
+                                                 cfg.min_depth_m, camera_embedding=True)
         self.aggregation_norm = nn.LayerNorm(D)
         self.ffn = nn.Sequential(nn.Linear(D, D * cfg.ffn_ratio), nn.ReLU(),
                                  nn.Dropout(cfg.dropout), nn.Linear(D * cfg.ffn_ratio, D),

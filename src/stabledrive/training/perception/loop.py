@@ -65,8 +65,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from stabledrive.checkpoint import (CheckpointError, Stage, capture_rng_state, restore_rng_state,
-                                    save_checkpoint)
+from stabledrive.checkpoint import (CheckpointError, Stage, capture_rng_state,
+                                    check_state_dict_fits, restore_rng_state, save_checkpoint)
 from stabledrive.config import PerceptionConfig, StableDriveConfig
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.camera_dataset import detection_targets
@@ -223,8 +223,8 @@ def load_perception_weights(module: nn.Module, checkpoint: dict[str, Any],
     head) leaves ``map_head`` at initialisation. Returns the number of tensors loaded.
 
     Raises:
-        CheckpointError: the checkpoint has no backbone or detector tensors.
-        RuntimeError: a part's tensors do not fit (torch names the keys).
+        CheckpointError: the checkpoint has no backbone or detector tensors, or a part's tensors
+            do not fit (`check_state_dict_fits`: one line).
     """
     state = front_end_tensors(checkpoint)
     loaded = 0
@@ -236,7 +236,10 @@ def load_perception_weights(module: nn.Module, checkpoint: dict[str, Any],
                 continue
             raise CheckpointError(f"checkpoint of stage {checkpoint.get('stage')!r} has no "
                                   f"'{prefix}*' tensors (not a camera checkpoint)")
-        getattr(module, part).load_state_dict(tensors, strict=True)
+        target = getattr(module, part)
+        check_state_dict_fits(target.state_dict(), tensors,
+                              f"{part} of the checkpoint of stage {checkpoint.get('stage')!r}")
+        target.load_state_dict(tensors, strict=True)
         loaded += len(tensors)
     return loaded
 
