@@ -125,17 +125,24 @@ def _refused(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     return err
 
 
-def _cache_without_images(src: Path, dst: Path, drop_fields: bool) -> Path:
+def _cache_with_images_at(src: Path, dst: Path, keep: np.ndarray | None) -> Path:
+    """A copy of cache ``src`` whose samples have their camera images where ``keep`` (N,) is
+    True and none elsewhere; ``keep`` None: no camera fields at all."""
     shutil.copytree(src, dst)
     samples = next(p for p in dst.iterdir() if p.suffix == ".npz")
     with np.load(samples, allow_pickle=False) as data:
         arrays = {k: data[k] for k in data.files}
-    if drop_fields:
+    if keep is None:
         arrays = {k: v for k, v in arrays.items() if not k.startswith("camera_")}
     else:
-        arrays["camera_present"] = np.zeros_like(arrays["camera_present"])
+        arrays["camera_present"] = arrays["camera_present"] & keep[:, None]
     np.savez(samples, **arrays)
     return dst
+
+
+def _cache_without_images(src: Path, dst: Path, drop_fields: bool) -> Path:
+    none = np.zeros(len(PlanningCache.open(src).arrays["scene_name"]), dtype=bool)
+    return _cache_with_images_at(src, dst, None if drop_fields else none)
 
 
 def test_refusals_name_the_checkpoint_and_what_is_missing(
@@ -222,4 +229,98 @@ def test_tensors_of_another_version_are_refused_in_one_line(
     with pytest.raises(CheckpointError, match=r"map_head of the checkpoint of stage 'base'.*"
                                               r"1 missing.*1 of another shape"):
         load_perception_weights(camera_planner(), ckpt)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.fixture(scope="module")
+def lt_manifest(mini_cache_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """LT-nuScenes of mini_val with the scene rule off: 24 targets, 22 in scene-0103 (no
+    images) and 2 in scene-0916 (its frames 22 and 23)."""
+    path = tmp_path_factory.mktemp("lt") / "manifest.json"
+    assert main(["data", "lt-curate", "--cache", str(mini_cache_dir), "--split", "mini_val",
+                 "--out", str(path), "--scene-rule", "off"]) == 0
+    return path
+
+
+def _targets_by_scene(manifest: Path) -> dict[str, list[str]]:
+    found: dict[str, list[str]] = {}
+    for target in json.loads(manifest.read_text())["targets"]:
+        found.setdefault(target["scene"], []).append(target["sample_token"])
+    return found
+
+
+def test_subset_and_pdms_lite_score_the_samples_that_have_images(
+        mini_cache_dir: Path, mini_cache, nusc, camera_ckpt: Path, lt_manifest: Path,
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """eval --subset with a camera checkpoint: it runs on the subset's frames with images (here
+    scene-0916 k21-k23 only, to keep the run short), scores the LT targets among them and
+    no other sample, and says how many of the subset's targets that is. pdms-lite plans on the
+    same frames."""
+    targets = _targets_by_scene(lt_manifest)
+    assert {scene: len(tokens) for scene, tokens in targets.items()} == {
+        "scene-0103": 22, "scene-0916": 2}
+    scene = _frames(mini_cache, "scene-0916")
+    window = np.zeros(len(mini_cache.arrays["scene_name"]), dtype=bool)
+    window[scene[21:24]] = True
+    cache = _cache_with_images_at(mini_cache_dir, tmp_path / "cache", window)
+    monkeypatch.setattr("stabledrive.data.nuscenes.load_nuscenes", lambda *_: nusc)
+    out = tmp_path / "eval"
+    code = main(["eval", "--cache", str(cache), "--checkpoint", str(camera_ckpt),
+                 "--subset", str(lt_manifest), "--out", str(out), "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["subset_targets"] == ("2 of the subset's 24 targets (the other 22 are "
+                                         "samples without all six camera images)")
+    assert metrics["perception"]["num_samples"] == 3  # the run: the window's three frames
+    rows = (out / "per_sample.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    table = [dict(zip(header, row.split(","))) for row in rows[1:]]
+    assert [r["sample_token"] for r in table] == list(
+        mini_cache.arrays["sample_token"][scene[21:24]])
+    scored = [r for r in table if r["scored"] == "1"]
+    assert sorted(r["sample_token"] for r in scored) == sorted(targets["scene-0916"])
+    assert metrics["num_samples"] == 2
+    for step in (1, 12):  # the summary averages the scored rows only
+        mean = np.mean([float(r[f"l2_m_{step}"]) for r in scored])
+        assert metrics["per_step"]["l2_m"][step - 1] == pytest.approx(mean, abs=1e-5)
+    # pdms-lite (unofficial) runs on the same frames with images and says that it scores no
+    # perception.
+    pdm = tmp_path / "pdm"
+    code = main(["eval", "--cache", str(cache), "--checkpoint", str(camera_ckpt),
+                 "--protocol", "pdms-lite", "--out", str(pdm), "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    report = json.loads((pdm / "pdm_lite_metrics.json").read_text())
+    assert report["num_samples"] == 3
+    assert report["meta"]["camera_samples"] == (
+        "3 samples with all six images (planned on these only; detection and map are scored "
+        "by the momad-6s protocol's run)")
+    assert not (pdm / "detection.json").exists()
+
+
+def test_subset_and_pdms_lite_refusals_come_before_the_run(
+        mini_cache_dir: Path, mini_cache, camera_ckpt: Path, lt_manifest: Path,
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """A subset none of whose targets has images, and pdms-lite with --subset or --horizon-s,
+    are refused in one line before the camera planner runs (it would take minutes)."""
+    def no_run(*_: object, **__: object) -> None:
+        raise AssertionError("the camera planner ran before the refusal")
+
+    monkeypatch.setattr("stabledrive.evaluation.inference.run_camera_checkpoint", no_run)
+    scene = _frames(mini_cache, "scene-0916")
+    keep = np.ones(len(mini_cache.arrays["scene_name"]), dtype=bool)
+    keep[scene[22:24]] = False  # the two targets of scene-0916
+    cache = _cache_with_images_at(mini_cache_dir, tmp_path / "cache", keep)
+    base = ["eval", "--checkpoint", str(camera_ckpt), "--out", str(tmp_path / "out"),
+            "--no-progress"]
+    err = _refused(base + ["--cache", str(cache), "--subset", str(lt_manifest)], capsys)
+    assert str(lt_manifest) in err and "none of its 24 scored targets" in err
+    assert str(camera_ckpt) in err
+    cache_arg = ["--cache", str(mini_cache_dir)]
+    err = _refused(base + cache_arg + ["--protocol", "pdms-lite", "--subset", str(lt_manifest)],
+                   capsys)
+    assert "pdms-lite does not support --subset" in err
+    err = _refused(base + cache_arg + ["--protocol", "pdms-lite", "--horizon-s", "3"], capsys)
+    assert "--horizon-s applies to the momad-6s protocol" in err
     assert not (tmp_path / "out").exists()

@@ -174,6 +174,12 @@ def run_eval(args: argparse.Namespace) -> int:
                          f"{'|'.join(UPSTREAM_FORMATS)} and give --infos")
     if args.perception and not args.checkpoint:
         raise ValueError("--perception describes --checkpoint; none was given")
+    pdm_lite = args.protocol in ("pdms-lite", "pdm-lite")
+    # Before any planner runs (a camera checkpoint's run takes minutes).
+    if pdm_lite and args.subset:
+        raise ValueError("--protocol pdms-lite does not support --subset")
+    if pdm_lite and args.horizon_s is not None:
+        raise ValueError("--horizon-s applies to the momad-6s protocol, not pdms-lite")
     cache = PlanningCache.open(args.cache)
     horizon = horizon_steps_of(args, cache)
     cfg = EvalConfig(horizon_steps=horizon)
@@ -192,10 +198,13 @@ def run_eval(args: argparse.Namespace) -> int:
 
         run_frames = camera_run_indices(cache, run_frames, args.checkpoint)
     indices = evaluated_indices(cache, run_frames, horizon)
-    if args.subset:
-        scored = np.asarray([i in targets for i in indices.tolist()])
     meta: dict[str, object] = {"cache": str(cache.root), "split": args.split,
                                "subset": str(args.subset) if args.subset else None}
+    if args.subset:
+        scored = np.asarray([i in targets for i in indices.tolist()])
+        if camera:
+            meta["subset_targets"] = _camera_subset_targets(args, int(scored.sum()),
+                                                            len(targets))
     if args.planner:
         plans = reference_plans(cache, indices, args.planner)
         name = args.name or args.planner
@@ -217,17 +226,17 @@ def run_eval(args: argparse.Namespace) -> int:
             camera_run = run_camera_checkpoint(cache, run_frames, args.checkpoint,
                                                args.scaffold_on, progress=not args.no_progress)
             result = camera_run.run
-            meta["camera_samples"] = (f"{len(run_frames)} samples with all six images "
-                                      "(planned, and perception scored, on these only)")
+            meta["camera_samples"] = (
+                f"{len(run_frames)} samples with all six images (planned on these only; "
+                + ("detection and map are scored by the momad-6s protocol's run)" if pdm_lite
+                   else "perception scored on these too)"))
         else:
             result = run_checkpoint(cache, run_frames, args.checkpoint, args.scaffold_on,
                                     progress=not args.no_progress)
         plans = plans_of_run(result, indices)
         meta["checkpoint"] = str(args.checkpoint)
         meta["checkpoint_sha256"] = file_sha256(args.checkpoint)
-    if args.protocol in ("pdms-lite", "pdm-lite"):
-        if args.horizon_s is not None:
-            raise ValueError("--horizon-s applies to the momad-6s protocol, not pdms-lite")
+    if pdm_lite:
         return _pdm_lite(args, cache, indices, plans, name, meta)
     per, summary = evaluate(cache, indices, plans, cfg, scored=scored,
                             tpc_needs_predecessor=args.subset is not None)
@@ -267,6 +276,17 @@ def _is_camera(args: argparse.Namespace) -> bool:
     return kind == Perception.CAMERA
 
 
+def _camera_subset_targets(args: argparse.Namespace, scored: int, total: int) -> str:
+    """The report's line on the LT targets a camera checkpoint is scored on (only those with
+    all six images); none is an error."""
+    if scored == 0:
+        raise ValueError(f"--subset {args.subset}: none of its {total} scored targets has all "
+                         f"six camera images, so camera checkpoint {args.checkpoint} has "
+                         "nothing to be scored on (curate a split whose scenes have images)")
+    return (f"{scored} of the subset's {total} targets (the other {total - scored} are samples "
+            "without all six camera images)")
+
+
 def _camera_perception(args: argparse.Namespace, cache: PlanningCache, camera_run: object,
                        name: str) -> dict[str, object]:
     """Detection and map metrics of the camera run, written beside the planning metrics."""
@@ -298,8 +318,6 @@ def _detection(args: argparse.Namespace, cache: PlanningCache) -> int:
 def _pdm_lite(args: argparse.Namespace, cache: PlanningCache, indices: np.ndarray,
               plans: np.ndarray, name: str, meta: dict) -> int:
     """The unofficial NAVSIM-style score structure on our data (never called PDMS)."""
-    if args.subset:
-        raise ValueError("--protocol pdms-lite does not support --subset")
     from stabledrive.data.map_expansion import map_source_for_cache
     from stabledrive.navsim.pdm_lite.score import PDMLiteConfig
     from stabledrive.navsim.evaluate import evaluate_pdm_lite, write_pdm_lite_report
