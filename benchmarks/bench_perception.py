@@ -196,7 +196,7 @@ def bench_aggregation(device: torch.device, repeats: int) -> None:
     """grid_sample aggregation vs the naive loop (float64, small case)."""
     generator = torch.Generator().manual_seed(0)
     Q, P, V, L, D, G, H, W = 6, 13, CAMERAS, 4, 32, 4, 128, 352
-    module = DeformableAggregation(D, V, L, P, num_groups=G).double()
+    module = DeformableAggregation(D, V, L, P, num_groups=G, camera_embedding=False).double()
     with torch.no_grad():
         module.weight_head.weight.normal_(0, 0.3, generator=generator)
     features = [torch.randn(1, V, D, H // s, W // s, generator=generator, dtype=torch.float64)
@@ -234,7 +234,7 @@ def bench_aggregation_case(label: str, Q: int, P: int, D: int, G: int, H: int, W
     """One `PATH_CASES` row: Q queries of P keypoints, D channels in G groups, H x W input."""
     generator = torch.Generator().manual_seed(0)
     V, L = CAMERAS, 4
-    module = DeformableAggregation(D, V, L, P, num_groups=G).to(device)
+    module = DeformableAggregation(D, V, L, P, num_groups=G, camera_embedding=False).to(device)
     with torch.no_grad():
         module.weight_head.weight.normal_(0, 0.3, generator=generator)
     features = [torch.randn(1, V, D, H // s, W // s, generator=generator).to(device)

@@ -32,10 +32,11 @@ def _lidar2img(generator: torch.Generator, dtype: torch.dtype) -> torch.Tensor:
     return matrix
 
 
-def _case(dtype: torch.dtype, seed: int = 0):
+def _case(dtype: torch.dtype, seed: int = 0, camera_embedding: bool = False):
     generator = torch.Generator().manual_seed(seed)
     B, Q, P, V, D, G = 2, 4, 5, 3, 8, 2
-    module = DeformableAggregation(D, V, len(STRIDES), P, num_groups=G).to(dtype)
+    module = DeformableAggregation(D, V, len(STRIDES), P, num_groups=G,
+                                   camera_embedding=camera_embedding).to(dtype)
     with torch.no_grad():  # non-trivial weights (the module starts uniform)
         module.weight_head.weight.normal_(0, 0.5, generator=generator)
         module.weight_head.bias.normal_(0, 1.0, generator=generator)
@@ -72,6 +73,8 @@ def _run_paths(module, instance, keypoints, features, lidar2img, camera_mask
     and the naive loop, under one random upstream gradient."""
     inputs = [instance, keypoints, *features, module.weight_head.weight,
               module.weight_head.bias, module.output_proj.weight]
+    if module.camera_encoder is not None:
+        inputs.append(module.camera_encoder[0].weight)
     upstream = None
     results = {}
     for path in ("sparse", "dense", "loop"):
@@ -90,19 +93,22 @@ def _run_paths(module, instance, keypoints, features, lidar2img, camera_mask
 
 def _assert_paths_agree(results: dict[str, list[torch.Tensor]], tolerance: float) -> None:
     for path, other in (("sparse", "loop"), ("dense", "loop"), ("sparse", "dense")):
-        for name, got, want in zip(("output", *GRADIENT_INPUTS), results[path],
-                                   results[other]):
+        names = ("output", *GRADIENT_INPUTS, "camera_encoder.0.weight")
+        assert len(results[path]) in (len(names), len(names) - 1)
+        for name, got, want in zip(names, results[path], results[other]):
             assert float(want.detach().abs().max()) > 0, name  # every input gets a gradient
             torch.testing.assert_close(got, want, atol=tolerance, rtol=0,
                                        msg=lambda m, n=name, a=path, b=other: f"{n}, {a} vs "
                                                                               f"{b}: {m}")
 
 
+@pytest.mark.parametrize("camera_embedding", [False, True], ids=["per_camera", "embedding"])
 @pytest.mark.parametrize("dtype,tolerance", [(torch.float64, 1e-10), (torch.float32, 1e-5)])
 def test_aggregation_equals_naive_loop_forward_and_gradient(dtype: torch.dtype,
-                                                            tolerance: float) -> None:
+                                                            tolerance: float,
+                                                            camera_embedding: bool) -> None:
     # both paths (sparse, dense) against the loop and each other
-    results = _run_paths(*_case(dtype))
+    results = _run_paths(*_case(dtype, camera_embedding=camera_embedding))
     assert results["loop"][0].shape == (2, 4, 8)
     assert float(results["loop"][0].detach().abs().max()) > 0.01  # real features sampled
     _assert_paths_agree(results, tolerance)
@@ -173,7 +179,8 @@ def _edge_case():
     lidar2img = torch.stack([_camera(), _camera(0.125), _camera(backward=True),
                              _camera()])[None]
     camera_mask = torch.tensor([[True, True, True, False]])
-    module = DeformableAggregation(D, V, len(STRIDES), P, num_groups=G).double()
+    module = DeformableAggregation(D, V, len(STRIDES), P, num_groups=G,
+                                   camera_embedding=False).double()
     with torch.no_grad():
         module.weight_head.weight.normal_(0, 0.5, generator=generator)
         module.weight_head.bias.normal_(0, 1.0, generator=generator)
