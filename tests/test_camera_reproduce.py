@@ -15,10 +15,11 @@ from stabledrive.cli import main
 
 pytestmark = pytest.mark.slow
 
-#: camera-smoke shrunk to one step per stage and a model that runs a cycle in ~0.1 s.
+#: camera-smoke shrunk to one step per stage and a model that runs a cycle in ~0.1 s (96 x 32
+#: images: nothing checked below depends on the input size; docs/decisions.md).
 TINY = ["perception.d_model=32", "perception.detector.num_anchors=48",
-        "perception.detector.num_temporal_instances=16", "perception.images.image_width=192",
-        "perception.images.image_height=64", "perception.map.num_instances=16",
+        "perception.detector.num_temporal_instances=16", "perception.images.image_width=96",
+        "perception.images.image_height=32", "perception.map.num_instances=16",
         "perception.map.num_temporal_instances=4", "model.d_model=32", "scaffold.d_model=32",
         "model.num_heads=2", "model.num_blocks=1", "model.max_agents=8", "model.max_polylines=4",
         "model.mamba.d_state=8", "optim.warmup_steps=1", "reproduce.perception_steps=1",

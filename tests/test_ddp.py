@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from stabledrive.checkpoint import load_checkpoint
@@ -19,23 +20,45 @@ TINY = ["model.d_model=32", "scaffold.d_model=32", "model.num_heads=2", "model.n
         "train.segments_per_scene=2", "optim.warmup_steps=2"]
 
 
-def test_two_rank_gloo_training(mini_cache, mini_cache_dir: Path, tmp_path: Path) -> None:
-    base = tmp_path / "base"
+LAUNCH = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
+          "2"]
+
+
+def _smm_args(mini_cache_dir: Path, base: Path) -> list[str]:
+    """`stabledrive train` of the SMM stage from ``base``: 5 steps, checkpoints at 2 and 4."""
+    args = ["train", "--stage", "smm", "--cache", str(mini_cache_dir), "--init",
+            str(base / "checkpoint.pt"), "--steps", "5", "--device", "cpu", "--log-samples",
+            "--no-progress", "--set", "train.checkpoint_every=2"]
+    for item in TINY:
+        args += ["--set", item]
+    return args
+
+
+def _torchrun(program: list[str], args: list[str], out: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([*LAUNCH, *program, *args, "--out", str(out)], capture_output=True,
+                          text=True, env=env, timeout=180, check=False)
+
+
+@pytest.fixture(scope="module")
+def straight(mini_cache, mini_cache_dir: Path, tmp_path_factory: pytest.TempPathFactory
+             ) -> tuple[Path, list[str]]:
+    """An uninterrupted 2-rank SMM run (its output folder and arguments), shared by the tests
+    of this module: the gloo test checks it, the kill test resumes to it."""
+    tmp = tmp_path_factory.mktemp("ddp")
+    base = tmp / "base"
     train(config_for_stage(MINI_CPU, "base", [*TINY, "train.steps=1"]), "base", mini_cache, base,
           show_progress=False)
-    out = tmp_path / "smm"
-    command = [sys.executable, "-m", "torch.distributed.run", "--standalone",
-               "--nproc_per_node", "2", "-m", "stabledrive", "train", "--stage", "smm",
-               "--cache", str(mini_cache_dir), "--init", str(base / "checkpoint.pt"),
-               "--steps", "5", "--out", str(out), "--device", "cpu", "--log-samples",
-               "--no-progress", "--set", "train.checkpoint_every=2"]
-    for item in TINY:
-        command += ["--set", item]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    result = subprocess.run(command, capture_output=True, text=True, env=env, timeout=120)
+    args = _smm_args(mini_cache_dir, base)
+    out = tmp / "straight"
+    result = _torchrun(["-m", "stabledrive"], args, out)
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
     assert result.stdout.count("train smm: step 5") == 1  # rank 0 reports, rank 1 stays quiet
+    return out, args
 
+
+def test_two_rank_gloo_training(mini_cache, straight: tuple[Path, list[str]]) -> None:
+    out = straight[0]
     assert sorted(p.name for p in out.iterdir() if p.suffix == ".pt") == ["checkpoint.pt"]
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
     checkpoint = load_checkpoint(out / "checkpoint.pt")
@@ -84,33 +107,16 @@ sys.exit(main(sys.argv[1:]))
 
 
 def test_two_rank_run_killed_after_a_checkpoint_resumes_bit_for_bit(
-        mini_cache, mini_cache_dir: Path, tmp_path: Path) -> None:
-    base = tmp_path / "base"
-    train(config_for_stage(MINI_CPU, "base", [*TINY, "train.steps=1"]), "base", mini_cache, base,
-          show_progress=False)
-    args = ["train", "--stage", "smm", "--cache", str(mini_cache_dir), "--init",
-            str(base / "checkpoint.pt"), "--steps", "5", "--device", "cpu", "--no-progress",
-            "--set", "train.checkpoint_every=2"]
-    for item in TINY:
-        args += ["--set", item]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    launch = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
-              "2"]
-
-    def torchrun(program: list[str], out: Path) -> subprocess.CompletedProcess:
-        return subprocess.run([*launch, *program, *args, "--out", str(out)], capture_output=True,
-                              text=True, env=env, timeout=180, check=False)
-
-    straight = torchrun(["-m", "stabledrive"], tmp_path / "straight")
-    assert straight.returncode == 0, straight.stderr[-3000:]
+        straight: tuple[Path, list[str]], tmp_path: Path) -> None:
+    reference, args = straight
     script = tmp_path / "killed.py"
     script.write_text(KILL_AFTER_SAVE.replace("{step}", "4"))
-    killed = torchrun([str(script)], tmp_path / "resumed")
+    killed = _torchrun([str(script)], args, tmp_path / "resumed")
     assert killed.returncode != 0
     assert load_checkpoint(tmp_path / "resumed" / "checkpoint.pt")["step"] == 4
-    resumed = torchrun(["-m", "stabledrive"], tmp_path / "resumed")
+    resumed = _torchrun(["-m", "stabledrive"], args, tmp_path / "resumed")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    a = load_checkpoint(tmp_path / "straight" / "checkpoint.pt")
+    a = load_checkpoint(reference / "checkpoint.pt")
     b = load_checkpoint(tmp_path / "resumed" / "checkpoint.pt")
     assert a["step"] == b["step"] == 5
     for name, tensor in a["planner"].items():

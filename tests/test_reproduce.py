@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +13,7 @@ import pytest
 TINY = ["--set", "reproduce.base_steps=3", "--set", "reproduce.branch_steps=2",
         "--set", "reproduce.smm_init_steps=1", "--set", "reproduce.cv_smm_init_steps=1",
         "--set", "reproduce.cv_base_steps=2", "--set", "reproduce.cv_branch_steps=1",
-        "--set", "reproduce.bootstrap_resamples=50",
+        "--set", "reproduce.bootstrap_resamples=50", "--set", "reproduce.alphas=[0.0,1.0]",
         "--set", "reproduce.cost_repeats=2", "--set", "train.batch_size=2",
         "--set", "model.d_model=32", "--set", "scaffold.d_model=32",
         "--set", "model.num_heads=2", "--set", "optim.warmup_steps=1"]
@@ -49,6 +50,9 @@ def test_reproduce_writes_every_table_and_figure_and_resumes(dataroot, tmp_path)
         for n in ("", "_2f", "_4f"):
             for stage in ("smm_init", "t0_smm", "t1_msts"):
                 assert (out / fold / "train" / f"{stage}{n}" / "checkpoint.pt").is_file()
+    # The sweep: both endpoints and the deployed midpoint (always added).
+    sweep = json.loads((out / "tables" / "alpha_sweep.json").read_text())
+    assert set(sweep) == {"alpha_0.00", "alpha_0.50", "alpha_1.00"}
     history = json.loads((out / "tables" / "history_length.json").read_text())
     assert {"StableDrive, 2-frame history (midpoint)", "StableDrive, 4-frame history (midpoint)",
             "T0 only, 4-frame history"} <= set(history)
@@ -83,8 +87,14 @@ def test_reproduce_writes_every_table_and_figure_and_resumes(dataroot, tmp_path)
         if "/run/" in key or key.startswith("cost/"):
             assert rerun_timings[key] == seconds, key
 
-    # Same seed, fresh directory: the same tables.
+    # Same seed, fresh directory: the same tables. Every stage is redone except the two whose
+    # outputs the compared tables do not depend on: the cache build (its key is still checked)
+    # and the inference-cost subprocesses (wall-clock timings, ~30 s), whose reuse is the
+    # resume behaviour checked above.
     fresh = tmp_path / "fresh"
+    shutil.copytree(out / "cache", fresh / "cache")
+    (fresh / "tables").mkdir()
+    shutil.copy(out / "tables" / "cost.json", fresh / "tables" / "cost.json")
     third = _reproduce(fresh, dataroot, "--set", "reproduce.cv_folds=0")
     assert third.returncode == 0, third.stderr[-3000:]
     for table in ("main_comparison", "panel_a_train_retire_midpoint", "lt_subset"):
