@@ -105,21 +105,8 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def median_seconds(fn: Callable[[], object], repeats: int, device: torch.device) -> float:
-    fn()  # warm-up
-    synchronize(device)
-    times = []
-    for _ in range(repeats):
-        began = time.perf_counter()
-        fn()
-        synchronize(device)
-        times.append(time.perf_counter() - began)
-    return statistics.median(times)
-
-
-def best_seconds(fn: Callable[[], object], repeats: int, device: torch.device) -> float:
-    """Fastest of ``repeats`` calls after a warm-up (the machine is shared: the minimum is the
-    least disturbed)."""
+def _timings(fn: Callable[[], object], repeats: int, device: torch.device) -> list[float]:
+    """Seconds of ``repeats`` calls after a warm-up call."""
     fn()
     synchronize(device)
     times = []
@@ -128,7 +115,17 @@ def best_seconds(fn: Callable[[], object], repeats: int, device: torch.device) -
         fn()
         synchronize(device)
         times.append(time.perf_counter() - began)
-    return min(times)
+    return times
+
+
+def median_seconds(fn: Callable[[], object], repeats: int, device: torch.device) -> float:
+    return statistics.median(_timings(fn, repeats, device))
+
+
+def best_seconds(fn: Callable[[], object], repeats: int, device: torch.device) -> float:
+    """Fastest of ``repeats`` calls after a warm-up (the machine is shared: the minimum is the
+    least disturbed)."""
+    return min(_timings(fn, repeats, device))
 
 
 def flops(fn: Callable[[], object]) -> int:
