@@ -121,3 +121,20 @@ def test_no_commit_outside_a_checkout(tmp_path, monkeypatch):
     assert provenance.git_commit() is None
     assert provenance.provenance() == {"stabledrive_version": stabledrive.__version__,
                                        "git_commit": None, "git_dirty": None}
+
+
+#: What an oracle-perception user runs; none may need the optional torchvision (`camera` extra).
+ORACLE_MODULES = ("stabledrive.cli.eval", "stabledrive.cli.train", "stabledrive.cli.reproduce",
+                  "stabledrive.cli.cost", "stabledrive.cli.ckpt", "stabledrive.cli.data",
+                  "stabledrive.evaluation.inference", "stabledrive.evaluation.cost",
+                  "stabledrive.reproduce", "stabledrive.training.loop", "stabledrive.navsim")
+
+
+def test_oracle_paths_import_without_torchvision():
+    hide = "import sys; sys.modules['torchvision'] = None"  # `import torchvision` now fails
+    code = "; ".join([hide, "import importlib",
+                      f"[importlib.import_module(m) for m in {ORACLE_MODULES!r}]"])
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(Path(stabledrive.__file__)
+                                                               .parents[1])})
+    assert done.returncode == 0, done.stderr[-2000:]

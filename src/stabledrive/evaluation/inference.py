@@ -14,7 +14,7 @@ the checkpoint. ``run_checkpoint`` runs either (the camera planner on samples wi
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 import torch
@@ -23,11 +23,13 @@ from numpy.typing import NDArray
 from stabledrive.checkpoint import CheckpointError, check_state_dict_fits, load_checkpoint
 from stabledrive.config import Perception, StableDriveConfig
 from stabledrive.data.cache import PlanningCache
-from stabledrive.models.camera_planner import CameraPlanner
-from stabledrive.models.camera_runner import CameraRunResult, run_camera_sequential
 from stabledrive.models.planner import Planner
 from stabledrive.models.runner import RunResult, run_sequential
 from stabledrive.types import PlanOutput, SceneBatch
+
+if TYPE_CHECKING:  # the camera front end needs torchvision, an optional extra
+    from stabledrive.models.camera_planner import CameraPlanner
+    from stabledrive.models.camera_runner import CameraRunResult
 
 #: State-dict names that only a camera planner has (its perception parts).
 CAMERA_PREFIXES = ("backbone.", "detector.", "map_head.", "ego_instance.")
@@ -95,6 +97,8 @@ def camera_planner_from_state_dict(cfg: StableDriveConfig, state_dict: dict,
         CheckpointError: the tensors do not fit the planner of ``cfg`` (one line naming
             ``source``: `check_state_dict_fits`).
     """
+    from stabledrive.models.camera_planner import CameraPlanner
+
     anchors = {}
     for key in ("planner.anchors", "detector.bank.anchors", "map_head.anchors"):
         if key not in state_dict:
@@ -191,6 +195,8 @@ def run_camera_checkpoint(cache: PlanningCache, run_indices: NDArray[np.int64],
                           ) -> CameraRunResult:
     """Sequential inference of a camera checkpoint over ``run_indices`` (all with images);
     ``dataset``: the camera items, as in ``run_camera_sequential``."""
+    from stabledrive.models.camera_runner import run_camera_sequential
+
     planner, cfg, ckpt = load_camera_planner(checkpoint)
     refine = scaffold_refiner(ckpt, cfg)[1] if scaffold_on else None
     return run_camera_sequential(planner, cache, run_indices, scaffold_refine=refine,
