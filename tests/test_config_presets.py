@@ -77,3 +77,19 @@ def test_reproduce_help_says_which_numbers_are_the_papers() -> None:
     assert "The paper's numbers: 11,720 updates per branch, total batch 24" in text
     assert "Ours: base 23,440 and SMM-init 5,860 updates" in text
     assert "every budget is ours" in text
+
+
+def test_camera_learn_is_the_readme_learning_check() -> None:
+    # README "learning check": camera-smoke's front end at 192 x 64, 900 single-frame anchors,
+    # the heatmap head, 150 steps at batch 4 (one row per scene segment) on 2 threads
+    cfg = get_preset("camera-learn")
+    smoke = get_preset("camera-smoke")
+    assert (cfg.perception.images.image_width, cfg.perception.images.image_height) == (192, 64)
+    assert (cfg.perception.detector.num_anchors,
+            cfg.perception.detector.num_temporal_instances) == (900, 0)
+    assert cfg.perception.loss.heatmap_weight == 1.0 and smoke.perception.loss.heatmap_weight == 0
+    assert (cfg.train.steps, cfg.train.batch_size, cfg.train.segments_per_scene,
+            cfg.train.num_threads) == (150, 4, 4, 2)
+    assert (cfg.optim.lr, cfg.optim.warmup_steps) == (smoke.optim.lr, 50)
+    assert cfg.perception.backbone == smoke.perception.backbone
+    assert cfg.perception.map == smoke.perception.map

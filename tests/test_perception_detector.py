@@ -6,6 +6,7 @@ import math
 import urllib.error
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import torchvision
@@ -17,8 +18,8 @@ from stabledrive.models.perception.backbone import (CameraBackbone, WeightsError
 from stabledrive.models.perception.containers import CameraBatch
 from stabledrive.models.perception.detector import (CLASS_PRIOR, CameraDetector,
                                                     KeypointGenerator)
-from stabledrive.models.perception.instance_bank import (decode_boxes, encode_boxes,
-                                                         kmeans_anchors)
+from stabledrive.models.perception.instance_bank import (KMEANS_ITERATIONS, decode_boxes,
+                                                         encode_boxes, kmeans_anchors)
 
 H, W, V = 64, 96, 6
 TINY = PerceptionConfig(
@@ -161,6 +162,29 @@ def test_box_encoding_round_trip_and_kmeans_anchors() -> None:
     assert float(anchors[:, 0].max() - anchors[:, 0].min()) > 20
     with pytest.raises(ValueError, match="distinct training box centres"):
         kmeans_anchors(boxes[:10], 24, seed=0)
+
+
+def _reference_kmeans_centres(centres: np.ndarray, k: int, seed: int) -> np.ndarray:
+    """Textbook k-means++ (every distance recomputed each draw) + Lloyd, the same draws."""
+    rng = np.random.default_rng(seed)
+    chosen = [centres[int(rng.integers(len(centres)))]]
+    while len(chosen) < k:
+        nearest = np.array([min(float(((p - c) ** 2).sum()) for c in chosen) for p in centres])
+        chosen.append(centres[int(rng.choice(len(centres), p=nearest / nearest.sum()))])
+    means = np.array(chosen)
+    for _ in range(KMEANS_ITERATIONS):
+        assignment = ((centres[:, None] - means[None]) ** 2).sum(-1).argmin(axis=1)
+        means = np.array([centres[assignment == j].mean(axis=0) for j in range(k)])
+    return means
+
+
+def test_kmeans_anchors_equal_textbook_kmeans_plus_plus() -> None:
+    boxes = _training_boxes(count=120, seed=4)
+    anchors = kmeans_anchors(boxes, 16, seed=7)
+    expected = _reference_kmeans_centres(boxes[:, :3].double().numpy(), 16, seed=7)
+    order = np.argsort(np.linalg.norm(expected[:, :2], axis=1), kind="stable")
+    torch.testing.assert_close(anchors[:, :3], torch.from_numpy(expected[order]).float(),
+                               atol=1e-5, rtol=0)
 
 
 def test_fixed_keypoints_of_a_rotated_box() -> None:

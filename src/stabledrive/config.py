@@ -785,6 +785,26 @@ CAMERA_SMOKE = dataclasses.replace(
                               branch_steps=60, cv_folds=0, cost_repeats=5),
 )
 
+#: The perception learning check (``train --stage perception --preset camera-learn``): the
+#: camera-smoke front end at 192 x 64 with 900 anchors, single frame (no carried instances),
+#: the training-only centre-heatmap head, 150 steps at batch 4 on 2 threads (~3.5 min on an
+#: idle 2-core CPU). Batch 4 because a batch-1 row plays ~20 consecutive, nearly identical
+#: frames of one segment before the next: on the 41 scene-0916 frames, 600 samples at batch 4
+#: reached mAP 0.27 where 1,000 samples at batch 1 reached 0.065 (README). All values ours.
+CAMERA_LEARN = dataclasses.replace(
+    CAMERA_SMOKE,
+    perception=dataclasses.replace(
+        CAMERA_SMOKE.perception,
+        detector=dataclasses.replace(CAMERA_SMOKE.perception.detector, num_anchors=900,
+                                     num_temporal_instances=0),
+        loss=dataclasses.replace(CAMERA_SMOKE.perception.loss, heatmap_weight=1.0),
+        images=dataclasses.replace(CAMERA_SMOKE.perception.images, image_width=192,
+                                   image_height=64)),
+    optim=dataclasses.replace(CAMERA_SMOKE.optim, warmup_steps=50),
+    train=dataclasses.replace(CAMERA_SMOKE.train, steps=150, batch_size=4, segments_per_scene=4,
+                              num_threads=2),
+)
+
 #: The paper's camera system (SPEC §9): ResNet-50 (ImageNet), 704 x 256, the full detector,
 #: batch 24 over 4 GPUs (6 per rank), AdamW 1.5e-4, wd 1e-3, 500 warm-up steps, cosine, clip 25.
 NUSCENES_FULL_CAMERA = dataclasses.replace(
@@ -795,7 +815,7 @@ NUSCENES_FULL_CAMERA = dataclasses.replace(
 
 PRESETS: dict[str, StableDriveConfig] = {
     "mini-cpu": MINI_CPU, "nuscenes-full": NUSCENES_FULL, "camera-smoke": CAMERA_SMOKE,
-    "nuscenes-full-camera": NUSCENES_FULL_CAMERA,
+    "camera-learn": CAMERA_LEARN, "nuscenes-full-camera": NUSCENES_FULL_CAMERA,
 }
 
 

@@ -84,11 +84,15 @@ def kmeans_anchors(boxes: Tensor, num_anchors: int, seed: int) -> Tensor:
                          f"training box centres, got {distinct}; lower "
                          "perception.detector.num_anchors")
     rng = np.random.default_rng(seed)
-    centres = centres_in[[int(rng.integers(len(centres_in)))]]
-    while len(centres) < num_anchors:  # k-means++: draw proportionally to squared distance
-        nearest = _squared_distances(centres_in, centres).min(axis=1)
-        drawn = int(rng.choice(len(centres_in), p=nearest / nearest.sum()))
-        centres = np.concatenate([centres, centres_in[[drawn]]])
+    chosen = [int(rng.integers(len(centres_in)))]
+    # k-means++: draw proportionally to the squared distance to the nearest chosen centre,
+    # kept up to date with the newest centre only (O(M N) in all, not O(M N^2))
+    nearest = _squared_distances(centres_in, centres_in[chosen])[:, 0]
+    while len(chosen) < num_anchors:
+        chosen.append(int(rng.choice(len(centres_in), p=nearest / nearest.sum())))
+        nearest = np.minimum(nearest, _squared_distances(centres_in,
+                                                         centres_in[chosen[-1:]])[:, 0])
+    centres = centres_in[chosen]
     assignment = np.full(len(centres_in), -1)
     for _ in range(KMEANS_ITERATIONS):
         distance = _squared_distances(centres_in, centres)
