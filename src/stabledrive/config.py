@@ -787,7 +787,7 @@ CAMERA_SMOKE = dataclasses.replace(
 
 #: The perception learning check (``train --stage perception --preset camera-learn``): the
 #: camera-smoke front end at 192 x 64 with 900 anchors, single frame (no carried instances),
-#: the training-only centre-heatmap head, 150 steps at batch 4 on 2 threads (~3.5 min on an
+#: the training-only centre-heatmap head, 150 steps at batch 4 on 2 threads (~3 min on an
 #: idle 2-core CPU). Batch 4 because a batch-1 row plays ~20 consecutive, nearly identical
 #: frames of one segment before the next: on the 41 scene-0916 frames, 600 samples at batch 4
 #: reached mAP 0.27 where 1,000 samples at batch 1 reached 0.065 (README). All values ours.
