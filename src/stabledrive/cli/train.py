@@ -45,9 +45,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="optimiser steps (default: the preset's train.steps)")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR",
                         help="output directory")
-    parser.add_argument("--preset", default="mini-cpu", help="config preset: mini-cpu, nuscenes-full "
-                        "(oracle planner); camera-smoke, camera-learn (the perception "
-                        "learning check), nuscenes-full-camera (camera front end)")
+    parser.add_argument("--preset", default="mini-cpu",
+                        help="config preset: mini-cpu, nuscenes-full (oracle planner); "
+                             "camera-smoke, camera-learn (the perception learning check), "
+                             "nuscenes-full-camera (camera front end)")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="SECTION.FIELD=VALUE",
                         help="config override, e.g. model.history_frames=2 (repeatable)")
