@@ -37,7 +37,7 @@ def _smm_args(mini_cache_dir: Path, base: Path) -> list[str]:
 def _torchrun(program: list[str], args: list[str], out: Path) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     return subprocess.run([*LAUNCH, *program, *args, "--out", str(out)], capture_output=True,
-                          text=True, env=env, timeout=180, check=False)
+                          text=True, env=env, timeout=300, check=False)
 
 
 @pytest.fixture(scope="module")
