@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import urllib.error
 from pathlib import Path
@@ -196,6 +197,19 @@ def test_fixed_keypoints_of_a_rotated_box() -> None:
     expected = torch.tensor([[10, 5, 1], [10, 6.8, 1], [10, 3.2, 1], [9.1, 5, 1],
                              [10.9, 5, 1], [10, 5, 1.675], [10, 5, 0.325]])
     torch.testing.assert_close(points, expected, atol=1e-5, rtol=0)
+
+
+def test_aggregation_weights_use_the_camera_embedding_as_sparsedrive() -> None:
+    # SparseDrive's use_camera_embed=True: one weight head shared by the cameras (G * L * P
+    # outputs) plus the camera encoder; camera_embedding=False gives one output block per camera
+    anchors = kmeans_anchors(_training_boxes(), 24, seed=0)
+    shared = CameraDetector(TINY, anchors).detector.layers[0].aggregation
+    cfg = dataclasses.replace(TINY, detector=dataclasses.replace(TINY.detector,
+                                                                 camera_embedding=False))
+    per_camera = CameraDetector(cfg, anchors).detector.layers[0].aggregation
+    points = shared.num_groups * shared.num_levels * shared.num_points
+    assert shared.camera_encoder is not None and shared.weight_head.out_features == points
+    assert per_camera.camera_encoder is None and per_camera.weight_head.out_features == V * points
 
 
 def test_detector_output_shapes_and_determinism(model: CameraDetector) -> None:

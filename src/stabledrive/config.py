@@ -417,6 +417,9 @@ class DetectorConfig:
         dropout: attention/FFN dropout (0 keeps small CPU runs deterministic and comparable).
         confidence_decay: a carried instance's confidence is max(decay * previous, current).
         min_depth_m: keypoints at or below this camera depth are invisible [m].
+        camera_embedding: the aggregation weights come from the query plus an embedding of each
+            camera's projection, one head shared by the cameras (SparseDrive's
+            ``use_camera_embed=True``); False: one weight head output per camera (Sparse4D v1).
     """
 
     num_anchors: int = 900
@@ -429,6 +432,7 @@ class DetectorConfig:
     dropout: float = 0.1
     confidence_decay: float = 0.6
     min_depth_m: float = 0.1
+    camera_embedding: bool = True
 
     def __post_init__(self) -> None:
         _check_positive(self, "num_anchors", "num_layers", "num_heads", "num_groups",

@@ -129,12 +129,10 @@ class DecoderLayer(nn.Module):
                                                 batch_first=True) if self_attention else None)
         self.attention_norm = nn.LayerNorm(D) if self_attention else None
         self.keypoints = KeypointGenerator(D, cfg.num_learned_points)
-        # Per-camera weights (0.64 M parameters a layer at paper size, P = 13): the detector's
-        # learning checks (docs/decisions.md, #11) were measured so. SparseDrive uses the camera
-        # embedding here too; the map head (P = 300) does (decisions: "map head size").
         self.aggregation = DeformableAggregation(D, num_cameras, len(BACKBONE_LEVEL_STRIDES),
                                                  self.keypoints.num_points, cfg.num_groups,
-                                                 cfg.min_depth_m, camera_embedding=False)
+                                                 cfg.min_depth_m,
+                                                 camera_embedding=cfg.camera_embedding)
         self.aggregation_norm = nn.LayerNorm(D)
         self.ffn = nn.Sequential(nn.Linear(D, D * cfg.ffn_ratio), nn.ReLU(),
                                  nn.Dropout(cfg.dropout), nn.Linear(D * cfg.ffn_ratio, D),
