@@ -84,3 +84,11 @@ def test_reproduce_refuses_cuda_without_cuda_in_one_line(
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "CUDA is not available" in err, err
     assert not (tmp_path / "run").exists()  # refused before anything is written
+
+
+def test_reproduce_refuses_a_one_stage_preset_in_one_line(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["reproduce", "--preset", "camera-learn", "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "train --stage perception --preset camera-learn" in err, err
+    assert not (tmp_path / "run").exists()

@@ -40,6 +40,8 @@ Presets:
 
 #: Presets of the camera planner: reproduce runs them with model.perception=camera.
 CAMERA_PRESETS = ("camera-smoke", "nuscenes-full-camera")
+#: The presets with a protocol (``reproduce``); ``camera-learn`` is the perception stage's only.
+REPRODUCE_PRESETS = ("mini-cpu", "nuscenes-full", *CAMERA_PRESETS)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -47,7 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                    description=DESCRIPTION,
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", default="mini-cpu",
-                        help="mini-cpu | nuscenes-full | camera-smoke")
+                        help="mini-cpu | nuscenes-full | camera-smoke | nuscenes-full-camera")
     parser.add_argument("--out", type=Path, required=True, help="run directory RUN_DIR")
     parser.add_argument("--dataroot", type=Path, default=None,
                         help="nuScenes dataroot (default: the bundled data)")
@@ -70,6 +72,11 @@ def run(args: argparse.Namespace) -> int:
     from stabledrive.reproduce.camera import CameraReproduction
     from stabledrive.training.distributed import resolve_device
 
+    if args.preset not in REPRODUCE_PRESETS:
+        get_preset(args.preset)  # an unknown name: the list of known presets
+        raise ValueError(f"preset {args.preset!r} is not a protocol preset (it "
+                         f"trains one stage: `stabledrive train --stage perception --preset "
+                         f"{args.preset}`); reproduce takes {', '.join(REPRODUCE_PRESETS)}")
     camera = ["model.perception=camera"] if args.preset in CAMERA_PRESETS else []
     cfg = with_overrides(get_preset(args.preset), camera + args.overrides)
     version = args.version or ("v1.0-mini" if args.preset in ("mini-cpu", "camera-smoke")
