@@ -1,4 +1,13 @@
-"""Shared fixtures: the bundled real data (read from ../shared, never copied) and its cache."""
+"""Shared fixtures: the bundled real data (read from ../shared, never copied) and its cache.
+
+Exact float comparisons (``torch.equal``, ``assert_array_equal``, ``rtol=0, atol=0``) in these
+tests compare computations with the same ops in the same order on the same shapes: a rerun with
+the same seed, a resume against the uninterrupted run, a save/load or merge-endpoint round trip,
+a copy or gather, a row whose masked path skips the changed ops, or integers and booleans. Where
+two sides take another op order (another batch size or sequence split, another GEMM shape, a
+reference loop), a tolerance states the bound: CPU kernels (AVX2 vs AVX-512, one vendor or
+another) promise no bitwise equality across op orders.
+"""
 
 from __future__ import annotations
 

@@ -348,7 +348,10 @@ def test_chunked_forward_equals_full_forward(split):
     y_tail, state = block(x[:, split:], initial_state=state, return_state=True)
     torch.testing.assert_close(torch.cat([y_head, y_tail], dim=1), y_full, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(state.ssm_state, state_full.ssm_state, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(state.conv_state, state_full.conv_state, rtol=0, atol=0)
+    # conv_state holds in_proj(x) rows; the GEMM over L = split and over L = 7 may block its
+    # 8-term dot products differently (2.2e-16 apart on an AMD EPYC): float64 reassociation
+    # (~1e-15 relative), not bitwise equality.
+    torch.testing.assert_close(state.conv_state, state_full.conv_state, rtol=1e-13, atol=1e-13)
 
 
 @pytest.mark.parametrize("length", [1, 2, 3, 5, 6])
@@ -365,7 +368,9 @@ def test_block_last_only_equals_last_token_of_forward(length, start):
     y_last_state, final = block(x, initial_state=state, return_state=True, last_only=True)
     torch.testing.assert_close(y_last_state, y_full[:, -1], rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(final.ssm_state, final_full.ssm_state, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(final.conv_state, final_full.conv_state, rtol=0, atol=0)
+    # last_only projects with in_proj's first half (E outputs) where forward uses all of it
+    # (2E): another GEMM shape, so float64 reassociation (~1e-15 relative), not bitwise.
+    torch.testing.assert_close(final.conv_state, final_full.conv_state, rtol=1e-13, atol=1e-13)
     weight = torch.randn(3, 8, generator=torch.Generator().manual_seed(25), dtype=torch.float64)
     params = [x, *block.parameters()]
     # allow_unused: from zeros with L = 1, A_log has no effect on either output.
