@@ -50,12 +50,12 @@ from collections.abc import Callable, Iterator
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from stabledrive.camera_types import CameraBatch, DetectionTargets
 from stabledrive.config import (BackboneKind, DetectorConfig, PerceptionConfig, get_preset,
                                 with_overrides)
 from stabledrive.models.perception.aggregation import (DeformableAggregation,
                                                        deformable_aggregation_reference,
                                                        project_points)
-from stabledrive.models.perception.containers import CameraBatch, DetectionTargets
 from stabledrive.models.perception.detector import CameraDetector
 from stabledrive.models.perception.instance_bank import encode_boxes, kmeans_anchors
 

@@ -12,7 +12,7 @@ from stabledrive.camera_geometry import (EDGES_FROM_CENTRES, ImageAugmentation, 
                                          horizontal_flip_matrix, image_transform_4x4,
                                          project_points, random_augmentation, rotation_matrix,
                                          inference_augmentation)
-from stabledrive.data.cameras import CAMERA_CHANNELS
+from stabledrive.nuscenes_names import CAMERA_CHANNELS
 
 pytest.importorskip("torchvision")
 

@@ -17,13 +17,13 @@ import torch
 pytest.importorskip("torchvision")
 
 from stabledrive.camera_geometry import image_transform_4x4, inference_augmentation  # noqa: E402
+from stabledrive.camera_types import DETECTION_CLASSES  # noqa: E402
 from stabledrive.config import CameraInputConfig  # noqa: E402
 from stabledrive.data.cache import PlanningCache, build_cache  # noqa: E402
 from stabledrive.data.camera_dataset import (CameraDataset, collate_camera_items,  # noqa: E402
                                              detection_targets, normalize_imagenet, read_image)
-from stabledrive.data.cameras import CAMERA_CHANNELS  # noqa: E402
 from stabledrive.data.nuscenes import DataError  # noqa: E402
-from stabledrive.models.perception.containers import DETECTION_CLASSES  # noqa: E402
+from stabledrive.nuscenes_names import CAMERA_CHANNELS  # noqa: E402
 
 SMALL = CameraInputConfig(image_width=352, image_height=128)
 

@@ -11,17 +11,16 @@ import numpy as np
 import pytest
 import torch
 
+from stabledrive.camera_types import DETECTION_CLASS_OF_CATEGORY, DETECTION_CLASSES
 from stabledrive.config import ModelConfig, Perception
 from stabledrive.data.map_targets import resample_polyline
 from stabledrive.data.maps import POLYLINE_KINDS
-from stabledrive.data.nuscenes import CATEGORIES
 from stabledrive.models.perception.camera_encoder import CameraSceneEncoder, resample_polylines
-from stabledrive.models.perception.containers import (DETECTION_CLASS_OF_CATEGORY,
-                                                      DETECTION_CLASSES)
 from stabledrive.models.perception.instance_bank import encode_boxes
 from stabledrive.models.perception.map_head import MapInstances
 from stabledrive.models.perception.state import Detections
 from stabledrive.models.planner import Planner
+from stabledrive.nuscenes_names import CATEGORIES
 from stabledrive.types import MemoryState, SceneBatch
 
 PD = 16  # perception width

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from stabledrive.camera_types import CameraBatch
 from stabledrive.config import MapHeadConfig, MapLossConfig
 from stabledrive.data.map_targets import MapTargets
 from stabledrive.geometry import se3_from_translation_quaternion
-from stabledrive.models.perception.containers import CameraBatch
 from stabledrive.models.perception.ego_instance import FRONT_CAMERA, EgoInstance
 from stabledrive.models.perception.map_head import (MapHead, MapState, compensate_polylines,
                                                     default_map_anchors, kmeans_map_anchors)

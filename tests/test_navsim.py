@@ -16,9 +16,10 @@ from hypothesis.extra.numpy import arrays
 
 from stabledrive.config import MINI_CPU
 from stabledrive.data.maps import POLYLINE_KINDS
-from stabledrive.data.nuscenes import CATEGORIES, COMMAND_LEFT, COMMAND_RIGHT, COMMAND_STRAIGHT
+from stabledrive.data.nuscenes import COMMAND_LEFT, COMMAND_RIGHT, COMMAND_STRAIGHT
 from stabledrive.integrations import navsim as nv
 from stabledrive.models.planner import Planner
+from stabledrive.nuscenes_names import CATEGORIES
 
 D = nv.NUSCENES_REAR_AXLE_TO_LIDAR_M
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
+from stabledrive.camera_types import DetectionTargets
 from stabledrive.config import BackboneKind, DetectorConfig, PerceptionConfig
 from stabledrive.models.perception.aggregation import deformable_aggregation_reference
-from stabledrive.models.perception.containers import DetectionTargets
 from stabledrive.models.perception.detector import CameraDetector
 from stabledrive.models.perception.instance_bank import kmeans_anchors
 from stabledrive.training.perception.loop import build_perception_optimizer

@@ -13,10 +13,10 @@ import torch
 import torchvision
 from torchvision.ops import FrozenBatchNorm2d
 
+from stabledrive.camera_types import CameraBatch
 from stabledrive.config import BackboneKind, BackboneNorm, DetectorConfig, PerceptionConfig
 from stabledrive.models.perception.backbone import (CameraBackbone, WeightsError,
                                                     backbone_parameters)
-from stabledrive.models.perception.containers import CameraBatch
 from stabledrive.models.perception.detector import (CLASS_PRIOR, CameraDetector,
                                                     KeypointGenerator)
 from stabledrive.models.perception.instance_bank import (KMEANS_ITERATIONS, decode_boxes,

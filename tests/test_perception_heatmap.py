@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from stabledrive.data.cameras import CAMERA_CHANNELS
-from stabledrive.models.perception.containers import DETECTION_CLASSES, DetectionTargets
+from stabledrive.camera_types import DETECTION_CLASSES, DetectionTargets
+from stabledrive.nuscenes_names import CAMERA_CHANNELS
 from stabledrive.training.perception.heatmap import (box_corners_3d, heatmap_loss,
                                                      heatmap_targets)
 

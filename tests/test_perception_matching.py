@@ -7,8 +7,8 @@ import math
 import torch
 from torchvision.ops import sigmoid_focal_loss
 
+from stabledrive.camera_types import DetectionTargets
 from stabledrive.config import DetectionLossConfig
-from stabledrive.models.perception.containers import DetectionTargets
 from stabledrive.models.perception.instance_bank import encode_boxes
 from stabledrive.models.perception.state import DetectorOutput, Detections
 from stabledrive.training.perception.losses import detection_loss, focal_loss

@@ -37,12 +37,11 @@ from torch import Tensor
 from stabledrive.camera_geometry import (ImageAugmentation, image_transform_4x4,
                                          random_augmentation, rotation_matrix,
                                          inference_augmentation)
+from stabledrive.camera_types import CameraBatch, DetectionTargets, detection_labels
 from stabledrive.config import CameraInputConfig
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.nuscenes import DataError
-from stabledrive.data.cameras import CAMERA_CHANNELS
-from stabledrive.models.perception.containers import (CameraBatch, DetectionTargets,
-                                                      detection_labels)
+from stabledrive.nuscenes_names import CAMERA_CHANNELS
 
 #: ImageNet statistics of RGB pixels on the 0-255 scale (torchvision's ResNet weights).
 IMAGENET_MEAN = (123.675, 116.28, 103.53)

@@ -27,13 +27,7 @@ from numpy.typing import NDArray
 from stabledrive.camera_geometry import cam_from_lidar, lidar2img
 from stabledrive.data.nuscenes import DataError
 from stabledrive.geometry import invert_se3, se3_from_translation_quaternion, transform_points
-
-#: The six nuScenes cameras, in the order of every V (camera) axis of the package (mmdet3d's
-#: and SparseDrive's order).
-CAMERA_CHANNELS: tuple[str, ...] = (
-    "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT",
-    "CAM_BACK_RIGHT",
-)
+from stabledrive.nuscenes_names import CAMERA_CHANNELS
 
 #: The cache arrays this module adds (one row per sample).
 CAMERA_FIELDS: tuple[str, ...] = (

@@ -34,18 +34,9 @@ from stabledrive.data.maps import PLANNER_POLYLINE_KINDS, MapChunks, MapSource
 from stabledrive.geometry import (devkit_yaw, invert_se3, quaternion_conjugate,
                                   quaternion_multiply, rotate_yaw,
                                   se3_from_translation_quaternion, transform_points)
+from stabledrive.nuscenes_names import CATEGORIES
 
-#: The 23 nuScenes object categories; index 23 is "unknown" (a category not in this list).
-CATEGORIES: tuple[str, ...] = (
-    "animal", "human.pedestrian.adult", "human.pedestrian.child",
-    "human.pedestrian.construction_worker", "human.pedestrian.personal_mobility",
-    "human.pedestrian.police_officer", "human.pedestrian.stroller",
-    "human.pedestrian.wheelchair", "movable_object.barrier", "movable_object.debris",
-    "movable_object.pushable_pullable", "movable_object.trafficcone",
-    "static_object.bicycle_rack", "vehicle.bicycle", "vehicle.bus.bendy", "vehicle.bus.rigid",
-    "vehicle.car", "vehicle.construction", "vehicle.emergency.ambulance",
-    "vehicle.emergency.police", "vehicle.motorcycle", "vehicle.trailer", "vehicle.truck",
-)
+#: Index of the "unknown" category (a category not in ``CATEGORIES``).
 UNKNOWN_CATEGORY = len(CATEGORIES)
 
 #: The tables the adapter reads (the devkit loads all 13 of the schema).

@@ -30,9 +30,9 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from stabledrive.data.cameras import CAMERA_CHANNELS
+from stabledrive.camera_types import DETECTION_CLASSES
 from stabledrive.data.nuscenes import DataError
-from stabledrive.models.perception.containers import DETECTION_CLASSES
+from stabledrive.nuscenes_names import CAMERA_CHANNELS
 
 #: The official detection config of the nuScenes benchmark.
 DETECTION_CONFIG = "detection_cvpr_2019"

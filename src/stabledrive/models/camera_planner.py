@@ -27,9 +27,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from stabledrive.camera_types import CameraBatch
 from stabledrive.config import ModelConfig, Perception, PerceptionConfig
 from stabledrive.models.perception.camera_encoder import CameraScene, CameraSceneEncoder
-from stabledrive.models.perception.containers import CameraBatch
 from stabledrive.models.perception.ego_instance import EgoInstance
 from stabledrive.models.perception.front_end import CameraPerception, CameraState
 from stabledrive.models.perception.map_head import MapHeadOutput

@@ -42,11 +42,12 @@ from numpy.typing import NDArray
 
 from stabledrive.config import DataConfig
 from stabledrive.data.maps import POLYLINE_KINDS, chunk_polyline
-from stabledrive.data.nuscenes import (CATEGORIES, COMMAND_LEFT, COMMAND_RIGHT,
-                                       COMMAND_STRAIGHT, UNKNOWN_CATEGORY, scene_id_from_token)
+from stabledrive.data.nuscenes import (COMMAND_LEFT, COMMAND_RIGHT, COMMAND_STRAIGHT,
+                                       UNKNOWN_CATEGORY, scene_id_from_token)
 from stabledrive.geometry import invert_se3, rotate_yaw, transform_points
 from stabledrive.navsim.tracking import (NUSCENES_REAR_AXLE_TO_LIDAR_M, rear_axle_poses,
                                   reference_from_rear_axle)
+from stabledrive.nuscenes_names import CATEGORIES
 from stabledrive.types import SceneBatch
 
 if TYPE_CHECKING:

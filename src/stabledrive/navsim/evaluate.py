@@ -24,7 +24,6 @@ from numpy.typing import NDArray
 from stabledrive.config import to_dict
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.maps import POLYLINE_KINDS, MapSource
-from stabledrive.data.nuscenes import CATEGORIES
 from stabledrive.navsim.pdm_lite.score import LiteTerms, PDMLiteConfig, score_trajectories
 from stabledrive.navsim.pdm_lite.aggregate import combine_scores
 from stabledrive.navsim.pdm_lite.comfort import extended_comfort
@@ -32,6 +31,7 @@ from stabledrive.navsim.pdm_lite.map import LaneGeometry, LaneMap
 from stabledrive.navsim.pdm_lite.scene import (LiteAgents, agents_at_steps, lidar_path,
                                                 progress_path, states_of_paths)
 from stabledrive.navsim.tracking import EgoStates
+from stabledrive.nuscenes_names import CATEGORIES
 from stabledrive.progress import progress_bar
 
 DISCLAIMER = ("pdm-lite is an unofficial local approximation of the NAVSIM PDMS/EPDMS "

@@ -19,8 +19,8 @@ from matplotlib.figure import Figure
 
 from stabledrive.camera_geometry import project_points
 from stabledrive.data.cache import PlanningCache
-from stabledrive.data.cameras import CAMERA_CHANNELS
 from stabledrive.geometry import box_corners
+from stabledrive.nuscenes_names import CAMERA_CHANNELS
 
 GT_COLOUR = "tab:green"
 DETECTION_COLOUR = "tab:orange"

@@ -32,13 +32,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from stabledrive.camera_types import DETECTION_CLASS_OF_CATEGORY, DETECTION_CLASSES
 from stabledrive.config import ModelConfig
 from stabledrive.data.maps import POLYLINE_KINDS
-from stabledrive.data.nuscenes import CATEGORIES
-from stabledrive.models.perception.containers import (
-    DETECTION_CLASS_OF_CATEGORY,
-    DETECTION_CLASSES,
-)
 from stabledrive.models.perception.instance_bank import decode_boxes
 from stabledrive.models.perception.map_head import MapInstances
 from stabledrive.models.perception.state import Detections
@@ -53,6 +49,7 @@ from stabledrive.models.scene_encoder import (
     SceneTokens,
     mlp,
 )
+from stabledrive.nuscenes_names import CATEGORIES
 from stabledrive.types import SceneBatch
 
 __all__ = ["CameraScene", "CameraSceneEncoder", "resample_polylines", "top_instances"]

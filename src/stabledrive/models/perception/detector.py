@@ -31,10 +31,10 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from stabledrive.camera_types import DETECTION_CLASSES, CameraBatch
 from stabledrive.config import DetectorConfig, PerceptionConfig
 from stabledrive.models.perception.aggregation import DeformableAggregation
 from stabledrive.models.perception.backbone import BACKBONE_LEVEL_STRIDES, CameraBackbone
-from stabledrive.models.perception.containers import DETECTION_CLASSES, CameraBatch
 from stabledrive.models.perception.instance_bank import (COS, LOG_H, LOG_L, LOG_W, SIN, VX, VY,
                                                          X, Z, InstanceBank)
 from stabledrive.models.perception.state import DetectorOutput, Detections, PerceptionState

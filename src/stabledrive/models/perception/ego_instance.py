@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 from torch import Tensor, nn
 
-from stabledrive.models.perception.containers import CAMERA_CHANNELS
+from stabledrive.nuscenes_names import CAMERA_CHANNELS
 
 __all__ = ["FRONT_CAMERA", "EgoInstance"]
 

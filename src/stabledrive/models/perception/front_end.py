@@ -20,14 +20,14 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from stabledrive.camera_types import DETECTION_CLASSES, CameraBatch
 from stabledrive.config import PerceptionConfig
 from stabledrive.models.perception.backbone import CameraBackbone
-from stabledrive.models.perception.containers import (CAMERA_CHANNELS, DETECTION_CLASSES,
-                                                      CameraBatch)
 from stabledrive.models.perception.detector import SparseDetector
 from stabledrive.models.perception.heatmap import HeatmapHead
 from stabledrive.models.perception.map_head import MapHead, MapHeadOutput, MapState
 from stabledrive.models.perception.state import DetectorOutput, PerceptionState
+from stabledrive.nuscenes_names import CAMERA_CHANNELS
 
 __all__ = ["CameraPerception", "CameraState", "PerceptionCycle"]
 

@@ -35,11 +35,11 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor, nn
 
+from stabledrive.camera_types import CameraBatch
 from stabledrive.config import MapHeadConfig
 from stabledrive.models.anchors import kmeans
 from stabledrive.models.perception.aggregation import DeformableAggregation
 from stabledrive.models.perception.backbone import BACKBONE_LEVEL_STRIDES
-from stabledrive.models.perception.containers import CameraBatch
 from stabledrive.models.perception.temporal import (
     current_from_previous,
     propagation_validity,

@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from stabledrive.models.perception.containers import DetectionTargets
+from stabledrive.camera_types import DetectionTargets
 
 __all__ = ["box_corners_3d", "heatmap_loss", "heatmap_targets"]
 

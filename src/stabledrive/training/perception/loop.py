@@ -65,6 +65,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from stabledrive.camera_types import CameraBatch
 from stabledrive.checkpoint import (CheckpointError, Stage, capture_rng_state,
                                     check_state_dict_fits, restore_rng_state, save_checkpoint)
 from stabledrive.config import PerceptionConfig, StableDriveConfig
@@ -73,7 +74,6 @@ from stabledrive.data.camera_dataset import detection_targets
 from stabledrive.data.map_targets import MapTargetBuilder
 from stabledrive.data.sampler import SceneSequentialSampler, scene_segments
 from stabledrive.models.perception.backbone import BACKBONE_LEVEL_STRIDES, backbone_parameters
-from stabledrive.models.perception.containers import CameraBatch
 from stabledrive.models.perception.detector import CameraDetector
 from stabledrive.models.perception.front_end import (CameraPerception, CameraState,
                                                      PerceptionCycle)

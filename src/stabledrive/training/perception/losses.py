@@ -23,8 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from stabledrive.camera_types import DetectionTargets
 from stabledrive.config import DetectionLossConfig
-from stabledrive.models.perception.containers import DetectionTargets
 from stabledrive.models.perception.instance_bank import COS, SIN, X, Z
 from stabledrive.models.perception.state import DetectorOutput, Detections
 from stabledrive.training.perception.matcher import HungarianMatcher, Match, encode_targets

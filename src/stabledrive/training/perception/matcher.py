@@ -18,8 +18,8 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
+from stabledrive.camera_types import DetectionTargets
 from stabledrive.config import DetectionLossConfig
-from stabledrive.models.perception.containers import DetectionTargets
 from stabledrive.models.perception.instance_bank import VX, VY, encode_boxes
 
 __all__ = ["HungarianMatcher", "Match", "assign", "encode_targets", "focal_class_cost"]

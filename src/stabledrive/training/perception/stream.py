@@ -19,13 +19,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from stabledrive.camera_types import CameraBatch, DetectionTargets
 from stabledrive.config import CameraInputConfig, MapHeadConfig
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.camera_dataset import CameraDataset, collate_camera_items
 from stabledrive.data.map_expansion import map_source_for_cache
 from stabledrive.data.map_targets import MapTargetBuilder, MapTargets, SampleMapTargets
 from stabledrive.data.sampler import SceneSequentialSampler
-from stabledrive.models.perception.containers import CameraBatch, DetectionTargets
 
 __all__ = ["CameraStep", "CameraStream", "augments", "map_target_builder"]
 

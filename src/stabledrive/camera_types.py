@@ -1,8 +1,11 @@
 """Typed containers of the camera front end, and the nuScenes detection classes.
 
+On the lowest floor beside ``stabledrive.types``: ``stabledrive.data`` builds these containers and
+``stabledrive.models`` reads them, so neither imports the other for them.
+
 Dimensions (beside the glossary of ``stabledrive.types``):
 
-    V   cameras, in the order of ``CAMERA_CHANNELS``
+    V   cameras, in the order of ``stabledrive.nuscenes_names.CAMERA_CHANNELS``
     H   image height [px] (256 for the paper's 704 x 256 input)
     W   image width [px]
     G   ground-truth boxes of a sample, padded, with ``DetectionTargets.mask``
@@ -23,12 +26,11 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
-from stabledrive.data.cameras import CAMERA_CHANNELS
-from stabledrive.data.nuscenes import CATEGORIES
+from stabledrive.nuscenes_names import CATEGORIES
 from stabledrive.types import TensorContainer
 
-__all__ = ["CAMERA_CHANNELS", "DETECTION_CLASSES", "DETECTION_CLASS_OF_CATEGORY", "CameraBatch",
-           "DetectionTargets", "detection_labels"]
+__all__ = ["DETECTION_CLASSES", "DETECTION_CLASS_OF_CATEGORY", "CameraBatch", "DetectionTargets",
+           "detection_labels"]
 
 
 #: The nuScenes detection-challenge classes, in SparseDrive's (mmdet3d's) label order.
@@ -59,7 +61,7 @@ DETECTION_CLASS_OF_CATEGORY: dict[str, str] = {
 
 
 def detection_labels(category: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
-    """Detection labels of category indices (into ``stabledrive.data.nuscenes.CATEGORIES``).
+    """Detection labels of category indices (into ``stabledrive.nuscenes_names.CATEGORIES``).
 
     Returns:
         labels: (...) int64 index into ``DETECTION_CLASSES`` (0 where not a detection class).
