@@ -22,6 +22,38 @@ import pytest
 
 from stabledrive.data.nuscenes import dataroot_from_env
 
+#: Under pytest-xdist these test files start first, longest first (one test file runs on one
+#: worker with ``--dist loadfile``), so the last file to finish is a short one. Seconds of one
+#: run each, 2026-12-23, alone in one process on this 2-core machine at load ~9 (about 4x an
+#: idle machine's): test_camera_reproduce 706, test_reproduce 684, test_camera_training 653,
+#: test_ddp 222. The other files with a slow test follow, then the rest.
+LONGEST_FIRST = ("test_camera_reproduce.py", "test_reproduce.py", "test_camera_training.py",
+                 "test_ddp.py")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # pytest-xdist's default for --dist loadfile sends the files with the most tests first, which
+    # leaves the one-test end-to-end files (the longest) for last, each on one worker while the
+    # other idles; keep the order of pytest_collection_modifyitems instead.
+    if getattr(config.option, "dist", "no") == "loadfile":
+        config.option.loadscopereorder = False
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """On pytest-xdist workers: the files of ``LONGEST_FIRST``, then the other files with a
+    ``slow`` test, then the rest; each file's tests keep their order."""
+    if not hasattr(config, "workerinput"):
+        return
+    slow_files = {item.path.name for item in items if item.get_closest_marker("slow")}
+
+    def rank(item: pytest.Item) -> int:
+        name = item.path.name
+        if name in LONGEST_FIRST:
+            return LONGEST_FIRST.index(name)
+        return len(LONGEST_FIRST) + (0 if name in slow_files else 1)
+
+    items.sort(key=rank)  # stable: collection order within each rank
+
 
 @pytest.fixture(scope="session")
 def dataroot() -> Path:
