@@ -4,8 +4,8 @@
                                                   [--repeats 3]
 
 Both scorers run in this process on the same plans: the package's ``evaluate_pdm_lite`` and the
-frozen reference ``tests/pdm_lite_reference.py`` (shapely per box pair, scipy filters per call,
-boolean unions of the map). Printed, each with its ratio old / new:
+frozen reference ``tests/helpers/pdm_lite_reference.py`` (shapely per box pair, scipy filters
+per call, boolean unions of the map). Printed, each with its ratio old / new:
 
 * ``scene map``: building every scene's lane geometry (once per scene, so it amortises over the
   samples of a scene: 28 on the bundled data, ~50-80 per NAVSIM log);
@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))  # the frozen reference lives beside the tests
+sys.path.insert(0, str(ROOT / "tests" / "helpers"))  # the frozen reference of the tests
 
 
 def _best(before, now, repeats: int) -> tuple[float, object, float, object]:  # noqa: ANN001

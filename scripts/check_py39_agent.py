@@ -9,7 +9,7 @@ Run by ``scripts/check_py39_agent.sh``, in two interpreters:
   checkpoint (read with ``torch.load(weights_only=True)``), computes the trajectory on the same
   stand-in scene, and must give the same poses.
 
-The stand-in and the scene are the ones of ``tests/test_navsim.py``.
+The stand-in and the scene are the ones of ``tests/navsim/test_navsim.py``.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import pytest
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))
+sys.path.insert(0, str(REPO / "tests" / "navsim"))
 
 import test_navsim as stand_in  # noqa: E402 - the tests' NAVSIM stand-in
 

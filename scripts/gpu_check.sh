@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU checks of the camera front end (issue #11), sized for <= 8 minutes on one H100/H200:
-#   1. the CUDA-only tests (tests/test_perception_cuda.py: aggregation on CUDA == the naive loop,
+#   1. the CUDA-only tests (tests/models/perception/test_perception_cuda.py: aggregation on CUDA == the naive loop,
 #      autocast fp16/bf16 forward close to fp32 with fp32 state, a training step under autocast,
 #      and 3 steps of the perception stage itself under bf16 and fp16 on the bundled images);
 #   2. bench_perception.py on the GPU: batch-1 forward of ResNet-18 @ 352x128 and ResNet-50 @
@@ -19,7 +19,7 @@ export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
 print('gpu_check:', torch.cuda.get_device_name(0), 'torch', torch.__version__, \
 'torchvision', torchvision.__version__)"
 echo "== 1/3 CUDA-only tests"
-timeout 150 "$PYTHON" -m pytest -q -p no:cacheprovider tests/test_perception_cuda.py
+timeout 150 "$PYTHON" -m pytest -q -p no:cacheprovider tests/models/perception/test_perception_cuda.py
 echo "== 2/3 forward benchmark (fp32, fp16, bf16)"
 timeout 150 "$PYTHON" benchmarks/bench_perception.py --device cuda --dtypes fp32,fp16,bf16 \
   --repeats 10 --threads 0 --parts forward

@@ -120,7 +120,7 @@ def chunks_of(polylines: Sequence[tuple[int, NDArray[np.float64]]], chunk_length
     The polylines are cut together on padded arrays (a map has thousands), in groups of
     similar length so a few long ones do not pad the rest; the arithmetic is
     :func:`chunk_polyline`'s, numpy's ``linspace`` and ``interp`` written out, so the chunks are
-    the same bit for bit (``tests/test_map_chunks.py`` checks it on the bundled maps).
+    the same bit for bit (``tests/data/test_map_chunks.py`` checks it on the bundled maps).
     """
     lines = [(kind, np.asarray(line, np.float64)[:, :2]) for kind, line in polylines
              if len(line) >= 2]

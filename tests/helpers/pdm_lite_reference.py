@@ -1,10 +1,10 @@
 """The pdm-lite scorer as it was before vectorisation (shapely per box pair, scipy Savitzky-Golay
 per call, boolean unions of the scene map), frozen as the reference of the fast one.
 
-Used only by ``tests/test_pdm_lite_reference.py`` (new scores == these on the bundled data) and
-``benchmarks/bench_pdm_lite.py`` (the speed ratio, both measured in one run). The agents and the ego
-states are the versions of that time too (scipy interpolant objects, one sample at a time); the
-unchanged pieces (config, aggregation, the tracker) are imported from the package.
+Used only by ``tests/navsim/test_pdm_lite_reference.py`` (new scores == these on the bundled
+data) and ``benchmarks/bench_pdm_lite.py`` (the speed ratio, both measured in one run). The agents
+and the ego states are the versions of that time too (scipy interpolant objects, one sample at a
+time); the unchanged pieces (config, aggregation, the tracker) are imported from the package.
 """
 
 from __future__ import annotations

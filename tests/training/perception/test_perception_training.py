@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from killed_runs import kill_after_first_checkpoint
+from helpers.killed_runs import kill_after_first_checkpoint
 from stabledrive.checkpoint import Stage, load_checkpoint
 from stabledrive.config import get_preset, with_overrides
 from stabledrive.data.camera_dataset import detection_targets
@@ -26,7 +26,7 @@ from stabledrive.training.perception.loop import (build_perception_optimizer, ca
                                                   perception_from_checkpoint, train_perception,
                                                   training_anchors)
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 #: camera-smoke shrunk further so a step takes a fraction of a second on one core.
 TINY = ["perception.d_model=32", "perception.detector.num_anchors=48",
         "perception.detector.num_temporal_instances=16", "perception.images.image_width=192",

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from ddp_runs import assert_same_weights, torchrun
+from helpers.ddp_runs import assert_same_weights, torchrun
 from stabledrive.checkpoint import load_checkpoint
 from stabledrive.config import get_preset, with_overrides
 from stabledrive.training.loop import read_log

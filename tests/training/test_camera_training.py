@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from ddp_runs import assert_same_weights, torchrun
-from killed_runs import kill_after_first_checkpoint
+from helpers.ddp_runs import assert_same_weights, torchrun
+from helpers.killed_runs import kill_after_first_checkpoint
 from stabledrive.checkpoint import (CheckpointError, load_checkpoint, merge_checkpoints, retire,
                                     save_checkpoint)
 from stabledrive.config import get_preset, with_overrides

@@ -18,7 +18,7 @@ from stabledrive.cli import build_parser, main
 from stabledrive.progress import progress_bar, progress_enabled
 
 LONG_COMMANDS = (("data", "build"), ("eval",), ("train",), ("reproduce",))
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 class _Terminal(io.StringIO):

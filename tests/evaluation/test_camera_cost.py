@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from camera_checkpoints import CONFIG, camera_planner, save_camera_checkpoint
+from helpers.camera_checkpoints import CONFIG, camera_planner, save_camera_checkpoint
 
 from stabledrive.checkpoint import (Stage, load_checkpoint, merge_checkpoints, retire,
                                     save_checkpoint)

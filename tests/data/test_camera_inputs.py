@@ -51,7 +51,7 @@ def edit_table(root: Path, table: str, edit) -> None:  # noqa: ANN001 - a row-li
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1] / "src")}
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2] / "src")}
     return subprocess.run([sys.executable, "-m", "stabledrive", *args], capture_output=True,
                           text=True, env=env, timeout=300)
 

@@ -1,4 +1,5 @@
-"""The vectorised pdm-lite scorer against its frozen predecessor (tests/pdm_lite_reference.py).
+"""The vectorised pdm-lite scorer against its frozen predecessor
+(tests/helpers/pdm_lite_reference.py).
 
 Box pairs go through a bounding-circle filter and the separating-axis test instead of shapely,
 the Savitzky-Golay filters are cached matrices instead of scipy calls, TTC v1 and v2 share one
@@ -11,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pdm_lite_reference import _even_odd_region, _savgol, evaluate_pdm_lite_reference
+from helpers.pdm_lite_reference import _even_odd_region, _savgol, evaluate_pdm_lite_reference
 from stabledrive.data.maps import LanesJsonMapSource, chunk_polyline
 from stabledrive.evaluation import evaluated_indices, reference_plans
 from stabledrive.navsim.evaluate import evaluate_pdm_lite

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pytest
 
-SRC = Path(__file__).resolve().parents[1] / "src"
+SRC = Path(__file__).resolve().parents[2] / "src"
 ENTRY_POINTS = ("stabledrive.navsim.agent", "stabledrive.integrations.navsim",
                 "stabledrive.evaluation.inference")
 PY39 = (3, 9)

@@ -27,7 +27,7 @@ from stabledrive.checkpoint.export import export_state_dict
 from stabledrive.checkpoint.io import OptionalDependencyError
 from stabledrive.cli import main
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _fake_mmengine(monkeypatch: pytest.MonkeyPatch) -> type:

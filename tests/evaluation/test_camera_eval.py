@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from camera_checkpoints import (CONFIG, camera_planner, oracle_planner, save_camera_checkpoint,
-                                save_oracle_checkpoint)
+from helpers.camera_checkpoints import (CONFIG, camera_planner, oracle_planner,
+                                        save_camera_checkpoint, save_oracle_checkpoint)
 
 from stabledrive.cli import main
 from stabledrive.data.cache import PlanningCache
