@@ -24,11 +24,12 @@ from stabledrive.data.nuscenes import dataroot_from_env
 
 #: Under pytest-xdist these test files start first, longest first (one test file runs on one
 #: worker with ``--dist loadfile``), so the last file to finish is a short one. Seconds of one
-#: run each, 2026-12-23, alone in one process on this 2-core machine at load ~9 (about 4x an
-#: idle machine's): test_camera_reproduce 706, test_reproduce 684, test_camera_training 653,
-#: test_ddp 222. The other files with a slow test follow, then the rest.
-LONGEST_FIRST = ("test_camera_reproduce.py", "test_reproduce.py", "test_camera_training.py",
-                 "test_ddp.py")
+#: run each, 2026-12-23, one process on this 2-core machine at load 7-10 (several times an idle
+#: machine's): test_camera_reproduce 706, test_perception_training 687, test_reproduce 684,
+#: test_camera_training 653, test_perception_ddp 223, test_ddp 222. The other files with a slow
+#: test follow, then the rest.
+LONGEST_FIRST = ("test_camera_reproduce.py", "test_perception_training.py", "test_reproduce.py",
+                 "test_camera_training.py", "test_perception_ddp.py", "test_ddp.py")
 
 
 def pytest_configure(config: pytest.Config) -> None:

@@ -249,7 +249,7 @@ def test_bf16_autocast_on_cpu_with_matching_and_losses_in_float32(mini_cache, tm
     monkeypatch.setattr(perception_loop, "perception_losses", spy_losses)
     monkeypatch.setattr(perception_loop, "detection_loss", spy_detection)
     monkeypatch.setattr(perception_loop, "map_loss", spy_map)
-    steps = 3
+    steps = 2  # the first step from an empty state, the second with carried instances
     cfg = _config(steps, "train.amp=bf16", "train.batch_size=1", f"train.checkpoint_every={steps}")
     result = train_perception(cfg, mini_cache, tmp_path / "bf16", split=["scene-0916"],
                               show_progress=False)
