@@ -1,4 +1,13 @@
-"""Shared fixtures: the bundled real data (read from ../shared, never copied) and its cache."""
+"""Shared fixtures: the bundled real data (read from ../shared, never copied) and its cache.
+
+Exact float comparisons (``torch.equal``, ``assert_array_equal``, ``rtol=0, atol=0``) in these
+tests compare computations with the same ops in the same order on the same shapes: a rerun with
+the same seed, a resume against the uninterrupted run, a save/load or merge-endpoint round trip,
+a copy or gather, a row whose masked path skips the changed ops, or integers and booleans. Where
+two sides take another op order (another batch size or sequence split, another GEMM shape, a
+reference loop), a tolerance states the bound: CPU kernels (AVX2 vs AVX-512, one vendor or
+another) promise no bitwise equality across op orders.
+"""
 
 from __future__ import annotations
 
@@ -12,6 +21,39 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import pytest
 
 from stabledrive.data.nuscenes import dataroot_from_env
+
+#: Under pytest-xdist these test files start first, longest first (one test file runs on one
+#: worker with ``--dist loadfile``), so the last file to finish is a short one. Seconds of one
+#: run each, 2026-12-23, one process on this 2-core machine at load 7-10 (several times an idle
+#: machine's): test_camera_reproduce 706, test_perception_training 687, test_reproduce 684,
+#: test_camera_training 653, test_perception_ddp 223, test_ddp 222. The other files with a slow
+#: test follow, then the rest.
+LONGEST_FIRST = ("test_camera_reproduce.py", "test_perception_training.py", "test_reproduce.py",
+                 "test_camera_training.py", "test_perception_ddp.py", "test_ddp.py")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # pytest-xdist's default for --dist loadfile sends the files with the most tests first, which
+    # leaves the one-test end-to-end files (the longest) for last, each on one worker while the
+    # other idles; keep the order of pytest_collection_modifyitems instead.
+    if getattr(config.option, "dist", "no") == "loadfile":
+        config.option.loadscopereorder = False
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """On pytest-xdist workers: the files of ``LONGEST_FIRST``, then the other files with a
+    ``slow`` test, then the rest; each file's tests keep their order."""
+    if not hasattr(config, "workerinput"):
+        return
+    slow_files = {item.path.name for item in items if item.get_closest_marker("slow")}
+
+    def rank(item: pytest.Item) -> int:
+        name = item.path.name
+        if name in LONGEST_FIRST:
+            return LONGEST_FIRST.index(name)
+        return len(LONGEST_FIRST) + (0 if name in slow_files else 1)
+
+    items.sort(key=rank)  # stable: collection order within each rank
 
 
 @pytest.fixture(scope="session")

@@ -17,13 +17,13 @@ import torch
 pytest.importorskip("torchvision")
 
 from stabledrive.camera_geometry import image_transform_4x4, inference_augmentation  # noqa: E402
+from stabledrive.camera_types import DETECTION_CLASSES  # noqa: E402
 from stabledrive.config import CameraInputConfig  # noqa: E402
 from stabledrive.data.cache import PlanningCache, build_cache  # noqa: E402
 from stabledrive.data.camera_dataset import (CameraDataset, collate_camera_items,  # noqa: E402
                                              detection_targets, normalize_imagenet, read_image)
-from stabledrive.data.cameras import CAMERA_CHANNELS  # noqa: E402
 from stabledrive.data.nuscenes import DataError  # noqa: E402
-from stabledrive.models.perception.containers import DETECTION_CLASSES  # noqa: E402
+from stabledrive.nuscenes_names import CAMERA_CHANNELS  # noqa: E402
 
 SMALL = CameraInputConfig(image_width=352, image_height=128)
 
@@ -51,7 +51,7 @@ def edit_table(root: Path, table: str, edit) -> None:  # noqa: ANN001 - a row-li
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1] / "src")}
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2] / "src")}
     return subprocess.run([sys.executable, "-m", "stabledrive", *args], capture_output=True,
                           text=True, env=env, timeout=300)
 

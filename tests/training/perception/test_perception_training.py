@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from killed_runs import kill_after_first_checkpoint
+from helpers.killed_runs import kill_after_first_checkpoint
 from stabledrive.checkpoint import Stage, load_checkpoint
 from stabledrive.config import get_preset, with_overrides
 from stabledrive.data.camera_dataset import detection_targets
@@ -26,7 +26,7 @@ from stabledrive.training.perception.loop import (build_perception_optimizer, ca
                                                   perception_from_checkpoint, train_perception,
                                                   training_anchors)
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 #: camera-smoke shrunk further so a step takes a fraction of a second on one core.
 TINY = ["perception.d_model=32", "perception.detector.num_anchors=48",
         "perception.detector.num_temporal_instances=16", "perception.images.image_width=192",
@@ -249,7 +249,7 @@ def test_bf16_autocast_on_cpu_with_matching_and_losses_in_float32(mini_cache, tm
     monkeypatch.setattr(perception_loop, "perception_losses", spy_losses)
     monkeypatch.setattr(perception_loop, "detection_loss", spy_detection)
     monkeypatch.setattr(perception_loop, "map_loss", spy_map)
-    steps = 3
+    steps = 2  # the first step from an empty state, the second with carried instances
     cfg = _config(steps, "train.amp=bf16", "train.batch_size=1", f"train.checkpoint_every={steps}")
     result = train_perception(cfg, mini_cache, tmp_path / "bf16", split=["scene-0916"],
                               show_progress=False)
