@@ -381,3 +381,42 @@ def test_refusals_name_the_problem(nusc, mini_cache, mini_cache_dir, infos_12, t
     assert "GT futures disagree with the cache's" in refused(
         ["--predictions", str(good), "--format", "momad", "--infos",
          str(tmp_path / "ego_frame.pkl")])
+
+
+def _with_empty_annotations(infos: dict, every: int = 3) -> dict:
+    """Every ``every``-th sample without annotations, as the converter writes such a sample:
+    (0, ...) arrays, which pickle protocol 2 stores through ``__builtin__.bytes``."""
+    for info in infos["infos"][::every]:
+        for key in ("gt_boxes", "gt_velocity", "gt_agent_fut_trajs", "gt_agent_fut_masks"):
+            info[key] = info[key][:0]
+        for key in ("gt_names", "num_lidar_pts", "num_radar_pts", "valid_flag"):
+            info[key] = np.asarray(info[key])[:0]
+        info["instance_inds"] = []
+        info["map_annos"] = {0: [], 1: [], 2: []}
+    return infos
+
+
+def test_protocol_2_pair_with_empty_arrays_scores_like_npz(nusc, mini_cache, mini_cache_dir,
+                                                           tmp_path):
+    infos = _dump(_with_empty_annotations(build_upstream_infos(nusc, MINI_VAL, 12)),
+                  tmp_path / "nuscenes_infos_val_6s.pkl")
+    assert b"__builtin__\nbytes" in infos.read_bytes()  # what the old unpickler refused
+    tokens = read_infos(infos).sample_tokens.tolist()
+    plans = _plans_for(mini_cache, tokens, 12)
+    results = build_upstream_results(plans)
+    for entry in results[::4]:  # samples with no detections: empty arrays in the results too
+        entry["img_bbox"]["vectors"] = []
+        entry["img_bbox"]["scores"] = np.zeros(0, dtype=np.float32)
+        entry["img_bbox"]["labels"] = np.zeros(0, dtype=np.int64)
+    _dump(results, tmp_path / "results.pkl")
+    np.savez(tmp_path / "ours.npz", sample_tokens=np.asarray(tokens), plans=plans)
+    runs = {"pickle": ["--predictions", str(tmp_path / "results.pkl"), "--format",
+                       "sparsedrive", "--infos", str(infos)],
+            "npz": ["--predictions", str(tmp_path / "ours.npz")]}
+    for name, source in runs.items():
+        run = _cli("eval", "--cache", str(mini_cache_dir), *source, "--out", str(tmp_path / name))
+        assert run.returncode == 0, run.stderr
+    got, reference = _metrics(tmp_path / "pickle"), _metrics(tmp_path / "npz")
+    assert got["num_samples"] == reference["num_samples"] == 57
+    assert got["per_step"] == reference["per_step"]
+    assert got["reporting"] == reference["reporting"]
