@@ -244,9 +244,14 @@ def test_frames_gt_as_final_planning_scores_zero(nusc, mini_cache_dir, infos_12,
     gt = infos.gt_xy.astype(np.float32).astype(np.float64)
     for name, plans in (("gt", gt), ("mirrored", gt * np.array([-1.0, 1.0]))):
         _dump(build_upstream_results(plans), tmp_path / f"{name}.pkl")
-        run = _cli("eval", "--cache", str(mini_cache_dir), "--predictions",
-                   str(tmp_path / f"{name}.pkl"), "--format", "momad", "--infos", str(infos_12),
-                   "--out", str(tmp_path / name))
+        source = ["eval", "--cache", str(mini_cache_dir), "--predictions",
+                  str(tmp_path / f"{name}.pkl"), "--format", "momad", "--infos", str(infos_12),
+                  "--out", str(tmp_path / name)]
+        if name == "mirrored":  # the frame check refuses it; scored only when asked to
+            refused = _cli(*source)
+            assert refused.returncode == 2 and "x mirrored" in refused.stderr, refused.stderr
+            source.append("--no-sanity")
+        run = _cli(*source)
         assert run.returncode == 0, run.stderr
     exact, mirrored = _metrics(tmp_path / "gt"), _metrics(tmp_path / "mirrored")
     assert exact["num_samples"] == 57 and exact["predictions_format"] == "momad"

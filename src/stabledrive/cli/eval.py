@@ -11,9 +11,9 @@ import numpy as np
 
 from stabledrive.config import EvalConfig
 from stabledrive.data.cache import PlanningCache
-from stabledrive.evaluation.evaluate import (REFERENCE_PLANNERS, evaluate, evaluated_indices,
-                                             file_sha256, load_predictions, reference_plans,
-                                             select_plans)
+from stabledrive.evaluation.evaluate import (REFERENCE_PLANNERS, check_plans_against_cache,
+                                             evaluate, evaluated_indices, file_sha256,
+                                             load_predictions, reference_plans, select_plans)
 from stabledrive.evaluation.reports import write_comparison, write_eval_report
 from stabledrive.evaluation.upstream import UPSTREAM_FORMATS
 
@@ -99,6 +99,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--detection-figure", nargs="?", const="first", default=None,
                         metavar="TOKEN", help="with --detections: BEV + camera figure of this "
                                               "sample (default: the first with images)")
+    parser.add_argument("--no-sanity", action="store_true",
+                        help="with --predictions: score plans that look like another frame "
+                             "(x/y swapped, mirrored, rotated, global) or hold implausible "
+                             "values (beyond 200 m in 6 s); refused by default")
     parser.add_argument("--name", default=None, help="run name in reports")
     parser.add_argument("--out", type=Path, default=None, help="output directory (required)")
     parser.add_argument("--no-progress", action="store_true",
@@ -150,8 +154,11 @@ def _upstream_plans(args: argparse.Namespace, cache: PlanningCache, indices: np.
     meta.update({"predictions_format": args.format, "infos": str(args.infos),
                  "infos_sha256": file_sha256(args.infos),
                  "upstream_plan_steps": int(upstream.plans.shape[1])})
-    return select_plans(upstream.sample_tokens, upstream.plans, cache, indices,
-                        str(args.predictions), horizon_steps)
+    plans = select_plans(upstream.sample_tokens, upstream.plans, cache, indices,
+                         str(args.predictions), horizon_steps)
+    if not args.no_sanity:
+        check_plans_against_cache(plans, cache, indices, str(args.predictions), horizon_steps)
+    return plans
 
 
 def run_eval(args: argparse.Namespace) -> int:
@@ -211,10 +218,12 @@ def run_eval(args: argparse.Namespace) -> int:
         meta["planner"] = args.planner
     elif args.predictions:
         if args.format == "npz":
-            plans = load_predictions(args.predictions, cache, indices, horizon)
+            plans = load_predictions(args.predictions, cache, indices, horizon,
+                                     sanity=not args.no_sanity)
         else:
             plans = _upstream_plans(args, cache, indices, horizon, meta)
         name = args.name or args.predictions.stem
+        meta["sanity_check"] = "skipped (--no-sanity)" if args.no_sanity else "passed"
         meta["predictions"] = str(args.predictions)
         meta["predictions_sha256"] = file_sha256(args.predictions)
     else:

@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 
 from stabledrive.config import EvalConfig, to_dict
 from stabledrive.data.cache import EvalArrays, PlanningCache
+from stabledrive.evaluation.sanity import check_plans
 from stabledrive.metrics import (collision_per_step, cumulative_mean, l2_per_step,
                                  momad_cumulative, paper_horizons, tpc_aligned, tpc_momad)
 from stabledrive.metrics.aggregate import MOMAD_AVERAGE_HORIZONS_S, STEPS_PER_SECOND
@@ -114,12 +115,14 @@ def reference_plans(cache: PlanningCache, indices: NDArray[np.int64], name: str
 
 
 def load_predictions(path: Path, cache: PlanningCache, indices: NDArray[np.int64],
-                     horizon_steps: int | None = None) -> NDArray[np.float64]:
+                     horizon_steps: int | None = None, sanity: bool = True
+                     ) -> NDArray[np.float64]:
     """Plans (N, Tp, 2) for ``indices`` from a user predictions ``.npz``.
 
     The file holds ``sample_tokens`` (M,) strings and ``plans`` (M, Tp, 2) floats (selected plan
     positions in each sample's current lidar frame, metres), Tp at least the evaluated horizon
-    (default: the cache's); the evaluation cuts longer plans. See :func:`select_plans`.
+    (default: the cache's); the evaluation cuts longer plans. See :func:`select_plans`; with
+    ``sanity`` the plans must also pass :func:`check_plans_against_cache`.
     """
     path = Path(path)
     if not path.is_file():
@@ -141,7 +144,21 @@ def load_predictions(path: Path, cache: PlanningCache, indices: NDArray[np.int64
         what = "empty file" if path.stat().st_size == 0 else f"{type(error).__name__}: {error}"
         raise PredictionError(f"{path}: not a readable .npz of plans (truncated or corrupt? "
                               f"{what})") from None
-    return select_plans(tokens, plans, cache, indices, str(path), horizon_steps)
+    selected = select_plans(tokens, plans, cache, indices, str(path), horizon_steps)
+    if sanity:
+        check_plans_against_cache(selected, cache, indices, str(path), horizon_steps)
+    return selected
+
+
+def check_plans_against_cache(plans: NDArray[np.float64], cache: PlanningCache,
+                              indices: NDArray[np.int64], source: str,
+                              horizon_steps: int | None = None) -> None:
+    """Refuse plans (N, Tp, 2) of the samples ``indices`` that look like another frame or are
+    implausible against the cache's GT over the horizon (``stabledrive.evaluation.sanity``)."""
+    T = horizon_steps or cache.data_config.horizon_steps
+    a = cache.arrays
+    check_plans(plans, a["ego_future_xy"][indices, :T], a["ego_future_mask"][indices, :T],
+                a["sample_token"][indices].astype(str), source)
 
 
 def select_plans(tokens: NDArray, plans: NDArray, cache: PlanningCache,
