@@ -5,6 +5,7 @@ predictions (ours or SparseDrive/MomAD result pickles), references or checkpoint
 from __future__ import annotations
 
 import argparse
+import fnmatch
 from pathlib import Path
 
 import numpy as np
@@ -52,8 +53,20 @@ adds the BEV + six-camera figure of one of those samples (default: the first).
 
 COMPARE_DESCRIPTION = """\
 Put finished evaluation runs (directories with a metrics.json) side by side: one Markdown table
-in both reporting styles, comparison.json and a per-step plot, written into --out.
+in both reporting styles, comparison.json and a per-step plot, written into --out. Runs of
+different horizons (6 s, 3 s) get separate tables; repeated labels are told apart by their
+directory. pdm-lite runs are not compared (read their pdm_lite_metrics.md).
 """
+#: The files an evaluation run (or a comparison) writes into --out: what --overwrite clears.
+RUN_FILES = ("metrics.json", "metrics.md", "per_sample.csv", "curves.png", "detection.json",
+             "detection.md", "detection_results.json", "map.json", "map.md",
+             "pdm_lite_metrics.json", "pdm_lite_metrics.md", "pdm_lite_per_sample.csv",
+             "pdm_lite_terms.png", "comparison.md", "comparison.json", "comparison.png",
+             "detections_*.png")
+#: The split evaluated when neither --split nor --subset names one.
+DEFAULT_SPLIT = "mini_val"
+#: The file name every training run gives its checkpoint: such a run is named by its folder.
+GENERIC_CHECKPOINT_STEM = "checkpoint"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -61,8 +74,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                    description=DESCRIPTION,
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--cache", type=Path, help="planning cache (stabledrive data build)")
-    parser.add_argument("--split", default="mini_val", help="split to evaluate (default "
-                        "mini_val; 'all' for every sample)")
+    parser.add_argument("--split", default=None, help=f"split to evaluate (default "
+                        f"{DEFAULT_SPLIT}; 'all' for every sample; with --subset: the "
+                        f"subset's)")
     source = parser.add_mutually_exclusive_group()
     source.add_argument("--predictions", type=Path,
                         help="predictions .npz, or an upstream results .pkl with --format")
@@ -104,7 +118,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "(x/y swapped, mirrored, rotated, global) or hold implausible "
                              "values (beyond 200 m in 6 s); refused by default")
     parser.add_argument("--name", default=None, help="run name in reports")
-    parser.add_argument("--out", type=Path, default=None, help="output directory (required)")
+    parser.add_argument("--out", type=Path, default=None, help="output directory (required): "
+                        "new or empty, or an earlier run's with --overwrite")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="--out holds an earlier evaluation run: remove its files first")
     parser.add_argument("--no-progress", action="store_true",
                         help="no progress bars (they are off anyway when stderr is not a "
                              "terminal)")
@@ -117,13 +134,54 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                          help="evaluation run directories (each with a metrics.json)")
     compare.add_argument("--names", nargs="+", default=None, metavar="NAME",
                          help="row labels, one per run (default: each run's name)")
-    compare.add_argument("--out", type=Path, required=True, help="output directory")
+    compare.add_argument("--out", type=Path, required=True, help="output directory (new or "
+                         "empty, or an earlier comparison's with --overwrite)")
+    compare.add_argument("--overwrite", action="store_true",
+                         help="--out holds an earlier run or comparison: remove its files first")
     compare.set_defaults(func=run_compare)
+
+
+def prepare_out(out: Path, overwrite: bool) -> None:
+    """Refuse an ``--out`` that holds another run unless ``overwrite``, which removes that run's
+    files (:data:`RUN_FILES` and their temporaries); files no run writes are never removed."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a directory")
+    entries = sorted(out.iterdir())
+
+    def is_run_file(entry: Path) -> bool:
+        name = entry.name.lstrip(".")  # ".metrics.json.x1y2": an interrupted run's temporary
+        return entry.is_file() and any(fnmatch.fnmatch(name, pattern) or
+                                       (entry.name.startswith(".") and
+                                        fnmatch.fnmatch(name, pattern + ".*"))
+                                       for pattern in RUN_FILES)
+
+    others = [entry.name for entry in entries if not is_run_file(entry)]
+    if others:
+        raise ValueError(f"--out {out} holds {len(others)} file(s) that no evaluation run "
+                         f"writes (e.g. {others[:3]}); choose a new or empty directory")
+    if entries and not overwrite:
+        raise ValueError(f"--out {out} holds another run ({', '.join(e.name for e in entries[:4])}"
+                         f"{', ...' if len(entries) > 4 else ''}); pass --overwrite to replace "
+                         f"it, or choose a new directory")
+    for entry in entries:
+        entry.unlink()
+
+
+def checkpoint_run_name(checkpoint: Path) -> str:
+    """A checkpoint's run name: its file's stem (``runs/x.pt`` -> ``x``), or its folder's name
+    for the generic ``checkpoint.pt`` a training run writes (``runs/smm/checkpoint.pt`` ->
+    ``smm``)."""
+    if checkpoint.stem == GENERIC_CHECKPOINT_STEM and checkpoint.parent.name:
+        return checkpoint.parent.name
+    return checkpoint.stem
 
 
 def run_compare(args: argparse.Namespace) -> int:
     if args.names is not None and len(args.names) != len(args.runs):
         raise ValueError(f"--names gives {len(args.names)} labels for {len(args.runs)} runs")
+    prepare_out(args.out, args.overwrite)
     print(write_comparison(args.runs, args.out, args.names))
     print(f"eval compare: wrote {args.out}/comparison.md, comparison.json, comparison.png")
     return 0
@@ -169,8 +227,12 @@ def run_eval(args: argparse.Namespace) -> int:
     sources = [s for s in (args.predictions, args.planner, args.checkpoint) if s]
     if args.detection_figure and not args.detections:
         raise ValueError("--detection-figure needs --detections")
+    subset_split = _subset_split(args)
+    args.split = subset_split or args.split or DEFAULT_SPLIT
     if args.detections and not sources:
-        return _detection(args, PlanningCache.open(args.cache))
+        cache = PlanningCache.open(args.cache)
+        prepare_out(args.out, args.overwrite)
+        return _detection(args, cache)
     if len(sources) != 1:
         raise ValueError("give exactly one of --predictions, --planner, --checkpoint")
     if args.format != "npz" and not args.predictions:
@@ -181,6 +243,8 @@ def run_eval(args: argparse.Namespace) -> int:
                          f"{'|'.join(UPSTREAM_FORMATS)} and give --infos")
     if args.perception and not args.checkpoint:
         raise ValueError("--perception describes --checkpoint; none was given")
+    if args.no_sanity and not args.predictions:
+        raise ValueError("--no-sanity describes --predictions; none was given")
     pdm_lite = args.protocol in ("pdms-lite", "pdm-lite")
     # Before any planner runs (a camera checkpoint's run takes minutes).
     if pdm_lite and args.subset:
@@ -190,6 +254,7 @@ def run_eval(args: argparse.Namespace) -> int:
     cache = PlanningCache.open(args.cache)
     horizon = horizon_steps_of(args, cache)
     cfg = EvalConfig(horizon_steps=horizon)
+    prepare_out(args.out, args.overwrite)
     camera = args.checkpoint is not None and _is_camera(args)
     scored = None
     if args.subset:
@@ -230,7 +295,7 @@ def run_eval(args: argparse.Namespace) -> int:
         from stabledrive.evaluation.inference import (plans_of_run, run_camera_checkpoint,
                                                       run_checkpoint)
 
-        name = args.name or args.checkpoint.parent.name
+        name = args.name or checkpoint_run_name(args.checkpoint)
         if camera:
             camera_run = run_camera_checkpoint(cache, run_frames, args.checkpoint,
                                                args.scaffold_on, progress=not args.no_progress)
@@ -264,6 +329,26 @@ def run_eval(args: argparse.Namespace) -> int:
               f"{block['detection']['nd_score']:.4f} | map mAP {block['map']['mean_ap']:.4f} "
               f"-> {args.out}/detection.json, map.json")
     return _detection(args, cache) if args.detections else 0
+
+
+def _subset_split(args: argparse.Namespace) -> str | None:
+    """The split an LT ``--subset`` was curated from (what is really scored), as a string; a
+    ``--split`` that names another is refused."""
+    if not args.subset:
+        return None
+    import json
+
+    try:
+        curated = json.loads(Path(args.subset).read_text()).get("split")
+    except (OSError, ValueError, AttributeError):
+        return None  # load_lt_manifest names what is wrong with the file
+    if curated is None:
+        return None
+    split = curated if isinstance(curated, str) else "+".join(map(str, curated))
+    if args.split is not None and args.split != split:
+        raise ValueError(f"--split {args.split} but --subset {args.subset} was curated from "
+                         f"split {split!r}, and the subset decides what is scored; drop --split")
+    return split
 
 
 def _is_camera(args: argparse.Namespace) -> bool:

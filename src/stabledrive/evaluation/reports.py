@@ -25,10 +25,21 @@ METRIC_LABELS = {
     "tpc_momad_m": "TPC MomAD-compatible (m)",
     "tpc_aligned_m": "TPC aligned, ours (m)",
 }
-STYLE_LABELS = {
-    "paper_per_horizon": "StableDrive paper style (value at each horizon; Avg. = mean of six)",
-    "momad_cumulative": "MomAD style (cumulative mean up to T s; avg = mean of 1/2/3 s)",
-}
+NUMBER_WORDS = ("zero", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine",
+                "ten", "eleven", "twelve")
+
+
+def style_label(style: str, horizon_s: float = 6.0) -> str:
+    """A reporting style's heading; the paper style's average spans the horizon's seconds."""
+    if style == "paper_per_horizon":
+        seconds = int(horizon_s)
+        count = NUMBER_WORDS[seconds] if seconds < len(NUMBER_WORDS) else str(seconds)
+        return f"StableDrive paper style (value at each horizon; Avg. = mean of {count})"
+    return "MomAD style (cumulative mean up to T s; avg = mean of 1/2/3 s)"
+
+
+#: The two reporting styles with their 6 s headings (``style_label`` for other horizons).
+STYLE_LABELS = {style: style_label(style) for style in ("paper_per_horizon", "momad_cumulative")}
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -79,7 +90,8 @@ def markdown_report(name: str, summary: dict[str, Any], meta: dict[str, Any]) ->
     parts += [f"- evaluated samples: {summary['num_samples']} (TPC: {summary['num_tpc_samples']}"
               f", aligned TPC: {summary['num_tpc_aligned_samples']}); GT-colliding steps "
               f"excluded: {summary['num_gt_collision_steps_excluded']}", ""]
-    for style, label in STYLE_LABELS.items():
+    for style in STYLE_LABELS:
+        label = style_label(style, summary.get("horizon_s", 6.0))
         parts += [f"## {label}", "", metrics_table([(name, summary)], style), ""]
     aligned_steps = len(summary["per_step"]["tpc_aligned_m"])
     parts += [f"Horizon {summary.get('horizon_s', 6.0):g} s; aligned TPC has {aligned_steps} "
@@ -176,6 +188,10 @@ def write_eval_report(out_dir: Path, name: str, per: PerSample, summary: dict[st
 
 def load_report(run_dir: Path) -> dict[str, Any]:
     path = Path(run_dir) / "metrics.json"
+    if not path.is_file() and (Path(run_dir) / "pdm_lite_metrics.json").is_file():
+        raise ValueError(f"{run_dir}: a pdm-lite run (pdm_lite_metrics.json), not a momad-6s "
+                         f"one; eval compare puts momad-6s runs side by side (read its "
+                         f"pdm_lite_metrics.md)")
     if not path.is_file():
         raise FileNotFoundError(f"{run_dir}: no metrics.json (not a finished evaluation run)")
     try:
@@ -191,15 +207,23 @@ def write_comparison(run_dirs: Sequence[Path], out_dir: Path,
                      names: Sequence[str] | None = None) -> str:
     """One table (both styles) and one plot comparing several evaluation runs."""
     reports = [load_report(d) for d in run_dirs]
-    labels = list(names) if names else [r.get("name") or Path(d).name
-                                        for r, d in zip(reports, run_dirs)]
+    labels = unique_labels(list(names) if names else [r.get("name") or Path(d).name
+                                                      for r, d in zip(reports, run_dirs)],
+                           run_dirs)
     runs = list(zip(labels, reports))
     text = ["# Comparison", ""]
     for d, label in zip(run_dirs, labels):
         text.append(f"- {label}: `{d}`")
     text.append("")
-    for style, title in STYLE_LABELS.items():
-        text += [f"## {title}", "", metrics_table(runs, style), ""]
+    by_horizon: dict[float, list[tuple[str, dict[str, Any]]]] = {}
+    for label, report in runs:
+        by_horizon.setdefault(float(report.get("horizon_s", 6.0)), []).append((label, report))
+    for horizon_s, group in by_horizon.items():
+        # Runs of different horizons never share a table (their averages span other seconds).
+        prefix = f"{horizon_s:g} s horizon: " if len(by_horizon) > 1 else ""
+        for style in STYLE_LABELS:
+            text += [f"## {prefix}{style_label(style, horizon_s)}", "",
+                     metrics_table(group, style), ""]
     markdown = "\n".join(text)
     out_dir = Path(out_dir)
     atomic_write_text(out_dir / "comparison.md", markdown)
@@ -207,6 +231,15 @@ def write_comparison(run_dirs: Sequence[Path], out_dir: Path,
                       json.dumps({label: r for label, r in runs}, indent=2))
     plot_curves(runs, out_dir / "comparison.png")
     return markdown
+
+
+def unique_labels(labels: Sequence[str], run_dirs: Sequence[Path]) -> list[str]:
+    """``labels`` with repeats told apart by their run directory (then by position)."""
+    counts = {label: labels.count(label) for label in labels}
+    unique = [f"{label} ({d})" if counts[label] > 1 else label
+              for label, d in zip(labels, run_dirs)]
+    return [f"{label} #{i + 1}" if unique.count(label) > 1 else label
+            for i, label in enumerate(unique)]
 
 
 def horizon_table(rows: Sequence[tuple[str, dict[str, Any]]], style: str,
@@ -246,7 +279,9 @@ def both_styles(title: str, rows: Sequence[tuple[str, dict[str, Any]]],
     parts = [f"# {title}", ""]
     if note:
         parts += [note, ""]
-    for style, label in STYLE_LABELS.items():
-        parts += [f"## {label}", "", horizon_table(rows, style, spread), ""]
+    horizon_s = rows[0][1].get("horizon_s", 6.0) if rows else 6.0
+    for style in STYLE_LABELS:
+        parts += [f"## {style_label(style, horizon_s)}", "", horizon_table(rows, style, spread),
+                  ""]
     parts.append("Col. in %; TPC = MomAD-compatible; TPC-aligned = ours (SPEC §5).")
     return "\n".join(parts) + "\n"
