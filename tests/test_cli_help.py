@@ -37,3 +37,33 @@ def test_the_walk_finds_an_action_without_help():
     sub.add_argument("--quiet", action="store_true")
     sub.add_argument("--loud", action="store_true", help="be loud")
     assert [names for _, p in _parsers(parser) if (names := _undocumented(p))] == [["--quiet"]]
+
+
+def _modules_after(*args: str) -> set[str]:
+    """The modules a fresh interpreter has imported after ``stabledrive ARGS`` (which exits)."""
+    import json
+    import subprocess
+    import sys
+
+    script = ("import json, sys\nfrom stabledrive.cli import main\ntry:\n    main(sys.argv[1:])\n"
+              "except SystemExit:\n    pass\nprint(json.dumps(sorted(sys.modules)))")
+    run = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode == 0, run.stderr
+    return set(json.loads(run.stdout.strip().splitlines()[-1]))
+
+
+def test_help_and_version_do_not_import_torch():
+    for args in (("--help",), ("--version",), ("eval", "--help"), ("train", "--help"),
+                 ("data", "build", "--help"), ("ckpt", "inspect", "--help")):
+        modules = _modules_after(*args)
+        assert "torch" not in modules, args
+    assert "stabledrive.cli.eval" in _modules_after("--help")  # the parser was built
+
+
+def test_train_stage_choices_are_the_trainable_stages():
+    from stabledrive.checkpoint import Stage
+    from stabledrive.cli.train import STAGE_CHOICES
+    from stabledrive.training.loop import TRAINABLE_STAGES
+
+    assert STAGE_CHOICES == tuple(s.value for s in TRAINABLE_STAGES) + (Stage.PERCEPTION.value,)

@@ -42,9 +42,13 @@ def test_train_command_writes_and_resumes(mini_cache_dir, tmp_path) -> None:
         command += ["--set", item]
     first = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert first.returncode == 0, first.stderr[-3000:]
-    assert '"memory": "none"' in first.stdout and "step 2; loss" in first.stdout
+    assert "step 2; loss" in first.stdout
+    # The resolved config goes to config.json and one line names it (not ~190 lines of JSON).
+    assert f"resolved config -> {out / 'config.json'}" in first.stdout
+    assert len(first.stdout.splitlines()) == 2, first.stdout
     config = json.loads((out / "config.json").read_text())
     assert config["model"]["d_model"] == 32 and config["train"]["steps"] == 2
+    assert config["model"]["memory"] == "none"
     assert (out / "train_log.csv").read_text().count("\n") == 3
 
     before = file_sha256(out / "checkpoint.pt")

@@ -3,8 +3,10 @@
 Each subcommand group lives in its own module of this package and exposes
 ``register(subparsers)``; the parser sets ``func`` to the handler. Handlers return an exit code.
 Errors that are the user's (bad input, missing files) print one line and exit with 2.
-Warnings go through ``logging`` (module loggers under ``stabledrive``; Python ``warnings`` are
-captured too), printed to stderr as ``stabledrive: WARNING: ...``.
+Subcommand modules import torch and the heavy packages inside their handlers, so ``--help``
+and ``--version`` stay fast. Warnings go through ``logging`` (module loggers under
+``stabledrive``; Python ``warnings`` are captured too), printed to stderr as
+``stabledrive: WARNING: ...``.
 """
 
 from __future__ import annotations
@@ -74,6 +76,9 @@ def main(argv: list[str] | None = None) -> int:
               "(stabledrive.navsim.agent.StableDriveAgent) is supported, see docs/navsim.md",
               file=sys.stderr)
         return 2
+    if (sys.argv[1:] if argv is None else argv) == ["--version"]:
+        print(f"stabledrive {__version__}")  # as argparse's version action, without building
+        raise SystemExit(0)  # every subcommand's parser
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -11,10 +11,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from stabledrive.checkpoint import (inspect_checkpoint, load_checkpoint, merge_checkpoints,
-                                    retire, save_checkpoint)
 from stabledrive.config import ModelConfig, from_dict
-from stabledrive.models.planner import Planner
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -91,6 +88,9 @@ def _check_output(out: Path, inputs: list[Path], force: bool) -> None:
 
 
 def run_retire(args: argparse.Namespace) -> int:
+    from stabledrive.checkpoint import load_checkpoint, retire, save_checkpoint
+    from stabledrive.models.planner import Planner
+
     _check_output(args.out, [args.input], args.force)
     checkpoint = load_checkpoint(args.input)
     retired = retire(checkpoint)
@@ -106,6 +106,8 @@ def run_retire(args: argparse.Namespace) -> int:
 
 
 def run_merge(args: argparse.Namespace) -> int:
+    from stabledrive.checkpoint import merge_checkpoints
+
     _check_output(args.out, [args.a, args.b], args.force)
     report = merge_checkpoints(args.a, args.b, args.alpha, args.out)
     print(f"ckpt merge: C = (1 - {report.alpha:g}) * {args.a} + {report.alpha:g} * {args.b} "
@@ -149,6 +151,8 @@ def run_export(args: argparse.Namespace) -> int:
 
 
 def run_inspect(args: argparse.Namespace) -> int:
+    from stabledrive.checkpoint import inspect_checkpoint
+
     summary = inspect_checkpoint(args.path)
     print(json.dumps(summary, indent=2) if args.json else _describe(summary))
     return 0

@@ -8,9 +8,6 @@ import argparse
 import json
 from pathlib import Path
 
-from stabledrive.evaluation.cost import InferenceCost, checkpoint_cost, cost_table
-from stabledrive.evaluation.reports import atomic_write_text
-from stabledrive.data.cache import PlanningCache
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -45,6 +42,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from stabledrive.data.cache import PlanningCache
+    from stabledrive.evaluation.cost import InferenceCost, checkpoint_cost, cost_table
+    from stabledrive.evaluation.reports import atomic_write_text
+
     if args.threads:
         import torch
 

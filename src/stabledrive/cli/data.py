@@ -5,13 +5,15 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from stabledrive.config import DataConfig, StableDriveConfig, get_preset, with_overrides
-from stabledrive.data.cache import PlanningCache, build_cache
 from stabledrive.data.nuscenes import dataroot_from_env
+
+if TYPE_CHECKING:  # the cache imports torch: loaded by the handlers, not for --help
+    from stabledrive.data.cache import PlanningCache
 
 COMMAND_NAMES = ("right", "left", "straight")
 
@@ -65,6 +67,8 @@ def resolve_config(preset: str, overrides: list[str]) -> StableDriveConfig:
 
 
 def run_build(args: argparse.Namespace) -> int:
+    from stabledrive.data.cache import build_cache
+
     cfg = resolve_config(args.preset, args.overrides).data
     dataroot = args.dataroot or dataroot_from_env()
     print(f"data build: dataroot {dataroot} ({args.version}) -> cache {args.out.resolve()}")
@@ -111,6 +115,8 @@ def cache_summary(cache: PlanningCache) -> dict[str, Any]:
 
 
 def run_info(args: argparse.Namespace) -> int:
+    from stabledrive.data.cache import PlanningCache
+
     summary = cache_summary(PlanningCache.open(args.cache))
     if args.json:
         print(json.dumps(summary, indent=2))

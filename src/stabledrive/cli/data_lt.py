@@ -7,8 +7,10 @@ import json
 from pathlib import Path
 
 from stabledrive.config import LTConfig, StableDriveConfig, to_dict, with_overrides
-from stabledrive.data.cache import PlanningCache
-from stabledrive.data.lt import LTCuration, curate, write_manifest
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # the cache imports torch: loaded by the handler, not for --help
+    from stabledrive.data.lt import LTCuration
 
 PLOT_CHOICES = ("scored", "eligible", "all")
 
@@ -51,6 +53,9 @@ def lt_config_from_overrides(overrides: list[str]) -> LTConfig:
 
 
 def run_lt_curate(args: argparse.Namespace) -> int:
+    from stabledrive.data.cache import PlanningCache
+    from stabledrive.data.lt import curate, write_manifest
+
     cfg = lt_config_from_overrides(args.overrides)
     cache = PlanningCache.open(args.cache)
     print(f"data lt-curate: cache {cache.root.resolve()} (key {cache.manifest['cache_key']}), "

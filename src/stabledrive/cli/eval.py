@@ -7,16 +7,19 @@ from __future__ import annotations
 import argparse
 import fnmatch
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from stabledrive.config import EvalConfig
-from stabledrive.data.cache import PlanningCache
 from stabledrive.evaluation.evaluate import (REFERENCE_PLANNERS, check_plans_against_cache,
                                              evaluate, evaluated_indices, file_sha256,
                                              load_predictions, reference_plans, select_plans)
 from stabledrive.evaluation.reports import write_comparison, write_eval_report
 from stabledrive.evaluation.upstream import UPSTREAM_FORMATS
+
+if TYPE_CHECKING:  # the cache imports torch: loaded by the handlers, not for --help
+    from stabledrive.data.cache import PlanningCache
 
 DESCRIPTION = """\
 Evaluate the selected plans of a split with the MomAD protocol: L2, collision rate and TPC
@@ -220,6 +223,8 @@ def _upstream_plans(args: argparse.Namespace, cache: PlanningCache, indices: np.
 
 
 def run_eval(args: argparse.Namespace) -> int:
+    from stabledrive.data.cache import PlanningCache
+
     if args.cache is None:
         raise ValueError("--cache is required")
     if args.out is None:

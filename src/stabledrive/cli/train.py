@@ -5,15 +5,16 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
-
-from stabledrive.checkpoint import Stage
 from stabledrive.config import Perception, StableDriveConfig, get_preset
-from stabledrive.training.distributed import (DistributedContext, init_distributed,
-                                              shutdown_distributed)
-from stabledrive.training.loop import TRAINABLE_STAGES, config_for_stage, train
+
+if TYPE_CHECKING:  # torch and the training code load in the handler, not for --help
+    from stabledrive.training.distributed import DistributedContext
+
+#: ``--stage`` choices: ``training.loop.TRAINABLE_STAGES`` and ``perception``, spelled here so
+#: that ``--help`` needs no torch (tests/test_cli_help.py checks they agree).
+STAGE_CHOICES = ("base", "smm-init", "smm", "msts", "momentum", "perception")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -33,7 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "trains the camera planner end to end on the samples with images "
                     "(perception losses kept; --init of base: a perception checkpoint).")
     parser.add_argument("--stage", required=True,
-                        choices=[s.value for s in TRAINABLE_STAGES] + [Stage.PERCEPTION.value],
+                        choices=STAGE_CHOICES,
                         help="protocol stage to train (base, smm-init, smm, msts, momentum); "
                              "perception: the camera front end alone (detector + map head; "
                              "use --preset camera-smoke on a CPU), a checkpoint the camera "
@@ -86,6 +87,10 @@ def _check_cache_horizon(cache: Path, horizon_steps: int) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
+    from stabledrive.checkpoint import Stage
+    from stabledrive.training.distributed import shutdown_distributed
+    from stabledrive.training.loop import config_for_stage, train
+
     if args.steps is not None and args.steps < 0:
         raise ValueError(f"--steps must be >= 0 (got {args.steps})")
     if args.threads is not None and args.threads < 1:
@@ -119,18 +124,22 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def _start(stage: str, args: argparse.Namespace, cfg: StableDriveConfig) -> DistributedContext:
-    """Set the thread count, join the torchrun group (if any) and, on rank 0, print the
-    resolved config and the ranks."""
+    """Set the thread count, join the torchrun group (if any) and, on rank 0, print one line:
+    where the resolved config is saved, the ranks and the batch."""
+    import torch
+
+    from stabledrive.training.distributed import init_distributed
+
     threads = args.threads if args.threads is not None else cfg.train.num_threads
     if threads:
         torch.set_num_threads(threads)
     context = init_distributed(args.device)
     if context.is_main:
-        print(f"train {stage}: resolved config (saved to {args.out / 'config.json'}):")
-        print(cfg.to_json())
-        print(f"train {stage}: {context.world_size} rank(s), backend {context.backend}, "
-              f"device {context.device}, batch {cfg.train.rows_per_rank(context.world_size)} "
-              "per rank")
+        overrides = f" + {', '.join(args.overrides)}" if args.overrides else ""
+        print(f"train {stage}: preset {args.preset}{overrides}; resolved config -> "
+              f"{args.out / 'config.json'}; {context.world_size} rank(s), backend "
+              f"{context.backend}, device {context.device}, batch "
+              f"{cfg.train.rows_per_rank(context.world_size)} per rank")
     return context
 
 
@@ -146,6 +155,7 @@ def _result_line(stage: str, result: Any, where: str = "") -> str:
 
 def _run_perception(args: argparse.Namespace, overrides: list[str]) -> int:
     from stabledrive.config import with_overrides
+    from stabledrive.training.distributed import shutdown_distributed
     from stabledrive.training.perception.loop import train_perception
 
     if args.init is not None:

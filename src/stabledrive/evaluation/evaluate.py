@@ -30,17 +30,19 @@ import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from stabledrive.config import EvalConfig, to_dict
-from stabledrive.data.cache import EvalArrays, PlanningCache
 from stabledrive.evaluation.sanity import check_plans
 from stabledrive.metrics import (collision_per_step, cumulative_mean, l2_per_step,
                                  momad_cumulative, paper_horizons, tpc_aligned, tpc_momad)
 from stabledrive.metrics.aggregate import MOMAD_AVERAGE_HORIZONS_S, STEPS_PER_SECOND
+
+if TYPE_CHECKING:  # the cache imports torch; the CLI's --help must not
+    from stabledrive.data.cache import EvalArrays, PlanningCache
 
 STEP_S = 1.0 / STEPS_PER_SECOND
 

@@ -27,10 +27,12 @@ import pickle
 import re
 import warnings
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:  # imported on first use: reading a pickle of arrays needs no torch
+    import torch
 
 
 class UnsafePickleError(ValueError):
@@ -47,6 +49,8 @@ def _latin1_encode(text: object, encoding: str = "utf-8") -> bytes:
 
 def _storage_from_bytes(data: object) -> torch.storage.TypedStorage:
     """A tensor storage from the ``torch.save`` bytes that ``TypedStorage.__reduce__`` embeds."""
+    import torch
+
     if not isinstance(data, bytes):
         raise UnsafePickleError(f"torch storage: expected bytes, got {type(data).__name__}")
     try:
@@ -68,6 +72,8 @@ def _rebuild_tensor(storage: object, offset: int, size: tuple[int, ...],
                     stride: tuple[int, ...], requires_grad: bool = False,
                     backward_hooks: object = None, metadata: object = None) -> torch.Tensor:
     """``torch._utils._rebuild_tensor_v2`` without hooks or autograd state (data only)."""
+    import torch
+
     if not isinstance(storage, torch.storage.TypedStorage):
         raise UnsafePickleError(f"torch tensor: expected a storage, got "
                                 f"{type(storage).__name__}")
@@ -182,6 +188,8 @@ _TORCH_SAFE_GLOBALS: list[Any] = [
       if not module.startswith("torch")),
     *{type(np.dtype(code)) for code in "?bhilqpBHILQPefdgFDGSUMm"}]
 _ZIP_MAGIC = b"PK\x03\x04"
+#: The first pickle of a legacy (non-zip) ``torch.save`` file (``torch.serialization``'s).
+TORCH_LEGACY_MAGIC_NUMBER = 0x1950A86A20F9469CFC6C
 
 
 class _RestrictedUnpickler(pickle.Unpickler):
@@ -200,6 +208,8 @@ class _RestrictedUnpickler(pickle.Unpickler):
 
 def _torch_load(path: Path) -> Any:
     """A whole ``torch.save`` file (zip or legacy) through ``torch.load(weights_only=True)``."""
+    import torch
+
     try:
         with warnings.catch_warnings(), torch.serialization.safe_globals(_TORCH_SAFE_GLOBALS):
             warnings.simplefilter("ignore")
@@ -231,7 +241,7 @@ def load_restricted(path: str | Path) -> Any:
                 return _torch_load(path)
             f.seek(0)
             value = _RestrictedUnpickler(f).load()
-        if type(value) is int and value == torch.serialization.MAGIC_NUMBER:
+        if type(value) is int and value == TORCH_LEGACY_MAGIC_NUMBER:
             return _torch_load(path)
         return value
     except UnsafePickleError as error:

@@ -33,14 +33,15 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 from numpy.typing import NDArray
 
-from stabledrive.data.cache import PlanningCache
 from stabledrive.evaluation.safe_pickle import load_restricted
+
+if TYPE_CHECKING:  # torch (and the cache) load when results are read, not for the CLI's --help
+    from stabledrive.data.cache import PlanningCache
 
 UPSTREAM_FORMATS = ("sparsedrive", "momad")
 #: Largest disagreement between an infos GT future and the cache's before the frames are called
@@ -135,6 +136,8 @@ def _infos_gt(path: Path, ordered: list[dict[str, Any]]
 
 def read_final_plans(path: str | Path, num_samples: int) -> NDArray[np.float64]:
     """``final_planning`` of every entry of an upstream results pickle -> (N, T, 2) float64."""
+    import torch
+
     path = Path(path)
     results = load_restricted(path)
     if isinstance(results, dict) and isinstance(results.get("bbox_results"), list):
