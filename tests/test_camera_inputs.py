@@ -367,3 +367,29 @@ def test_missing_image_in_the_eval_cli_is_one_line_and_writes_nothing(mini_cache
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "CAM_BACK_LEFT: image file not found" in lines[0]
     assert not (out / "detection.json").exists() and not list(out.glob("*.png"))
+
+
+def test_a_bad_jpeg_in_a_dataloader_worker_is_one_line(mini_cache, dataroot, tmp_path) -> None:
+    """--workers >= 1: torch re-raises a worker's error with its whole traceback as the
+    message; the camera dataset's error keeps the one line that names the file."""
+    from torch.utils.data import DataLoader
+
+    i = scene_index(mini_cache, "scene-0916", 3)
+    root = tmp_path / "root"
+    for v, channel in enumerate(CAMERA_CHANNELS):
+        (root / "samples" / channel).mkdir(parents=True)
+        relative = str(mini_cache.arrays["camera_image_path"][i, v])
+        if v == 2:
+            (root / relative).write_bytes(b"not a jpeg")
+        else:
+            os.symlink(dataroot / relative, root / relative)
+    dataset = CameraDataset(mini_cache, SMALL, dataroot=root)
+    loader = DataLoader(dataset, batch_size=None, sampler=[i], num_workers=1,
+                        collate_fn=lambda item: item)
+    with pytest.raises(DataError) as error:
+        next(iter(loader))
+    message = str(error.value)
+    assert "\n" not in message and "Traceback" not in message, message
+    assert message.startswith(f"sample {mini_cache.arrays['sample_token'][i]} (scene-0916 k3) "
+                              f"CAM_FRONT_LEFT: cannot decode image {root}")
+    assert message.endswith("(in DataLoader worker process 0)")

@@ -49,6 +49,29 @@ IMAGENET_MEAN = (123.675, 116.28, 103.53)
 IMAGENET_STD = (58.395, 57.12, 57.375)
 
 
+class CameraInputError(DataError):
+    """A camera input that cannot be read, in one line even from a DataLoader worker.
+
+    torch re-raises a worker's exception in the main process by calling its class with the
+    worker's whole traceback as the message ("Caught ... in DataLoader worker process 0.
+    Original Traceback ..."); this class keeps only the original one-line message.
+    """
+
+    def __init__(self, message: str) -> None:
+        super().__init__(worker_original_message(message, type(self).__name__))
+
+
+def worker_original_message(message: str, class_name: str) -> str:
+    """The original message inside torch's worker re-raise text (``message`` itself when it is
+    not one): the last traceback line, less its ``module.ClassName: `` prefix."""
+    if not (message.startswith("Caught ") and "\nOriginal Traceback" in message):
+        return message
+    last = message.rstrip().splitlines()[-1]
+    prefix, separator, original = last.partition(f"{class_name}: ")
+    where = message.splitlines()[0].removeprefix(f"Caught {class_name} ").rstrip(".")
+    return f"{original if separator else last} ({where})"
+
+
 def read_image(path: Path, expected_size: tuple[int, int], context: str) -> Tensor:
     """Decode one camera JPEG into a (3, H, W) float32 RGB tensor on the 0-255 scale.
 
@@ -57,17 +80,18 @@ def read_image(path: Path, expected_size: tuple[int, int], context: str) -> Tens
             truncated or not the expected (width, height).
     """
     if not path.is_file():
-        raise DataError(f"{context}: image file not found: {path}")
+        raise CameraInputError(f"{context}: image file not found: {path}")
     try:
         with Image.open(path) as image:
             image.load()  # Pillow raises here on a truncated file
             rgb = np.asarray(image.convert("RGB"))
     except (OSError, UnidentifiedImageError, SyntaxError) as error:
-        raise DataError(f"{context}: cannot decode image {path} ({error})") from None
+        raise CameraInputError(f"{context}: cannot decode image {path} ({error})") from None
     height, width = rgb.shape[:2]
     if (width, height) != tuple(expected_size):
-        raise DataError(f"{context}: image {path} is {width} x {height} px, its sample_data "
-                        f"record says {expected_size[0]} x {expected_size[1]}")
+        raise CameraInputError(f"{context}: image {path} is {width} x {height} px, its "
+                               f"sample_data record says {expected_size[0]} x "
+                               f"{expected_size[1]}")
     return torch.from_numpy(rgb.copy()).permute(2, 0, 1).to(torch.float32)  # (3, H, W)
 
 
@@ -202,10 +226,10 @@ class CameraDataset(torch.utils.data.Dataset):
         context = f"sample {token} ({a['scene_name'][index]} k{a['index_in_scene'][index]})"
         absent = [c for c, ok in zip(CAMERA_CHANNELS, a["camera_present"][index]) if not ok]
         if absent:
-            raise DataError(f"{context}: no {absent[0]} image (missing: {', '.join(absent)}); "
-                            f"camera inputs need all six cameras, which "
-                            f"{int(a['camera_present'].all(axis=1).sum())} samples of this "
-                            f"cache have")
+            raise CameraInputError(
+                f"{context}: no {absent[0]} image (missing: {', '.join(absent)}); camera "
+                f"inputs need all six cameras, which "
+                f"{int(a['camera_present'].all(axis=1).sum())} samples of this cache have")
         cfg = self.cfg
         images, projections, augmentations = [], [], []
         for v, channel in enumerate(CAMERA_CHANNELS):
