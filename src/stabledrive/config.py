@@ -258,8 +258,11 @@ class TrainConfig:
     amp: Precision = Precision.NONE
 
     def __post_init__(self) -> None:
-        if (self.batch_size > 0) == (self.global_batch_size > 0) or min(
-                self.batch_size, self.global_batch_size) < 0:
+        for name in ("batch_size", "global_batch_size"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name} must be >= 0 (a batch size in rows), "
+                                 f"got {getattr(self, name)}")
+        if (self.batch_size > 0) == (self.global_batch_size > 0):
             raise ValueError(
                 f"set exactly one of TrainConfig.batch_size (per rank, got {self.batch_size}) "
                 f"and TrainConfig.global_batch_size (over all ranks, got "

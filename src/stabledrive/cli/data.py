@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from stabledrive.config import DataConfig, StableDriveConfig, get_preset, with_overrides
-from stabledrive.data.nuscenes import dataroot_from_env
+from stabledrive.data.nuscenes import dataroot_from_env, missing_files
 
 if TYPE_CHECKING:  # the cache imports torch: loaded by the handlers, not for --help
     from stabledrive.data.cache import PlanningCache
@@ -66,9 +66,39 @@ def resolve_config(preset: str, overrides: list[str]) -> StableDriveConfig:
     return with_overrides(get_preset(preset), overrides)
 
 
-def run_build(args: argparse.Namespace) -> int:
-    from stabledrive.data.cache import build_cache
+def check_data_overrides(overrides: list[str]) -> None:
+    """``data build`` reads only the data section: any other override is refused (it would be
+    ignored silently)."""
+    for item in overrides:
+        section = item.partition("=")[0].partition(".")[0]
+        if section != "data":
+            raise ValueError(f"--set {item!r}: data build takes only data.FIELD=VALUE overrides; "
+                             f"{section}.* settings do not affect the cache (give them to "
+                             f"train / eval / reproduce)")
 
+
+def missing_images(cache: PlanningCache, dataroot: str | Path) -> dict[str, Any]:
+    """Camera images a cache names (present cameras) that are not files under ``dataroot``:
+    ``count``, ``of`` (images named) and up to five ``examples`` (relative paths)."""
+    a = cache.arrays
+    named = a["camera_image_path"][a["camera_present"]].astype(str).tolist()
+    missing = missing_files(dataroot, named)
+    return {"dataroot": str(dataroot), "count": len(missing), "of": len(named),
+            "examples": missing[:5]}
+
+
+def _missing_images_line(missing: dict[str, Any]) -> str:
+    return (f"{missing['count']} of {missing['of']} camera images named by the tables are not "
+            f"files under {missing['dataroot']} (e.g. {missing['examples'][0]}); the camera "
+            f"planner and detector cannot read those samples")
+
+
+def run_build(args: argparse.Namespace) -> int:
+    import logging
+
+    from stabledrive.data.cache import PlanningCache, build_cache
+
+    check_data_overrides(args.overrides)
     cfg = resolve_config(args.preset, args.overrides).data
     dataroot = args.dataroot or dataroot_from_env()
     print(f"data build: dataroot {dataroot} ({args.version}) -> cache {args.out.resolve()}")
@@ -78,6 +108,10 @@ def run_build(args: argparse.Namespace) -> int:
     print(f"data build: {manifest['num_samples']} samples, {manifest['num_agents']} agents, "
           f"{manifest['num_future_boxes']} future boxes in {len(manifest['scenes'])} scenes "
           f"(key {manifest['cache_key']}, {manifest['build_seconds']} s)")
+    missing = missing_images(PlanningCache.open(out), dataroot)
+    if missing["count"]:
+        logging.getLogger("stabledrive.data").warning("data build: %s",
+                                                      _missing_images_line(missing))
     return 0
 
 
@@ -111,7 +145,8 @@ def cache_summary(cache: PlanningCache) -> dict[str, Any]:
     return {"cache": str(cache.root), "cache_key": cache.manifest["cache_key"],
             "version": cache.manifest["version"], "splits": splits, "scenes": scenes,
             "scenes_with_map": cache.manifest["scenes_with_map"],
-            "map_sources": cache.manifest.get("map_sources", {})}
+            "map_sources": cache.manifest.get("map_sources", {}),
+            "missing_camera_images": missing_images(cache, cache.manifest["dataroot"])}
 
 
 def run_info(args: argparse.Namespace) -> int:
@@ -144,6 +179,8 @@ def run_info(args: argparse.Namespace) -> int:
 
     cameras = summary["splits"]["all"]["all_six_cameras"]
     print(f"samples with all six camera images: {cameras}/{summary['splits']['all']['samples']}")
+    if summary["missing_camera_images"]["count"]:
+        print(f"MISSING: {_missing_images_line(summary['missing_camera_images'])}")
     return 0
 
 

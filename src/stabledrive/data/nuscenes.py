@@ -433,6 +433,13 @@ def _concatenate(parts: list[dict[str, NDArray]], cfg: DataConfig) -> dict[str, 
     return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
 
 
+def missing_files(dataroot: str | Path, relative_paths: Iterable[str]) -> list[str]:
+    """The ``relative_paths`` (e.g. a cache's ``camera_image_path`` of present cameras) that
+    name no file under ``dataroot``, in their order: images the tables list but the disk lacks."""
+    root = Path(dataroot)
+    return [path for path in relative_paths if not (root / path).is_file()]
+
+
 def dataroot_from_env(default: str | os.PathLike | None = None) -> Path:
     """The bundled data root: ``$STABLEDRIVE_DATAROOT``, else ``default``, else
     ``../shared/data/nuscenes-mini-kf`` beside the repository root (resolved from this file, then

@@ -57,6 +57,11 @@ def box_corners_3d(center: NDArray[np.float64], size: NDArray[np.float64],
     return np.concatenate([low, high], axis=1)
 
 
+#: The camera panels of the detection figure, rows of three left to right (front, then back).
+CAMERA_PANEL_ORDER = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT",
+                      "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
+
+
 def sample_detections_figure(cache: PlanningCache, index: int, gt: BoxSet, detections: BoxSet,
                              score_threshold: float = 0.3, bev_range_m: float = 50.0,
                              dataroot: str | Path | None = None) -> Figure:
@@ -102,7 +107,8 @@ def sample_detections_figure(cache: PlanningCache, index: int, gt: BoxSet, detec
     bev.set_title(f"{context}\nBEV: {int(shown.sum())} detections (score >= "
                   f"{score_threshold}), {len(gt.yaw)} GT", fontsize=9)
     for v, channel in enumerate(CAMERA_CHANNELS):
-        ax = fig.add_subplot(grid[v // 3, 1 + v % 3])
+        panel = CAMERA_PANEL_ORDER.index(channel)  # left to right as the driver sees them
+        ax = fig.add_subplot(grid[panel // 3, 1 + panel % 3])
         width, height = (int(x) for x in a["camera_image_size"][index, v])
         image = read_image(root / str(a["camera_image_path"][index, v]), (width, height),
                            f"{context} {channel}")
