@@ -99,11 +99,11 @@ def test_mmengine_checkpoint_loads_without_mmengine(tmp_path: Path,
 
 def test_history_buffers_and_numpy_values_become_builtins(tmp_path: Path,
                                                           monkeypatch: pytest.MonkeyPatch) -> None:
-    from stabledrive.checkpoint.io import _read_model_file
+    from stabledrive.checkpoint.io import read_model_file
 
     path = tmp_path / "epoch_3.pth"
     _write_mmengine(path, monkeypatch)
-    container = _read_model_file(path).container
+    container = read_model_file(path).container
     loss = container["message_hub"]["log_scalars"]["train/loss"]
     assert loss == {"log_history": [0.9, 0.7], "count_history": [1, 1], "max_length": 1000000}
     assert type(container["meta"]["seed"]) is int and container["meta"]["seed"] == 42

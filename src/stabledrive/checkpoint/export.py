@@ -10,9 +10,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from stabledrive.checkpoint.io import (CheckpointKind, PathLike, _read_model_file,
-                                       _save_safetensors_atomically, _save_torch_atomically,
-                                       strip_wrapper_prefixes)
+from stabledrive.checkpoint.io import (CheckpointKind, PathLike, read_model_file,
+                                       save_safetensors, save_torch, strip_wrapper_prefixes)
 
 
 def export_state_dict(path: PathLike, out_path: PathLike) -> tuple[CheckpointKind, int]:
@@ -32,11 +31,10 @@ def export_state_dict(path: PathLike, out_path: PathLike) -> tuple[CheckpointKin
     path, out_path = Path(path), Path(out_path)
     if path.exists() and out_path.exists() and out_path.resolve() == path.resolve():
         raise ValueError(f"{out_path} is the input; export to a new file")
-    model_file = _read_model_file(path)
+    model_file = read_model_file(path)
     state_dict = strip_wrapper_prefixes(model_file.state_dict)
     if out_path.suffix == ".safetensors":
-        _save_safetensors_atomically(out_path, state_dict,
-                                     {"source_kind": model_file.kind.value})
+        save_safetensors(out_path, state_dict, {"source_kind": model_file.kind.value})
     else:
-        _save_torch_atomically(out_path, {"state_dict": state_dict})
+        save_torch(out_path, {"state_dict": state_dict})
     return model_file.kind, len(state_dict)

@@ -11,10 +11,10 @@ import torch
 from stabledrive.checkpoint.io import (
     CheckpointKind,
     PathLike,
-    _numel,
-    _read_model_file,
-    file_sha256,
+    element_count,
+    read_model_file,
 )
+from stabledrive.outputs import file_sha256
 
 
 def _dtype_counts(state_dict: Mapping[str, torch.Tensor]) -> dict[str, int]:
@@ -38,7 +38,7 @@ def inspect_checkpoint(path: PathLike) -> dict[str, Any]:
         None).
     """
     path = Path(path)
-    model_file = _read_model_file(path)
+    model_file = read_model_file(path)
     ours = model_file.kind is CheckpointKind.STABLEDRIVE
     # Safetensors metadata is free-form strings: it never holds training state.
     has_containers = model_file.kind in (CheckpointKind.STABLEDRIVE, CheckpointKind.MMENGINE)
@@ -57,10 +57,10 @@ def inspect_checkpoint(path: PathLike) -> dict[str, Any]:
         "stage": container.get("stage") if ours else None,
         "step": step,
         "planner_tensors": len(model_file.state_dict),
-        "planner_parameters": _numel(model_file.state_dict),
+        "planner_parameters": element_count(model_file.state_dict),
         "planner_dtypes": _dtype_counts(model_file.state_dict),
         "scaffold_tensors": len(scaffold),
-        "scaffold_parameters": _numel(scaffold),
+        "scaffold_parameters": element_count(scaffold),
         "has_optimizer": container.get("optimizer") is not None,
         "has_scheduler": container.get("scheduler") is not None,
         "has_rng": ours and container.get("rng") is not None,

@@ -31,19 +31,18 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import hashlib
 import os
 import pickle
 import re
-import uuid
 from collections import OrderedDict
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import IO, Any, Union
+from typing import Any, Union
 
 import torch
 
 from stabledrive.checkpoint import mmengine
+from stabledrive.outputs import open_output, write_bytes
 
 CHECKPOINT_FORMAT = "stabledrive-checkpoint/v1"
 # Wrappers that prefix parameter names: DistributedDataParallel ("module.") and torch.compile
@@ -62,7 +61,6 @@ _MAPPING_TYPES = (dict, OrderedDict)
 _SEQUENCE_TYPES = (list, tuple)
 # How many offending names an error message lists before it only gives the count.
 _NAMES_SHOWN = 8
-_HASH_CHUNK_BYTES = 1 << 20
 
 # typing.Union, not `|`: this alias is evaluated at import, and the agent path runs on 3.9.
 PathLike = Union[str, os.PathLike[str]]
@@ -121,17 +119,11 @@ class StateDictMismatchError(ValueError):
 # Small helpers
 
 
-def file_sha256(path: PathLike) -> str:
-    """Hex SHA-256 digest of a file's bytes, read in 1 MiB chunks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for chunk in iter(lambda: handle.read(_HASH_CHUNK_BYTES), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
+def name_list(names: Sequence[str]) -> str:
+    """The first few names, quoted, and how many were left out: ``['a', 'b', ... and 3 more]``.
 
-
-def _name_list(names: Sequence[str]) -> str:
-    """The first few names and, when there are more, how many were left out."""
+    For error messages about state-dict keys or config fields.
+    """
     shown = ", ".join(repr(name) for name in names[:_NAMES_SHOWN])
     hidden = len(names) - _NAMES_SHOWN
     return f"[{shown}{f', ... and {hidden} more' if hidden > 0 else ''}]"
@@ -155,7 +147,7 @@ def check_state_dict_fits(expected: Mapping[str, Any], found: Mapping[str, Any],
     shapes = [f"{name} {tuple(found[name].shape)} (expected {tuple(expected[name].shape)})"
               for name in expected
               if name in found and tuple(found[name].shape) != tuple(expected[name].shape)]
-    problems = [f"{len(names)} {what} {_name_list(names)}" for what, names in
+    problems = [f"{len(names)} {what} {name_list(names)}" for what, names in
                 (("missing", missing), ("unexpected", unexpected), ("of another shape", shapes))
                 if names]
     if problems:
@@ -170,12 +162,14 @@ def _type_name(value: Any) -> str:
     return f"{kind.__module__}.{kind.__qualname__}"
 
 
-def _numel(state_dict: Mapping[str, torch.Tensor]) -> int:
+def element_count(state_dict: Mapping[str, torch.Tensor]) -> int:
+    """The number of scalars in all tensors of ``state_dict`` (parameters and buffers alike)."""
     return sum(tensor.numel() for tensor in state_dict.values())
 
 
-def _strip_name(name: str) -> str:
-    """`name` without wrapper prefixes; "_orig_mod" also marks compiled submodules mid-path."""
+def unwrapped_name(name: str) -> str:
+    """A state-dict key as the unwrapped module names it: leading "module." / "_orig_mod."
+    prefixes and "_orig_mod" path components of compiled submodules removed."""
     while name.startswith(WRAPPER_PREFIXES):
         name = name.split(".", 1)[1]
     return ".".join(part for part in name.split(".") if part != "_orig_mod")
@@ -194,7 +188,7 @@ def strip_wrapper_prefixes(state_dict: Mapping[str, torch.Tensor]) -> dict[str, 
     stripped: dict[str, torch.Tensor] = {}
     original_names: dict[str, str] = {}
     for name, tensor in state_dict.items():
-        clean = _strip_name(name)
+        clean = unwrapped_name(name)
         if clean in stripped:
             raise CheckpointError(
                 f"state dict keys {original_names[clean]!r} and {name!r} both become {clean!r} "
@@ -278,11 +272,15 @@ def _check_tensor_dict(value: Any, key_path: str) -> None:
             )
 
 
-def _validated_checkpoint(obj: Any, context: str) -> dict[str, Any]:
+def validated_checkpoint(obj: Any, context: str) -> dict[str, Any]:
     """A shallow copy of `obj` checked against the stabledrive checkpoint layout.
 
     "format" is filled in when absent and "stage" is normalised to its string value. `context`
     prefixes every error message (it names the file or the operation).
+
+    Raises:
+        CheckpointError: a key is missing or unknown, or a value has the wrong type (the
+            message names its key path, e.g. ``extra.metrics.l2``).
     """
     if type(obj) not in _MAPPING_TYPES:
         raise CheckpointError(f"{context}: expected a checkpoint dict, got {_type_name(obj)}")
@@ -334,60 +332,49 @@ def _validated_checkpoint(obj: Any, context: str) -> dict[str, Any]:
 # Writing
 
 
-def _write_atomically(path: Path, write: Callable[[IO[bytes]], None]) -> None:
-    """Write `path` through a temporary file in its directory, fsync, then os.replace.
+def save_torch(path: PathLike, obj: Any) -> None:
+    """``torch.save(obj)`` to ``path`` through `stabledrive.outputs.open_output`.
 
-    Readers see either the old file or the complete new one; on any failure the temporary file
-    is removed and `path` keeps its previous content (or stays absent).
+    A regular file is replaced only once the new one is complete; a FIFO or character device
+    is written through. Raises the ``OSError`` of a failed write (``No space left on device``,
+    ``File too large``) naming ``path``, not the ``RuntimeError`` torch's zip writer turns it
+    into.
     """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    # O_EXCL: never follow or clobber an existing file; mode 0o666 lets the umask apply as usual.
-    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
-    descriptor = os.open(temporary, flags, 0o666)
-    try:
-        with os.fdopen(descriptor, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
-    if os.name == "posix":
-        # The rename itself is durable only once the directory entry is on disk.
-        directory = os.open(path.parent, os.O_RDONLY)
+    with open_output(path, "wb") as handle:
         try:
-            os.fsync(directory)
-        finally:
-            os.close(directory)
+            torch.save(obj, handle)
+        except RuntimeError as error:
+            if isinstance(error.__context__, OSError):
+                raise error.__context__ from None
+            raise
 
 
-def _save_torch_atomically(path: Path, obj: Any) -> None:
-    _write_atomically(path, lambda handle: torch.save(obj, handle))
+def save_safetensors(path: PathLike, tensors: Mapping[str, torch.Tensor],
+                     metadata: dict[str, str]) -> None:
+    """Write ``tensors`` (name -> tensor) and ``metadata`` as a .safetensors file at ``path``.
 
+    Needs the optional safetensors package (imported here, lazily); written through
+    `stabledrive.outputs.write_bytes`.
 
-def _save_safetensors_atomically(
-    path: Path, tensors: Mapping[str, torch.Tensor], metadata: dict[str, str]
-) -> None:
+    Raises:
+        OptionalDependencyError: safetensors is not installed.
+    """
     _require_safetensors(f"writing {path}")
     from safetensors.torch import save as safetensors_bytes
 
     # safetensors refuses non-contiguous tensors (the merged tensors never share storage).
     contiguous = {name: tensor.contiguous() for name, tensor in tensors.items()}
-    data = safetensors_bytes(contiguous, metadata)
-    def write(handle: IO[bytes]) -> None:
-        handle.write(data)
-
-    _write_atomically(path, write)
+    write_bytes(path, safetensors_bytes(contiguous, metadata))
 
 
 def save_checkpoint(path: PathLike, payload: Mapping[str, Any]) -> None:
     """Validate `payload` and write it atomically as a stabledrive checkpoint.
 
     Args:
-        path: destination file; parent directories are created. An existing file is replaced
-            only once the new one is completely written and fsynced.
+        path: destination file, written through `stabledrive.outputs.open_output`: parent
+            folders are created; an existing file is replaced only once the new one is
+            completely written and fsynced; a symlink is followed; a FIFO or device written
+            through.
         payload: the checkpoint dict (module docstring). "format" may be omitted (it is filled
             in); "stage" may be a `Stage` or its string. Not mutated.
 
@@ -397,14 +384,14 @@ def save_checkpoint(path: PathLike, payload: Mapping[str, Any]) -> None:
             ``extra.metrics.l2``. Nothing is written in that case.
     """
     path = Path(path)
-    checkpoint = _validated_checkpoint(payload, f"cannot save checkpoint {path}")
+    checkpoint = validated_checkpoint(payload, f"cannot save checkpoint {path}")
     try:
         checkpoint["planner"] = strip_wrapper_prefixes(checkpoint["planner"])
         if checkpoint.get("scaffold") is not None:
             checkpoint["scaffold"] = strip_wrapper_prefixes(checkpoint["scaffold"])
     except CheckpointError as error:
         raise CheckpointError(f"cannot save checkpoint {path}: {error}") from None
-    _save_torch_atomically(path, checkpoint)
+    save_torch(path, checkpoint)
 
 
 # --------------------------------------------------------------------------------------------
@@ -502,7 +489,7 @@ def load_checkpoint(path: PathLike, map_location: str | torch.device = "cpu") ->
             f"holds {found}. Plain, mmengine-style and safetensors files are read by "
             "load_state_dict_any."
         )
-    return _validated_checkpoint(obj, f"{path} is not a valid stabledrive checkpoint")
+    return validated_checkpoint(obj, f"{path} is not a valid stabledrive checkpoint")
 
 
 def _is_tensor_dict(obj: Any) -> bool:
@@ -514,15 +501,22 @@ def _is_tensor_dict(obj: Any) -> bool:
 
 
 @dataclasses.dataclass(frozen=True)
-class _ModelFile:
-    """A model file read safely: its layout, its model state dict and what surrounds it."""
+class ModelFile:
+    """A model file read safely by `read_model_file`.
+
+    Attributes:
+        kind: the file's layout.
+        state_dict: its model weights, name -> tensor (our format's "planner").
+        container: the whole loaded dict (validated for our format; mmengine's meta made
+            JSON-ready); for safetensors the metadata strings.
+    """
 
     kind: CheckpointKind
     state_dict: dict[str, torch.Tensor]
-    container: dict[str, Any]  # the whole loaded dict; the metadata strings for safetensors
+    container: dict[str, Any]
 
 
-def _read_safetensors(path: Path) -> _ModelFile:
+def _read_safetensors(path: Path) -> ModelFile:
     _require_safetensors(f"reading {path}")
     from safetensors import safe_open
 
@@ -534,35 +528,40 @@ def _read_safetensors(path: Path) -> _ModelFile:
         raise CheckpointError(
             f"{path} is not a valid safetensors file (corrupt or truncated?): {error}"
         ) from error
-    return _ModelFile(CheckpointKind.SAFETENSORS, tensors, metadata)
+    return ModelFile(CheckpointKind.SAFETENSORS, tensors, metadata)
 
 
-def _read_model_file(path: PathLike) -> _ModelFile:
-    """Read any supported layout safely and find its model state dict."""
+def read_model_file(path: PathLike) -> ModelFile:
+    """Read any supported layout safely (as `load_state_dict_any`) and find its model weights.
+
+    Raises:
+        FileNotFoundError / UnsafeCheckpointError / CheckpointError /
+        OptionalDependencyError: as `load_state_dict_any`.
+    """
     path = Path(path)
     if path.suffix == ".safetensors":
         _require_file(path)
         return _read_safetensors(path)
     obj = _torch_load_safely(path, "cpu")
     if type(obj) in _MAPPING_TYPES and str(obj.get("format", "")).startswith(_FORMAT_FAMILY):
-        checkpoint = _validated_checkpoint(obj, f"{path} is not a valid stabledrive checkpoint")
-        return _ModelFile(CheckpointKind.STABLEDRIVE, dict(checkpoint["planner"]), checkpoint)
+        checkpoint = validated_checkpoint(obj, f"{path} is not a valid stabledrive checkpoint")
+        return ModelFile(CheckpointKind.STABLEDRIVE, dict(checkpoint["planner"]), checkpoint)
     if _is_tensor_dict(obj):
-        return _ModelFile(CheckpointKind.PLAIN, dict(obj), {})
+        return ModelFile(CheckpointKind.PLAIN, dict(obj), {})
     if type(obj) in _MAPPING_TYPES and type(obj.get("state_dict")) in _MAPPING_TYPES:
         state_dict = obj["state_dict"]
         if not _is_tensor_dict(state_dict):
             not_tensors = [str(name) for name, value in state_dict.items()
                            if type(name) is not str or not isinstance(value, torch.Tensor)]
             problem = (f"{len(not_tensors)} entries are not name -> tensor: "
-                       f"{_name_list(not_tensors)}" if not_tensors else "it is empty")
+                       f"{name_list(not_tensors)}" if not_tensors else "it is empty")
             raise CheckpointError(f"{path}: 'state_dict' must map names to tensors; {problem}")
         # meta / message_hub: numpy values and history buffers as builtins (JSON-ready).
         container = {key: value if key == "state_dict" else mmengine.to_plain(value)
                      for key, value in obj.items()}
-        return _ModelFile(CheckpointKind.MMENGINE, dict(state_dict), container)
+        return ModelFile(CheckpointKind.MMENGINE, dict(state_dict), container)
     if type(obj) in _MAPPING_TYPES:
-        found = f"a dict with keys {_name_list([str(key) for key in obj])}"
+        found = f"a dict with keys {name_list([str(key) for key in obj])}"
     else:
         found = f"a {_type_name(obj)}"
     raise CheckpointError(
@@ -590,5 +589,5 @@ def load_state_dict_any(path: PathLike) -> tuple[dict[str, torch.Tensor], Checkp
         OptionalDependencyError: a .safetensors file and the safetensors package is not
             installed (``pip install 'stabledrive[safetensors]'``).
     """
-    model_file = _read_model_file(path)
+    model_file = read_model_file(path)
     return model_file.state_dict, model_file.kind

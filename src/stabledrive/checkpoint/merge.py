@@ -20,14 +20,14 @@ from stabledrive.checkpoint.io import (
     Stage,
     StateDictMismatchError,
     TRAINING_STATE_KEYS,
-    _ModelFile,
-    _name_list,
-    _read_model_file,
-    _save_safetensors_atomically,
-    _save_torch_atomically,
-    file_sha256,
+    ModelFile,
+    name_list,
+    read_model_file,
     save_checkpoint,
+    save_safetensors,
+    save_torch,
 )
+from stabledrive.outputs import file_sha256
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,14 +98,14 @@ def _check_mergeable(a: Mapping[str, Any], b: Mapping[str, Any]) -> None:
         ]
         if not_tensors:
             problems.append(
-                f"{len(not_tensors)} entries of {side} are not tensors: {_name_list(not_tensors)}"
+                f"{len(not_tensors)} entries of {side} are not tensors: {name_list(not_tensors)}"
             )
     only_a = [name for name in a if name not in b]
     only_b = [name for name in b if name not in a]
     if only_a:
-        problems.append(f"{len(only_a)} names only in A: {_name_list(only_a)}")
+        problems.append(f"{len(only_a)} names only in A: {name_list(only_a)}")
     if only_b:
-        problems.append(f"{len(only_b)} names only in B: {_name_list(only_b)}")
+        problems.append(f"{len(only_b)} names only in B: {name_list(only_b)}")
     shared = [
         name
         for name in a
@@ -122,9 +122,9 @@ def _check_mergeable(a: Mapping[str, Any], b: Mapping[str, Any]) -> None:
         if a[name].dtype != b[name].dtype
     ]
     if shapes:
-        problems.append(f"{len(shapes)} shape mismatches (A vs B): {_name_list(shapes)}")
+        problems.append(f"{len(shapes)} shape mismatches (A vs B): {name_list(shapes)}")
     if dtypes:
-        problems.append(f"{len(dtypes)} dtype mismatches (A vs B): {_name_list(dtypes)}")
+        problems.append(f"{len(dtypes)} dtype mismatches (A vs B): {name_list(dtypes)}")
     unequal = [
         name
         for name in shared
@@ -135,7 +135,7 @@ def _check_mergeable(a: Mapping[str, Any], b: Mapping[str, Any]) -> None:
     if unequal:
         problems.append(
             f"{len(unequal)} non-floating tensors differ between A and B (they are copied, so "
-            f"they must be equal): {_name_list(unequal)}"
+            f"they must be equal): {name_list(unequal)}"
         )
     if problems:
         raise StateDictMismatchError("cannot merge state dicts:\n  " + "\n  ".join(problems))
@@ -260,11 +260,11 @@ def _check_same_architecture(config_a: Mapping[str, Any], config_b: Mapping[str,
     if differing:
         raise CheckpointError(
             f"cannot merge: the model architectures differ in {len(differing)} config fields: "
-            f"{_name_list(differing)}"
+            f"{name_list(differing)}"
         )
 
 
-def _excluded_entries(side: str, model_file: _ModelFile) -> list[str]:
+def _excluded_entries(side: str, model_file: ModelFile) -> list[str]:
     if model_file.kind is CheckpointKind.STABLEDRIVE:
         candidates = ("scaffold", *TRAINING_STATE_KEYS)
         keys = [key for key in candidates if model_file.container.get(key) is not None]
@@ -275,7 +275,7 @@ def _excluded_entries(side: str, model_file: _ModelFile) -> list[str]:
     return [f"{side}.{key}" for key in keys]
 
 
-def _source_record(path: Path, model_file: _ModelFile) -> dict[str, Any]:
+def _source_record(path: Path, model_file: ModelFile) -> dict[str, Any]:
     container = model_file.container if model_file.kind is CheckpointKind.STABLEDRIVE else {}
     return {
         "path": str(path.resolve()),
@@ -326,7 +326,7 @@ def merge_checkpoints(
             raise ValueError(
                 f"out_path {out_path} is one of the merge inputs; write the merge to a new file"
             )
-    file_a, file_b = _read_model_file(path_a), _read_model_file(path_b)
+    file_a, file_b = read_model_file(path_a), read_model_file(path_b)
     if file_a.kind is CheckpointKind.STABLEDRIVE and file_b.kind is CheckpointKind.STABLEDRIVE:
         _check_same_architecture(file_a.container["config"], file_b.container["config"])
     merged, report = merge_state_dicts(file_a.state_dict, file_b.state_dict, alpha)
@@ -340,7 +340,7 @@ def merge_checkpoints(
         metadata = {key: json.dumps(value) for key, value in record.items()}
         if file_a.kind is CheckpointKind.STABLEDRIVE:
             metadata["config"] = json.dumps(file_a.container["config"])
-        _save_safetensors_atomically(out_path, merged, metadata)
+        save_safetensors(out_path, merged, metadata)
     elif file_a.kind is CheckpointKind.STABLEDRIVE:
         save_checkpoint(
             out_path,
@@ -355,7 +355,7 @@ def merge_checkpoints(
     elif file_a.kind is CheckpointKind.MMENGINE:
         meta = file_a.container.get("meta")
         meta = {**meta, **record} if isinstance(meta, dict) else record
-        _save_torch_atomically(out_path, {"state_dict": merged, "meta": meta})
+        save_torch(out_path, {"state_dict": merged, "meta": meta})
     else:
-        _save_torch_atomically(out_path, merged)
+        save_torch(out_path, merged)
     return report

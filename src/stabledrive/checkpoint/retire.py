@@ -12,10 +12,10 @@ from stabledrive.checkpoint.io import (
     DEFAULT_SCAFFOLD_PREFIX,
     Stage,
     TRAINING_STATE_KEYS,
-    _name_list,
-    _numel,
-    _strip_name,
-    _validated_checkpoint,
+    element_count,
+    name_list,
+    unwrapped_name,
+    validated_checkpoint,
 )
 
 
@@ -43,12 +43,13 @@ def retire(
     """
     if not scaffold_prefix:
         raise ValueError("scaffold_prefix must be a non-empty string")
-    retired = _validated_checkpoint(checkpoint, "cannot retire")
-    leaked = [name for name in retired["planner"] if _strip_name(name).startswith(scaffold_prefix)]
+    retired = validated_checkpoint(checkpoint, "cannot retire")
+    leaked = [name for name in retired["planner"]
+              if unwrapped_name(name).startswith(scaffold_prefix)]
     if leaked:
         raise CheckpointError(
             f"cannot retire: {len(leaked)} planner keys start with the scaffold prefix "
-            f"{scaffold_prefix!r}: {_name_list(leaked)}. Scaffold tensors belong under 'scaffold', "
+            f"{scaffold_prefix!r}: {name_list(leaked)}. Scaffold tensors belong under 'scaffold', "
             "never in the planner state dict."
         )
     scaffold = retired.pop("scaffold", None) or {}
@@ -60,7 +61,7 @@ def retire(
         "from_stage": retired["stage"],
         "dropped": dropped,
         "scaffold_tensors": len(scaffold),
-        "scaffold_parameters": _numel(scaffold),
+        "scaffold_parameters": element_count(scaffold),
     }
     retired["planner"] = dict(retired["planner"])
     retired["stage"] = Stage.RETIRED.value
