@@ -9,8 +9,8 @@ import json
 from pathlib import Path
 
 from stabledrive.evaluation.cost import InferenceCost, checkpoint_cost, cost_table
-from stabledrive.evaluation.reports import atomic_write_text
 from stabledrive.data.cache import PlanningCache
+from stabledrive.outputs import write_text
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -78,5 +78,5 @@ def run(args: argparse.Namespace) -> int:
     if camera:
         print(camera_cost_table(camera))
     if args.json:
-        atomic_write_text(args.json, json.dumps([c.to_dict() for c in costs], indent=2))
+        write_text(args.json, json.dumps([c.to_dict() for c in costs], indent=2))
     return 0

@@ -12,9 +12,9 @@ import numpy as np
 from stabledrive.config import EvalConfig
 from stabledrive.data.cache import PlanningCache
 from stabledrive.evaluation.evaluate import (REFERENCE_PLANNERS, evaluate, evaluated_indices,
-                                             file_sha256, load_predictions, reference_plans,
-                                             select_plans)
+                                             load_predictions, reference_plans, select_plans)
 from stabledrive.evaluation.reports import write_comparison, write_eval_report
+from stabledrive.outputs import file_sha256
 from stabledrive.evaluation.upstream import UPSTREAM_FORMATS
 
 DESCRIPTION = """\

@@ -37,9 +37,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
-import shutil
-import tempfile
 import time
 import zipfile
 import zlib
@@ -57,6 +54,7 @@ from stabledrive.data.map_expansion import default_map_source
 from stabledrive.data.maps import MapSource
 from stabledrive.data.nuscenes import (REQUIRED_TABLES, DataError, build_planning_arrays,
                                        default_splits, load_nuscenes)
+from stabledrive.outputs import output_folder
 from stabledrive.progress import progress_bar, progress_enabled
 from stabledrive.types import SceneBatch, Targets
 
@@ -154,18 +152,10 @@ def build_cache(dataroot: str | Path, version: str, out: str | Path,
         "source_sha256": _source_hashes(Path(dataroot), version),
         "complete": True,
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.building-", dir=out.parent))
-    try:
-        with open(tmp / SAMPLES, "wb") as f:
+    with output_folder(out) as building:
+        with open(building / SAMPLES, "wb") as f:
             np.savez(f, **arrays)
-        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+        (building / MANIFEST).write_text(json.dumps(manifest, indent=2))
     return out
 
 

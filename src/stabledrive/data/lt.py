@@ -65,8 +65,6 @@ from __future__ import annotations
 import enum
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Sequence
@@ -78,6 +76,7 @@ from stabledrive.config import LTConfig, to_dict
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.nuscenes import DataError
 from stabledrive.geometry import relative_transform, rotate_yaw, wrap_angle
+from stabledrive.outputs import open_output
 
 MANIFEST_SCHEMA = "stabledrive-lt-manifest/v1"
 
@@ -672,18 +671,11 @@ def curate(cache: PlanningCache, split: str | tuple[str, ...], cfg: LTConfig = L
 
 
 def write_manifest(manifest: dict[str, Any], path: str | Path) -> Path:
-    """Write the manifest as JSON atomically (a temporary sibling renamed into place)."""
+    """Write the manifest as JSON through `stabledrive.outputs.open_output` (atomic)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(descriptor, "w") as f:
-            json.dump(manifest, f, indent=1)
-            f.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with open_output(path) as handle:
+        json.dump(manifest, handle, indent=1)
+        handle.write("\n")
     return path
 
 

@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 from stabledrive.data.cameras import CAMERA_CHANNELS
 from stabledrive.data.nuscenes import DataError
 from stabledrive.models.perception.containers import DETECTION_CLASSES
+from stabledrive.outputs import write_text
 
 #: The official detection config of the nuScenes benchmark.
 DETECTION_CONFIG = "detection_cvpr_2019"
@@ -238,12 +239,10 @@ def evaluate_results(nusc: Any, result_path: str | Path, sample_tokens: Sequence
 
 def results_file(results: Mapping[str, list[dict[str, Any]]], path: str | Path) -> Path:
     """Write results in the official format (camera-only ``meta``), atomically."""
-    from stabledrive.evaluation.reports import atomic_write_text
-
     meta = {"use_camera": True, "use_lidar": False, "use_radar": False, "use_map": False,
             "use_external": False}
     path = Path(path)
-    atomic_write_text(path, json.dumps({"meta": meta, "results": dict(results)}))
+    write_text(path, json.dumps({"meta": meta, "results": dict(results)}))
     return path
 
 
@@ -280,14 +279,12 @@ def markdown_report(report: DetectionReport, name: str,
 def write_detection_report(out_dir: str | Path, report: DetectionReport, name: str,
                            meta: Mapping[str, Any] | None = None) -> None:
     """``detection.md`` and ``detection.json`` in ``out_dir`` (beside a run's metrics.json),
-    each written through a temporary file and a rename."""
-    from stabledrive.evaluation.reports import atomic_write_text
-
+    each written through `stabledrive.outputs` (atomic)."""
     out = Path(out_dir)
-    atomic_write_text(out / "detection.md",
-                      markdown_report(report, name, (meta or {}).get("detection_loss")))
-    atomic_write_text(out / "detection.json",
-                      json.dumps({"name": name, **(meta or {}), **report.to_json()}, indent=2))
+    write_text(out / "detection.md",
+               markdown_report(report, name, (meta or {}).get("detection_loss")))
+    write_text(out / "detection.json",
+               json.dumps({"name": name, **(meta or {}), **report.to_json()}, indent=2))
 
 
 def results_to_lidar(boxes: Sequence[Mapping[str, Any]], lidar2global: NDArray[np.float64]

@@ -25,7 +25,6 @@ Protocol choices, each named here once:
 
 from __future__ import annotations
 
-import hashlib
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -296,10 +295,3 @@ def evaluate(cache: PlanningCache, indices: NDArray[np.int64], plans: NDArray[np
     summary["cache_key"] = cache.manifest["cache_key"]
     return per, summary
 
-
-def file_sha256(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()

@@ -42,6 +42,7 @@ from stabledrive.evaluation.detection import (DetectionReport, detections_to_res
 from stabledrive.evaluation.map_ap import (INTERP_POINTS, MapAPResult, MapPolylines,
                                            map_average_precision, map_predictions)
 from stabledrive.models.camera_runner import CameraRunResult
+from stabledrive.outputs import make_folder, write_text
 
 __all__ = ["evaluate_camera_perception", "map_ground_truth", "map_markdown"]
 
@@ -121,10 +122,7 @@ def evaluate_camera_perception(cache: PlanningCache, run: CameraRunResult, head:
     Returns:
         The ``perception`` block of ``metrics.json``.
     """
-    from stabledrive.evaluation.reports import atomic_write_text
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = make_folder(out_dir)
     if source is None:
         from stabledrive.data.map_expansion import map_source_for_cache
 
@@ -144,8 +142,8 @@ def evaluate_camera_perception(cache: PlanningCache, run: CameraRunResult, head:
                                      "num_predictions": int(map_ap.num_predictions[c])}
                                for c, cls in enumerate(map_ap.class_names)},
                  "num_samples": len(idx)}
-    atomic_write_text(out / "map.md", map_markdown(map_ap, name, len(idx)))
-    atomic_write_text(out / "map.json", json.dumps(
+    write_text(out / "map.md", map_markdown(map_ap, name, len(idx)))
+    write_text(out / "map.json", json.dumps(
         {"name": name, **map_block, "sample_tokens": [str(t) for t in run.run.sample_tokens]},
         indent=2))
     return {

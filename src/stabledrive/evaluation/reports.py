@@ -1,7 +1,7 @@
 """Reports of evaluation runs: metrics.json, metrics.md, per_sample.csv and per-horizon plots.
 
-Files are written to temporary names and renamed into place, ``metrics.json`` last, so a
-directory with a ``metrics.json`` always holds a complete report.
+Files are written through `stabledrive.outputs` (temporary names renamed into place),
+``metrics.json`` last, so a directory with a ``metrics.json`` always holds a complete report.
 """
 
 from __future__ import annotations
@@ -9,14 +9,13 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
 from stabledrive.evaluation.evaluate import PerSample
+from stabledrive.outputs import make_folder, open_output, write_text
 from stabledrive.provenance import provenance
 
 METRIC_LABELS = {
@@ -29,20 +28,6 @@ STYLE_LABELS = {
     "paper_per_horizon": "StableDrive paper style (value at each horizon; Avg. = mean of six)",
     "momad_cumulative": "MomAD style (cumulative mean up to T s; avg = mean of 1/2/3 s)",
 }
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _scale(metric: str, value: float | None) -> float:
@@ -151,27 +136,25 @@ def plot_curves(runs: Sequence[tuple[str, dict[str, Any]]], path: Path) -> None:
     axes[0].legend(fontsize=8)
     fig.suptitle("Per-step values (not cumulative)")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        with open_output(path, "wb") as handle:
+            fig.savefig(handle, format="png", dpi=110)
+    finally:
+        plt.close(fig)
 
 
 def write_eval_report(out_dir: Path, name: str, per: PerSample, summary: dict[str, Any],
                       meta: dict[str, Any]) -> None:
     """Write the four outputs of one evaluation run into ``out_dir`` (metrics.json last)."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = make_folder(out_dir)
     stale = out_dir / "metrics.json"
     if stale.exists():
         stale.unlink()  # the directory is incomplete until the new metrics.json lands
     full = {"name": name, **provenance(), **meta, **summary}
-    atomic_write_text(out_dir / "per_sample.csv", per_sample_csv(per))
-    atomic_write_text(out_dir / "metrics.md", markdown_report(name, summary, meta))
+    write_text(out_dir / "per_sample.csv", per_sample_csv(per))
+    write_text(out_dir / "metrics.md", markdown_report(name, summary, meta))
     plot_curves([(name, summary)], out_dir / "curves.png")
-    atomic_write_text(out_dir / "metrics.json", json.dumps(full, indent=2))
+    write_text(out_dir / "metrics.json", json.dumps(full, indent=2))
 
 
 def load_report(run_dir: Path) -> dict[str, Any]:
@@ -202,8 +185,8 @@ def write_comparison(run_dirs: Sequence[Path], out_dir: Path,
         text += [f"## {title}", "", metrics_table(runs, style), ""]
     markdown = "\n".join(text)
     out_dir = Path(out_dir)
-    atomic_write_text(out_dir / "comparison.md", markdown)
-    atomic_write_text(out_dir / "comparison.json",
+    write_text(out_dir / "comparison.md", markdown)
+    write_text(out_dir / "comparison.json",
                       json.dumps({label: r for label, r in runs}, indent=2))
     plot_curves(runs, out_dir / "comparison.png")
     return markdown

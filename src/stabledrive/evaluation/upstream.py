@@ -29,8 +29,6 @@ The two formats share this structure; ``--format`` names the producer (recorded 
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,6 +39,7 @@ from numpy.typing import NDArray
 
 from stabledrive.data.cache import PlanningCache
 from stabledrive.evaluation.safe_pickle import load_restricted
+from stabledrive.outputs import open_output
 
 UPSTREAM_FORMATS = ("sparsedrive", "momad")
 #: Largest disagreement between an infos GT future and the cache's before the frames are called
@@ -215,21 +214,13 @@ def check_against_cache(upstream: UpstreamPlans, cache: PlanningCache) -> None:
 def write_plans_npz(path: str | Path, sample_tokens: NDArray[np.str_],
                     plans: NDArray[np.float64]) -> Path:
     """Write ``sample_tokens`` (N,) and ``plans`` (N, T, 2) as the predictions .npz ``eval``
-    reads, through a temporary file and a rename."""
+    reads, through `stabledrive.outputs.open_output`."""
     path = Path(path)
     if path.suffix != ".npz":
         raise ValueError(f"{path}: the plans file must end in .npz")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, sample_tokens=np.asarray(sample_tokens, dtype=str),
-                     plans=np.asarray(plans, dtype=np.float64))
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with open_output(path, "wb") as handle:
+        np.savez(handle, sample_tokens=np.asarray(sample_tokens, dtype=str),
+                 plans=np.asarray(plans, dtype=np.float64))
     return path
 
 

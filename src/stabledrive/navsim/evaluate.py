@@ -336,14 +336,14 @@ def write_pdm_lite_report(out: str | Path, name: str, per: PDMLitePerSample,
                           summary: dict[str, Any], meta: dict[str, Any]) -> Path:
     """Write ``pdm_lite_metrics.md``, ``pdm_lite_per_sample.csv``, ``pdm_lite_terms.png`` and,
     last, ``pdm_lite_metrics.json`` into ``out``."""
-    from stabledrive.evaluation.reports import atomic_write_text
+    from stabledrive.outputs import write_text
 
     out = Path(out)
-    atomic_write_text(out / "pdm_lite_metrics.md", markdown_pdm_lite(name, summary, meta))
-    atomic_write_text(out / "pdm_lite_per_sample.csv", per_sample_csv_pdm_lite(per))
+    write_text(out / "pdm_lite_metrics.md", markdown_pdm_lite(name, summary, meta))
+    write_text(out / "pdm_lite_per_sample.csv", per_sample_csv_pdm_lite(per))
     _plot_terms(out / "pdm_lite_terms.png", name, summary)
     record = {"name": name, "meta": meta, **summary}
-    atomic_write_text(out / "pdm_lite_metrics.json", json.dumps(record, indent=2))
+    write_text(out / "pdm_lite_metrics.json", json.dumps(record, indent=2))
     return out
 
 

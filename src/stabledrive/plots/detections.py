@@ -7,8 +7,6 @@ footprints (GT green, detections orange, their score beside them); each camera p
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +19,7 @@ from stabledrive.camera_geometry import project_points
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.cameras import CAMERA_CHANNELS
 from stabledrive.geometry import box_corners
+from stabledrive.outputs import open_output
 
 GT_COLOUR = "tab:green"
 DETECTION_COLOUR = "tab:orange"
@@ -131,18 +130,13 @@ def sample_detections_figure(cache: PlanningCache, index: int, gt: BoxSet, detec
 
 
 def save_figure(fig: Figure, out_path: str | Path) -> Path:
-    """Write a figure as PNG through a temporary file and a rename; closes it."""
+    """Write a figure as PNG through `stabledrive.outputs.open_output`; closes it."""
     import matplotlib.pyplot as plt
 
     out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".png", dir=out.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=80)
-        os.replace(tmp, out)
+        with open_output(out, "wb") as handle:
+            fig.savefig(handle, format="png", dpi=80)
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return out

@@ -43,8 +43,8 @@ from stabledrive.data.cache import PlanningCache
 from stabledrive.data.camera_dataset import CameraDataset, CameraItem
 from stabledrive.evaluation.camera_cost import CameraCost, camera_checkpoint_cost, camera_cost_table
 from stabledrive.evaluation.cost import InferenceCost
-from stabledrive.evaluation.reports import atomic_write_text
 from stabledrive.models.runner import RunResult
+from stabledrive.outputs import write_text
 from stabledrive.reproduce.plan import COST_VARIANTS, LABELS, Budgets, Fold
 from stabledrive.reproduce.run import Reproduction
 
@@ -155,7 +155,7 @@ class CameraReproduction(Reproduction):
             self._nusc = load_nuscenes(cache.manifest["dataroot"], cache.manifest["version"])
         block = evaluate_camera_perception(cache, camera_run, self.cfg.perception.map, out,
                                            LABELS.get(name, name), nusc=self._nusc)
-        atomic_write_text(out / "perception.json", json.dumps(block, indent=2))
+        write_text(out / "perception.json", json.dumps(block, indent=2))
         return camera_run.run
 
     def inference_cost(self, cache: PlanningCache, fold: Fold,
@@ -179,8 +179,8 @@ class CameraReproduction(Reproduction):
                         dataset=self.items(cache, frames))
                 costs.append(self._timed(f"cost/{name}", measure))
             out.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(out, json.dumps([c.to_dict() for c in costs], indent=2))
-        atomic_write_text(out.with_name("cost_parts.md"), self._cost_markdown(costs))
+            write_text(out, json.dumps([c.to_dict() for c in costs], indent=2))
+        write_text(out.with_name("cost_parts.md"), self._cost_markdown(costs))
         return [c.cycle for c in costs]
 
     def _cost_markdown(self, costs: list[CameraCost]) -> str:
@@ -206,7 +206,7 @@ class CameraReproduction(Reproduction):
         rc = self.cfg.reproduce
         if self.cfg.train.num_threads:
             torch.set_num_threads(self.cfg.train.num_threads)
-        atomic_write_text(self.run_dir / "config.json", self.cfg.to_json() + "\n")
+        write_text(self.run_dir / "config.json", self.cfg.to_json() + "\n")
         cache = self.open_cache()
         scenes = image_scenes(cache)
         main = Fold("main", scenes, scenes)
@@ -230,7 +230,7 @@ class CameraReproduction(Reproduction):
                   f"- [cost_parts]({(tables / 'cost_parts.md').relative_to(self.run_dir)}): "
                   "per-part inference cost and the memory's share of the cycle", "",
                   "#" + perception, ""]  # its title one level down
-        atomic_write_text(summary, "\n".join(camera) + rest)
+        write_text(summary, "\n".join(camera) + rest)
         return summary
 
     def _perception_table(self, fold: Fold, names: list[str]) -> str:
@@ -253,6 +253,6 @@ class CameraReproduction(Reproduction):
              "| variant | detection mAP | NDS | map mAP | samples |", "|---|---|---|---|---|",
              *rows]) + "\n"
         tables = self.run_dir / "tables"
-        atomic_write_text(tables / "perception.md", text)
-        atomic_write_text(tables / "perception.json", json.dumps(payload, indent=2))
+        write_text(tables / "perception.md", text)
+        write_text(tables / "perception.json", json.dumps(payload, indent=2))
         return text

@@ -12,7 +12,8 @@ import numpy as np
 from stabledrive.data.cache import PlanningCache
 from stabledrive.evaluation.cost import InferenceCost, cost_table
 from stabledrive.evaluation.evaluate import PerSample
-from stabledrive.evaluation.reports import atomic_write_text, both_styles, write_comparison
+from stabledrive.evaluation.reports import both_styles, write_comparison
+from stabledrive.outputs import write_text
 from stabledrive.plots.figures import (STAGE_NAMES, plot_alpha_sweep, plot_cross_cycle_drift,
                                        plot_history_weights)
 from stabledrive.reproduce.differences import concatenate, differences_table, paired_differences
@@ -65,13 +66,13 @@ def _write_table(run: "Reproduction", tables: Path, key: str, title: str,
                                      seed=rc.bootstrap_seed)
     text = both_styles(title, rows, spread, note)
     block = differences_table(differences, LABELS, rc.bootstrap_resamples, rc.bootstrap_seed)
-    atomic_write_text(tables / f"{key}.md", text + ("\n" + block if block else ""))
+    write_text(tables / f"{key}.md", text + ("\n" + block if block else ""))
     payload: dict[str, Any] = {label: {"reporting": s["reporting"], "per_step": s["per_step"],
                                        "num_samples": s["num_samples"]} for label, s in rows}
     if spread:
         payload = {"mean": payload, "std": {k: spread[k] for k in spread}}
     payload["paired_differences"] = differences
-    atomic_write_text(tables / f"{key}.json", json.dumps(payload, indent=2))
+    write_text(tables / f"{key}.json", json.dumps(payload, indent=2))
     return tables / f"{key}.md"
 
 
@@ -200,22 +201,22 @@ def write_outputs(run: "Reproduction", cache: PlanningCache, fold: "Fold",
         note=f"LT curation: {lt_note}. {init_note}")
     alphas = tuple(sorted(k for k in summaries if k.startswith("alpha_")))
     labels = dict(LABELS, **{k: k for k in alphas})
-    atomic_write_text(tables / "alpha_sweep.md", both_styles(
+    write_text(tables / "alpha_sweep.md", both_styles(
         "Alpha sweep (analysis only; deployed alpha = "
         f"{run.cfg.reproduce.midpoint_alpha})", _rows(labels, summaries, alphas)))
-    atomic_write_text(tables / "alpha_sweep.json", json.dumps(
+    write_text(tables / "alpha_sweep.json", json.dumps(
         {k: {"reporting": summaries[k]["reporting"], "per_step": summaries[k]["per_step"],
              "num_samples": summaries[k]["num_samples"]} for k in alphas}, indent=2))
     written["alpha_sweep"] = tables / "alpha_sweep.md"
     cost_md = ("# Inference cost (panel B)\n\nOne planning cycle at batch 1 on this machine "
                f"({costs[0].device}); memory valid. {costs[0].memory_method}. FLOPs counted by "
                "torch.utils.flop_counter (matmul/conv/attention).\n\n" + cost_table(costs) + "\n")
-    atomic_write_text(tables / "cost.md", cost_md)
+    write_text(tables / "cost.md", cost_md)
     written["panel_b_inference_cost"] = tables / "cost.md"
     if cv:
         cv_init = smm_init_note(run.cfg.reproduce.cv_smm_init_steps)
         written.update(_cv_tables(run, cv, tables, cv_init))
-        atomic_write_text(tables / "cross_validation_folds.json", json.dumps(
+        write_text(tables / "cross_validation_folds.json", json.dumps(
             {name: {"train": list(f.train), "eval": list(f.eval), "summaries": e.summaries}
              for name, (f, e) in cv.items()}, indent=2))
     figures = _figures(run, cache, fold, evaluation.results, summaries, variants)
@@ -243,5 +244,5 @@ def write_outputs(run: "Reproduction", cache: PlanningCache, fold: "Fold",
     lines += [f"| {k} | {v} |" for k, v in run.timings.items()]
     lines += ["", "## Main comparison", "", (tables / "main_comparison.md").read_text()]
     summary = run.run_dir / "summary.md"
-    atomic_write_text(summary, "\n".join(lines) + "\n")
+    write_text(summary, "\n".join(lines) + "\n")
     return summary

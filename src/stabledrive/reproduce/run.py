@@ -32,10 +32,11 @@ from stabledrive.config import StableDriveConfig, with_overrides
 from stabledrive.data.cache import PlanningCache, build_cache
 from stabledrive.evaluation.cost import InferenceCost, checkpoint_cost_isolated
 from stabledrive.evaluation.evaluate import (PerSample, evaluate, evaluated_indices,
-                                             file_sha256, reference_plans)
+                                             reference_plans)
 from stabledrive.evaluation.inference import run_checkpoint
-from stabledrive.evaluation.reports import atomic_write_text, write_eval_report
+from stabledrive.evaluation.reports import write_eval_report
 from stabledrive.models.runner import RunResult
+from stabledrive.outputs import file_sha256, open_output, write_text
 from stabledrive.reproduce.plan import (COST_VARIANTS, CV_VARIANTS, HISTORY_FRAMES, LABELS,
                                         REFERENCES, Budgets, Fold, cross_validation_folds,
                                         history_suffix)
@@ -90,7 +91,7 @@ class Reproduction:
         result = work()
         seconds = time.perf_counter() - start
         self.timings[key] = round(self.timings.get(key, 0.0) + seconds, 2)
-        atomic_write_text(self.run_dir / "timings.json", json.dumps(self.timings, indent=2))
+        write_text(self.run_dir / "timings.json", json.dumps(self.timings, indent=2))
         self.log(f"[reproduce] {key}: {seconds:.1f} s")
         return result
 
@@ -135,7 +136,7 @@ class Reproduction:
             path = ckpt_dir / f"merge{suffix}_alpha_{alpha:.2f}.pt"
             if not path.is_file():
                 report = merge_checkpoints(t0, t1_off, alpha, path)
-                atomic_write_text(path.with_suffix(".md"), report.to_markdown())
+                write_text(path.with_suffix(".md"), report.to_markdown())
             out[f"alpha_{alpha:.2f}"] = path
         out["stabledrive"] = out[f"alpha_{rc.midpoint_alpha:.2f}"]
         return out
@@ -193,10 +194,9 @@ class Reproduction:
         result = self._timed(f"{fold.name}/run/{name}", lambda: self.infer(
             cache, fold, name, frames, checkpoint, scaffold_on))
         out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_suffix(".tmp.npz")
-        np.savez(tmp, checkpoint_sha256=np.asarray(file_sha256(checkpoint)),
-                 **{k: getattr(result, k) for k in RunResult.__dataclass_fields__})
-        tmp.replace(out)
+        with open_output(out, "wb") as handle:
+            np.savez(handle, checkpoint_sha256=np.asarray(file_sha256(checkpoint)),
+                     **{k: getattr(result, k) for k in RunResult.__dataclass_fields__})
         return result
 
     def infer(self, cache: PlanningCache, fold: Fold, name: str, frames: np.ndarray,
@@ -278,7 +278,7 @@ class Reproduction:
                 threads=self.cfg.train.num_threads)
             costs.append(self._timed(f"cost/{name}", measure))
         out.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out, json.dumps([c.to_dict() for c in costs], indent=2))
+        write_text(out, json.dumps([c.to_dict() for c in costs], indent=2))
         return costs
 
     # -- the whole job -------------------------------------------------------------------------
@@ -288,7 +288,7 @@ class Reproduction:
         rc = self.cfg.reproduce
         if self.cfg.train.num_threads:
             torch.set_num_threads(self.cfg.train.num_threads)
-        atomic_write_text(self.run_dir / "config.json", self.cfg.to_json() + "\n")
+        write_text(self.run_dir / "config.json", self.cfg.to_json() + "\n")
         cache = self.open_cache()
         main = Fold("main", rc.train_split, rc.eval_split)
         variants = self.train_fold(cache, main, Budgets(rc.base_steps, rc.smm_init_steps,
@@ -316,7 +316,7 @@ class Reproduction:
                 note = ("the scene rule (SPEC §6) keeps no scene of this split, so the subset "
                         "uses --scene-rule off: every eligible target of every scene")
             write_manifest(curation.manifest(), path)
-            atomic_write_text(note_path, note)
+            write_text(note_path, note)
         return load_lt_manifest(path, cache), note_path.read_text()
 
     def cross_validation(self, cache: PlanningCache) -> dict[str, tuple[Fold, FoldEvaluation]]:
