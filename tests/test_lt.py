@@ -361,7 +361,7 @@ def test_split_without_complete_future_targets_is_an_error(mini_cache):
 
 
 def test_profile_plot_writes_a_png(tmp_path):
-    from stabledrive.data.lt_plot import plot_target_profile
+    from stabledrive.plots.lt import plot_target_profile
 
     future, history, mask = profile([3.0, 2.0, 1.0, 0.25] + [0.0] * 9)
     kin = target_kinematics(future, history, mask, CFG)

@@ -194,7 +194,7 @@ def test_evaluation_loss_is_the_mean_over_the_played_sequence(mini_cache) -> Non
     import dataclasses
 
     from stabledrive.data.camera_dataset import CameraDataset, collate_camera_items
-    from stabledrive.training.perception.evaluate import predict_results
+    from stabledrive.evaluation.detector import predict_results
     from stabledrive.training.perception.losses import detection_loss
     from stabledrive.training.perception.matcher import HungarianMatcher
 

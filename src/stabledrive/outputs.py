@@ -29,10 +29,10 @@ import stat
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Union
+from typing import IO, Any, Union
 
-__all__ = ["PathLike", "STDOUT", "open_output", "write_text", "write_bytes", "make_folder",
-           "output_folder", "file_sha256"]
+__all__ = ["PathLike", "STDOUT", "open_output", "write_text", "write_bytes", "write_figure",
+           "make_folder", "output_folder", "file_sha256"]
 
 # typing.Union, not `|`: this alias is evaluated at import, and the agent path runs on 3.9.
 PathLike = Union[str, "os.PathLike[str]"]
@@ -150,7 +150,7 @@ def open_output(path: PathLike, mode: str = "w", encoding: str = "utf-8") -> Ite
     if mode not in ("w", "wb"):
         raise ValueError(f"open_output mode must be 'w' or 'wb' (got {mode!r})")
     binary = mode == "wb"
-    text_options = {} if binary else {"encoding": encoding}
+    file_encoding = None if binary else encoding
     if str(path) == STDOUT:
         stream: IO = sys.stdout.buffer if binary else sys.stdout
         with _errors_name(STDOUT_NAME):
@@ -159,7 +159,7 @@ def open_output(path: PathLike, mode: str = "w", encoding: str = "utf-8") -> Ite
         return
     path = Path(path)
     if _is_stream_node(path):
-        with _errors_name(path), open(path, mode, **text_options) as handle:
+        with _errors_name(path), open(path, mode, encoding=file_encoding) as handle:
             yield handle
         return
     target = _regular_target(path)
@@ -169,7 +169,7 @@ def open_output(path: PathLike, mode: str = "w", encoding: str = "utf-8") -> Ite
         raise _named(error, path) from None
     with _errors_name(path, temporary, target):
         try:
-            with os.fdopen(descriptor, mode, **text_options) as handle:
+            with os.fdopen(descriptor, mode, encoding=file_encoding) as handle:
                 yield handle
                 handle.flush()
                 os.fsync(handle.fileno())
@@ -193,6 +193,12 @@ def write_bytes(path: PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` through ``open_output``."""
     with open_output(path, "wb") as handle:
         handle.write(data)
+
+
+def write_figure(figure: Any, path: PathLike, dpi: int) -> None:
+    """Save a matplotlib ``Figure`` as PNG at ``path`` through ``open_output`` (left open)."""
+    with open_output(path, "wb") as handle:
+        figure.savefig(handle, format="png", dpi=dpi)
 
 
 @contextlib.contextmanager

@@ -2,7 +2,9 @@
 
 Each subcommand group lives in its own module of this package and exposes
 ``register(subparsers)``; the parser sets ``func`` to the handler. Handlers return an exit code.
-Errors that are the user's (bad input, missing files) print one line and exit with 2.
+Errors that are the user's (bad input, missing files, an output path that cannot hold the
+output, a full disk, a size limit) print one line, ``stabledrive CMD: error: PATH: reason``, and
+exit with 2; a closed standard output (``... | head -1``) ends the command quietly.
 Warnings go through ``logging`` (module loggers under ``stabledrive``; Python ``warnings`` are
 captured too), printed to stderr as ``stabledrive: WARNING: ...``.
 """
@@ -10,12 +12,22 @@ captured too), printed to stderr as ``stabledrive: WARNING: ...``.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import logging
+import os
 import sys
 from typing import Any
 
 from stabledrive import __version__
+
+#: OSError codes that come from the paths, disk or limits the user chose: exit status 2.
+USER_ERRNOS = frozenset({errno.ENOENT, errno.EISDIR, errno.ENOTDIR, errno.ENOSPC, errno.EFBIG,
+                         errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS, errno.EEXIST,
+                         errno.ELOOP, errno.EINVAL, errno.ENAMETOOLONG, errno.EPIPE})
+#: Exit status after standard output was closed by its reader (as Python's own, docs' SIGPIPE
+#: note).
+CLOSED_STDOUT_STATUS = 1
 
 #: Subcommand modules, in the order ``--help`` lists them.
 COMMAND_MODULES = ("data", "eval", "convert", "train", "ckpt", "reproduce", "cost")
@@ -80,11 +92,41 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, KeyError) as error:
+        status = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
+        return status
+    except BrokenPipeError as error:
+        if error.filename in (None, "<stdout>"):
+            _silence_stdout()
+            return CLOSED_STDOUT_STATUS
+        print(f"stabledrive {args.command}: error: {os_error_line(error)}", file=sys.stderr)
+        return 2
+    except OSError as error:
+        print(f"stabledrive {args.command}: error: {os_error_line(error)}", file=sys.stderr)
+        return 2 if error.errno is None or error.errno in USER_ERRNOS else 1
+    except (ValueError, KeyError) as error:
         message = error.args[0] if isinstance(error, KeyError) and error.args else error
         print(f"stabledrive {args.command}: error: {message}", file=sys.stderr)
         return 2
+
+
+def os_error_line(error: OSError) -> str:
+    """``PATH: reason`` (``out.json: No space left on device``) or the error's own message."""
+    if error.filename is not None and error.strerror:
+        return f"{error.filename}: {error.strerror}"
+    return str(error)
+
+
+def _silence_stdout() -> None:
+    """Point standard output at /dev/null so the interpreter's final flush cannot fail again
+    (the Python docs' note on SIGPIPE)."""
+    try:
+        descriptor = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # replaced by a non-file (tests capture it)
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, descriptor)
+    os.close(devnull)
 
 
 if __name__ == "__main__":  # pragma: no cover

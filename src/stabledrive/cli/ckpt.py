@@ -15,6 +15,7 @@ from stabledrive.checkpoint import (inspect_checkpoint, load_checkpoint, merge_c
                                     retire, save_checkpoint)
 from stabledrive.config import ModelConfig, from_dict
 from stabledrive.models.planner import Planner
+from stabledrive.outputs import write_text
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -112,8 +113,7 @@ def run_merge(args: argparse.Namespace) -> int:
           f"-> {args.out}")
     print(report.to_markdown(), end="")
     if args.report is not None:
-        args.report.parent.mkdir(parents=True, exist_ok=True)
-        args.report.write_text(json.dumps(report.to_dict(), indent=2) + "\n")
+        write_text(args.report, json.dumps(report.to_dict(), indent=2) + "\n")
         print(f"ckpt merge: report written to {args.report}")
     return 0
 

@@ -90,7 +90,7 @@ def _print_summary(curation: LTCuration, manifest: dict) -> None:
 
 
 def _plot(curation: LTCuration, plot_dir: Path, which: str) -> int:
-    from stabledrive.data.lt_plot import plot_target_profile
+    from stabledrive.plots.lt import plot_target_profile
 
     chosen = {"scored": lambda t: t.reason is None, "eligible": lambda t: t.eligible,
               "all": lambda t: t.kinematics is not None}[which]

@@ -171,7 +171,7 @@ def _run_perception(args: argparse.Namespace, overrides: list[str]) -> int:
 
 def _score_detector(args: argparse.Namespace, checkpoint: Path, device: str, stage: str) -> None:
     """``--eval-split``: the checkpoint's detector on the split, scored with the devkit."""
-    from stabledrive.training.perception.evaluate import evaluate_checkpoint
+    from stabledrive.evaluation.detector import evaluate_checkpoint
 
     report, loss = evaluate_checkpoint(checkpoint, args.cache, args.eval_split, args.out,
                                        device=device)

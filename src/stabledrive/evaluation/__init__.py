@@ -5,10 +5,13 @@
 * `reports`: ``metrics.json`` / ``metrics.md`` / ``per_sample.csv`` / ``curves.png`` and
   comparisons, written atomically;
 * `inference`: a checkpoint run sequentially over a cache (memory carried within scenes);
-* `cost`: parameters, counted FLOPs, latency, FPS and peak memory of one planning cycle.
+* `cost`: parameters, counted FLOPs, latency, FPS and peak memory of one planning cycle;
+* `detection`, `map_ap`, `perception`: the devkit detection bridge, map AP, and the perception
+  reports of a camera planner's run; `detector`: a perception checkpoint's detector scored.
 
-May import: config, types, data, metrics, models, checkpoint, plots. Never training/ (except the
-MSTS scaffold, imported lazily to run T1-on), never navsim/ or reproduce/.
+May import: config, types, data, metrics, models, checkpoint, plots, outputs. Never training/
+(except, imported lazily, the MSTS scaffold to run T1-on and the detector's checkpoint loading,
+matcher and loss in `detector`), never navsim/ or reproduce/.
 """
 
 from stabledrive.evaluation.evaluate import (

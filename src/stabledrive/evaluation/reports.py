@@ -15,7 +15,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from stabledrive.evaluation.evaluate import PerSample
-from stabledrive.outputs import make_folder, open_output, write_text
+from stabledrive.outputs import make_folder, write_figure, write_text
 from stabledrive.provenance import provenance
 
 METRIC_LABELS = {
@@ -137,8 +137,7 @@ def plot_curves(runs: Sequence[tuple[str, dict[str, Any]]], path: Path) -> None:
     fig.suptitle("Per-step values (not cumulative)")
     fig.tight_layout()
     try:
-        with open_output(path, "wb") as handle:
-            fig.savefig(handle, format="png", dpi=110)
+        write_figure(fig, path, dpi=110)
     finally:
         plt.close(fig)
 

@@ -32,6 +32,7 @@ from stabledrive.navsim.pdm_lite.map import LaneGeometry, LaneMap
 from stabledrive.navsim.pdm_lite.scene import (LiteAgents, agents_at_steps, lidar_path,
                                                 progress_path, states_of_paths)
 from stabledrive.navsim.tracking import EgoStates
+from stabledrive.outputs import write_figure, write_text
 from stabledrive.progress import progress_bar
 
 DISCLAIMER = ("pdm-lite is an unofficial local approximation of the NAVSIM PDMS/EPDMS "
@@ -336,8 +337,6 @@ def write_pdm_lite_report(out: str | Path, name: str, per: PDMLitePerSample,
                           summary: dict[str, Any], meta: dict[str, Any]) -> Path:
     """Write ``pdm_lite_metrics.md``, ``pdm_lite_per_sample.csv``, ``pdm_lite_terms.png`` and,
     last, ``pdm_lite_metrics.json`` into ``out``."""
-    from stabledrive.outputs import write_text
-
     out = Path(out)
     write_text(out / "pdm_lite_metrics.md", markdown_pdm_lite(name, summary, meta))
     write_text(out / "pdm_lite_per_sample.csv", per_sample_csv_pdm_lite(per))
@@ -362,5 +361,5 @@ def _plot_terms(path: Path, name: str, summary: dict[str, Any]) -> None:
         axis.set_title(f"{version} terms (unofficial)", fontsize=9)
     fig.suptitle(f"pdm-lite, unofficial (not NAVSIM PDMS): {name}", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    write_figure(fig, path, dpi=110)
     plt.close(fig)

@@ -19,7 +19,7 @@ from stabledrive.camera_geometry import project_points
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.cameras import CAMERA_CHANNELS
 from stabledrive.geometry import box_corners
-from stabledrive.outputs import open_output
+from stabledrive.outputs import write_figure
 
 GT_COLOUR = "tab:green"
 DETECTION_COLOUR = "tab:orange"
@@ -130,13 +130,12 @@ def sample_detections_figure(cache: PlanningCache, index: int, gt: BoxSet, detec
 
 
 def save_figure(fig: Figure, out_path: str | Path) -> Path:
-    """Write a figure as PNG through `stabledrive.outputs.open_output`; closes it."""
+    """Write a figure as PNG through `stabledrive.outputs`; closes it."""
     import matplotlib.pyplot as plt
 
     out = Path(out_path)
     try:
-        with open_output(out, "wb") as handle:
-            fig.savefig(handle, format="png", dpi=80)
+        write_figure(fig, out, dpi=80)
     finally:
         plt.close(fig)
     return out

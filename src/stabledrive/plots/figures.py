@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from stabledrive.geometry import relative_transform, transform_points
+from stabledrive.outputs import write_figure
 
 STAGE_NAMES = ("stationary", "accelerating", "cruising", "decelerating")
 COMMAND_NAMES = ("right", "left", "straight")
@@ -57,7 +58,7 @@ def plot_cross_cycle_drift(runs: dict[str, NDArray[np.float64]], lidar2global: N
     axes[0][0].legend(fontsize=8)
     fig.suptitle(title or "Cross-cycle drift: consecutive plans in one frame")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    write_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -85,7 +86,7 @@ def plot_history_weights(weights: NDArray[np.float32], commands: NDArray[np.int6
     axes[0][0].set_ylabel("sigma(s^) of cycle t-1")
     fig.suptitle("SMM history weights per cached mode")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    write_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -107,6 +108,6 @@ def plot_alpha_sweep(alphas: Sequence[float], summaries: Sequence[dict[str, Any]
     axes[0].legend(fontsize=8)
     fig.suptitle("Alpha sweep (analysis only; the deployed alpha is fixed before evaluation)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    write_figure(fig, path, dpi=110)
     plt.close(fig)
     return path

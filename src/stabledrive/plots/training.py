@@ -14,6 +14,7 @@ from typing import Mapping
 import numpy as np
 from numpy.typing import NDArray
 
+from stabledrive.outputs import write_figure
 from stabledrive.training.loop import read_log
 
 __all__ = ["AUXILIARY_TERMS", "ema", "plot_training_dynamics"]
@@ -99,7 +100,6 @@ def plot_training_dynamics(smm_log: Path | str | Log, msts_log: Path | str | Log
     fig.suptitle(title or "Training dynamics under a matched optimisation budget")
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    write_figure(fig, path, dpi=110)
     plt.close(fig)
     return path

@@ -12,6 +12,7 @@ import numpy as np
 
 from stabledrive.config import LTConfig
 from stabledrive.data.lt import MotionState, TargetResult
+from stabledrive.outputs import write_figure
 
 #: Background colour per motion state.
 STATE_COLOURS = {MotionState.STATIONARY: "#bdbdbd", MotionState.ACCELERATING: "#a1d99b",
@@ -85,6 +86,5 @@ def plot_target_profile(target: TargetResult, path: str | Path,
                     f"x {end_x:+.2f} m, y {end_y:.1f} m, states {kin.state_string()}",
                     fontsize=9)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=110)
+    write_figure(figure, path, dpi=110)
     return path

@@ -1,4 +1,5 @@
-"""Detections of a trained camera detector on a split, scored with the devkit.
+"""Detections of a trained camera detector (a perception checkpoint) on a split, scored with the
+devkit.
 
 `predict_results` plays every scene of the split's image-bearing samples in time order, one
 row, with the detector's `PerceptionState` carried from frame to frame (reset at each scene
@@ -34,9 +35,7 @@ from stabledrive.evaluation.detection import (DetectionReport, detections_to_res
                                               write_detection_report)
 from stabledrive.models.perception.detector import CameraDetector
 from stabledrive.models.perception.instance_bank import decode_boxes
-from stabledrive.training.perception.losses import DETECTION_TERMS, detection_loss
-from stabledrive.training.perception.loop import camera_indices, detector_from_checkpoint
-from stabledrive.training.perception.matcher import HungarianMatcher
+from stabledrive.outputs import make_folder
 
 __all__ = ["DEFAULT_MAX_BOXES", "Predictions", "evaluate_checkpoint", "predict_results"]
 
@@ -66,6 +65,10 @@ def predict_results(model: CameraDetector, cache: PlanningCache, indices: np.nda
                     max_boxes: int = DEFAULT_MAX_BOXES) -> Predictions:
     """Official-format results of ``model`` on the samples ``indices`` (time-ordered) and its
     mean detection loss there (``loss_cfg``: the checkpoint's matching and loss weights)."""
+    # The loss is the training objective: imported lazily, as evaluation/ imports training/.
+    from stabledrive.training.perception.losses import DETECTION_TERMS, detection_loss
+    from stabledrive.training.perception.matcher import HungarianMatcher
+
     model.eval()
     dataset = CameraDataset(cache, images, train=False)
     matcher = HungarianMatcher(loss_cfg)
@@ -106,6 +109,8 @@ def evaluate_checkpoint(checkpoint_path: str | Path, cache: PlanningCache | str 
     ``DIR/detection_results.json`` and score it (``DIR/detection.md``, ``detection.json``,
     which also hold the mean detection loss there, ``"detection_loss"``). Returns the devkit
     report and that loss (`Predictions.loss`)."""
+    from stabledrive.training.perception.loop import camera_indices, detector_from_checkpoint
+
     checkpoint = load_checkpoint(checkpoint_path)
     if not isinstance(cache, PlanningCache):
         cache = PlanningCache.open(cache)
@@ -114,8 +119,7 @@ def evaluate_checkpoint(checkpoint_path: str | Path, cache: PlanningCache | str 
     indices = camera_indices(cache, split)
     predictions = predict_results(model, cache, indices, cfg.perception.images,
                                   cfg.perception.loss, device, max_boxes)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = make_folder(out_dir)
     path = results_file(predictions.results, out / "detection_results.json")
     tokens = [str(t) for t in cache.arrays["sample_token"][indices]]
     nusc = load_nuscenes(cache.manifest["dataroot"], cache.manifest["version"])
