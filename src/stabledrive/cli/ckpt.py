@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +16,7 @@ from stabledrive.checkpoint import (inspect_checkpoint, load_checkpoint, merge_c
                                     retire, save_checkpoint)
 from stabledrive.config import ModelConfig, from_dict
 from stabledrive.models.planner import Planner
-from stabledrive.outputs import write_text
+from stabledrive.outputs import STDOUT, write_text
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -144,7 +145,8 @@ def run_export(args: argparse.Namespace) -> int:
 
     _check_output(args.out, [args.input], args.force)
     kind, count = export_state_dict(args.input, args.out)
-    print(f"ckpt export: {args.input} ({kind.value}) -> {args.out}: {count} tensors")
+    print(f"ckpt export: {args.input} ({kind.value}) -> {args.out}: {count} tensors",
+          file=sys.stderr if str(args.out) == STDOUT else sys.stdout)  # "-": stdout is the file
     return 0
 
 
