@@ -676,3 +676,18 @@ def test_rng_state_round_trips_through_a_checkpoint(tmp_path: Path) -> None:
     draw()
     restore_rng_state(load_checkpoint(tmp_path / "c.pt")["rng"])
     assert draw() == expected
+
+
+def test_no_private_checkpoint_name_is_imported_elsewhere() -> None:
+    """checkpoint/'s modules share public names only (io's helpers are documented API)."""
+    import ast
+
+    package = Path(__file__).resolve().parents[1] / "src" / "stabledrive"
+    crossings = []
+    for path in sorted(package.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if (isinstance(node, ast.ImportFrom) and node.module
+                    and node.module.startswith("stabledrive.checkpoint")):
+                crossings += [f"{path.relative_to(package)}: {node.module}.{alias.name}"
+                              for alias in node.names if alias.name.startswith("_")]
+    assert crossings == []

@@ -117,7 +117,7 @@ def _check(command: str, runs: list, folder_output: bool) -> None:
         else:
             assert len(errors) == 1 and "Traceback" not in result["stderr"], where
             assert errors[0].startswith(f"stabledrive {command.split()[0]}: error: "), where
-            assert cause in errors[0] and (out in errors[0] or kind == "size_limit"), where
+            assert cause in errors[0] and out in errors[0], where
         if root.is_dir():
             assert _leftovers(root) == [], where
         if kind == "fifo":
