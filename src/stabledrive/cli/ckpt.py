@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
 from stabledrive.config import ModelConfig, from_dict
+from stabledrive.outputs import STDOUT, write_text
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -114,8 +116,7 @@ def run_merge(args: argparse.Namespace) -> int:
           f"-> {args.out}")
     print(report.to_markdown(), end="")
     if args.report is not None:
-        args.report.parent.mkdir(parents=True, exist_ok=True)
-        args.report.write_text(json.dumps(report.to_dict(), indent=2) + "\n")
+        write_text(args.report, json.dumps(report.to_dict(), indent=2) + "\n")
         print(f"ckpt merge: report written to {args.report}")
     return 0
 
@@ -146,7 +147,8 @@ def run_export(args: argparse.Namespace) -> int:
 
     _check_output(args.out, [args.input], args.force)
     kind, count = export_state_dict(args.input, args.out)
-    print(f"ckpt export: {args.input} ({kind.value}) -> {args.out}: {count} tensors")
+    print(f"ckpt export: {args.input} ({kind.value}) -> {args.out}: {count} tensors",
+          file=sys.stderr if str(args.out) == STDOUT else sys.stdout)  # "-": stdout is the file
     return 0
 
 

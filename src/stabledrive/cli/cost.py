@@ -8,6 +8,7 @@ import argparse
 import json
 from pathlib import Path
 
+from stabledrive.outputs import write_text
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -44,7 +45,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from stabledrive.data.cache import PlanningCache
     from stabledrive.evaluation.cost import InferenceCost, checkpoint_cost, cost_table
-    from stabledrive.evaluation.reports import atomic_write_text
 
     if args.threads:
         import torch
@@ -79,5 +79,5 @@ def run(args: argparse.Namespace) -> int:
     if camera:
         print(camera_cost_table(camera))
     if args.json:
-        atomic_write_text(args.json, json.dumps([c.to_dict() for c in costs], indent=2))
+        write_text(args.json, json.dumps([c.to_dict() for c in costs], indent=2))
     return 0

@@ -13,9 +13,10 @@ import numpy as np
 
 from stabledrive.config import EvalConfig
 from stabledrive.evaluation.evaluate import (REFERENCE_PLANNERS, check_plans_against_cache,
-                                             evaluate, evaluated_indices, file_sha256,
+                                             evaluate, evaluated_indices,
                                              load_predictions, reference_plans, select_plans)
 from stabledrive.evaluation.reports import write_comparison, write_eval_report
+from stabledrive.outputs import file_sha256
 from stabledrive.evaluation.upstream import UPSTREAM_FORMATS
 
 if TYPE_CHECKING:  # the cache imports torch: loaded by the handlers, not for --help

@@ -7,8 +7,6 @@ footprints (GT green, detections orange, their score beside them); each camera p
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +19,7 @@ from stabledrive.camera_geometry import project_points
 from stabledrive.data.cache import PlanningCache
 from stabledrive.geometry import box_corners
 from stabledrive.nuscenes_names import CAMERA_CHANNELS
+from stabledrive.outputs import write_figure
 
 GT_COLOUR = "tab:green"
 DETECTION_COLOUR = "tab:orange"
@@ -137,18 +136,12 @@ def sample_detections_figure(cache: PlanningCache, index: int, gt: BoxSet, detec
 
 
 def save_figure(fig: Figure, out_path: str | Path) -> Path:
-    """Write a figure as PNG through a temporary file and a rename; closes it."""
+    """Write a figure as PNG through `stabledrive.outputs`; closes it."""
     import matplotlib.pyplot as plt
 
     out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".png", dir=out.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=80)
-        os.replace(tmp, out)
+        write_figure(fig, out, dpi=80)
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return out
