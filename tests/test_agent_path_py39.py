@@ -2,7 +2,7 @@
 torch 2.0.1), while the rest of stabledrive may use 3.10+.
 
 The path: every stabledrive module that importing ``stabledrive.navsim.agent`` (and its alias
-``stabledrive.integrations.navsim``) runs, plus ``stabledrive.evaluation.inference``, which the
+``stabledrive.integrations.navsim``) runs, plus ``stabledrive.models.loading``, which the
 agent imports to load a checkpoint. Module-level imports are followed; imports inside functions
 are not (they run only when their function does, e.g. the training scaffold for T1-on).
 
@@ -27,7 +27,7 @@ import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 ENTRY_POINTS = ("stabledrive.navsim.agent", "stabledrive.integrations.navsim",
-                "stabledrive.evaluation.inference")
+                "stabledrive.models.loading")
 PY39 = (3, 9)
 
 #: Calls with keywords that 3.10 added: (function name, keyword).
@@ -185,6 +185,7 @@ def py310_constructs(source: str, filename: str = "<source>") -> list[str]:
 def test_the_agent_path_is_what_the_agent_imports():
     path = agent_path()
     for name in ("stabledrive.navsim.agent", "stabledrive.models.planner",
+                 "stabledrive.models.protocol",
                  "stabledrive.checkpoint.io", "stabledrive.config", "stabledrive.data.maps"):
         assert name in path
     assert "stabledrive.training.loop" not in path  # training stays 3.10+

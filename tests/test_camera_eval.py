@@ -19,7 +19,8 @@ from stabledrive.cli import main
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.camera_dataset import CameraDataset, collate_camera_items
 from stabledrive.evaluation.evaluate import evaluated_indices
-from stabledrive.models.camera_runner import run_camera_sequential
+from stabledrive.models.camera_planner import CameraCyclePlanner
+from stabledrive.models.planner import OracleCyclePlanner
 from stabledrive.models.runner import run_sequential
 
 pytestmark = pytest.mark.slow
@@ -43,16 +44,17 @@ def test_camera_run_resets_where_the_oracle_memory_resets(mini_cache) -> None:
     gaps = np.diff(mini_cache.arrays["timestamp_us"][scene[[4, 7]]]) / 1e6
     assert 1.0 < gaps[0] < 2.0
     for rows in (1, 2):
-        camera = run_camera_sequential(camera_planner(), mini_cache, order, batch_rows=rows,
-                                       progress=False)
-        oracle = run_sequential(oracle_planner(), mini_cache, order, batch_rows=rows,
-                                progress=False)
+        camera = run_sequential(CameraCyclePlanner(camera_planner()), mini_cache, order,
+                                batch_rows=rows, progress=False)
+        oracle = run_sequential(OracleCyclePlanner(oracle_planner()), mini_cache, order,
+                                batch_rows=rows, progress=False)
         expected = [False, True, True, True, True, False, True, True, False]
-        assert oracle.history_valid.tolist() == expected
-        assert camera.run.history_valid.tolist() == expected
-        assert camera.detection_valid.tolist() == expected
-        assert camera.map_valid.tolist() == expected
-        assert np.isfinite(camera.run.plans).all()
+        assert oracle.history_valid.tolist() == expected and oracle.perception is None
+        assert camera.history_valid.tolist() == expected
+        assert camera.perception is not None
+        assert camera.perception.detection_valid.tolist() == expected
+        assert camera.perception.map_valid.tolist() == expected
+        assert np.isfinite(camera.plans).all()
 
 
 def test_camera_run_equals_a_naive_loop(mini_cache) -> None:
@@ -61,8 +63,10 @@ def test_camera_run_equals_a_naive_loop(mini_cache) -> None:
     order = np.concatenate([_frames(mini_cache, "scene-0916")[:4],
                             _frames(mini_cache, "scene-0061")[:1]])
     planner = camera_planner()
-    result = run_camera_sequential(planner, mini_cache, order, batch_rows=2, progress=False,
-                                   max_boxes=5)
+    result = run_sequential(CameraCyclePlanner(planner), mini_cache, order, batch_rows=2,
+                            progress=False, max_boxes=5)
+    perceived = result.perception
+    assert perceived is not None
     dataset = CameraDataset(mini_cache, CONFIG.perception.images)
     cfg = CONFIG.model
     with torch.no_grad():
@@ -76,12 +80,12 @@ def test_camera_run_equals_a_naive_loop(mini_cache) -> None:
             previous = scene
             cameras, _ = collate_camera_items([dataset[index]])
             output, memory, state = planner(batch, cameras, state, memory, targets.command)
-            np.testing.assert_allclose(result.run.plans[k], output.plan.selected[0].double(),
+            np.testing.assert_allclose(result.plans[k], output.plan.selected[0].double(),
                                        rtol=1e-5, atol=1e-5)
             scores = output.detections.final.scores[0]
-            np.testing.assert_allclose(result.box_score[k],
+            np.testing.assert_allclose(perceived.box_score[k],
                                        scores.sort(descending=True).values[:5], rtol=1e-5)
-            np.testing.assert_allclose(result.map_points[k], output.map.final.points[0],
+            np.testing.assert_allclose(perceived.map_points[k], output.map.final.points[0],
                                        rtol=1e-5, atol=1e-5)
 
 
@@ -211,7 +215,7 @@ def test_tensors_of_another_version_are_refused_in_one_line(
     with one output block per camera, no camera encoder): eval and the perception-weight loader
     (`train --init`) name the file or stage and what does not fit, in one line."""
     from stabledrive.checkpoint import CheckpointError
-    from stabledrive.training.perception.loop import load_perception_weights
+    from stabledrive.models.loading import load_perception_weights
 
     ckpt = torch.load(camera_ckpt, weights_only=True)
     layer = "map_head.layers.0.aggregation."
@@ -307,7 +311,7 @@ def test_subset_and_pdms_lite_refusals_come_before_the_run(
     def no_run(*_: object, **__: object) -> None:
         raise AssertionError("the camera planner ran before the refusal")
 
-    monkeypatch.setattr("stabledrive.evaluation.inference.run_camera_checkpoint", no_run)
+    monkeypatch.setattr("stabledrive.evaluation.inference.run_checkpoint", no_run)
     scene = _frames(mini_cache, "scene-0916")
     keep = np.ones(len(mini_cache.arrays["scene_name"]), dtype=bool)
     keep[scene[22:24]] = False  # the two targets of scene-0916

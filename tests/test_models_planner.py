@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 import pytest
@@ -12,8 +13,8 @@ from stabledrive.config import MemoryKind, ModelConfig, NormStyle, replace
 from stabledrive.data.cache import PlanningCache
 from stabledrive.models.anchors import training_anchors
 from stabledrive.models.memory import history_validity
-from stabledrive.models.planner import Planner
-from stabledrive.models.runner import run_sequential, scene_streams
+from stabledrive.models.planner import OracleCyclePlanner, Planner
+from stabledrive.models.runner import RunResult, run_sequential, scene_streams
 from stabledrive.types import MemoryState, PlanOutput
 
 NONE, SMM, MOMENTUM = MemoryKind.NONE, MemoryKind.SMM, MemoryKind.MOMENTUM
@@ -52,6 +53,11 @@ def _planner(anchors: torch.Tensor, memory: MemoryKind, history_frames: int = 1,
              seed: int = 0) -> Planner:
     torch.manual_seed(seed)
     return Planner(_config(memory, history_frames), anchors).eval()
+
+
+def _run(planner: Planner, *args: Any, **kwargs: Any) -> RunResult:
+    """``run_sequential`` of the oracle planner, behind the planning-cycle protocol."""
+    return run_sequential(OracleCyclePlanner(planner), *args, **kwargs)
 
 
 def _shared_weights(source: Planner, target: Planner) -> None:
@@ -229,8 +235,8 @@ def test_ground_truth_never_enters_memory_or_outputs(mini_cache, anchors, scene_
         _assert_outputs_equal(ours, theirs)
     for f in dataclasses.fields(MemoryState):
         assert torch.equal(getattr(memory, f.name), getattr(memory_perturbed, f.name)), f.name
-    run = run_sequential(planner, mini_cache, scene_a[:6], batch_rows=2, progress=False)
-    run_perturbed = run_sequential(planner, perturbed, scene_a[:6], batch_rows=2, progress=False)
+    run = _run(planner, mini_cache, scene_a[:6], batch_rows=2, progress=False)
+    run_perturbed = _run(planner, perturbed, scene_a[:6], batch_rows=2, progress=False)
     for f in dataclasses.fields(run):
         np.testing.assert_array_equal(getattr(run, f.name), getattr(run_perturbed, f.name))
 
@@ -257,7 +263,7 @@ def test_command_changes_only_the_selection(mini_cache, anchors, scene_a, memory
 @pytest.mark.parametrize("frames", [2, 4])
 def test_n_frame_history_grows_with_the_scene(mini_cache, anchors, scene_a, frames) -> None:
     planner = _planner(anchors, SMM, history_frames=frames)
-    run = run_sequential(planner, mini_cache, scene_a[:7], batch_rows=1, progress=False)
+    run = _run(planner, mini_cache, scene_a[:7], batch_rows=1, progress=False)
     cycles_read = (run.history_weights.reshape(7, frames, -1) > 0).all(-1).sum(-1)
     assert cycles_read.tolist() == [min(j, frames) for j in range(7)]
     assert run.history_valid.tolist() == [False] + [True] * 6
@@ -363,7 +369,7 @@ def test_runner_equals_feeding_cycles_by_hand(mini_cache, anchors, scene_a, scen
         torch.nn.init.normal_(planner.memory.attention.out.weight)
     k = 5
     indices = np.concatenate([scene_a[:k], scene_b[:k]])
-    run = run_sequential(planner, mini_cache, indices, batch_rows=2, progress=False)
+    run = _run(planner, mini_cache, indices, batch_rows=2, progress=False)
     outs, _ = _run_cycles(planner, mini_cache, _two_scene_cycles(scene_a, scene_b, k))
     by_hand = torch.stack([o.selected for o in outs], 1)  # (2 scenes, k, T, 2)
     np.testing.assert_array_equal(run.plans, by_hand.reshape(2 * k, 12, 2).double().numpy())
@@ -373,7 +379,7 @@ def test_runner_equals_feeding_cycles_by_hand(mini_cache, anchors, scene_a, scen
     assert run.plans.dtype == np.float64
     np.testing.assert_array_equal(run.sample_tokens, mini_cache.arrays["sample_token"][indices])
     # One row at a time: each scene by hand from an empty memory (other batch size: allclose).
-    single = run_sequential(planner, mini_cache, indices, batch_rows=1, progress=False)
+    single = _run(planner, mini_cache, indices, batch_rows=1, progress=False)
     np.testing.assert_allclose(single.plans, run.plans, atol=1e-5)
     assert single.history_valid.tolist() == run.history_valid.tolist()
 
@@ -385,10 +391,10 @@ def test_runner_resets_at_scene_changes_and_time_gaps(mini_cache, anchors, scene
     gap = scene_a[[0, 1, 2, 5, 6]]  # 2 -> 5 is a 1.5 s gap
     backwards = scene_a[[8, 7]]  # out of order
     indices = np.concatenate([gap, scene_b[:3], backwards])
-    run = run_sequential(planner, mini_cache, indices, batch_rows=1, progress=False)
+    run = _run(planner, mini_cache, indices, batch_rows=1, progress=False)
     assert run.history_valid.tolist() == [False, True, True, False, True,
                                           False, True, True, False, False]
-    alone = run_sequential(planner, mini_cache, scene_b[:3], batch_rows=1, progress=False)
+    alone = _run(planner, mini_cache, scene_b[:3], batch_rows=1, progress=False)
     np.testing.assert_array_equal(run.plans[5:8], alone.plans)
     assert [len(s) for s in scene_streams(mini_cache.arrays["scene_id"][indices])] == [5, 3, 2]
 
@@ -396,12 +402,12 @@ def test_runner_resets_at_scene_changes_and_time_gaps(mini_cache, anchors, scene
 def test_runner_with_a_scaffold_reselects_on_refined_plans(mini_cache, anchors, scene_a) -> None:
     planner = _planner(anchors, SMM)
     indices = scene_a[:4]
-    plain = run_sequential(planner, mini_cache, indices, batch_rows=2, progress=False)
-    same = run_sequential(planner, mini_cache, indices, batch_rows=2, progress=False,
+    plain = _run(planner, mini_cache, indices, batch_rows=2, progress=False)
+    same = _run(planner, mini_cache, indices, batch_rows=2, progress=False,
                           scaffold_refine=lambda output, batch: output.increments)
     for f in dataclasses.fields(plain):
         np.testing.assert_array_equal(getattr(plain, f.name), getattr(same, f.name))
-    stopped = run_sequential(planner, mini_cache, indices, batch_rows=2, progress=False,
+    stopped = _run(planner, mini_cache, indices, batch_rows=2, progress=False,
                              scaffold_refine=lambda output, batch: 0 * output.increments)
     assert not stopped.plans.any() and not stopped.positions.any()
     np.testing.assert_array_equal(stopped.logits, plain.logits)
@@ -411,12 +417,12 @@ def test_runner_with_a_scaffold_reselects_on_refined_plans(mini_cache, anchors, 
 def test_runner_restores_train_mode_and_rejects_bad_indices(mini_cache, anchors,
                                                             scene_a) -> None:
     planner = _planner(anchors, NONE).train()
-    run_sequential(planner, mini_cache, scene_a[:2], progress=False)
+    _run(planner, mini_cache, scene_a[:2], progress=False)
     assert planner.training
     with pytest.raises(ValueError, match="indices"):
-        run_sequential(planner, mini_cache, [mini_cache.num_samples], progress=False)
+        _run(planner, mini_cache, [mini_cache.num_samples], progress=False)
     with pytest.raises(ValueError, match="batch_rows"):
-        run_sequential(planner, mini_cache, scene_a[:2], batch_rows=0, progress=False)
+        _run(planner, mini_cache, scene_a[:2], batch_rows=0, progress=False)
 
 
 # -- robustness and the state dict -------------------------------------------------------------
@@ -587,8 +593,8 @@ def test_runner_reselection_on_refined_plans_changes_the_mode(mini_cache, anchor
         positions[:, :, 0] = torch.tensor([500.0, 0.0])
         return torch.diff(positions, dim=-2, prepend=torch.zeros_like(positions[..., :1, :]))
 
-    plain = run_sequential(planner, mini_cache, indices, batch_rows=2, progress=False)
-    refined = run_sequential(planner, mini_cache, indices, batch_rows=2, progress=False,
+    plain = _run(planner, mini_cache, indices, batch_rows=2, progress=False)
+    refined = _run(planner, mini_cache, indices, batch_rows=2, progress=False,
                              scaffold_refine=refine)
     assert (plain.selected_mode != 0).any()
     assert (refined.selected_mode == 0).all()

@@ -18,7 +18,7 @@ from stabledrive.config import MINI_CPU
 from stabledrive.data.maps import POLYLINE_KINDS
 from stabledrive.data.nuscenes import CATEGORIES, COMMAND_LEFT, COMMAND_RIGHT, COMMAND_STRAIGHT
 from stabledrive.integrations import navsim as nv
-from stabledrive.models.planner import Planner
+from stabledrive.models.planner import OracleCyclePlanner, Planner
 
 D = nv.NUSCENES_REAR_AXLE_TO_LIDAR_M
 
@@ -162,22 +162,19 @@ def test_memory_is_rebuilt_from_the_history_frames():
     lines, kinds = _lanes()
     seen = []
 
-    class Recorder(torch.nn.Module):
-        cfg = planner.cfg
+    class Recorder(OracleCyclePlanner):
+        def step(self, inputs, state):
+            output, state = super().step(inputs, state)
+            seen.append(bool(output.plan.history_valid[0]))
+            return output, state
 
-        def initial_memory(self, *args, **kwargs):
-            return planner.initial_memory(*args, **kwargs)
-
-        def forward(self, batch, memory, command):
-            output, memory = planner(batch, memory, command)
-            seen.append(bool(output.history_valid[0]))
-            return output, memory
-
-    plan = nv.plan_from_frames(Recorder(), _frames(), lines, kinds, MINI_CPU.data, "scene")
+    plan = nv.plan_from_frames(Recorder(planner), _frames(), lines, kinds, MINI_CPU.data,
+                               "scene")
     assert plan.shape == (12, 2) and np.isfinite(plan).all()
     assert seen == [False, True, True, True]
     # The same call again gives the same plan: no state survives between calls.
-    again = nv.plan_from_frames(planner, _frames(), lines, kinds, MINI_CPU.data, "scene")
+    again = nv.plan_from_frames(OracleCyclePlanner(planner), _frames(), lines, kinds,
+                                MINI_CPU.data, "scene")
     np.testing.assert_array_equal(plan, again)
 
 
@@ -315,7 +312,8 @@ def test_agent_runs_a_checkpoint_on_a_navsim_scene(monkeypatch, version):
     assert isinstance(trajectory, api["Trajectory"])
     assert trajectory.poses.shape == (8, 3) and trajectory.poses.dtype == np.float32
     expected = nv.lidar_plan_to_navsim(nv.plan_from_frames(
-        planner, frames, [np.stack([np.arange(50.0, 250.0), np.full(200, 50.0)], -1)],
+        OracleCyclePlanner(planner), frames,
+        [np.stack([np.arange(50.0, 250.0), np.full(200, 50.0)], -1)],
         [POLYLINE_KINDS.index("lane")], MINI_CPU.data, "scene"))
     np.testing.assert_allclose(trajectory.poses, expected, atol=1e-5)
     with pytest.raises(ValueError, match="requires_scene"):

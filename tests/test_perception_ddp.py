@@ -15,7 +15,8 @@ from ddp_runs import assert_same_weights, torchrun
 from stabledrive.checkpoint import load_checkpoint
 from stabledrive.config import get_preset, with_overrides
 from stabledrive.training.loop import read_log
-from stabledrive.training.perception.loop import perception_from_checkpoint, train_perception
+from stabledrive.models.loading import perception_from_checkpoint
+from stabledrive.training.perception.loop import train_perception
 
 #: camera-smoke shrunk so a step takes a fraction of a second on one core (as
 #: test_perception_training); one row per rank: scene-0916's two segments, one each.

@@ -137,9 +137,8 @@ def test_the_stage_trains_and_restores_the_head_but_a_planner_never_loads_it(
         mini_cache, tmp_path) -> None:
     from stabledrive.checkpoint import load_checkpoint
     from stabledrive.training.loop import read_log
-    from stabledrive.training.perception.loop import (front_end_tensors,
-                                                      perception_from_checkpoint,
-                                                      train_perception)
+    from stabledrive.models.loading import front_end_tensors, perception_from_checkpoint
+    from stabledrive.training.perception.loop import train_perception
 
     cfg = with_overrides(get_preset("camera-smoke"), [
         "perception.d_model=32", "perception.detector.num_anchors=48",

@@ -21,10 +21,9 @@ from stabledrive.models.perception.backbone import backbone_parameters
 from stabledrive.models.perception.detector import CameraDetector
 from stabledrive.training.loop import read_log
 from stabledrive.training.perception import loop as perception_loop
+from stabledrive.models.loading import detector_from_checkpoint, perception_from_checkpoint
 from stabledrive.training.perception.loop import (build_perception_optimizer, camera_indices,
-                                                  detector_from_checkpoint,
-                                                  perception_from_checkpoint, train_perception,
-                                                  training_anchors)
+                                                  train_perception, training_anchors)
 
 ROOT = Path(__file__).resolve().parents[1]
 #: camera-smoke shrunk further so a step takes a fraction of a second on one core.

@@ -16,7 +16,6 @@ from stabledrive.cli import main
 from stabledrive.config import get_preset, with_overrides
 from stabledrive.data.cache import PlanningCache
 from stabledrive.reproduce import Reproduction
-from stabledrive.reproduce.camera import CameraReproduction
 from stabledrive.reproduce.plan import COST_VARIANTS, Fold
 
 CUDA = torch.device("cuda", 0)
@@ -42,7 +41,7 @@ def _devices_seen(monkeypatch: pytest.MonkeyPatch, rep: Reproduction, cache: Pla
               lambda: rep.infer(cache, fold, "t0", cache.split_indices(fold.eval),
                                 Path("unused.pt"), False),
               lambda: rep.inference_cost(cache, fold, variants)]
-    if isinstance(rep, CameraReproduction):
+    if rep.camera:
         stages.append(lambda: rep.train_perception(cache, fold))
     for stage in stages:
         with pytest.raises(_Stop):
@@ -66,14 +65,15 @@ def test_camera_reproduce_passes_its_device_to_every_stage(
         mini_cache: PlanningCache, dataroot: Path, tmp_path: Path,
         monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = with_overrides(get_preset("camera-smoke"), ["model.perception=camera"])
-    rep = CameraReproduction(cfg, tmp_path, dataroot, "v1.0-mini", progress=False,
-                             log=lambda _: None, device=CUDA)
+    rep = Reproduction(cfg, tmp_path, dataroot, "v1.0-mini", progress=False,
+                       log=lambda _: None, device=CUDA)
+    assert rep.camera and rep.history_frames == (1,)
     scenes = ("scene-0916",)
     seen = _devices_seen(monkeypatch, rep, mini_cache, Fold("main", scenes, scenes), {
         "perception": "stabledrive.training.perception.loop.train_perception",
         "train": "stabledrive.training.loop.train",
-        "run": "stabledrive.evaluation.inference.run_camera_checkpoint",
-        "cost": "stabledrive.reproduce.camera.camera_checkpoint_cost"})
+        "run": "stabledrive.reproduce.run.run_checkpoint",
+        "cost": "stabledrive.reproduce.run.checkpoint_cost"})
     assert seen == {"perception": CUDA, "train": CUDA, "run": "cuda:0", "cost": "cuda:0"}
 
 

@@ -126,7 +126,7 @@ def test_inference_cost_counts_flops_and_the_scaffold(endpoints, mini_cache, tmp
     save_checkpoint(tmp_path / "t1_off.pt", retire(load_checkpoint(endpoints["t1"])))
     frames = mini_cache.split_indices("mini_val")
     costs = {name: checkpoint_cost(name, mini_cache, path, frames, scaffold_on=on, repeats=3,
-                                   warmup=1)
+                                   warmup=1).cycle
              for name, path, on in (("t0", endpoints["t0"], False),
                                     ("t1_on", endpoints["t1"], True),
                                     ("t1_off", tmp_path / "t1_off.pt", False),

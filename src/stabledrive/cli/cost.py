@@ -8,7 +8,7 @@ import argparse
 import json
 from pathlib import Path
 
-from stabledrive.evaluation.cost import InferenceCost, checkpoint_cost, cost_table
+from stabledrive.evaluation.cost import CycleCost, checkpoint_cost, cost_report
 from stabledrive.evaluation.reports import atomic_write_text
 from stabledrive.data.cache import PlanningCache
 
@@ -50,33 +50,25 @@ def run(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(args.threads)
     from stabledrive.config import Perception
-    from stabledrive.evaluation.camera_cost import camera_checkpoint_cost, camera_cost_table
-    from stabledrive.evaluation.inference import camera_run_indices, checkpoint_perception
+    from stabledrive.evaluation.inference import camera_run_indices
+    from stabledrive.models.loading import checkpoint_perception
 
     if args.warmup < 0 or args.repeats < 1:
         raise ValueError(f"--warmup must be >= 0 and --repeats >= 1 (got {args.warmup}, "
                          f"{args.repeats})")
     cache = PlanningCache.open(args.cache)
     frames = cache.split_indices(args.split)
-    costs: list = []
+    costs: list[CycleCost] = []
     for item in args.checkpoints:
         name, _, path = item.rpartition("=")
         scaffold_on = path.endswith(":on")
         path = path[:-3] if scaffold_on else path
         name = name or Path(path).stem
-        if checkpoint_perception(Path(path)) == Perception.CAMERA:
-            costs.append(camera_checkpoint_cost(
-                name, cache, Path(path), camera_run_indices(cache, frames, Path(path)),
-                scaffold_on, args.device, args.warmup, args.repeats))
-        else:
-            costs.append(checkpoint_cost(name, cache, Path(path), frames, scaffold_on,
-                                         args.device, args.warmup, args.repeats))
-    oracle = [c for c in costs if isinstance(c, InferenceCost)]
-    camera = [c for c in costs if not isinstance(c, InferenceCost)]
-    if oracle:
-        print(cost_table(oracle))
-    if camera:
-        print(camera_cost_table(camera))
+        camera = checkpoint_perception(Path(path)) == Perception.CAMERA
+        runs_on = camera_run_indices(cache, frames, Path(path)) if camera else frames
+        costs.append(checkpoint_cost(name, cache, Path(path), runs_on, scaffold_on,
+                                     args.device, args.warmup, args.repeats))
+    print(cost_report(costs))
     if args.json:
         atomic_write_text(args.json, json.dumps([c.to_dict() for c in costs], indent=2))
     return 0

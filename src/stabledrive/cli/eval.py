@@ -218,21 +218,16 @@ def run_eval(args: argparse.Namespace) -> int:
         meta["predictions"] = str(args.predictions)
         meta["predictions_sha256"] = file_sha256(args.predictions)
     else:
-        from stabledrive.evaluation.inference import (plans_of_run, run_camera_checkpoint,
-                                                      run_checkpoint)
+        from stabledrive.evaluation.inference import plans_of_run, run_checkpoint
 
         name = args.name or args.checkpoint.parent.name
+        result = run_checkpoint(cache, run_frames, args.checkpoint, args.scaffold_on,
+                                progress=not args.no_progress)
         if camera:
-            camera_run = run_camera_checkpoint(cache, run_frames, args.checkpoint,
-                                               args.scaffold_on, progress=not args.no_progress)
-            result = camera_run.run
             meta["camera_samples"] = (
                 f"{len(run_frames)} samples with all six images (planned on these only; "
                 + ("detection and map are scored by the momad-6s protocol's run)" if pdm_lite
                    else "perception scored on these too)"))
-        else:
-            result = run_checkpoint(cache, run_frames, args.checkpoint, args.scaffold_on,
-                                    progress=not args.no_progress)
         plans = plans_of_run(result, indices)
         meta["checkpoint"] = str(args.checkpoint)
         meta["checkpoint_sha256"] = file_sha256(args.checkpoint)
@@ -241,7 +236,7 @@ def run_eval(args: argparse.Namespace) -> int:
     per, summary = evaluate(cache, indices, plans, cfg, scored=scored,
                             tpc_needs_predecessor=args.subset is not None)
     if camera:
-        summary["perception"] = _camera_perception(args, cache, camera_run, name)
+        summary["perception"] = _camera_perception(args, cache, result, name)
     write_eval_report(args.out, name, per, summary, meta)
     paper = summary["reporting"]["paper_per_horizon"]
     print(f"eval {name} ({summary['horizon_s']:g} s): {summary['num_samples']} samples | L2 avg "
@@ -260,7 +255,7 @@ def run_eval(args: argparse.Namespace) -> int:
 def _is_camera(args: argparse.Namespace) -> bool:
     """Whether --checkpoint is a camera planner; refuses a kind other than --perception's."""
     from stabledrive.config import Perception
-    from stabledrive.evaluation.inference import checkpoint_perception
+    from stabledrive.models.loading import checkpoint_perception
 
     kind = checkpoint_perception(args.checkpoint)
     if args.perception and kind.value != args.perception:
@@ -293,9 +288,9 @@ def _camera_perception(args: argparse.Namespace, cache: PlanningCache, camera_ru
     from stabledrive.config import StableDriveConfig
     from stabledrive.checkpoint import load_checkpoint
     from stabledrive.evaluation.perception import evaluate_camera_perception
-    from stabledrive.models.camera_runner import CameraRunResult
+    from stabledrive.models.runner import RunResult
 
-    assert isinstance(camera_run, CameraRunResult)
+    assert isinstance(camera_run, RunResult)
     stale = args.out / "metrics.json"
     if stale.exists():
         stale.unlink()  # the directory is incomplete until the new metrics.json lands

@@ -67,9 +67,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from stabledrive.config import Perception
     from stabledrive.reproduce import Reproduction
-    from stabledrive.reproduce.camera import CameraReproduction
     from stabledrive.training.distributed import resolve_device
 
     if args.preset not in REPRODUCE_PRESETS:
@@ -83,8 +81,7 @@ def run(args: argparse.Namespace) -> int:
                                else "v1.0-trainval")
     device = resolve_device(args.device)
     print(f"reproduce: device {device}, resolved config\n" + cfg.to_json())
-    kind = CameraReproduction if cfg.model.perception == Perception.CAMERA else Reproduction
-    summary = kind(cfg, args.out, args.dataroot or dataroot_from_env(), version,
-                   progress=not args.no_progress, device=device).run()
+    summary = Reproduction(cfg, args.out, args.dataroot or dataroot_from_env(), version,
+                           progress=not args.no_progress, device=device).run()
     print(f"reproduce: done -> {summary}")
     return 0

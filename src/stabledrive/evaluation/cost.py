@@ -1,4 +1,5 @@
-"""Inference cost of one planning cycle: parameters, FLOPs, latency, FPS, peak memory (SPEC §7).
+"""Inference cost of one planning cycle: parameters, FLOPs, latency, FPS, peak memory (SPEC §7);
+for a camera planner also per part (SPEC §9).
 
 * parameters: every parameter of the modules that run at inference (planner, plus the scaffold
   for the T1-on variant);
@@ -11,6 +12,23 @@
   warm-up and timed cycles (Linux: ``VmHWM`` after resetting it through ``/proc/self/clear_refs``,
   minus ``VmRSS`` before), else the tracemalloc peak of Python allocations (named in
   ``memory_method``). The model weights are loaded before, so they are not part of the growth.
+
+``checkpoint_cost`` measures either planner's cycle through the planning-cycle protocol
+(``models.protocol``). With camera perception each part then runs alone on the inputs it had
+in that cycle (``CycleCost.parts``):
+
+    backbone+neck   ResNet + FPN on the six images
+    detection       the sparse detector (temporal propagation included)
+    map             the online map head (temporal propagation included)
+    planner         ego instance, camera scene encoder, plan queries, interaction, memory,
+                    heads and selection (+ the scaffold and re-selection for T1-on)
+    memory          the cross-cycle memory alone (SMM, momentum or none): a part *of* the
+                    planner, so its share of the cycle is what the memory costs
+
+Parameters and FLOPs of the first four add up to the whole cycle's (tested); their latencies
+add up to it within timing noise. ``torch.utils.flop_counter`` has no formula for
+``grid_sample`` (the deformable aggregation's bilinear reads), so both perception heads are
+under-counted in FLOPs, not in latency.
 """
 
 from __future__ import annotations
@@ -20,10 +38,23 @@ import time
 import tracemalloc
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Optional
 
+import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import nn
+
+from stabledrive.config import Perception
+from stabledrive.data.cache import PlanningCache
+from stabledrive.models.protocol import CycleInputs
+
+if TYPE_CHECKING:  # the camera front end needs torchvision, an optional extra
+    from stabledrive.models.camera_planner import CameraPlanner
+
+__all__ = ["CycleCost", "InferenceCost", "PartCost", "checkpoint_cost",
+           "checkpoint_cost_isolated", "cost_report", "cost_table", "count_flops",
+           "count_parameters", "cycle_times_s", "measure_cost", "parts_table"]
 
 
 @dataclass(frozen=True)
@@ -57,6 +88,71 @@ class InferenceCost:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+@dataclass(frozen=True)
+class PartCost:
+    """Cost of one part of a camera cycle (batch 1).
+
+    Attributes:
+        name: the part (module docstring).
+        parameters: its parameters.
+        flops: its counted FLOPs in the cycle.
+        latency_ms: median time of the part alone [ms].
+    """
+
+    name: str
+    parameters: int
+    flops: int
+    latency_ms: float
+
+
+@dataclass(frozen=True)
+class CycleCost:
+    """The cost of a checkpoint's cycle and, with camera perception, of its parts.
+
+    Attributes:
+        cycle: the whole cycle (``InferenceCost``).
+        parts: backbone+neck, detection, map, planner, memory (in that order; camera
+            perception), empty for an oracle planner.
+        memory_kind: the planner's memory (``smm``, ``momentum``, ``none``).
+        image_size: (width, height) of the network input [px] (camera), None (oracle).
+    """
+
+    cycle: InferenceCost
+    parts: tuple[PartCost, ...] = ()
+    memory_kind: str = ""
+    image_size: Optional[tuple[int, int]] = None
+
+    def part(self, name: str) -> PartCost:
+        return next(p for p in self.parts if p.name == name)
+
+    def memory_share(self) -> dict[str, float]:
+        """The memory's fraction of the whole cycle in parameters, FLOPs and latency."""
+        memory, cycle = self.part("memory"), self.cycle
+        return {"parameters": memory.parameters / max(cycle.parameters, 1),
+                "flops": memory.flops / max(cycle.flops, 1),
+                "latency": memory.latency_ms / cycle.latency_ms}
+
+    def to_dict(self) -> dict[str, Any]:
+        """The cycle's ``InferenceCost`` fields, or with parts the cycle, the parts, the
+        memory kind, the image size and the memory's share."""
+        if not self.parts:
+            return self.cycle.to_dict()
+        assert self.image_size is not None
+        return {"cycle": self.cycle.to_dict(), "parts": [asdict(p) for p in self.parts],
+                "memory_kind": self.memory_kind, "image_size": list(self.image_size),
+                "memory_share": self.memory_share()}
+
+    @staticmethod
+    def from_dict(values: dict[str, Any]) -> CycleCost:
+        """The inverse of ``to_dict``."""
+        if "cycle" not in values:
+            return CycleCost(InferenceCost(**values))
+        width, height = values["image_size"]
+        return CycleCost(InferenceCost(**values["cycle"]),
+                         tuple(PartCost(**p) for p in values["parts"]),
+                         values["memory_kind"], (width, height))
 
 
 def count_parameters(modules: Iterable[nn.Module]) -> int:
@@ -112,6 +208,11 @@ def cycle_times_s(cycle: Callable[[], Any], warmup: int, repeats: int,
     return times
 
 
+def _median_ms(fn: Callable[[], Any], warmup: int, repeats: int, device: torch.device) -> float:
+    with torch.no_grad():
+        return 1e3 * statistics.median(cycle_times_s(fn, warmup, repeats, device))
+
+
 def measure_cost(name: str, cycle: Callable[[], Any], modules: Iterable[nn.Module],
                  num_state_dict_keys: int, device: torch.device | str = "cpu",
                  batch_size: int = 1, warmup: int = 10, repeats: int = 50) -> InferenceCost:
@@ -160,16 +261,30 @@ def cost_table(costs: Iterable[InferenceCost]) -> str:
     return "\n".join(lines)
 
 
-def checkpoint_cost(name: str, cache: Any, checkpoint: str | Path, frames: Any,
-                    scaffold_on: bool = False, device: str = "cpu", warmup: int = 10,
-                    repeats: int = 50) -> InferenceCost:
-    """Cost of one cycle of a checkpoint's planner on real data (batch 1, valid memory).
+def checkpoint_cost(name: str, cache: PlanningCache, checkpoint: str | Path | dict,
+                    frames: NDArray[np.int64], scaffold_on: bool = False, device: str = "cpu",
+                    warmup: int = 10, repeats: int = 50, camera_items: Any = None) -> CycleCost:
+    """Cost of one cycle of a checkpoint's planner on real data (batch 1, valid state), and
+    with camera perception of each part (module docstring).
 
-    The memory comes from running the planner on the sample before the timed one, so SMM and
-    momentum pay for their history path. ``scaffold_on`` adds the MSTS refinement and the
-    re-selection (the T1-on variant).
+    The state comes from running the planner on the sample before the timed one, so SMM and
+    momentum pay for their history path (and the camera heads for their carried instances).
+
+    Args:
+        name: the variant's name.
+        cache: the planning cache (with camera fields for a camera planner).
+        checkpoint: a planner checkpoint (path or loaded).
+        frames: time-ordered samples of one split (for a camera planner: with images); frames
+            10 and 11 (consecutive, one scene) are the previous and the measured cycle.
+        scaffold_on: keep the MSTS scaffold and re-select (T1-on).
+        device: where it runs.
+        warmup, repeats: untimed and timed runs of the cycle (and of each part).
+        camera_items: camera planner only: the camera items (default ``CameraDataset`` with
+            the checkpoint's pipeline).
     """
-    from stabledrive.evaluation.inference import load_planner, scaffold_refiner
+    from stabledrive.evaluation.inference import scaffold_refiner
+    from stabledrive.models.loading import load_planner
+    from stabledrive.models.runner import refined_positions
 
     if len(frames) < 12:
         raise ValueError(f"cost: need at least 12 frames of one scene, got {len(frames)}")
@@ -177,30 +292,106 @@ def checkpoint_cost(name: str, cache: Any, checkpoint: str | Path, frames: Any,
     if cache.arrays["scene_id"][previous] != cache.arrays["scene_id"][current]:
         raise ValueError("cost: frames 10 and 11 must be consecutive samples of one scene")
     planner, cfg, ckpt = load_planner(checkpoint)
-    planner.to(device)
-    modules: list[nn.Module] = [planner]
+    model = planner.model.to(device).eval()
+    modules: list[nn.Module] = [model]
     refine = None
     if scaffold_on:
         scaffold, refine = scaffold_refiner(ckpt, cfg)
         scaffold.to(device)
         modules.append(scaffold)
+    for module in modules:
+        # Inference only; FlopCounterMode's module hooks need parameters without grads here.
+        module.requires_grad_(False)
+    camera = planner.perception == Perception.CAMERA
+    if camera and camera_items is None:
+        from stabledrive.data.camera_dataset import CameraDataset
+
+        camera_items = CameraDataset(cache, cfg.perception.images)
+
+    def inputs(index: int) -> CycleInputs:
+        batch, targets = cache.batch([index], cfg.model.max_agents, cfg.model.max_polylines)
+        images = None
+        if camera:
+            from stabledrive.data.camera_dataset import collate_camera_items
+
+            images = collate_camera_items([camera_items[index]])[0].to(device)
+        return CycleInputs(batch.to(device), targets.command.to(device), images)
+
     with torch.no_grad():
-        batch0, targets0 = cache.batch([previous], cfg.model.max_agents, cfg.model.max_polylines)
-        _, memory = planner(batch0.to(device), planner.initial_memory(1, device),
-                            targets0.command.to(device))
-        batch, targets = cache.batch([current], cfg.model.max_agents, cfg.model.max_polylines)
-    batch, command = batch.to(device), targets.command.to(device)
+        _, state = planner.step(inputs(previous), planner.initial_state(1, device))
+    measured = inputs(current)
 
     def cycle() -> Any:
-        output, new_memory = planner(batch, memory, command)
+        output, new_state = planner.step(measured, state)
         if refine is not None:
-            positions = refine(output, batch).cumsum(dim=-2)
-            planner.select(positions, output.logits, command, batch, output.agent_increments,
-                           output.agent_logits)
+            positions = refined_positions(refine, output.plan, output.batch)
+            planner.reselect(output, positions, measured.command)
+        return new_state
+
+    whole = measure_cost(name, cycle, modules, len(model.state_dict()), device=device,
+                         warmup=warmup, repeats=repeats)
+    if not camera:
+        return CycleCost(whole)
+    from stabledrive.models.camera_planner import CameraPlanner
+
+    assert isinstance(model, CameraPlanner)
+    return CycleCost(whole, camera_part_costs(model, measured, state, cycle, modules[1:],
+                                              refine, warmup, repeats, torch.device(device)),
+                     cfg.model.memory.value,
+                     (cfg.perception.images.image_width, cfg.perception.images.image_height))
+
+
+def camera_part_costs(model: CameraPlanner, measured: CycleInputs, state: Any,
+                      cycle: Callable[[], Any], scaffold: list[nn.Module],
+                      refine: Any, warmup: int, repeats: int, device: torch.device
+                      ) -> tuple[PartCost, ...]:
+    """Each part of a camera cycle alone, on the inputs it had in ``cycle`` (module
+    docstring); ``scaffold``: the T1-on scaffold (or nothing), part of the planner row."""
+    from stabledrive.models.runner import refined_positions
+
+    batch, camera, command = measured.batch, measured.camera, measured.command
+    memory, perceived = state.memory, state.perception
+    # The memory's inputs as the cycle had them (from a forward hook).
+    captured: dict[str, Any] = {}
+
+    def keep(module: nn.Module, args: tuple[Any, ...]) -> None:
+        captured["memory"] = args
+
+    hook = model.planner.memory.register_forward_pre_hook(keep)
+    try:
+        with torch.no_grad():
+            cycle()
+    finally:
+        hook.remove()
+    with torch.no_grad():
+        pyramid = model.backbone(camera.images)
+        detections, _ = model.detector(pyramid, camera, perceived.detection)
+        polylines, _ = model.map_head(pyramid, camera, perceived.map)
+
+    def planning() -> Any:
+        ego = model.ego_instance(pyramid, camera.camera_mask)
+        scene = model.planner.encoder(batch, detections.final, polylines.final, ego)
+        plan, new_memory = model.planner.plan(scene.tokens, scene.batch, memory, command,
+                                              scene.agent_confidence)
+        if refine is not None:
+            positions = refined_positions(refine, plan, scene.batch)
+            model.planner.select(positions, plan.logits, command, scene.batch,
+                                 plan.agent_increments, plan.agent_logits,
+                                 scene.agent_confidence)
         return new_memory
 
-    return measure_cost(name, cycle, modules, len(planner.state_dict()), device=device,
-                        warmup=warmup, repeats=repeats)
+    planner_modules: list[nn.Module] = [model.ego_instance, model.planner] + scaffold
+    parts: list[tuple[str, Callable[[], Any], list[nn.Module]]] = [
+        ("backbone+neck", lambda: model.backbone(camera.images), [model.backbone]),
+        ("detection", lambda: model.detector(pyramid, camera, perceived.detection),
+         [model.detector]),
+        ("map", lambda: model.map_head(pyramid, camera, perceived.map), [model.map_head]),
+        ("planner", planning, planner_modules),
+        ("memory", lambda: model.planner.memory(*captured["memory"]), [model.planner.memory]),
+    ]
+    return tuple(PartCost(part, count_parameters(owners), count_flops(fn),
+                          _median_ms(fn, warmup, repeats, device))
+                 for part, fn, owners in parts)
 
 
 def checkpoint_cost_isolated(name: str, cache_root: str | Path, checkpoint: str | Path,
@@ -225,3 +416,32 @@ def checkpoint_cost_isolated(name: str, cache_root: str | Path, checkpoint: str 
         if run.returncode != 0:
             raise RuntimeError(f"cost of {name} failed: {run.stderr.strip()[-500:]}")
         return InferenceCost(**json.loads(out.read_text())[0])
+
+
+def parts_table(costs: list[CycleCost]) -> str:
+    """Markdown: one block of rows per camera variant, each part with its share of the
+    cycle."""
+    lines = ["| variant | part | params | GFLOPs | latency (ms, median) | share of cycle "
+             "(params / FLOPs / latency) |", "|---|---|---|---|---|---|"]
+    for c in costs:
+        cycle = c.cycle
+        assert c.image_size is not None
+        lines.append(f"| {cycle.name} | **whole cycle** ({c.image_size[0]} x {c.image_size[1]},"
+                     f" {cycle.device}) | {cycle.parameters:,} | {cycle.flops / 1e9:.3f} | "
+                     f"{cycle.latency_ms:.1f} ({cycle.fps:.2f} FPS) | 1 / 1 / 1 |")
+        for p in c.parts:
+            label = f"memory ({c.memory_kind})" if p.name == "memory" else p.name
+            lines.append(
+                f"| {cycle.name} | {label} | {p.parameters:,} | {p.flops / 1e9:.3f} | "
+                f"{p.latency_ms:.1f} | {p.parameters / max(cycle.parameters, 1):.2%} / "
+                f"{p.flops / max(cycle.flops, 1):.2%} / {p.latency_ms / cycle.latency_ms:.2%} |")
+    return "\n".join(lines)
+
+
+def cost_report(costs: list[CycleCost]) -> str:
+    """Markdown of several checkpoints' costs: the cycle table of those without parts, then
+    the per-part table of those with parts (camera planners)."""
+    whole = [c.cycle for c in costs if not c.parts]
+    parted = [c for c in costs if c.parts]
+    return "\n".join(([cost_table(whole)] if whole else [])
+                        + ([parts_table(parted)] if parted else []))

@@ -1,7 +1,7 @@
 """Perception metrics of a camera planner's sequential run: detection mAP / NDS and map AP.
 
 Both are computed on the samples the camera run played (the split's samples with all six
-camera images), from what the run recorded per sample (``CameraRunResult``), so they describe
+camera images), from what the run recorded per sample (``RunResult.perception``), so they describe
 the same cycles the plans came from, with the perception state carried as at deployment:
 
 * detection: the run's ``max_boxes`` most confident final-layer boxes per sample, in the
@@ -41,7 +41,7 @@ from stabledrive.evaluation.detection import (DetectionReport, detections_to_res
                                               write_detection_report)
 from stabledrive.evaluation.map_ap import (INTERP_POINTS, MapAPResult, MapPolylines,
                                            map_average_precision, map_predictions)
-from stabledrive.models.camera_runner import CameraRunResult
+from stabledrive.models.runner import PerceptionRecord, RunResult
 
 __all__ = ["evaluate_camera_perception", "map_ground_truth", "map_markdown"]
 
@@ -63,16 +63,18 @@ def map_ground_truth(cache: PlanningCache, indices: Sequence[int] | NDArray[np.i
     return out
 
 
-def _detection(cache: PlanningCache, run: CameraRunResult, out: Path, name: str,
+def _detection(cache: PlanningCache, run: RunResult, out: Path, name: str,
                nusc: Any = None) -> DetectionReport:
     from stabledrive.data.nuscenes import load_nuscenes
 
-    idx = run.run.indices
-    tokens = [str(t) for t in run.run.sample_tokens]
-    Q = run.box_score.shape[1]
-    results = detections_to_results(tokens, cache.arrays["lidar2global"][idx], run.box_center,
-                                    run.box_size, run.box_yaw, run.box_velocity, run.box_label,
-                                    run.box_score, np.ones((len(idx), Q), dtype=bool))
+    idx = run.indices
+    tokens = [str(t) for t in run.sample_tokens]
+    boxes = _perceived(run)
+    Q = boxes.box_score.shape[1]
+    results = detections_to_results(tokens, cache.arrays["lidar2global"][idx], boxes.box_center,
+                                    boxes.box_size, boxes.box_yaw, boxes.box_velocity,
+                                    boxes.box_label, boxes.box_score,
+                                    np.ones((len(idx), Q), dtype=bool))
     path = results_file(results, out / "detection_results.json")
     if nusc is None:
         nusc = load_nuscenes(cache.manifest["dataroot"], cache.manifest["version"])
@@ -101,7 +103,14 @@ def map_markdown(result: MapAPResult, name: str, num_samples: int) -> str:
     return "\n".join(lines) + "\n"
 
 
-def evaluate_camera_perception(cache: PlanningCache, run: CameraRunResult, head: MapHeadConfig,
+def _perceived(run: RunResult) -> PerceptionRecord:
+    if run.perception is None:
+        raise ValueError("evaluate_camera_perception: the run has no perception outputs (an "
+                         "oracle planner's run, or one rebuilt from its saved plans)")
+    return run.perception
+
+
+def evaluate_camera_perception(cache: PlanningCache, run: RunResult, head: MapHeadConfig,
                                out_dir: str | Path, name: str,
                                source: MapSource | None = None, nusc: Any = None
                                ) -> dict[str, Any]:
@@ -129,9 +138,10 @@ def evaluate_camera_perception(cache: PlanningCache, run: CameraRunResult, head:
         from stabledrive.data.map_expansion import map_source_for_cache
 
         source = map_source_for_cache(cache)
-    idx = run.run.indices
+    idx = run.indices
+    perceived = _perceived(run)
     ground_truth = map_ground_truth(cache, idx, source, head)
-    predictions = map_predictions(run.map_points, run.map_class_logits)
+    predictions = map_predictions(perceived.map_points, perceived.map_class_logits)
     map_ap = map_average_precision(predictions, ground_truth, head.classes)
     detection = _detection(cache, run, out, name, nusc)
     map_block = {"protocol": "Chamfer-distance AP (MapTR / SparseDrive), thresholds "
@@ -146,7 +156,7 @@ def evaluate_camera_perception(cache: PlanningCache, run: CameraRunResult, head:
                  "num_samples": len(idx)}
     atomic_write_text(out / "map.md", map_markdown(map_ap, name, len(idx)))
     atomic_write_text(out / "map.json", json.dumps(
-        {"name": name, **map_block, "sample_tokens": [str(t) for t in run.run.sample_tokens]},
+        {"name": name, **map_block, "sample_tokens": [str(t) for t in run.sample_tokens]},
         indent=2))
     return {
         "num_samples": len(idx),
@@ -159,7 +169,7 @@ def evaluate_camera_perception(cache: PlanningCache, run: CameraRunResult, head:
                       "report": "detection.json"},
         "map": {**{k: v for k, v in map_block.items() if k != "num_samples"},
                 "report": "map.json"},
-        "temporal": {"detection_carried": int(run.detection_valid.sum()),
-                     "map_carried": int(run.map_valid.sum()),
-                     "memory_valid": int(run.run.history_valid.sum())},
+        "temporal": {"detection_carried": int(perceived.detection_valid.sum()),
+                     "map_carried": int(perceived.map_valid.sum()),
+                     "memory_valid": int(run.history_valid.sum())},
     }

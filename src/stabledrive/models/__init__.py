@@ -7,7 +7,10 @@
     selection       command branch, collision-aware rescoring, argmax (pure torch functions)
     planner         Planner(cfg, anchors): (batch, memory, command) -> (PlanOutput, MemoryState)
     camera_planner  CameraPlanner: six images -> perception -> the planner (CameraState)
-    runner          run_sequential: play scenes cycle by cycle with the memory carried per row
+    protocol        CyclePlanner: initial_state / step(inputs, state) -> (output, state), the
+                    one interface of both planners (OracleCyclePlanner, CameraCyclePlanner)
+    loading         load_planner and every other model built from a checkpoint
+    runner          run_sequential: play scenes cycle by cycle with the state carried per row
     ssm             MambaBlock, the selective state-space block SMM runs on
     perception/     the camera front end (imports neither the planner nor this package's names)
 
@@ -24,7 +27,9 @@ if TYPE_CHECKING:
     from stabledrive.models.anchors import compute_anchors, training_anchors
     from stabledrive.models.memory import (MomentumMemory, NoMemory, SelectiveMomentumMemory,
                                            history_validity)
-    from stabledrive.models.planner import Planner
+    from stabledrive.models.loading import load_planner
+    from stabledrive.models.planner import OracleCyclePlanner, Planner
+    from stabledrive.models.protocol import CycleInputs, CycleOutput, CyclePlanner
     from stabledrive.models.runner import RunResult, run_sequential
     from stabledrive.models.selection import select_plan
     from stabledrive.models.ssm import MambaBlock
@@ -33,14 +38,16 @@ if TYPE_CHECKING:
 _WHERE = {
     "compute_anchors": "anchors", "training_anchors": "anchors",
     "MomentumMemory": "memory", "NoMemory": "memory", "SelectiveMomentumMemory": "memory",
-    "history_validity": "memory", "Planner": "planner", "RunResult": "runner",
+    "history_validity": "memory", "Planner": "planner", "OracleCyclePlanner": "planner",
+    "CycleInputs": "protocol", "CycleOutput": "protocol", "CyclePlanner": "protocol",
+    "load_planner": "loading", "RunResult": "runner",
     "run_sequential": "runner", "select_plan": "selection", "MambaBlock": "ssm",
 }
 
 __all__ = [
-    "MambaBlock", "MomentumMemory", "NoMemory", "Planner", "RunResult",
-    "SelectiveMomentumMemory", "compute_anchors", "history_validity", "run_sequential",
-    "select_plan", "training_anchors",
+    "CycleInputs", "CycleOutput", "CyclePlanner", "MambaBlock", "MomentumMemory", "NoMemory",
+    "OracleCyclePlanner", "Planner", "RunResult", "SelectiveMomentumMemory", "compute_anchors",
+    "history_validity", "load_planner", "run_sequential", "select_plan", "training_anchors",
 ]
 
 

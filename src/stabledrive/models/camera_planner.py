@@ -17,6 +17,10 @@ path never reads its GT agents or map (``CameraScene.batch`` replaces them with 
 ones). State-dict layout: ``backbone.*``, ``detector.*``, ``map_head.*``, ``ego_instance.*``,
 ``planner.*`` (the planner's own layout: ``planner.anchors``, ``planner.encoder.*``,
 ``planner.memory.*`` ...). No scaffold tensor lives here.
+
+``CameraCyclePlanner`` puts it behind the planning-cycle protocol (``models.protocol``): its
+state is ``CameraPlannerState`` (the planner memory and the perception state, reset together),
+its inputs the batch, the camera batch and the command.
 """
 
 from __future__ import annotations
@@ -35,9 +39,11 @@ from stabledrive.models.perception.front_end import CameraPerception, CameraStat
 from stabledrive.models.perception.map_head import MapHeadOutput
 from stabledrive.models.perception.state import DetectorOutput
 from stabledrive.models.planner import Planner
+from stabledrive.models.protocol import CycleInputs, CycleOutput, Device
 from stabledrive.types import MemoryState, PlanOutput, SceneBatch
 
-__all__ = ["CameraPlanOutput", "CameraPlanner", "CameraState"]
+__all__ = ["CameraCyclePlanner", "CameraPlanOutput", "CameraPlanner", "CameraPlannerState",
+           "CameraState"]
 
 
 @dataclass(frozen=True)
@@ -123,3 +129,54 @@ class CameraPlanner(CameraPerception):
         output = CameraPlanOutput(plan=plan, detections=cycle.detections, map=cycle.map,
                                   scene=scene)
         return output, new_memory, cycle.state
+
+
+@dataclass(frozen=True)
+class CameraPlannerState:
+    """What a camera planner carries between cycles (B rows).
+
+    Attributes:
+        memory: the planner's ``MemoryState``.
+        perception: the detector's and the map head's carried instances (``CameraState``).
+    """
+
+    memory: MemoryState
+    perception: CameraState
+
+
+class CameraCyclePlanner:
+    """The ``CameraPlanner`` behind the planning-cycle protocol (``models.protocol``).
+
+    ``step`` needs ``inputs.camera``; its output's ``batch`` is the perceived batch and
+    ``agent_confidence`` the detection confidence the planner rescored with, so ``reselect``
+    plans among the same agents.
+    """
+
+    perception = Perception.CAMERA
+
+    def __init__(self, model: CameraPlanner) -> None:
+        self.model = model
+        self.model_config = model.model_cfg
+
+    def initial_state(self, batch_size: int, device: Device = None) -> CameraPlannerState:
+        return CameraPlannerState(self.model.initial_memory(batch_size, device),
+                                  self.model.initial_state(batch_size, device))
+
+    def step(self, inputs: CycleInputs, state: CameraPlannerState
+             ) -> tuple[CycleOutput, CameraPlannerState]:
+        if inputs.camera is None:
+            raise ValueError("CameraCyclePlanner.step: the camera planner needs the cycle's "
+                             "camera batch (CycleInputs.camera)")
+        output, memory, perception = self.model(inputs.batch, inputs.camera, state.perception,
+                                                state.memory, inputs.command)
+        scene = output.scene
+        return (CycleOutput(plan=output.plan, batch=scene.batch,
+                            agent_confidence=scene.agent_confidence, perception=output),
+                CameraPlannerState(memory, perception))
+
+    def reselect(self, output: CycleOutput, positions: Tensor, command: Tensor
+                 ) -> tuple[Tensor, Tensor]:
+        plan = output.plan
+        return self.model.planner.select(positions, plan.logits, command, output.batch,
+                                         plan.agent_increments, plan.agent_logits,
+                                         output.agent_confidence)

@@ -5,6 +5,9 @@ memory is explicit state the caller owns (``Planner.initial_memory``); the forwa
 targets. ``command`` (ground-truth derived, evaluator-side) only picks the branch in selection:
 increments, logits, queries and the new memory do not depend on it.
 
+``OracleCyclePlanner`` puts it behind the planning-cycle protocol (``models.protocol``): its
+state is the ``MemoryState``, its inputs the batch and the command.
+
 State-dict layout: ``anchors`` (C, K, T, 2) buffer, ``encoder.*``, ``query_embedding.*``,
 ``interaction.<i>.*``, ``plan_head.*``, ``agent_head.*``, ``memory.*`` (empty for the no-memory
 planner). No scaffold tensor ever lives here.
@@ -22,6 +25,7 @@ from stabledrive.models.memory import (build_memory, clear_invalid_rows, history
                                        write_memory)
 from stabledrive.models.planning_head import (AgentMotionHead, InteractionBlock, PlanHead,
                                               PlanQueryEmbedding)
+from stabledrive.models.protocol import CycleInputs, CycleOutput, Device
 from stabledrive.models.scene_encoder import SceneEncoder, SceneTokens
 from stabledrive.models.selection import forecast_agent_boxes, select_plan
 from stabledrive.types import MemoryState, PlanOutput, SceneBatch
@@ -179,3 +183,33 @@ class Planner(nn.Module):
             raise ValueError(f"MemoryState.queries: expected (B, Hm, C, K, D) = {expected}, got "
                              f"{tuple(memory.queries.shape)} (build it with "
                              f"Planner.initial_memory)")
+
+
+class OracleCyclePlanner:
+    """The oracle ``Planner`` behind the planning-cycle protocol (``models.protocol``).
+
+    The state is the planner's ``MemoryState``; ``step`` reads ``inputs.batch`` (GT agents and
+    map) and ``inputs.command``.
+    """
+
+    perception = Perception.ORACLE
+
+    def __init__(self, model: Planner) -> None:
+        if model.cfg.perception != Perception.ORACLE:
+            raise ValueError("OracleCyclePlanner: needs an oracle planner (model.perception="
+                             f"oracle, got {model.cfg.perception.value})")
+        self.model = model
+        self.model_config = model.cfg
+
+    def initial_state(self, batch_size: int, device: Device = None) -> MemoryState:
+        return self.model.initial_memory(batch_size, device)
+
+    def step(self, inputs: CycleInputs, state: MemoryState) -> tuple[CycleOutput, MemoryState]:
+        plan, memory = self.model(inputs.batch, state, inputs.command)
+        return CycleOutput(plan=plan, batch=inputs.batch), memory
+
+    def reselect(self, output: CycleOutput, positions: Tensor, command: Tensor
+                 ) -> tuple[Tensor, Tensor]:
+        plan = output.plan
+        return self.model.select(positions, plan.logits, command, output.batch,
+                                 plan.agent_increments, plan.agent_logits)

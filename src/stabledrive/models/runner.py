@@ -1,33 +1,79 @@
-"""A thin online runner: play scenes cycle by cycle, the memory carried per batch row.
+"""A thin online runner: play scenes cycle by cycle, the state carried per batch row.
 
-``run_sequential`` splits the given time-ordered sample indices into *streams* (maximal runs of
-consecutive entries from one scene) and plays them on ``batch_rows`` rows at once: each row
-plays one stream from its first cycle to its last, then takes the next waiting stream with its
-memory reset. Within a stream the planner's own reset rule (``history_validity``) still applies,
-so a time gap or out-of-order timestamps reset the row as they would online. The command of each
-sample (ground-truth derived, evaluator-side) only picks the branch.
+``run_sequential`` plays any ``CyclePlanner`` (``models.protocol``; oracle or camera) over the
+given time-ordered sample indices. It splits them into *streams* (maximal runs of consecutive
+entries from one scene) and plays them on ``batch_rows`` rows at once: each row plays one stream
+from its first cycle to its last, then takes the next waiting stream with its state reset.
+Within a stream the planner's own reset rule (``history_validity``; the detector and map head
+apply the same continuity rule to their instances) still applies, so a time gap or out-of-order
+timestamps reset the row as they would online. The command of each sample (ground-truth derived,
+evaluator-side) only picks the branch.
+
+With camera perception every sample must have all six images; they come from the cache's
+dataroot through the deterministic test-time pipeline (``data.camera_dataset.CameraDataset``),
+and the run also keeps, per sample, what the perception evaluation needs (``PerceptionRecord``):
+the ``max_boxes`` most confident boxes of the detector's final layer and the map head's
+final-layer polylines, plus whether each head used its carried instances.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING, Any, Optional, cast
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
-from stabledrive.config import ModelConfig
+from stabledrive.config import ModelConfig, Perception
 from stabledrive.data.cache import PlanningCache
-from stabledrive.models.planner import Planner
+from stabledrive.data.nuscenes import DataError
+from stabledrive.models.protocol import CycleInputs, CycleOutput, CyclePlanner, put_state_rows, \
+    state_rows
 from stabledrive.progress import progress_bar, progress_enabled
-from stabledrive.types import MemoryState, PlanOutput, SceneBatch
+from stabledrive.types import PlanOutput, SceneBatch
+
+if TYPE_CHECKING:  # the camera front end needs torchvision, an optional extra
+    from stabledrive.models.camera_planner import CameraPlanner
+
+__all__ = ["DEFAULT_MAX_BOXES", "PLAN_ARRAYS", "PerceptionRecord", "RunResult", "ScaffoldRefine",
+           "checked_indices", "plan_arrays", "refined_positions", "run_sequential",
+           "samples_with_images", "scene_streams", "stream_schedule"]
 
 #: (output, batch) -> refined increments (B, C, K, T, 2) [m]; e.g. the MSTS scaffold (T1-on).
 ScaffoldRefine = Callable[[PlanOutput, SceneBatch], Tensor]
+#: Boxes kept per sample (SparseDrive's decoder keeps 300; the devkit allows 500).
+DEFAULT_MAX_BOXES = 300
+
+
+@dataclass(frozen=True)
+class PerceptionRecord:
+    """Per-sample perception outputs of a camera run (N samples, the run's order).
+
+    Attributes:
+        detection_valid: (N,) bool the detector used its carried instances.
+        map_valid: (N,) bool the map head used its carried instances.
+        box_center: (N, Q, 3) float64 [m] the Q most confident final-layer boxes, by
+            descending score, in each sample's lidar frame (Q = min(max_boxes, anchors)).
+        box_size: (N, Q, 3) float64 width, length, height [m].
+        box_yaw: (N, Q) float64 [rad]; box_velocity: (N, Q, 2) float64 [m/s].
+        box_label: (N, Q) int64 index into ``DETECTION_CLASSES``; box_score: (N, Q) float32.
+        map_points: (N, M, Np, 2) float32 final-layer polylines [m], lidar frame.
+        map_class_logits: (N, M, C) float32 their class logits (``perception.map.classes``).
+    """
+
+    detection_valid: NDArray[np.bool_]
+    map_valid: NDArray[np.bool_]
+    box_center: NDArray[np.float64]
+    box_size: NDArray[np.float64]
+    box_yaw: NDArray[np.float64]
+    box_velocity: NDArray[np.float64]
+    box_label: NDArray[np.int64]
+    box_score: NDArray[np.float32]
+    map_points: NDArray[np.float32]
+    map_class_logits: NDArray[np.float32]
 
 
 @dataclass(frozen=True)
@@ -43,6 +89,8 @@ class RunResult:
         history_weights: (N, Hm, C, K) float32 sigma(s^) of the cached cycles read.
         positions: (N, C, K, T, 2) float32 every slot's positions (refined if a scaffold ran).
         logits: (N, C, K) float32 slot scores.
+        perception: the camera run's perception outputs; None for an oracle run (and for a
+            run rebuilt from its ``plan_arrays``).
     """
 
     indices: NDArray[np.int64]
@@ -53,6 +101,17 @@ class RunResult:
     history_weights: NDArray[np.float32]
     positions: NDArray[np.float32]
     logits: NDArray[np.float32]
+    perception: Optional[PerceptionRecord] = None
+
+
+#: The fields of ``RunResult`` that are per-sample planning arrays (all but ``perception``).
+PLAN_ARRAYS = tuple(f.name for f in fields(RunResult) if f.name != "perception")
+
+
+def plan_arrays(result: RunResult) -> dict[str, np.ndarray]:
+    """The planning arrays of a run by field name (``PLAN_ARRAYS``), e.g. to save it;
+    ``RunResult(**plan_arrays(result))`` rebuilds it without perception."""
+    return {name: getattr(result, name) for name in PLAN_ARRAYS}
 
 
 def scene_streams(scene_ids: NDArray[np.int64]) -> list[NDArray[np.int64]]:
@@ -65,72 +124,100 @@ def scene_streams(scene_ids: NDArray[np.int64]) -> list[NDArray[np.int64]]:
     return [np.arange(a, b) for a, b in zip(starts[:-1], starts[1:])]
 
 
-def put_rows(full: MemoryState, rows: Tensor, part: MemoryState) -> MemoryState:
-    """``full`` with its ``rows`` replaced by ``part`` (a new state; inputs untouched)."""
-    changes = {}
-    for f in dataclasses.fields(full):
-        value = getattr(full, f.name).clone()
-        value[rows] = getattr(part, f.name)
-        changes[f.name] = value
-    return dataclasses.replace(full, **changes)
+def samples_with_images(cache: PlanningCache, indices: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """(N,) whether each of the cache samples ``indices`` has all six camera images
+    (all False for a cache built without camera fields)."""
+    if "camera_present" not in cache.arrays:
+        return np.zeros(len(indices), dtype=bool)
+    return np.asarray(cache.arrays["camera_present"][indices]).all(axis=1)
 
 
 def _has_left(slot: NDArray[np.int64] | None) -> bool:
     return slot is not None and len(slot) > 0
 
 
-def run_sequential(planner: Planner, cache: PlanningCache,
+def run_sequential(planner: CyclePlanner[Any], cache: PlanningCache,
                    indices: Sequence[int] | NDArray[np.int64], batch_rows: int = 8,
                    scaffold_refine: ScaffoldRefine | None = None,
-                   device: torch.device | str = "cpu", progress: bool = True) -> RunResult:
-    """Run the planner online over time-ordered samples, memory carried within each scene.
+                   device: torch.device | str = "cpu", progress: bool = True,
+                   camera_items: Any = None, max_boxes: int = DEFAULT_MAX_BOXES) -> RunResult:
+    """Run a planner online over time-ordered samples, its state carried within each scene.
 
     Args:
-        planner: the planner (moved to ``device``; run in eval mode under ``torch.no_grad``,
-            its previous train/eval mode restored afterwards).
-        cache: the planning cache the indices refer to.
-        indices: (N,) sample indices, time-ordered within each scene (``split_indices``).
+        planner: the planner (its module moved to ``device``; run in eval mode under
+            ``torch.no_grad``, its previous train/eval mode restored afterwards).
+        cache: the planning cache the indices refer to (with camera fields for a camera
+            planner).
+        indices: (N,) sample indices, time-ordered within each scene (``split_indices``); for
+            a camera planner all with six images.
         batch_rows: streams played in parallel.
         scaffold_refine: optional ``(output, batch) -> refined increments (B, C, K, T, 2)``;
             when given, selection is re-run on the refined positions (the T1-on variant).
         device: where the planner runs.
         progress: show a progress bar over samples.
+        camera_items: camera planner only: where the camera items come from
+            (``camera_items[index]`` -> ``CameraItem``); default ``CameraDataset(cache,
+            perception.images, train=False)``. A caller running several planners on the same
+            frames passes one that keeps its decoded items.
+        max_boxes: camera planner only: boxes kept per sample for the detection evaluation.
 
     Returns:
-        ``RunResult`` in the order of ``indices``.
+        ``RunResult`` in the order of ``indices`` (with ``perception`` for a camera planner).
+
+    Raises:
+        DataError: a camera planner, and the cache has no camera fields or a sample lacks an
+            image.
     """
-    cfg = planner.cfg
+    cfg = planner.model_config
     idx = checked_indices(cache, indices, cfg, batch_rows)
     result = empty_result(cache, idx, cfg)
-    was_training = planner.training
-    planner.to(device).eval()
-    memory = planner.initial_memory(batch_rows, device=device)
+    collate = None
+    record: PerceptionRecord | None = None
+    if planner.perception == Perception.CAMERA:
+        from stabledrive.data.camera_dataset import collate_camera_items
+
+        collate = collate_camera_items
+        camera_model = cast("CameraPlanner", planner.model)
+        camera_items = _camera_items(camera_model, cache, idx, camera_items)
+        record = _empty_perception(camera_model, len(idx), max_boxes)
+    model = planner.model
+    was_training = model.training
+    model.to(device).eval()
+    state = planner.initial_state(batch_rows, device=device)
     bar = _progress_bar(len(idx), progress)
     try:
         with torch.no_grad():
-            for rows, where_in_indices, starting in stream_schedule(
-                    cache.arrays["scene_id"][idx], batch_rows):
-                batch, targets = cache.batch(idx[where_in_indices], cfg.max_agents,
-                                             cfg.max_polylines, reset=starting)
-                batch, command = batch.to(device), targets.command.to(device)
+            for rows, where, starting in stream_schedule(cache.arrays["scene_id"][idx],
+                                                         batch_rows):
+                batch, targets = cache.batch(idx[where], cfg.max_agents, cfg.max_polylines,
+                                             reset=starting)
+                camera = None
+                if collate is not None:
+                    camera, _ = collate([camera_items[int(i)] for i in idx[where]])
+                    camera = camera.to(device)
+                command = targets.command.to(device)
+                inputs = CycleInputs(batch.to(device), command, camera)
                 row_index = torch.as_tensor(rows, device=device)
-                output, new_memory = planner(batch, memory.select_rows(row_index), command)
-                memory = put_rows(memory, row_index, new_memory)
-                positions, selected, mode = output.positions, output.selected, \
-                    output.selected_mode
+                output, new_state = planner.step(inputs, state_rows(state, row_index))
+                state = put_state_rows(state, row_index, new_state)
+                plan = output.plan
+                positions, selected, mode = plan.positions, plan.selected, plan.selected_mode
                 if scaffold_refine is not None:
-                    positions = refined_positions(scaffold_refine, output, batch)
-                    selected, mode = planner.select(positions, output.logits, command, batch,
-                                                    output.agent_increments,
-                                                    output.agent_logits)
-                record_cycle(result, where_in_indices, output, positions, selected, mode)
+                    # The batch and detection confidence the planner selected among.
+                    positions = refined_positions(scaffold_refine, plan, output.batch)
+                    selected, mode = planner.reselect(output, positions, command)
+                record_cycle(result, where, plan, positions, selected, mode)
+                if record is not None:
+                    _record_perception(record, where, output)
                 if bar is not None:
                     bar.update(len(rows))
     finally:
         if bar is not None:
             bar.close()
-        planner.train(was_training)
-    return result
+        model.train(was_training)
+    if record is None:
+        return result
+    return RunResult(**plan_arrays(result), perception=record)
 
 
 def checked_indices(cache: PlanningCache, indices: Sequence[int] | NDArray[np.int64],
@@ -219,3 +306,60 @@ def _progress_bar(total: int, enabled: bool) -> Any:
     if not progress_enabled(enabled):
         return None
     return progress_bar(total=total, desc="planner cycles", unit="sample")
+
+
+def _camera_items(model: CameraPlanner, cache: PlanningCache, idx: NDArray[np.int64],
+                  camera_items: Any) -> Any:
+    """The camera items of a camera run, after checking every sample has its six images."""
+    have = samples_with_images(cache, idx)
+    if not have.all():
+        missing = cache.arrays["sample_token"][idx[~have]]
+        raise DataError(f"{cache.root}: {len(missing)} of the {len(idx)} samples to run have "
+                        f"no complete set of six camera images (e.g. {missing[0]}); the camera "
+                        f"planner needs them")
+    if camera_items is not None:
+        return camera_items
+    from stabledrive.data.camera_dataset import CameraDataset
+
+    return CameraDataset(cache, model.perception_cfg.images, train=False)
+
+
+def _empty_perception(model: CameraPlanner, count: int, max_boxes: int) -> PerceptionRecord:
+    """A ``PerceptionRecord`` of zeros for ``count`` samples of a camera planner."""
+    N = count
+    Q = min(max_boxes, int(model.detector.bank.anchors.shape[0]))
+    M, Np = model.map_head.anchors.shape[:2]
+    C = len(model.perception_cfg.map.classes)
+    return PerceptionRecord(
+        detection_valid=np.zeros(N, bool), map_valid=np.zeros(N, bool),
+        box_center=np.zeros((N, Q, 3)), box_size=np.zeros((N, Q, 3)), box_yaw=np.zeros((N, Q)),
+        box_velocity=np.zeros((N, Q, 2)), box_label=np.zeros((N, Q), np.int64),
+        box_score=np.zeros((N, Q), np.float32), map_points=np.zeros((N, M, Np, 2), np.float32),
+        map_class_logits=np.zeros((N, M, C), np.float32))
+
+
+def _record_perception(record: PerceptionRecord, where: NDArray[np.int64],
+                       output: CycleOutput) -> None:
+    """The perception part of one camera cycle into the rows ``where`` of ``record``."""
+    from stabledrive.models.perception.instance_bank import decode_boxes
+
+    perceived = output.perception
+    final = perceived.detections.final
+    scores = final.scores  # (B, Q)
+    keep = scores.topk(record.box_score.shape[1], dim=1).indices  # (B, Q), descending
+    centre, size, yaw, velocity = (x.double() for x in decode_boxes(final.boxes))
+
+    def take(values: Tensor) -> NDArray:
+        index = keep.reshape(keep.shape + (1,) * (values.dim() - 2))
+        return values.gather(1, index.expand(keep.shape + values.shape[2:])).cpu().numpy()
+
+    record.detection_valid[where] = perceived.detections.temporal_valid.cpu().numpy()
+    record.map_valid[where] = perceived.map.temporal_valid.cpu().numpy()
+    record.box_center[where] = take(centre)
+    record.box_size[where] = take(size)
+    record.box_yaw[where] = take(yaw)
+    record.box_velocity[where] = take(velocity)
+    record.box_label[where] = take(final.labels)
+    record.box_score[where] = take(scores)
+    record.map_points[where] = perceived.map.final.points.cpu().numpy()
+    record.map_class_logits[where] = perceived.map.final.class_logits.cpu().numpy()

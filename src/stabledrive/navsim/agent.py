@@ -50,7 +50,7 @@ from stabledrive.navsim.tracking import (NUSCENES_REAR_AXLE_TO_LIDAR_M, rear_axl
 from stabledrive.types import SceneBatch
 
 if TYPE_CHECKING:
-    from stabledrive.models.planner import Planner
+    from stabledrive.models.protocol import CyclePlanner
 
 Array = NDArray[np.float64]
 
@@ -332,7 +332,7 @@ def scene_batch_from_frames(frames: Sequence[NavsimFrame], index: int,
     return batch
 
 
-def plan_from_frames(planner: Planner, frames: Sequence[NavsimFrame],
+def plan_from_frames(planner: CyclePlanner[Any], frames: Sequence[NavsimFrame],
                      map_polylines: Sequence[Array], map_kinds: Sequence[int],
                      data_cfg: DataConfig, scene_token: str,
                      rear_axle_to_lidar_m: float = NUSCENES_REAR_AXLE_TO_LIDAR_M,
@@ -344,7 +344,8 @@ def plan_from_frames(planner: Planner, frames: Sequence[NavsimFrame],
     for tokens in.
 
     Args:
-        planner: a ``stabledrive.models.planner.Planner`` in eval mode.
+        planner: an oracle planner behind the planning-cycle protocol
+            (``stabledrive.models.protocol``; ``models.loading.load_planner``), in eval mode.
         frames: the history frames, oldest first (the last one is scored).
         map_polylines, map_kinds, data_cfg, scene_token, rear_axle_to_lidar_m: as
             :func:`scene_batch_from_frames`.
@@ -352,8 +353,10 @@ def plan_from_frames(planner: Planner, frames: Sequence[NavsimFrame],
     """
     if not frames:
         raise ValueError("plan_from_frames: no frames")
-    cfg = planner.cfg
-    memory = planner.initial_memory(1, device=device)
+    from stabledrive.models.protocol import CycleInputs
+
+    cfg = planner.model_config
+    state = planner.initial_state(1, device=device)
     selected = None
     with torch.no_grad():
         for index, frame in enumerate(frames):
@@ -362,8 +365,8 @@ def plan_from_frames(planner: Planner, frames: Sequence[NavsimFrame],
                                             rear_axle_to_lidar_m).to(device)
             command = torch.zeros(1, cfg.num_commands, device=device)
             command[0, frame.command] = 1.0
-            output, memory = planner(batch, memory, command)
-            selected = output.selected
+            output, state = planner.step(CycleInputs(batch, command), state)
+            selected = output.plan.selected
     assert selected is not None
     return selected[0].double().cpu().numpy()
 
@@ -448,21 +451,24 @@ def _agent_class() -> type:
             self._rear_axle_to_lidar_m = rear_axle_to_lidar_m
             self._map_radius_m = map_radius_m
             self._device = device
-            self._planner: Planner | None = None
+            self._planner: CyclePlanner[Any] | None = None
             self._data_cfg: DataConfig | None = None
 
         def name(self) -> str:
             return "stabledrive"
 
         def initialize(self) -> None:
-            from stabledrive.evaluation.inference import load_planner
+            from stabledrive.config import Perception
+            from stabledrive.models.loading import load_planner
 
-            planner, cfg, _ = load_planner(self._checkpoint_path, map_location=self._device)
+            planner, cfg, _ = load_planner(self._checkpoint_path, map_location=self._device,
+                                           perception=Perception.ORACLE)
             horizon_s = cfg.model.horizon_steps * cfg.data.step_s
             if horizon_s < NAVSIM_NUM_POSES * NAVSIM_STEP_S:
                 raise ValueError(f"{self._checkpoint_path}: plans {horizon_s:g} s ahead; "
                                  f"NAVSIM needs {NAVSIM_NUM_POSES * NAVSIM_STEP_S:g} s")
-            self._planner = planner.to(self._device).eval()
+            planner.model.to(self._device).eval()
+            self._planner = planner
             self._data_cfg = cfg.data
 
         def get_sensor_config(self) -> Any:

@@ -7,7 +7,12 @@ from __future__ import annotations
 
 import statistics
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from stabledrive.data.cache import PlanningCache
 
 #: Deployable variants: label in tables, and whether the MSTS scaffold runs at inference.
 LABELS = {
@@ -99,3 +104,23 @@ def mean_and_spread(summaries: list[dict[str, Any]]) -> tuple[dict[str, Any], di
     spread = combine([{k: s[k] for k in keys} for s in summaries], std)
     mean["num_samples"] = int(sum(s["num_samples"] for s in summaries))
     return mean, spread
+
+
+def image_scenes(cache: PlanningCache) -> tuple[str, ...]:
+    """Scenes (cache order) every sample of which has all six camera images (the fold of a
+    camera reproduce run).
+
+    Raises:
+        ValueError: there is none (no camera fields, or no complete scene).
+    """
+    if "camera_present" not in cache.arrays:
+        raise ValueError(f"{cache.root}: no camera fields; the camera planner needs images "
+                         "(rebuild the cache with `stabledrive data build`)")
+    names = np.asarray(cache.arrays["scene_name"]).astype(str)
+    complete = np.asarray(cache.arrays["camera_present"]).all(axis=1)
+    scenes = tuple(s for s in dict.fromkeys(names.tolist()) if complete[names == s].all())
+    if not scenes:
+        raise ValueError(f"{cache.root}: no scene has all six camera images in every frame "
+                         f"({int(complete.sum())} frames with images); the camera reproduce "
+                         "run trains and evaluates on whole scenes")
+    return scenes

@@ -1,16 +1,22 @@
-"""Tables, figures and ``summary.md`` of a reproduce run (see ``stabledrive.reproduce``)."""
+"""Tables, figures and ``summary.md`` of a reproduce run (see ``stabledrive.reproduce``).
+
+Reads what the stages (``run``) produced, handed over as data (``ReportInputs``,
+``FoldEvaluation``, costs); imports nothing of ``run``.
+"""
 
 from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from stabledrive.config import StableDriveConfig
 from stabledrive.data.cache import PlanningCache
-from stabledrive.evaluation.cost import InferenceCost, cost_table
+from stabledrive.evaluation.cost import CycleCost, InferenceCost, cost_table, parts_table
 from stabledrive.evaluation.evaluate import PerSample
 from stabledrive.evaluation.reports import atomic_write_text, both_styles, write_comparison
 from stabledrive.plots.figures import (STAGE_NAMES, plot_alpha_sweep, plot_cross_cycle_drift,
@@ -19,9 +25,10 @@ from stabledrive.reproduce.differences import concatenate, differences_table, pa
 from stabledrive.reproduce.plan import (LABELS, MAIN_VARIANTS, REFERENCES, Fold, mean_and_spread,
                                         smm_init_note)
 
-if TYPE_CHECKING:
-    from stabledrive.models.runner import RunResult
-    from stabledrive.reproduce.run import FoldEvaluation, Reproduction
+from stabledrive.models.runner import RunResult
+
+__all__ = ["FoldEvaluation", "ReportInputs", "SMOKE_NOTE", "camera_summary",
+           "cost_parts_markdown", "perception_table", "write_outputs"]
 
 TABLES = {
     "main_comparison": ("Main comparison on {split}",
@@ -47,6 +54,45 @@ CV_TABLES = {
                                  "per n", ("stabledrive", "stabledrive_2f", "stabledrive_4f",
                                            "t0", "smm_2f", "smm_4f")),
 }
+SMOKE_NOTE = ("**A smoke test, not a result.** The camera planner trains and is evaluated on "
+              "the same frames ({scenes}: the only scene whose every frame has all six camera "
+              "images here), at smoke budgets. The numbers show that the pipeline runs end to "
+              "end (images -> perception -> planner -> protocol) and how the variants behave on "
+              "their own training frames; they say nothing about generalisation and are not "
+              "comparable with the paper's or with the oracle planner's held-out numbers.")
+
+
+@dataclass(frozen=True)
+class ReportInputs:
+    """What every table of a run needs besides its results.
+
+    Attributes:
+        run_dir: RUN_DIR (tables, figures and ``summary.md`` go under it).
+        cfg: the run's resolved config.
+        timings: stage -> seconds so far (``timings.json``).
+    """
+
+    run_dir: Path
+    cfg: StableDriveConfig
+    timings: dict[str, float]
+
+
+@dataclass
+class FoldEvaluation:
+    """What evaluating one fold gave, per variant name.
+
+    Attributes:
+        summaries: the ``metrics.json`` summary of every variant (and reference planner).
+        per_sample: their per-sample values (the paired bootstrap resamples these).
+        lt_summaries, lt_per_sample: the same on the LT subset (main fold only).
+        results: the sequential runs of the trained variants.
+    """
+
+    summaries: dict[str, dict] = field(default_factory=dict)
+    per_sample: dict[str, PerSample] = field(default_factory=dict)
+    lt_summaries: dict[str, dict] = field(default_factory=dict)
+    lt_per_sample: dict[str, PerSample] = field(default_factory=dict)
+    results: dict[str, RunResult] = field(default_factory=dict)
 
 
 def _rows(labels: dict[str, str], summaries: dict[str, dict], names: tuple[str, ...]
@@ -54,12 +100,12 @@ def _rows(labels: dict[str, str], summaries: dict[str, dict], names: tuple[str, 
     return [(labels[n], summaries[n]) for n in names if n in summaries]
 
 
-def _write_table(run: "Reproduction", tables: Path, key: str, title: str,
+def _write_table(inputs: ReportInputs, tables: Path, key: str, title: str,
                  summaries: dict[str, dict], names: tuple[str, ...],
                  per_sample: dict[str, PerSample], spread: dict | None = None,
                  note: str = "") -> Path:
     """One comparison table (both styles) with its paired bootstrap differences (md + json)."""
-    rc = run.cfg.reproduce
+    rc = inputs.cfg.reproduce
     rows = _rows(LABELS, summaries, names)
     differences = paired_differences(per_sample, names, num_resamples=rc.bootstrap_resamples,
                                      seed=rc.bootstrap_seed)
@@ -98,14 +144,14 @@ def _stage_of_samples(cache: PlanningCache, indices: np.ndarray) -> list[str]:
     return out
 
 
-def _figures(run: "Reproduction", cache: PlanningCache, fold: "Fold",
-             results: dict[str, "RunResult"], summaries: dict[str, dict],
+def _figures(inputs: ReportInputs, cache: PlanningCache, fold: Fold,
+             results: dict[str, RunResult], summaries: dict[str, dict],
              variants: dict[str, tuple[Path, bool]]) -> dict[str, Path]:
 
-    figures = run.run_dir / "figures"
+    figures = inputs.run_dir / "figures"
     figures.mkdir(parents=True, exist_ok=True)
     out: dict[str, Path] = {}
-    dirs = [run.run_dir / fold.name / "eval" / n for n in (*REFERENCES, *MAIN_VARIANTS)
+    dirs = [inputs.run_dir / fold.name / "eval" / n for n in (*REFERENCES, *MAIN_VARIANTS)
             if n in summaries]
     write_comparison(dirs, figures / "comparison",
                      [LABELS[n] for n in (*REFERENCES, *MAIN_VARIANTS) if n in summaries])
@@ -143,21 +189,21 @@ def _figures(run: "Reproduction", cache: PlanningCache, fold: "Fold",
     if alphas:
         out["alpha_sweep"] = plot_alpha_sweep(
             alphas, [summaries[f"alpha_{a:.2f}"] for a in alphas],
-            run.cfg.reproduce.midpoint_alpha, figures / "alpha_sweep.png")
+            inputs.cfg.reproduce.midpoint_alpha, figures / "alpha_sweep.png")
 
     # Training dynamics: SMM-only vs MSTS branches.
     try:
         from stabledrive.plots.training import plot_training_dynamics
     except ImportError:  # pragma: no cover - shipped with the package
         return out
-    train = run.run_dir / fold.name / "train"
+    train = inputs.run_dir / fold.name / "train"
     out["training_dynamics"] = plot_training_dynamics(
         train / "t0_smm" / "train_log.csv", train / "t1_msts" / "train_log.csv",
         figures / "training_dynamics.png")
     return out
 
 
-def _cv_tables(run: "Reproduction", cv: dict[str, tuple[Fold, "FoldEvaluation"]],
+def _cv_tables(inputs: ReportInputs, cv: dict[str, tuple[Fold, FoldEvaluation]],
                tables: Path, note: str) -> dict[str, Path]:
     """Fold means ± std, and differences pooled over the held-out scenes of all folds."""
     written = {}
@@ -174,35 +220,35 @@ def _cv_tables(run: "Reproduction", cv: dict[str, tuple[Fold, "FoldEvaluation"]]
         text = (f"{len(cv)}-fold scene-level cross-validation over all scenes; each fold trains "
                 f"its own variants. Mean ± sample std over folds. Paired differences pool the "
                 f"held-out samples of all folds (each scene once). Folds: {folds}. {note}")
-        written[key] = _write_table(run, tables, key, title, means, names, pooled, spread, text)
+        written[key] = _write_table(inputs, tables, key, title, means, names, pooled, spread, text)
     return written
 
 
-def write_outputs(run: "Reproduction", cache: PlanningCache, fold: "Fold",
-                  variants: dict[str, tuple[Path, bool]], evaluation: "FoldEvaluation",
+def write_outputs(inputs: ReportInputs, cache: PlanningCache, fold: Fold,
+                  variants: dict[str, tuple[Path, bool]], evaluation: FoldEvaluation,
                   lt_note: str, costs: list[InferenceCost],
-                  cv: dict[str, tuple[Fold, "FoldEvaluation"]] | None, started: str) -> Path:
+                  cv: dict[str, tuple[Fold, FoldEvaluation]] | None, started: str) -> Path:
     """Write every table (Markdown + JSON), every figure and ``summary.md``; returns it."""
 
-    tables = run.run_dir / "tables"
+    tables = inputs.run_dir / "tables"
     tables.mkdir(parents=True, exist_ok=True)
     split = fold.eval if isinstance(fold.eval, str) else ", ".join(fold.eval)
     summaries = evaluation.summaries
-    init_note = smm_init_note(run.cfg.reproduce.smm_init_steps)
+    init_note = smm_init_note(inputs.cfg.reproduce.smm_init_steps)
     written = {}
     for key, (title, names) in TABLES.items():
         note = f"{HISTORY_NOTE} {init_note}" if key == "history_length" else init_note
-        written[key] = _write_table(run, tables, key, title.format(split=split), summaries,
+        written[key] = _write_table(inputs, tables, key, title.format(split=split), summaries,
                                     names, evaluation.per_sample, note=note)
     written["lt_subset"] = _write_table(
-        run, tables, "lt_subset", f"LT-nuScenes subset of {split}", evaluation.lt_summaries,
+        inputs, tables, "lt_subset", f"LT-nuScenes subset of {split}", evaluation.lt_summaries,
         (*REFERENCES, *MAIN_VARIANTS), evaluation.lt_per_sample,
         note=f"LT curation: {lt_note}. {init_note}")
     alphas = tuple(sorted(k for k in summaries if k.startswith("alpha_")))
     labels = dict(LABELS, **{k: k for k in alphas})
     atomic_write_text(tables / "alpha_sweep.md", both_styles(
         "Alpha sweep (analysis only; deployed alpha = "
-        f"{run.cfg.reproduce.midpoint_alpha})", _rows(labels, summaries, alphas)))
+        f"{inputs.cfg.reproduce.midpoint_alpha})", _rows(labels, summaries, alphas)))
     atomic_write_text(tables / "alpha_sweep.json", json.dumps(
         {k: {"reporting": summaries[k]["reporting"], "per_step": summaries[k]["per_step"],
              "num_samples": summaries[k]["num_samples"]} for k in alphas}, indent=2))
@@ -213,12 +259,12 @@ def write_outputs(run: "Reproduction", cache: PlanningCache, fold: "Fold",
     atomic_write_text(tables / "cost.md", cost_md)
     written["panel_b_inference_cost"] = tables / "cost.md"
     if cv:
-        cv_init = smm_init_note(run.cfg.reproduce.cv_smm_init_steps)
-        written.update(_cv_tables(run, cv, tables, cv_init))
+        cv_init = smm_init_note(inputs.cfg.reproduce.cv_smm_init_steps)
+        written.update(_cv_tables(inputs, cv, tables, cv_init))
         atomic_write_text(tables / "cross_validation_folds.json", json.dumps(
             {name: {"train": list(f.train), "eval": list(f.eval), "summaries": e.summaries}
              for name, (f, e) in cv.items()}, indent=2))
-    figures = _figures(run, cache, fold, evaluation.results, summaries, variants)
+    figures = _figures(inputs, cache, fold, evaluation.results, summaries, variants)
 
     same = {c.name: (c.parameters, c.flops, c.num_state_dict_keys) for c in costs}
     check_names = [LABELS[n] for n in ("t0", "t1_off", "stabledrive")]
@@ -226,7 +272,7 @@ def write_outputs(run: "Reproduction", cache: PlanningCache, fold: "Fold",
     lines = [
         "# StableDrive reproduction", "",
         f"- started {started}, finished {time.strftime('%Y-%m-%d %H:%M:%S %Z')}",
-        f"- command: `stabledrive reproduce --out {run.run_dir}` (config in `config.json`)",
+        f"- command: `stabledrive reproduce --out {inputs.run_dir}` (config in `config.json`)",
         f"- data: {cache.manifest['version']} at `{cache.manifest['dataroot']}` "
         f"(cache key {cache.manifest['cache_key']})",
         f"- main fold: train `{fold.train}`, evaluate `{fold.eval}`",
@@ -235,13 +281,74 @@ def write_outputs(run: "Reproduction", cache: PlanningCache, fold: "Fold",
         f"{identical}", "",
         "## Tables", ""]
     for key, path in written.items():
-        lines.append(f"- [{key}]({path.relative_to(run.run_dir)})")
+        lines.append(f"- [{key}]({path.relative_to(inputs.run_dir)})")
     lines += ["", "## Figures", ""]
     for key, path in figures.items():
-        lines.append(f"- [{key}]({path.relative_to(run.run_dir)})")
+        lines.append(f"- [{key}]({path.relative_to(inputs.run_dir)})")
     lines += ["", "## Stage timings (s)", "", "| stage | seconds |", "|---|---|"]
-    lines += [f"| {k} | {v} |" for k, v in run.timings.items()]
+    lines += [f"| {k} | {v} |" for k, v in inputs.timings.items()]
     lines += ["", "## Main comparison", "", (tables / "main_comparison.md").read_text()]
-    summary = run.run_dir / "summary.md"
+    summary = inputs.run_dir / "summary.md"
     atomic_write_text(summary, "\n".join(lines) + "\n")
     return summary
+
+
+def cost_parts_markdown(costs: list[CycleCost]) -> str:
+    """``tables/cost_parts.md`` of a camera run: the per-part table and the memory's share."""
+    share = {c.cycle.name: c.memory_share() for c in costs}
+    lines = ["# Inference cost of the camera cycle, per part", "",
+             f"Batch 1 on this machine ({costs[0].cycle.device}), a continuing frame "
+             f"(perception state and memory valid), {costs[0].cycle.repeats} timed cycles "
+             "(median). FLOPs counted by torch.utils.flop_counter: grid_sample and "
+             "elementwise ops are not counted (the heads' bilinear reads, the scan). The "
+             "planner row includes the memory; the first four rows add up to the cycle.",
+             "", parts_table(costs), "", "Memory share of the whole cycle:", "",
+             "| variant | params | FLOPs | latency |", "|---|---|---|---|"]
+    lines += [f"| {n} | {s['parameters']:.3%} | {s['flops']:.3%} | {s['latency']:.3%} |"
+              for n, s in share.items()]
+    return "\n".join(lines) + "\n"
+
+
+def perception_table(run_dir: Path, fold: Fold, names: list[str]) -> str:
+    """``tables/perception.md`` and ``.json`` from every camera variant's ``perception.json``;
+    returns the Markdown."""
+    rows, payload = [], {}
+    for name in names:
+        path = run_dir / fold.name / "perception" / name / "perception.json"
+        if not path.is_file():
+            continue
+        block = json.loads(path.read_text())
+        payload[name] = block
+        rows.append(f"| {LABELS[name]} | {block['detection']['mean_ap']:.4f} | "
+                    f"{block['detection']['nd_score']:.4f} | {block['map']['mean_ap']:.4f} "
+                    f"| {block['num_samples']} |")
+    text = "\n".join(
+        ["# Perception of the camera variants", "",
+         "Detection: nuScenes devkit DetectionEval (detection_cvpr_2019); map: Chamfer AP "
+         "at 0.5 / 1.0 / 1.5 m; both on the evaluation frames with images, from the "
+         "variant's own sequential run.", "",
+         "| variant | detection mAP | NDS | map mAP | samples |", "|---|---|---|---|---|",
+         *rows]) + "\n"
+    tables = run_dir / "tables"
+    atomic_write_text(tables / "perception.md", text)
+    atomic_write_text(tables / "perception.json", json.dumps(payload, indent=2))
+    return text
+
+
+def camera_summary(summary: Path, run_dir: Path, fold: Fold, perception_steps: int,
+                   perception: str) -> None:
+    """Open a camera run's ``summary.md`` with the smoke-test note and a camera section
+    (``perception``: the ``perception_table`` Markdown, its title one level down)."""
+    tables = run_dir / "tables"
+    text = summary.read_text()
+    title, _, rest = text.partition("\n")
+    camera = [title, "", SMOKE_NOTE.format(scenes=", ".join(fold.eval)), "",
+              "## Camera planner", "",
+              f"- perception stage: {perception_steps} steps; camera base from it",
+              "- only the main pipeline (n = 1) is trained; no cross-validation",
+              f"- [perception]({(tables / 'perception.md').relative_to(run_dir)}): "
+              "detection mAP / NDS and map AP of every variant",
+              f"- [cost_parts]({(tables / 'cost_parts.md').relative_to(run_dir)}): "
+              "per-part inference cost and the memory's share of the cycle", "",
+              "#" + perception, ""]  # its title one level down
+    atomic_write_text(summary, "\n".join(camera) + rest)

@@ -11,6 +11,23 @@ cross-validation folds hold out two scenes each):
     -> sequential evaluation of every variant (on the LT subset too in the main fold),
        inference cost, alpha sweep (n = 1), paired scene-bootstrap differences.
 
+With camera perception (``model.perception=camera``, the perception kind is data of the config)
+the same path runs these steps besides:
+
+* a perception stage first (detector + map head, ``reproduce.perception_steps``; skipped at 0)
+  whose checkpoint starts the camera base;
+* the fold trains and evaluates on the scenes whose every sample has all six camera images
+  (``plan.image_scenes``). On the bundled data that is scene-0916 alone, so **the training
+  frames are the evaluation frames**: the run is a smoke test, ``summary.md`` says so first;
+* only the main pipeline (n = 1): the history study would triple the camera training; no
+  cross-validation (``reproduce.cv_folds`` must be 0);
+* every variant's sequential run is scored for detection mAP / NDS and map AP too
+  (``evaluation.perception``: ``main/perception/<variant>/``, ``tables/perception.md``);
+* the decoded test-time images of the evaluation frames are kept in memory and shared by all
+  variants' runs and costs (at most ``MAX_KEPT_FRAMES`` frames; more are decoded per run);
+* the inference cost runs in this process, per part (``tables/cost_parts.md``,
+  ``cost_camera.json``), so its peak-memory column includes earlier variants' allocator caches.
+
 Every stage writes into its own folder under RUN_DIR and is skipped when its output exists, so an
 interrupted job continues where it stopped (training itself resumes from its last checkpoint).
 """
@@ -20,7 +37,6 @@ from __future__ import annotations
 import functools
 import json
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -28,47 +44,59 @@ import numpy as np
 import torch
 
 from stabledrive.checkpoint import load_checkpoint, merge_checkpoints, retire, save_checkpoint
-from stabledrive.config import StableDriveConfig, with_overrides
+from stabledrive.config import Perception, StableDriveConfig, with_overrides
 from stabledrive.data.cache import PlanningCache, build_cache
-from stabledrive.evaluation.cost import InferenceCost, checkpoint_cost_isolated
+from stabledrive.evaluation.cost import (CycleCost, InferenceCost, checkpoint_cost,
+                                         checkpoint_cost_isolated)
 from stabledrive.evaluation.evaluate import (PerSample, evaluate, evaluated_indices,
                                              file_sha256, reference_plans)
 from stabledrive.evaluation.inference import run_checkpoint
 from stabledrive.evaluation.reports import atomic_write_text, write_eval_report
-from stabledrive.models.runner import RunResult
+from stabledrive.models.runner import PLAN_ARRAYS, RunResult, plan_arrays
 from stabledrive.reproduce.plan import (COST_VARIANTS, CV_VARIANTS, HISTORY_FRAMES, LABELS,
                                         REFERENCES, Budgets, Fold, cross_validation_folds,
-                                        history_suffix)
+                                        history_suffix, image_scenes)
+from stabledrive.reproduce.report import (FoldEvaluation, ReportInputs, camera_summary,
+                                          cost_parts_markdown, perception_table, write_outputs)
+
+__all__ = ["KeptItems", "MAX_KEPT_FRAMES", "Reproduction"]
+
+#: The most evaluation frames whose decoded images a camera run keeps for all variants.
+MAX_KEPT_FRAMES = 400
 
 
-@dataclass
-class FoldEvaluation:
-    """What evaluating one fold gave, per variant name.
+class KeptItems:
+    """Camera items (``dataset[index]`` -> ``CameraItem``) decoded once and kept."""
 
-    Attributes:
-        summaries: the ``metrics.json`` summary of every variant (and reference planner).
-        per_sample: their per-sample values (the paired bootstrap resamples these).
-        lt_summaries, lt_per_sample: the same on the LT subset (main fold only).
-        results: the sequential runs of the trained variants.
-    """
+    def __init__(self, dataset: Any) -> None:
+        self.dataset = dataset
+        self.items: dict[int, Any] = {}
 
-    summaries: dict[str, dict] = field(default_factory=dict)
-    per_sample: dict[str, PerSample] = field(default_factory=dict)
-    lt_summaries: dict[str, dict] = field(default_factory=dict)
-    lt_per_sample: dict[str, PerSample] = field(default_factory=dict)
-    results: dict[str, RunResult] = field(default_factory=dict)
+    def __getitem__(self, index: int) -> Any:
+        if index not in self.items:
+            self.items[index] = self.dataset[index]
+        return self.items[index]
 
 
 class Reproduction:
-    """One reproduce run: owns RUN_DIR, the cache and the stage bookkeeping."""
-
-    #: History lengths whose full pipeline each fold trains (the first is the main pipeline).
-    history_frames: tuple[int, ...] = HISTORY_FRAMES
+    """One reproduce run: owns RUN_DIR, the cache and the stage bookkeeping; the config's
+    ``model.perception`` picks the camera steps (module docstring)."""
 
     def __init__(self, cfg: StableDriveConfig, run_dir: Path, dataroot: Path, version: str,
                  progress: bool = True, log: Callable[[str], None] = print,
                  device: torch.device = torch.device("cpu")) -> None:
-        """``device``: where every stage trains, runs and is costed (one process)."""
+        """``device``: where every stage trains, runs and is costed (one process).
+
+        Raises:
+            ValueError: camera perception with ``reproduce.cv_folds`` > 0.
+        """
+        self.camera = cfg.model.perception == Perception.CAMERA
+        if self.camera and cfg.reproduce.cv_folds:
+            raise ValueError(f"reproduce.cv_folds={cfg.reproduce.cv_folds}: the camera "
+                             "reproduce run has no cross-validation (it needs scenes with "
+                             "images; the bundled data has one); set reproduce.cv_folds=0")
+        #: History lengths whose full pipeline each fold trains (the first: the main one).
+        self.history_frames: tuple[int, ...] = (1,) if self.camera else HISTORY_FRAMES
         self.cfg = cfg
         self.device = device
         self.run_dir = Path(run_dir)
@@ -77,6 +105,8 @@ class Reproduction:
         self.progress = progress
         self.log = log
         self.timings: dict[str, float] = {}
+        self._items: KeptItems | None = None
+        self._nusc: Any = None  # the devkit's NuScenes, loaded once for every camera variant
         self.run_dir.mkdir(parents=True, exist_ok=True)
         timings = self.run_dir / "timings.json"
         if timings.is_file():
@@ -154,8 +184,24 @@ class Reproduction:
         return {"t0": t0, "t1": t1, **self.construct(fold, t0, t1, suffix, sweep=frames == 1)}
 
     def train_base(self, cache: PlanningCache, fold: Fold, budgets: Budgets) -> Path:
-        """The base planner (no memory, from scratch)."""
-        return self.train_stage(cache, fold, "base", "base", budgets.base, None)
+        """The base planner (no memory): from scratch, or with camera perception from the
+        perception stage's checkpoint."""
+        init = self.train_perception(cache, fold) if self.camera else None
+        return self.train_stage(cache, fold, "base", "base", budgets.base, init)
+
+    def train_perception(self, cache: PlanningCache, fold: Fold) -> Path | None:
+        """The camera perception stage (None when ``reproduce.perception_steps`` is 0)."""
+        from stabledrive.training.perception.loop import train_perception
+
+        steps = self.cfg.reproduce.perception_steps
+        if steps == 0:
+            return None
+        out = self.run_dir / fold.name / "train" / "perception"
+        cfg = with_overrides(self.cfg, [f"train.steps={steps}"])
+        self._timed(f"{fold.name}/train/perception", lambda: train_perception(
+            cfg, cache, out, split=list(fold.train), device=self.device,
+            show_progress=self.progress))
+        return out / "checkpoint.pt"
 
     def train_fold(self, cache: PlanningCache, fold: Fold, budgets: Budgets
                    ) -> dict[str, tuple[Path, bool]]:
@@ -189,21 +235,51 @@ class Reproduction:
         if out.is_file():
             with np.load(out, allow_pickle=False) as data:
                 if data["checkpoint_sha256"].item() == file_sha256(checkpoint):
-                    return RunResult(**{k: data[k] for k in RunResult.__dataclass_fields__})
+                    return RunResult(**{k: data[k] for k in PLAN_ARRAYS})
         result = self._timed(f"{fold.name}/run/{name}", lambda: self.infer(
             cache, fold, name, frames, checkpoint, scaffold_on))
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_suffix(".tmp.npz")
         np.savez(tmp, checkpoint_sha256=np.asarray(file_sha256(checkpoint)),
-                 **{k: getattr(result, k) for k in RunResult.__dataclass_fields__})
+                 **plan_arrays(result))
         tmp.replace(out)
         return result
 
+    def camera_items(self, cache: PlanningCache, frames: np.ndarray) -> Any:
+        """The camera items of the evaluation frames (kept when they are few)."""
+        from stabledrive.data.camera_dataset import CameraDataset
+
+        dataset = CameraDataset(cache, self.cfg.perception.images)
+        if len(frames) > MAX_KEPT_FRAMES:
+            return dataset
+        if self._items is None:
+            self._items = KeptItems(dataset)
+        return self._items
+
     def infer(self, cache: PlanningCache, fold: Fold, name: str, frames: np.ndarray,
               checkpoint: Path, scaffold_on: bool) -> RunResult:
-        """The sequential run of one variant over ``frames`` (``run_variant`` keeps it)."""
-        return run_checkpoint(cache, frames, checkpoint, scaffold_on, device=str(self.device),
-                              progress=self.progress)
+        """The sequential run of one variant over ``frames`` (``run_variant`` keeps it); with
+        camera perception also its detection and map metrics (``perception.json``)."""
+        items = self.camera_items(cache, frames) if self.camera else None
+        result = run_checkpoint(cache, frames, checkpoint, scaffold_on, device=str(self.device),
+                                progress=self.progress, camera_items=items)
+        if self.camera:
+            self.evaluate_perception(cache, fold, name, result)
+        return result
+
+    def evaluate_perception(self, cache: PlanningCache, fold: Fold, name: str,
+                            result: RunResult) -> None:
+        """Detection and map metrics of a camera variant's run, into
+        ``FOLD/perception/NAME/``."""
+        from stabledrive.data.nuscenes import load_nuscenes
+        from stabledrive.evaluation.perception import evaluate_camera_perception
+
+        out = self.run_dir / fold.name / "perception" / name
+        if self._nusc is None:
+            self._nusc = load_nuscenes(cache.manifest["dataroot"], cache.manifest["version"])
+        block = evaluate_camera_perception(cache, result, self.cfg.perception.map, out,
+                                           LABELS.get(name, name), nusc=self._nusc)
+        atomic_write_text(out / "perception.json", json.dumps(block, indent=2))
 
     def evaluate_plans(self, cache: PlanningCache, fold: Fold, name: str, frames: np.ndarray,
                        plans_of: Callable[[np.ndarray], np.ndarray], meta: dict[str, Any],
@@ -264,6 +340,10 @@ class Reproduction:
 
     def inference_cost(self, cache: PlanningCache, fold: Fold,
                        variants: dict[str, tuple[Path, bool]]) -> list[InferenceCost]:
+        """The cycle cost of every cost variant (``tables/cost.json``: one process each; with
+        camera perception per part, in this process: ``camera_cost``)."""
+        if self.camera:
+            return [c.cycle for c in self.camera_cost(cache, fold, variants)]
         out = self.run_dir / "tables" / "cost.json"
         if out.is_file():
             return [InferenceCost(**c) for c in json.loads(out.read_text())]
@@ -281,6 +361,32 @@ class Reproduction:
         atomic_write_text(out, json.dumps([c.to_dict() for c in costs], indent=2))
         return costs
 
+    def camera_cost(self, cache: PlanningCache, fold: Fold,
+                    variants: dict[str, tuple[Path, bool]]) -> list[CycleCost]:
+        """Per-part cost of every cost variant of a camera run (``tables/cost_camera.json``,
+        ``tables/cost_parts.md``)."""
+        out = self.run_dir / "tables" / "cost_camera.json"
+        if out.is_file():
+            costs = [CycleCost.from_dict(c) for c in json.loads(out.read_text())]
+        else:
+            frames = cache.split_indices(fold.eval)
+            repeats = self.cfg.reproduce.cost_repeats
+            costs = []
+            for name in COST_VARIANTS:
+                checkpoint, scaffold_on = variants[name]
+
+                def measure(name: str = name, checkpoint: Path = checkpoint,
+                            scaffold_on: bool = scaffold_on) -> CycleCost:
+                    return checkpoint_cost(
+                        LABELS[name], cache, checkpoint, frames, scaffold_on,
+                        device=str(self.device), warmup=1 if repeats > 1 else 0, repeats=repeats,
+                        camera_items=self.camera_items(cache, frames))
+                costs.append(self._timed(f"cost/{name}", measure))
+            out.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(out, json.dumps([c.to_dict() for c in costs], indent=2))
+        atomic_write_text(out.with_name("cost_parts.md"), cost_parts_markdown(costs))
+        return costs
+
     # -- the whole job -------------------------------------------------------------------------
 
     def run(self) -> Path:
@@ -290,17 +396,25 @@ class Reproduction:
             torch.set_num_threads(self.cfg.train.num_threads)
         atomic_write_text(self.run_dir / "config.json", self.cfg.to_json() + "\n")
         cache = self.open_cache()
-        main = Fold("main", rc.train_split, rc.eval_split)
+        if self.camera:
+            scenes = image_scenes(cache)
+            main = Fold("main", scenes, scenes)
+        else:
+            main = Fold("main", rc.train_split, rc.eval_split)
         variants = self.train_fold(cache, main, Budgets(rc.base_steps, rc.smm_init_steps,
                                                         rc.branch_steps))
         subset, lt_note = self.lt_subset(cache, main)
         evaluation = self.evaluate_fold(cache, main, variants, subset)
         costs = self.inference_cost(cache, main, variants)
         cv = self.cross_validation(cache) if rc.cv_folds else None
-        from stabledrive.reproduce.report import write_outputs
-
-        return write_outputs(self, cache, main, variants, evaluation, lt_note, costs, cv,
-                             started)
+        report = ReportInputs(self.run_dir, self.cfg, self.timings)
+        summary = write_outputs(report, cache, main, variants, evaluation, lt_note, costs, cv,
+                                started)
+        if self.camera:
+            perception = perception_table(self.run_dir, main, [n for n in variants
+                                                               if n in LABELS])
+            camera_summary(summary, self.run_dir, main, rc.perception_steps, perception)
+        return summary
 
     def lt_subset(self, cache: PlanningCache, fold: Fold) -> tuple[Any, str]:
         """LT-nuScenes of the evaluation split; the scene rule is dropped if it keeps nothing."""

@@ -58,6 +58,8 @@ from stabledrive.data.camera_dataset import detection_rows
 from stabledrive.data.sampler import SceneSequentialSampler, scene_segments
 from stabledrive.models.anchors import training_anchors as plan_anchors
 from stabledrive.models.camera_planner import CameraPlanner, CameraPlanOutput
+from stabledrive.models.loading import (camera_state_from, camera_state_tensors,
+                                        front_end_tensors, load_perception_weights)
 from stabledrive.models.perception.camera_encoder import CameraScene
 from stabledrive.models.perception.front_end import CameraState
 from stabledrive.progress import progress_bar
@@ -70,9 +72,7 @@ from stabledrive.training.loop import (BASE_TERMS, CHECKPOINT_NAME, CONFIG_NAME,
                                        load_initial_weights)
 from stabledrive.training.losses import Losses, base_loss, msts_loss
 from stabledrive.training.perception.loop import (MAP_TERMS, build_perception_optimizer,
-                                                  camera_indices, camera_state_from,
-                                                  camera_state_tensors, front_end_tensors,
-                                                  load_perception_weights, perception_losses,
+                                                  camera_indices, perception_losses,
                                                   resolve_split, training_map_anchors)
 from stabledrive.training.perception.loop import training_anchors as box_anchors
 from stabledrive.training.perception.losses import DETECTION_TERMS

@@ -32,10 +32,11 @@ from stabledrive.data.nuscenes import load_nuscenes
 from stabledrive.evaluation.detection import (DetectionReport, detections_to_results,
                                               evaluate_results, results_file,
                                               write_detection_report)
+from stabledrive.models.loading import detector_from_checkpoint
 from stabledrive.models.perception.detector import CameraDetector
 from stabledrive.models.perception.instance_bank import decode_boxes
 from stabledrive.training.perception.losses import DETECTION_TERMS, detection_loss
-from stabledrive.training.perception.loop import camera_indices, detector_from_checkpoint
+from stabledrive.training.perception.loop import camera_indices
 from stabledrive.training.perception.matcher import HungarianMatcher
 
 __all__ = ["DEFAULT_MAX_BOXES", "Predictions", "evaluate_checkpoint", "predict_results"]

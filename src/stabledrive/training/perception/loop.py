@@ -57,7 +57,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -65,21 +65,21 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from stabledrive.checkpoint import (CheckpointError, Stage, capture_rng_state,
-                                    check_state_dict_fits, restore_rng_state, save_checkpoint)
+from stabledrive.checkpoint import Stage, capture_rng_state, restore_rng_state, save_checkpoint
 from stabledrive.config import PerceptionConfig, StableDriveConfig
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.camera_dataset import detection_targets
 from stabledrive.data.map_targets import MapTargetBuilder
 from stabledrive.data.sampler import SceneSequentialSampler, scene_segments
+from stabledrive.models.loading import (camera_state_from, camera_state_tensors,
+                                        perception_from_checkpoint)
 from stabledrive.models.perception.backbone import BACKBONE_LEVEL_STRIDES, backbone_parameters
 from stabledrive.models.perception.containers import CameraBatch
-from stabledrive.models.perception.detector import CameraDetector
 from stabledrive.models.perception.front_end import (CameraPerception, CameraState,
                                                      PerceptionCycle)
 from stabledrive.models.perception.instance_bank import encode_boxes, kmeans_anchors
-from stabledrive.models.perception.map_head import MapHeadOutput, MapState, kmeans_map_anchors
-from stabledrive.models.perception.state import DetectorOutput, PerceptionState
+from stabledrive.models.perception.map_head import MapHeadOutput, kmeans_map_anchors
+from stabledrive.models.perception.state import DetectorOutput
 from stabledrive.progress import progress_bar
 from stabledrive.training.distributed import (DistributedContext, all_reduce_mean,
                                               gather_objects)
@@ -95,21 +95,13 @@ from stabledrive.training.perception.stream import (CameraStep, CameraStream, au
                                                     map_target_builder)
 from stabledrive.training.precision import autocast, check_precision, grad_scaler, in_float32
 
-__all__ = ["CHECKPOINT_NAME", "LOG_NAME", "MAP_TERMS", "PERCEPTION_PARTS",
-           "PerceptionTrainResult", "augments", "build_perception_optimizer", "camera_indices",
-           "camera_state_from", "camera_state_tensors", "detector_from_checkpoint",
-           "front_end_tensors", "load_perception_weights", "perception_from_checkpoint",
-           "perception_losses", "resolve_split", "train_perception", "training_anchors",
-           "training_map_anchors"]
+__all__ = ["CHECKPOINT_NAME", "LOG_NAME", "MAP_TERMS", "PerceptionTrainResult", "augments",
+           "build_perception_optimizer", "camera_indices", "perception_losses", "resolve_split",
+           "train_perception", "training_anchors", "training_map_anchors"]
 
 CHECKPOINT_NAME = "checkpoint.pt"
 CONFIG_NAME = "config.json"
 LOG_NAME = "train_log.csv"
-#: The front end's submodules, named as in `CameraPerception` and `CameraPlanner`.
-PERCEPTION_PARTS = ("backbone", "detector", "map_head")
-#: Checkpoints written before the map head held ``perception.backbone.*`` and
-#: ``perception.detector.*``; they still load (their map head stays at initialisation).
-_LEGACY_PREFIX = "perception."
 #: The map head's unweighted loss terms, as logged.
 MAP_TERMS = ("map_classification", "map_points")
 #: The unweighted terms of ``DIR/train_log.csv`` (and ``heatmap`` with the heatmap head).
@@ -215,94 +207,6 @@ def build_perception_optimizer(model: nn.Module, cfg: PerceptionConfig, lr: floa
 def _torch_at_least(major: int, minor: int) -> bool:
     version = tuple(int(part) for part in torch.__version__.split("+")[0].split(".")[:2])
     return version >= (major, minor)
-
-
-def front_end_tensors(checkpoint: dict[str, Any]) -> dict[str, Tensor]:
-    """The checkpoint's ``backbone.*`` / ``detector.*`` / ``map_head.*`` tensors (legacy
-    ``perception.``-prefixed names unprefixed)."""
-    state = {}
-    for name, tensor in checkpoint["planner"].items():
-        name = name[len(_LEGACY_PREFIX):] if name.startswith(_LEGACY_PREFIX) else name
-        if name.partition(".")[0] in PERCEPTION_PARTS:
-            state[name] = tensor
-    return state
-
-
-def load_perception_weights(module: nn.Module, checkpoint: dict[str, Any],
-                            parts: Sequence[str] = PERCEPTION_PARTS) -> int:
-    """Load the front-end tensors of a checkpoint into ``module`` (a `CameraPerception`,
-    `CameraPlanner` or, with ``parts=("backbone", "detector")``, a `CameraDetector`): each of
-    ``parts`` strictly, by name. A checkpoint without map head tensors (written before the map
-    head) leaves ``map_head`` at initialisation. Returns the number of tensors loaded.
-
-    Raises:
-        CheckpointError: the checkpoint has no backbone or detector tensors, or a part's tensors
-            do not fit (`check_state_dict_fits`: one line).
-    """
-    state = front_end_tensors(checkpoint)
-    loaded = 0
-    for part in parts:
-        prefix = f"{part}."
-        tensors = {name[len(prefix):]: t for name, t in state.items() if name.startswith(prefix)}
-        if not tensors:
-            if part == "map_head":
-                continue
-            raise CheckpointError(f"checkpoint of stage {checkpoint.get('stage')!r} has no "
-                                  f"'{prefix}*' tensors (not a camera checkpoint)")
-        target = getattr(module, part)
-        check_state_dict_fits(target.state_dict(), tensors,
-                              f"{part} of the checkpoint of stage {checkpoint.get('stage')!r}")
-        target.load_state_dict(tensors, strict=True)
-        loaded += len(tensors)
-    return loaded
-
-
-def _anchor(checkpoint: dict[str, Any], name: str) -> Tensor:
-    anchors = front_end_tensors(checkpoint).get(name)
-    if anchors is None:
-        raise CheckpointError(f"checkpoint of stage {checkpoint.get('stage')!r} has no {name!r}")
-    return anchors
-
-
-def detector_from_checkpoint(checkpoint: dict[str, Any]) -> CameraDetector:
-    """Rebuild the `CameraDetector` (backbone + detector) of a perception or camera planner
-    checkpoint (its config and weights)."""
-    cfg = StableDriveConfig.from_dict(checkpoint["config"])
-    model = CameraDetector(cfg.perception, _anchor(checkpoint, "detector.bank.anchors"),
-                           max_gap_s=cfg.data.max_continuity_gap_s, load_backbone_weights=False)
-    load_perception_weights(model, checkpoint, parts=("backbone", "detector"))
-    return model
-
-
-def perception_from_checkpoint(checkpoint: dict[str, Any]) -> CameraPerception:
-    """Rebuild the `CameraPerception` of a perception checkpoint (its config and weights)."""
-    cfg = StableDriveConfig.from_dict(checkpoint["config"])
-    model = CameraPerception(cfg.perception, _anchor(checkpoint, "detector.bank.anchors"),
-                             _anchor(checkpoint, "map_head.anchors"),
-                             max_gap_s=cfg.data.max_continuity_gap_s, load_backbone_weights=False,
-                             with_heatmap=cfg.perception.loss.heatmap_weight > 0)
-    load_perception_weights(model, checkpoint)
-    if model.heatmap is not None:
-        model.heatmap.load_state_dict({name[len("heatmap."):]: tensor for name, tensor
-                                       in checkpoint["planner"].items()
-                                       if name.startswith("heatmap.")}, strict=True)
-    return model
-
-
-def _state_tensors(state: PerceptionState | MapState) -> dict[str, Tensor]:
-    return {f.name: getattr(state, f.name).detach().cpu() for f in fields(state)}
-
-
-def camera_state_tensors(state: CameraState) -> dict[str, dict[str, Tensor]]:
-    """The tensors of a `CameraState` as a checkpoint stores them ("state": the detector's,
-    "map_state": the map head's)."""
-    return {"state": _state_tensors(state.detection), "map_state": _state_tensors(state.map)}
-
-
-def camera_state_from(data: dict[str, Any], device: torch.device) -> CameraState:
-    """The `CameraState` of a checkpoint's per-rank "data" (`camera_state_tensors`)."""
-    return CameraState(PerceptionState(**data["state"]),
-                       MapState(**data["map_state"])).to(device)
 
 
 def train_perception(cfg: StableDriveConfig, cache: PlanningCache | str | Path,
