@@ -47,7 +47,10 @@ from torch import nn
 
 from stabledrive.config import Perception
 from stabledrive.data.cache import PlanningCache
+from stabledrive.evaluation.inference import scaffold_refiner
+from stabledrive.models.loading import load_planner
 from stabledrive.models.protocol import CycleInputs
+from stabledrive.models.runner import ScaffoldRefine, refined_positions
 
 if TYPE_CHECKING:  # the camera front end needs torchvision, an optional extra
     from stabledrive.models.camera_planner import CameraPlanner
@@ -282,10 +285,6 @@ def checkpoint_cost(name: str, cache: PlanningCache, checkpoint: str | Path | di
         camera_items: camera planner only: the camera items (default ``CameraDataset`` with
             the checkpoint's pipeline).
     """
-    from stabledrive.evaluation.inference import scaffold_refiner
-    from stabledrive.models.loading import load_planner
-    from stabledrive.models.runner import refined_positions
-
     if len(frames) < 12:
         raise ValueError(f"cost: need at least 12 frames of one scene, got {len(frames)}")
     previous, current = int(frames[10]), int(frames[11])
@@ -343,12 +342,10 @@ def checkpoint_cost(name: str, cache: PlanningCache, checkpoint: str | Path | di
 
 def camera_part_costs(model: CameraPlanner, measured: CycleInputs, state: Any,
                       cycle: Callable[[], Any], scaffold: list[nn.Module],
-                      refine: Any, warmup: int, repeats: int, device: torch.device
+                      refine: ScaffoldRefine | None, warmup: int, repeats: int, device: torch.device
                       ) -> tuple[PartCost, ...]:
     """Each part of a camera cycle alone, on the inputs it had in ``cycle`` (module
     docstring); ``scaffold``: the T1-on scaffold (or nothing), part of the planner row."""
-    from stabledrive.models.runner import refined_positions
-
     batch, camera, command = measured.batch, measured.camera, measured.command
     memory, perceived = state.memory, state.perception
     # The memory's inputs as the cycle had them (from a forward hook).
