@@ -1,8 +1,12 @@
 """``stabledrive reproduce``: the StableDrive protocol end to end, with tables and figures.
 
-* `plan`: variant names and labels, cross-validation folds, fold statistics (pure);
-* `run`: `Reproduction`, the stages (train, retire, merge, evaluate, cost), resumable;
-* `report`: tables (Markdown + JSON), figures and ``summary.md`` from finished stages.
+* `plan`: variant names and labels, folds (cross-validation, the camera run's image scenes),
+  fold statistics (pure);
+* `run`: `Reproduction`, the stages (train, retire, merge, evaluate, cost), resumable; the
+  config's ``model.perception`` adds the camera steps (perception stage, detection / map
+  metrics, per-part cost);
+* `report`: tables (Markdown + JSON), figures and ``summary.md`` from finished stages, handed
+  over as data (``ReportInputs``, ``FoldEvaluation``).
 
 Imports go one way: run → report → plan. May import everything but navsim/.
 """
