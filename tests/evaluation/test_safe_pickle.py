@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import builtins
 import collections
 import os
@@ -44,23 +46,23 @@ def _data() -> dict:
     }
 
 
-def _assert_same(got: object, expected: object) -> None:
+def _assert_same(got: Any, expected: Any) -> None:
     assert type(got) is type(expected), (type(got), type(expected))
     if isinstance(expected, dict):
-        assert list(got) == list(expected)  # type: ignore[arg-type]
+        assert list(got) == list(expected)
         for key in expected:
-            _assert_same(got[key], expected[key])  # type: ignore[index]
+            _assert_same(got[key], expected[key])
         if isinstance(expected, collections.defaultdict):
-            assert got.default_factory is expected.default_factory  # type: ignore[union-attr]
+            assert got.default_factory is expected.default_factory
     elif isinstance(expected, (list, tuple)):
-        assert len(got) == len(expected)  # type: ignore[arg-type]
-        for a, b in zip(got, expected):  # type: ignore[call-overload]
+        assert len(got) == len(expected)
+        for a, b in zip(got, expected):
             _assert_same(a, b)
     elif isinstance(expected, np.ndarray):
-        assert got.dtype == expected.dtype and got.shape == expected.shape  # type: ignore
+        assert got.dtype == expected.dtype and got.shape == expected.shape
         np.testing.assert_array_equal(got, expected)
     elif isinstance(expected, torch.Tensor):
-        assert got.dtype == expected.dtype and torch.equal(got, expected)  # type: ignore
+        assert got.dtype == expected.dtype and torch.equal(got, expected)
     else:
         assert got == expected
 

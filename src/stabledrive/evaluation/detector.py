@@ -33,9 +33,13 @@ from stabledrive.data.nuscenes import load_nuscenes
 from stabledrive.evaluation.detection import (DetectionReport, detections_to_results,
                                               evaluate_results, results_file,
                                               write_detection_report)
+from stabledrive.models.loading import detector_from_checkpoint
 from stabledrive.models.perception.detector import CameraDetector
 from stabledrive.models.perception.instance_bank import decode_boxes
 from stabledrive.outputs import make_folder
+from stabledrive.training.perception.losses import DETECTION_TERMS, detection_loss
+from stabledrive.training.perception.loop import camera_indices
+from stabledrive.training.perception.matcher import HungarianMatcher
 
 __all__ = ["DEFAULT_MAX_BOXES", "Predictions", "evaluate_checkpoint", "predict_results"]
 
@@ -65,10 +69,6 @@ def predict_results(model: CameraDetector, cache: PlanningCache, indices: np.nda
                     max_boxes: int = DEFAULT_MAX_BOXES) -> Predictions:
     """Official-format results of ``model`` on the samples ``indices`` (time-ordered) and its
     mean detection loss there (``loss_cfg``: the checkpoint's matching and loss weights)."""
-    # The loss is the training objective: imported lazily, as evaluation/ imports training/.
-    from stabledrive.training.perception.losses import DETECTION_TERMS, detection_loss
-    from stabledrive.training.perception.matcher import HungarianMatcher
-
     model.eval()
     dataset = CameraDataset(cache, images, train=False)
     matcher = HungarianMatcher(loss_cfg)
@@ -109,8 +109,6 @@ def evaluate_checkpoint(checkpoint_path: str | Path, cache: PlanningCache | str 
     ``DIR/detection_results.json`` and score it (``DIR/detection.md``, ``detection.json``,
     which also hold the mean detection loss there, ``"detection_loss"``). Returns the devkit
     report and that loss (`Predictions.loss`)."""
-    from stabledrive.training.perception.loop import camera_indices, detector_from_checkpoint
-
     checkpoint = load_checkpoint(checkpoint_path)
     if not isinstance(cache, PlanningCache):
         cache = PlanningCache.open(cache)
