@@ -1,11 +1,19 @@
 """Training-only code: nothing in ``stabledrive.models`` imports it (the deployed planner never
 needs it).
 
+    run           train(): one planner stage, oracle or camera (the one dispatch); stage configs
+    engine        run state, optimiser step (AMP, clip, schedule), checkpoint save / resume
+                  checks, determinism: what every stage module runs on
+    step_log      train_log.csv / train_samples.csv / TensorBoard, the call's meter
+    loop          the oracle planner's stages (base, smm-init, smm, msts, momentum)
+    camera_loop   the camera planner's stages (images in, perception losses kept)
+    perception/   the camera front end alone (detector + map head): loop, losses, matching
     losses        base planning loss, GT motion stages, the MSTS objective (pure functions)
     scaffold      MotionStageScaffold: the Motion-Stage Training Scaffold (paper Algorithm 1)
-    loop          train(): every protocol stage, exact resume, per-step logs, checkpoints
+    precision     autocast / GradScaler for train.amp
     distributed   torchrun process group, gradient averaging, rank-0 work
 
-Submodules are imported explicitly (``from stabledrive.training.loop import train``) so that
+Imports go one way: run -> loop / camera_loop / perception.loop -> engine -> step_log.
+Submodules are imported explicitly (``from stabledrive.training.run import train``) so that
 reading one of them does not load the others.
 """

@@ -1,9 +1,10 @@
 """The camera planner's training stages: images in, perception and planning losses together.
 
 ``stabledrive train --stage base|smm-init|smm|msts|momentum --set model.perception=camera``
-(`loop.train` dispatches here) trains a `CameraPlanner` end to end. The stages, their memory
+(`run.train` dispatches here) trains a `CameraPlanner` end to end. The stages, their memory
 kinds, the schedule, the checkpoint cadence, the log and the resume rules are the oracle
-loop's (`training.loop`, whose pieces this module reuses); what differs:
+stages' (`training.loop`; the run state, optimiser step, log and checkpoint are the engine's,
+`training.engine`); what differs:
 
 - samples: the split's samples with all six camera images (`perception.loop.camera_indices`);
   scene-sequential rows as for the oracle planner, each rank its own segments;
@@ -62,23 +63,24 @@ from stabledrive.models.perception.camera_encoder import CameraScene
 from stabledrive.models.perception.front_end import CameraState
 from stabledrive.progress import progress_bar
 from stabledrive.training.distributed import DistributedContext
-from stabledrive.training.loop import (BASE_TERMS, CHECKPOINT_NAME, CONFIG_NAME, LOG_NAME,
-                                       MSTS_TERMS, TrainResult, _config_differences, _finish_step,
-                                       _memory_tensors, _Meter, _optimise, _prepare_parameters,
-                                       _restore, _Run, _save, _split_record, _StepLog,
-                                       _write_text_atomically, build_scheduler,
-                                       load_initial_weights)
+from stabledrive.training.engine import (CHECKPOINT_NAME, PlannerRun, TrainResult,
+                                         build_scheduler, config_differences, finish_step,
+                                         memory_tensors, open_step_log, optimise,
+                                         prepare_parameters, restore_planner_run, save_run,
+                                         split_record)
+from stabledrive.training.loop import BASE_TERMS, MSTS_TERMS, load_initial_weights
 from stabledrive.training.losses import Losses, base_loss, msts_loss
 from stabledrive.training.perception.loop import (MAP_TERMS, build_perception_optimizer,
                                                   camera_indices, camera_state_from,
                                                   camera_state_tensors, front_end_tensors,
+                                                  detection_training_anchors,
                                                   load_perception_weights, perception_losses,
                                                   resolve_split, training_map_anchors)
-from stabledrive.training.perception.loop import training_anchors as box_anchors
 from stabledrive.training.perception.losses import DETECTION_TERMS
 from stabledrive.training.perception.matcher import HungarianMatcher, Match
 from stabledrive.training.perception.stream import CameraStep, CameraStream, map_target_builder
 from stabledrive.training.precision import autocast, grad_scaler, in_float32
+from stabledrive.training.step_log import LOG_NAME, Meter, StepLog
 from stabledrive.training.scaffold import MotionStageScaffold, ScaffoldOutput
 from stabledrive.types import Targets
 
@@ -186,16 +188,16 @@ class _CameraCycle(nn.Module):
 
 
 @dataclass
-class _CameraRun(_Run):
-    """`loop._Run` plus the perception state, the (DDP-wrapped) cycle and the sampler position
-    of the last finished step (DataLoader workers draw ahead of it)."""
+class _CameraRun(PlannerRun):
+    """`engine.PlannerRun` plus the perception state, the (DDP-wrapped) cycle and the sampler
+    position of the last finished step (DataLoader workers draw ahead of it)."""
 
     state: CameraState
     cycle: nn.Module
     sampler_state: dict[str, Any]
 
     def rank_state(self) -> dict[str, Any]:
-        return {"sampler": self.sampler_state, "memory": _memory_tensors(self.memory),
+        return {"sampler": self.sampler_state, "memory": memory_tensors(self.memory),
                 **camera_state_tensors(self.state)}
 
 
@@ -219,7 +221,7 @@ def _check_init(cfg: StableDriveConfig, stage: Stage, init: Path,
     theirs = {k: v for k, v in checkpoint["config"].get("perception", {}).items()
               if k in ARCHITECTURE_SECTIONS}
     mine = {k: v for k, v in to_dict(cfg.perception).items() if k in ARCHITECTURE_SECTIONS}
-    differences = _config_differences({"perception": mine}, {"perception": theirs})
+    differences = config_differences({"perception": mine}, {"perception": theirs})
     if differences:
         raise ValueError(f"--init {init}: its camera front end differs from this run's in "
                          f"{len(differences)} fields: {differences[:8]}")
@@ -237,7 +239,7 @@ def _build_camera_run(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache
                                      world_size=context.world_size, seed=cfg.train.seed)
     torch.manual_seed(cfg.train.seed)  # the same initial weights on every rank
     model_cfg, perception = cfg.model, cfg.perception
-    extra: dict[str, Any] = {"stage": stage.value, "split": _split_record(split),
+    extra: dict[str, Any] = {"stage": stage.value, "split": split_record(split),
                              "world_size": context.world_size, "batch_size_per_rank": rows,
                              "num_samples": len(indices)}
     init_checkpoint = load_checkpoint(init) if resume is None and init is not None else None
@@ -255,7 +257,8 @@ def _build_camera_run(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache
         extra["anchors"] = f"k-means on {split} (seed {cfg.train.seed})"
     detection = tensors.get("detector.bank.anchors")
     if detection is None:
-        detection = box_anchors(cache, indices, perception.detector.num_anchors, cfg.train.seed)
+        detection = detection_training_anchors(cache, indices, perception.detector.num_anchors,
+                                               cfg.train.seed)
         extra["box_anchors"] = f"k-means of the GT boxes of {len(indices)} samples of {split}"
     polylines = tensors.get("map_head.anchors")
     if polylines is None:
@@ -300,9 +303,9 @@ def _build_camera_run(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache
 
 def _restore_camera(run: _CameraRun, checkpoint: dict[str, Any],
                     context: DistributedContext) -> None:
-    """`loop._restore` (weights, optimiser, schedule, sampler, memory, RNG) plus the
-    perception state."""
-    _restore(run, checkpoint, context)
+    """`engine.restore_planner_run` (weights, optimiser, schedule, sampler, memory, RNG) plus
+    the perception state."""
+    restore_planner_run(run, checkpoint, context)
     data = checkpoint["scheduler"]["data"][context.rank]
     run.state = camera_state_from(data, context.device)
     run.sampler_state = data["sampler"]
@@ -334,7 +337,7 @@ def train_camera(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache, out
                  init: Path | None, split: str | Sequence[str], context: DistributedContext,
                  resume: dict[str, Any] | None, show_progress: bool, log_samples: bool,
                  num_workers: int = 0) -> TrainResult:
-    """Train one camera planner stage (module docstring); called by `loop.train`, which
+    """Train one camera planner stage (module docstring); called by `run.train`, which
     checked the stage, the config and the resume checkpoint."""
     checkpoint_path = out_dir / CHECKPOINT_NAME
     run, _ = _build_camera_run(cfg, stage, cache, split, init, resume, context)
@@ -349,12 +352,9 @@ def train_camera(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache, out
     planning = MSTS_TERMS if stage == Stage.MSTS else BASE_TERMS
     names = planning + DETECTION_TERMS + MAP_TERMS
     flags = ("history_valid", "temporal_valid")
-    log = None
-    if context.is_main:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        _write_text_atomically(out_dir / CONFIG_NAME, cfg.to_json() + "\n")
-        columns = ["step", "lr", "loss", *names, "grad_norm", *flags, "samples_per_s"]
-        log = _StepLog(out_dir, columns, start if resume is not None else None, log_samples)
+    columns = ["step", "lr", "loss", *names, "grad_norm", *flags, "samples_per_s"]
+    log = open_step_log(out_dir, cfg, columns, start if resume is not None else None,
+                        log_samples, context)
     try:
         meter = _camera_loop(run, cfg, stage, cache, stream, names, start, checkpoint_path,
                              context, log, show_progress, log_samples, resume is not None)
@@ -370,11 +370,11 @@ def train_camera(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache, out
 
 def _camera_loop(run: _CameraRun, cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
                  stream: CameraStream, names: tuple[str, ...], start: int,
-                 checkpoint_path: Path, context: DistributedContext, log: _StepLog | None,
-                 show_progress: bool, log_samples: bool, resumed: bool) -> _Meter:
+                 checkpoint_path: Path, context: DistributedContext, log: StepLog | None,
+                 show_progress: bool, log_samples: bool, resumed: bool) -> Meter:
     device, amp = context.device, cfg.train.amp
-    parameters = _prepare_parameters(run)
-    meter = _Meter()
+    parameters = prepare_parameters(run)
+    meter = Meter()
     matcher = HungarianMatcher(cfg.perception.loss)
     scaler = grad_scaler(amp, device)
     ddp = isinstance(run.cycle, nn.parallel.DistributedDataParallel)
@@ -395,15 +395,15 @@ def _camera_loop(run: _CameraRun, cfg: StableDriveConfig, stage: Stage, cache: P
                                                            run.memory, targets.command)
             losses = camera_losses(output, refined, targets, rows, futures, matcher, cfg)
             tokens = list(batch.sample_tokens)
-            grad_norm, lr = _optimise(run, losses, parameters, cfg, step, tokens, context,
-                                      average=not ddp, scaler=scaler)
+            grad_norm, lr = optimise(run, losses, parameters, cfg, step, tokens, context,
+                                     average=not ddp, scaler=scaler)
             run.memory, run.state, run.sampler_state = memory.detach(), state, rows.sampler_state
             valid = output.plan.history_valid.detach()
-            _finish_step(run, cfg, stage, step, names, losses,
-                         {"history_valid": valid,
-                          "temporal_valid": output.detections.temporal_valid},
-                         valid, tokens, rows.reset, grad_norm, lr, began, checkpoint_path,
-                         context, log, progress, log_samples, meter)
+            finish_step(run, cfg, stage, step, names, losses,
+                        {"history_valid": valid,
+                         "temporal_valid": output.detections.temporal_valid},
+                        valid, tokens, rows.reset, grad_norm, lr, began, checkpoint_path,
+                        context, log, progress, log_samples, meter)
     if cfg.train.steps == 0 and not resumed:  # smm-init with 0 steps
-        _save(run, cfg, stage, 0, checkpoint_path, context)
+        save_run(run, cfg, stage, 0, checkpoint_path, context)
     return meter

@@ -65,8 +65,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from stabledrive.checkpoint import (CheckpointError, Stage, capture_rng_state,
-                                    check_state_dict_fits, restore_rng_state, save_checkpoint)
+from stabledrive.checkpoint import CheckpointError, Stage, check_state_dict_fits, restore_rng_state
 from stabledrive.config import PerceptionConfig, StableDriveConfig
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.camera_dataset import detection_targets
@@ -81,11 +80,10 @@ from stabledrive.models.perception.instance_bank import encode_boxes, kmeans_anc
 from stabledrive.models.perception.map_head import MapHeadOutput, MapState, kmeans_map_anchors
 from stabledrive.models.perception.state import DetectorOutput, PerceptionState
 from stabledrive.progress import progress_bar
-from stabledrive.training.distributed import (DistributedContext, all_reduce_mean,
-                                              gather_objects)
-from stabledrive.training.loop import (_deterministic, _Meter, _optimise, _read_resume,
-                                       _sample_rows, _StepLog, _write_text_atomically,
-                                       build_scheduler)
+from stabledrive.training.distributed import DistributedContext
+from stabledrive.training.engine import (CHECKPOINT_NAME, build_scheduler, deterministic,
+                                         finish_step, open_step_log, optimise, read_resume,
+                                         save_run)
 from stabledrive.training.losses import Losses
 from stabledrive.training.perception.heatmap import heatmap_loss, heatmap_targets
 from stabledrive.training.perception.losses import DETECTION_TERMS, detection_loss
@@ -94,17 +92,14 @@ from stabledrive.training.perception.matcher import HungarianMatcher, Match
 from stabledrive.training.perception.stream import (CameraStep, CameraStream, augments,
                                                     map_target_builder)
 from stabledrive.training.precision import autocast, check_precision, grad_scaler, in_float32
+from stabledrive.training.step_log import LOG_NAME, Meter, StepLog
 
-__all__ = ["CHECKPOINT_NAME", "LOG_NAME", "MAP_TERMS", "PERCEPTION_PARTS",
-           "PerceptionTrainResult", "augments", "build_perception_optimizer", "camera_indices",
-           "camera_state_from", "camera_state_tensors", "detector_from_checkpoint",
+__all__ = ["MAP_TERMS", "PERCEPTION_PARTS", "PerceptionTrainResult", "augments",
+           "build_perception_optimizer", "camera_indices", "camera_state_from",
+           "camera_state_tensors", "detection_training_anchors", "detector_from_checkpoint",
            "front_end_tensors", "load_perception_weights", "perception_from_checkpoint",
-           "perception_losses", "resolve_split", "train_perception", "training_anchors",
-           "training_map_anchors"]
+           "perception_losses", "resolve_split", "train_perception", "training_map_anchors"]
 
-CHECKPOINT_NAME = "checkpoint.pt"
-CONFIG_NAME = "config.json"
-LOG_NAME = "train_log.csv"
 #: The front end's submodules, named as in `CameraPerception` and `CameraPlanner`.
 PERCEPTION_PARTS = ("backbone", "detector", "map_head")
 #: Checkpoints written before the map head held ``perception.backbone.*`` and
@@ -165,8 +160,8 @@ def camera_indices(cache: PlanningCache, split: str | Sequence[str]) -> np.ndarr
     return with_cameras
 
 
-def training_anchors(cache: PlanningCache, indices: Sequence[int] | np.ndarray, num_anchors: int,
-                     seed: int) -> Tensor:
+def detection_training_anchors(cache: PlanningCache, indices: Sequence[int] | np.ndarray,
+                               num_anchors: int, seed: int) -> Tensor:
     """(N, 10) k-means anchors of the GT boxes of the given samples (lidar frames)."""
     targets = detection_targets(cache, [int(i) for i in indices])
     boxes = encode_boxes(targets.center, targets.size, targets.yaw, targets.velocity)
@@ -336,9 +331,9 @@ def train_perception(cfg: StableDriveConfig, cache: PlanningCache | str | Path,
         cache = PlanningCache.open(cache, expected=cfg.data)
     out_dir = Path(out_dir)
     split_record = resolve_split(cache, split)
-    resume = _read_resume(out_dir / CHECKPOINT_NAME, cfg, Stage.PERCEPTION, split_record,
-                          context, RESUME_SECTIONS)
-    with _deterministic(context.device.type == "cpu"):
+    resume = read_resume(out_dir / CHECKPOINT_NAME, cfg, Stage.PERCEPTION, split_record,
+                         context, RESUME_SECTIONS)
+    with deterministic(context.device.type == "cpu"):
         return _train(cfg, cache, out_dir, split_record, context, num_workers, show_progress,
                       log_samples, resume)
 
@@ -379,6 +374,15 @@ class _PerceptionRun:
     sampler_state: dict[str, Any]
     extra: dict[str, Any]
 
+    def weights(self) -> dict[str, Any]:
+        """The checkpoint's "planner": the front end's state dict, on the CPU."""
+        return {"planner": {name: tensor.detach().cpu()
+                            for name, tensor in self.model.state_dict().items()}}
+
+    def rank_state(self) -> dict[str, Any]:
+        """This rank's sampler position and carried detector and map instances."""
+        return {"sampler": self.sampler_state, **camera_state_tensors(self.state)}
+
 
 def _build_run(cfg: StableDriveConfig, cache: PlanningCache, split: str | list[str],
                context: DistributedContext, maps: MapTargetBuilder,
@@ -400,8 +404,8 @@ def _build_run(cfg: StableDriveConfig, cache: PlanningCache, split: str | list[s
     if resume is not None:
         model = perception_from_checkpoint(resume)
     else:
-        anchors = training_anchors(cache, indices, perception.detector.num_anchors,
-                                   train_cfg.seed)
+        anchors = detection_training_anchors(cache, indices, perception.detector.num_anchors,
+                                             train_cfg.seed)
         map_anchors = training_map_anchors(maps, indices, perception.map.num_instances,
                                            train_cfg.seed)
         extra["anchors"] = f"k-means of the GT boxes of {len(indices)} samples of {split}"
@@ -442,13 +446,10 @@ def _train(cfg: StableDriveConfig, cache: PlanningCache, out_dir: Path, split: s
                           context.device, num_workers)
     if resume is not None:  # after the stream: its DataLoader drew a seed
         restore_rng_state(resume["rng"]["ranks"][context.rank])
-    log = None
-    if context.is_main:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        _write_text_atomically(out_dir / CONFIG_NAME, cfg.to_json() + "\n")
-        columns = ["step", "lr", "loss", *logged_terms(run.model), "grad_norm",
-                   "temporal_valid", "samples_per_s"]
-        log = _StepLog(out_dir, columns, start if resume is not None else None, log_samples)
+    columns = ["step", "lr", "loss", *logged_terms(run.model), "grad_norm", "temporal_valid",
+               "samples_per_s"]
+    log = open_step_log(out_dir, cfg, columns, start if resume is not None else None,
+                        log_samples, context)
     try:
         meter = _loop(run, cfg, stream, start, out_dir / CHECKPOINT_NAME, context, log,
                       show_progress, log_samples)
@@ -463,14 +464,14 @@ def _train(cfg: StableDriveConfig, cache: PlanningCache, out_dir: Path, split: s
 
 
 def _loop(run: _PerceptionRun, cfg: StableDriveConfig, stream: CameraStream, start: int,
-          checkpoint_path: Path, context: DistributedContext, log: _StepLog | None,
-          show_progress: bool, log_samples: bool) -> _Meter:
+          checkpoint_path: Path, context: DistributedContext, log: StepLog | None,
+          show_progress: bool, log_samples: bool) -> Meter:
     device, amp, total = context.device, cfg.train.amp, cfg.train.steps
     scaler = grad_scaler(amp, device)
     matcher = HungarianMatcher(cfg.perception.loss)
     parameters = [p for p in run.model.parameters() if p.requires_grad]
     terms = logged_terms(run.model)
-    meter = _Meter()
+    meter = Meter()
     progress = progress_bar(context.is_main and show_progress, total=total, initial=start,
                             desc="train perception", unit="step", dynamic_ncols=True)
     with progress:
@@ -483,34 +484,17 @@ def _loop(run: _PerceptionRun, cfg: StableDriveConfig, stream: CameraStream, sta
                                        cfg.perception, heatmap)
             tokens = list(rows.cameras.sample_tokens)
             # average=False: one process, or DDP, which averaged during the backward pass.
-            grad_norm, lr = _optimise(run, Losses(losses.total, losses.terms), parameters, cfg,
-                                      step, tokens, context, average=False, scaler=scaler)
+            planning = Losses(losses.total, losses.terms)
+            grad_norm, lr = optimise(run, planning, parameters, cfg, step, tokens, context,
+                                     average=False, scaler=scaler)
             run.state, run.sampler_state = cycle.state, rows.sampler_state
             temporal_valid = cycle.detections.temporal_valid.detach()
-            reduced = all_reduce_mean(torch.stack(
-                [losses.total.detach(), *(losses.terms[name] for name in terms),
-                 temporal_valid.float().mean()]), context).cpu()
-            samples = (_sample_rows(step, tokens, rows.reset, temporal_valid.cpu(), context)
-                       if log_samples else None)
-            seconds = time.perf_counter() - began
-            seen = len(tokens) * context.world_size
-            loss_value = float(reduced[0])
-            meter.add(loss_value, seconds, seen)
-            if log is not None:
-                row = {"step": step, "lr": lr, "loss": loss_value,
-                       **{name: float(value) for name, value in zip(terms, reduced[1:-1],
-                                                                    strict=True)},
-                       "grad_norm": float(grad_norm), "temporal_valid": float(reduced[-1]),
-                       "samples_per_s": seen / seconds}
-                log.write(row, samples, tensorboard=step % cfg.train.log_every == 0)
-                if step % cfg.train.log_every == 0:
-                    progress.set_postfix(loss=f"{loss_value:.3f}", refresh=False)
-            progress.update(1)
-            if step % cfg.train.checkpoint_every == 0 or step == total:
-                run.extra["last_loss"] = loss_value
-                _save(checkpoint_path, cfg, step, run, context)
+            finish_step(run, cfg, Stage.PERCEPTION, step, terms, planning,
+                        {"temporal_valid": temporal_valid}, temporal_valid, tokens, rows.reset,
+                        grad_norm, lr, began, checkpoint_path, context, log, progress,
+                        log_samples, meter)
     if total == 0 and start == 0:  # --steps 0: the initialisation, e.g. as an untrained baseline
-        _save(checkpoint_path, cfg, 0, run, context)
+        save_run(run, cfg, Stage.PERCEPTION, 0, checkpoint_path, context)
     return meter
 
 
@@ -568,22 +552,3 @@ def perception_losses(detections: DetectorOutput, polylines: MapHeadOutput, rows
         total = total + cfg.loss.heatmap_weight * auxiliary
     return PerceptionLosses(total=total, terms=terms, matches=detection.matches)
 
-
-def _save(path: Path, cfg: StableDriveConfig, step: int, run: _PerceptionRun,
-          context: DistributedContext) -> None:
-    """Rank 0 writes the checkpoint (atomically) with every rank's sampler position, carried
-    instances and RNG. Collective: every rank must call it."""
-    states = gather_objects({"sampler": run.sampler_state, **camera_state_tensors(run.state)},
-                            context)
-    rngs = gather_objects(capture_rng_state(), context)
-    if not context.is_main:
-        return
-    save_checkpoint(path, {
-        "config": cfg.to_dict(), "stage": Stage.PERCEPTION.value, "step": step,
-        "planner": {name: tensor.detach().cpu()
-                    for name, tensor in run.model.state_dict().items()},
-        "optimizer": run.optimizer.state_dict(),
-        "scheduler": {"lr": run.scheduler.state_dict(), "data": states},
-        "rng": {"ranks": rngs},
-        "extra": run.extra,
-    })
