@@ -1,6 +1,6 @@
 """Training throughput on CPU of the base, SMM-only and MSTS stages at a preset (mini-cpu).
 
-Runs the real training loop (`stabledrive.training.loop.train`) for a few steps per stage on a
+Runs the real training loop (`stabledrive.training.run.train`) for a few steps per stage on a
 planning cache, in a temporary directory: base from scratch, the SMM initialisation from it
 (0 steps), then the SMM-only and the SMM + MSTS branches from that initialisation. Per stage it
 reports the median and mean per-step throughput over the steps after a warm-up (checkpoint
@@ -21,7 +21,8 @@ import torch
 
 from stabledrive.config import get_preset
 from stabledrive.data.cache import PlanningCache
-from stabledrive.training.loop import config_for_stage, read_log, train
+from stabledrive.training.run import config_for_stage, train
+from stabledrive.training.step_log import read_log
 
 
 def stage_throughput(log: Path, warmup: int) -> tuple[float, float]:

@@ -1,7 +1,7 @@
 """torchrun jobs for DDP tests that see every rank's weights, not only rank 0's checkpoint.
 
 `torchrun` starts ``stabledrive train`` through `RANK_WEIGHTS`, a wrapper that patches the
-training loop's collective ``_save``: after each checkpoint every rank also writes its own
+training engine's collective ``save_run``: after each checkpoint every rank also writes its own
 model weights to ``DUMP/rank{R}_step{S}.pt``, and with ``kill_at`` every rank stops right after
 that step's checkpoint (a killed job, for resume tests).
 """
@@ -29,7 +29,7 @@ import torch
 from stabledrive.cli import main
 
 module = importlib.import_module(os.environ["DDP_TEST_SAVE_MODULE"])
-save = module._save
+save = module.save_run
 signature = inspect.signature(save)
 dump = Path(os.environ["DDP_TEST_DUMP"])
 kill_at = int(os.environ.get("DDP_TEST_KILL_AT", "0"))
@@ -46,7 +46,7 @@ def save_and_dump(*args, **kwargs):
         raise SystemExit(3)
 
 
-module._save = save_and_dump
+module.save_run = save_and_dump
 sys.exit(main(sys.argv[1:]))
 """
 
@@ -55,7 +55,7 @@ def torchrun(tmp: Path, save_module: str, args: list[str], dump: Path | None = N
              kill_at: int = 0, ranks: int = 2, timeout: int = 300
              ) -> subprocess.CompletedProcess:
     """``torchrun --nproc_per_node ranks`` of ``stabledrive ARGS``; with ``dump`` through
-    `RANK_WEIGHTS` (``save_module``: the module whose ``_save`` the loop calls)."""
+    `RANK_WEIGHTS` (``save_module``: the module whose ``save_run`` the loop calls)."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT / "src")}
     program = ["-m", "stabledrive"]
     if dump is not None:

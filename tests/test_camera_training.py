@@ -18,10 +18,11 @@ from stabledrive.checkpoint import (CheckpointError, load_checkpoint, merge_chec
 from stabledrive.config import get_preset, with_overrides
 from stabledrive.models.camera_planner import CameraPlanner
 from stabledrive.models.perception.backbone import backbone_parameters
-from stabledrive.training import camera_loop, loop
+from stabledrive.training import camera_loop, engine
 from stabledrive.training.camera_loop import (DetectionFutures, detected_agent_targets,
                                               detection_futures)
-from stabledrive.training.loop import config_for_stage, read_log, train
+from stabledrive.training.run import config_for_stage, train
+from stabledrive.training.step_log import read_log
 from stabledrive.training.perception.loop import train_perception
 from stabledrive.training.perception.matcher import Match
 from stabledrive.types import Targets
@@ -262,7 +263,7 @@ def test_resume_continues_exactly(mini_cache, tmp_path, monkeypatch) -> None:
     cfg = _config("base", 4, "train.checkpoint_every=2")
     straight = train(cfg, "base", mini_cache, tmp_path / "straight", split=SCENE,
                      show_progress=False)
-    kill_after_first_checkpoint(monkeypatch, loop, lambda: train(
+    kill_after_first_checkpoint(monkeypatch, engine, lambda: train(
         cfg, "base", mini_cache, tmp_path / "resumed", split=SCENE, show_progress=False))
     resumed = train(cfg, "base", mini_cache, tmp_path / "resumed", split=SCENE,
                     show_progress=False)
@@ -327,7 +328,7 @@ def test_two_gloo_ranks_train_the_camera_planner_with_ddp(mini_cache_dir, tmp_pa
         if not item.startswith("train.batch_size"):
             args += ["--set", item]
     # every rank's weights after the last step, beside rank 0's checkpoint
-    result = torchrun(tmp_path, "stabledrive.training.loop", args, dump=tmp_path / "weights")
+    result = torchrun(tmp_path, "stabledrive.training.engine", args, dump=tmp_path / "weights")
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
     assert result.stdout.count("train base: step 2") == 1
     checkpoint = load_checkpoint(out / "checkpoint.pt")
@@ -351,9 +352,9 @@ def test_two_gloo_ranks_train_the_camera_planner_with_ddp(mini_cache_dir, tmp_pa
 
 
 def test_a_checkpoint_written_before_train_amp_resumes_as_float32() -> None:
-    from stabledrive.training.loop import _config_differences
+    from stabledrive.training.engine import config_differences
 
     old = {"train": {"steps": 3}}  # no amp field
-    assert _config_differences({"train": {"amp": "none", "steps": 3}}, old) == []
-    assert _config_differences({"train": {"amp": "bf16"}}, {"train": {}}) == [
+    assert config_differences({"train": {"amp": "none", "steps": 3}}, old) == []
+    assert config_differences({"train": {"amp": "bf16"}}, {"train": {}}) == [
         "train.amp: 'none' in the checkpoint, 'bf16' here"]

@@ -127,7 +127,7 @@ def test_no_commit_outside_a_checkout(tmp_path, monkeypatch):
 ORACLE_MODULES = ("stabledrive.cli.eval", "stabledrive.cli.train", "stabledrive.cli.reproduce",
                   "stabledrive.cli.cost", "stabledrive.cli.ckpt", "stabledrive.cli.data",
                   "stabledrive.evaluation.inference", "stabledrive.evaluation.cost",
-                  "stabledrive.reproduce", "stabledrive.training.loop", "stabledrive.navsim")
+                  "stabledrive.reproduce", "stabledrive.training.run", "stabledrive.navsim")
 
 
 def test_oracle_paths_import_without_torchvision():

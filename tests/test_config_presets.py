@@ -16,7 +16,7 @@ from stabledrive.config import (
     with_overrides,
 )
 from stabledrive.reproduce.plan import smm_init_note
-from stabledrive.training.loop import config_for_stage, train
+from stabledrive.training.run import config_for_stage, train
 
 
 def test_nuscenes_full_has_the_papers_numbers() -> None:

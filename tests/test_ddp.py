@@ -13,7 +13,7 @@ import torch
 
 from stabledrive.checkpoint import load_checkpoint
 from stabledrive.config import MINI_CPU
-from stabledrive.training.loop import config_for_stage, train
+from stabledrive.training.run import config_for_stage, train
 
 TINY = ["model.d_model=32", "scaffold.d_model=32", "model.num_heads=2", "model.num_blocks=1",
         "model.max_agents=16", "model.mamba.d_state=8", "train.batch_size=3",
@@ -89,10 +89,10 @@ def test_two_rank_gloo_training(mini_cache, straight: tuple[Path, list[str]]) ->
 
 KILL_AFTER_SAVE = """
 import sys
-import stabledrive.training.loop as loop
+import stabledrive.training.engine as engine
 from stabledrive.cli import main
 
-save = loop._save
+save = engine.save_run
 
 
 def save_then_die(run, cfg, stage, step, path, context):
@@ -101,7 +101,7 @@ def save_then_die(run, cfg, stage, step, path, context):
         raise SystemExit(3)  # a killed job: every rank stops right after this checkpoint
 
 
-loop._save = save_then_die
+engine.save_run = save_then_die
 sys.exit(main(sys.argv[1:]))
 """
 

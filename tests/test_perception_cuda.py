@@ -86,7 +86,7 @@ def test_perception_stage_trains_under_autocast_on_cuda(amp: str, mini_cache, tm
     # GradScaler, checkpoint) on the bundled scene-0916 images at the tiny test sizes
     from stabledrive.checkpoint import load_checkpoint
     from stabledrive.config import get_preset, with_overrides
-    from stabledrive.training.loop import read_log
+    from stabledrive.training.step_log import read_log
     from stabledrive.training.perception.loop import train_perception
 
     cfg = with_overrides(get_preset("camera-smoke"), [

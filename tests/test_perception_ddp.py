@@ -14,7 +14,7 @@ import torch
 from ddp_runs import assert_same_weights, torchrun
 from stabledrive.checkpoint import load_checkpoint
 from stabledrive.config import get_preset, with_overrides
-from stabledrive.training.loop import read_log
+from stabledrive.training.step_log import read_log
 from stabledrive.training.perception.loop import perception_from_checkpoint, train_perception
 
 #: camera-smoke shrunk so a step takes a fraction of a second on one core (as
@@ -25,7 +25,7 @@ TINY = ["perception.d_model=32", "perception.detector.num_anchors=48",
         "perception.map.num_temporal_instances=4", "train.checkpoint_every=2",
         "train.log_every=1", "train.batch_size=1"]
 STEPS = 4
-SAVE_MODULE = "stabledrive.training.perception.loop"
+SAVE_MODULE = "stabledrive.training.engine"
 
 
 def _args(cache: Path, out: Path) -> list[str]:

@@ -136,7 +136,7 @@ def test_loss_is_zero_for_the_target_and_grows_when_shifted() -> None:
 def test_the_stage_trains_and_restores_the_head_but_a_planner_never_loads_it(
         mini_cache, tmp_path) -> None:
     from stabledrive.checkpoint import load_checkpoint
-    from stabledrive.training.loop import read_log
+    from stabledrive.training.step_log import read_log
     from stabledrive.training.perception.loop import (front_end_tensors,
                                                       perception_from_checkpoint,
                                                       train_perception)

@@ -19,12 +19,13 @@ from stabledrive.config import get_preset, with_overrides
 from stabledrive.data.camera_dataset import detection_targets
 from stabledrive.models.perception.backbone import backbone_parameters
 from stabledrive.models.perception.detector import CameraDetector
-from stabledrive.training.loop import read_log
+from stabledrive.training import engine
 from stabledrive.training.perception import loop as perception_loop
 from stabledrive.training.perception.loop import (build_perception_optimizer, camera_indices,
+                                                  detection_training_anchors,
                                                   detector_from_checkpoint,
-                                                  perception_from_checkpoint, train_perception,
-                                                  training_anchors)
+                                                  perception_from_checkpoint, train_perception)
+from stabledrive.training.step_log import read_log
 
 ROOT = Path(__file__).resolve().parents[1]
 #: camera-smoke shrunk further so a step takes a fraction of a second on one core.
@@ -52,7 +53,7 @@ def test_camera_indices_keep_only_samples_with_images(mini_cache, scene_0916_fra
 
 
 def test_anchors_are_kmeans_of_the_real_boxes(mini_cache, scene_0916_frames) -> None:
-    anchors = training_anchors(mini_cache, scene_0916_frames, 48, seed=0)
+    anchors = detection_training_anchors(mini_cache, scene_0916_frames, 48, seed=0)
     targets = detection_targets(mini_cache, [int(i) for i in scene_0916_frames])
     centres = targets.center[targets.mask]  # (M, 3)
     # every anchor sits inside the cloud of real centres and close to some of them
@@ -63,7 +64,7 @@ def test_anchors_are_kmeans_of_the_real_boxes(mini_cache, scene_0916_frames) -> 
 
 def test_backbone_learning_rate_multiplier(mini_cache, scene_0916_frames) -> None:
     cfg = _config(1, "perception.backbone_lr_mult=0.1")
-    anchors = training_anchors(mini_cache, scene_0916_frames, 48, seed=0)
+    anchors = detection_training_anchors(mini_cache, scene_0916_frames, 48, seed=0)
     model = CameraDetector(cfg.perception, anchors)
     optimizer = build_perception_optimizer(model, cfg.perception, lr=2e-4, weight_decay=1e-3)
     resnet, _ = backbone_parameters(model)
@@ -82,7 +83,7 @@ def test_backbone_learning_rate_multiplier(mini_cache, scene_0916_frames) -> Non
 
 def test_fused_optimizer_steps_equal_the_reference_loop(mini_cache, scene_0916_frames) -> None:
     cfg = _config(1, "perception.backbone_lr_mult=0.1")
-    anchors = training_anchors(mini_cache, scene_0916_frames, 48, seed=0)
+    anchors = detection_training_anchors(mini_cache, scene_0916_frames, 48, seed=0)
     torch.manual_seed(0)
     model = CameraDetector(cfg.perception, anchors)
     reference, initial = copy.deepcopy(model), copy.deepcopy(model)
@@ -142,7 +143,7 @@ def test_resume_continues_exactly(mini_cache, tmp_path, monkeypatch) -> None:
     cfg = _config(4)
     straight = train_perception(cfg, mini_cache, tmp_path / "straight", split=["scene-0916"],
                                 show_progress=False)
-    kill_after_first_checkpoint(monkeypatch, perception_loop, lambda: train_perception(
+    kill_after_first_checkpoint(monkeypatch, engine, lambda: train_perception(
         cfg, mini_cache, tmp_path / "resumed", split=["scene-0916"], show_progress=False))
     resumed = train_perception(cfg, mini_cache, tmp_path / "resumed", split=["scene-0916"],
                                show_progress=False)
@@ -203,7 +204,8 @@ def test_evaluation_loss_is_the_mean_over_the_played_sequence(mini_cache) -> Non
     indices = np.concatenate([camera_indices(mini_cache, ["scene-0916"])[:3],
                               camera_indices(mini_cache, ["scene-0061"])])
     torch.manual_seed(0)
-    model = CameraDetector(cfg.perception, training_anchors(mini_cache, indices, 48, 0)).eval()
+    anchors = detection_training_anchors(mini_cache, indices, 48, 0)
+    model = CameraDetector(cfg.perception, anchors).eval()
     predictions = predict_results(model, mini_cache, indices, cfg.perception.images,
                                   cfg.perception.loss)
     dataset = CameraDataset(mini_cache, cfg.perception.images, train=False)

@@ -56,7 +56,7 @@ def test_oracle_reproduce_passes_its_device_to_every_stage(
     rep = Reproduction(get_preset("mini-cpu"), tmp_path, dataroot, "v1.0-mini",
                        progress=False, log=lambda _: None, device=CUDA)
     seen = _devices_seen(monkeypatch, rep, mini_cache, Fold("main", "mini_train", "mini_val"), {
-        "train": "stabledrive.training.loop.train",
+        "train": "stabledrive.training.run.train",
         "run": "stabledrive.reproduce.run.run_checkpoint",
         "cost": "stabledrive.reproduce.run.checkpoint_cost_isolated"})
     assert seen == {"train": CUDA, "run": "cuda:0", "cost": "cuda:0"}
@@ -71,7 +71,7 @@ def test_camera_reproduce_passes_its_device_to_every_stage(
     scenes = ("scene-0916",)
     seen = _devices_seen(monkeypatch, rep, mini_cache, Fold("main", scenes, scenes), {
         "perception": "stabledrive.training.perception.loop.train_perception",
-        "train": "stabledrive.training.loop.train",
+        "train": "stabledrive.training.run.train",
         "run": "stabledrive.evaluation.inference.run_camera_checkpoint",
         "cost": "stabledrive.reproduce.camera.camera_checkpoint_cost"})
     assert seen == {"perception": CUDA, "train": CUDA, "run": "cuda:0", "cost": "cuda:0"}

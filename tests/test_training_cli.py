@@ -13,7 +13,7 @@ import torch
 from stabledrive.checkpoint import file_sha256, load_checkpoint
 from stabledrive.cli import main
 from stabledrive.config import MINI_CPU
-from stabledrive.training.loop import config_for_stage, train
+from stabledrive.training.run import config_for_stage, train
 
 TINY = ["model.d_model=32", "scaffold.d_model=32", "model.num_heads=2", "model.num_blocks=1",
         "model.max_agents=16", "model.mamba.d_state=8", "scaffold.mamba.d_state=8",

@@ -12,8 +12,9 @@ from stabledrive.checkpoint import (CheckpointError, StateDictMismatchError, fil
                                     load_checkpoint, merge_state_dicts, retire, save_checkpoint)
 from stabledrive.config import MINI_CPU, ModelConfig, from_dict
 from stabledrive.models.planner import Planner
-from stabledrive.training.loop import (NonFiniteLossError, config_for_stage, lr_factor,
-                                       read_log, train)
+from stabledrive.training.engine import NonFiniteLossError, lr_factor
+from stabledrive.training.run import config_for_stage, train
+from stabledrive.training.step_log import read_log
 
 TINY = ["model.d_model=32", "scaffold.d_model=32", "model.num_heads=2", "model.num_blocks=1",
         "model.max_agents=16", "model.mamba.d_state=8", "scaffold.mamba.d_state=8",

@@ -13,7 +13,7 @@ from stabledrive.checkpoint import Stage
 from stabledrive.config import Perception, StableDriveConfig, get_preset
 from stabledrive.training.distributed import (DistributedContext, init_distributed,
                                               shutdown_distributed)
-from stabledrive.training.loop import TRAINABLE_STAGES, config_for_stage, train
+from stabledrive.training.run import TRAINABLE_STAGES, config_for_stage, train
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -14,7 +14,7 @@ from typing import Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-from stabledrive.training.loop import read_log
+from stabledrive.training.step_log import read_log
 
 __all__ = ["AUXILIARY_TERMS", "ema", "plot_training_dynamics"]
 

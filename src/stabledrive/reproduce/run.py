@@ -108,7 +108,7 @@ class Reproduction:
     def train_stage(self, cache: PlanningCache, fold: Fold, name: str, stage: str, steps: int,
                     init: Path | None, overrides: tuple[str, ...] = ()) -> Path:
         from stabledrive.training.distributed import DistributedContext
-        from stabledrive.training.loop import config_for_stage, train
+        from stabledrive.training.run import config_for_stage, train
 
         out = self.run_dir / fold.name / "train" / name
         cfg = config_for_stage(with_overrides(self.cfg, [f"train.steps={steps}"]), stage,
