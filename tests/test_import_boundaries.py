@@ -144,3 +144,55 @@ def test_the_check_sees_every_form(source: str, expected: list[str]) -> None:
         assert private_uses(probe) == expected
     finally:
         probe.unlink()
+
+
+def imported_modules(path: Path) -> set[str]:
+    """The stabledrive modules ``path`` imports anywhere (function-local imports too)."""
+    module = _module_name(path)
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names
+                         if alias.name.split(".")[0] == "stabledrive")
+        elif isinstance(node, ast.ImportFrom):
+            source = _absolute(node, module, path.name == "__init__.py")
+            if source.split(".")[0] == "stabledrive":
+                found.update(f"{source}.{alias.name}" if _is_module(f"{source}.{alias.name}")
+                             else source for alias in node.names)
+    return found - {module}
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """One import cycle (a closed path of module names) per strongly connected loop found."""
+    found, done = [], set()
+
+    def visit(name: str, path: list[str]) -> None:
+        if name in path:
+            found.append(path[path.index(name):] + [name])
+            return
+        if name in done:
+            return
+        for target in sorted(graph.get(name, ())):
+            visit(target, path + [name])
+        done.add(name)
+
+    for name in sorted(graph):
+        visit(name, [])
+    return found
+
+
+def test_training_has_no_import_cycle() -> None:
+    """``run`` dispatches to the stage modules, which use the engine; nothing imports back up
+    (the old cycle loop -> camera_loop -> perception.loop -> loop went through a function-local
+    import, so those count)."""
+    training = PACKAGE / "training"
+    graph = {_module_name(path): {target for target in imported_modules(path)
+                                  if target.startswith("stabledrive.training.")}
+             for path in training.rglob("*.py")}
+    assert cycles(graph) == []
+    assert "stabledrive.training.camera_loop" not in graph["stabledrive.training.loop"]
+
+
+def test_the_cycle_check_finds_a_cycle() -> None:
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert cycles(graph) == [["a", "b", "c", "a"]]
