@@ -323,7 +323,7 @@ def train_perception(cfg: StableDriveConfig, cache: PlanningCache | str | Path,
 
     Raises:
         ValueError: train.amp=fp16 off CUDA, a resume checkpoint of another config, split or
-            number of ranks, or a non-finite loss (`loop.NonFiniteLossError`, on every rank).
+            number of ranks, or a non-finite loss (`engine.NonFiniteLossError`, on every rank).
     """
     context = context or DistributedContext(device=torch.device(device))
     check_precision(cfg.train.amp, context.device)
@@ -484,12 +484,12 @@ def _loop(run: _PerceptionRun, cfg: StableDriveConfig, stream: CameraStream, sta
                                        cfg.perception, heatmap)
             tokens = list(rows.cameras.sample_tokens)
             # average=False: one process, or DDP, which averaged during the backward pass.
-            planning = Losses(losses.total, losses.terms)
-            grad_norm, lr = optimise(run, planning, parameters, cfg, step, tokens, context,
+            step_losses = Losses(losses.total, losses.terms)
+            grad_norm, lr = optimise(run, step_losses, parameters, cfg, step, tokens, context,
                                      average=False, scaler=scaler)
             run.state, run.sampler_state = cycle.state, rows.sampler_state
             temporal_valid = cycle.detections.temporal_valid.detach()
-            finish_step(run, cfg, Stage.PERCEPTION, step, terms, planning,
+            finish_step(run, cfg, Stage.PERCEPTION, step, terms, step_losses,
                         {"temporal_valid": temporal_valid}, temporal_valid, tokens, rows.reset,
                         grad_norm, lr, began, checkpoint_path, context, log, progress,
                         log_samples, meter)
