@@ -18,7 +18,7 @@ from stabledrive.checkpoint import (CheckpointError, load_checkpoint, merge_chec
 from stabledrive.config import get_preset, with_overrides
 from stabledrive.models.camera_planner import CameraPlanner
 from stabledrive.models.perception.backbone import backbone_parameters
-from stabledrive.training import camera_loop, engine
+from stabledrive.training import camera_loop, run_state
 from stabledrive.training.camera_loop import (DetectionFutures, detected_agent_targets,
                                               detection_futures)
 from stabledrive.training.run import config_for_stage, train
@@ -263,7 +263,7 @@ def test_resume_continues_exactly(mini_cache, tmp_path, monkeypatch) -> None:
     cfg = _config("base", 4, "train.checkpoint_every=2")
     straight = train(cfg, "base", mini_cache, tmp_path / "straight", split=SCENE,
                      show_progress=False)
-    kill_after_first_checkpoint(monkeypatch, engine, lambda: train(
+    kill_after_first_checkpoint(monkeypatch, run_state, lambda: train(
         cfg, "base", mini_cache, tmp_path / "resumed", split=SCENE, show_progress=False))
     resumed = train(cfg, "base", mini_cache, tmp_path / "resumed", split=SCENE,
                     show_progress=False)
@@ -352,7 +352,7 @@ def test_two_gloo_ranks_train_the_camera_planner_with_ddp(mini_cache_dir, tmp_pa
 
 
 def test_a_checkpoint_written_before_train_amp_resumes_as_float32() -> None:
-    from stabledrive.training.engine import config_differences
+    from stabledrive.training.run_state import config_differences
 
     old = {"train": {"steps": 3}}  # no amp field
     assert config_differences({"train": {"amp": "none", "steps": 3}}, old) == []

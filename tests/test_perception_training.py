@@ -19,7 +19,7 @@ from stabledrive.config import get_preset, with_overrides
 from stabledrive.data.camera_dataset import detection_targets
 from stabledrive.models.perception.backbone import backbone_parameters
 from stabledrive.models.perception.detector import CameraDetector
-from stabledrive.training import engine
+from stabledrive.training import run_state
 from stabledrive.training.perception import loop as perception_loop
 from stabledrive.training.perception.loop import (build_perception_optimizer, camera_indices,
                                                   detection_training_anchors,
@@ -143,7 +143,7 @@ def test_resume_continues_exactly(mini_cache, tmp_path, monkeypatch) -> None:
     cfg = _config(4)
     straight = train_perception(cfg, mini_cache, tmp_path / "straight", split=["scene-0916"],
                                 show_progress=False)
-    kill_after_first_checkpoint(monkeypatch, engine, lambda: train_perception(
+    kill_after_first_checkpoint(monkeypatch, run_state, lambda: train_perception(
         cfg, mini_cache, tmp_path / "resumed", split=["scene-0916"], show_progress=False))
     resumed = train_perception(cfg, mini_cache, tmp_path / "resumed", split=["scene-0916"],
                                show_progress=False)

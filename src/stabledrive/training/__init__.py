@@ -2,8 +2,9 @@
 needs it).
 
     run           train(): one planner stage, oracle or camera (the one dispatch); stage configs
-    engine        run state, optimiser step (AMP, clip, schedule), checkpoint save / resume
-                  checks, determinism: what every stage module runs on
+    engine        one optimiser step (AMP, clip, schedule), its log row, the checkpoint
+                  cadence, determinism: what every stage module runs on
+    run_state     the run (PlannerRun), checkpoint save / restore, resume checks
     step_log      train_log.csv / train_samples.csv / TensorBoard, the call's meter
     loop          the oracle planner's stages (base, smm-init, smm, msts, momentum)
     camera_loop   the camera planner's stages (images in, perception losses kept)
@@ -13,7 +14,7 @@ needs it).
     precision     autocast / GradScaler for train.amp
     distributed   torchrun process group, gradient averaging, rank-0 work
 
-Imports go one way: run -> loop / camera_loop / perception.loop -> engine -> step_log.
+Imports go one way: run -> loop / camera_loop / perception.loop -> engine -> run_state, step_log.
 Submodules are imported explicitly (``from stabledrive.training.run import train``) so that
 reading one of them does not load the others.
 """

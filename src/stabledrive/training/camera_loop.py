@@ -63,11 +63,8 @@ from stabledrive.models.perception.camera_encoder import CameraScene
 from stabledrive.models.perception.front_end import CameraState
 from stabledrive.progress import progress_bar
 from stabledrive.training.distributed import DistributedContext
-from stabledrive.training.engine import (CHECKPOINT_NAME, PlannerRun, TrainResult,
-                                         build_scheduler, config_differences, finish_step,
-                                         memory_tensors, open_step_log, optimise,
-                                         prepare_parameters, restore_planner_run, save_run,
-                                         split_record)
+from stabledrive.training.engine import (TrainResult, build_scheduler, finish_step,
+                                         open_step_log, optimise, prepare_parameters)
 from stabledrive.training.loop import BASE_TERMS, MSTS_TERMS, load_initial_weights
 from stabledrive.training.losses import Losses, base_loss, msts_loss
 from stabledrive.training.perception.loop import (MAP_TERMS, build_perception_optimizer,
@@ -80,6 +77,9 @@ from stabledrive.training.perception.losses import DETECTION_TERMS
 from stabledrive.training.perception.matcher import HungarianMatcher, Match
 from stabledrive.training.perception.stream import CameraStep, CameraStream, map_target_builder
 from stabledrive.training.precision import autocast, grad_scaler, in_float32
+from stabledrive.training.run_state import (CHECKPOINT_NAME, PlannerRun, config_differences,
+                                            memory_tensors, restore_planner_run, save_run,
+                                            split_record)
 from stabledrive.training.step_log import LOG_NAME, Meter, StepLog
 from stabledrive.training.scaffold import MotionStageScaffold, ScaffoldOutput
 from stabledrive.types import Targets
@@ -189,7 +189,7 @@ class _CameraCycle(nn.Module):
 
 @dataclass
 class _CameraRun(PlannerRun):
-    """`engine.PlannerRun` plus the perception state, the (DDP-wrapped) cycle and the sampler
+    """`run_state.PlannerRun` plus the perception state, the (DDP-wrapped) cycle and the sampler
     position of the last finished step (DataLoader workers draw ahead of it)."""
 
     state: CameraState
@@ -303,7 +303,7 @@ def _build_camera_run(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache
 
 def _restore_camera(run: _CameraRun, checkpoint: dict[str, Any],
                     context: DistributedContext) -> None:
-    """`engine.restore_planner_run` (weights, optimiser, schedule, sampler, memory, RNG) plus
+    """`run_state.restore_planner_run` (weights, optimiser, schedule, sampler, memory, RNG) plus
     the perception state."""
     restore_planner_run(run, checkpoint, context)
     data = checkpoint["scheduler"]["data"][context.rank]

@@ -33,14 +33,14 @@ Output directory (rank 0 writes it):
 `camera_loop.train_camera` for the camera planner); the run state, optimiser step, log and
 checkpoint are the engine's (`training.engine`).
 
-Checkpoint payload (`engine.save_run`): "planner" and "scaffold" state dicts of the unwrapped
+Checkpoint payload (`run_state.save_run`): "planner" and "scaffold" state dicts of the unwrapped
 modules, "optimizer", "scheduler" = {"lr": the LR schedule, "data": per rank {"sampler":
 position of its SceneSequentialSampler, "memory": the MemoryState tensors carried into the
 next step}}, "rng" = {"ranks": per rank `capture_rng_state()`}, and "extra" (world size,
 initialisation record, losses). Resuming restores all of it, so on CPU steps after a resume
 equal an uninterrupted run bit for bit. A resume needs the same config in the sections that
 decide the weights (`RESUME_SECTIONS`; logging and checkpoint cadence may differ), the same
-stage, split and number of ranks (`engine.read_resume`).
+stage, split and number of ranks (`run_state.read_resume`).
 """
 
 from __future__ import annotations
@@ -61,11 +61,11 @@ from stabledrive.models.anchors import training_anchors
 from stabledrive.models.planner import Planner
 from stabledrive.progress import progress_bar
 from stabledrive.training.distributed import DistributedContext, broadcast_parameters
-from stabledrive.training.engine import (CHECKPOINT_NAME, PlannerRun, TrainResult,
-                                         build_scheduler, config_differences, finish_step,
-                                         open_step_log, optimise, prepare_parameters,
-                                         restore_planner_run, save_run, split_record)
+from stabledrive.training.engine import (TrainResult, build_scheduler, finish_step,
+                                         open_step_log, optimise, prepare_parameters)
 from stabledrive.training.losses import base_loss, msts_loss
+from stabledrive.training.run_state import (CHECKPOINT_NAME, PlannerRun, config_differences,
+                                            restore_planner_run, save_run, split_record)
 from stabledrive.training.scaffold import MotionStageScaffold
 from stabledrive.training.step_log import LOG_NAME, Meter, StepLog
 

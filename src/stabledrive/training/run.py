@@ -20,8 +20,9 @@ from stabledrive.config import (MemoryKind, Perception, Precision, StableDriveCo
                                 with_overrides)
 from stabledrive.data.cache import PlanningCache
 from stabledrive.training.distributed import DistributedContext
-from stabledrive.training.engine import CHECKPOINT_NAME, TrainResult, deterministic, read_resume
+from stabledrive.training.engine import TrainResult, deterministic
 from stabledrive.training.loop import RESUME_SECTIONS, train_oracle
+from stabledrive.training.run_state import CHECKPOINT_NAME, read_resume
 
 __all__ = ["STAGE_MEMORY", "TRAINABLE_STAGES", "config_for_stage", "train"]
 

@@ -81,9 +81,8 @@ from stabledrive.models.perception.map_head import MapHeadOutput, MapState, kmea
 from stabledrive.models.perception.state import DetectorOutput, PerceptionState
 from stabledrive.progress import progress_bar
 from stabledrive.training.distributed import DistributedContext
-from stabledrive.training.engine import (CHECKPOINT_NAME, build_scheduler, deterministic,
-                                         finish_step, open_step_log, optimise, read_resume,
-                                         save_run)
+from stabledrive.training.engine import (build_scheduler, deterministic, finish_step,
+                                         open_step_log, optimise)
 from stabledrive.training.losses import Losses
 from stabledrive.training.perception.heatmap import heatmap_loss, heatmap_targets
 from stabledrive.training.perception.losses import DETECTION_TERMS, detection_loss
@@ -92,6 +91,7 @@ from stabledrive.training.perception.matcher import HungarianMatcher, Match
 from stabledrive.training.perception.stream import (CameraStep, CameraStream, augments,
                                                     map_target_builder)
 from stabledrive.training.precision import autocast, check_precision, grad_scaler, in_float32
+from stabledrive.training.run_state import CHECKPOINT_NAME, read_resume, save_run
 from stabledrive.training.step_log import LOG_NAME, Meter, StepLog
 
 __all__ = ["MAP_TERMS", "PERCEPTION_PARTS", "PerceptionTrainResult", "augments",
