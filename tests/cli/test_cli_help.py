@@ -64,6 +64,6 @@ def test_help_and_version_do_not_import_torch():
 def test_train_stage_choices_are_the_trainable_stages():
     from stabledrive.checkpoint import Stage
     from stabledrive.cli.train import STAGE_CHOICES
-    from stabledrive.training.loop import TRAINABLE_STAGES
+    from stabledrive.training.run import TRAINABLE_STAGES
 
     assert STAGE_CHOICES == tuple(s.value for s in TRAINABLE_STAGES) + (Stage.PERCEPTION.value,)

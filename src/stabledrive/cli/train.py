@@ -12,7 +12,7 @@ from stabledrive.config import Perception, StableDriveConfig, get_preset
 if TYPE_CHECKING:  # torch and the training code load in the handler, not for --help
     from stabledrive.training.distributed import DistributedContext
 
-#: ``--stage`` choices: ``training.loop.TRAINABLE_STAGES`` and ``perception``, spelled here so
+#: ``--stage`` choices: ``training.run.TRAINABLE_STAGES`` and ``perception``, spelled here so
 #: that ``--help`` needs no torch (tests/test_cli_help.py checks they agree).
 STAGE_CHOICES = ("base", "smm-init", "smm", "msts", "momentum", "perception")
 
@@ -89,7 +89,7 @@ def _check_cache_horizon(cache: Path, horizon_steps: int) -> None:
 def run_train(args: argparse.Namespace) -> int:
     from stabledrive.checkpoint import Stage
     from stabledrive.training.distributed import shutdown_distributed
-    from stabledrive.training.loop import config_for_stage, train
+    from stabledrive.training.run import config_for_stage, train
 
     if args.steps is not None and args.steps < 0:
         raise ValueError(f"--steps must be >= 0 (got {args.steps})")

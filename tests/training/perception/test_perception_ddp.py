@@ -14,9 +14,9 @@ import torch
 from helpers.ddp_runs import assert_same_weights, torchrun
 from stabledrive.checkpoint import load_checkpoint
 from stabledrive.config import get_preset, with_overrides
-from stabledrive.training.loop import read_log
 from stabledrive.models.loading import perception_from_checkpoint
 from stabledrive.training.perception.loop import train_perception
+from stabledrive.training.step_log import read_log
 
 #: camera-smoke shrunk so a step takes a fraction of a second on one core (as
 #: test_perception_training); one row per rank: scene-0916's two segments, one each.
@@ -26,7 +26,7 @@ TINY = ["perception.d_model=32", "perception.detector.num_anchors=48",
         "perception.map.num_temporal_instances=4", "train.checkpoint_every=2",
         "train.log_every=1", "train.batch_size=1"]
 STEPS = 4
-SAVE_MODULE = "stabledrive.training.perception.loop"
+SAVE_MODULE = "stabledrive.training.engine"
 
 
 def _args(cache: Path, out: Path) -> list[str]:
