@@ -249,7 +249,7 @@ def test_bad_initialisations_are_one_clear_error(chain, mini_cache, tmp_path) ->
               mini_cache, tmp_path / "b", init=chain["base"], split=SCENE, show_progress=False)
     oracle = train(config_for_stage(get_preset("camera-smoke"), "base",
                                     [item for item in TINY if "perception" not in item]
-                                    + ["train.steps=1"]),
+                                    + ["train.steps=1", "model.perception=oracle"]),
                    "base", mini_cache, tmp_path / "oracle", show_progress=False)
     with pytest.raises(ValueError, match="oracle planner checkpoint .* cannot start a camera"):
         train(_config("smm-init", 1), "smm-init", mini_cache, tmp_path / "c",

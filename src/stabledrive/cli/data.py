@@ -9,7 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from stabledrive.config import DataConfig, StableDriveConfig, get_preset, with_overrides
+from stabledrive.cli.config_options import add_config_option, version_override
+from stabledrive.config import resolve_config
 from stabledrive.data.cache import PlanningCache, build_cache
 from stabledrive.data.nuscenes import dataroot_from_env
 
@@ -31,12 +32,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     build.add_argument("--dataroot", type=Path, default=None,
                        help="nuScenes dataroot (default: $STABLEDRIVE_DATAROOT, else the bundled "
                             "../shared/data/nuscenes-mini-kf)")
-    build.add_argument("--version", default="v1.0-mini", help="nuScenes version (v1.0-mini, "
-                       "v1.0-trainval)")
+    build.add_argument("--version", default=None,
+                       help="nuScenes version (v1.0-mini, v1.0-trainval; default: the config's "
+                            "dataset.version, v1.0-mini for mini-cpu)")
     build.add_argument("--out", type=Path, required=True, help="cache directory to write")
     build.add_argument("--preset", default="mini-cpu", help="config preset for data settings")
+    add_config_option(build)
     build.add_argument("--set", dest="overrides", action="append", default=[],
-                       metavar="data.FIELD=VALUE", help="override a data setting (repeatable)")
+                       metavar="data.FIELD=VALUE",
+                       help="override a data setting (repeatable; after --config)")
     build.add_argument("--force", action="store_true", help="replace a cache with other settings")
     build.add_argument("--no-progress", action="store_true",
                        help="no progress bar (off anyway when stderr is not a terminal)")
@@ -60,15 +64,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_lt_parser(sub)
 
 
-def resolve_config(preset: str, overrides: list[str]) -> StableDriveConfig:
-    return with_overrides(get_preset(preset), overrides)
-
-
 def run_build(args: argparse.Namespace) -> int:
-    cfg = resolve_config(args.preset, args.overrides).data
+    cfg = resolve_config(args.preset, args.config,
+                         args.overrides + version_override(args.version))
+    version = cfg.dataset.version
     dataroot = args.dataroot or dataroot_from_env()
-    print(f"data build: dataroot {dataroot} ({args.version}) -> cache {args.out.resolve()}")
-    out = build_cache(dataroot, args.version, args.out, cfg, force=args.force,
+    print(f"data build: dataroot {dataroot} ({version}) -> cache {args.out.resolve()}")
+    out = build_cache(dataroot, version, args.out, cfg.data, force=args.force,
                       show_progress=not args.no_progress)
     manifest = json.loads((out / "manifest.json").read_text())
     print(f"data build: {manifest['num_samples']} samples, {manifest['num_agents']} agents, "
@@ -140,6 +142,3 @@ def run_info(args: argparse.Namespace) -> int:
     print(f"samples with all six camera images: {cameras}/{summary['splits']['all']['samples']}")
     return 0
 
-
-def data_config_of(args: argparse.Namespace) -> DataConfig:
-    return resolve_config(args.preset, args.overrides).data

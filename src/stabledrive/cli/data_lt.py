@@ -6,7 +6,9 @@ import argparse
 import json
 from pathlib import Path
 
-from stabledrive.config import LTConfig, StableDriveConfig, to_dict, with_overrides
+from stabledrive.cli.config_options import add_config_option
+from stabledrive.config import (LTConfig, StableDriveConfig, to_dict, with_config_file,
+                                with_overrides)
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.lt import LTCuration, curate, write_manifest
 
@@ -37,21 +39,31 @@ def add_lt_parser(data_subparsers: argparse._SubParsersAction) -> None:
                              "excluded scenes) or all complete-future targets")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="lt.FIELD=VALUE",
-                        help="override an LT threshold, e.g. lt.sustained_s=1.0 (repeatable)")
+                        help="override an LT threshold, e.g. lt.sustained_s=1.0 (repeatable; "
+                             "after --config)")
+    add_config_option(parser, "config file (JSON; YAML with pyyaml installed) whose lt "
+                              "section sets the thresholds, e.g. a run's config.json or "
+                              "{\"lt\": {\"sustained_s\": 1.0}}; its other sections are not "
+                              "used; a key that is not a config field is an error")
     parser.set_defaults(func=run_lt_curate)
 
 
-def lt_config_from_overrides(overrides: list[str]) -> LTConfig:
-    """The default LTConfig with ``lt.FIELD=VALUE`` overrides; other sections are an error."""
+def lt_config_from_overrides(overrides: list[str], config_file: Path | None = None
+                             ) -> LTConfig:
+    """The default LTConfig, with the ``lt`` section of ``config_file`` and then the
+    ``lt.FIELD=VALUE`` overrides; overrides of other sections are an error."""
     for item in overrides:
         if not item.strip().startswith("lt."):
             raise ValueError(f"--set {item!r}: lt-curate takes only lt.FIELD=VALUE overrides; "
                              f"fields: {sorted(to_dict(LTConfig()))}")
-    return with_overrides(StableDriveConfig(), overrides).lt
+    base = StableDriveConfig()
+    if config_file is not None:
+        base = with_config_file(base, config_file)
+    return with_overrides(base, overrides).lt
 
 
 def run_lt_curate(args: argparse.Namespace) -> int:
-    cfg = lt_config_from_overrides(args.overrides)
+    cfg = lt_config_from_overrides(args.overrides, args.config)
     cache = PlanningCache.open(args.cache)
     print(f"data lt-curate: cache {cache.root.resolve()} (key {cache.manifest['cache_key']}), "
           f"split {args.split}, scene rule {args.scene_rule}")

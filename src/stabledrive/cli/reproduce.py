@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from stabledrive.config import get_preset, with_overrides
+from stabledrive.cli.config_options import add_config_option, version_override
+from stabledrive.config import get_preset, resolve_config
 from stabledrive.data.nuscenes import dataroot_from_env
 
 DESCRIPTION = """\
@@ -38,10 +39,8 @@ Presets:
                  pipeline, not a result.
 """
 
-#: Presets of the camera planner: reproduce runs them with model.perception=camera.
-CAMERA_PRESETS = ("camera-smoke", "nuscenes-full-camera")
 #: The presets with a protocol (``reproduce``); ``camera-learn`` is the perception stage's only.
-REPRODUCE_PRESETS = ("mini-cpu", "nuscenes-full", *CAMERA_PRESETS)
+REPRODUCE_PRESETS = ("mini-cpu", "nuscenes-full", "camera-smoke", "nuscenes-full-camera")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -54,11 +53,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--dataroot", type=Path, default=None,
                         help="nuScenes dataroot (default: the bundled data)")
     parser.add_argument("--version", default=None,
-                        help="nuScenes version (default: v1.0-mini for mini-cpu, "
-                             "v1.0-trainval for nuscenes-full)")
+                        help="nuScenes version (default: the config's dataset.version: "
+                             "v1.0-mini for mini-cpu and camera-smoke, v1.0-trainval for "
+                             "nuscenes-full and nuscenes-full-camera)")
+    add_config_option(parser)
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="SECTION.FIELD=VALUE",
-                        help="override a config value, e.g. reproduce.cv_folds=0 (repeatable)")
+                        help="override a config value, e.g. reproduce.cv_folds=0 (repeatable; "
+                             "after --config)")
     parser.add_argument("--device", default=None, choices=["cpu", "cuda"],
                         help="where every stage trains, runs and is costed (one process; "
                              "default: cuda when available)")
@@ -77,14 +79,12 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"preset {args.preset!r} is not a protocol preset (it "
                          f"trains one stage: `stabledrive train --stage perception --preset "
                          f"{args.preset}`); reproduce takes {', '.join(REPRODUCE_PRESETS)}")
-    camera = ["model.perception=camera"] if args.preset in CAMERA_PRESETS else []
-    cfg = with_overrides(get_preset(args.preset), camera + args.overrides)
-    version = args.version or ("v1.0-mini" if args.preset in ("mini-cpu", "camera-smoke")
-                               else "v1.0-trainval")
+    cfg = resolve_config(args.preset, args.config,
+                         args.overrides + version_override(args.version))
     device = resolve_device(args.device)
     print(f"reproduce: device {device}, resolved config\n" + cfg.to_json())
     kind = CameraReproduction if cfg.model.perception == Perception.CAMERA else Reproduction
-    summary = kind(cfg, args.out, args.dataroot or dataroot_from_env(), version,
+    summary = kind(cfg, args.out, args.dataroot or dataroot_from_env(), cfg.dataset.version,
                    progress=not args.no_progress, device=device).run()
     print(f"reproduce: done -> {summary}")
     return 0

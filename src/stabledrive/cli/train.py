@@ -10,7 +10,8 @@ from typing import Any
 import torch
 
 from stabledrive.checkpoint import Stage
-from stabledrive.config import Perception, StableDriveConfig, get_preset
+from stabledrive.cli.config_options import add_config_option
+from stabledrive.config import Perception, StableDriveConfig, resolve_config
 from stabledrive.training.distributed import (DistributedContext, init_distributed,
                                               shutdown_distributed)
 from stabledrive.training.loop import TRAINABLE_STAGES, config_for_stage, train
@@ -28,10 +29,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "Under torchrun every rank trains its own scene segments with its own "
                     "memory; rank 0 writes. Camera stages (perception, and every stage "
                     "with model.perception=camera) train in DistributedDataParallel under "
-                    "torchrun and take --set train.amp=bf16|fp16 (fp16: CUDA only). With "
-                    "--set model.perception=camera every stage "
-                    "trains the camera planner end to end on the samples with images "
-                    "(perception losses kept; --init of base: a perception checkpoint).")
+                    "torchrun and take --set train.amp=bf16|fp16 (fp16: CUDA only). With a "
+                    "camera preset (camera-smoke, nuscenes-full-camera: model.perception="
+                    "camera) every stage trains the camera planner end to end on the samples "
+                    "with images (perception losses kept; --init of base: a perception "
+                    "checkpoint). The config is the preset, then --config FILE, then --set; "
+                    "--config RUN/config.json reruns that run.")
     parser.add_argument("--stage", required=True,
                         choices=[s.value for s in TRAINABLE_STAGES] + [Stage.PERCEPTION.value],
                         help="protocol stage to train (base, smm-init, smm, msts, momentum); "
@@ -48,10 +51,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--preset", default="mini-cpu",
                         help="config preset: mini-cpu, nuscenes-full (oracle planner); "
                              "camera-smoke, camera-learn (the perception learning check), "
-                             "nuscenes-full-camera (camera front end)")
+                             "nuscenes-full-camera (the camera planner)")
+    add_config_option(parser)
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="SECTION.FIELD=VALUE",
-                        help="config override, e.g. model.history_frames=2 (repeatable)")
+                        help="config override, e.g. model.history_frames=2 (repeatable; "
+                             "after --config)")
     parser.add_argument("--split", default="mini_train", help="cache split to train on")
     parser.add_argument("--device", default=None, choices=["cpu", "cuda"],
                         help="default: cuda when available")
@@ -97,7 +102,8 @@ def run_train(args: argparse.Namespace) -> int:
         overrides.append(f"train.steps={args.steps}")
     if args.stage == Stage.PERCEPTION.value:
         return _run_perception(args, overrides)
-    cfg = config_for_stage(get_preset(args.preset), Stage(args.stage), overrides)
+    cfg = config_for_stage(resolve_config(args.preset, args.config), Stage(args.stage),
+                           overrides)
     if args.eval_split and cfg.model.perception != Perception.CAMERA:
         raise ValueError("--eval-split scores a camera detector: it needs --stage perception "
                          "or --set model.perception=camera")
@@ -145,13 +151,12 @@ def _result_line(stage: str, result: Any, where: str = "") -> str:
 
 
 def _run_perception(args: argparse.Namespace, overrides: list[str]) -> int:
-    from stabledrive.config import with_overrides
     from stabledrive.training.perception.loop import train_perception
 
     if args.init is not None:
         raise ValueError("--stage perception starts from its config (perception."
                          "backbone_weights), not from --init")
-    cfg = with_overrides(get_preset(args.preset), overrides)
+    cfg = resolve_config(args.preset, args.config, overrides)
     context = _start("perception", args, cfg)
     finished = False
     try:

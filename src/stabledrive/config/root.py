@@ -1,0 +1,64 @@
+"""`StableDriveConfig`: the root config, one section per component, checked across sections."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from stabledrive.config.base import from_dict, to_dict
+from stabledrive.config.data import DataConfig, DatasetConfig
+from stabledrive.config.model import ModelConfig, ScaffoldConfig
+from stabledrive.config.perception import PerceptionConfig
+from stabledrive.config.protocol import EvalConfig, LTConfig, ReproduceConfig
+from stabledrive.config.train import LossConfig, OptimConfig, TrainConfig
+
+
+@dataclass(frozen=True)
+class StableDriveConfig:
+    """The root config: one per run, saved with every checkpoint and report."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    scaffold: ScaffoldConfig = field(default_factory=ScaffoldConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    lt: LTConfig = field(default_factory=LTConfig)
+    reproduce: ReproduceConfig = field(default_factory=ReproduceConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    dataset: DatasetConfig = field(default_factory=DatasetConfig)
+
+    def __post_init__(self) -> None:
+        if self.model.horizon_steps != self.data.horizon_steps:
+            raise ValueError(f"model.horizon_steps ({self.model.horizon_steps}) must equal "
+                             f"data.horizon_steps ({self.data.horizon_steps}); override only "
+                             f"data.horizon_steps and the model follows")
+        if self.eval.horizon_steps > self.data.horizon_steps:
+            raise ValueError(f"eval.horizon_steps ({self.eval.horizon_steps}) must be <= "
+                             f"data.horizon_steps ({self.data.horizon_steps}); override only "
+                             f"data.horizon_steps and the evaluation follows")
+        if self.model.history_steps > self.data.history_steps:
+            raise ValueError(f"model.history_steps ({self.model.history_steps}) must be <= "
+                             f"data.history_steps ({self.data.history_steps})")
+        if self.model.map_points_per_polyline != self.data.map_points_per_polyline:
+            raise ValueError(
+                f"model.map_points_per_polyline ({self.model.map_points_per_polyline}) must "
+                f"equal data.map_points_per_polyline ({self.data.map_points_per_polyline})")
+        if self.scaffold.d_model != self.model.d_model:
+            raise ValueError(f"scaffold.d_model ({self.scaffold.d_model}) must equal "
+                             f"model.d_model ({self.model.d_model})")
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON form (`to_dict`), saved as ``config.json`` and in every checkpoint."""
+        return to_dict(self)
+
+    def to_json(self) -> str:
+        """``to_dict`` as indented JSON with sorted keys."""
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "StableDriveConfig":
+        """Rebuild from ``to_dict`` output; absent fields (older files) take their defaults."""
+        return from_dict(cls, values)
