@@ -73,6 +73,27 @@ def test_every_flag_is_documented(path):
     assert undocumented == []
 
 
+def _commands(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()):
+    """(command path, parser) of every subcommand under ``parser``."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield (*path, name), sub
+                yield from _commands(sub, (*path, name))
+
+
+def test_every_command_with_presets_or_overrides_takes_a_config_file():
+    configured = {path for path, parser in _commands(build_parser())
+                  if {"--preset", "--set"} & {o for a in parser._actions
+                                              for o in a.option_strings}}
+    # The walk reaches nested commands (``data build``), so an empty set cannot pass.
+    assert {("train",), ("reproduce",), ("data", "build"), ("data", "lt-curate")} <= configured
+    without = [" ".join(path) for path in sorted(configured)
+               if "--config" not in {o for a in _subparser(*path)._actions
+                                     for o in a.option_strings}]
+    assert without == []
+
+
 def test_eval_compare_is_a_subcommand_with_its_own_help(capsys):
     with pytest.raises(SystemExit):
         main(["eval", "compare", "--help"])

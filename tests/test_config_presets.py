@@ -11,6 +11,7 @@ from stabledrive.config import (
     MINI_CPU,
     NUSCENES_FULL,
     PRESETS,
+    Perception,
     TrainConfig,
     get_preset,
     with_overrides,
@@ -93,3 +94,41 @@ def test_camera_learn_is_the_readme_learning_check() -> None:
     assert (cfg.optim.lr, cfg.optim.warmup_steps) == (smoke.optim.lr, 50)
     assert cfg.perception.backbone == smoke.perception.backbone
     assert cfg.perception.map == smoke.perception.map
+
+
+def test_presets_are_complete_so_the_commands_add_nothing(monkeypatch, tmp_path, capsys) -> None:
+    import stabledrive.reproduce
+    import stabledrive.reproduce.camera
+    from stabledrive.cli import main
+    from stabledrive.cli.reproduce import REPRODUCE_PRESETS
+
+    camera = {"camera-smoke", "camera-learn", "nuscenes-full-camera"}
+    for name, cfg in PRESETS.items():
+        assert (cfg.model.perception == Perception.CAMERA) == (name in camera), name
+        full = name.startswith("nuscenes-full")
+        assert cfg.dataset.version == ("v1.0-trainval" if full else "v1.0-mini"), name
+    handed = []
+
+    def protocol(kind: str):
+        class Recorded:
+            def __init__(self, cfg, run_dir, dataroot, version, **kwargs) -> None:
+                handed.append((kind, cfg, version))
+
+            def run(self) -> str:
+                return "summary"
+        return Recorded
+
+    monkeypatch.setattr(stabledrive.reproduce, "Reproduction", protocol("oracle"))
+    monkeypatch.setattr(stabledrive.reproduce.camera, "CameraReproduction", protocol("camera"))
+    for name in REPRODUCE_PRESETS:
+        assert main(["reproduce", "--preset", name, "--out", str(tmp_path), "--device",
+                     "cpu"]) == 0
+        kind, cfg, version = handed.pop()
+        assert cfg == get_preset(name) and version == cfg.dataset.version, name
+        assert kind == cfg.model.perception.value, name
+    # --version overrides the preset's release, and the resolved config says so.
+    assert main(["reproduce", "--preset", "camera-smoke", "--version", "v1.0-trainval",
+                 "--out", str(tmp_path), "--device", "cpu"]) == 0
+    kind, cfg, version = handed.pop()
+    assert kind == "camera" and version == cfg.dataset.version == "v1.0-trainval"
+    assert '"version": "v1.0-trainval"' in capsys.readouterr().out
