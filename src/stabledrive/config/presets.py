@@ -18,13 +18,13 @@ from stabledrive.config.root import StableDriveConfig
 from stabledrive.config.train import OptimConfig, TrainConfig
 
 
-#: Full nuScenes trainval on GPUs (torchrun). From the paper (implementation details): 11,720
-#: updates per branch (T0, T1; also MomAD† and the no-memory planner here), a total batch of 24
-#: (4 GPUs x 6; per rank = 24 / world size), AdamW lr 1.5e-4, weight decay 1e-3, 500 linear
-#: warm-up updates, cosine annealing, gradient clipping at L2 norm 25. Ours (the paper gives no
-#: number): the base planner's 23,440 updates (the paper starts from a SparseDrive stage-2
-#: checkpoint instead), the SMM initialisation's 5,860, the cosine floor min_lr_ratio 1e-3
-#: (SparseDrive's), 4 segments per scene, the checkpoint cadence.
+#: Full nuScenes (v1.0-trainval) on GPUs (torchrun). From the paper (implementation details):
+#: 11,720 updates per branch (T0, T1; also MomAD† and the no-memory planner here), a total batch
+#: of 24 (4 GPUs x 6; per rank = 24 / world size), AdamW lr 1.5e-4, weight decay 1e-3, 500
+#: linear warm-up updates, cosine annealing, gradient clipping at L2 norm 25. Ours (the paper
+#: gives no number): the base planner's 23,440 updates (the paper starts from a SparseDrive
+#: stage-2 checkpoint instead), the SMM initialisation's 5,860, the cosine floor min_lr_ratio
+#: 1e-3 (SparseDrive's), 4 segments per scene, the checkpoint cadence.
 NUSCENES_FULL = StableDriveConfig(
     dataset=DatasetConfig(version="v1.0-trainval"),
     optim=OptimConfig(lr=1.5e-4, weight_decay=1e-3, warmup_steps=500, grad_clip_norm=25.0),
@@ -51,13 +51,14 @@ MINI_CPU = StableDriveConfig(
                               cv_base_steps=600, cv_smm_init_steps=100, cv_branch_steps=300),
 )
 
-#: The camera front end on a CPU with the bundled real images (scene-0916, scene-0061 k0):
-#: ResNet-18 at 352 x 128 from random weights (nothing can be downloaded there), so with
-#: trainable GroupNorm (``backbone_norm`` auto), a small detector, no augmentation. The backbone
-#: trains at the full learning rate: the paper's x 0.1 protects pretrained ImageNet features,
-#: which a random initialisation does not have. lr 3e-3 (not the paper's 1.5e-4 at batch 24):
-#: a few hundred batch-1 CPU steps must move the box regression by metres; on one real frame
-#: 40 steps bring the loss to 0.63 / 0.39 / 0.29 of its start at lr 1e-3 / 3e-3 / 1e-2.
+#: The camera planner (``model.perception=camera``) on a CPU with the bundled real images
+#: (scene-0916, scene-0061 k0): ResNet-18 at 352 x 128 from random weights (nothing can be
+#: downloaded there), so with trainable GroupNorm (``backbone_norm`` auto), a small detector, no
+#: augmentation. The backbone trains at the full learning rate: the paper's x 0.1 protects
+#: pretrained ImageNet features, which a random initialisation does not have. lr 3e-3 (not the
+#: paper's 1.5e-4 at batch 24): a few hundred batch-1 CPU steps must move the box regression by
+#: metres; on one real frame 40 steps bring the loss to 0.63 / 0.39 / 0.29 of its start at
+#: lr 1e-3 / 3e-3 / 1e-2.
 CAMERA_SMOKE = dataclasses.replace(
     MINI_CPU,
     model=dataclasses.replace(MINI_CPU.model, perception=Perception.CAMERA),
@@ -92,6 +93,8 @@ CAMERA_SMOKE = dataclasses.replace(
 #: idle 2-core CPU). Batch 4 because a batch-1 row plays ~20 consecutive, nearly identical
 #: frames of one segment before the next: on the 41 scene-0916 frames, 600 samples at batch 4
 #: reached mAP 0.27 where 1,000 samples at batch 1 reached 0.065 (README). All values ours.
+#: A camera preset (``model.perception=camera``), though the perception stage reads no planner
+#: field.
 CAMERA_LEARN = dataclasses.replace(
     CAMERA_SMOKE,
     perception=dataclasses.replace(
@@ -106,8 +109,9 @@ CAMERA_LEARN = dataclasses.replace(
                               num_threads=2),
 )
 
-#: The paper's camera system (SPEC §9): ResNet-50 (ImageNet), 704 x 256, the full detector,
-#: batch 24 over 4 GPUs (6 per rank), AdamW 1.5e-4, wd 1e-3, 500 warm-up steps, cosine, clip 25.
+#: The paper's camera system (SPEC §9), the camera planner on v1.0-trainval: ResNet-50
+#: (ImageNet), 704 x 256, the full detector, batch 24 over 4 GPUs (6 per rank), AdamW 1.5e-4,
+#: wd 1e-3, 500 warm-up steps, cosine, clip 25.
 NUSCENES_FULL_CAMERA = dataclasses.replace(
     NUSCENES_FULL,
     model=dataclasses.replace(NUSCENES_FULL.model, perception=Perception.CAMERA),
