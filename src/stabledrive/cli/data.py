@@ -9,7 +9,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from stabledrive.config import DataConfig, StableDriveConfig, get_preset, with_overrides
+from stabledrive.cli.config_options import add_config_option, version_override
+from stabledrive.config import resolve_config
 from stabledrive.data.nuscenes import dataroot_from_env, missing_files
 
 if TYPE_CHECKING:  # the cache imports torch: loaded by the handlers, not for --help
@@ -33,12 +34,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     build.add_argument("--dataroot", type=Path, default=None,
                        help="nuScenes dataroot (default: $STABLEDRIVE_DATAROOT, else the bundled "
                             "../shared/data/nuscenes-mini-kf)")
-    build.add_argument("--version", default="v1.0-mini", help="nuScenes version (v1.0-mini, "
-                       "v1.0-trainval)")
+    build.add_argument("--version", default=None,
+                       help="nuScenes version (v1.0-mini, v1.0-trainval; default: the config's "
+                            "dataset.version, v1.0-mini for mini-cpu)")
     build.add_argument("--out", type=Path, required=True, help="cache directory to write")
     build.add_argument("--preset", default="mini-cpu", help="config preset for data settings")
+    add_config_option(build)
     build.add_argument("--set", dest="overrides", action="append", default=[],
-                       metavar="data.FIELD=VALUE", help="override a data setting (repeatable)")
+                       metavar="data.FIELD=VALUE",
+                       help="override a data setting (repeatable; after --config)")
     build.add_argument("--force", action="store_true", help="replace a cache with other settings")
     build.add_argument("--no-progress", action="store_true",
                        help="no progress bar (off anyway when stderr is not a terminal)")
@@ -62,19 +66,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_lt_parser(sub)
 
 
-def resolve_config(preset: str, overrides: list[str]) -> StableDriveConfig:
-    return with_overrides(get_preset(preset), overrides)
-
-
 def check_data_overrides(overrides: list[str]) -> None:
-    """``data build`` reads only the data section: any other override is refused (it would be
-    ignored silently)."""
+    """``data build`` reads only the data and dataset sections: any other override is refused
+    (it would be ignored silently)."""
     for item in overrides:
         section = item.partition("=")[0].partition(".")[0]
-        if section != "data":
-            raise ValueError(f"--set {item!r}: data build takes only data.FIELD=VALUE overrides; "
-                             f"{section}.* settings do not affect the cache (give them to "
-                             f"train / eval / reproduce)")
+        if section not in ("data", "dataset"):
+            raise ValueError(f"--set {item!r}: data build takes only data.FIELD=VALUE and "
+                             f"dataset.FIELD=VALUE overrides; {section}.* settings do not affect "
+                             f"the cache (give them to train / eval / reproduce)")
 
 
 def missing_images(cache: PlanningCache, dataroot: str | Path) -> dict[str, Any]:
@@ -99,10 +99,12 @@ def run_build(args: argparse.Namespace) -> int:
     from stabledrive.data.cache import PlanningCache, build_cache
 
     check_data_overrides(args.overrides)
-    cfg = resolve_config(args.preset, args.overrides).data
+    cfg = resolve_config(args.preset, args.config,
+                         args.overrides + version_override(args.version))
+    version = cfg.dataset.version
     dataroot = args.dataroot or dataroot_from_env()
-    print(f"data build: dataroot {dataroot} ({args.version}) -> cache {args.out.resolve()}")
-    out = build_cache(dataroot, args.version, args.out, cfg, force=args.force,
+    print(f"data build: dataroot {dataroot} ({version}) -> cache {args.out.resolve()}")
+    out = build_cache(dataroot, version, args.out, cfg.data, force=args.force,
                       show_progress=not args.no_progress)
     manifest = json.loads((out / "manifest.json").read_text())
     print(f"data build: {manifest['num_samples']} samples, {manifest['num_agents']} agents, "
@@ -183,6 +185,3 @@ def run_info(args: argparse.Namespace) -> int:
         print(f"MISSING: {_missing_images_line(summary['missing_camera_images'])}")
     return 0
 
-
-def data_config_of(args: argparse.Namespace) -> DataConfig:
-    return resolve_config(args.preset, args.overrides).data
