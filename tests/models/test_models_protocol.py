@@ -22,7 +22,7 @@ from stabledrive.models.planner import OracleCyclePlanner
 from stabledrive.models.protocol import CycleInputs, put_state_rows, state_rows
 from stabledrive.types import MemoryState
 
-SRC = Path(__file__).resolve().parents[1] / "src" / "stabledrive"
+SRC = Path(__file__).resolve().parents[2] / "src" / "stabledrive"
 
 
 def _checkpoint(planner: torch.nn.Module) -> dict:
