@@ -21,7 +21,7 @@ from typing import Any, Callable
 import pytest
 import torch
 
-from camera_checkpoints import save_oracle_checkpoint
+from helpers.camera_checkpoints import save_oracle_checkpoint
 
 HELPERS = Path(__file__).resolve().parents[1] / "helpers"
 ENVIRONMENT = {**os.environ, "PYTHONPATH": str(HELPERS.parents[1] / "src"), "OMP_NUM_THREADS": "1"}

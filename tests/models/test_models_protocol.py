@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from camera_checkpoints import CONFIG, camera_planner, oracle_planner
+from helpers.camera_checkpoints import CONFIG, camera_planner, oracle_planner
 
 from stabledrive.checkpoint import CheckpointError
 from stabledrive.config import Perception
