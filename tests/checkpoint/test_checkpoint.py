@@ -363,8 +363,10 @@ def test_retire_refuses_scaffold_tensors_inside_the_planner() -> None:
         retire(t1, scaffold_prefix="head.")
 
 
-def test_retire_without_a_scaffold_records_zero() -> None:
-    retired = retire(_payload(0, "smm", with_scaffold=False))
+def test_retire_without_a_scaffold_is_refused_unless_allowed() -> None:
+    with pytest.raises(CheckpointError, match=r"'smm' checkpoint has no MSTS scaffold"):
+        retire(_payload(0, "smm", with_scaffold=False))
+    retired = retire(_payload(0, "smm", with_scaffold=False), require_scaffold=False)
     assert retired["extra"]["retire"]["scaffold_tensors"] == 0
     assert retired["extra"]["retire"]["dropped"] == ["optimizer", "scheduler", "rng"]
 

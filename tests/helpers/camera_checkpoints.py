@@ -83,3 +83,15 @@ def save_oracle_checkpoint(path: Path, cfg: StableDriveConfig = CONFIG, seed: in
     save_checkpoint(path, {"config": oracle.to_dict(), "stage": Stage.BASE, "step": 0,
                            "planner": oracle_planner(cfg, seed).state_dict()})
     return path
+
+
+def save_perception_checkpoint(path: Path, cfg: StableDriveConfig = CONFIG, seed: int = 0
+                               ) -> Path:
+    """Write the random front end (backbone, detector, map head) of ``cfg``'s camera planner as
+    a perception-stage checkpoint (what ``train --stage perception`` writes)."""
+    parts = ("backbone.", "detector.", "map_head.")
+    weights = {name: tensor for name, tensor in camera_planner(cfg, seed).state_dict().items()
+               if name.startswith(parts)}
+    save_checkpoint(path, {"config": cfg.to_dict(), "stage": Stage.PERCEPTION, "step": 0,
+                           "planner": weights})
+    return path

@@ -20,7 +20,8 @@ from stabledrive.checkpoint.io import (
 
 
 def retire(
-    checkpoint: Mapping[str, Any], scaffold_prefix: str = DEFAULT_SCAFFOLD_PREFIX
+    checkpoint: Mapping[str, Any], scaffold_prefix: str = DEFAULT_SCAFFOLD_PREFIX,
+    require_scaffold: bool = True,
 ) -> dict[str, Any]:
     """Turn an MSTS-trained endpoint (T1) into its deployable form T1-off (SPEC §4 step 3).
 
@@ -32,6 +33,8 @@ def retire(
         checkpoint: a stabledrive checkpoint dict (e.g. from `load_checkpoint`); not mutated.
         scaffold_prefix: planner keys starting with it (after unwrapping) are scaffold tensors
             that leaked into the planner, which is refused.
+        require_scaffold: refuse a checkpoint without scaffold tensors (retiring a T0 or base
+            checkpoint is a mistake: it would "succeed" and change nothing but the stage).
 
     Returns:
         A new checkpoint with stage "retired" and extra["retire"] recording the source stage,
@@ -39,7 +42,8 @@ def retire(
         ("scaffold_parameters": parameters and buffers, which a state dict cannot tell apart).
 
     Raises:
-        CheckpointError: not a valid checkpoint, or the planner holds scaffold-prefixed keys.
+        CheckpointError: not a valid checkpoint, the planner holds scaffold-prefixed keys, or
+            (``require_scaffold``) it has no scaffold.
     """
     if not scaffold_prefix:
         raise ValueError("scaffold_prefix must be a non-empty string")
@@ -53,6 +57,10 @@ def retire(
             "never in the planner state dict."
         )
     scaffold = retired.pop("scaffold", None) or {}
+    if require_scaffold and not scaffold:
+        raise CheckpointError(
+            f"cannot retire: this {retired['stage']!r} checkpoint has no MSTS scaffold; retire "
+            f"takes an msts (T1) endpoint, whose scaffold it drops")
     dropped = ["scaffold"] if scaffold else []
     dropped += [key for key in TRAINING_STATE_KEYS if key in retired]
     for key in TRAINING_STATE_KEYS:

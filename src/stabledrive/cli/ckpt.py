@@ -12,7 +12,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from stabledrive.config import ModelConfig, from_dict
 from stabledrive.outputs import STDOUT, write_text
 
 
@@ -90,14 +89,16 @@ def _check_output(out: Path, inputs: list[Path], force: bool) -> None:
 
 
 def run_retire(args: argparse.Namespace) -> int:
-    from stabledrive.checkpoint import load_checkpoint, retire, save_checkpoint
-    from stabledrive.models.planner import Planner
+    from stabledrive.checkpoint import CheckpointError, load_checkpoint, retire, save_checkpoint
+    from stabledrive.models.loading import load_planner
 
     _check_output(args.out, [args.input], args.force)
     checkpoint = load_checkpoint(args.input)
-    retired = retire(checkpoint)
-    model_config = from_dict(ModelConfig, retired["config"]["model"], ".model")
-    Planner.from_state_dict(model_config, retired["planner"])  # must load strict=True
+    try:
+        retired = retire(checkpoint)
+    except CheckpointError as error:
+        raise CheckpointError(f"{args.input}: {error}") from None
+    load_planner(retired)  # the deployed planner (oracle or camera) must load it strict=True
     save_checkpoint(args.out, retired)
     record = retired["extra"]["retire"]
     print(f"ckpt retire: {args.input} ({record['from_stage']}) -> {args.out}: dropped "

@@ -173,6 +173,39 @@ def prepare_out(out: Path, overwrite: bool) -> None:
         entry.unlink()
 
 
+def _is_perception_checkpoint(args: argparse.Namespace) -> bool:
+    """Whether --checkpoint is a perception-stage checkpoint (no planner); refuses the options
+    that describe a planner's run."""
+    from stabledrive.models.loading import is_perception_checkpoint
+
+    if not is_perception_checkpoint(args.checkpoint):
+        return False
+    planner_only = [flag for flag, given in (("--subset", args.subset),
+                                             ("--scaffold-on", args.scaffold_on),
+                                             ("--protocol pdms-lite", args.protocol != "momad-6s"),
+                                             ("--perception oracle",
+                                              args.perception == "oracle")) if given]
+    if planner_only:
+        raise ValueError(f"checkpoint {args.checkpoint} is a perception-stage checkpoint (no "
+                         f"planner): {', '.join(planner_only)} describe a planner's run")
+    return True
+
+
+def _score_perception_checkpoint(args: argparse.Namespace, cache: PlanningCache) -> int:
+    """A perception-stage checkpoint has no planner: its detector is scored on the split's
+    samples with images (devkit DetectionEval), written to ``--out``."""
+    from stabledrive.evaluation.detector import evaluate_checkpoint
+
+    report, loss = evaluate_checkpoint(args.checkpoint, cache, args.split, args.out)
+    name = args.name or checkpoint_run_name(args.checkpoint)
+    print(f"eval {name}: {args.checkpoint} is a perception-stage checkpoint (no planner, so "
+          f"no planning metrics): detection on {args.split} ({len(report.sample_tokens)} "
+          f"samples with images, {report.num_gt_boxes} GT boxes): mAP {report.mean_ap:.4f}, "
+          f"NDS {report.nds:.4f}, mean detection loss {loss['total']:.3f} -> "
+          f"{args.out / 'detection.md'}")
+    return 0
+
+
 def checkpoint_run_name(checkpoint: Path) -> str:
     """A checkpoint's run name: its file's stem (``runs/x.pt`` -> ``x``), or its folder's name
     for the generic ``checkpoint.pt`` a training run writes (``runs/smm/checkpoint.pt`` ->
@@ -261,6 +294,8 @@ def run_eval(args: argparse.Namespace) -> int:
     horizon = horizon_steps_of(args, cache)
     cfg = EvalConfig(horizon_steps=horizon)
     prepare_out(args.out, args.overwrite)
+    if args.checkpoint is not None and _is_perception_checkpoint(args):
+        return _score_perception_checkpoint(args, cache)
     camera = args.checkpoint is not None and _is_camera(args)
     scored = None
     if args.subset:

@@ -35,11 +35,12 @@ if TYPE_CHECKING:
     from stabledrive.models.perception.detector import CameraDetector
     from stabledrive.models.perception.front_end import CameraPerception, CameraState
 
-__all__ = ["CAMERA_PREFIXES", "PERCEPTION_PARTS", "LoadedPlanner", "camera_planner_from_state_dict",
+__all__ = ["CAMERA_PREFIXES", "PERCEPTION_CHECKPOINT_NOTE", "PERCEPTION_PARTS",
+           "PERCEPTION_STAGE", "LoadedPlanner", "camera_planner_from_state_dict",
            "camera_state_from", "camera_state_tensors", "checkpoint_label",
            "checkpoint_perception", "detector_from_checkpoint", "front_end_tensors",
            "load_perception_weights", "load_planner", "open_checkpoint",
-           "perception_from_checkpoint"]
+           "is_perception_checkpoint", "perception_from_checkpoint"]
 
 #: State-dict names that only a camera planner has (its perception parts).
 CAMERA_PREFIXES = ("backbone.", "detector.", "map_head.", "ego_instance.")
@@ -65,6 +66,20 @@ class LoadedPlanner(NamedTuple):
     planner: CyclePlanner[Any]
     config: StableDriveConfig
     checkpoint: dict
+
+
+#: The stage value of a perception-stage checkpoint (``Stage.PERCEPTION``).
+PERCEPTION_STAGE = "perception"
+#: What a perception-stage checkpoint is, and what takes it (every loader's refusal says it).
+PERCEPTION_CHECKPOINT_NOTE = (
+    "a perception-stage checkpoint (camera backbone, detector and map head; no planner): "
+    "`stabledrive eval --checkpoint` scores its detection, and the camera planner's 'base' "
+    "stage starts from it (`train --stage base --preset camera-smoke --init FILE`)")
+
+
+def is_perception_checkpoint(checkpoint: Checkpoint) -> bool:
+    """Whether ``checkpoint`` (a path or loaded dict) is a perception-stage checkpoint."""
+    return open_checkpoint(checkpoint).get("stage") == PERCEPTION_STAGE
 
 
 def checkpoint_label(checkpoint: Checkpoint) -> str:
@@ -93,6 +108,8 @@ def checkpoint_perception(checkpoint: Checkpoint, ckpt: Optional[dict] = None) -
         CheckpointError: its config's ``model.perception`` and its weights disagree.
     """
     ckpt = open_checkpoint(checkpoint) if ckpt is None else ckpt
+    if ckpt.get("stage") == PERCEPTION_STAGE:
+        raise CheckpointError(f"{checkpoint_label(checkpoint)}: {PERCEPTION_CHECKPOINT_NOTE}")
     cfg = StableDriveConfig.from_dict(ckpt["config"])
     camera_weights = any(name.startswith(CAMERA_PREFIXES) for name in ckpt["planner"])
     said = cfg.model.perception

@@ -58,6 +58,7 @@ from stabledrive.config import ModelConfig, OptimConfig, StableDriveConfig, to_d
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.sampler import SceneSequentialSampler, scene_segments
 from stabledrive.models.anchors import training_anchors
+from stabledrive.models.loading import PERCEPTION_CHECKPOINT_NOTE
 from stabledrive.models.planner import Planner
 from stabledrive.progress import progress_bar
 from stabledrive.training.distributed import DistributedContext, broadcast_parameters
@@ -176,6 +177,14 @@ def _build_run(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
         anchors = resume["planner"]["anchors"]
     elif init is not None:
         init_checkpoint = load_checkpoint(init)
+        if init_checkpoint["stage"] == Stage.PERCEPTION.value:
+            raise ValueError(f"--init {init}: {PERCEPTION_CHECKPOINT_NOTE}; stage "
+                             f"{stage.value!r} of the oracle planner starts from a planner "
+                             f"checkpoint (base, smm-init or smm)")
+        if init_checkpoint["config"].get("model", {}).get("perception") == "camera":
+            raise ValueError(f"--init {init}: a camera planner checkpoint (model.perception="
+                             f"camera) cannot start an oracle planner; train with the camera "
+                             f"config (--preset camera-smoke) or start from an oracle checkpoint")
         if "anchors" not in init_checkpoint["planner"]:
             raise ValueError(f"--init {init}: its planner has no 'anchors' buffer")
         anchors = init_checkpoint["planner"]["anchors"]
