@@ -125,6 +125,17 @@ def test_out_holding_another_run_needs_overwrite_which_clears_it(mini_cache_dir,
     assert code == 2 and "holds another run" in err
 
 
+def test_a_refused_overwrite_leaves_the_previous_run(mini_cache_dir, tmp_path):
+    out = tmp_path / "run"
+    _eval(mini_cache_dir, out, "--planner", "stationary")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    missing = tmp_path / "missing.npz"  # refused when the plans are read, after --overwrite
+    code, _, err = _cli("eval", "--cache", str(mini_cache_dir), "--predictions", str(missing),
+                        "--out", str(out), "--overwrite")
+    assert code == 2
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
 def test_subset_records_the_split_it_scored(mini_cache_dir, tmp_path):
     manifest = tmp_path / "lt.json"
     code, _, err = _cli("data", "lt-curate", "--cache", str(mini_cache_dir), "--split",

@@ -145,11 +145,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     compare.set_defaults(func=run_compare)
 
 
-def prepare_out(out: Path, overwrite: bool) -> None:
-    """Refuse an ``--out`` that holds another run unless ``overwrite``, which removes that run's
-    files (:data:`RUN_FILES` and their temporaries); files no run writes are never removed."""
+def prepare_out(out: Path, overwrite: bool) -> list[Path]:
+    """Refuse an ``--out`` that holds another run unless ``overwrite``; returns that run's files
+    (:data:`RUN_FILES` and their temporaries), which `remove_previous_run` deletes once the new
+    results are computed (a refused or failed evaluation leaves the old run as it was). Files no
+    run writes are never removed: their presence is refused."""
     if not out.exists():
-        return
+        return []
     if not out.is_dir():
         raise ValueError(f"--out {out}: exists and is not a directory")
     entries = sorted(out.iterdir())
@@ -169,8 +171,13 @@ def prepare_out(out: Path, overwrite: bool) -> None:
         raise ValueError(f"--out {out} holds another run ({', '.join(e.name for e in entries[:4])}"
                          f"{', ...' if len(entries) > 4 else ''}); pass --overwrite to replace "
                          f"it, or choose a new directory")
+    return entries
+
+
+def remove_previous_run(entries: list[Path]) -> None:
+    """Delete the previous run's files (`prepare_out`) just before the new run is written."""
     for entry in entries:
-        entry.unlink()
+        entry.unlink(missing_ok=True)
 
 
 def _is_perception_checkpoint(args: argparse.Namespace) -> bool:
@@ -218,7 +225,8 @@ def checkpoint_run_name(checkpoint: Path) -> str:
 def run_compare(args: argparse.Namespace) -> int:
     if args.names is not None and len(args.names) != len(args.runs):
         raise ValueError(f"--names gives {len(args.names)} labels for {len(args.runs)} runs")
-    prepare_out(args.out, args.overwrite)
+    previous = prepare_out(args.out, args.overwrite)
+    remove_previous_run(previous)
     print(write_comparison(args.runs, args.out, args.names))
     print(f"eval compare: wrote {args.out}/comparison.md, comparison.json, comparison.png")
     return 0
@@ -270,7 +278,7 @@ def run_eval(args: argparse.Namespace) -> int:
     args.split = subset_split or args.split or DEFAULT_SPLIT
     if args.detections and not sources:
         cache = PlanningCache.open(args.cache)
-        prepare_out(args.out, args.overwrite)
+        remove_previous_run(prepare_out(args.out, args.overwrite))
         return _detection(args, cache)
     if len(sources) != 1:
         raise ValueError("give exactly one of --predictions, --planner, --checkpoint")
@@ -293,8 +301,9 @@ def run_eval(args: argparse.Namespace) -> int:
     cache = PlanningCache.open(args.cache)
     horizon = horizon_steps_of(args, cache)
     cfg = EvalConfig(horizon_steps=horizon)
-    prepare_out(args.out, args.overwrite)
+    previous = prepare_out(args.out, args.overwrite)
     if args.checkpoint is not None and _is_perception_checkpoint(args):
+        remove_previous_run(previous)
         return _score_perception_checkpoint(args, cache)
     camera = args.checkpoint is not None and _is_camera(args)
     scored = None
@@ -346,6 +355,8 @@ def run_eval(args: argparse.Namespace) -> int:
         plans = plans_of_run(result, indices)
         meta["checkpoint"] = str(args.checkpoint)
         meta["checkpoint_sha256"] = file_sha256(args.checkpoint)
+    # The new plans are in hand (loaded, sanity-checked or run): only now does the old run go.
+    remove_previous_run(previous)
     if pdm_lite:
         return _pdm_lite(args, cache, indices, plans, name, meta)
     per, summary = evaluate(cache, indices, plans, cfg, scored=scored,
