@@ -98,7 +98,6 @@ def test_camera_learn_is_the_readme_learning_check() -> None:
 
 def test_presets_are_complete_so_the_commands_add_nothing(monkeypatch, tmp_path, capsys) -> None:
     import stabledrive.reproduce
-    import stabledrive.reproduce.camera
     from stabledrive.cli import main
     from stabledrive.cli.reproduce import REPRODUCE_PRESETS
 
@@ -109,26 +108,23 @@ def test_presets_are_complete_so_the_commands_add_nothing(monkeypatch, tmp_path,
         assert cfg.dataset.version == ("v1.0-trainval" if full else "v1.0-mini"), name
     handed = []
 
-    def protocol(kind: str):
-        class Recorded:
-            def __init__(self, cfg, run_dir, dataroot, version, **kwargs) -> None:
-                handed.append((kind, cfg, version))
+    class Recorded:  # the one Reproduction: the perception kind is the config's
+        def __init__(self, cfg, run_dir, dataroot, version, **kwargs) -> None:
+            handed.append((cfg, version))
 
-            def run(self) -> str:
-                return "summary"
-        return Recorded
+        def run(self) -> str:
+            return "summary"
 
-    monkeypatch.setattr(stabledrive.reproduce, "Reproduction", protocol("oracle"))
-    monkeypatch.setattr(stabledrive.reproduce.camera, "CameraReproduction", protocol("camera"))
+    monkeypatch.setattr(stabledrive.reproduce, "Reproduction", Recorded)
     for name in REPRODUCE_PRESETS:
         assert main(["reproduce", "--preset", name, "--out", str(tmp_path), "--device",
                      "cpu"]) == 0
-        kind, cfg, version = handed.pop()
+        cfg, version = handed.pop()
         assert cfg == get_preset(name) and version == cfg.dataset.version, name
-        assert kind == cfg.model.perception.value, name
     # --version overrides the preset's release, and the resolved config says so.
     assert main(["reproduce", "--preset", "camera-smoke", "--version", "v1.0-trainval",
                  "--out", str(tmp_path), "--device", "cpu"]) == 0
-    kind, cfg, version = handed.pop()
-    assert kind == "camera" and version == cfg.dataset.version == "v1.0-trainval"
+    cfg, version = handed.pop()
+    assert cfg.model.perception == Perception.CAMERA
+    assert version == cfg.dataset.version == "v1.0-trainval"
     assert '"version": "v1.0-trainval"' in capsys.readouterr().out

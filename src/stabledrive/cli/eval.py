@@ -5,6 +5,8 @@ predictions (ours or SparseDrive/MomAD result pickles), references or checkpoint
 from __future__ import annotations
 
 import argparse
+import errno
+import os
 import fnmatch
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -152,8 +154,8 @@ def prepare_out(out: Path, overwrite: bool) -> list[Path]:
     run writes are never removed: their presence is refused."""
     if not out.exists():
         return []
-    if not out.is_dir():
-        raise ValueError(f"--out {out}: exists and is not a directory")
+    if not out.is_dir():  # the CLI says "OUT: Not a directory", exit 2
+        raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), str(out))
     entries = sorted(out.iterdir())
 
     def is_run_file(entry: Path) -> bool:
