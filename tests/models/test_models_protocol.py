@@ -18,7 +18,7 @@ from stabledrive.config import Perception
 from stabledrive.models.camera_planner import (CameraCyclePlanner, CameraPlanner,
                                                CameraPlannerState)
 from stabledrive.models.loading import load_planner
-from stabledrive.models.planner import OracleCyclePlanner
+from stabledrive.models.planner import OracleCyclePlanner, Planner
 from stabledrive.models.protocol import CycleInputs, put_state_rows, state_rows
 from stabledrive.types import MemoryState
 
@@ -27,7 +27,11 @@ SRC = Path(__file__).resolve().parents[2] / "src" / "stabledrive"
 
 def _checkpoint(planner: torch.nn.Module) -> dict:
     """A checkpoint of ``planner`` with the config of its kind."""
-    model = planner.model_cfg if isinstance(planner, CameraPlanner) else planner.cfg
+    if isinstance(planner, CameraPlanner):
+        model = planner.model_cfg
+    else:
+        assert isinstance(planner, Planner)
+        model = planner.cfg
     return {"config": dataclasses.replace(CONFIG, model=model).to_dict(),
             "planner": planner.state_dict()}
 
