@@ -83,8 +83,8 @@ from stabledrive.models.perception.map_head import MapHeadOutput, kmeans_map_anc
 from stabledrive.models.perception.state import DetectorOutput
 from stabledrive.progress import progress_bar
 from stabledrive.training.distributed import DistributedContext
-from stabledrive.training.engine import (build_scheduler, deterministic, finish_step,
-                                         open_step_log, optimise)
+from stabledrive.training.engine import (TrainResult, build_scheduler, deterministic,
+                                         finish_step, open_step_log, optimise)
 from stabledrive.training.losses import Losses
 from stabledrive.training.perception.heatmap import heatmap_loss, heatmap_targets
 from stabledrive.training.perception.losses import DETECTION_TERMS, detection_loss
@@ -108,25 +108,14 @@ RESUME_SECTIONS = ("data", "perception", "optim", "train")
 
 
 @dataclass(frozen=True)
-class PerceptionTrainResult:
-    """What `train_perception` did.
+class PerceptionTrainResult(TrainResult):
+    """What `train_perception` did: the fields of `TrainResult` (its throughput counts the
+    samples with all six cameras), and
 
     Attributes:
-        checkpoint, log: ``DIR/checkpoint.pt`` and ``DIR/train_log.csv``.
-        step: optimiser steps taken in total.
-        resumed_from: the step this call resumed from (None: fresh start).
-        first_loss, last_loss: total loss of the first and last step of this call.
-        samples_per_s: mean training throughput of this call.
         num_samples: training samples (with all six cameras).
     """
 
-    checkpoint: Path
-    log: Path
-    step: int
-    resumed_from: int | None
-    first_loss: float | None
-    last_loss: float | None
-    samples_per_s: float | None
     num_samples: int
 
 
