@@ -105,14 +105,20 @@ def run_train(args: argparse.Namespace) -> int:
     overrides = list(args.overrides)
     if args.steps is not None:
         overrides.append(f"train.steps={args.steps}")
-    if args.stage == Stage.PERCEPTION.value:
-        return _run_perception(args, overrides)
-    cfg = config_for_stage(resolve_config(args.preset, args.config), Stage(args.stage),
-                           overrides)
-    if args.eval_split and cfg.model.perception != Perception.CAMERA:
+    perception = args.stage == Stage.PERCEPTION.value
+    if perception:
+        cfg = resolve_config(args.preset, args.config, overrides)
+    else:
+        cfg = config_for_stage(resolve_config(args.preset, args.config), Stage(args.stage),
+                               overrides)
+    if args.eval_split and cfg.model.perception != Perception.CAMERA and not perception:
         raise ValueError("--eval-split scores a camera detector: it needs --stage perception "
                          "or --set model.perception=camera")
-    _check_cache_horizon(args.cache, cfg.data.horizon_steps)
+    if perception and args.init is not None:
+        raise ValueError("--stage perception starts from its config (perception."
+                         "backbone_weights), not from --init")
+    if not perception:
+        _check_cache_horizon(args.cache, cfg.data.horizon_steps)
     context = _start(args.stage, args, cfg)
     finished = False
     try:
@@ -120,7 +126,13 @@ def run_train(args: argparse.Namespace) -> int:
                        context=context, show_progress=not args.no_progress,
                        log_samples=args.log_samples, num_workers=args.workers)
         if context.is_main:
-            print(_result_line(args.stage, result))
+            where = ""
+            if perception:  # imported here: the front end needs torchvision
+                from stabledrive.training.perception.loop import PerceptionTrainResult
+
+                assert isinstance(result, PerceptionTrainResult)
+                where = f" on {result.num_samples} samples with images"
+            print(_result_line(args.stage, result, where))
             if args.eval_split:
                 _score_detector(args, result.checkpoint, str(context.device), args.stage)
         finished = True
@@ -157,31 +169,6 @@ def _result_line(stage: str, result: Any, where: str = "") -> str:
               f"{result.samples_per_s:.2f} samples/s")
     return (f"train {stage}: step {result.step}{resumed}{where}; {losses}; "
             f"checkpoint {result.checkpoint}, log {result.log}")
-
-
-def _run_perception(args: argparse.Namespace, overrides: list[str]) -> int:
-    from stabledrive.training.distributed import shutdown_distributed
-    from stabledrive.training.perception.loop import train_perception
-
-    if args.init is not None:
-        raise ValueError("--stage perception starts from its config (perception."
-                         "backbone_weights), not from --init")
-    cfg = resolve_config(args.preset, args.config, overrides)
-    context = _start("perception", args, cfg)
-    finished = False
-    try:
-        result = train_perception(cfg, args.cache, args.out, split=args.split,
-                                  num_workers=args.workers, show_progress=not args.no_progress,
-                                  context=context, log_samples=args.log_samples)
-        if context.is_main:
-            print(_result_line("perception", result,
-                               f" on {result.num_samples} samples with images"))
-            if args.eval_split:
-                _score_detector(args, result.checkpoint, str(context.device), "perception")
-        finished = True
-    finally:
-        shutdown_distributed(context, wait=finished)
-    return 0
 
 
 def _score_detector(args: argparse.Namespace, checkpoint: Path, device: str, stage: str) -> None:

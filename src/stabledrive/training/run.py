@@ -2,12 +2,12 @@
 on the stage and the perception kind.
 
     train(cfg, stage, cache, out_dir, ...)
+      stage == perception         ->  perception.loop.train_perception (the camera front end
+                                      alone: detector + map head, no planner)
       model.perception == oracle  ->  loop.train_oracle        (scene tensors in)
       model.perception == camera  ->  camera_loop.train_camera (six camera images in)
 
 The oracle path imports without torchvision (the camera stages need the ``camera`` extra).
-The camera front end alone (``--stage perception``: detector + map head, no planner) is
-`perception.loop.train_perception`.
 """
 
 from __future__ import annotations
@@ -69,7 +69,8 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
     Args:
         cfg: the resolved config (see `config_for_stage`); its ``model.memory`` must be the
             stage's.
-        stage: base, smm-init, smm, msts or momentum.
+        stage: base, smm-init, smm, msts or momentum; or perception (the camera front end
+            alone, from its config: no ``init``; returns a `PerceptionTrainResult`).
         cache: an open planning cache or its root (opened with ``cfg.data`` checked).
         out_dir: DIR; a ``DIR/checkpoint.pt`` from an earlier run of the same config and stage
             is resumed.
@@ -90,6 +91,16 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
     """
     stage = Stage(stage)
     context = context or DistributedContext()
+    if stage == Stage.PERCEPTION:
+        if init is not None:
+            raise ValueError("stage 'perception' starts from its config (perception."
+                             "backbone_weights), not from an init checkpoint (--init)")
+        # Imported here: the front end needs torchvision (the ``camera`` extra).
+        from stabledrive.training.perception.loop import train_perception
+
+        return train_perception(cfg, cache, out_dir, split=split, num_workers=num_workers,
+                                show_progress=show_progress, context=context,
+                                log_samples=log_samples)
     if stage not in STAGE_MEMORY:
         raise ValueError(f"stage {stage.value!r} is not a training stage")
     if cfg.model.memory != STAGE_MEMORY[stage]:

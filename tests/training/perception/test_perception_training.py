@@ -110,6 +110,17 @@ def _names(model: torch.nn.Module, group: dict) -> list[str]:
     return [ids[id(p)] for p in group["params"]]
 
 
+def test_the_one_train_entry_runs_the_perception_stage(mini_cache, tmp_path) -> None:
+    from stabledrive.training.run import train
+
+    with pytest.raises(ValueError, match="not from an init checkpoint"):
+        train(_config(1), "perception", mini_cache, tmp_path / "x", init=tmp_path / "y.pt")
+    result = train(_config(1), "perception", mini_cache, tmp_path / "run",
+                   split=["scene-0061"], show_progress=False)
+    assert result.step == 1 and result.num_samples == 1
+    assert read_log(result.log)["loss"].shape == (1,)
+
+
 @pytest.mark.slow
 def test_stage_learns_on_real_images_and_writes_a_loadable_checkpoint(mini_cache, tmp_path
                                                                       ) -> None:
