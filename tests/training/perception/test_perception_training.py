@@ -22,7 +22,8 @@ from stabledrive.models.perception.detector import CameraDetector
 from stabledrive.training import run_state
 from stabledrive.training.perception import loop as perception_loop
 from stabledrive.models.loading import detector_from_checkpoint, perception_from_checkpoint
-from stabledrive.training.perception.loop import (build_perception_optimizer, camera_indices,
+from stabledrive.training.perception.loop import (PerceptionTrainResult,
+                                                  build_perception_optimizer, camera_indices,
                                                   detection_training_anchors, train_perception)
 from stabledrive.training.step_log import read_log
 
@@ -117,6 +118,7 @@ def test_the_one_train_entry_runs_the_perception_stage(mini_cache, tmp_path) -> 
         train(_config(1), "perception", mini_cache, tmp_path / "x", init=tmp_path / "y.pt")
     result = train(_config(1), "perception", mini_cache, tmp_path / "run",
                    split=["scene-0061"], show_progress=False)
+    assert isinstance(result, PerceptionTrainResult)
     assert result.step == 1 and result.num_samples == 1
     assert read_log(result.log)["loss"].shape == (1,)
 
