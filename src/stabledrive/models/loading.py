@@ -25,7 +25,8 @@ from typing import TYPE_CHECKING, Any, NamedTuple, Optional, Union
 import torch
 from torch import Tensor, nn
 
-from stabledrive.checkpoint import CheckpointError, check_state_dict_fits, load_checkpoint
+from stabledrive.checkpoint import (CheckpointError, Stage, check_state_dict_fits,
+                                    load_checkpoint)
 from stabledrive.config import Perception, StableDriveConfig
 from stabledrive.models.planner import OracleCyclePlanner, Planner
 from stabledrive.models.protocol import CyclePlanner
@@ -36,7 +37,7 @@ if TYPE_CHECKING:
     from stabledrive.models.perception.front_end import CameraPerception, CameraState
 
 __all__ = ["CAMERA_PREFIXES", "PERCEPTION_CHECKPOINT_NOTE", "PERCEPTION_PARTS",
-           "PERCEPTION_STAGE", "LoadedPlanner", "camera_planner_from_state_dict",
+           "LoadedPlanner", "camera_planner_from_state_dict",
            "camera_state_from", "camera_state_tensors", "checkpoint_label",
            "checkpoint_perception", "detector_from_checkpoint", "front_end_tensors",
            "load_perception_weights", "load_planner", "open_checkpoint",
@@ -68,8 +69,6 @@ class LoadedPlanner(NamedTuple):
     checkpoint: dict
 
 
-#: The stage value of a perception-stage checkpoint (``Stage.PERCEPTION``).
-PERCEPTION_STAGE = "perception"
 #: What a perception-stage checkpoint is, and what takes it (every loader's refusal says it).
 PERCEPTION_CHECKPOINT_NOTE = (
     "a perception-stage checkpoint (camera backbone, detector and map head; no planner): "
@@ -79,7 +78,7 @@ PERCEPTION_CHECKPOINT_NOTE = (
 
 def is_perception_checkpoint(checkpoint: Checkpoint) -> bool:
     """Whether ``checkpoint`` (a path or loaded dict) is a perception-stage checkpoint."""
-    return open_checkpoint(checkpoint).get("stage") == PERCEPTION_STAGE
+    return open_checkpoint(checkpoint).get("stage") == Stage.PERCEPTION.value
 
 
 def checkpoint_label(checkpoint: Checkpoint) -> str:
@@ -108,7 +107,7 @@ def checkpoint_perception(checkpoint: Checkpoint, ckpt: Optional[dict] = None) -
         CheckpointError: its config's ``model.perception`` and its weights disagree.
     """
     ckpt = open_checkpoint(checkpoint) if ckpt is None else ckpt
-    if ckpt.get("stage") == PERCEPTION_STAGE:
+    if ckpt.get("stage") == Stage.PERCEPTION.value:
         raise CheckpointError(f"{checkpoint_label(checkpoint)}: {PERCEPTION_CHECKPOINT_NOTE}")
     cfg = StableDriveConfig.from_dict(ckpt["config"])
     camera_weights = any(name.startswith(CAMERA_PREFIXES) for name in ckpt["planner"])
