@@ -96,3 +96,26 @@ def test_camera_panels_run_left_to_right(mini_cache):
     assert [ax.get_title() for ax in panels] == [
         "CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK",
         "CAM_BACK_RIGHT"]
+
+
+def test_reproduce_saves_the_config_and_prints_one_line(tmp_path, monkeypatch):
+    """The resolved config goes to RUN_DIR/config.json, stdout gets one line naming it (not the
+    whole config); the run is stopped once the config is written."""
+    from stabledrive.reproduce import Reproduction
+
+    class Stop(Exception):
+        pass
+
+    def stop(self: Reproduction) -> None:
+        raise Stop
+
+    monkeypatch.setattr(Reproduction, "open_cache", stop)
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(Stop):
+        main(["reproduce", "--out", str(tmp_path / "run"), "--device", "cpu",
+              "--set", "train.seed=7", "--no-progress"])
+    lines = out.getvalue().strip().splitlines()
+    assert lines == [f"reproduce: preset mini-cpu + train.seed=7; resolved config -> "
+                     f"{tmp_path / 'run' / 'config.json'}; device cpu"]
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["train"]["seed"] == 7

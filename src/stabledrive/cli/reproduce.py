@@ -80,7 +80,10 @@ def run(args: argparse.Namespace) -> int:
     cfg = resolve_config(args.preset, args.config,
                          args.overrides + version_override(args.version))
     device = resolve_device(args.device)
-    print(f"reproduce: device {device}, resolved config\n" + cfg.to_json())
+    # The resolved config goes to RUN_DIR/config.json (`Reproduction.run`); stdout names it.
+    overrides = f" + {', '.join(args.overrides)}" if args.overrides else ""
+    print(f"reproduce: preset {args.preset}{overrides}; resolved config -> "
+          f"{args.out / 'config.json'}; device {device}")
     summary = Reproduction(cfg, args.out, args.dataroot or dataroot_from_env(),
                            cfg.dataset.version, progress=not args.no_progress,
                            device=device).run()
