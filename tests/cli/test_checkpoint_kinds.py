@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -25,18 +26,89 @@ def test_a_perception_checkpoint_is_not_a_planner(tmp_path: Path) -> None:
         load_planner(path)
 
 
-def test_eval_scores_a_perception_checkpoint_as_a_detector(
-        tmp_path: Path, mini_cache_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def _count_loads(monkeypatch: pytest.MonkeyPatch, path: Path) -> list[object]:
+    """Every ``torch.load`` of ``path`` from now on (the list grows)."""
+    import torch
+
+    loads: list[object] = []
+    real_load = torch.load
+
+    def counting_load(source: Any, *args: Any, **kwargs: Any) -> Any:
+        if Path(str(source)) == path:
+            loads.append(source)
+        return real_load(source, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "load", counting_load)
+    return loads
+
+
+def test_eval_scores_a_perception_checkpoint_as_a_detector_and_a_map(
+        tmp_path: Path, mini_cache_dir: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from stabledrive.data.cache import PlanningCache
+    from stabledrive.data.map_expansion import map_source_for_cache
+    from stabledrive.evaluation.perception import map_ground_truth
+    from stabledrive.training.perception.loop import camera_indices
+
     path = save_perception_checkpoint(tmp_path / "perception.pt")
     out = tmp_path / "eval"
-    # scene-0061 has one keyframe with all six images: one detector forward.
+    loads = _count_loads(monkeypatch, path)
+    # scene-0061 has one keyframe with all six images: one front-end forward.
     assert main(["eval", "--cache", str(mini_cache_dir), "--split", "scene-0061",
                  "--checkpoint", str(path), "--out", str(out), "--no-progress"]) == 0
+    assert len(loads) == 1  # read once, the loaded dict passed down
     said = capsys.readouterr().out
     assert "perception-stage checkpoint (no planner" in said
     assert "detection on scene-0061 (1 samples with images" in said
-    assert "mean_ap" in json.loads((out / "detection.json").read_text())
-    assert (out / "detection.md").is_file() and not (out / "metrics.json").exists()
+    assert "map mAP" in said and "map.md" in said
+    detection = json.loads((out / "detection.json").read_text())
+    assert "mean_ap" in detection and detection["checkpoint"] == str(path)
+    map_report = json.loads((out / "map.json").read_text())
+    assert detection["map"]["mean_ap"] == map_report["mean_ap"]
+    assert set(map_report["per_class"]) == set(CONFIG.perception.map.classes)
+    assert map_report["num_samples"] == 1 and map_report["checkpoint"] == str(path)
+    # Scored on the one image-bearing sample's map GT, with all M decoded polylines.
+    cache = PlanningCache.open(mini_cache_dir)
+    index = camera_indices(cache, "scene-0061")
+    gt = map_ground_truth(cache, index, map_source_for_cache(cache), CONFIG.perception.map)
+    counts = {cls: int((gt[0].labels == c).sum())
+              for c, cls in enumerate(CONFIG.perception.map.classes)}
+    assert sum(counts.values()) > 0
+    assert {cls: v["num_gt"] for cls, v in map_report["per_class"].items()} == counts
+    assert sum(v["num_predictions"] for v in map_report["per_class"].values()) == \
+        CONFIG.perception.map.num_instances
+    assert (out / "detection.md").is_file() and (out / "map.md").is_file()
+    assert not (out / "metrics.json").exists()
+
+
+def test_eval_reads_an_oracle_checkpoint_once(tmp_path: Path, mini_cache_dir: Path,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    path = save_oracle_checkpoint(tmp_path / "base.pt")
+    loads = _count_loads(monkeypatch, path)
+    assert main(["eval", "--cache", str(mini_cache_dir), "--checkpoint", str(path),
+                 "--perception", "oracle", "--out", str(tmp_path / "eval"),
+                 "--no-progress"]) == 0
+    assert len(loads) == 1
+    metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert metrics["checkpoint"] == str(path) and metrics["num_samples"] == 57
+
+
+def test_eval_says_a_perception_checkpoint_without_a_map_head_has_no_map(
+        tmp_path: Path, mini_cache_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import torch
+
+    path = save_perception_checkpoint(tmp_path / "perception.pt")
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["planner"] = {name: t for name, t in ckpt["planner"].items()
+                       if not name.startswith("map_head.")}  # written before the map head
+    torch.save(ckpt, path)
+    out = tmp_path / "eval"
+    assert main(["eval", "--cache", str(mini_cache_dir), "--split", "scene-0061",
+                 "--checkpoint", str(path), "--out", str(out), "--no-progress"]) == 0
+    said = capsys.readouterr().out
+    assert "map not scored: the checkpoint has no map head" in said
+    assert json.loads((out / "detection.json").read_text())["map"].startswith("not scored")
+    assert not (out / "map.json").exists()
 
 
 def test_eval_refuses_planner_options_for_a_perception_checkpoint(

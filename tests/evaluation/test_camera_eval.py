@@ -91,12 +91,22 @@ def test_camera_run_equals_a_naive_loop(mini_cache) -> None:
 
 def test_eval_checkpoint_on_a_camera_checkpoint(mini_cache_dir: Path, mini_cache,
                                                 camera_ckpt: Path, tmp_path: Path,
-                                                capsys: pytest.CaptureFixture[str]) -> None:
+                                                capsys: pytest.CaptureFixture[str],
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
     out = tmp_path / "eval"
+    loads = []
+    real_load = torch.load
+
+    def counting_load(source, *args, **kwargs):
+        loads.append(Path(str(source)) == camera_ckpt)
+        return real_load(source, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "load", counting_load)
     code = main(["eval", "--cache", str(mini_cache_dir), "--split", "mini_val",
                  "--checkpoint", str(camera_ckpt), "--perception", "camera", "--out", str(out),
                  "--no-progress"])
     assert code == 0, capsys.readouterr().err
+    assert sum(loads) == 1  # the checkpoint file is read once, its dict passed down
     metrics = json.loads((out / "metrics.json").read_text())
     # Planned on scene-0916 only (mini_val's other scene has no images), 6 s protocol.
     frames = _frames(mini_cache, "scene-0916")

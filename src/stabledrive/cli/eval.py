@@ -45,7 +45,9 @@ Plans come from exactly one of:
                         camera images, its perception state carried and reset like the memory,
                         and its detections (devkit mAP / NDS) and online map (Chamfer AP at
                         0.5 / 1.0 / 1.5 m) are scored on those samples too: DIR/detection.*,
-                        map.*, and a perception block in metrics.json / metrics.md
+                        map.*, and a perception block in metrics.json / metrics.md. A
+                        perception-stage checkpoint (no planner) gets its detection and map
+                        scored the same way, and no planning metrics
 
 Writes DIR/metrics.json, metrics.md, per_sample.csv and curves.png.
 `stabledrive eval compare --help`: one table and one plot of several runs.
@@ -182,12 +184,12 @@ def remove_previous_run(entries: list[Path]) -> None:
         entry.unlink(missing_ok=True)
 
 
-def _is_perception_checkpoint(args: argparse.Namespace) -> bool:
-    """Whether --checkpoint is a perception-stage checkpoint (no planner); refuses the options
-    that describe a planner's run."""
+def _is_perception_checkpoint(args: argparse.Namespace, ckpt: dict) -> bool:
+    """Whether --checkpoint (loaded: ``ckpt``) is a perception-stage checkpoint (no planner);
+    refuses the options that describe a planner's run."""
     from stabledrive.models.loading import is_perception_checkpoint
 
-    if not is_perception_checkpoint(args.checkpoint):
+    if not is_perception_checkpoint(ckpt):
         return False
     planner_only = [flag for flag, given in (("--subset", args.subset),
                                              ("--scaffold-on", args.scaffold_on),
@@ -200,19 +202,37 @@ def _is_perception_checkpoint(args: argparse.Namespace) -> bool:
     return True
 
 
-def _score_perception_checkpoint(args: argparse.Namespace, cache: PlanningCache) -> int:
-    """A perception-stage checkpoint has no planner: its detector is scored on the split's
-    samples with images (devkit DetectionEval), written to ``--out``."""
+def _score_perception_checkpoint(args: argparse.Namespace, cache: PlanningCache,
+                                 ckpt: dict) -> int:
+    """A perception-stage checkpoint has no planner: its detector (devkit DetectionEval) and
+    its map head (Chamfer AP; said when it has none) are scored on the split's samples with
+    images, written to ``--out``."""
     from stabledrive.evaluation.detector import evaluate_checkpoint
 
-    report, loss = evaluate_checkpoint(args.checkpoint, cache, args.split, args.out)
     name = args.name or checkpoint_run_name(args.checkpoint)
+    scores = evaluate_checkpoint(args.checkpoint, cache, args.split, args.out, name=name,
+                                 ckpt=ckpt)
+    report = scores.detection
     print(f"eval {name}: {args.checkpoint} is a perception-stage checkpoint (no planner, so "
           f"no planning metrics): detection on {args.split} ({len(report.sample_tokens)} "
           f"samples with images, {report.num_gt_boxes} GT boxes): mAP {report.mean_ap:.4f}, "
-          f"NDS {report.nds:.4f}, mean detection loss {loss['total']:.3f} -> "
-          f"{args.out / 'detection.md'}")
+          f"NDS {report.nds:.4f}, mean detection loss {scores.loss['total']:.3f} | "
+          f"{_map_line(scores.map)} -> {args.out / 'detection.md'}"
+          f"{', map.md' if scores.map is not None else ''}")
     return 0
+
+
+def _map_line(result: object) -> str:
+    """The map part of a perception checkpoint's summary line."""
+    from stabledrive.evaluation.detector import NO_MAP_HEAD
+    from stabledrive.evaluation.map_ap import MapAPResult
+
+    if result is None:
+        return f"map {NO_MAP_HEAD}"
+    assert isinstance(result, MapAPResult)
+    per_class = ", ".join(f"{cls} {'n/a' if np.isnan(ap) else f'{ap:.4f}'}"
+                          for cls, ap in zip(result.class_names, result.class_ap))
+    return f"map mAP {result.mean_ap:.4f} ({per_class})"
 
 
 def checkpoint_run_name(checkpoint: Path) -> str:
@@ -304,10 +324,16 @@ def run_eval(args: argparse.Namespace) -> int:
     horizon = horizon_steps_of(args, cache)
     cfg = EvalConfig(horizon_steps=horizon)
     previous = prepare_out(args.out, args.overwrite)
-    if args.checkpoint is not None and _is_perception_checkpoint(args):
-        remove_previous_run(previous)
-        return _score_perception_checkpoint(args, cache)
-    camera = args.checkpoint is not None and _is_camera(args)
+    ckpt = None
+    if args.checkpoint is not None:
+        from stabledrive.models.loading import open_checkpoint
+
+        # Read once (weights_only): every step below takes this dict, messages name the file.
+        ckpt = open_checkpoint(args.checkpoint)
+        if _is_perception_checkpoint(args, ckpt):
+            remove_previous_run(previous)
+            return _score_perception_checkpoint(args, cache, ckpt)
+    camera = ckpt is not None and _is_camera(args, ckpt)
     scored = None
     if args.subset:
         from stabledrive.data.lt import load_lt_manifest
@@ -348,7 +374,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
         name = args.name or checkpoint_run_name(args.checkpoint)
         result = run_checkpoint(cache, run_frames, args.checkpoint, args.scaffold_on,
-                                progress=not args.no_progress)
+                                progress=not args.no_progress, ckpt=ckpt)
         if camera:
             meta["camera_samples"] = (
                 f"{len(run_frames)} samples with all six images (planned on these only; "
@@ -364,7 +390,8 @@ def run_eval(args: argparse.Namespace) -> int:
     per, summary = evaluate(cache, indices, plans, cfg, scored=scored,
                             tpc_needs_predecessor=args.subset is not None)
     if camera:
-        summary["perception"] = _camera_perception(args, cache, result, name)
+        assert ckpt is not None
+        summary["perception"] = _camera_perception(args, cache, result, name, ckpt)
     write_eval_report(args.out, name, per, summary, meta)
     paper = summary["reporting"]["paper_per_horizon"]
     print(f"eval {name} ({summary['horizon_s']:g} s): {summary['num_samples']} samples | L2 avg "
@@ -400,12 +427,13 @@ def _subset_split(args: argparse.Namespace) -> str | None:
     return split
 
 
-def _is_camera(args: argparse.Namespace) -> bool:
-    """Whether --checkpoint is a camera planner; refuses a kind other than --perception's."""
+def _is_camera(args: argparse.Namespace, ckpt: dict) -> bool:
+    """Whether --checkpoint (loaded: ``ckpt``) is a camera planner; refuses a kind other than
+    --perception's."""
     from stabledrive.config import Perception
     from stabledrive.models.loading import checkpoint_perception
 
-    kind = checkpoint_perception(args.checkpoint)
+    kind = checkpoint_perception(args.checkpoint, ckpt)
     if args.perception and kind.value != args.perception:
         what = ("an oracle planner (model.perception=oracle, no camera front end)"
                 if kind == Perception.ORACLE else
@@ -431,10 +459,10 @@ def _camera_subset_targets(args: argparse.Namespace, scored: int, total: int) ->
 
 
 def _camera_perception(args: argparse.Namespace, cache: PlanningCache, camera_run: object,
-                       name: str) -> dict[str, object]:
-    """Detection and map metrics of the camera run, written beside the planning metrics."""
+                       name: str, ckpt: dict) -> dict[str, object]:
+    """Detection and map metrics of the camera run (of the checkpoint ``ckpt``), written beside
+    the planning metrics."""
     from stabledrive.config import StableDriveConfig
-    from stabledrive.checkpoint import load_checkpoint
     from stabledrive.evaluation.perception import evaluate_camera_perception
     from stabledrive.models.runner import RunResult
 
@@ -442,7 +470,7 @@ def _camera_perception(args: argparse.Namespace, cache: PlanningCache, camera_ru
     stale = args.out / "metrics.json"
     if stale.exists():
         stale.unlink()  # the directory is incomplete until the new metrics.json lands
-    cfg = StableDriveConfig.from_dict(load_checkpoint(args.checkpoint)["config"])
+    cfg = StableDriveConfig.from_dict(ckpt["config"])
     return evaluate_camera_perception(cache, camera_run, cfg.perception.map, args.out, name)
 
 

@@ -175,9 +175,12 @@ def _score_detector(args: argparse.Namespace, checkpoint: Path, device: str, sta
     """``--eval-split``: the checkpoint's detector on the split, scored with the devkit."""
     from stabledrive.evaluation.detector import evaluate_checkpoint
 
-    report, loss = evaluate_checkpoint(checkpoint, args.cache, args.eval_split, args.out,
-                                       device=device)
+    scores = evaluate_checkpoint(checkpoint, args.cache, args.eval_split, args.out,
+                                 device=device)
+    report, loss = scores.detection, scores.loss
+    map_part = ("map not scored (no map head)" if scores.map is None else
+                f"map mAP {scores.map.mean_ap:.4f} ({args.out / 'map.md'})")
     print(f"train {stage}: detection on {args.eval_split} ({len(report.sample_tokens)} "
           f"samples with images, {report.num_gt_boxes} GT boxes): mAP {report.mean_ap:.4f}, "
           f"NDS {report.nds:.4f} (devkit DetectionEval, detection_cvpr_2019), mean detection "
-          f"loss {loss['total']:.3f}; {args.out / 'detection.md'}")
+          f"loss {loss['total']:.3f}; {args.out / 'detection.md'}; {map_part}")

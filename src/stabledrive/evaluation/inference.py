@@ -47,12 +47,13 @@ def scaffold_refiner(ckpt: dict, cfg: StableDriveConfig
 
 def run_checkpoint(cache: PlanningCache, run_indices: NDArray[np.int64],
                    checkpoint: str | Path | dict, scaffold_on: bool = False,
-                   device: str = "cpu", progress: bool = True, camera_items: Any = None
-                   ) -> RunResult:
+                   device: str = "cpu", progress: bool = True, camera_items: Any = None,
+                   ckpt: dict | None = None) -> RunResult:
     """Sequential inference of a checkpoint over ``run_indices`` (time-ordered), an oracle or a
     camera planner (the camera one needs images for every sample: ``camera_run_indices``; its
-    result carries the perception outputs; ``camera_items`` as in ``run_sequential``)."""
-    planner, cfg, ckpt = load_planner(checkpoint)
+    result carries the perception outputs; ``camera_items`` as in ``run_sequential``; ``ckpt``:
+    ``checkpoint`` already loaded, as in ``load_planner``)."""
+    planner, cfg, ckpt = load_planner(checkpoint, ckpt=ckpt)
     refine = scaffold_refiner(ckpt, cfg)[1] if scaffold_on else None
     return run_sequential(planner, cache, run_indices, scaffold_refine=refine, device=device,
                           progress=progress, camera_items=camera_items)

@@ -44,7 +44,8 @@ from stabledrive.evaluation.map_ap import (INTERP_POINTS, MapAPResult, MapPolyli
 from stabledrive.models.runner import PerceptionRecord, RunResult
 from stabledrive.outputs import make_folder, write_text
 
-__all__ = ["evaluate_camera_perception", "map_ground_truth", "map_markdown"]
+__all__ = ["evaluate_camera_perception", "map_block", "map_ground_truth", "map_markdown",
+           "score_map", "write_map_report"]
 
 
 def map_ground_truth(cache: PlanningCache, indices: Sequence[int] | NDArray[np.int64],
@@ -104,6 +105,49 @@ def map_markdown(result: MapAPResult, name: str, num_samples: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+def score_map(cache: PlanningCache, indices: Sequence[int] | NDArray[np.int64],
+              predictions: Sequence[MapPolylines], head: MapHeadConfig,
+              source: MapSource | None = None) -> MapAPResult:
+    """Chamfer AP of map ``predictions`` (one per sample of ``indices``, `map_predictions`)
+    against the map GT of those samples (``source``: default the cache's,
+    ``map_source_for_cache``)."""
+    if source is None:
+        from stabledrive.data.map_expansion import map_source_for_cache
+
+        source = map_source_for_cache(cache)
+    ground_truth = map_ground_truth(cache, indices, source, head)
+    return map_average_precision(predictions, ground_truth, head.classes)
+
+
+def map_block(result: MapAPResult, num_samples: int) -> dict[str, Any]:
+    """The JSON block of a map AP result: protocol, mAP, per-class AP at every threshold with
+    GT and prediction counts, and the number of samples."""
+    return {"protocol": "Chamfer-distance AP (MapTR / SparseDrive), thresholds "
+                        + "/".join(f"{t:g}" for t in result.thresholds_m) + " m",
+            "mean_ap": result.mean_ap,
+            "per_class": {cls: {**{f"AP@{t:g}": float(result.ap[c, k])
+                                   for k, t in enumerate(result.thresholds_m)},
+                                "AP": float(result.class_ap[c]),
+                                "num_gt": int(result.num_gt[c]),
+                                "num_predictions": int(result.num_predictions[c])}
+                          for c, cls in enumerate(result.class_names)},
+            "num_samples": num_samples}
+
+
+def write_map_report(out_dir: str | Path, result: MapAPResult, name: str,
+                     sample_tokens: Sequence[str], meta: dict[str, Any] | None = None
+                     ) -> dict[str, Any]:
+    """Write ``map.md`` and ``map.json`` (`map_block`, ``meta`` and the sample tokens) into
+    ``out_dir``; returns the `map_block`."""
+    out = Path(out_dir)
+    block = map_block(result, len(sample_tokens))
+    write_text(out / "map.md", map_markdown(result, name, len(sample_tokens)))
+    write_text(out / "map.json", json.dumps(
+        {"name": name, **(meta or {}), **block, "sample_tokens": list(sample_tokens)},
+        indent=2))
+    return block
+
+
 def _perceived(run: RunResult) -> PerceptionRecord:
     if run.perception is None:
         raise ValueError("evaluate_camera_perception: the run has no perception outputs (an "
@@ -132,30 +176,12 @@ def evaluate_camera_perception(cache: PlanningCache, run: RunResult, head: MapHe
         The ``perception`` block of ``metrics.json``.
     """
     out = make_folder(out_dir)
-    if source is None:
-        from stabledrive.data.map_expansion import map_source_for_cache
-
-        source = map_source_for_cache(cache)
     idx = run.indices
     perceived = _perceived(run)
-    ground_truth = map_ground_truth(cache, idx, source, head)
-    predictions = map_predictions(perceived.map_points, perceived.map_class_logits)
-    map_ap = map_average_precision(predictions, ground_truth, head.classes)
+    map_ap = score_map(cache, idx, map_predictions(perceived.map_points,
+                                                   perceived.map_class_logits), head, source)
     detection = _detection(cache, run, out, name, nusc)
-    map_block = {"protocol": "Chamfer-distance AP (MapTR / SparseDrive), thresholds "
-                             + "/".join(f"{t:g}" for t in map_ap.thresholds_m) + " m",
-                 "mean_ap": map_ap.mean_ap,
-                 "per_class": {cls: {**{f"AP@{t:g}": float(map_ap.ap[c, k])
-                                        for k, t in enumerate(map_ap.thresholds_m)},
-                                     "AP": float(map_ap.class_ap[c]),
-                                     "num_gt": int(map_ap.num_gt[c]),
-                                     "num_predictions": int(map_ap.num_predictions[c])}
-                               for c, cls in enumerate(map_ap.class_names)},
-                 "num_samples": len(idx)}
-    write_text(out / "map.md", map_markdown(map_ap, name, len(idx)))
-    write_text(out / "map.json", json.dumps(
-        {"name": name, **map_block, "sample_tokens": [str(t) for t in run.sample_tokens]},
-        indent=2))
+    map_summary = write_map_report(out, map_ap, name, [str(t) for t in run.sample_tokens])
     return {
         "num_samples": len(idx),
         "samples": "the split's samples with all six camera images (the frames the camera "
@@ -165,7 +191,7 @@ def evaluate_camera_perception(cache: PlanningCache, run: RunResult, head: MapHe
                       "num_gt_boxes": detection.num_gt_boxes,
                       "classes_in_gt": list(detection.classes_in_gt),
                       "report": "detection.json"},
-        "map": {**{k: v for k, v in map_block.items() if k != "num_samples"},
+        "map": {**{k: v for k, v in map_summary.items() if k != "num_samples"},
                 "report": "map.json"},
         "temporal": {"detection_carried": int(perceived.detection_valid.sum()),
                      "map_carried": int(perceived.map_valid.sum()),

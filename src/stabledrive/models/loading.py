@@ -72,8 +72,8 @@ class LoadedPlanner(NamedTuple):
 #: What a perception-stage checkpoint is, and what takes it (every loader's refusal says it).
 PERCEPTION_CHECKPOINT_NOTE = (
     "a perception-stage checkpoint (camera backbone, detector and map head; no planner): "
-    "`stabledrive eval --checkpoint` scores its detection, and the camera planner's 'base' "
-    "stage starts from it (`train --stage base --preset camera-smoke --init FILE`)")
+    "`stabledrive eval --checkpoint` scores its detection and map, and the camera planner's "
+    "'base' stage starts from it (`train --stage base --preset camera-smoke --init FILE`)")
 
 
 def is_perception_checkpoint(checkpoint: Checkpoint) -> bool:
@@ -126,19 +126,22 @@ def checkpoint_perception(checkpoint: Checkpoint, ckpt: Optional[dict] = None) -
 
 
 def load_planner(checkpoint: Checkpoint, map_location: str = "cpu",
-                 perception: Optional[Perception] = None) -> LoadedPlanner:
+                 perception: Optional[Perception] = None,
+                 ckpt: Optional[dict] = None) -> LoadedPlanner:
     """The deployable planner of a checkpoint (oracle or camera, as its config says).
 
     Args:
         checkpoint: a checkpoint path or loaded dict.
         map_location: where its tensors are loaded.
         perception: the kind the caller can run (None: either).
+        ckpt: ``checkpoint`` already loaded (`open_checkpoint`): its file is not read again,
+            and messages still name it.
 
     Raises:
         CheckpointError: it holds the other kind than ``perception``, its config and weights
             disagree, or its tensors do not fit its config's planner (one line each).
     """
-    ckpt = open_checkpoint(checkpoint, map_location)
+    ckpt = open_checkpoint(checkpoint, map_location) if ckpt is None else ckpt
     kind = checkpoint_perception(checkpoint, ckpt)
     label = checkpoint_label(checkpoint)
     if perception is not None and kind != perception:
@@ -250,8 +253,11 @@ def detector_from_checkpoint(checkpoint: dict[str, Any]) -> CameraDetector:
     return model
 
 
-def perception_from_checkpoint(checkpoint: dict[str, Any]) -> CameraPerception:
-    """Rebuild the `CameraPerception` of a perception checkpoint (its config and weights)."""
+def perception_from_checkpoint(checkpoint: dict[str, Any],
+                               with_heatmap: bool = True) -> CameraPerception:
+    """Rebuild the `CameraPerception` of a perception checkpoint (its config and weights), or
+    the front end of a camera planner's with ``with_heatmap=False``: without the training-only
+    heatmap head, which inference does not need (and a planner checkpoint does not hold)."""
     from stabledrive.models.perception.front_end import CameraPerception
 
     cfg = StableDriveConfig.from_dict(checkpoint["config"])
@@ -259,7 +265,7 @@ def perception_from_checkpoint(checkpoint: dict[str, Any]) -> CameraPerception:
                              front_end_anchors(checkpoint, "detector.bank.anchors"),
                              front_end_anchors(checkpoint, "map_head.anchors"),
                              max_gap_s=cfg.data.max_continuity_gap_s, load_backbone_weights=False,
-                             with_heatmap=cfg.perception.loss.heatmap_weight > 0)
+                             with_heatmap=with_heatmap and cfg.perception.loss.heatmap_weight > 0)
     load_perception_weights(model, checkpoint)
     if model.heatmap is not None:
         model.heatmap.load_state_dict({name[len("heatmap."):]: tensor for name, tensor
