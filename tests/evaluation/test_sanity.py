@@ -103,3 +103,64 @@ def test_cli_refuses_in_one_line_and_scores_with_no_sanity(mini_cache, mini_cach
     assert code == 0, err
     assert json.loads(Path(tmp_path / "good" / "metrics.json").read_text())[
         "sanity_check"] == "passed"
+
+
+def _heading_cv(gt: np.ndarray) -> np.ndarray:
+    """Constant velocity along the GT's first step (a plan with the right initial heading,
+    straight on): (N, T, 2). The reference ``constant-velocity`` planner's lateral offset is a
+    few centimetres (the past step's), so its x-mirror is the same plan; this one leaves the
+    ego as the GT does."""
+    return gt[:, :1] * np.arange(1, gt.shape[1] + 1)[None, :, None]
+
+
+@pytest.mark.parametrize("horizon", [12, 6])
+def test_mirrored_straight_plans_are_refused(mini_cache, horizon):
+    idx = evaluated_indices(mini_cache, mini_cache.split_indices("all"), horizon)
+    a = mini_cache.arrays
+    gt, mask = a["ego_future_xy"][idx, :horizon], a["ego_future_mask"][idx, :horizon]
+    tokens = a["sample_token"][idx].astype(str)
+    straight = _heading_cv(gt)
+    check_plans(straight, gt, mask, tokens, "straight")  # no error: the right side
+    for mirror, cause in (([-1.0, 1.0], "x mirrored"), ([1.0, -1.0], "y mirrored")):
+        with pytest.raises(ImplausiblePlansError, match=cause) as error:
+            check_plans(straight * mirror, gt, mask, tokens, "p.npz")
+        assert "--no-sanity" in str(error.value) and "\n" not in str(error.value)
+    # The sign test alone (the distance test cannot tell a straight plan's mirror): nearly all
+    # samples that turn by more than 0.2 m in 1 s go the other way.
+    from stabledrive.evaluation.sanity import mirrored_sign
+
+    name, opposite, able = mirrored_sign(straight * [-1.0, 1.0], gt, mask)
+    assert name.startswith("x mirrored") and opposite >= 0.9 * able and able >= 10
+    assert mirrored_sign(straight, gt, mask) is None
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_noisy_honest_plans_pass_the_sign_test(mini_cache, seed):
+    """GT + noise, constant velocity + noise and random walks (signs at chance) all pass."""
+    for split in ("mini_val", "mini_train"):
+        idx = evaluated_indices(mini_cache, mini_cache.split_indices(split))
+        a = mini_cache.arrays
+        gt, mask = a["ego_future_xy"][idx], a["ego_future_mask"][idx]
+        tokens = a["sample_token"][idx].astype(str)
+        cv = reference_plans(mini_cache, idx, "constant-velocity")
+        for name, plans in {"gt+noise": _noisy(gt, 0.5, seed), "cv+noise": _noisy(cv, 2.0, seed),
+                            "random walk": _noisy(0 * gt, 5.0, seed),
+                            "straight+noise": _noisy(_heading_cv(gt), 0.3, seed)}.items():
+            check_plans(plans, gt, mask, tokens, name)  # no error
+
+
+def test_a_checkpoints_implausible_plans_are_a_warning(mini_cache_dir, tmp_path, monkeypatch):
+    """Plans a checkpoint's own run produced are scored (the runner writes the lidar frame);
+    implausible ones only earn a warning line naming the checkpoint."""
+    pytest.importorskip("torchvision")  # the checkpoint helpers build camera planners too
+    from helpers.camera_checkpoints import save_oracle_checkpoint
+    from stabledrive.evaluation import inference
+
+    path = save_oracle_checkpoint(tmp_path / "base.pt")
+    real = inference.plans_of_run
+    monkeypatch.setattr(inference, "plans_of_run", lambda run, idx: real(run, idx) + 1e4)
+    code, err = _cli("eval", "--cache", str(mini_cache_dir), "--checkpoint", str(path),
+                     "--out", str(tmp_path / "eval"), "--no-progress")
+    assert code == 0, err
+    assert err.startswith(f"eval: warning: plans of {path}: ") and "implausible" in err
+    assert "scored anyway" in err and (tmp_path / "eval" / "metrics.json").is_file()

@@ -425,3 +425,39 @@ def test_protocol_2_pair_with_empty_arrays_scores_like_npz(nusc, mini_cache, min
     assert got["num_samples"] == reference["num_samples"] == 57
     assert got["per_step"] == reference["per_step"]
     assert got["reporting"] == reference["reporting"]
+
+
+@pytest.mark.slow
+def test_convert_results_refuses_plans_in_another_frame(nusc, mini_cache, mini_cache_dir,
+                                                         infos_12, tmp_path):
+    """The convert route runs eval's frame check against the infos' GT: swapped or mirrored
+    plans are refused in one line and nothing is written; --no-sanity converts them, and eval
+    then scores the converted file only with --no-sanity."""
+    infos = read_infos(infos_12)
+    gt = infos.gt_xy.astype(np.float32).astype(np.float64)
+    straight = gt[:, :1] * np.arange(1, 13)[None, :, None]  # along the GT's first step
+    cases = {"swapped": (gt[..., ::-1], "x and y swapped"),
+             "mirrored": (straight * np.array([-1.0, 1.0]), "x mirrored"),
+             "huge": (np.where(np.arange(len(gt))[:, None, None] == 3, 1e30, gt), "1e+30")}
+    for name, (plans, cause) in cases.items():
+        _dump(build_upstream_results(plans), tmp_path / f"{name}.pkl")
+        convert = ["convert-results", str(tmp_path / f"{name}.pkl"), "--format", "sparsedrive",
+                   "--infos", str(infos_12), "--out", str(tmp_path / f"{name}.npz")]
+        refused = _cli(*convert)
+        assert refused.returncode == 2 and cause in refused.stderr, refused.stderr
+        assert "--no-sanity" in refused.stderr and len(refused.stderr.strip().splitlines()) == 1
+        assert str(tmp_path / f"{name}.pkl") in refused.stderr
+        assert not (tmp_path / f"{name}.npz").exists()
+    honest = _plans_for(mini_cache, infos.sample_tokens.tolist(), 12)
+    _dump(build_upstream_results(honest), tmp_path / "honest.pkl")
+    run = _cli("convert-results", str(tmp_path / "honest.pkl"), "--format", "sparsedrive",
+               "--infos", str(infos_12), "--out", str(tmp_path / "honest.npz"))
+    assert run.returncode == 0 and "frame check passed against the infos' GT" in run.stdout
+    run = _cli("convert-results", str(tmp_path / "swapped.pkl"), "--format", "sparsedrive",
+               "--infos", str(infos_12), "--out", str(tmp_path / "swapped.npz"), "--no-sanity")
+    assert run.returncode == 0 and "frame check skipped (--no-sanity)" in run.stdout
+    scored = ["eval", "--cache", str(mini_cache_dir), "--predictions",
+              str(tmp_path / "swapped.npz"), "--out", str(tmp_path / "eval")]
+    assert _cli(*scored).returncode == 2
+    assert _cli(*scored, "--no-sanity").returncode == 0
+    assert _metrics(tmp_path / "eval")["sanity_check"] == "skipped (--no-sanity)"

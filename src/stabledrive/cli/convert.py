@@ -6,7 +6,8 @@ import argparse
 from pathlib import Path
 
 from stabledrive.evaluation.upstream import (UPSTREAM_FORMATS, check_against_cache,
-                                             load_upstream_plans, write_plans_npz)
+                                             check_upstream_plans, load_upstream_plans,
+                                             write_plans_npz)
 
 DESCRIPTION = """\
 Read the results pickle that SparseDrive's or MomAD's tools/test.py writes (--out, or
@@ -15,7 +16,10 @@ work_dir/results.pkl) together with the infos pickle it ran on, and write the se
 `stabledrive eval --predictions`: sample_tokens (N,) and plans (N, T, 2), T = the model's
 ego_fut_ts (6 for a 3 s model, 12 for a 6 s one). Results are matched to the infos' samples in
 timestamp order, as the upstream dataset orders them. Both pickles are read without running any
-code from them: only containers, numpy arrays and torch tensors are accepted.
+code from them: only containers, numpy arrays and torch tensors are accepted. The plans go
+through eval's frame and plausibility check first (against the infos' GT futures, or the
+--cache's when the infos carry none): plans that look x/y swapped, mirrored, rotated, global or
+implausible are refused, and --no-sanity converts them anyway.
 """
 
 
@@ -34,16 +38,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "with it (another dataroot or frame)")
     parser.add_argument("--out", type=Path, required=True, metavar="PLANS.npz",
                         help="predictions file to write (.npz)")
+    parser.add_argument("--no-sanity", action="store_true",
+                        help="convert plans that look like another frame (x/y swapped, "
+                             "mirrored, rotated, global) or hold implausible values; refused "
+                             "by default")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     upstream = load_upstream_plans(args.results, args.infos, args.format)
+    cache = None
     if args.cache is not None:
         from stabledrive.data.cache import PlanningCache
 
-        check_against_cache(upstream, PlanningCache.open(args.cache))
+        cache = PlanningCache.open(args.cache)
+        check_against_cache(upstream, cache)
+    checked = ("frame check skipped (--no-sanity)" if args.no_sanity else
+               check_upstream_plans(upstream, str(args.results), cache))
     out = write_plans_npz(args.out, upstream.sample_tokens, upstream.plans)
     print(f"convert-results: {len(upstream.sample_tokens)} plans of {upstream.plans.shape[1]} "
-          f"steps ({args.format}) -> {out}")
+          f"steps ({args.format}), {checked} -> {out}")
     return 0

@@ -381,6 +381,7 @@ def run_eval(args: argparse.Namespace) -> int:
                 + ("detection and map are scored by the momad-6s protocol's run)" if pdm_lite
                    else "perception scored on these too)"))
         plans = plans_of_run(result, indices)
+        _warn_if_implausible(args, cache, indices, plans, horizon)
         meta["checkpoint"] = str(args.checkpoint)
         meta["checkpoint_sha256"] = file_sha256(args.checkpoint)
     # The new plans are in hand (loaded, sanity-checked or run): only now does the old run go.
@@ -405,6 +406,24 @@ def run_eval(args: argparse.Namespace) -> int:
               f"{block['detection']['nd_score']:.4f} | map mAP {block['map']['mean_ap']:.4f} "
               f"-> {args.out}/detection.json, map.json")
     return _detection(args, cache) if args.detections else 0
+
+
+def _warn_if_implausible(args: argparse.Namespace, cache: PlanningCache, indices: np.ndarray,
+                         plans: np.ndarray, horizon_steps: int) -> None:
+    """The frame and plausibility check on a checkpoint's plans, as a warning only: the runner
+    writes them in each sample's lidar frame itself, so a frame mistake cannot come from a
+    file; what the check can still catch is a diverged model (values beyond reach), which is
+    scored and shown as such rather than hidden."""
+    import sys
+
+    from stabledrive.evaluation.sanity import ImplausiblePlansError
+
+    try:
+        check_plans_against_cache(plans, cache, indices, f"plans of {args.checkpoint}",
+                                  horizon_steps, hint="scored anyway: they come from the "
+                                                      "checkpoint's own run")
+    except ImplausiblePlansError as error:
+        print(f"eval: warning: {error}", file=sys.stderr)
 
 
 def _subset_split(args: argparse.Namespace) -> str | None:

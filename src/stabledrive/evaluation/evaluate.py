@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from stabledrive.config import EvalConfig, to_dict
-from stabledrive.evaluation.sanity import check_plans
+from stabledrive.evaluation.sanity import NO_SANITY_HINT, check_plans
 from stabledrive.metrics import (collision_per_step, cumulative_mean, l2_per_step,
                                  momad_cumulative, paper_horizons, tpc_aligned, tpc_momad)
 from stabledrive.metrics.aggregate import MOMAD_AVERAGE_HORIZONS_S, STEPS_PER_SECOND
@@ -153,13 +153,15 @@ def load_predictions(path: Path, cache: PlanningCache, indices: NDArray[np.int64
 
 def check_plans_against_cache(plans: NDArray[np.float64], cache: PlanningCache,
                               indices: NDArray[np.int64], source: str,
-                              horizon_steps: int | None = None) -> None:
+                              horizon_steps: int | None = None,
+                              hint: str = NO_SANITY_HINT) -> None:
     """Refuse plans (N, Tp, 2) of the samples ``indices`` that look like another frame or are
-    implausible against the cache's GT over the horizon (``stabledrive.evaluation.sanity``)."""
+    implausible against the cache's GT over the horizon (``stabledrive.evaluation.sanity``;
+    ``hint`` ends the message)."""
     T = horizon_steps or cache.data_config.horizon_steps
     a = cache.arrays
     check_plans(plans, a["ego_future_xy"][indices, :T], a["ego_future_mask"][indices, :T],
-                a["sample_token"][indices].astype(str), source)
+                a["sample_token"][indices].astype(str), source, hint)
 
 
 def select_plans(tokens: NDArray, plans: NDArray, cache: PlanningCache,

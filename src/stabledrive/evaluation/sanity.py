@@ -9,10 +9,19 @@ A plan in the wrong frame still yields a normal-looking report (x/y swapped: L2 
 * frame: per sample, the plan against the GT and the GT under each frame mistake of
   :data:`FRAME_MISTAKES` (x/y swapped, mirrored, rotated). A sample "looks like" a mistake when
   the mistaken GT is much closer to the plan than the GT itself; a file where most samples
-  that can tell the two apart look like the same mistake is refused.
+  that can tell the two apart look like the same mistake is refused;
+* mirror: per sample, the sign of the plan's lateral (x) and forward (y) offset after
+  :data:`SIGN_STEP` steps against the GT's, where both are clearly off zero. A mirrored plan
+  that is no close copy of the GT (e.g. one going straight along the GT's first steps) escapes
+  the distance test but not this one: a file where nearly all of the samples that can tell
+  (:data:`MIRRORED_SHARE` of at least :data:`MIN_SIGN_SAMPLES`) go the other way is refused.
 
 A poor planner is not refused: a plan is only called mistaken when it fits a transformed GT
-better by :data:`MATCH_RATIO`, which random, straight or stationary plans do not.
+better by :data:`MATCH_RATIO`, which random, straight or stationary plans do not, and a random
+plan's signs agree with the GT's about half the time. The check is vectorised numpy over the
+(N, T, 2) arrays: far below 1 % of an evaluation's time. Plans that a stabledrive checkpoint
+produced are written in the lidar frame by the runner itself; ``eval --checkpoint`` runs the
+check only as a warning (a diverged model is still scored, and shown as such).
 """
 
 from __future__ import annotations
@@ -45,6 +54,17 @@ FRAME_MISTAKES: dict[str, NDArray[np.float64]] = {
     "rotated 180 deg": np.array([[-1.0, 0.0], [0.0, -1.0]]),
     "x and y swapped and negated": np.array([[0.0, -1.0], [-1.0, 0.0]]),
 }
+#: The step whose offset signs are compared (1 s: the plan has left the ego, noise is small).
+SIGN_STEP = 2
+#: An offset counts as a side (left/right, forward/backward) beyond this [m].
+MIN_SIGN_OFFSET_M = 0.2
+#: Fewer samples with both offsets beyond MIN_SIGN_OFFSET_M decide nothing (a random plan's
+#: signs match the GT's half the time; 9 of 10 or more by chance: about 1 %).
+MIN_SIGN_SAMPLES = 10
+#: The share of those samples going the other way that refuses the file.
+MIRRORED_SHARE = 0.9
+#: The mirror each axis's sign test names (keys of FRAME_MISTAKES): x lateral, y forward.
+SIGN_MISTAKES = ("x mirrored (the upstream evaluators' x-flip applied?)", "y mirrored (backward)")
 NO_SANITY_HINT = "`stabledrive eval --no-sanity` scores them anyway"
 FRAME_HINT = ("plans must be positions in each sample's LIDAR_TOP frame (x right, y forward, "
               "metres)")
@@ -92,7 +112,8 @@ def frame_mistake(plans: NDArray[np.float64], gt_xy: NDArray[np.float64],
         return (np.linalg.norm(a - b, axis=-1) * weights).sum(axis=-1)  # (..., N)
 
     matrices = np.stack(list(FRAME_MISTAKES.values()))  # (M, 2, 2)
-    mistaken = np.einsum("mij,ntj->mnti", matrices, gt_xy)  # (M, N, T, 2)
+    # (M, N, T, 2): x' = A x per point; matmul, not einsum (ten times slower here)
+    mistaken = gt_xy[None] @ matrices.transpose(0, 2, 1)[:, None]
     to_gt = mean_distance(plans, gt_xy)  # (N,)
     to_mistaken = mean_distance(plans[None], mistaken)  # (M, N)
     telling = mean_distance(gt_xy[None], mistaken) >= MIN_DISTINGUISHABLE_M  # (M, N)
@@ -105,15 +126,37 @@ def frame_mistake(plans: NDArray[np.float64], gt_xy: NDArray[np.float64],
     return list(FRAME_MISTAKES)[worst], int(counts[worst]), int(able[worst])
 
 
+def mirrored_sign(plans: NDArray[np.float64], gt_xy: NDArray[np.float64],
+                  gt_mask: NDArray[np.bool_]) -> tuple[str, int, int] | None:
+    """The mirror most samples' offset signs show: (name, going the other way, able to tell),
+    or None.
+
+    Args:
+        plans: (N, T, 2) plan positions [m], the frame to check.
+        gt_xy: (N, T, 2) GT positions in each sample's LIDAR_TOP frame [m].
+        gt_mask: (N, T) bool valid GT steps.
+    """
+    step = min(SIGN_STEP, gt_xy.shape[1]) - 1
+    for axis, name in enumerate(SIGN_MISTAKES):
+        gt, plan = gt_xy[:, step, axis], plans[:, step, axis]  # (N,)
+        telling = gt_mask[:, step] & (np.abs(gt) > MIN_SIGN_OFFSET_M) & \
+            (np.abs(plan) > MIN_SIGN_OFFSET_M)
+        opposite = int((telling & (np.sign(gt) != np.sign(plan))).sum())
+        able = int(telling.sum())
+        if able >= MIN_SIGN_SAMPLES and opposite >= MIRRORED_SHARE * able:
+            return name, opposite, able
+    return None
+
+
 def check_plans(plans: NDArray[np.float64], gt_xy: NDArray[np.float64],
-                gt_mask: NDArray[np.bool_], sample_tokens: NDArray[np.str_], source: str
-                ) -> None:
+                gt_mask: NDArray[np.bool_], sample_tokens: NDArray[np.str_], source: str,
+                hint: str = NO_SANITY_HINT) -> None:
     """Refuse plans (N, Tp >= T, 2) that look like another frame or are implausible against the
     GT ``gt_xy`` (N, T, 2) / ``gt_mask`` (N, T) of the same samples (horizon T).
 
     Raises:
-        ImplausiblePlansError: one line naming ``source``, the likely cause and the flag that
-            scores the file anyway.
+        ImplausiblePlansError: one line naming ``source``, the likely cause and ``hint`` (by
+            default: the flag that scores the file anyway).
     """
     horizon = gt_xy.shape[1]
     plans = plans[:, :horizon]
@@ -122,10 +165,18 @@ def check_plans(plans: NDArray[np.float64], gt_xy: NDArray[np.float64],
         rows, cause = implausible
         raise ImplausiblePlansError(
             f"{source}: {int(rows.sum())} of {len(rows)} plans are implausible, e.g. "
-            f"{sample_tokens[rows][0]}: {cause}; {FRAME_HINT} ({NO_SANITY_HINT})")
+            f"{sample_tokens[rows][0]}: {cause}; {FRAME_HINT} ({hint})")
     mistake = frame_mistake(plans, gt_xy, gt_mask)
     if mistake is not None:
         name, looking, able = mistake
         raise ImplausiblePlansError(
             f"{source}: {looking} of {able} samples that can tell look like the GT {name}; "
-            f"{FRAME_HINT} ({NO_SANITY_HINT})")
+            f"{FRAME_HINT} ({hint})")
+    mirrored = mirrored_sign(plans, gt_xy, gt_mask)
+    if mirrored is not None:
+        name, opposite, able = mirrored
+        axis = "right or left" if name == SIGN_MISTAKES[0] else "forward or backward"
+        raise ImplausiblePlansError(
+            f"{source}: {opposite} of {able} samples whose GT goes clearly {axis} in the "
+            f"first {SIGN_STEP / 2:g} s go the other way in the plan: {name}; {FRAME_HINT} "
+            f"({hint})")

@@ -214,6 +214,38 @@ def check_against_cache(upstream: UpstreamPlans, cache: PlanningCache) -> None:
             f"data in the LIDAR_TOP frame, so these plans cannot be scored against this cache")
 
 
+def check_upstream_plans(upstream: UpstreamPlans, source: str,
+                         cache: PlanningCache | None = None) -> str:
+    """The frame and plausibility check (`evaluation.sanity.check_plans`) of upstream plans
+    against the GT their infos carry (over the steps both have), or, for infos without GT,
+    against ``cache``'s GT of the tokens it holds. Returns what was checked, for the caller's
+    message.
+
+    Raises:
+        ImplausiblePlansError: the plans look like another frame or hold implausible values
+            (one line naming ``source``).
+    """
+    from stabledrive.evaluation.sanity import check_plans
+
+    infos = upstream.infos
+    if infos.gt_xy is not None and infos.gt_mask is not None:
+        steps = min(upstream.plans.shape[1], infos.gt_xy.shape[1])
+        check_plans(upstream.plans[:, :steps], infos.gt_xy[:, :steps], infos.gt_mask[:, :steps],
+                    upstream.sample_tokens, source)
+        return f"frame check passed against the infos' GT ({steps} steps)"
+    if cache is None:
+        return "frame check skipped: the infos carry no GT futures (give --cache)"
+    rows = np.asarray([t in cache.token_index for t in upstream.sample_tokens.tolist()])
+    if not rows.any():
+        return "frame check skipped: no sample of the infos is in the cache"
+    indices = cache.indices_of_tokens(upstream.sample_tokens[rows].tolist())
+    steps = min(upstream.plans.shape[1], cache.data_config.horizon_steps)
+    check_plans(upstream.plans[rows, :steps], cache.arrays["ego_future_xy"][indices, :steps],
+                cache.arrays["ego_future_mask"][indices, :steps], upstream.sample_tokens[rows],
+                source)
+    return f"frame check passed against the cache's GT ({steps} steps)"
+
+
 def write_plans_npz(path: str | Path, sample_tokens: NDArray[np.str_],
                     plans: NDArray[np.float64]) -> Path:
     """Write ``sample_tokens`` (N,) and ``plans`` (N, T, 2) as the predictions .npz ``eval``
