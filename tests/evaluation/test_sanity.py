@@ -129,7 +129,9 @@ def test_mirrored_straight_plans_are_refused(mini_cache, horizon):
     # samples that turn by more than 0.2 m in 1 s go the other way.
     from stabledrive.evaluation.sanity import mirrored_sign
 
-    name, opposite, able = mirrored_sign(straight * [-1.0, 1.0], gt, mask)
+    found = mirrored_sign(straight * [-1.0, 1.0], gt, mask)
+    assert found is not None
+    name, opposite, able = found
     assert name.startswith("x mirrored") and opposite >= 0.9 * able and able >= 10
     assert mirrored_sign(straight, gt, mask) is None
 
