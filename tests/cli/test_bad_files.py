@@ -124,3 +124,118 @@ def test_eval_two_sources_are_refused_by_the_parser(mini_cache_dir, tmp_path, ca
     assert exit_info.value.code == 2
     assert "not allowed with argument --planner" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def _broken_checkpoint(good: dict, how: str) -> dict:
+    """A copy of the checkpoint dict ``good`` broken in one way (its config deep-copied)."""
+    broken = {**good, "config": json.loads(json.dumps(good["config"])),
+              "planner": dict(good["planner"])}
+    planner = broken["planner"]
+    if how == "missing planner":
+        del broken["planner"]
+    elif how == "bad stage":
+        broken["stage"] = "final"
+    elif how == "config field of the wrong type":
+        broken["config"]["model"]["d_model"] = "wide"
+    elif how == "unknown config key":
+        broken["config"]["model"]["colour"] = 3
+    elif how == "config section not a mapping":
+        broken["config"]["model"] = [1]
+    elif how == "no anchors":
+        del planner["anchors"]
+    elif how == "tensor of another shape":
+        name = next(n for n, t in planner.items() if t.dim() == 2 and n != "anchors")
+        planner[name] = torch.zeros(3, 3)
+    elif how == "missing tensor":
+        del planner[next(n for n in planner if n != "anchors")]
+    return broken
+
+
+CHECKPOINT_BREAKS = ["missing planner", "bad stage", "config field of the wrong type",
+                     "unknown config key", "config section not a mapping", "no anchors",
+                     "tensor of another shape", "missing tensor"]
+
+
+@pytest.fixture(scope="module")
+def oracle_checkpoint(tmp_path_factory) -> dict:
+    pytest.importorskip("torchvision")  # the helpers build camera planners too
+    from helpers.camera_checkpoints import save_oracle_checkpoint
+
+    path = save_oracle_checkpoint(tmp_path_factory.mktemp("ckpt") / "base.pt")
+    return torch.load(path, weights_only=True)
+
+
+@pytest.mark.parametrize("how", CHECKPOINT_BREAKS)
+def test_a_broken_checkpoint_is_named_in_one_line(mini_cache_dir, oracle_checkpoint, tmp_path,
+                                                  capsys, how) -> None:
+    """Every error about a checkpoint names its file: wrong keys, a bad config field, missing
+    or misshapen tensors (``eval --checkpoint``; truncated files: `test_checkpoint`)."""
+    path = tmp_path / "broken.pt"
+    torch.save(_broken_checkpoint(oracle_checkpoint, how), path)
+    err = _one_line_error(["eval", "--cache", str(mini_cache_dir), "--checkpoint", str(path),
+                           "--out", str(tmp_path / "out"), "--no-progress"], capsys, str(path))
+    assert not (tmp_path / "out" / "metrics.json").exists(), err
+
+
+def test_a_retired_checkpoint_that_does_not_load_names_the_input(oracle_checkpoint, tmp_path,
+                                                                 capsys) -> None:
+    """``ckpt retire``: the strict load of the result names the input file."""
+    broken = _broken_checkpoint(oracle_checkpoint, "tensor of another shape")
+    broken["stage"] = "msts"
+    broken["scaffold"] = {"w": torch.zeros(2)}
+    path = tmp_path / "t1.pt"
+    torch.save(broken, path)
+    _one_line_error(["ckpt", "retire", str(path), "--out", str(tmp_path / "r.pt")], capsys,
+                    f"checkpoint {path}: the tensors do not fit")
+    assert not (tmp_path / "r.pt").exists()
+
+
+def test_merging_checkpoints_of_other_models_names_both_files(oracle_checkpoint, tmp_path,
+                                                              capsys) -> None:
+    a, b = tmp_path / "a.pt", tmp_path / "b.pt"
+    torch.save(oracle_checkpoint, a)
+    other = _broken_checkpoint(oracle_checkpoint, "none")
+    other["config"]["model"]["dropout"] = 0.5
+    torch.save(other, b)
+    _one_line_error(["ckpt", "merge", str(a), str(b), "--out", str(tmp_path / "m.pt")], capsys,
+                    f"A = {a}, B = {b}: cannot merge", "model.dropout")
+
+
+def _edit_manifest(cache: Path, how: str) -> Path:
+    manifest = json.loads((cache / "manifest.json").read_text())
+    if how == "no data_config":
+        del manifest["data_config"]
+    elif how == "data_config field of the wrong type":
+        manifest["data_config"]["horizon_steps"] = "twelve"
+    elif how == "unknown data_config key":
+        manifest["data_config"]["colour"] = 3
+    elif how == "splits not a mapping":
+        manifest["splits"] = ["mini_val"]
+    (cache / "manifest.json").write_text(json.dumps(manifest))
+    return cache / "manifest.json"
+
+
+def _edit_arrays(cache: Path, how: str) -> Path:
+    with np.load(cache / "samples.npz", allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    if how == "missing array":
+        del arrays["ego_future_xy"]
+    elif how == "ragged rows disagree":
+        arrays["agent_xy"] = arrays["agent_xy"][:-1]
+    elif how == "per-sample rows disagree":
+        arrays["ego_future_mask"] = arrays["ego_future_mask"][:-2]
+    np.savez(cache / "samples.npz", **arrays)
+    return cache / "samples.npz"
+
+
+@pytest.mark.parametrize("how", ["no data_config", "data_config field of the wrong type",
+                                 "unknown data_config key", "splits not a mapping",
+                                 "missing array", "ragged rows disagree",
+                                 "per-sample rows disagree"])
+def test_a_broken_cache_manifest_or_array_is_named_in_one_line(mini_cache_dir, tmp_path, capsys,
+                                                               how) -> None:
+    cache = tmp_path / "cache"
+    shutil.copytree(mini_cache_dir, cache)
+    edit = _edit_arrays if how.endswith(("array", "disagree")) else _edit_manifest
+    path = edit(cache, how)
+    _one_line_error(["data", "info", "--cache", str(cache)], capsys, str(path))

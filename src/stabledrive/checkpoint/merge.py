@@ -327,9 +327,13 @@ def merge_checkpoints(
                 f"out_path {out_path} is one of the merge inputs; write the merge to a new file"
             )
     file_a, file_b = read_model_file(path_a), read_model_file(path_b)
-    if file_a.kind is CheckpointKind.STABLEDRIVE and file_b.kind is CheckpointKind.STABLEDRIVE:
-        _check_same_architecture(file_a.container["config"], file_b.container["config"])
-    merged, report = merge_state_dicts(file_a.state_dict, file_b.state_dict, alpha)
+    try:
+        if file_a.kind is CheckpointKind.STABLEDRIVE and file_b.kind is CheckpointKind.STABLEDRIVE:
+            _check_same_architecture(file_a.container["config"], file_b.container["config"])
+        merged, report = merge_state_dicts(file_a.state_dict, file_b.state_dict, alpha)
+    except (CheckpointError, StateDictMismatchError) as error:
+        # The messages say A and B: name the files they are.
+        raise type(error)(f"A = {path_a}, B = {path_b}: {error}") from None
     report = dataclasses.replace(
         report, excluded=tuple(_excluded_entries("A", file_a) + _excluded_entries("B", file_b))
     )

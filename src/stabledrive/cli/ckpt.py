@@ -98,7 +98,8 @@ def run_retire(args: argparse.Namespace) -> int:
         retired = retire(checkpoint)
     except CheckpointError as error:
         raise CheckpointError(f"{args.input}: {error}") from None
-    load_planner(retired)  # the deployed planner (oracle or camera) must load it strict=True
+    # The deployed planner (oracle or camera) must load it strict=True; errors name the input.
+    load_planner(args.input, ckpt=retired)
     save_checkpoint(args.out, retired)
     record = retired["extra"]["retire"]
     print(f"ckpt retire: {args.input} ({record['from_stage']}) -> {args.out}: dropped "

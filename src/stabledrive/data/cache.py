@@ -75,6 +75,56 @@ RAGGED = {
 }
 
 
+#: Manifest fields every reader relies on, and the JSON type each must have.
+MANIFEST_FIELDS: dict[str, type] = {"cache_key": str, "version": str, "dataroot": str,
+                                    "data_config": dict, "scenes": list, "splits": dict}
+#: Arrays every reader relies on (besides the ragged ones of RAGGED).
+REQUIRED_ARRAYS = ("sample_token", "scene_name", "ego_future_xy", "ego_future_mask",
+                   "ego_history_xy", "ego_history_mask")
+
+
+def check_manifest(manifest: dict[str, Any], path: Path) -> None:
+    """Refuse a cache manifest with a missing or mistyped field, or a ``data_config`` that is
+    not this version's `DataConfig` (one line naming ``path`` and the field)."""
+    for name, kind in MANIFEST_FIELDS.items():
+        if not isinstance(manifest.get(name), kind):
+            found = ("missing" if name not in manifest else
+                     f"a {type(manifest[name]).__name__}")
+            raise DataError(f"{path}: field {name!r} must be a JSON {_JSON_NAMES[kind]}, found "
+                            f"{found}; rebuild with `stabledrive data build`")
+    try:
+        from_dict(DataConfig, manifest["data_config"])
+    except (ValueError, TypeError) as error:
+        raise DataError(f"{path}: data_config: {error}; rebuild with `stabledrive data build`"
+                        ) from None
+
+
+def check_arrays(arrays: dict[str, NDArray], path: Path) -> None:
+    """Refuse cache arrays with a required array missing or rows that disagree: each ragged
+    array of `RAGGED` has as many rows as its counts sum to, every other per-sample array one
+    row per sample (one line naming ``path`` and the array)."""
+    ragged = {name for names in RAGGED.values() for name in names}
+    missing = [name for name in (*REQUIRED_ARRAYS, *RAGGED, *sorted(ragged))
+               if name not in arrays]
+    if missing:
+        raise DataError(f"{path}: missing cache array(s) {missing[:5]}; rebuild with "
+                        f"`stabledrive data build`")
+    for counts, names in RAGGED.items():
+        rows = int(arrays[counts].sum())
+        for name in names:
+            if len(arrays[name]) != rows:
+                raise DataError(f"{path}: {name} has {len(arrays[name])} rows but {counts} "
+                                f"sums to {rows}; rebuild with `stabledrive data build`")
+    num_samples = len(arrays["sample_token"])
+    for name, values in arrays.items():
+        if name not in ragged and name not in RAGGED and len(values) != num_samples:
+            raise DataError(f"{path}: {name} has {len(values)} rows for {num_samples} samples; "
+                            f"rebuild with `stabledrive data build`")
+
+
+_JSON_NAMES: dict[type, str] = {str: "string", dict: "object", list: "array"}
+
+
 def cache_key(cfg: DataConfig, version: str, scenes: Sequence[str],
               maps: dict[str, str | None] | None = None) -> str:
     """Hash of what decides the cache content: builder version, settings, data version, scenes
@@ -229,6 +279,7 @@ class PlanningCache:
         if manifest.get("builder_version") != BUILDER_VERSION or not manifest.get("complete"):
             raise DataError(f"{manifest_path}: built by {manifest.get('builder_version')!r}, "
                             f"expected {BUILDER_VERSION!r}; rebuild with `stabledrive data build`")
+        check_manifest(manifest, manifest_path)
         if expected is not None:
             key = cache_key(expected, manifest["version"], manifest["scenes"],
                             manifest.get("map_sources"))
@@ -244,6 +295,7 @@ class PlanningCache:
             raise DataError(f"{root / SAMPLES}: unreadable cache arrays, truncated or empty? "
                             f"({type(error).__name__}: {error}); rebuild with `stabledrive "
                             f"data build`") from None
+        check_arrays(arrays, root / SAMPLES)
         return cls(root, manifest, arrays)
 
     # -- indexing ------------------------------------------------------------------------------

@@ -30,8 +30,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from stabledrive.checkpoint import load_checkpoint
-from stabledrive.config import CameraInputConfig, DetectionLossConfig, StableDriveConfig
+from stabledrive.checkpoint import CheckpointError, load_checkpoint
+from stabledrive.config import CameraInputConfig, DetectionLossConfig
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.camera_dataset import CameraDataset, collate_camera_items
 from stabledrive.data.nuscenes import load_nuscenes
@@ -40,8 +40,8 @@ from stabledrive.evaluation.detection import (DetectionReport, detections_to_res
                                               write_detection_report)
 from stabledrive.evaluation.map_ap import MapAPResult, MapPolylines, map_predictions
 from stabledrive.evaluation.perception import map_block, score_map, write_map_report
-from stabledrive.models.loading import (detector_from_checkpoint, front_end_tensors,
-                                        perception_from_checkpoint)
+from stabledrive.models.loading import (checkpoint_config, detector_from_checkpoint,
+                                        front_end_tensors, perception_from_checkpoint)
 from stabledrive.models.perception.detector import CameraDetector
 from stabledrive.models.perception.front_end import CameraPerception
 from stabledrive.models.perception.instance_bank import decode_boxes
@@ -168,10 +168,13 @@ def evaluate_checkpoint(checkpoint_path: str | Path, cache: PlanningCache | str 
     checkpoint = load_checkpoint(checkpoint_path) if ckpt is None else ckpt
     if not isinstance(cache, PlanningCache):
         cache = PlanningCache.open(cache)
+    cfg = checkpoint_config(checkpoint_path, checkpoint)  # a bad config: named by its file
     with_map = has_map_head(checkpoint)
-    model = (perception_from_checkpoint(checkpoint, with_heatmap=False) if with_map
-             else detector_from_checkpoint(checkpoint)).to(device)
-    cfg = StableDriveConfig.from_dict(checkpoint["config"])
+    try:
+        model = (perception_from_checkpoint(checkpoint, with_heatmap=False) if with_map
+                 else detector_from_checkpoint(checkpoint)).to(device)
+    except CheckpointError as error:
+        raise CheckpointError(f"{checkpoint_path}: {error}") from None
     indices = camera_indices(cache, split)
     predictions = predict_results(model, cache, indices, cfg.perception.images,
                                   cfg.perception.loss, device, max_boxes)

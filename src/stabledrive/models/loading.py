@@ -38,7 +38,7 @@ if TYPE_CHECKING:
 
 __all__ = ["CAMERA_PREFIXES", "PERCEPTION_CHECKPOINT_NOTE", "PERCEPTION_PARTS",
            "LoadedPlanner", "camera_planner_from_state_dict",
-           "camera_state_from", "camera_state_tensors", "checkpoint_label",
+           "camera_state_from", "camera_state_tensors", "checkpoint_config", "checkpoint_label",
            "checkpoint_perception", "detector_from_checkpoint", "front_end_tensors",
            "load_perception_weights", "load_planner", "open_checkpoint",
            "is_perception_checkpoint", "perception_from_checkpoint"]
@@ -100,6 +100,21 @@ def open_checkpoint(checkpoint: Checkpoint, map_location: str = "cpu") -> dict:
     return ckpt
 
 
+def checkpoint_config(checkpoint: Checkpoint, ckpt: Optional[dict] = None) -> StableDriveConfig:
+    """The resolved config a checkpoint saved (``ckpt``: it, loaded).
+
+    Raises:
+        CheckpointError: the saved config has a field of the wrong type, an unknown key or an
+            invalid value (one line naming the checkpoint and the field).
+    """
+    ckpt = open_checkpoint(checkpoint) if ckpt is None else ckpt
+    try:
+        return StableDriveConfig.from_dict(ckpt["config"])
+    except (ValueError, TypeError) as error:
+        raise CheckpointError(f"{checkpoint_label(checkpoint)}: its saved config is not one "
+                              f"this version reads: {error}") from None
+
+
 def checkpoint_perception(checkpoint: Checkpoint, ckpt: Optional[dict] = None) -> Perception:
     """``oracle`` or ``camera``: which planner a checkpoint holds (``ckpt``: it, loaded).
 
@@ -109,7 +124,7 @@ def checkpoint_perception(checkpoint: Checkpoint, ckpt: Optional[dict] = None) -
     ckpt = open_checkpoint(checkpoint) if ckpt is None else ckpt
     if ckpt.get("stage") == Stage.PERCEPTION.value:
         raise CheckpointError(f"{checkpoint_label(checkpoint)}: {PERCEPTION_CHECKPOINT_NOTE}")
-    cfg = StableDriveConfig.from_dict(ckpt["config"])
+    cfg = checkpoint_config(checkpoint, ckpt)
     camera_weights = any(name.startswith(CAMERA_PREFIXES) for name in ckpt["planner"])
     said = cfg.model.perception
     label = checkpoint_label(checkpoint)
@@ -151,7 +166,7 @@ def load_planner(checkpoint: Checkpoint, map_location: str = "cpu",
         raise CheckpointError(f"{label} is an oracle planner (model.perception=oracle, no "
                               "camera front end); the camera path needs a camera checkpoint "
                               "(train with --set model.perception=camera)")
-    cfg = StableDriveConfig.from_dict(ckpt["config"])
+    cfg = checkpoint_config(checkpoint, ckpt)
     planner: CyclePlanner[Any]
     if kind == Perception.CAMERA:
         from stabledrive.models.camera_planner import CameraCyclePlanner
@@ -159,7 +174,8 @@ def load_planner(checkpoint: Checkpoint, map_location: str = "cpu",
         planner = CameraCyclePlanner(camera_planner_from_state_dict(cfg, ckpt["planner"],
                                                                     label).eval())
     else:
-        planner = OracleCyclePlanner(Planner.from_state_dict(cfg.model, ckpt["planner"]).eval())
+        planner = OracleCyclePlanner(Planner.from_state_dict(cfg.model, ckpt["planner"],
+                                                             label).eval())
     return LoadedPlanner(planner, cfg, ckpt)
 
 

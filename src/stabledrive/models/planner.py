@@ -20,6 +20,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
+from stabledrive.checkpoint import CheckpointError, check_state_dict_fits
 from stabledrive.config import ModelConfig, Perception, PlanPrior
 from stabledrive.models.memory import (build_memory, clear_invalid_rows, history_validity,
                                        write_memory)
@@ -68,11 +69,19 @@ class Planner(nn.Module):
         self.memory = build_memory(cfg)
 
     @classmethod
-    def from_state_dict(cls, cfg: ModelConfig, state_dict: Mapping[str, Tensor]) -> Planner:
-        """A planner with the anchors and weights of ``state_dict`` (loaded ``strict=True``)."""
+    def from_state_dict(cls, cfg: ModelConfig, state_dict: Mapping[str, Tensor],
+                        source: str = "planner state dict") -> Planner:
+        """A planner with the anchors and weights of ``state_dict`` (loaded ``strict=True``).
+
+        Raises:
+            CheckpointError: no anchors, or tensors that do not fit the planner of ``cfg``
+                (one line starting with ``source``, e.g. the checkpoint's path:
+                `check_state_dict_fits`).
+        """
         if "anchors" not in state_dict:
-            raise ValueError("planner state dict: no 'anchors' entry")
+            raise CheckpointError(f"{source}: no 'anchors' entry")
         planner = cls(cfg, state_dict["anchors"])
+        check_state_dict_fits(planner.state_dict(), state_dict, source)
         planner.load_state_dict(state_dict, strict=True)
         return planner
 

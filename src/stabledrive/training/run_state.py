@@ -217,6 +217,9 @@ def read_resume(path: Path, cfg: StableDriveConfig, stage: Stage, split: str | S
         if not checkpoint.get(key):
             raise CheckpointError(f"cannot resume from {path}: it has no {key!r} state "
                                   "(a retired or merged checkpoint cannot be resumed)")
+    if stage == Stage.MSTS and not checkpoint.get("scaffold"):
+        raise CheckpointError(f"cannot resume from {path}: an msts run's checkpoint without "
+                              "'scaffold' weights")
     saved_ranks = len(checkpoint["scheduler"]["data"])
     if saved_ranks != context.world_size:
         raise ValueError(f"cannot resume from {path}: it was trained by {saved_ranks} ranks, "
