@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import re
 from pathlib import Path
 
 import pytest
@@ -139,6 +140,18 @@ def test_resume_refuses_another_config_and_overwrites_nothing(mini_cache, theta_
     with pytest.raises(ValueError, match="'smm' run"):
         run("msts", 2, mini_cache, tmp_path, theta_init)
     assert file_sha256(path) == before
+
+
+def test_an_msts_checkpoint_without_its_scaffold_is_named(mini_cache, theta_init,
+                                                          tmp_path) -> None:
+    run("msts", 1, mini_cache, tmp_path, theta_init)
+    path = tmp_path / "checkpoint.pt"
+    checkpoint = load_checkpoint(path)
+    checkpoint["scaffold"] = None
+    save_checkpoint(path, checkpoint)
+    with pytest.raises(CheckpointError, match=rf"cannot resume from {re.escape(str(path))}: an "
+                                              r"msts run's checkpoint without 'scaffold'"):
+        run("msts", 1, mini_cache, tmp_path, theta_init)
 
 
 def test_corrupt_checkpoint_is_a_clear_error_and_stays(mini_cache, theta_init, tmp_path) -> None:
