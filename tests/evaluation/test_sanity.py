@@ -134,6 +134,20 @@ def test_mirrored_straight_plans_are_refused(mini_cache, horizon):
     name, opposite, able = found
     assert name.startswith("x mirrored") and opposite >= 0.9 * able and able >= 10
     assert mirrored_sign(straight, gt, mask) is None
+    # A lateral bias is no mirror: it disagrees with the GT's turns to one side only.
+    drift = np.arange(1, horizon + 1)[None, :, None] * np.array([1.0, 0.0])
+    for bias_m in (0.5, -0.5):
+        assert mirrored_sign(straight + bias_m * drift, gt, mask) is None
+
+
+def test_a_split_that_turns_one_way_cannot_tell_a_mirror_from_a_bias(mini_cache, val):
+    """mini_val's GT goes right in the first second wherever it goes clearly sideways: a
+    mirrored straight plan there is a planner biased to the left as far as signs tell."""
+    from stabledrive.evaluation.sanity import mirrored_sign
+
+    _, gt, mask, _ = val
+    assert (gt[mask[:, 1], 1, 0] > -0.2).all()
+    assert mirrored_sign(_heading_cv(gt) * [-1.0, 1.0], gt, mask) is None
 
 
 @pytest.mark.parametrize("seed", range(5))

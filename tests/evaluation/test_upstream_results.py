@@ -435,9 +435,8 @@ def test_convert_results_refuses_plans_in_another_frame(nusc, mini_cache, mini_c
     then scores the converted file only with --no-sanity."""
     infos = read_infos(infos_12)
     gt = infos.gt_xy.astype(np.float32).astype(np.float64)
-    straight = gt[:, :1] * np.arange(1, 13)[None, :, None]  # along the GT's first step
     cases = {"swapped": (gt[..., ::-1], "x and y swapped"),
-             "mirrored": (straight * np.array([-1.0, 1.0]), "x mirrored"),
+             "mirrored": (gt * np.array([-1.0, 1.0]), "x mirrored"),
              "huge": (np.where(np.arange(len(gt))[:, None, None] == 3, 1e30, gt), "1e+30")}
     for name, (plans, cause) in cases.items():
         _dump(build_upstream_results(plans), tmp_path / f"{name}.pkl")

@@ -15,6 +15,9 @@ A plan in the wrong frame still yields a normal-looking report (x/y swapped: L2 
   that is no close copy of the GT (e.g. one going straight along the GT's first steps) escapes
   the distance test but not this one: a file where nearly all of the samples that can tell
   (:data:`MIRRORED_SHARE` of at least :data:`MIN_SIGN_SAMPLES`) go the other way is refused.
+  Laterally, GT turns to both sides must disagree (:data:`MIN_SIDE_SAMPLES` each, most of each
+  side): where the GT turns one way only, a planner biased to the other side would look
+  mirrored, so such a split decides nothing.
 
 A poor planner is not refused: a plan is only called mistaken when it fits a transformed GT
 better by :data:`MATCH_RATIO`, which random, straight or stationary plans do not, and a random
@@ -63,6 +66,10 @@ MIN_SIGN_OFFSET_M = 0.2
 MIN_SIGN_SAMPLES = 10
 #: The share of those samples going the other way that refuses the file.
 MIRRORED_SHARE = 0.9
+#: Lateral test: samples each side (GT to the left, to the right) must have, and the share of
+#: each side that must go the other way (a lateral bias disagrees with one side only).
+MIN_SIDE_SAMPLES = 3
+MIRRORED_SIDE_SHARE = 0.75
 #: The mirror each axis's sign test names (keys of FRAME_MISTAKES): x lateral, y forward.
 SIGN_MISTAKES = ("x mirrored (the upstream evaluators' x-flip applied?)", "y mirrored (backward)")
 NO_SANITY_HINT = "`stabledrive eval --no-sanity` scores them anyway"
@@ -141,10 +148,16 @@ def mirrored_sign(plans: NDArray[np.float64], gt_xy: NDArray[np.float64],
         gt, plan = gt_xy[:, step, axis], plans[:, step, axis]  # (N,)
         telling = gt_mask[:, step] & (np.abs(gt) > MIN_SIGN_OFFSET_M) & \
             (np.abs(plan) > MIN_SIGN_OFFSET_M)
-        opposite = int((telling & (np.sign(gt) != np.sign(plan))).sum())
-        able = int(telling.sum())
-        if able >= MIN_SIGN_SAMPLES and opposite >= MIRRORED_SHARE * able:
-            return name, opposite, able
+        other_way = telling & (np.sign(gt) != np.sign(plan))
+        opposite, able = int(other_way.sum()), int(telling.sum())
+        if able < MIN_SIGN_SAMPLES or opposite < MIRRORED_SHARE * able:
+            continue
+        if axis == 0:  # lateral: both sides must disagree, or it may be a bias
+            sides = [telling & (gt < 0), telling & (gt > 0)]  # (N,) each
+            if any(side.sum() < MIN_SIDE_SAMPLES or
+                   other_way[side].sum() < MIRRORED_SIDE_SHARE * side.sum() for side in sides):
+                continue
+        return name, opposite, able
     return None
 
 
