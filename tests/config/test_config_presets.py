@@ -127,4 +127,5 @@ def test_presets_are_complete_so_the_commands_add_nothing(monkeypatch, tmp_path,
     cfg, version = handed.pop()
     assert cfg.model.perception == Perception.CAMERA
     assert version == cfg.dataset.version == "v1.0-trainval"
-    assert '"version": "v1.0-trainval"' in capsys.readouterr().out
+    # (the run writes it to RUN_DIR/config.json; stdout's one line names the override)
+    assert '+ dataset.version="v1.0-trainval";' in capsys.readouterr().out

@@ -77,11 +77,11 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"preset {args.preset!r} is not a protocol preset (it "
                          f"trains one stage: `stabledrive train --stage perception --preset "
                          f"{args.preset}`); reproduce takes {', '.join(REPRODUCE_PRESETS)}")
-    cfg = resolve_config(args.preset, args.config,
-                         args.overrides + version_override(args.version))
+    changes = args.overrides + version_override(args.version)
+    cfg = resolve_config(args.preset, args.config, changes)
     device = resolve_device(args.device)
     # The resolved config goes to RUN_DIR/config.json (`Reproduction.run`); stdout names it.
-    overrides = f" + {', '.join(args.overrides)}" if args.overrides else ""
+    overrides = f" + {', '.join(changes)}" if changes else ""
     print(f"reproduce: preset {args.preset}{overrides}; resolved config -> "
           f"{args.out / 'config.json'}; device {device}")
     summary = Reproduction(cfg, args.out, args.dataroot or dataroot_from_env(),
