@@ -172,13 +172,16 @@ def set_everywhere(config: Any, key: str, value: Any) -> None:
             set_everywhere(item, key, value)
 
 
-def anchor_files(folder: Path, model_config: Dict[str, Any], seed: int) -> None:
+def anchor_files(folder: Path, model_config: Dict[str, Any], seed: int,
+                 plan_anchor_steps: int | None = None) -> None:
     """Replace the k-means anchor files of the config (absent from the repository) by seeded arrays.
 
     Shapes as upstream's ``tools/kmeans`` writes them: detection (num_anchor, 11) boxes
     [x, y, z, log w, log l, log h, sin yaw, cos yaw, vx, vy, vz]; map (num_anchor, num_sample, 2)
     polylines in the roi; motion (num_classes, fut_mode, fut_ts, 2) and plan (3, ego_fut_mode,
     ego_fut_ts, 2) cumulative positions. Metres, LIDAR_TOP frame (x right, y forward).
+    ``plan_anchor_steps`` overrides ego_fut_ts for the plan anchors (the 6 s config loads the
+    6-step ``kmeans_plan_6.npy``).
     """
     generator = np.random.default_rng(seed)
     head = model_config["head"]
@@ -206,7 +209,8 @@ def anchor_files(folder: Path, model_config: Dict[str, Any], seed: int) -> None:
         num_classes = head["det_head"]["refine_layer"]["num_cls"]
         shapes = {
             "motion_anchor": (num_classes, motion["fut_mode"], motion["fut_ts"], 2),
-            "plan_anchor": (3, motion["ego_fut_mode"], motion["ego_fut_ts"], 2),
+            "plan_anchor": (3, motion["ego_fut_mode"], plan_anchor_steps or motion["ego_fut_ts"],
+                            2),
         }
         for key, shape in shapes.items():
             speed = generator.uniform(-1.0, 6.0, shape[:-2] + (1, 2)).astype(np.float32)
@@ -231,12 +235,13 @@ def load_config(sparsedrive_repo: Path, stage: int) -> Dict[str, Any]:
     return model
 
 
-def build_model(model_config: Dict[str, Any], folder: Path, seed: int) -> torch.nn.Module:
+def build_model(model_config: Dict[str, Any], folder: Path, seed: int,
+                plan_anchor_steps: int | None = None) -> torch.nn.Module:
     """Build upstream's ``SparseDrive`` from a model dict, anchors seeded, ``init_weights`` run."""
     from mmdet.models import build_detector
 
     model_config = copy.deepcopy(model_config)
-    anchor_files(folder, model_config, seed)
+    anchor_files(folder, model_config, seed, plan_anchor_steps)
     torch.manual_seed(seed)
     model = build_detector(model_config)
     logging.getLogger("mmcv").setLevel(logging.WARNING)  # one INFO line per tensor otherwise
@@ -279,6 +284,27 @@ def paper_size_shapes(sparsedrive_repo: Path, out: Path, work: Path) -> None:
             },
         )
         print(f"stage {stage}: {len(shapes)} keys, {parameters} parameters")
+    # MomAD's open_loop/projects/configs/sparsedrive_small_stage2_6s.py differs from stage 2 in its
+    # model only by ego_fut_ts = 12 (and loads the same 6-step plan anchors).
+    stage2 = json.loads((out / "stage2_state_shapes.json").read_text())["state_dict"]
+    config = load_config(sparsedrive_repo, 2)
+    set_everywhere(config["head"]["motion_plan_head"], "ego_fut_ts", 12)
+    model = build_model(config, work, seed=0, plan_anchor_steps=6)
+    shapes = state_shapes(model)
+    parameters = sum(p.numel() for p in model.parameters())
+    write_json(
+        out / "stage2_6s_state_shapes.json",
+        {
+            "config": "sparsedrive_small_stage2.py with ego_fut_ts = 12 (= the model of MomAD's "
+            "open_loop/projects/configs/sparsedrive_small_stage2_6s.py; plan anchors 6 steps)",
+            "use_deformable_func": False,
+            "num_keys": len(shapes),
+            "num_parameters": parameters,
+            "differs_from_stage2": sorted(k for k in shapes if shapes[k] != stage2.get(k)),
+            "state_dict": shapes,
+        },
+    )
+    print(f"stage 2 6 s: {len(shapes)} keys, {parameters} parameters")
 
 
 #: Text edits of ``sparsedrive_small_stage2.py`` that give the reduced model (each must occur once).

@@ -46,6 +46,17 @@ def test_stage1_keys_are_the_stage2_keys_without_the_motion_head() -> None:
     assert all(stage1[k]["shape"] == stage2[k]["shape"] for k in stage1)
 
 
+def test_6s_model_differs_from_stage2_only_in_the_plan_regression_output() -> None:
+    """MomAD's 6 s SparseDrive: the keys a 3 s Stage-2 checkpoint cannot fill."""
+    six = read_json("stage2_6s_state_shapes.json")
+    stage2 = read_json("stage2_state_shapes.json")["state_dict"]
+    assert list(six["state_dict"]) == list(stage2)
+    last = "head.motion_plan_head.layers.21.plan_reg_branch.4"
+    assert six["differs_from_stage2"] == [f"{last}.bias", f"{last}.weight"]
+    assert six["state_dict"][f"{last}.weight"]["shape"] == [24, 256]  # 12 steps x (x, y)
+    assert stage2[f"{last}.weight"]["shape"] == [12, 256]
+
+
 def test_reduced_checkpoint_loads_safely_and_has_the_paper_size_keys() -> None:
     checkpoint = torch.load(GOLDEN / "reduced_stage2.pth", map_location="cpu", weights_only=True)
     assert set(checkpoint) == {"state_dict", "meta"}
