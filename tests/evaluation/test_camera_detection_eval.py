@@ -12,7 +12,8 @@ import pytest
 from stabledrive.evaluation.detection import (DETECTION_CONFIG, default_attribute,
                                               detections_to_results, evaluate_results,
                                               image_sample_tokens, results_file,
-                                              results_to_lidar)
+                                              results_to_lidar, sparsedrive_results,
+                                              upstream_attribute)
 
 pytest.importorskip("torchvision")
 
@@ -85,6 +86,50 @@ def test_gt_as_prediction_on_the_image_samples(nusc, mini_cache, tmp_path) -> No
         assert 0.8 < shifted.metrics["label_tp_errors"][name]["trans_err"] < 1.0 + 1e-3
 
 
+def upstream_encoded_gt(cache, indices, seed: int = 0):  # noqa: ANN001, ANN201
+    """Our cached GT boxes as a SparseDrive head's raw outputs: upstream's 11-number encoding
+    (its ``w`` slot holds the length), the GT class at a distinct random score, centerness
+    logit +12; padding rows far away (beyond every class range) at a low score."""
+    import torch
+
+    targets = detection_targets(cache, indices)
+    B, Q = targets.mask.shape
+    mask = targets.mask
+    size = targets.size.clamp(min=1e-3).log()
+    boxes = torch.cat([targets.center, size[..., [1, 0, 2]], targets.yaw.sin()[..., None],
+                       targets.yaw.cos()[..., None], targets.velocity, torch.zeros(B, Q, 1)],
+                      dim=-1)
+    boxes[~mask] = 0.0
+    boxes[~mask, 0] = 1000.0
+    boxes[..., 7][~mask] = 1.0
+    score = torch.from_numpy(np.random.default_rng(seed).uniform(0.2, 1.0, (B, Q))).float()
+    logits = torch.full((B, Q, 10), -12.0)
+    logits[mask, targets.label[mask]] = torch.logit(score[mask])
+    quality = torch.full((B, Q, 2), 12.0)
+    return logits, quality, boxes
+
+
+@pytest.mark.slow
+def test_gt_through_the_sparsedrive_post_processing_scores_as_gt(nusc, mini_cache,
+                                                                  tmp_path) -> None:
+    """GT encoded as a SparseDrive head's outputs, through ``top_detections`` (top 300, class x
+    centerness) and ``sparsedrive_results``, scores like GT on the 41 image samples: mAP
+    0.6000 (6 classes with GT of 10), ~zero translation / scale / orientation errors."""
+    from stabledrive.models.perception.sparsedrive_outputs import top_detections
+
+    indices = image_indices(mini_cache, "mini_val")
+    tokens = [str(t) for t in mini_cache.arrays["sample_token"][indices]]
+    kept = top_detections(*upstream_encoded_gt(mini_cache, indices))
+    results = sparsedrive_results(tokens, mini_cache.arrays["lidar2global"][indices], kept)
+    report = evaluate_results(nusc, results_file(results, tmp_path / "results_nusc.json"),
+                              tokens, tmp_path)
+    assert report.mean_ap == pytest.approx(0.6, abs=1e-3)
+    for name in report.classes_in_gt:
+        assert report.metrics["mean_dist_aps"][name] > 0.999, name
+        for metric in ("trans_err", "scale_err", "orient_err"):
+            assert report.metrics["label_tp_errors"][name][metric] < 5e-3, (name, metric)
+
+
 def test_results_round_trip_and_attributes(mini_cache) -> None:
     indices = image_indices(mini_cache, "mini_val")[:3]
     results = gt_results(mini_cache, indices)
@@ -102,6 +147,9 @@ def test_results_round_trip_and_attributes(mini_cache) -> None:
     assert default_attribute("car", 0.1) == "vehicle.parked"
     assert default_attribute("bicycle", 3.0) == "cycle.with_rider"
     assert default_attribute("traffic_cone", 1.0) == ""
+    assert upstream_attribute("bus", 0.1) == "vehicle.stopped"
+    assert upstream_attribute("bus", 1.0) == "vehicle.moving"
+    assert upstream_attribute("car", 0.1) == "vehicle.parked"
 
 
 def test_results_missing_a_sample_is_one_clear_error(nusc, mini_cache, tmp_path) -> None:

@@ -14,6 +14,16 @@ test checks it).
 Predictions arrive in the current LIDAR_TOP frame of each sample (``detections_to_results``
 writes them in the official results format, global frame); the detector predicts no attributes,
 so each box gets the attribute its class and predicted speed imply (``default_attribute``).
+
+`sparsedrive_results` writes a SparseDrive-exact model's kept detections
+(`models.perception.sparsedrive_outputs.top_detections`: top 300 instances, score = class x
+centerness) as upstream's ``results_nusc.json`` rows: upstream's decoded box slots (its ``w`` slot
+is the nuScenes length), upstream's attribute rule (``upstream_attribute``), the same frame
+conversion as ``detections_to_results``. Two differences from upstream's writer, neither seen by
+the devkit's metrics: the rotation is the yaw-only quaternion of the global heading (upstream
+composes the lidar and ego rotations, keeping their ~0.05 deg tilt; the devkit reads yaw only),
+and boxes beyond their class range are written (upstream drops them before writing; the devkit's
+``filter_eval_boxes`` drops the same boxes, by the same ego distance, when it scores).
 """
 
 from __future__ import annotations
@@ -25,7 +35,7 @@ import math
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,6 +44,9 @@ from stabledrive.camera_types import DETECTION_CLASSES
 from stabledrive.data.nuscenes import DataError
 from stabledrive.nuscenes_names import CAMERA_CHANNELS
 from stabledrive.outputs import write_text
+
+if TYPE_CHECKING:
+    from stabledrive.models.perception.sparsedrive_outputs import TopDetections
 
 #: The official detection config of the nuScenes benchmark.
 DETECTION_CONFIG = "detection_cvpr_2019"
@@ -59,6 +72,15 @@ def default_attribute(detection_name: str, speed_mps: float) -> str:
     return ""
 
 
+def upstream_attribute(detection_name: str, speed_mps: float) -> str:
+    """SparseDrive's attribute rule (its nuScenes writer): ``default_attribute`` except that a
+    standing bus is ``vehicle.stopped`` there (ours: ``vehicle.parked``); every other class
+    and speed gets the same attribute."""
+    if detection_name == "bus" and speed_mps <= MOVING_SPEED_MPS:
+        return "vehicle.stopped"
+    return default_attribute(detection_name, speed_mps)
+
+
 def image_sample_tokens(nusc: Any, sample_tokens: Sequence[str]) -> list[str]:
     """The tokens among ``sample_tokens`` whose sample has all six camera keyframes."""
     return [t for t in sample_tokens
@@ -69,14 +91,17 @@ def detections_to_results(sample_tokens: Sequence[str], lidar2global: NDArray[np
                           centre: NDArray[np.floating], size: NDArray[np.floating],
                           yaw: NDArray[np.floating], velocity: NDArray[np.floating],
                           label: NDArray[np.integer], score: NDArray[np.floating],
-                          mask: NDArray[np.bool_]) -> dict[str, list[dict[str, Any]]]:
+                          mask: NDArray[np.bool_],
+                          attribute: Callable[[str, float], str] = default_attribute
+                          ) -> dict[str, list[dict[str, Any]]]:
     """Lidar-frame boxes -> the official results format (``{"sample_token": [box, ...]}``).
 
     Args (B samples, Q boxes each, padded):
         sample_tokens: B tokens. lidar2global: (B, 4, 4) pose of each sample's LIDAR_TOP frame.
         centre: (B, Q, 3) [m]; size: (B, Q, 3) width, length, height [m]; yaw: (B, Q) [rad];
         velocity: (B, Q, 2) [m/s], all in the lidar frame; label: (B, Q) index into
-        ``DETECTION_CLASSES``; score: (B, Q) in [0, 1]; mask: (B, Q) real box.
+        ``DETECTION_CLASSES``; score: (B, Q) in [0, 1]; mask: (B, Q) real box;
+        attribute: (class name, global speed [m/s]) -> attribute name.
 
     Boxes become global: the centre by the full pose, the heading and velocity by its rotation
     (rotation = the yaw-only quaternion of the global heading, like the GT's).
@@ -108,10 +133,27 @@ def detections_to_results(sample_tokens: Sequence[str], lidar2global: NDArray[np
                 "velocity": [float(v[k, 0]), float(v[k, 1])],
                 "detection_name": name,
                 "detection_score": float(score[b, q]),
-                "attribute_name": default_attribute(name, float(np.hypot(v[k, 0], v[k, 1]))),
+                "attribute_name": attribute(name, float(np.hypot(v[k, 0], v[k, 1]))),
             })
         results[token] = boxes
     return results
+
+
+def sparsedrive_results(sample_tokens: Sequence[str], lidar2global: NDArray[np.float64],
+                        detections: TopDetections) -> dict[str, list[dict[str, Any]]]:
+    """A SparseDrive-exact model's kept detections -> the official results format, as
+    upstream's ``results_nusc.json`` (module docstring).
+
+    Args:
+        sample_tokens: B tokens. lidar2global: (B, 4, 4) pose of each sample's LIDAR_TOP frame.
+        detections: ``top_detections`` of the B samples (K boxes each, lidar frame).
+    """
+    boxes = detections.boxes.detach().double().cpu().numpy()
+    scores = detections.scores.detach().cpu().numpy()
+    return detections_to_results(sample_tokens, lidar2global, boxes[..., :3],
+                                 boxes[..., [4, 3, 5]], boxes[..., 6], boxes[..., 7:9],
+                                 detections.labels.cpu().numpy(), scores,
+                                 np.ones(scores.shape, dtype=bool), upstream_attribute)
 
 
 def _sample_set_eval_class() -> type:

@@ -78,9 +78,8 @@ def test_detection_score_is_class_times_centerness_resorted() -> None:
 def test_box_decoding_and_bad_shapes() -> None:
     box = torch.tensor([1.0, 2.0, 3.0, 0.0, float(np.log(2.0)), float(np.log(3.0)), 1.0, 0.0,
                         4.0, 5.0, 6.0])
-    torch.testing.assert_close(decode_sparsedrive_boxes(box),
-                               torch.tensor([1.0, 2.0, 3.0, 1.0, 2.0, 3.0, float(np.pi / 2), 4.0, 5.0,
-                                             6.0]))
+    want = torch.tensor([1.0, 2.0, 3.0, 1.0, 2.0, 3.0, float(np.pi / 2), 4.0, 5.0, 6.0])
+    torch.testing.assert_close(decode_sparsedrive_boxes(box), want)
     with pytest.raises(ValueError, match=r"boxes must be \(..., 11\)"):
         decode_sparsedrive_boxes(torch.zeros(3, 10))
     with pytest.raises(ValueError, match=r"quality_logits must be \(1, 4, 2\)"):
