@@ -31,6 +31,12 @@ class MapHeadConfig:
         roi_m: (x, y) extent of the BEV region, centred on the lidar origin [m].
         confidence_decay: a carried instance's confidence is max(decay * previous, current).
         min_depth_m: keypoints at or below this camera depth are invisible [m].
+        evaluation_protocol: how the map AP's GT is built (``evaluation.map_protocol``):
+            ``"bundled"`` (pieces shorter than 1 m dropped, not simplified, the head's classes:
+            the training targets at full resolution) or ``"upstream"`` (SparseDrive's: no
+            length filter, ``simplify(0.2)`` on the evaluation GT, its classes ped_crossing /
+            divider / boundary where the head's classes provide them, else the head's classes
+            as the labelled fallback).
     """
 
     classes: tuple[str, ...] = ("lane", "lane_connector", "lane_divider", "road_divider",
@@ -50,6 +56,7 @@ class MapHeadConfig:
     roi_m: tuple[float, float] = (30.0, 60.0)
     confidence_decay: float = 0.6
     min_depth_m: float = 0.1
+    evaluation_protocol: str = "bundled"
 
     def __post_init__(self) -> None:
         check_positive(self, "num_instances", "num_layers", "num_heads", "num_groups",
@@ -68,6 +75,9 @@ class MapHeadConfig:
         if self.num_points < 2 or not self.keypoint_heights_m:
             raise ValueError("MapHeadConfig.num_points must be >= 2 and keypoint_heights_m "
                              "non-empty")
+        if self.evaluation_protocol not in ("upstream", "bundled"):
+            raise ValueError(f"MapHeadConfig.evaluation_protocol must be 'upstream' or "
+                             f"'bundled' (got {self.evaluation_protocol!r})")
         if len(self.roi_m) != 2 or min(self.roi_m) <= 0:
             raise ValueError(f"MapHeadConfig.roi_m must be two positive extents (got "
                              f"{self.roi_m})")

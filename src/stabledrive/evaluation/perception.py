@@ -10,10 +10,13 @@ the same cycles the plans came from, with the perception state carried as at dep
 * map: the final layer's polylines decoded as SparseDrive does (``map_ap.map_predictions``)
   against the map GT of the cache's ``MapSource`` (``data.map_expansion.map_source_for_cache``:
   the map expansion where present, else the bundled lane polylines), i.e. every polyline of a
-  head class clipped to the head's ROI in the sample's lidar frame, pieces shorter than 1 m
-  dropped (``data.map_targets.clipped_pieces``, as the training targets) and kept at full
-  resolution (resampled to the AP's 200 points, not to the head's N) -> Chamfer AP at 0.5 / 1.0
-  / 1.5 m (``evaluation.map_ap``) -> ``map.md`` / ``map.json``.
+  head class clipped to the head's ROI in the sample's lidar frame
+  (``data.map_targets.clipped_pieces``), then per the head's ``evaluation_protocol``
+  (``evaluation.map_protocol``): ``bundled`` drops pieces shorter than 1 m (as the training
+  targets), ``upstream`` keeps them and simplifies each by 0.2 m and evaluates upstream's
+  classes where the head has them; kept at full resolution (resampled to the AP's 200 points,
+  not to the head's N) -> Chamfer AP at 0.5 / 1.0 / 1.5 m (``evaluation.map_ap``) ->
+  ``map.md`` / ``map.json``.
 
 ``evaluate_camera_perception`` writes those files (each through a temporary file and a rename)
 and returns the summary block that ``metrics.json`` carries under ``perception`` (and
@@ -41,6 +44,7 @@ from stabledrive.evaluation.detection import (DetectionReport, detections_to_res
                                               write_detection_report)
 from stabledrive.evaluation.map_ap import (INTERP_POINTS, MapAPResult, MapPolylines,
                                            map_average_precision, map_predictions)
+from stabledrive.evaluation.map_protocol import MapEvaluation, map_evaluation, simplify_pieces
 from stabledrive.models.runner import PerceptionRecord, RunResult
 from stabledrive.outputs import make_folder, write_text
 
@@ -49,7 +53,10 @@ __all__ = ["evaluate_camera_perception", "map_ground_truth", "map_markdown"]
 
 def map_ground_truth(cache: PlanningCache, indices: Sequence[int] | NDArray[np.int64],
                      source: MapSource, head: MapHeadConfig) -> list[MapPolylines]:
-    """The map GT of the cache samples ``indices`` for the AP (module docstring)."""
+    """The map GT of the cache samples ``indices`` for the AP, under ``head``'s
+    ``evaluation_protocol`` (module docstring), labelled by the evaluated classes
+    (``map_evaluation(head).class_names``)."""
+    evaluation = map_evaluation(head)
     scenes: dict[str, ScenePolylines] = {}
     out = []
     for index in np.asarray(indices, dtype=np.int64):
@@ -57,10 +64,14 @@ def map_ground_truth(cache: PlanningCache, indices: Sequence[int] | NDArray[np.i
         if scene not in scenes:
             scenes[scene] = scene_polylines(source, scene)
         pieces, labels = ([], []) if not scenes[scene].lines else clipped_pieces(
-            scenes[scene], cache.arrays["lidar2global"][index], head.classes, head.roi_m)
+            scenes[scene], cache.arrays["lidar2global"][index], head.classes, head.roi_m,
+            evaluation.min_length_m)
+        if evaluation.simplify_m is not None:
+            pieces = simplify_pieces(pieces, evaluation.simplify_m)
         points = (np.stack([resample_polyline(p, INTERP_POINTS) for p in pieces]) if pieces
                   else np.zeros((0, INTERP_POINTS, 2)))
-        out.append(MapPolylines.ground_truth(points, np.asarray(labels, dtype=np.int64)))
+        out.append(evaluation.relabel(
+            MapPolylines.ground_truth(points, np.asarray(labels, dtype=np.int64))))
     return out
 
 
@@ -85,14 +96,24 @@ def _detection(cache: PlanningCache, run: RunResult, out: Path, name: str,
     return report
 
 
-def map_markdown(result: MapAPResult, name: str, num_samples: int) -> str:
-    """Per-class AP at each threshold and the mAP as Markdown."""
+def map_markdown(result: MapAPResult, name: str, num_samples: int,
+                 evaluation: MapEvaluation | None = None) -> str:
+    """Per-class AP at each threshold and the mAP as Markdown (with ``evaluation``: which GT
+    protocol and classes)."""
     taus = [f"{t:g}" for t in result.thresholds_m]
+    gt = ""
+    if evaluation is not None:
+        simplified = (f"simplified by {evaluation.simplify_m:g} m" if evaluation.simplify_m
+                      else "not simplified")
+        length = (f"pieces shorter than {evaluation.min_length_m:g} m dropped"
+                  if evaluation.min_length_m > 0 else "no length filter")
+        gt = (f" GT protocol `{evaluation.protocol}`: {length}, {simplified}; "
+              f"{evaluation.classes_label}.")
     lines = [f"# Online map: {name}", "",
              f"Map AP by Chamfer distance (MapTR / SparseDrive protocol: thresholds "
              f"{', '.join(taus)} m, 200-point resampling) on the {num_samples} samples with all "
              f"six camera images. A class without GT polylines has no AP (n/a) and is left out "
-             f"of the mean.", "", f"**mAP {result.mean_ap:.4f}**", "",
+             f"of the mean.{gt}", "", f"**mAP {result.mean_ap:.4f}**", "",
              "| class | " + " | ".join(f"AP@{t}" for t in taus) + " | AP | GT | predictions |",
              "|---|" + "---|" * (len(taus) + 3)]
     for c, cls in enumerate(result.class_names):
@@ -138,12 +159,16 @@ def evaluate_camera_perception(cache: PlanningCache, run: RunResult, head: MapHe
         source = map_source_for_cache(cache)
     idx = run.indices
     perceived = _perceived(run)
+    evaluation = map_evaluation(head)
     ground_truth = map_ground_truth(cache, idx, source, head)
-    predictions = map_predictions(perceived.map_points, perceived.map_class_logits)
-    map_ap = map_average_precision(predictions, ground_truth, head.classes)
+    predictions = [evaluation.relabel(p) for p in
+                   map_predictions(perceived.map_points, perceived.map_class_logits)]
+    map_ap = map_average_precision(predictions, ground_truth, evaluation.class_names)
     detection = _detection(cache, run, out, name, nusc)
     map_block = {"protocol": "Chamfer-distance AP (MapTR / SparseDrive), thresholds "
                              + "/".join(f"{t:g}" for t in map_ap.thresholds_m) + " m",
+                 "gt_protocol": evaluation.protocol,
+                 "classes": evaluation.classes_label,
                  "mean_ap": map_ap.mean_ap,
                  "per_class": {cls: {**{f"AP@{t:g}": float(map_ap.ap[c, k])
                                         for k, t in enumerate(map_ap.thresholds_m)},
@@ -152,7 +177,7 @@ def evaluate_camera_perception(cache: PlanningCache, run: RunResult, head: MapHe
                                      "num_predictions": int(map_ap.num_predictions[c])}
                                for c, cls in enumerate(map_ap.class_names)},
                  "num_samples": len(idx)}
-    write_text(out / "map.md", map_markdown(map_ap, name, len(idx)))
+    write_text(out / "map.md", map_markdown(map_ap, name, len(idx), evaluation))
     write_text(out / "map.json", json.dumps(
         {"name": name, **map_block, "sample_tokens": [str(t) for t in run.sample_tokens]},
         indent=2))
