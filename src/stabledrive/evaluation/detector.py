@@ -39,6 +39,7 @@ from stabledrive.evaluation.detection import (DetectionReport, detections_to_res
                                               evaluate_results, results_file,
                                               write_detection_report)
 from stabledrive.evaluation.map_ap import MapAPResult, MapPolylines, map_predictions
+from stabledrive.evaluation.map_protocol import map_evaluation
 from stabledrive.evaluation.perception import map_block, score_map, write_map_report
 from stabledrive.models.loading import (checkpoint_config, detector_from_checkpoint,
                                         front_end_tensors, perception_from_checkpoint)
@@ -187,8 +188,9 @@ def evaluate_checkpoint(checkpoint_path: str | Path, cache: PlanningCache | str 
     map_summary: Any = NO_MAP_HEAD
     if predictions.map is not None:
         map_ap = score_map(cache, indices, predictions.map, cfg.perception.map)
-        write_map_report(out, map_ap, name, tokens, meta)
-        map_summary = {**{k: v for k, v in map_block(map_ap, len(tokens)).items()
+        evaluation = map_evaluation(cfg.perception.map)
+        write_map_report(out, map_ap, name, tokens, meta, evaluation)
+        map_summary = {**{k: v for k, v in map_block(map_ap, len(tokens), evaluation).items()
                           if k != "num_samples"}, "report": "map.json"}
     nusc = load_nuscenes(cache.manifest["dataroot"], cache.manifest["version"])
     with tempfile.TemporaryDirectory() as work:
