@@ -634,9 +634,12 @@ def curate(cache: PlanningCache, split: str | tuple[str, ...], cfg: LTConfig = L
                                         heading_change_deg=heading, end_xy=end_xy,
                                         reason=reason, detail=detail, **common))
 
+    by_scene: dict[str, list[TargetResult]] = {}
+    for t in preliminary:  # one pass: a scan of every target per scene is quadratic
+        by_scene.setdefault(t.scene, []).append(t)
     scenes: list[SceneResult] = []
     for name in cache.scenes_of(indices):
-        members = [t for t in preliminary if t.scene == name]
+        members = by_scene[name]
         eligible = [t for t in members if t.eligible]
         coverage = scene_coverage([t.events for t in eligible], cfg)
         scene_reason: SceneReason | None

@@ -227,8 +227,11 @@ def map_source_for_cache(cache: Any) -> MapSourceChain:
     locations; the scenes' ego positions from its samples), for pdm-lite."""
     dataroot = Path(cache.manifest["dataroot"])
     names = np.asarray(cache.arrays["scene_name"]).astype(str)
-    positions = {str(n): np.asarray(cache.arrays["lidar2global"])[names == n][:, :2, 3]
-                 for n in np.unique(names)}
+    unique, scene_of = np.unique(names, return_inverse=True)
+    order = np.argsort(scene_of, kind="stable")  # each scene's samples, in cache order
+    bounds = np.searchsorted(scene_of[order], np.arange(len(unique) + 1))
+    xy = np.asarray(cache.arrays["lidar2global"])[:, :2, 3]
+    positions = {str(n): xy[order[bounds[k]:bounds[k + 1]]] for k, n in enumerate(unique)}
     return MapSourceChain([
         NuScenesExpansionMapSource(dataroot, cache.manifest.get("scene_locations", {}),
                                    positions),

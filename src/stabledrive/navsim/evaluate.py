@@ -139,9 +139,12 @@ def evaluate_pdm_lite(cache: PlanningCache, indices: NDArray[np.int64], plans: N
     lanes_of: dict[str, LaneGeometry | None] = {}
     scored: dict[int, tuple[LiteTerms, LiteTerms, EgoStates]] = {}
     scene_of = a["scene_name"][idx].astype(str)
+    members: dict[str, list[int]] = {}
+    for k, scene in enumerate(scene_of.tolist()):  # one pass, not one scan per scene
+        members.setdefault(scene, []).append(k)
     bar = progress_bar(show_progress, total=len(idx), desc="pdm-lite (samples)", unit="sample")
-    for scene in dict.fromkeys(scene_of.tolist()):  # scenes in order of first appearance
-        ks = np.nonzero(scene_of == scene)[0]
+    for scene, positions in members.items():  # scenes in order of first appearance
+        ks = np.asarray(positions, dtype=np.int64)
         lanes_of[scene] = lane_geometry(lane_source, scene, cfg)
         scored.update(zip(ks.tolist(), _scene_terms(cache, idx[ks], plans[ks], lanes_of[scene],
                                                     agent_steps, cfg)))
