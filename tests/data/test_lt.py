@@ -399,3 +399,20 @@ def test_cli_errors_are_one_line(mini_cache_dir, tmp_path, capsys):
     assert cli_main(base + ["--split", "nope"]) == 2
     assert "unknown split" in capsys.readouterr().err
     assert not (tmp_path / "m.json").exists()
+
+
+def test_every_scene_result_counts_the_samples_of_its_own_scene(mini_cache):
+    # Scenes are grouped in one pass over the targets (issue #25): each scene result must still
+    # hold exactly its own samples, counted here straight from the cache arrays.
+    for split in ("mini_train", "all"):
+        indices = mini_cache.split_indices(split)
+        names = mini_cache.arrays["scene_name"][indices]
+        complete = mini_cache.complete_future(indices)
+        curation = curate(mini_cache, split, scene_rule=False)
+        assert [s.scene for s in curation.scenes] == list(dict.fromkeys(names.tolist()))
+        for scene in curation.scenes:
+            own = names == scene.scene
+            assert scene.num_frames == int(own.sum())
+            assert scene.num_targets == int(complete[own].sum())
+            assert scene.num_eligible == sum(t.eligible for t in curation.targets
+                                             if t.scene == scene.scene)

@@ -241,3 +241,16 @@ def test_an_outdated_expansion_file_is_one_clear_error(nusc, tmp_path):
     with pytest.raises(ValueError, match=r"singapore-onenorth\.json: not a usable nuScenes map "
                                          r"expansion file: .*outdated map version"):
         source.chunks(SCENE, 10.0, 11)
+
+
+def test_map_source_for_cache_gives_each_scene_its_own_ego_positions(mini_cache):
+    # The positions are grouped in one pass (issue #25); each scene's must be its samples'
+    # lidar origins in cache order.
+    from stabledrive.data.map_expansion import map_source_for_cache
+
+    expansion = map_source_for_cache(mini_cache).sources[0]
+    names = mini_cache.arrays["scene_name"]
+    assert sorted(expansion.scene_positions) == sorted(set(names.tolist()))
+    for name, positions in expansion.scene_positions.items():
+        rows = [i for i, n in enumerate(names.tolist()) if n == name]
+        np.testing.assert_array_equal(positions, mini_cache.arrays["lidar2global"][rows, :2, 3])

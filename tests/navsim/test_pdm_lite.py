@@ -245,3 +245,28 @@ def test_evaluation_rejects_short_plans_and_reports_missing_maps(mini_cache):
     assert summary["v1_lite"]["score"]["count"] == 0
     assert summary["v1_lite"]["no_at_fault_collision"]["count"] == 6
     assert summary["map_lite"]["scenes_without_lane_polygons"] == ["scene-0103"]
+
+
+def test_samples_of_interleaved_scenes_keep_their_own_terms(mini_cache):
+    # Samples are grouped by scene in one pass (issue #25): with two scenes' samples
+    # interleaved, each sample must get the terms it gets when it is scored alone.
+    from stabledrive.evaluation.evaluate import evaluated_indices, reference_plans
+    from stabledrive.navsim.evaluate import evaluate_pdm_lite
+
+    evaluated = evaluated_indices(mini_cache, mini_cache.split_indices("mini_val"))
+    names = mini_cache.arrays["scene_name"][evaluated]
+    first, second = evaluated[names == names[0]][:3], evaluated[names != names[0]][:3]
+    mixed = np.stack([second, first], axis=1).reshape(-1)  # second[0], first[0], ...
+
+    def terms(indices: np.ndarray) -> list[dict[str, float]]:
+        per, _ = evaluate_pdm_lite(mini_cache, indices,
+                                   reference_plans(mini_cache, indices, "constant-velocity"),
+                                   None, CFG, show_progress=False)
+        assert per.sample_tokens.tolist() == \
+            mini_cache.arrays["sample_token"][indices].astype(str).tolist()
+        return [{f"{g}.{n}": float(getattr(per, g)[n][k]) for g in ("plan_terms_lite",
+                                                                   "expert_terms_lite")
+                 for n in getattr(per, g)} for k in range(len(indices))]
+
+    alone = [terms(np.asarray([i]))[0] for i in mixed]
+    np.testing.assert_equal(terms(mixed), alone)
