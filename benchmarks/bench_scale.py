@@ -286,8 +286,8 @@ def main() -> None:
                         help="bundled dataroot (default: as `data build`)")
     parser.add_argument("--camera-samples", type=int, default=42)
     parser.add_argument("--reuse", action="store_true",
-                        help="read the results of a factor from WORK/xF/results.json when an "
-                             "earlier run with this --work wrote them (report only)")
+                        help="keep the results of the steps not in --steps from an earlier run "
+                             "with this --work (WORK/xF/results.json); --steps '' only reports")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--dataroot", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--cache", type=Path, default=None, help=argparse.SUPPRESS)
@@ -316,16 +316,19 @@ def main() -> None:
         generate_s: dict[int, float] = {}
         for factor in factors:
             dataroot, cache_dir = work / f"x{factor}" / "dataroot", work / f"x{factor}" / "cache"
+            generated = work / f"x{factor}" / "generate.json"
             if not (dataroot / "v1.0-trainval" / "sample_annotation.json").is_file():
                 start = time.perf_counter()
                 replicate_nuscenes(source, dataroot, factor)
-                generate_s[factor] = time.perf_counter() - start
+                generated.write_text(json.dumps({"seconds": time.perf_counter() - start}))
+            if generated.is_file():
+                generate_s[factor] = json.loads(generated.read_text())["seconds"]
             saved = work / f"x{factor}" / "results.json"
-            if args.reuse and saved.is_file():
-                results[factor] = json.loads(saved.read_text())
-                print(f"x{factor}: results of an earlier run read from {saved}")
-                continue
             results[factor] = {}
+            if args.reuse and saved.is_file():
+                kept = {k: v for k, v in json.loads(saved.read_text()).items() if k not in steps}
+                results[factor].update(kept)
+                print(f"x{factor}: {sorted(kept)} read from {saved}")
             if "build" in steps or not (cache_dir / "manifest.json").is_file():
                 shutil.rmtree(cache_dir, ignore_errors=True)  # time a build, not a kept cache
                 steps_here = ["build"] + [s for s in steps if s != "build"]
