@@ -186,3 +186,14 @@ def test_a_gap_over_one_second_is_a_discontinuity(dataroot, tmp_path, gap_s, con
     flags = dict(zip(cache.arrays["sample_token"].astype(str), cache.arrays["continuous"]))
     assert bool(flags[chain[6]["token"]]) is continuous
     assert all(flags[s["token"]] for s in chain[1:6] + chain[7:])
+
+
+def test_scene_rows_are_each_scenes_samples_in_cache_order(mini_cache):
+    # One pass over the samples (issue #25) must give what scene_indices gives scene by scene.
+    rows = mini_cache.scene_rows()
+    assert list(rows) == sorted(mini_cache.manifest["scenes"])
+    for name, indices in rows.items():
+        assert indices.dtype == np.int64
+        np.testing.assert_array_equal(indices, mini_cache.scene_indices([name]))
+    assert sorted(np.concatenate(list(rows.values())).tolist()) == \
+        list(range(mini_cache.num_samples))

@@ -143,7 +143,9 @@ def cache_summary(cache: PlanningCache) -> dict[str, Any]:
     splits = {"all": describe(np.arange(cache.num_samples))}
     for split in cache.manifest["splits"]:
         splits[split] = describe(cache.split_indices(split))
-    scenes = {name: describe(cache.scene_indices([name])) for name in cache.manifest["scenes"]}
+    rows = cache.scene_rows()  # one pass, not a scan of every sample per scene
+    scenes = {name: describe(rows.get(name, np.zeros(0, np.int64)))
+              for name in cache.manifest["scenes"]}
     return {"cache": str(cache.root), "cache_key": cache.manifest["cache_key"],
             "version": cache.manifest["version"], "splits": splits, "scenes": scenes,
             "scenes_with_map": cache.manifest["scenes_with_map"],

@@ -275,6 +275,15 @@ class PlanningCache:
             raise DataError(f"{self.root}: scene(s) {unknown} not in this cache")
         return np.nonzero(np.isin(names, list(scene_names)))[0]
 
+    def scene_rows(self) -> dict[str, NDArray[np.int64]]:
+        """Every scene's sample indices (ascending), found in one pass over the samples (a
+        ``scene_indices`` call per scene would scan all samples once per scene)."""
+        names = np.asarray(self.arrays["scene_name"]).astype(str)
+        unique, scene_of = np.unique(names, return_inverse=True)
+        order = np.argsort(scene_of, kind="stable").astype(np.int64)
+        bounds = np.searchsorted(scene_of[order], np.arange(len(unique) + 1))
+        return {str(name): order[bounds[k]:bounds[k + 1]] for k, name in enumerate(unique)}
+
     def indices_of_tokens(self, tokens: Sequence[str]) -> NDArray[np.int64]:
         missing = [t for t in tokens if t not in self.token_index]
         if missing:

@@ -226,12 +226,8 @@ def map_source_for_cache(cache: Any) -> MapSourceChain:
     """The map source a planning cache was built from (its manifest's dataroot and scene
     locations; the scenes' ego positions from its samples), for pdm-lite."""
     dataroot = Path(cache.manifest["dataroot"])
-    names = np.asarray(cache.arrays["scene_name"]).astype(str)
-    unique, scene_of = np.unique(names, return_inverse=True)
-    order = np.argsort(scene_of, kind="stable")  # each scene's samples, in cache order
-    bounds = np.searchsorted(scene_of[order], np.arange(len(unique) + 1))
     xy = np.asarray(cache.arrays["lidar2global"])[:, :2, 3]
-    positions = {str(n): xy[order[bounds[k]:bounds[k + 1]]] for k, n in enumerate(unique)}
+    positions = {name: xy[rows] for name, rows in cache.scene_rows().items()}
     return MapSourceChain([
         NuScenesExpansionMapSource(dataroot, cache.manifest.get("scene_locations", {}),
                                    positions),
