@@ -17,11 +17,12 @@ scenes) and runs every step in a fresh process, recording its wall time and its 
   evaluated samples of the ``val`` split; ``lt``: LT-nuScenes curation of all samples (manifest
   written); ``pdm``: pdm-lite of the same plans on ``val``, map source included.
 
-It fits ``log time = a + b log N`` per step (least squares; N = the samples the step works on)
-and writes ``scale.md`` (table, exponents, goals), ``scale.json`` and ``scale.png`` (log-log)
-into ``--out`` (default ``WORK/results``). Goals (issue #25): every exponent <= 1.2; build
-<= 10 min for 34 k keyframes on 16 cores; eval <= 2 s on ~6,019 val samples; cache <= 4 GB;
-camera loader >= 60 six-camera samples/s on 16 workers.
+It fits ``log time = a + b log N`` per step (least squares on CPU seconds; N = the samples the
+step works on) and writes ``scale.md`` (table, exponents), ``scale.json`` and ``scale.png``
+(log-log) into ``--out`` (default ``WORK/results``; without ``--work``,
+``$TMPDIR/bench_scale_results``). Goals (issue #25): every exponent <= 1.2; build <= 10 min for
+34 k keyframes on 16 cores; eval <= 2 s on ~6,019 val samples; cache <= 4 GB; camera loader
+>= 60 six-camera samples/s on 16 workers. Results and their reading: docs/scale.md.
 """
 
 from __future__ import annotations
@@ -281,7 +282,10 @@ def main() -> None:
     parser.add_argument("--steps", default=",".join(STEPS), help="comma-separated steps")
     parser.add_argument("--work", type=Path, default=None,
                         help="where the dataroots and caches go (default: a temporary folder)")
-    parser.add_argument("--out", type=Path, default=None, help="default WORK/results")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="where the report goes (default: WORK/results with --work, else "
+                             "bench_scale_results in the system's temporary folder, which "
+                             "outlives the temporary WORK)")
     parser.add_argument("--source", type=Path, default=None,
                         help="bundled dataroot (default: as `data build`)")
     parser.add_argument("--camera-samples", type=int, default=42)
@@ -311,7 +315,8 @@ def main() -> None:
         parser.error(f"--steps: unknown {unknown}; known {list(STEPS)}")
     with tempfile.TemporaryDirectory(prefix="bench_scale_") as tmp:
         work = args.work or Path(tmp)
-        out = args.out or work / "results"
+        out = args.out or (work / "results" if args.work
+                           else Path(tempfile.gettempdir()) / "bench_scale_results")
         results: dict[int, dict[str, dict[str, Any]]] = {}
         generate_s: dict[int, float] = {}
         for factor in factors:
