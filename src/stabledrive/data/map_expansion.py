@@ -226,9 +226,8 @@ def map_source_for_cache(cache: Any) -> MapSourceChain:
     """The map source a planning cache was built from (its manifest's dataroot and scene
     locations; the scenes' ego positions from its samples), for pdm-lite."""
     dataroot = Path(cache.manifest["dataroot"])
-    names = np.asarray(cache.arrays["scene_name"]).astype(str)
-    positions = {str(n): np.asarray(cache.arrays["lidar2global"])[names == n][:, :2, 3]
-                 for n in np.unique(names)}
+    xy = np.asarray(cache.arrays["lidar2global"])[:, :2, 3]
+    positions = {name: xy[rows] for name, rows in cache.scene_rows().items()}
     return MapSourceChain([
         NuScenesExpansionMapSource(dataroot, cache.manifest.get("scene_locations", {}),
                                    positions),
