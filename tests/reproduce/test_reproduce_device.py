@@ -17,8 +17,10 @@ from stabledrive.config import get_preset, with_overrides
 from stabledrive.data.cache import PlanningCache
 from stabledrive.reproduce import Reproduction
 from stabledrive.reproduce.plan import COST_VARIANTS, Fold
+from stabledrive.training.distributed import DistributedContext
 
 CUDA = torch.device("cuda", 0)
+ON_CUDA = DistributedContext(device=CUDA)
 
 
 class _Stop(Exception):
@@ -33,7 +35,10 @@ def _devices_seen(monkeypatch: pytest.MonkeyPatch, rep: Reproduction, cache: Pla
     seen: dict[str, Any] = {}
     for key, target in workers.items():
         def record(*args: Any, key: str = key, **kwargs: Any) -> Any:
-            seen[key] = kwargs["context"].device if key == "train" else kwargs["device"]
+            if key == "train":  # every training stage, the perception one too
+                seen[f"train {args[1]}"] = kwargs["context"].device
+            else:
+                seen[key] = kwargs["device"]
             raise _Stop(key)
         monkeypatch.setattr(target, record)
     variants = {name: (Path("unused.pt"), False) for name in COST_VARIANTS}
@@ -53,12 +58,12 @@ def test_oracle_reproduce_passes_its_device_to_every_stage(
         mini_cache: PlanningCache, dataroot: Path, tmp_path: Path,
         monkeypatch: pytest.MonkeyPatch) -> None:
     rep = Reproduction(get_preset("mini-cpu"), tmp_path, dataroot, "v1.0-mini",
-                       progress=False, log=lambda _: None, device=CUDA)
+                       progress=False, log=lambda _: None, context=ON_CUDA)
     seen = _devices_seen(monkeypatch, rep, mini_cache, Fold("main", "mini_train", "mini_val"), {
         "train": "stabledrive.training.run.train",
         "run": "stabledrive.reproduce.run.run_checkpoint",
         "cost": "stabledrive.reproduce.run.checkpoint_cost_isolated"})
-    assert seen == {"train": CUDA, "run": "cuda:0", "cost": "cuda:0"}
+    assert seen == {"train base": CUDA, "run": "cuda:0", "cost": "cuda:0"}
 
 
 def test_camera_reproduce_passes_its_device_to_every_stage(
@@ -66,15 +71,15 @@ def test_camera_reproduce_passes_its_device_to_every_stage(
         monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = with_overrides(get_preset("camera-smoke"), ["model.perception=camera"])
     rep = Reproduction(cfg, tmp_path, dataroot, "v1.0-mini", progress=False,
-                       log=lambda _: None, device=CUDA)
+                       log=lambda _: None, context=ON_CUDA)
     assert rep.camera and rep.history_frames == (1,)
     scenes = ("scene-0916",)
     seen = _devices_seen(monkeypatch, rep, mini_cache, Fold("main", scenes, scenes), {
-        "perception": "stabledrive.training.perception.loop.train_perception",
         "train": "stabledrive.training.run.train",
         "run": "stabledrive.reproduce.run.run_checkpoint",
         "cost": "stabledrive.reproduce.run.checkpoint_cost"})
-    assert seen == {"perception": CUDA, "train": CUDA, "run": "cuda:0", "cost": "cuda:0"}
+    assert seen == {"train perception": CUDA, "train base": CUDA, "run": "cuda:0",
+                    "cost": "cuda:0"}
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")

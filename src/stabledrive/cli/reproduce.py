@@ -18,7 +18,16 @@ momentum) -> evaluation of every variant (main split, LT subset, scene-level cro
 each comparison table with paired scene-bootstrap 95 % intervals against MomAD† and T0 ->
 inference cost.
 
-Stages that finished are not redone: rerun the same command to continue an interrupted job.
+Stages that finished are not redone: rerun the same command to continue an interrupted job
+(a training stage continues from its last checkpoint, every train.checkpoint_every steps).
+
+Several processes, GPUs or nodes: start it with torch's launcher, e.g.
+  torchrun --nproc_per_node 4 -m stabledrive reproduce --preset nuscenes-full --out RUN_DIR
+  (multi-node: add --nnodes 2 --rdzv-backend c10d --rdzv-endpoint HOST:29500 on every node;
+  RUN_DIR on a file system all nodes share). Every training stage is one DDP job over all
+ranks (nccl on CUDA, gloo on CPU) with the preset's batch as the global batch (per rank =
+global / ranks; an error if it does not divide); rank 0 builds the cache, writes every file and
+alone runs the evaluation, cost and reports after training. See docs/reproduce.md.
 
 Presets:
   mini-cpu       bundled data, 2-core CPU (79 minutes measured on one shared with four other
@@ -62,15 +71,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="override a config value, e.g. reproduce.cv_folds=0 (repeatable; "
                              "after --config)")
     parser.add_argument("--device", default=None, choices=["cpu", "cuda"],
-                        help="where every stage trains, runs and is costed (one process; "
-                             "default: cuda when available)")
+                        help="where every stage trains, runs and is costed (under torchrun "
+                             "each rank takes cuda:LOCAL_RANK; default: cuda when available)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.set_defaults(func=run)
 
 
+#: How long ranks wait at a barrier for the slowest one: ranks > 0 wait there while rank 0
+#: alone builds the cache (minutes at trainval size, beyond torch's default timeout).
+BARRIER_TIMEOUT_S = 4 * 3600
+
+
 def run(args: argparse.Namespace) -> int:
+    import datetime
+
     from stabledrive.reproduce import Reproduction
-    from stabledrive.training.distributed import resolve_device
+    from stabledrive.reproduce.run import global_batch_config
+    from stabledrive.training.distributed import init_distributed, shutdown_distributed
 
     if args.preset not in REPRODUCE_PRESETS:
         get_preset(args.preset)  # an unknown name: the list of known presets
@@ -79,10 +96,21 @@ def run(args: argparse.Namespace) -> int:
                          f"{args.preset}`); reproduce takes {', '.join(REPRODUCE_PRESETS)}")
     cfg = resolve_config(args.preset, args.config,
                          args.overrides + version_override(args.version))
-    device = resolve_device(args.device)
-    print(f"reproduce: device {device}, resolved config\n" + cfg.to_json())
-    summary = Reproduction(cfg, args.out, args.dataroot or dataroot_from_env(),
-                           cfg.dataset.version, progress=not args.no_progress,
-                           device=device).run()
-    print(f"reproduce: done -> {summary}")
+    context = init_distributed(args.device,
+                               datetime.timedelta(seconds=BARRIER_TIMEOUT_S))
+    finished = False
+    try:
+        cfg = global_batch_config(cfg, context.world_size)
+        if context.is_main:
+            print(f"reproduce: device {context.device}, resolved config\n" + cfg.to_json())
+        summary = Reproduction(cfg, args.out, args.dataroot or dataroot_from_env(),
+                               cfg.dataset.version, progress=not args.no_progress,
+                               context=context).run()
+        finished = True
+    finally:
+        # After an error the other ranks may never arrive: no barrier (`run` closes the
+        # group itself when every rank finished training).
+        shutdown_distributed(context, wait=finished)
+    if context.is_main:
+        print(f"reproduce: done -> {summary}")
     return 0

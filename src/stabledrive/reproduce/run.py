@@ -30,6 +30,12 @@ the same path runs these steps besides:
 
 Every stage writes into its own folder under RUN_DIR and is skipped when its output exists, so an
 interrupted job continues where it stopped (training itself resumes from its last checkpoint).
+
+Under ``torchrun`` (`training.distributed.init_distributed`) every rank trains every stage as one
+job (`Reproduction.train_all`): rank 0 builds the cache and writes every file, the others wait
+at barriers for what they read, the preset's batch is the global batch
+(`global_batch_config`). Evaluation, cost and reports (`Reproduction.report`) are cheap
+beside training and run on rank 0 alone after the process group is closed (docs/reproduce.md).
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ from __future__ import annotations
 import functools
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -45,6 +52,8 @@ import torch
 
 from stabledrive.checkpoint import load_checkpoint, merge_checkpoints, retire, save_checkpoint
 from stabledrive.config import Perception, StableDriveConfig, with_overrides
+from stabledrive.training.distributed import (DistributedContext, barrier,
+                                              shutdown_distributed)
 from stabledrive.data.cache import PlanningCache, build_cache
 from stabledrive.evaluation.cost import (CycleCost, InferenceCost, checkpoint_cost,
                                          checkpoint_cost_isolated)
@@ -60,10 +69,49 @@ from stabledrive.reproduce.plan import (COST_VARIANTS, CV_VARIANTS, HISTORY_FRAM
 from stabledrive.reproduce.report import (FoldEvaluation, ReportInputs, camera_summary,
                                           cost_parts_markdown, perception_table, write_outputs)
 
-__all__ = ["KeptItems", "MAX_KEPT_FRAMES", "Reproduction"]
+__all__ = ["KeptItems", "MAX_KEPT_FRAMES", "Reproduction", "TrainedFolds", "global_batch_config"]
 
 #: The most evaluation frames whose decoded images a camera run keeps for all variants.
 MAX_KEPT_FRAMES = 400
+
+
+def global_batch_config(cfg: StableDriveConfig, world_size: int) -> StableDriveConfig:
+    """The config of a ``world_size``-rank reproduce run with the preset's global batch.
+
+    A preset's per-rank ``train.batch_size`` B is its batch in one process, so on several ranks
+    it becomes ``train.global_batch_size`` B (each rank B / world size rows); one process keeps
+    the config as it is.
+
+    Raises:
+        ValueError: the global batch does not divide over the ranks (`TrainConfig.rows_per_rank`).
+    """
+    if world_size > 1 and cfg.train.batch_size:
+        batch = cfg.train.batch_size
+        if batch % world_size:
+            raise ValueError(f"reproduce on {world_size} ranks: the batch train.batch_size="
+                             f"{batch} is the global batch, which does not divide over "
+                             f"{world_size} ranks; use a number of ranks that divides it, or "
+                             f"--set train.batch_size=N with N a multiple of {world_size}")
+        cfg = with_overrides(cfg, [f"train.global_batch_size={batch}", "train.batch_size=0"])
+    cfg.train.rows_per_rank(world_size)
+    return cfg
+
+
+@dataclass(frozen=True)
+class TrainedFolds:
+    """What `Reproduction.train_all` trained: the cache, the main fold and every fold's
+    variants (name -> (checkpoint, scaffold at inference)).
+
+    Attributes:
+        cache: the open planning cache.
+        main: the main fold; main_variants its variants.
+        cross_validation: fold name -> (fold, its CV variants); empty without CV.
+    """
+
+    cache: PlanningCache
+    main: Fold
+    main_variants: dict[str, tuple[Path, bool]]
+    cross_validation: dict[str, tuple[Fold, dict[str, tuple[Path, bool]]]]
 
 
 class KeptItems:
@@ -85,12 +133,17 @@ class Reproduction:
 
     def __init__(self, cfg: StableDriveConfig, run_dir: Path, dataroot: Path, version: str,
                  progress: bool = True, log: Callable[[str], None] = print,
-                 device: torch.device = torch.device("cpu")) -> None:
-        """``device``: where every stage trains, runs and is costed (one process).
+                 context: DistributedContext | None = None) -> None:
+        """``context``: this process's rank and device (`init_distributed`; None: one process
+        on the CPU). Every stage trains on its device, rank 0 runs and costs there; only rank 0
+        writes files and calls ``log``.
 
         Raises:
-            ValueError: camera perception with ``reproduce.cv_folds`` > 0.
+            ValueError: camera perception with ``reproduce.cv_folds`` > 0; a global batch that
+                does not divide over the ranks.
         """
+        self.context = context or DistributedContext()
+        cfg = global_batch_config(cfg, self.context.world_size)
         self.camera = cfg.model.perception == Perception.CAMERA
         if self.camera and cfg.reproduce.cv_folds:
             raise ValueError(f"reproduce.cv_folds={cfg.reproduce.cv_folds}: the camera "
@@ -99,23 +152,27 @@ class Reproduction:
         #: History lengths whose full pipeline each fold trains (the first: the main one).
         self.history_frames: tuple[int, ...] = (1,) if self.camera else HISTORY_FRAMES
         self.cfg = cfg
-        self.device = device
+        self.device = self.context.device
         self.run_dir = Path(run_dir)
         self.dataroot = Path(dataroot)
         self.version = version
-        self.progress = progress
-        self.log = log
+        self.progress = progress and self.context.is_main
+        self.log = log if self.context.is_main else (lambda _: None)
         self.timings: dict[str, float] = {}
         self._items: KeptItems | None = None
         self._nusc: Any = None  # the devkit's NuScenes, loaded once for every camera variant
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        timings = self.run_dir / "timings.json"
-        if timings.is_file():
-            self.timings = json.loads(timings.read_text())
+        if self.context.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            timings = self.run_dir / "timings.json"
+            if timings.is_file():
+                self.timings = json.loads(timings.read_text())
 
     # -- bookkeeping ---------------------------------------------------------------------------
 
     def _timed(self, key: str, work: Callable[[], Any]) -> Any:
+        """``work()``, its seconds added to ``timings.json`` by rank 0."""
+        if not self.context.is_main:
+            return work()
         start = time.perf_counter()
         self.log(f"[reproduce] {key} ...")
         result = work()
@@ -128,17 +185,22 @@ class Reproduction:
     # -- data ----------------------------------------------------------------------------------
 
     def open_cache(self) -> PlanningCache:
+        """RUN_DIR/cache: rank 0 builds it (kept when it exists), then every rank opens it."""
         root = self.run_dir / "cache"
-        self._timed("data build", lambda: build_cache(self.dataroot, self.version, root,
-                                                      self.cfg.data,
-                                                      show_progress=self.progress))
+        if self.context.is_main:
+            self._timed("data build", lambda: build_cache(self.dataroot, self.version, root,
+                                                          self.cfg.data,
+                                                          show_progress=self.progress))
+        barrier(self.context)
         return PlanningCache.open(root, expected=self.cfg.data)
 
     # -- training ------------------------------------------------------------------------------
 
     def train_stage(self, cache: PlanningCache, fold: Fold, name: str, stage: str, steps: int,
                     init: Path | None, overrides: tuple[str, ...] = ()) -> Path:
-        from stabledrive.training.distributed import DistributedContext
+        """One training stage into FOLD/train/NAME, on every rank: it resumes from that
+        folder's checkpoint (a finished stage takes no step; rank 0 decides,
+        `run_state.read_resume`); returns when rank 0 has written the last checkpoint."""
         from stabledrive.training.run import config_for_stage, train
 
         out = self.run_dir / fold.name / "train" / name
@@ -146,27 +208,32 @@ class Reproduction:
                                list(overrides))
         self._timed(f"{fold.name}/train/{name}",
                     lambda: train(cfg, stage, cache, out, init=init, split=fold.train,
-                                  context=DistributedContext(device=self.device),
-                                  show_progress=self.progress))
+                                  context=self.context, show_progress=self.progress))
+        barrier(self.context)
         return out / "checkpoint.pt"
 
     def construct(self, fold: Fold, t0: Path, t1: Path, suffix: str = "",
                   sweep: bool = True) -> dict[str, Path]:
         """T1-off = retire(T1) and StableDrive = merge(T0, T1-off, alpha), plus (``sweep``) the
-        alpha sweep; ``suffix`` names an n-frame pipeline's files."""
+        alpha sweep; ``suffix`` names an n-frame pipeline's files. Rank 0 writes them (no
+        later stage reads them); every rank gets their paths."""
         ckpt_dir = self.run_dir / fold.name / "checkpoints"
-        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        main = self.context.is_main
+        if main:
+            ckpt_dir.mkdir(parents=True, exist_ok=True)
         t1_off = ckpt_dir / f"t1_off{suffix}.pt"
-        if not t1_off.is_file():
+        if main and not t1_off.is_file():
             save_checkpoint(t1_off, retire(load_checkpoint(t1)))
         out = {"t1_off": t1_off}
         rc = self.cfg.reproduce
         alphas = sorted(set(rc.alphas) | {rc.midpoint_alpha}) if sweep else [rc.midpoint_alpha]
         for alpha in alphas:
             path = ckpt_dir / f"merge{suffix}_alpha_{alpha:.2f}.pt"
-            if not path.is_file():
+            note = path.with_suffix(".md")
+            # The note last: a job killed between the two redoes the merge.
+            if main and not (path.is_file() and note.is_file()):
                 report = merge_checkpoints(t0, t1_off, alpha, path)
-                write_text(path.with_suffix(".md"), report.to_markdown())
+                write_text(note, report.to_markdown())
             out[f"alpha_{alpha:.2f}"] = path
         out["stabledrive"] = out[f"alpha_{rc.midpoint_alpha:.2f}"]
         return out
@@ -191,17 +258,19 @@ class Reproduction:
         return self.train_stage(cache, fold, "base", "base", budgets.base, init)
 
     def train_perception(self, cache: PlanningCache, fold: Fold) -> Path | None:
-        """The camera perception stage (None when ``reproduce.perception_steps`` is 0)."""
-        from stabledrive.training.perception.loop import train_perception
+        """The camera perception stage (None when ``reproduce.perception_steps`` is 0), on
+        every rank like `train_stage`."""
+        from stabledrive.training.run import train
 
         steps = self.cfg.reproduce.perception_steps
         if steps == 0:
             return None
         out = self.run_dir / fold.name / "train" / "perception"
         cfg = with_overrides(self.cfg, [f"train.steps={steps}"])
-        self._timed(f"{fold.name}/train/perception", lambda: train_perception(
-            cfg, cache, out, split=list(fold.train), device=self.device,
+        self._timed(f"{fold.name}/train/perception", lambda: train(
+            cfg, "perception", cache, out, split=list(fold.train), context=self.context,
             show_progress=self.progress))
+        barrier(self.context)
         return out / "checkpoint.pt"
 
     def train_fold(self, cache: PlanningCache, fold: Fold, budgets: Budgets
@@ -389,12 +458,30 @@ class Reproduction:
 
     # -- the whole job -------------------------------------------------------------------------
 
-    def run(self) -> Path:
+    def run(self) -> Path | None:
+        """The whole job: `train_all` on every rank, then the process group (if any) is
+        closed and rank 0 alone writes the evaluation, cost and reports (`report`).
+
+        Returns:
+            ``summary.md`` on rank 0, None on the other ranks.
+        """
         started = time.strftime("%Y-%m-%d %H:%M:%S %Z")
+        trained = self.train_all()
+        shutdown_distributed(self.context)  # every rank's training is done and written
+        return self.report(trained, started) if self.context.is_main else None
+
+    def train_all(self) -> TrainedFolds:
+        """Every training stage of every fold (main, then the CV folds), on every rank: the
+        cache, the stages and the retire / merge checkpoints, written by rank 0."""
         rc = self.cfg.reproduce
         if self.cfg.train.num_threads:
             torch.set_num_threads(self.cfg.train.num_threads)
-        write_text(self.run_dir / "config.json", self.cfg.to_json() + "\n")
+        if self.context.is_main:
+            write_text(self.run_dir / "config.json", self.cfg.to_json() + "\n")
+            if self.context.is_distributed:
+                self.log(f"[reproduce] {self.context.world_size} ranks ({self.context.backend}),"
+                         f" global batch {self.cfg.train.global_batch_size} = "
+                         f"{self.cfg.train.rows_per_rank(self.context.world_size)} rows per rank")
         cache = self.open_cache()
         if self.camera:
             scenes = image_scenes(cache)
@@ -403,17 +490,32 @@ class Reproduction:
             main = Fold("main", rc.train_split, rc.eval_split)
         variants = self.train_fold(cache, main, Budgets(rc.base_steps, rc.smm_init_steps,
                                                         rc.branch_steps))
+        folds = {}
+        if rc.cv_folds:
+            budgets = Budgets(rc.cv_base_steps, rc.cv_smm_init_steps, rc.cv_branch_steps)
+            for fold in cross_validation_folds(list(cache.manifest["scenes"]), rc.cv_folds):
+                trained = self.train_fold(cache, fold, budgets)
+                folds[fold.name] = (fold, {k: v for k, v in trained.items()
+                                           if k in CV_VARIANTS})
+        return TrainedFolds(cache, main, variants, folds)
+
+    def report(self, trained: TrainedFolds, started: str) -> Path:
+        """Rank 0, after `train_all`: every evaluation, the inference cost, every table and
+        figure, ``summary.md`` (returned); ``started``: the job's start time."""
+        cache, main, variants = trained.cache, trained.main, trained.main_variants
         subset, lt_note = self.lt_subset(cache, main)
         evaluation = self.evaluate_fold(cache, main, variants, subset)
         costs = self.inference_cost(cache, main, variants)
-        cv = self.cross_validation(cache) if rc.cv_folds else None
+        cv = {name: (fold, self.evaluate_fold(cache, fold, fold_variants))
+              for name, (fold, fold_variants) in trained.cross_validation.items()} or None
         report = ReportInputs(self.run_dir, self.cfg, self.timings)
         summary = write_outputs(report, cache, main, variants, evaluation, lt_note, costs, cv,
                                 started)
         if self.camera:
             perception = perception_table(self.run_dir, main, [n for n in variants
                                                                if n in LABELS])
-            camera_summary(summary, self.run_dir, main, rc.perception_steps, perception)
+            camera_summary(summary, self.run_dir, main, self.cfg.reproduce.perception_steps,
+                           perception)
         return summary
 
     def lt_subset(self, cache: PlanningCache, fold: Fold) -> tuple[Any, str]:
@@ -422,7 +524,7 @@ class Reproduction:
 
         path = self.run_dir / "lt" / "manifest.json"
         note_path = path.with_suffix(".note.txt")
-        if not path.is_file():
+        if not (path.is_file() and note_path.is_file()):  # the note last: both, or redone
             curation = curate(cache, fold.eval, self.cfg.lt, scene_rule=True)
             note = "scene rule on"
             if not curation.manifest()["kept_scenes"]:
@@ -432,15 +534,3 @@ class Reproduction:
             write_manifest(curation.manifest(), path)
             write_text(note_path, note)
         return load_lt_manifest(path, cache), note_path.read_text()
-
-    def cross_validation(self, cache: PlanningCache) -> dict[str, tuple[Fold, FoldEvaluation]]:
-        """Every fold trained and evaluated (the CV variants), by fold name."""
-        rc = self.cfg.reproduce
-        folds = cross_validation_folds(list(cache.manifest["scenes"]), rc.cv_folds)
-        budgets = Budgets(rc.cv_base_steps, rc.cv_smm_init_steps, rc.cv_branch_steps)
-        per_fold = {}
-        for fold in folds:
-            variants = self.train_fold(cache, fold, budgets)
-            keep = {k: v for k, v in variants.items() if k in CV_VARIANTS}
-            per_fold[fold.name] = (fold, self.evaluate_fold(cache, fold, keep))
-        return per_fold

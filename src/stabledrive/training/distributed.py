@@ -11,10 +11,14 @@ model in DistributedDataParallel: the planner's memory parameters are unused on 
 history and the scaffold is a second module, and a plain average of every parameter's gradient
 (zeros where a rank did not use it) is the same update DDP computes, without its unused-parameter
 search. Rank 0 writes checkpoints, logs and progress; the other ranks only train.
+
+Rank 0 also decides what the ranks must agree on (whether a stage resumes, from which step):
+`broadcast_object` hands its value to every rank; `barrier` waits for its files.
 """
 
 from __future__ import annotations
 
+import datetime
 import os
 from dataclasses import dataclass
 from typing import Any, Iterable
@@ -23,8 +27,9 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-__all__ = ["DistributedContext", "all_reduce_mean", "average_gradients", "broadcast_parameters",
-           "gather_objects", "init_distributed", "resolve_device", "shutdown_distributed"]
+__all__ = ["DistributedContext", "all_reduce_mean", "average_gradients", "barrier",
+           "broadcast_object", "broadcast_parameters", "gather_objects", "init_distributed",
+           "resolve_device", "shutdown_distributed"]
 
 
 @dataclass(frozen=True)
@@ -84,12 +89,16 @@ def resolve_device(device: str | None, local_rank: int = 0) -> torch.device:
     return torch.device("cuda", local_rank)
 
 
-def init_distributed(device: str | None = None) -> DistributedContext:
+def init_distributed(device: str | None = None,
+                     timeout: datetime.timedelta | None = None) -> DistributedContext:
     """Read the torchrun environment and open the process group when there are several ranks.
 
     Args:
         device: "cpu", "cuda" or None (CUDA when available). Under several ranks on CUDA each
             rank takes ``cuda:LOCAL_RANK``.
+        timeout: how long a collective (a barrier) waits for the slowest rank before the job
+            fails; None: torch's default (minutes). A job whose ranks wait while rank 0 alone
+            builds a large cache needs more.
 
     Returns:
         The context; with WORLD_SIZE unset or 1 no process group is created.
@@ -103,7 +112,8 @@ def init_distributed(device: str | None = None) -> DistributedContext:
         return DistributedContext(device=chosen)
     backend = "nccl" if chosen.type == "cuda" else "gloo"
     if not dist.is_initialized():
-        dist.init_process_group(backend=backend, rank=rank, world_size=world_size)
+        dist.init_process_group(backend=backend, rank=rank, world_size=world_size,
+                                timeout=timeout)
     return DistributedContext(rank=rank, world_size=world_size, local_rank=local_rank,
                               device=chosen, backend=backend)
 
@@ -170,3 +180,20 @@ def gather_objects(value: Any, context: DistributedContext) -> list[Any]:
     gathered: list[Any] = [None] * context.world_size
     dist.all_gather_object(gathered, value)
     return gathered
+
+
+def broadcast_object(value: Any, context: DistributedContext) -> Any:
+    """Rank 0's ``value`` on every rank (picklable, small: a decision or a step number); the
+    other ranks' ``value`` is ignored."""
+    if not context.is_distributed:
+        return value
+    box = [value if context.is_main else None]
+    dist.broadcast_object_list(box, src=0)
+    return box[0]
+
+
+def barrier(context: DistributedContext) -> None:
+    """Wait until every rank gets here (no-op for a single process): e.g. until rank 0's
+    files exist for the others to read."""
+    if context.is_distributed:
+        dist.barrier()

@@ -9,7 +9,8 @@ run (`run_state`) and owns its forward pass; the engine gives it the rest:
   mixed precision through a ``GradScaler``, a non-finite loss stopping every rank;
   `lr_factor` / `build_scheduler`: linear warm-up then cosine annealing;
 - `finish_step`: rank-averaged loss terms logged (`step_log.StepLog`), progress bar,
-  checkpoint on cadence (`run_state.save_run`);
+  checkpoint on cadence (`run_state.save_run`), then the tests' fault-injection hook
+  (`fault_injection`);
 - `open_step_log`: ``DIR/config.json`` and the step log on rank 0;
 - `deterministic`: deterministic kernels while training on CPU.
 """
@@ -32,6 +33,7 @@ from stabledrive.config import OptimConfig, StableDriveConfig
 from stabledrive.outputs import write_text
 from stabledrive.training.distributed import (DistributedContext, all_reduce_mean,
                                               average_gradients, gather_objects)
+from stabledrive.training.fault_injection import kill_if_requested
 from stabledrive.training.losses import Losses
 from stabledrive.training.run_state import Checkpointed, PlannerRun, Stepped, save_run
 from stabledrive.training.step_log import Meter, StepLog, sample_rows
@@ -236,3 +238,4 @@ def finish_step(run: Checkpointed, cfg: StableDriveConfig, stage: Stage, step: i
     if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps:
         run.extra.update({"last_loss": loss_value})
         save_run(run, cfg, stage, step, checkpoint_path, context)
+    kill_if_requested(checkpoint_path.parent, step, context.rank)  # tests only: see module

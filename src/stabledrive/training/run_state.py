@@ -6,8 +6,9 @@ saved, restored, and checked before a resume.
   of any run (the perception stage has its own);
 - `save_run` / `restore_planner_run`: the checkpoint payload below, written on rank 0 with
   every rank's loop state and RNG, and loaded back;
-- `read_resume`: the checkpoint of ``DIR`` to resume from, refused with the reason when it was
-  written with another config (`config_differences`), stage, split or number of ranks.
+- `read_resume`: the checkpoint of ``DIR`` to resume from (rank 0 decides whether there is one,
+  every rank loads it), refused with the reason when it was written with another config
+  (`config_differences`), stage, split or number of ranks.
 
 Checkpoint payload (`stabledrive.checkpoint` format): "config", "stage", "step", the run's
 weights (`Checkpointed.weights`: "planner" and, for a planner run, "scaffold"), "optimizer",
@@ -31,7 +32,8 @@ from stabledrive.checkpoint import (CheckpointError, Stage, capture_rng_state, l
                                     restore_rng_state, save_checkpoint)
 from stabledrive.config import StableDriveConfig
 from stabledrive.data.sampler import SceneSequentialSampler
-from stabledrive.training.distributed import DistributedContext, gather_objects
+from stabledrive.training.distributed import (DistributedContext, broadcast_object,
+                                              gather_objects)
 from stabledrive.training.scaffold import MotionStageScaffold
 from stabledrive.types import MemoryState
 
@@ -196,9 +198,20 @@ def read_resume(path: Path, cfg: StableDriveConfig, stage: Stage, split: str | S
         ValueError: it was written with another config, stage, split or number of ranks.
         CheckpointError: it has no training state (retired or merged), or is corrupt.
     """
-    if not path.exists():
+    # Rank 0 decides whether the stage resumes (every rank must, or none): another rank that
+    # cannot see its file, or sees another step, has a RUN_DIR that is not rank 0's.
+    if not broadcast_object(path.exists(), context):
         return None
+    if not path.exists():
+        raise ValueError(f"rank {context.rank}: rank 0 resumes from {path}, which this rank "
+                         "cannot see; every rank needs the output folder on a file system "
+                         "they share")
     checkpoint = load_checkpoint(path, map_location="cpu")
+    steps = gather_objects(checkpoint["step"], context)
+    if len(set(steps)) > 1:
+        raise ValueError(f"cannot resume from {path}: the ranks read it at different steps "
+                         f"{steps} (rank order); every rank needs the output folder on a file "
+                         "system they share")
     mine = {k: v for k, v in cfg.to_dict().items() if k in sections}
     theirs = {k: v for k, v in checkpoint["config"].items() if k in sections}
     differences = config_differences(mine, theirs, ignore=RESUME_IGNORED)
