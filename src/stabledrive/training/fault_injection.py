@@ -1,11 +1,11 @@
 """A fault-injection hook for the resume tests: a training process kills itself after a step.
 
 With ``STABLEDRIVE_TEST_KILL_AFTER_STEP=STAGE_DIR:STEP[:RANK]`` in the environment, the process
-of rank RANK (default 0) that has just finished optimiser step STEP (its log row and, on the
-cadence, its checkpoint done) of the stage whose output folder ends with STAGE_DIR (e.g.
-``main/train/t0_smm``) sends itself SIGKILL: no cleanup and no flush, as the OOM killer or a
-lost node would. Under torchrun the launcher then tears the other ranks down. Tests only;
-unset (always, outside tests) it costs one environment lookup per step.
+of rank RANK (default 0; ``*``: every rank, the whole job) that has just finished optimiser step
+STEP (its log row and, on the cadence, its checkpoint done) of the stage whose output folder
+ends with STAGE_DIR (e.g. ``main/train/t0_smm``) sends itself SIGKILL: no cleanup and no flush,
+as the OOM killer or a lost node would. Under torchrun the launcher then tears the other ranks
+down. Tests only; unset (always, outside tests) it costs one environment lookup per step.
 """
 
 from __future__ import annotations
@@ -30,11 +30,12 @@ def kill_if_requested(out_dir: Path, step: int, rank: int) -> None:
     if not request:
         return
     parts = request.split(":")
-    if len(parts) not in (2, 3) or not all(p.isdigit() for p in parts[1:]):
-        raise ValueError(f"{KILL_AFTER_STEP}={request!r}: expected STAGE_DIR:STEP[:RANK], "
-                         "e.g. main/train/t0_smm:2:1")
+    ranks = parts[2] if len(parts) == 3 else "0"
+    if (len(parts) not in (2, 3) or not parts[1].isdigit()
+            or not (ranks.isdigit() or ranks == "*")):
+        raise ValueError(f"{KILL_AFTER_STEP}={request!r}: expected STAGE_DIR:STEP[:RANK] (RANK "
+                         "a number or *), e.g. main/train/t0_smm:2:1")
     stage_dir, kill_step = parts[0], int(parts[1])
-    kill_rank = int(parts[2]) if len(parts) == 3 else 0
-    if (step == kill_step and rank == kill_rank
+    if (step == kill_step and ranks in ("*", str(rank))
             and Path(out_dir).resolve().as_posix().endswith("/" + stage_dir.strip("/"))):
         os.kill(os.getpid(), signal.SIGKILL)
