@@ -233,6 +233,7 @@ def test_a_killed_rank_and_a_killed_job_resume_to_the_same_tables(
     byte."""
     folder = _seeded(tmp_path, mini_cache_dir)
     out = folder / "run"
+    before = {}
     for kill, stage in (("main/train/t0_smm:3:1", "t0_smm"), ("main/train/t1_msts:3:*", "t1_msts")):
         killed = _reproduce(out, dataroot, folder / "audit", ranks=2, kill=kill)
         assert killed.returncode != 0, killed.stdout[-2000:]
@@ -240,13 +241,23 @@ def test_a_killed_rank_and_a_killed_job_resume_to_the_same_tables(
         # Checkpointed at step 2 (the cadence); the rerun resumes there, mid-stage.
         assert load_checkpoint(out / "main" / "train" / stage / "checkpoint.pt")["step"] == 2
         assert not (out / "tables" / "main_comparison.md").exists()
+        before[stage] = _log_lines(out, stage)
+        # Rank 0 logs step 3 unless torchrun stops it first (it does not wait for rank 1).
+        assert [row.split(",")[0] for row in before[stage]][:2] == ["1", "2"], stage
     again = _reproduce(out, dataroot, folder / "audit", ranks=2)
     assert again.returncode == 0, again.stderr[-3000:]
     assert _tables(out) == _tables(two_ranks)
-    for stage in ("t0_smm", "t1_msts"):
-        log = (out / "main" / "train" / stage / "train_log.csv").read_text().splitlines()
-        assert [row.split(",")[0] for row in log[1:]] == ["1", "2", "3", "4"], stage
+    for stage, rows in before.items():
+        after = _log_lines(out, stage)
+        assert [row.split(",")[0] for row in after] == ["1", "2", "3", "4"], stage
+        # Rows 1-2 are the killed run's, timings included: resumed from step 2, not redone.
+        assert after[:2] == rows[:2] and after[2:3] != rows[2:3], stage
     assert not (folder / "audit" / "rank1.txt").exists()
+
+
+def _log_lines(out: Path, stage: str) -> list[str]:
+    """The step rows of a main-fold stage's train_log.csv, as text."""
+    return (out / "main" / "train" / stage / "train_log.csv").read_text().splitlines()[1:]
 
 
 def test_the_preset_batch_is_the_global_batch_on_several_ranks() -> None:
