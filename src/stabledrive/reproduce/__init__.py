@@ -2,9 +2,9 @@
 
 * `plan`: variant names and labels, folds (cross-validation, the camera run's image scenes),
   fold statistics (pure);
-* `run`: `Reproduction`, the stages (train, retire, merge, evaluate, cost), resumable; the
-  config's ``model.perception`` adds the camera steps (perception stage, detection / map
-  metrics, per-part cost);
+* `run`: `Reproduction`, the stages (train, retire, merge, evaluate, cost), resumable, the
+  training on every torchrun rank and the rest on rank 0; the config's ``model.perception``
+  adds the camera steps (perception stage, detection / map metrics, per-part cost);
 * `report`: tables (Markdown + JSON), figures and ``summary.md`` from finished stages, handed
   over as data (``ReportInputs``, ``FoldEvaluation``).
 

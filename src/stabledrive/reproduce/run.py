@@ -52,8 +52,6 @@ import torch
 
 from stabledrive.checkpoint import load_checkpoint, merge_checkpoints, retire, save_checkpoint
 from stabledrive.config import Perception, StableDriveConfig, with_overrides
-from stabledrive.training.distributed import (DistributedContext, barrier,
-                                              shutdown_distributed)
 from stabledrive.data.cache import PlanningCache, build_cache
 from stabledrive.evaluation.cost import (CycleCost, InferenceCost, checkpoint_cost,
                                          checkpoint_cost_isolated)
@@ -68,6 +66,8 @@ from stabledrive.reproduce.plan import (COST_VARIANTS, CV_VARIANTS, HISTORY_FRAM
                                         history_suffix, image_scenes)
 from stabledrive.reproduce.report import (FoldEvaluation, ReportInputs, camera_summary,
                                           cost_parts_markdown, perception_table, write_outputs)
+from stabledrive.training.distributed import (DistributedContext, barrier,
+                                              shutdown_distributed)
 
 __all__ = ["KeptItems", "MAX_KEPT_FRAMES", "Reproduction", "TrainedFolds", "global_batch_config"]
 
