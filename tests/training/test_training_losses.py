@@ -194,6 +194,19 @@ def test_msts_loss_weights_and_masks() -> None:
     assert torch.equal(again.terms["phase"], t["phase"])
 
 
+def test_msts_loss_of_the_command_branch_alone_equals_the_full_one() -> None:
+    generator = torch.Generator().manual_seed(6)
+    targets, output = make_targets(generator), make_output(generator)
+    refined = torch.randn(B, C, K, T, 2, generator=generator)
+    phase_logits = torch.randn(B, T, 4, generator=generator)
+    full = msts_loss(output, refined, phase_logits, targets, AGENT_XY, AGENT_MASK, CFG)
+    rows = torch.arange(B)
+    branch = refined[rows, targets.command.argmax(-1)][:, None]  # (B, 1, K, T, 2)
+    alone = msts_loss(output, branch, phase_logits, targets, AGENT_XY, AGENT_MASK, CFG)
+    assert torch.equal(alone.total, full.total)
+    assert all(torch.equal(alone.terms[k], v) for k, v in full.terms.items())
+
+
 def test_far_loss_covers_steps_8_to_12_only() -> None:
     generator = torch.Generator().manual_seed(4)
     targets, output = make_targets(generator), make_output(generator)

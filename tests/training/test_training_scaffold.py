@@ -103,10 +103,31 @@ def test_horizon_is_causal() -> None:
 
 def test_takes_no_ground_truth_and_checks_shapes() -> None:
     parameters = set(inspect.signature(MotionStageScaffold.forward).parameters)
-    assert parameters == {"self", "queries", "increments", "previous_queries", "history_valid"}
+    # The command is the planner's navigation input (given at inference too), not a target.
+    assert parameters == {"self", "queries", "increments", "previous_queries", "history_valid",
+                          "command"}
     scaffold = MotionStageScaffold(CFG, T)
     queries, increments, previous, valid = inputs()
     with pytest.raises(ValueError, match="increments"):
         scaffold(queries, increments[..., :5, :], previous, valid)
     with pytest.raises(ValueError, match="history_valid"):
         scaffold(queries, increments, previous, valid[:1])
+    with pytest.raises(ValueError, match="command"):
+        scaffold(queries, increments, previous, valid, torch.ones(B, C + 1))
+
+
+def test_command_branch_alone_is_that_branch_of_the_full_refinement() -> None:
+    scaffold = trained_scaffold()
+    queries, increments, previous, valid = inputs()
+    command = torch.nn.functional.one_hot(torch.tensor([2, 0]), C).float()
+    full = scaffold(queries, increments, previous, valid)
+    branch = scaffold(queries, increments, previous, valid, command)
+    rows = torch.arange(B)
+    assert branch.increments.shape == (B, 1, K, T, 2)
+    assert torch.equal(branch.phase_logits, full.phase_logits)  # pooled over every branch
+    assert not torch.allclose(full.increments[rows, 2 - 2 * rows], full.increments[rows, 1])
+    # Other GEMM shapes: equal to rounding (tests/conftest.py).
+    torch.testing.assert_close(branch.increments[:, 0], full.increments[rows, 2 - 2 * rows],
+                               rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(branch.positions[:, 0], full.positions[rows, 2 - 2 * rows],
+                               rtol=1e-6, atol=1e-6)

@@ -268,8 +268,10 @@ def _loop(run: PlannerRun, cfg: StableDriveConfig, stage: Stage, cache: Planning
             batch, targets, reset = next(batches)
             output, new_memory = run.planner(batch, run.memory, targets.command)
             if run.scaffold is not None:
+                # The GT command's branch alone: all the loss reads, at 1 / C of the cost.
                 refined = run.scaffold(output.queries, output.increments,
-                                       output.previous_queries, output.history_valid)
+                                       output.previous_queries, output.history_valid,
+                                       targets.command)
                 losses = msts_loss(output, refined.increments, refined.phase_logits, targets,
                                    batch.agent_xy, batch.agent_mask, cfg.loss)
             else:

@@ -143,6 +143,12 @@ def winner_modes(positions: Tensor, target_xy: Tensor, mask: Tensor) -> Tensor:
     return mean_error.argmin(-1)
 
 
+def _branch_of(values: Tensor, command: Tensor) -> Tensor:
+    """`command_branch` of (B, C, ...) values; (B, 1, ...) values are that branch already
+    (the scaffold refined the GT command's branch alone) -> (B, ...)."""
+    return values[:, 0] if values.shape[1] == 1 else command_branch(values, command)
+
+
 def _pick(values: Tensor, index: Tensor) -> Tensor:
     """values (R, M, ...) at index (R,) -> (R, ...)."""
     return values[torch.arange(values.shape[0], device=values.device), index]
@@ -200,7 +206,8 @@ def plan_losses(increments: Tensor, logits: Tensor, targets: Targets, cfg: LossC
     """Ego plan classification and regression on the GT-command branch.
 
     Args:
-        increments: (B, C, K, T, 2) per-step displacements of every plan slot [m].
+        increments: (B, C, K, T, 2) per-step displacements of every plan slot [m], or
+            (B, 1, K, T, 2) those of the GT command's branch alone.
         logits: (B, C, K) slot scores before sigmoid.
         targets: the GT of the rows.
         cfg: focal parameters.
@@ -210,7 +217,7 @@ def plan_losses(increments: Tensor, logits: Tensor, targets: Targets, cfg: LossC
         branch, row_valid (B,) bool rows with at least one valid step).
     """
     mask = targets.ego_future_mask  # (B, T)
-    branch_increments = command_branch(increments, targets.command)  # (B, K, T, 2)
+    branch_increments = _branch_of(increments, targets.command)  # (B, K, T, 2)
     branch_logits = command_branch(logits, targets.command)  # (B, K)
     winner = winner_modes(branch_increments.cumsum(-2), targets.ego_future_xy, mask)
     row_valid = mask.any(-1)
@@ -294,7 +301,8 @@ def msts_loss(output: PlanOutput, refined_increments: Tensor, phase_logits: Tens
 
     Args:
         output: the planner's output (logits, agent forecasts).
-        refined_increments: (B, C, K, T, 2) the scaffold's refined increments [m].
+        refined_increments: (B, C, K, T, 2) the scaffold's refined increments [m], or
+            (B, 1, K, T, 2) those of the GT command's branch alone (all the loss reads).
         phase_logits: (B, T, P) the scaffold's phase logits, P = 4 in `MotionStage` order.
         targets: GT of the rows (GT motion stages are derived here, never given to a model).
         agent_xy, agent_mask: as for `base_loss`.
@@ -313,7 +321,7 @@ def msts_loss(output: PlanOutput, refined_increments: Tensor, phase_logits: Tens
     step_weight = mask.reshape(-1).to(cross_entropy.dtype)
     terms["phase"] = (cross_entropy * step_weight).sum() / step_weight.sum().clamp(min=1.0)
 
-    increments = _pick(command_branch(refined_increments, targets.command), winner)  # (B,T,2)
+    increments = _pick(_branch_of(refined_increments, targets.command), winner)  # (B, T, 2)
     first = cfg.far_first_step - 1  # 1-based step -> index
     terms["far"] = masked_l1(increments.cumsum(-2)[:, first:], targets.ego_future_xy[:, first:],
                              mask[:, first:])

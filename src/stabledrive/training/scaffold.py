@@ -34,7 +34,7 @@ from torch import Tensor, nn
 
 from stabledrive.config import ScaffoldConfig
 from stabledrive.models.ssm import MambaBlock
-from stabledrive.training.losses import longitudinal_kinematics
+from stabledrive.training.losses import command_branch, longitudinal_kinematics
 
 __all__ = ["MOTION_TOKEN_SIZE", "MotionStageScaffold", "ScaffoldOutput", "motion_tokens"]
 
@@ -47,8 +47,9 @@ class ScaffoldOutput:
     """What the scaffold returns for one cycle.
 
     Attributes:
-        increments: (B, C, K, T, 2) float32 refined per-step displacements [m].
-        positions: (B, C, K, T, 2) float32 refined cumulative positions [m].
+        increments: (B, C', K, T, 2) float32 refined per-step displacements [m]; C' = C
+            branches, or 1 (the command's) when the scaffold was given a command.
+        positions: (B, C', K, T, 2) float32 refined cumulative positions [m].
         phase_logits: (B, T, P) float32 phase scores before softmax, P = 4 in
             `stabledrive.training.losses.MotionStage` order.
     """
@@ -107,7 +108,7 @@ class MotionStageScaffold(nn.Module):
         self.horizon_scale = nn.Parameter(torch.ones(horizon_steps))  # alpha_h
 
     def forward(self, queries: Tensor, increments: Tensor, previous_queries: Tensor,
-                history_valid: Tensor) -> ScaffoldOutput:
+                history_valid: Tensor, command: Tensor | None = None) -> ScaffoldOutput:
         """Refine the coarse plan of one cycle.
 
         Args:
@@ -116,9 +117,14 @@ class MotionStageScaffold(nn.Module):
             previous_queries: (B, C, K, D) cached queries q^ of the previous cycle
                 (``PlanOutput.previous_queries``); detached here, and zeroed where r_t = 0.
             history_valid: (B,) bool r_t (``PlanOutput.history_valid``).
+            command: (B, C) float one-hot, or None. Given, only that command's branch is
+                refined (what the training loss reads; the phase context still pools every
+                branch): candidates are independent sequences, so the branch equals the same
+                slice of the full refinement up to GEMM rounding, at 1 / C of the cost.
 
         Returns:
-            The refined plan and the phase logits.
+            The refined plan and the phase logits; the plan has C' = C branches, or C' = 1
+            (the command's) when ``command`` is given.
         """
         B, C, K, D = queries.shape
         T = self.horizon_steps
@@ -144,13 +150,20 @@ class MotionStageScaffold(nn.Module):
 
         # Step 3: candidate-specific horizon tokens; the cache enters only where r_t = 1.
         cached = previous_queries.detach() * history_valid.to(queries.dtype)[:, None, None, None]
+        if command is not None:  # the command's branch alone: (B, 1, K, ...)
+            if command.shape != (B, C):
+                raise ValueError(f"command: expected shape (B, C) = {(B, C)}, got "
+                                 f"{tuple(command.shape)}")
+            queries, increments, cached, gamma = (command_branch(t, command)[:, None]
+                                                  for t in (queries, increments, cached, gamma))
+            C = 1
         tokens = torch.cat([
             self.query_projection(queries)[:, :, :, None].expand(B, C, K, T, D),
             self.memory_projection(cached)[:, :, :, None].expand(B, C, K, T, D),
             self.motion_projection(gamma),
             embedding.expand(B, C, K, T, D),
             phase[:, None, None].expand(B, C, K, T, D),
-        ], dim=-1)  # (B, C, K, T, 5D)
+        ], dim=-1)  # (B, C, K, T, 5D), C = 1 with a command
         tokens = self.token_projection(tokens)  # (B, C, K, T, D)
 
         # Step 4: every candidate is its own sequence of T tokens.
