@@ -14,6 +14,7 @@ from stabledrive.config import (
     Perception,
     TrainConfig,
     get_preset,
+    replace,
     with_overrides,
 )
 from stabledrive.reproduce.plan import smm_init_note
@@ -78,6 +79,20 @@ def test_reproduce_help_says_which_numbers_are_the_papers() -> None:
     assert "The paper's numbers: 11,720 updates per branch, total batch 24" in text
     assert "Ours: base 23,440 and SMM-init 5,860 updates" in text
     assert "every budget is ours" in text
+
+
+def test_mini_cpu_is_the_main_fold_and_mini_cpu_full_the_whole_protocol() -> None:
+    fast, full = get_preset("mini-cpu"), get_preset("mini-cpu-full")
+    assert (fast.reproduce.cv_folds, fast.reproduce.history_frames) == (0, (1,))
+    assert (full.reproduce.cv_folds, full.reproduce.history_frames) == (5, (1, 2, 4))
+    # Everything else is the same: the main fold's tables of both presets are one run's.
+    assert replace(full, reproduce=replace(full.reproduce, cv_folds=0,
+                                           history_frames=(1,))) == fast
+    done = subprocess.run([sys.executable, "-m", "stabledrive", "reproduce", "--help"],
+                          capture_output=True, text=True, timeout=60, check=False)
+    text = " ".join(done.stdout.split())
+    assert "mini-cpu-full mini-cpu plus the 2- and 4-frame history study" in text
+    assert "mini-cpu | mini-cpu-full | nuscenes-full" in text
 
 
 def test_camera_learn_is_the_readme_learning_check() -> None:

@@ -34,7 +34,7 @@ def _reproduce(out: Path, dataroot: Path, *extra: str) -> subprocess.CompletedPr
 @pytest.mark.slow
 def test_reproduce_writes_every_table_and_figure_and_resumes(dataroot, tmp_path):
     out = tmp_path / "run"
-    run = _reproduce(out, dataroot, "--set", "reproduce.cv_folds=2")
+    run = _reproduce(out, dataroot, "--preset", "mini-cpu-full", "--set", "reproduce.cv_folds=2")
     assert run.returncode == 0, run.stderr[-3000:]
     for table in TABLES:
         assert (out / "tables" / f"{table}.md").stat().st_size > 0, table
@@ -78,7 +78,8 @@ def test_reproduce_writes_every_table_and_figure_and_resumes(dataroot, tmp_path)
 
     # A rerun redoes nothing: every stage's output is there.
     timings = json.loads((out / "timings.json").read_text())
-    again = _reproduce(out, dataroot, "--set", "reproduce.cv_folds=2")
+    again = _reproduce(out, dataroot, "--preset", "mini-cpu-full", "--set",
+                       "reproduce.cv_folds=2")
     assert again.returncode == 0, again.stderr[-3000:]
     assert "[reproduce] main/run/" not in again.stdout  # inference results are reused
     assert "[reproduce] main/train/base" in again.stdout  # training stages resume as no-ops
@@ -95,7 +96,8 @@ def test_reproduce_writes_every_table_and_figure_and_resumes(dataroot, tmp_path)
     shutil.copytree(out / "cache", fresh / "cache")
     (fresh / "tables").mkdir()
     shutil.copy(out / "tables" / "cost.json", fresh / "tables" / "cost.json")
-    third = _reproduce(fresh, dataroot, "--set", "reproduce.cv_folds=0")
+    third = _reproduce(fresh, dataroot, "--preset", "mini-cpu-full", "--set",
+                       "reproduce.cv_folds=0")
     assert third.returncode == 0, third.stderr[-3000:]
     for table in ("main_comparison", "panel_a_train_retire_midpoint", "lt_subset"):
         assert (json.loads((fresh / "tables" / f"{table}.json").read_text())

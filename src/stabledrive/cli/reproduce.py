@@ -11,19 +11,26 @@ from stabledrive.data.nuscenes import dataroot_from_env
 
 DESCRIPTION = """\
 Run the whole StableDrive protocol and write the paper's tables and figures for the data at hand:
-data build -> base planner -> for each history length n = 1, 2, 4: SMM initialisation (trained
-from the base) -> SMM-only T0 and SMM+MSTS T1 (same step budget) -> retire (T1-off) -> fixed
-midpoint (StableDrive, alpha 0.5) -> baselines from the same base (no-memory, MomAD-style
-momentum) -> evaluation of every variant (main split, LT subset, scene-level cross-validation),
-each comparison table with paired scene-bootstrap 95 % intervals against MomAD† and T0 ->
-inference cost.
+data build -> base planner -> for each history length n of reproduce.history_frames (1; with
+the history study 1, 2, 4): SMM initialisation (trained from the base) -> SMM-only T0 and
+SMM+MSTS T1 (same step budget) -> retire (T1-off) -> fixed midpoint (StableDrive, alpha 0.5) ->
+baselines from the same base (no-memory, MomAD-style momentum) -> evaluation of every variant
+(main split, LT subset; scene-level cross-validation when reproduce.cv_folds > 0), each
+comparison table with paired scene-bootstrap 95 % intervals against MomAD† and T0 -> inference
+cost.
 
 Stages that finished are not redone: rerun the same command to continue an interrupted job.
 
 Presets:
-  mini-cpu       bundled data, 2-core CPU (79 minutes measured on one shared with four other
-                 jobs; less on an idle one); every budget is ours
-                 (base 1000, SMM-init 200, branches 600; CV folds 600 / 100 / 300 steps).
+  mini-cpu       bundled data, 2-core CPU, the fast first run: the main fold only (every
+                 variant, alpha sweep, LT, cost, paired intervals), no history study, no
+                 cross-validation; every budget is ours (base 1000, SMM-init 200, branches
+                 600). About 5 minutes on an idle 2-core machine (estimated from measured
+                 stage times; see docs/reproduce.md).
+  mini-cpu-full  mini-cpu plus the 2- and 4-frame history study and five-fold scene-level
+                 cross-validation (folds 600 / 100 / 300 steps, each with its own history
+                 study): the whole protocol, about 45 minutes on an idle 2-core machine
+                 (estimated).
   nuscenes-full  v1.0-trainval on GPUs. The paper's numbers: 11,720 updates per branch, total
                  batch 24 (per rank = 24 / world size; an error if it does not divide), AdamW
                  lr 1.5e-4, weight decay 1e-3, 500 warm-up updates, cosine, gradient clip 25.
@@ -40,7 +47,8 @@ Presets:
 """
 
 #: The presets with a protocol (``reproduce``); ``camera-learn`` is the perception stage's only.
-REPRODUCE_PRESETS = ("mini-cpu", "nuscenes-full", "camera-smoke", "nuscenes-full-camera")
+REPRODUCE_PRESETS = ("mini-cpu", "mini-cpu-full", "nuscenes-full", "camera-smoke",
+                     "nuscenes-full-camera")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -48,7 +56,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                    description=DESCRIPTION,
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", default="mini-cpu",
-                        help="mini-cpu | nuscenes-full | camera-smoke | nuscenes-full-camera")
+                        help=" | ".join(REPRODUCE_PRESETS))
     parser.add_argument("--out", type=Path, required=True, help="run directory RUN_DIR")
     parser.add_argument("--dataroot", type=Path, default=None,
                         help="nuScenes dataroot (default: the bundled data)")

@@ -25,8 +25,9 @@ from stabledrive.config.overrides import with_mapping, with_overrides
 from stabledrive.config.perception import (BackboneKind, BackboneNorm, CameraInputConfig,
                                            DetectionLossConfig, DetectorConfig,
                                            PerceptionConfig)
-from stabledrive.config.presets import (CAMERA_LEARN, CAMERA_SMOKE, MINI_CPU, NUSCENES_FULL,
-                                        NUSCENES_FULL_CAMERA, PRESETS, get_preset)
+from stabledrive.config.presets import (CAMERA_LEARN, CAMERA_SMOKE, MINI_CPU, MINI_CPU_FULL,
+                                        NUSCENES_FULL, NUSCENES_FULL_CAMERA, PRESETS,
+                                        get_preset)
 from stabledrive.config.protocol import EvalConfig, LTConfig, ReproduceConfig
 from stabledrive.config.root import StableDriveConfig
 from stabledrive.config.train import LossConfig, OptimConfig, Precision, TrainConfig
@@ -34,7 +35,8 @@ from stabledrive.config.train import LossConfig, OptimConfig, Precision, TrainCo
 __all__ = [
     "BackboneKind", "BackboneNorm", "CAMERA_LEARN", "CAMERA_SMOKE", "CameraInputConfig",
     "DataConfig", "DatasetConfig", "DetectionLossConfig", "DetectorConfig", "EvalConfig",
-    "LTConfig", "LossConfig", "MINI_CPU", "MambaConfig", "MapHeadConfig", "MapLossConfig",
+    "LTConfig", "LossConfig", "MINI_CPU", "MINI_CPU_FULL", "MambaConfig", "MapHeadConfig",
+    "MapLossConfig",
     "MemoryKind", "ModelConfig", "NUSCENES_FULL", "NUSCENES_FULL_CAMERA", "NormStyle",
     "OptimConfig", "PRESETS", "Perception", "PerceptionConfig", "PlanPrior", "Precision",
     "ReproduceConfig", "ScaffoldConfig", "StableDriveConfig", "TrainConfig", "check_positive",

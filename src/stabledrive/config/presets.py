@@ -35,11 +35,12 @@ NUSCENES_FULL = StableDriveConfig(
                               cost_repeats=200),
 )
 
-#: A small model for the bundled 10-scene data on a 2-core CPU (all budgets ours).
+#: A small model for the bundled 10-scene data on a 2-core CPU (all budgets ours): the fast
+#: first run. ``reproduce`` trains and evaluates the main fold only (mini_train -> mini_val:
+#: every variant, the alpha sweep, LT, cost, the paired intervals), without the 2- and 4-frame
+#: history study and without cross-validation; ``mini-cpu-full`` adds both.
 #: The velocity prior because, on 8 training scenes, the anchor-residual head overfits (mini_val
-#: L2 10.1 m against 7.1 m after a 1000-step base; docs/decisions.md). The cross-validation
-#: budgets are smaller than the main fold's so that the full history study (three SMM pipelines
-#: per fold) keeps the whole run near a quarter of an hour on 2 cores.
+#: L2 10.1 m against 7.1 m after a 1000-step base; docs/decisions.md).
 MINI_CPU = StableDriveConfig(
     model=ModelConfig(d_model=64, num_heads=4, num_blocks=2, ffn_ratio=2, max_agents=32,
                       plan_prior=PlanPrior.VELOCITY),
@@ -48,7 +49,17 @@ MINI_CPU = StableDriveConfig(
     train=TrainConfig(steps=300, batch_size=8, segments_per_scene=4, log_every=10,
                       checkpoint_every=100, num_threads=1),
     reproduce=ReproduceConfig(base_steps=1000, smm_init_steps=200, branch_steps=600,
-                              cv_base_steps=600, cv_smm_init_steps=100, cv_branch_steps=300),
+                              history_frames=(1,), cv_folds=0, cv_base_steps=600,
+                              cv_smm_init_steps=100, cv_branch_steps=300),
+)
+
+#: ``mini-cpu`` with the whole protocol: the main fold plus the full-pipeline history study
+#: (n = 1, 2, 4) and five-fold scene-level cross-validation (each fold with its own history
+#: study). The cross-validation budgets are smaller than the main fold's (ours) to keep the
+#: 5 x 3 SMM pipelines of the folds near three quarters of an hour on 2 idle cores.
+MINI_CPU_FULL = dataclasses.replace(
+    MINI_CPU, reproduce=dataclasses.replace(MINI_CPU.reproduce, history_frames=(1, 2, 4),
+                                            cv_folds=5),
 )
 
 #: The camera planner (``model.perception=camera``) on a CPU with the bundled real images
@@ -120,8 +131,9 @@ NUSCENES_FULL_CAMERA = dataclasses.replace(
 )
 
 PRESETS: dict[str, StableDriveConfig] = {
-    "mini-cpu": MINI_CPU, "nuscenes-full": NUSCENES_FULL, "camera-smoke": CAMERA_SMOKE,
-    "camera-learn": CAMERA_LEARN, "nuscenes-full-camera": NUSCENES_FULL_CAMERA,
+    "mini-cpu": MINI_CPU, "mini-cpu-full": MINI_CPU_FULL, "nuscenes-full": NUSCENES_FULL,
+    "camera-smoke": CAMERA_SMOKE, "camera-learn": CAMERA_LEARN,
+    "nuscenes-full-camera": NUSCENES_FULL_CAMERA,
 }
 
 

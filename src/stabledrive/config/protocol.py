@@ -54,6 +54,10 @@ class ReproduceConfig:
             base weights plus a fresh memory: a shortcut the reports label as such).
         branch_steps: the matched budget B of every branch from theta_init / the base (SMM-only
             T0, SMM+MSTS T1, no-memory, momentum; per history length).
+        history_frames: the history lengths n whose full pipeline (SMM-init -> T0, T1 ->
+            retire -> midpoint) every fold trains: the history study (paper Table VIII). The
+            first is 1, the main pipeline, then any of 2, 4; (1,) trains the main pipeline
+            alone (no study, no ``history_length`` table). A camera run trains n = 1 only.
         cv_folds: scene-level cross-validation folds over all scenes (0 = none).
         cv_base_steps, cv_smm_init_steps, cv_branch_steps: the budgets inside each fold.
         alphas: the merge coefficients of the analysis-only alpha sweep (the deployed alpha
@@ -71,6 +75,7 @@ class ReproduceConfig:
     base_steps: int = 400
     smm_init_steps: int = 200
     branch_steps: int = 300
+    history_frames: tuple[int, ...] = (1, 2, 4)
     cv_folds: int = 5
     cv_base_steps: int = 300
     cv_smm_init_steps: int = 100
@@ -88,6 +93,11 @@ class ReproduceConfig:
         if not 0.0 <= self.midpoint_alpha <= 1.0:
             raise ValueError(f"ReproduceConfig.midpoint_alpha must be in [0, 1] "
                              f"(got {self.midpoint_alpha})")
+        frames = tuple(self.history_frames)
+        if frames not in ((1,), (1, 2), (1, 4), (1, 2, 4)):
+            raise ValueError(f"ReproduceConfig.history_frames must be 1 (the main pipeline) "
+                             f"followed by any of the tables' history lengths 2, 4 in order: "
+                             f"[1], [1, 2], [1, 4] or [1, 2, 4] (got {list(frames)})")
         if self.cv_folds == 1 or self.cv_folds < 0:
             raise ValueError(f"ReproduceConfig.cv_folds must be 0 or >= 2 (got {self.cv_folds})")
         if self.smm_init_steps < 0 or self.cv_smm_init_steps < 0:

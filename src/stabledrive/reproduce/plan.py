@@ -29,11 +29,10 @@ LABELS = {
     "constant-velocity": "constant velocity (reference)",
     "stationary": "stationary (reference)",
 }
-#: History lengths n of the history study; each runs the full pipeline (SMM-init -> T0, T1 ->
-#: retire -> midpoint). n = 1 is the main pipeline (variants "t0", "stabledrive").
-HISTORY_FRAMES = (1, 2, 4)
 MAIN_VARIANTS = ("no_memory", "momad", "t0", "t1_on", "t1_off", "stabledrive", "smm_2f",
                  "stabledrive_2f", "smm_4f", "stabledrive_4f")
+#: The history study's variants (``reproduce.history_frames`` beyond n = 1).
+HISTORY_VARIANTS = ("smm_2f", "stabledrive_2f", "smm_4f", "stabledrive_4f")
 CV_VARIANTS = ("no_memory", "momad", "t0", "t1_off", "stabledrive", "smm_2f", "stabledrive_2f",
                "smm_4f", "stabledrive_4f")
 REFERENCES = ("constant-velocity", "stationary")

@@ -23,8 +23,8 @@ from stabledrive.outputs import write_text
 from stabledrive.plots.figures import (STAGE_NAMES, plot_alpha_sweep, plot_cross_cycle_drift,
                                        plot_history_weights)
 from stabledrive.reproduce.differences import concatenate, differences_table, paired_differences
-from stabledrive.reproduce.plan import (LABELS, MAIN_VARIANTS, REFERENCES, Fold, mean_and_spread,
-                                        smm_init_note)
+from stabledrive.reproduce.plan import (HISTORY_VARIANTS, LABELS, MAIN_VARIANTS, REFERENCES, Fold,
+                                        mean_and_spread, smm_init_note)
 
 from stabledrive.models.runner import RunResult
 
@@ -209,7 +209,11 @@ def _cv_tables(inputs: ReportInputs, cv: dict[str, tuple[Fold, FoldEvaluation]],
     """Fold means ± std, and differences pooled over the held-out scenes of all folds."""
     written = {}
     folds = "; ".join(f"{k}: eval {', '.join(fold.eval)}" for k, (fold, _) in cv.items())
+    studied = any(name in evaluation.summaries for _, evaluation in cv.values()
+                  for name in HISTORY_VARIANTS)
     for key, (title, names) in CV_TABLES.items():
+        if key == "cross_validation_history" and not studied:
+            continue
         means, spread, pooled = {}, {}, {}
         for name in names:
             parts = [e for _, e in cv.values() if name in e.summaries]
@@ -237,7 +241,11 @@ def write_outputs(inputs: ReportInputs, cache: PlanningCache, fold: Fold,
     summaries = evaluation.summaries
     init_note = smm_init_note(inputs.cfg.reproduce.smm_init_steps)
     written = {}
+    # Without the history study (reproduce.history_frames = [1]) there is no history table.
+    studied = any(name in summaries for name in HISTORY_VARIANTS)
     for key, (title, names) in TABLES.items():
+        if key == "history_length" and not studied:
+            continue
         note = f"{HISTORY_NOTE} {init_note}" if key == "history_length" else init_note
         written[key] = _write_table(inputs, tables, key, title.format(split=split), summaries,
                                     names, evaluation.per_sample, note=note)

@@ -54,8 +54,8 @@ from stabledrive.evaluation.inference import run_checkpoint
 from stabledrive.evaluation.reports import write_eval_report
 from stabledrive.models.runner import PLAN_ARRAYS, RunResult, plan_arrays
 from stabledrive.outputs import file_sha256, open_output, write_text
-from stabledrive.reproduce.plan import (COST_VARIANTS, CV_VARIANTS, HISTORY_FRAMES, LABELS,
-                                        REFERENCES, Budgets, Fold, cross_validation_folds,
+from stabledrive.reproduce.plan import (COST_VARIANTS, CV_VARIANTS, LABELS, REFERENCES,
+                                        Budgets, Fold, cross_validation_folds,
                                         history_suffix, image_scenes)
 from stabledrive.reproduce.report import (FoldEvaluation, ReportInputs, camera_summary,
                                           cost_parts_markdown, perception_table, write_outputs)
@@ -97,7 +97,8 @@ class Reproduction:
                              "reproduce run has no cross-validation (it needs scenes with "
                              "images; the bundled data has one); set reproduce.cv_folds=0")
         #: History lengths whose full pipeline each fold trains (the first: the main one).
-        self.history_frames: tuple[int, ...] = (1,) if self.camera else HISTORY_FRAMES
+        self.history_frames: tuple[int, ...] = ((1,) if self.camera
+                                                else tuple(cfg.reproduce.history_frames))
         self.cfg = cfg
         self.device = device
         self.run_dir = Path(run_dir)
