@@ -85,9 +85,10 @@ def test_mini_cpu_is_the_main_fold_and_mini_cpu_full_the_whole_protocol() -> Non
     fast, full = get_preset("mini-cpu"), get_preset("mini-cpu-full")
     assert (fast.reproduce.cv_folds, fast.reproduce.history_frames) == (0, (1,))
     assert (full.reproduce.cv_folds, full.reproduce.history_frames) == (5, (1, 2, 4))
+    assert fast.reproduce.seeds == () and (full.train.seed, *full.reproduce.seeds) == (0, 1, 2)
     # Everything else is the same: the main fold's tables of both presets are one run's.
-    assert replace(full, reproduce=replace(full.reproduce, cv_folds=0,
-                                           history_frames=(1,))) == fast
+    assert replace(full, reproduce=replace(full.reproduce, cv_folds=0, history_frames=(1,),
+                                           seeds=())) == fast
     done = subprocess.run([sys.executable, "-m", "stabledrive", "reproduce", "--help"],
                           capture_output=True, text=True, timeout=60, check=False)
     text = " ".join(done.stdout.split())

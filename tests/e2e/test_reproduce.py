@@ -34,7 +34,8 @@ def _reproduce(out: Path, dataroot: Path, *extra: str) -> subprocess.CompletedPr
 @pytest.mark.slow
 def test_reproduce_writes_every_table_and_figure_and_resumes(dataroot, tmp_path):
     out = tmp_path / "run"
-    run = _reproduce(out, dataroot, "--preset", "mini-cpu-full", "--set", "reproduce.cv_folds=2")
+    run = _reproduce(out, dataroot, "--preset", "mini-cpu-full", "--set", "reproduce.cv_folds=2",
+                     "--set", "reproduce.seeds=[1]")
     assert run.returncode == 0, run.stderr[-3000:]
     for table in TABLES:
         assert (out / "tables" / f"{table}.md").stat().st_size > 0, table
@@ -70,6 +71,20 @@ def test_reproduce_writes_every_table_and_figure_and_resumes(dataroot, tmp_path)
                         ["paper_per_horizon"]["l2_m"]["avg"])
     assert row["l2_m"]["estimate"] == pytest.approx(table_difference, abs=1e-9)
     assert row["l2_m"]["low"] <= row["l2_m"]["estimate"] <= row["l2_m"]["high"]
+    # The seed study: the main comparison trained again with seed 1, its spread beside the
+    # bootstrap; a difference counts only where both exclude 0.
+    assert (out / "seed1" / "train" / "t1_msts" / "checkpoint.pt").is_file()
+    assert not (out / "seed1" / "train" / "t1_msts_2f").exists()  # n = 1 only
+    spread = json.loads((out / "tables" / "seed_spread.json").read_text())
+    assert spread["seeds"] == [0, 1]
+    assert spread["variants"]["stabledrive"]["l2_m"]["min"] <= spread["variants"][
+        "stabledrive"]["l2_m"]["max"]
+    for row in spread["differences"]:
+        for metric in ("l2_m", "collision_rate", "tpc_momad_m"):
+            block = row[metric]
+            assert block["counts"] == (block["seeds_exclude_zero"]
+                                       and block["bootstrap_excludes_zero"])
+    assert "[seed_spread](tables/seed_spread.md)" in summary
     costs = {c["name"]: c for c in json.loads((out / "tables" / "cost.json").read_text())}
     same = {(c["parameters"], c["flops"], c["num_state_dict_keys"])
             for name, c in costs.items() if name.startswith(("SMM planner", "MSTS-trained",
@@ -79,7 +94,7 @@ def test_reproduce_writes_every_table_and_figure_and_resumes(dataroot, tmp_path)
     # A rerun redoes nothing: every stage's output is there.
     timings = json.loads((out / "timings.json").read_text())
     again = _reproduce(out, dataroot, "--preset", "mini-cpu-full", "--set",
-                       "reproduce.cv_folds=2")
+                       "reproduce.cv_folds=2", "--set", "reproduce.seeds=[1]")
     assert again.returncode == 0, again.stderr[-3000:]
     assert "[reproduce] main/run/" not in again.stdout  # inference results are reused
     assert "[reproduce] main/train/base" in again.stdout  # training stages resume as no-ops
@@ -97,7 +112,7 @@ def test_reproduce_writes_every_table_and_figure_and_resumes(dataroot, tmp_path)
     (fresh / "tables").mkdir()
     shutil.copy(out / "tables" / "cost.json", fresh / "tables" / "cost.json")
     third = _reproduce(fresh, dataroot, "--preset", "mini-cpu-full", "--set",
-                       "reproduce.cv_folds=0")
+                       "reproduce.cv_folds=0", "--set", "reproduce.seeds=[]")
     assert third.returncode == 0, third.stderr[-3000:]
     for table in ("main_comparison", "panel_a_train_retire_midpoint", "lt_subset"):
         assert (json.loads((fresh / "tables" / f"{table}.json").read_text())

@@ -27,10 +27,11 @@ Presets:
                  cross-validation; every budget is ours (base 1000, SMM-init 200, branches
                  600). About 5 minutes on an idle 2-core machine (estimated from measured
                  stage times; see docs/reproduce.md).
-  mini-cpu-full  mini-cpu plus the 2- and 4-frame history study and five-fold scene-level
+  mini-cpu-full  mini-cpu plus the 2- and 4-frame history study, five-fold scene-level
                  cross-validation (folds 600 / 100 / 300 steps, each with its own history
-                 study): the whole protocol, about 45 minutes on an idle 2-core machine
-                 (estimated).
+                 study) and the seed study (the main comparison over training seeds 0, 1, 2,
+                 tables/seed_spread): the whole protocol, about 27 minutes on an idle 2-core
+                 machine (estimated).
   nuscenes-full  v1.0-trainval on GPUs. The paper's numbers: 11,720 updates per branch, total
                  batch 24 (per rank = 24 / world size; an error if it does not divide), AdamW
                  lr 1.5e-4, weight decay 1e-3, 500 warm-up updates, cosine, gradient clip 25.

@@ -54,12 +54,13 @@ MINI_CPU = StableDriveConfig(
 )
 
 #: ``mini-cpu`` with the whole protocol: the main fold plus the full-pipeline history study
-#: (n = 1, 2, 4) and five-fold scene-level cross-validation (each fold with its own history
-#: study). The cross-validation budgets are smaller than the main fold's (ours) to keep the
-#: 5 x 3 SMM pipelines of the folds near three quarters of an hour on 2 idle cores.
+#: (n = 1, 2, 4), five-fold scene-level cross-validation (each fold with its own history
+#: study) and the seed study (the main comparison trained again with seeds 1 and 2: three
+#: training seeds with the main run's 0). The cross-validation budgets are smaller than the
+#: main fold's (ours) to keep the 5 x 3 SMM pipelines of the folds short on 2 cores.
 MINI_CPU_FULL = dataclasses.replace(
     MINI_CPU, reproduce=dataclasses.replace(MINI_CPU.reproduce, history_frames=(1, 2, 4),
-                                            cv_folds=5),
+                                            cv_folds=5, seeds=(1, 2)),
 )
 
 #: The camera planner (``model.perception=camera``) on a CPU with the bundled real images

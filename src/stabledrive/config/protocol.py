@@ -58,6 +58,10 @@ class ReproduceConfig:
             retire -> midpoint) every fold trains: the history study (paper Table VIII). The
             first is 1, the main pipeline, then any of 2, 4; (1,) trains the main pipeline
             alone (no study, no ``history_length`` table). A camera run trains n = 1 only.
+        seeds: extra training seeds of the seed study (empty = none): the main fold's n = 1
+            variants (`reproduce.seed_spread.SEED_VARIANTS`) are trained again from scratch with
+            ``train.seed`` = each of them, and ``tables/seed_spread`` reports the spread over
+            all seeds (``train.seed`` first) beside the scene-bootstrap intervals.
         cv_folds: scene-level cross-validation folds over all scenes (0 = none).
         cv_base_steps, cv_smm_init_steps, cv_branch_steps: the budgets inside each fold.
         alphas: the merge coefficients of the analysis-only alpha sweep (the deployed alpha
@@ -76,6 +80,7 @@ class ReproduceConfig:
     smm_init_steps: int = 200
     branch_steps: int = 300
     history_frames: tuple[int, ...] = (1, 2, 4)
+    seeds: tuple[int, ...] = ()
     cv_folds: int = 5
     cv_base_steps: int = 300
     cv_smm_init_steps: int = 100
@@ -98,6 +103,9 @@ class ReproduceConfig:
             raise ValueError(f"ReproduceConfig.history_frames must be 1 (the main pipeline) "
                              f"followed by any of the tables' history lengths 2, 4 in order: "
                              f"[1], [1, 2], [1, 4] or [1, 2, 4] (got {list(frames)})")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"ReproduceConfig.seeds must not repeat a seed (got "
+                             f"{list(self.seeds)})")
         if self.cv_folds == 1 or self.cv_folds < 0:
             raise ValueError(f"ReproduceConfig.cv_folds must be 0 or >= 2 (got {self.cv_folds})")
         if self.smm_init_steps < 0 or self.cv_smm_init_steps < 0:

@@ -232,8 +232,10 @@ def _cv_tables(inputs: ReportInputs, cv: dict[str, tuple[Fold, FoldEvaluation]],
 def write_outputs(inputs: ReportInputs, cache: PlanningCache, fold: Fold,
                   variants: dict[str, tuple[Path, bool]], evaluation: FoldEvaluation,
                   lt_note: str, costs: list[InferenceCost],
-                  cv: dict[str, tuple[Fold, FoldEvaluation]] | None, started: str) -> Path:
-    """Write every table (Markdown + JSON), every figure and ``summary.md``; returns it."""
+                  cv: dict[str, tuple[Fold, FoldEvaluation]] | None, started: str,
+                  seed_spread: Path | None = None) -> Path:
+    """Write every table (Markdown + JSON), every figure and ``summary.md``; returns it
+    (``seed_spread``: the seed study's table, written by the caller, listed too)."""
 
     tables = inputs.run_dir / "tables"
     tables.mkdir(parents=True, exist_ok=True)
@@ -273,6 +275,8 @@ def write_outputs(inputs: ReportInputs, cache: PlanningCache, fold: Fold,
         write_text(tables / "cross_validation_folds.json", json.dumps(
             {name: {"train": list(f.train), "eval": list(f.eval), "summaries": e.summaries}
              for name, (f, e) in cv.items()}, indent=2))
+    if seed_spread is not None:
+        written["seed_spread"] = seed_spread
     figures = _figures(inputs, cache, fold, evaluation.results, summaries, variants)
 
     same = {c.name: (c.parameters, c.flops, c.num_state_dict_keys) for c in costs}

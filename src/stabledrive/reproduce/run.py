@@ -57,8 +57,10 @@ from stabledrive.outputs import file_sha256, open_output, write_text
 from stabledrive.reproduce.plan import (COST_VARIANTS, CV_VARIANTS, LABELS, REFERENCES,
                                         Budgets, Fold, cross_validation_folds,
                                         history_suffix, image_scenes)
+from stabledrive.reproduce.differences import paired_differences
 from stabledrive.reproduce.report import (FoldEvaluation, ReportInputs, camera_summary,
                                           cost_parts_markdown, perception_table, write_outputs)
+from stabledrive.reproduce.seed_spread import SEED_VARIANTS, write_seed_spread
 
 __all__ = ["KeptItems", "MAX_KEPT_FRAMES", "Reproduction"]
 
@@ -92,6 +94,10 @@ class Reproduction:
             ValueError: camera perception with ``reproduce.cv_folds`` > 0.
         """
         self.camera = cfg.model.perception == Perception.CAMERA
+        if cfg.train.seed in cfg.reproduce.seeds or (self.camera and cfg.reproduce.seeds):
+            raise ValueError(f"reproduce.seeds={list(cfg.reproduce.seeds)}: the seed study's "
+                             f"extra seeds must differ from train.seed={cfg.train.seed} (the "
+                             "main run's), and the camera reproduce run has none")
         if self.camera and cfg.reproduce.cv_folds:
             raise ValueError(f"reproduce.cv_folds={cfg.reproduce.cv_folds}: the camera "
                              "reproduce run has no cross-validation (it needs scenes with "
@@ -408,14 +414,38 @@ class Reproduction:
         evaluation = self.evaluate_fold(cache, main, variants, subset)
         costs = self.inference_cost(cache, main, variants)
         cv = self.cross_validation(cache) if rc.cv_folds else None
+        seeds = self.seed_study(cache, main, evaluation) if rc.seeds else None
         report = ReportInputs(self.run_dir, self.cfg, self.timings)
         summary = write_outputs(report, cache, main, variants, evaluation, lt_note, costs, cv,
-                                started)
+                                started, seed_spread=seeds)
         if self.camera:
             perception = perception_table(self.run_dir, main, [n for n in variants
                                                                if n in LABELS])
             camera_summary(summary, self.run_dir, main, rc.perception_steps, perception)
         return summary
+
+    # -- the seed study (reproduce.seeds) ------------------------------------------------------
+
+    def seed_study(self, cache: PlanningCache, main: Fold, evaluation: FoldEvaluation) -> Path:
+        """The main fold's n = 1 variants trained again per extra seed (``seed<S>/``, as the
+        main fold's folders) and evaluated; writes ``tables/seed_spread`` (returns its .md)."""
+        rc = self.cfg.reproduce
+        budgets = Budgets(rc.base_steps, rc.smm_init_steps, rc.branch_steps)
+        summaries = {self.cfg.train.seed: evaluation.summaries}
+        for seed in rc.seeds:
+            cfg = with_overrides(self.cfg, [f"train.seed={seed}", "reproduce.seeds=[]"])
+            other = Reproduction(cfg, self.run_dir, self.dataroot, self.version, self.progress,
+                                 self.log, self.device)
+            other.history_frames, other.timings = (1,), self.timings
+            fold = Fold(f"seed{seed}", main.train, main.eval)
+            trained = other.train_fold(cache, fold, budgets)
+            kept = {name: trained[name] for name in SEED_VARIANTS}
+            summaries[seed] = other.evaluate_fold(cache, fold, kept).summaries
+        bootstrap = paired_differences(evaluation.per_sample, SEED_VARIANTS,
+                                       num_resamples=rc.bootstrap_resamples,
+                                       seed=rc.bootstrap_seed)
+        split = main.eval if isinstance(main.eval, str) else ", ".join(main.eval)
+        return write_seed_spread(self.run_dir / "tables", summaries, bootstrap, LABELS, split)
 
     def lt_subset(self, cache: PlanningCache, fold: Fold) -> tuple[Any, str]:
         """LT-nuScenes of the evaluation split; the scene rule is dropped if it keeps nothing."""
