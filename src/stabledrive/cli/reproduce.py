@@ -63,8 +63,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="nuScenes dataroot (default: the bundled data)")
     parser.add_argument("--version", default=None,
                         help="nuScenes version (default: the config's dataset.version: "
-                             "v1.0-mini for mini-cpu and camera-smoke, v1.0-trainval for "
-                             "nuscenes-full and nuscenes-full-camera)")
+                             "v1.0-mini for mini-cpu, mini-cpu-full and camera-smoke, "
+                             "v1.0-trainval for nuscenes-full and nuscenes-full-camera)")
     add_config_option(parser)
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="SECTION.FIELD=VALUE",
