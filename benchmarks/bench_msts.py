@@ -6,7 +6,7 @@ temporary directory: a short base, the SMM initialisation from it (0 steps), the
 (``smm``, T0) and an SMM + MSTS branch (``msts``, T1) of ``--steps`` steps each from that
 initialisation. A step's time is the loop's own (``train_log.csv``: batch, forward, loss,
 backward, AdamW, log); the first ``--warmup`` steps of each branch are left out. It prints the
-median ms per step of T0 and T1 and their ratio (the issue's goal: T1 / T0 <= 1.5).
+median ms per step of T0 and T1 and their ratio (issue #25's goal: T1 / T0 <= 1.5).
 
 The script uses only the public training entry point, so the same file measures an older
 checkout too (``PYTHONPATH=/path/to/old/src python benchmarks/bench_msts.py ...``).
