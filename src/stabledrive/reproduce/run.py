@@ -61,11 +61,13 @@ from stabledrive.evaluation.inference import run_checkpoint
 from stabledrive.evaluation.reports import write_eval_report
 from stabledrive.models.runner import PLAN_ARRAYS, RunResult, plan_arrays
 from stabledrive.outputs import file_sha256, open_output, write_text
-from stabledrive.reproduce.plan import (COST_VARIANTS, CV_VARIANTS, HISTORY_FRAMES, LABELS,
-                                        REFERENCES, Budgets, Fold, cross_validation_folds,
+from stabledrive.reproduce.plan import (COST_VARIANTS, CV_VARIANTS, LABELS, REFERENCES,
+                                        Budgets, Fold, cross_validation_folds,
                                         history_suffix, image_scenes)
+from stabledrive.reproduce.differences import paired_differences
 from stabledrive.reproduce.report import (FoldEvaluation, ReportInputs, camera_summary,
                                           cost_parts_markdown, perception_table, write_outputs)
+from stabledrive.reproduce.seed_spread import SEED_VARIANTS, write_seed_spread
 from stabledrive.training.distributed import (DistributedContext, barrier,
                                               shutdown_distributed)
 
@@ -106,12 +108,15 @@ class TrainedFolds:
         cache: the open planning cache.
         main: the main fold; main_variants its variants.
         cross_validation: fold name -> (fold, its CV variants); empty without CV.
+        seeds: extra training seed -> (its fold, its seed-study variants); empty without the
+            seed study (``reproduce.seeds``).
     """
 
     cache: PlanningCache
     main: Fold
     main_variants: dict[str, tuple[Path, bool]]
     cross_validation: dict[str, tuple[Fold, dict[str, tuple[Path, bool]]]]
+    seeds: dict[int, tuple[Fold, dict[str, tuple[Path, bool]]]]
 
 
 class KeptItems:
@@ -145,12 +150,17 @@ class Reproduction:
         self.context = context or DistributedContext()
         cfg = global_batch_config(cfg, self.context.world_size)
         self.camera = cfg.model.perception == Perception.CAMERA
+        if cfg.train.seed in cfg.reproduce.seeds or (self.camera and cfg.reproduce.seeds):
+            raise ValueError(f"reproduce.seeds={list(cfg.reproduce.seeds)}: the seed study's "
+                             f"extra seeds must differ from train.seed={cfg.train.seed} (the "
+                             "main run's), and the camera reproduce run has none")
         if self.camera and cfg.reproduce.cv_folds:
             raise ValueError(f"reproduce.cv_folds={cfg.reproduce.cv_folds}: the camera "
                              "reproduce run has no cross-validation (it needs scenes with "
                              "images; the bundled data has one); set reproduce.cv_folds=0")
         #: History lengths whose full pipeline each fold trains (the first: the main one).
-        self.history_frames: tuple[int, ...] = (1,) if self.camera else HISTORY_FRAMES
+        self.history_frames: tuple[int, ...] = ((1,) if self.camera
+                                                else tuple(cfg.reproduce.history_frames))
         self.cfg = cfg
         self.device = self.context.device
         self.run_dir = Path(run_dir)
@@ -497,7 +507,8 @@ class Reproduction:
                 trained = self.train_fold(cache, fold, budgets)
                 folds[fold.name] = (fold, {k: v for k, v in trained.items()
                                            if k in CV_VARIANTS})
-        return TrainedFolds(cache, main, variants, folds)
+        seeds = {seed: self.train_seed(cache, main, seed) for seed in rc.seeds}
+        return TrainedFolds(cache, main, variants, folds, seeds)
 
     def report(self, trained: TrainedFolds, started: str) -> Path:
         """Rank 0, after `train_all`: every evaluation, the inference cost, every table and
@@ -508,15 +519,52 @@ class Reproduction:
         costs = self.inference_cost(cache, main, variants)
         cv = {name: (fold, self.evaluate_fold(cache, fold, fold_variants))
               for name, (fold, fold_variants) in trained.cross_validation.items()} or None
+        seeds = self.seed_study(trained, evaluation) if trained.seeds else None
         report = ReportInputs(self.run_dir, self.cfg, self.timings)
         summary = write_outputs(report, cache, main, variants, evaluation, lt_note, costs, cv,
-                                started)
+                                started, seed_spread=seeds)
         if self.camera:
             perception = perception_table(self.run_dir, main, [n for n in variants
                                                                if n in LABELS])
             camera_summary(summary, self.run_dir, main, self.cfg.reproduce.perception_steps,
                            perception)
         return summary
+
+    # -- the seed study (reproduce.seeds) ------------------------------------------------------
+
+    def seed_reproduction(self, seed: int) -> Reproduction:
+        """This job with training seed ``seed`` and no seed study of its own (n = 1 only),
+        sharing the run folder, the ranks and the timings."""
+        cfg = with_overrides(self.cfg, [f"train.seed={seed}", "reproduce.seeds=[]"])
+        other = Reproduction(cfg, self.run_dir, self.dataroot, self.version, self.progress,
+                             self.log, self.context)
+        other.history_frames, other.timings = (1,), self.timings
+        return other
+
+    def train_seed(self, cache: PlanningCache, main: Fold, seed: int
+                   ) -> tuple[Fold, dict[str, tuple[Path, bool]]]:
+        """The main fold's n = 1 variants trained again with ``seed`` (``seed<S>/``, as the
+        main fold's folders), on every rank."""
+        rc = self.cfg.reproduce
+        fold = Fold(f"seed{seed}", main.train, main.eval)
+        trained = self.seed_reproduction(seed).train_fold(
+            cache, fold, Budgets(rc.base_steps, rc.smm_init_steps, rc.branch_steps))
+        return fold, {name: trained[name] for name in SEED_VARIANTS}
+
+    def seed_study(self, trained: TrainedFolds, evaluation: FoldEvaluation) -> Path:
+        """Rank 0: the seed study's variants (`train_seed`) evaluated beside the main run's
+        (``evaluation``); writes ``tables/seed_spread`` (returns its .md)."""
+        rc = self.cfg.reproduce
+        summaries = {self.cfg.train.seed: evaluation.summaries}
+        for seed, (fold, variants) in trained.seeds.items():
+            summaries[seed] = self.seed_reproduction(seed).evaluate_fold(
+                trained.cache, fold, variants).summaries
+        bootstrap = paired_differences(evaluation.per_sample, SEED_VARIANTS,
+                                       num_resamples=rc.bootstrap_resamples,
+                                       seed=rc.bootstrap_seed)
+        main = trained.main
+        split = main.eval if isinstance(main.eval, str) else ", ".join(main.eval)
+        return write_seed_spread(self.run_dir / "tables", summaries, bootstrap, LABELS, split)
 
     def lt_subset(self, cache: PlanningCache, fold: Fold) -> tuple[Any, str]:
         """LT-nuScenes of the evaluation split; the scene rule is dropped if it keeps nothing."""
