@@ -1,0 +1,159 @@
+"""SparseDrive-S, the whole camera model: image encoder, depth branch and the task heads.
+
+The module tree mirrors upstream's (``img_backbone``, ``img_neck``, ``depth_branch``,
+``head.det_head``, ``head.map_head``, ``head.motion_plan_head``), so an upstream state dict
+maps onto ours by identity. The motion-planning head is passed in by its builder (its own
+modules); without it the model is stage 1 / perception only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import nn
+
+from stabledrive.config.sparsedrive import SparseDriveConfig
+from stabledrive.models.sparsedrive.backbone import FPN, DenseDepthNet, ResNet
+from stabledrive.models.sparsedrive.detection_blocks import (BOX_DIMS, SparseBox3DEncoder,
+                                                             SparseBox3DKeyPointsGenerator,
+                                                             SparseBox3DRefinementModule,
+                                                             decode_detections)
+from stabledrive.models.sparsedrive.head import (FrameInputs, HeadOutput, Sparse4DHead,
+                                                 make_op_builders, operation_order)
+from stabledrive.models.sparsedrive.instance_bank import InstanceBank, InstanceBankState
+from stabledrive.models.sparsedrive.map_blocks import (SparsePoint3DEncoder,
+                                                       SparsePoint3DKeyPointsGenerator,
+                                                       SparsePoint3DRefinementModule,
+                                                       decode_map)
+
+# The detection op list drops its first gnn + norm (upstream's ``[2:]``); the map keeps all.
+DETECTION_SKIPPED_OPS = 2
+
+
+def build_detection_head(config: SparseDriveConfig) -> Sparse4DHead:
+    """The box head of ``sparsedrive_small_stage{1,2}.py`` at ``config``'s sizes."""
+    det, dims = config.det, config.embed_dims
+    bank = InstanceBank(
+        det.num_anchor, dims, BOX_DIMS, SparseBox3DKeyPointsGenerator(dims),
+        det.num_temp_instances, det.confidence_decay, config.max_time_interval,
+        config.default_time_interval, feature_grad=False)
+    builders = make_op_builders(
+        dims, config.num_groups, config.num_levels, config.num_cams,
+        dims * 2 if det.decouple_attn else dims, config.dropout, config.attn_drop,
+        kps_generator=lambda: SparseBox3DKeyPointsGenerator(dims, det.num_learnable_pts,
+                                                            det.fix_scale),
+        refine=lambda: SparseBox3DRefinementModule(dims, det.num_classes))
+    order = operation_order(config.num_decoder, config.num_single_frame_decoder,
+                            DETECTION_SKIPPED_OPS)
+    return Sparse4DHead(bank, SparseBox3DEncoder(det.anchor_embed_dims), order, builders, dims,
+                        config.num_single_frame_decoder, det.decouple_attn,
+                        with_instance_id=True)
+
+
+def build_map_head(config: SparseDriveConfig) -> Sparse4DHead:
+    """The polyline head of ``sparsedrive_small_stage{1,2}.py`` at ``config``'s sizes."""
+    cfg, dims = config.map, config.embed_dims
+    bank = InstanceBank(
+        cfg.num_anchor, dims, cfg.num_sample * 2,
+        SparsePoint3DKeyPointsGenerator(dims, cfg.num_sample), cfg.num_temp_instances,
+        cfg.confidence_decay, config.max_time_interval, config.default_time_interval,
+        feature_grad=True)
+    builders = make_op_builders(
+        dims, config.num_groups, config.num_levels, config.num_cams,
+        dims * 2 if cfg.decouple_attn else dims, config.dropout, config.attn_drop,
+        kps_generator=lambda: SparsePoint3DKeyPointsGenerator(
+            dims, cfg.num_sample, cfg.num_learnable_pts, cfg.fix_height, cfg.ground_height),
+        refine=lambda: SparsePoint3DRefinementModule(dims, cfg.num_sample, cfg.num_classes))
+    order = operation_order(config.num_decoder, config.num_single_frame_decoder, 0)
+    return Sparse4DHead(bank, SparsePoint3DEncoder(dims, cfg.num_sample), order, builders,
+                        dims, config.num_single_frame_decoder, cfg.decouple_attn,
+                        with_instance_id=False)
+
+
+@dataclasses.dataclass(frozen=True)
+class SparseDriveState:
+    """The instances each head carries to the next frame (None: nothing carried yet).
+
+    ``motion`` is the motion-planning head's own state (its instance queue), opaque here.
+    """
+
+    det: InstanceBankState | None = None
+    map: InstanceBankState | None = None
+    motion: object | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class SparseDriveOutput:
+    """One frame's outputs: each head's raw outputs and their decoded form.
+
+    Attributes:
+        det, map: `HeadOutput` of the two Sparse4D heads.
+        detections: per sample, `decode_detections` (boxes_3d (K, 10), scores_3d, labels_3d,
+            instance_ids).
+        map_elements: per sample, `decode_map` (vectors (A, N, 2) [m], scores, labels).
+        motion: the motion-planning head's output, or None without it.
+    """
+
+    det: HeadOutput
+    map: HeadOutput
+    detections: list[dict[str, torch.Tensor]]
+    map_elements: list[dict[str, torch.Tensor]]
+    motion: object | None = None
+
+
+class SparseDriveHead(nn.Module):
+    """Container of the task heads (attribute names as upstream's ``SparseDriveHead``)."""
+
+    def __init__(self, det_head: Sparse4DHead, map_head: Sparse4DHead,
+                 motion_plan_head: nn.Module | None = None) -> None:
+        super().__init__()
+        self.det_head = det_head
+        self.map_head = map_head
+        if motion_plan_head is not None:
+            self.motion_plan_head = motion_plan_head
+
+
+class SparseDrive(nn.Module):
+    """SparseDrive-S over multi-camera images (eval-mode forward; GridMask is training-only
+    and not part of this module).
+
+    ``forward(images, frame, state)`` -> (output, new state). Images: (B, Ncam, 3, H, W)
+    normalised as upstream (RGB, mean/std of ImageNet in 0..255 units).
+    """
+
+    def __init__(self, config: SparseDriveConfig,
+                 motion_plan_head: nn.Module | None = None) -> None:
+        super().__init__()
+        self.config = config
+        self.img_backbone = ResNet(config.base_channels)
+        self.img_neck = FPN(self.img_backbone.out_channels, config.embed_dims)
+        self.depth_branch = DenseDepthNet(config.embed_dims, config.num_depth_layers)
+        self.head = SparseDriveHead(build_detection_head(config), build_map_head(config),
+                                    motion_plan_head)
+
+    def extract_feat(self, images: torch.Tensor) -> list[torch.Tensor]:
+        """(B, Ncam, 3, H, W) -> per FPN level (B, Ncam, D, H / s, W / s), s = 4, 8, 16, 32."""
+        batch, num_cams = images.shape[:2]
+        levels = self.img_neck(self.img_backbone(images.flatten(end_dim=1)))
+        return [level.reshape((batch, num_cams) + level.shape[1:]) for level in levels]
+
+    def forward(self, images: torch.Tensor, frame: FrameInputs,
+                state: SparseDriveState | None = None
+                ) -> tuple[SparseDriveOutput, SparseDriveState]:
+        """Perceive one frame (the motion-planning head, when present, is run by its caller
+        from the returned feature-level outputs until its interface is merged)."""
+        state = SparseDriveState() if state is None else state
+        feature_maps = self.extract_feat(images)
+        det_output, det_state = self.head.det_head(feature_maps, frame, state.det)
+        map_output, map_state = self.head.map_head(feature_maps, frame, state.map)
+        last = -1
+        detections = decode_detections(det_output.classification[last],
+                                       det_output.prediction[last],
+                                       det_output.quality[last],  # type: ignore[arg-type]
+                                       self.config.det.num_output, det_output.instance_id)
+        map_elements = decode_map(map_output.classification[last],
+                                  map_output.prediction[last])
+        output = SparseDriveOutput(det=det_output, map=map_output, detections=detections,
+                                   map_elements=map_elements)
+        return output, SparseDriveState(det=det_state, map=map_state, motion=state.motion)
