@@ -1,4 +1,5 @@
-"""``stabledrive ckpt retire|merge|inspect``: train-retire and fixed-midpoint construction.
+"""``stabledrive ckpt retire|merge|inspect|export|import``: train-retire, fixed-midpoint
+construction, inspection, export, and import of upstream (SparseDrive) checkpoints.
 
 Thin commands over `stabledrive.checkpoint`. Every input is read safely (weights only); a
 failing command writes nothing, and an existing output is replaced only with ``--force``.
@@ -79,6 +80,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     export.add_argument("--force", action="store_true", help="replace an existing OUT")
     export.set_defaults(func=run_export)
 
+    importer = sub.add_parser(
+        "import", help="convert an upstream SparseDrive checkpoint into ours",
+        description="Read an upstream SparseDrive (mmcv) checkpoint safely (weights only), map "
+                    "every key onto our SparseDrive model and write a stabledrive checkpoint. "
+                    "A file with unmapped, missing or mis-shaped keys is refused with one line "
+                    "listing them.")
+    importer.add_argument("input", type=Path, metavar="FILE", help="upstream .pth file")
+    importer.add_argument("--from", dest="source", choices=["sparsedrive"], required=True,
+                          help="the upstream codebase the file comes from")
+    importer.add_argument("--variant", choices=["stage1", "stage2", "reduced"], default=None,
+                          help="the upstream config it was trained with (default: stage2 if "
+                               "it has motion-planning weights, else stage1)")
+    importer.add_argument("--out", type=Path, required=True, metavar="OUT",
+                          help="where to write the stabledrive checkpoint")
+    importer.add_argument("--force", action="store_true", help="replace an existing OUT")
+    importer.set_defaults(func=run_import)
+
 
 def _check_output(out: Path, inputs: list[Path], force: bool) -> None:
     for source in inputs:
@@ -150,6 +168,21 @@ def run_export(args: argparse.Namespace) -> int:
     kind, count = export_state_dict(args.input, args.out)
     print(f"ckpt export: {args.input} ({kind.value}) -> {args.out}: {count} tensors",
           file=sys.stderr if str(args.out) == STDOUT else sys.stdout)  # "-": stdout is the file
+    return 0
+
+
+def run_import(args: argparse.Namespace) -> int:
+    from stabledrive.checkpoint import save_checkpoint
+    from stabledrive.models.sparsedrive.checkpoint_import import (SparseDriveVariant,
+                                                                  import_sparsedrive)
+
+    _check_output(args.out, [args.input], args.force)
+    variant = None if args.variant is None else SparseDriveVariant(args.variant)
+    payload = import_sparsedrive(args.input, variant)
+    save_checkpoint(args.out, payload)
+    record = payload["extra"]["import"]  # type: ignore[index]
+    print(f"ckpt import: {args.input} ({args.source} {record['variant']}) -> {args.out}: "
+          f"{record['num_tensors']} tensors, every key mapped with equal shapes")
     return 0
 
 
