@@ -8,6 +8,8 @@ and points per group. `sample_points_reference` is a per-point loop kept for tes
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -78,8 +80,7 @@ def sample_points_reference(feature_maps: list[torch.Tensor],
                     for p in range(num_pts):
                         x = float(points_2d[b, cam, a, p, 0]) * width - 0.5
                         y = float(points_2d[b, cam, a, p, 1]) * height - 0.5
-                        x0, y0 = int(torch.floor(torch.tensor(x))), int(torch.floor(
-                            torch.tensor(y)))
+                        x0, y0 = math.floor(x), math.floor(y)
                         for dy in (0, 1):
                             for dx in (0, 1):
                                 xi, yi = x0 + dx, y0 + dy
