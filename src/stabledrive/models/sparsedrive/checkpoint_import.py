@@ -130,8 +130,9 @@ def import_sparsedrive(path: Path, variant: SparseDriveVariant | None = None,
     if config is None:
         variant = guess_variant(model_file.state_dict) if variant is None else variant
         config = variant.config()
-    model = build(config)
-    state = mapped_state_dict(model_file.state_dict, model.state_dict(), str(path))
+    with torch.device("meta"):  # only names and shapes are needed: no memory, no init
+        expected = build(config).state_dict()
+    state = mapped_state_dict(model_file.state_dict, expected, str(path))
     meta = model_file.container.get("meta")
     provenance: dict[str, object] = {
         "source": "sparsedrive", "file": str(path), "sha256": file_sha256(path),

@@ -1,0 +1,81 @@
+"""``ckpt import --from sparsedrive``: an upstream (mmcv) file maps onto our model or is refused."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from stabledrive.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from stabledrive.cli import main
+from stabledrive.config import replace
+from stabledrive.config.sparsedrive import SparseDriveConfig
+from stabledrive.models.sparsedrive.checkpoint_import import (import_sparsedrive,
+                                                              load_matching,
+                                                              sparsedrive_from_checkpoint)
+from stabledrive.models.sparsedrive.model import SparseDrive
+
+SMALL = replace(SparseDriveConfig.reduced(), with_motion_plan=False)
+
+
+def upstream_file(path: Path, state: dict[str, torch.Tensor]) -> Path:
+    """An mmcv-style checkpoint: state dict + a meta with numpy values (as mmcv writes)."""
+    meta = {"mmdet_version": "2.28.2", "epoch": np.int64(100), "config": "model = dict()"}
+    torch.save({"state_dict": state, "meta": meta}, path)
+    return path
+
+
+def test_an_upstream_file_round_trips_into_an_equal_model(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    source = SparseDrive(SMALL)
+    state = {name: tensor + 0.01 * torch.randn_like(tensor) if tensor.is_floating_point()
+             else tensor + 3 for name, tensor in source.state_dict().items()}
+    path = upstream_file(tmp_path / "upstream.pth", state)
+    payload = import_sparsedrive(path, config=SMALL)
+    save_checkpoint(tmp_path / "ours.pt", payload)
+    model = sparsedrive_from_checkpoint(load_checkpoint(tmp_path / "ours.pt"))
+    loaded = model.state_dict()
+    assert loaded.keys() == state.keys()
+    assert all(torch.equal(loaded[name], state[name]) for name in state)
+    extra = load_checkpoint(tmp_path / "ours.pt")["extra"]["import"]
+    assert extra["upstream_meta"]["epoch"] == 100 and extra["num_tensors"] == len(state)
+
+
+def test_unmapped_and_misshaped_keys_are_refused_in_one_line(tmp_path: Path) -> None:
+    state = dict(SparseDrive(SMALL).state_dict())
+    state["head.det_head.unknown.weight"] = torch.zeros(1)
+    state["img_neck.fpn_convs.0.conv.bias"] = torch.zeros(3)
+    del state["img_backbone.conv1.weight"]
+    path = upstream_file(tmp_path / "bad.pth", state)
+    with pytest.raises(CheckpointError) as caught:
+        import_sparsedrive(path, config=SMALL)
+    message = str(caught.value)
+    assert "\n" not in message
+    assert "unmapped (1): ['head.det_head.unknown.weight']" in message
+    assert "missing (1): ['img_backbone.conv1.weight']" in message
+    assert "shape mismatch (1): ['img_neck.fpn_convs.0.conv.bias (3,) != (64,)']" in message
+
+
+def test_the_cli_refuses_a_file_of_another_configuration(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = upstream_file(tmp_path / "small.pth", dict(SparseDrive(SMALL).state_dict()))
+    out = tmp_path / "out.pt"
+    assert main(["ckpt", "import", "--from", "sparsedrive", str(path), "--variant", "stage1",
+                 "--out", str(out)]) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1
+    assert "shape mismatch" in error and "and " in error and "more" in error
+    assert not out.exists()
+
+
+def test_matching_tensors_load_and_the_rest_are_listed() -> None:
+    model = torch.nn.Sequential(torch.nn.Linear(2, 3), torch.nn.Linear(3, 4))
+    source = {"0.weight": torch.ones(3, 2), "0.bias": torch.ones(3),
+              "1.weight": torch.ones(5, 3), "2.weight": torch.ones(1)}
+    report = load_matching(model, source)
+    assert report.loaded == ["0.bias", "0.weight"]
+    assert report.reinitialised == ["1.bias", "1.weight"]
+    assert report.unused == ["1.weight", "2.weight"]
+    assert torch.equal(model[0].weight, torch.ones(3, 2))
