@@ -66,7 +66,8 @@ def test_asymmetric_ffn_takes_its_identity_after_the_pre_norm() -> None:
     ffn = AsymmetricFFN(in_channels=6, embed_dims=3, feedforward_channels=12).eval()
     x = torch.randn(2, 6) * 3 + 1
     normed = torch.nn.functional.layer_norm(x, (6,), ffn.pre_norm.weight, ffn.pre_norm.bias)
-    first, second = ffn.layers[0][0], ffn.layers[1]
+    first, second = ffn.layers[0][0], ffn.layers[1]  # type: ignore[index]
+    assert isinstance(first, torch.nn.Linear) and isinstance(second, torch.nn.Linear)
     assert isinstance(ffn.identity_fc, torch.nn.Linear)
     hidden = torch.relu(normed @ first.weight.T + first.bias)
     expected = normed @ ffn.identity_fc.weight.T + ffn.identity_fc.bias + (
@@ -108,6 +109,7 @@ def test_box_anchor_projection_moves_back_by_velocity_then_transforms() -> None:
 def test_box_refinement_divides_the_velocity_output_by_dt() -> None:
     refine = SparseBox3DRefinementModule(4, 2).eval()
     last = refine.layers[-2]
+    assert isinstance(last, torch.nn.Linear)
     with torch.no_grad():
         last.weight.zero_()
         last.bias.copy_(torch.arange(11.0))

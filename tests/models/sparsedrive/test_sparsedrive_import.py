@@ -78,4 +78,4 @@ def test_matching_tensors_load_and_the_rest_are_listed() -> None:
     assert report.loaded == ["0.bias", "0.weight"]
     assert report.reinitialised == ["1.bias", "1.weight"]
     assert report.unused == ["1.weight", "2.weight"]
-    assert torch.equal(model[0].weight, torch.ones(3, 2))
+    assert torch.equal(model.state_dict()["0.weight"], torch.ones(3, 2))

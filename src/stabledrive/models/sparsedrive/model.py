@@ -148,9 +148,11 @@ class SparseDrive(nn.Module):
         det_output, det_state = self.head.det_head(feature_maps, frame, state.det)
         map_output, map_state = self.head.map_head(feature_maps, frame, state.map)
         last = -1
+        quality = det_output.quality[last]
+        if quality is None:
+            raise ValueError("SparseDrive: the detection head returned no quality estimate")
         detections = decode_detections(det_output.classification[last],
-                                       det_output.prediction[last],
-                                       det_output.quality[last],  # type: ignore[arg-type]
+                                       det_output.prediction[last], quality,
                                        self.config.det.num_output, det_output.instance_id)
         map_elements = decode_map(map_output.classification[last],
                                   map_output.prediction[last])
