@@ -165,12 +165,12 @@ class SparseDriveConfig:
 
     @classmethod
     def reduced(cls) -> SparseDriveConfig:
-        """The golden-equality model (REDUCED.md): stage 2 at D = 64, ResNet width 8, 50 box
-        and 20 polyline instances (30 and 7 carried), 30 detections kept."""
+        """The golden-equality model (REDUCED.md): stage 2 at D = 32 with 4 groups, ResNet width
+        8, 50 box and 20 polyline instances (30 and 7 carried), 30 detections kept."""
         stage2 = cls.stage2()
         return replace(
-            stage2, embed_dims=64, base_channels=8,
+            stage2, embed_dims=32, num_groups=4, base_channels=8,
             det=replace(stage2.det, num_anchor=50, num_temp_instances=30,
-                        anchor_embed_dims=(32, 8, 8, 16), num_output=30),
+                        anchor_embed_dims=(16, 4, 4, 8), num_output=30),
             map=replace(stage2.map, num_anchor=20, num_temp_instances=7),
         )

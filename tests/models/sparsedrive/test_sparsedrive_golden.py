@@ -124,9 +124,13 @@ def test_reduced_model_reproduces_upstream_on_three_frames(
     for index, frame_images_tensor in enumerate(images):
         tag = f"frame{index}"
         with torch.no_grad():
-            if index == 0:
-                for level, feature in enumerate(model.extract_feat(frame_images_tensor)):
-                    assert_close(feature, reference[f"{tag}/fpn/{level}"], f"{tag}/fpn/{level}")
+            # The FPN levels (B, Ncam, D, H, W) by their per-(camera, channel) statistics.
+            for level, feature in enumerate(model.extract_feat(frame_images_tensor)):
+                flat = feature[0].flatten(start_dim=2)
+                assert_close(flat.mean(dim=-1), reference[f"{tag}/fpn_mean/{level}"],
+                             f"{tag}/fpn_mean/{level}")
+                assert_close(flat.std(dim=-1), reference[f"{tag}/fpn_std/{level}"],
+                             f"{tag}/fpn_std/{level}")
             output, state = model(frame_images_tensor, frame_inputs(reference, index), state)
         compare_head(output.det, reference, f"{tag}/det")
         compare_head(output.map, reference, f"{tag}/map")
@@ -148,6 +152,14 @@ def test_reduced_model_reproduces_upstream_on_three_frames(
                          f"{tag}/{head}/cached_anchor")
             assert_close(bank.confidence, reference[f"{tag}/state/{head}/confidence"],
                          f"{tag}/{head}/confidence")
+            assert_close(bank.feature, reference[f"{tag}/state/{head}/cached_feature"],
+                         f"{tag}/{head}/cached_feature")
+        assert state.det is not None and state.det.instance_id is not None
+        assert (state.det.instance_id.tolist()
+                == reference[f"{tag}/state/det_bank/instance_id"].tolist())
+        # New ids count up from the previous frame's next id. (The stored prev_id arrays all hold
+        # the last frame's value: upstream bumps that tensor in place after it was recorded.)
+        assert state.det.next_id == int(reference[f"{tag}/det/instance_id"].max()) + 1
         if index > 0:
             assert output.det.temporal_mask is not None
             assert output.det.temporal_mask.tolist() == reference[
