@@ -13,7 +13,6 @@ from stabledrive.cli import main
 from stabledrive.config import replace
 from stabledrive.config.sparsedrive import SparseDriveConfig
 from stabledrive.models.sparsedrive.checkpoint_import import (import_sparsedrive,
-                                                              load_matching,
                                                               sparsedrive_from_checkpoint)
 from stabledrive.models.sparsedrive.model import SparseDrive
 
@@ -68,14 +67,3 @@ def test_the_cli_refuses_a_file_of_another_configuration(
     assert len(error.splitlines()) == 1
     assert "shape mismatch" in error and "and " in error and "more" in error
     assert not out.exists()
-
-
-def test_matching_tensors_load_and_the_rest_are_listed() -> None:
-    model = torch.nn.Sequential(torch.nn.Linear(2, 3), torch.nn.Linear(3, 4))
-    source = {"0.weight": torch.ones(3, 2), "0.bias": torch.ones(3),
-              "1.weight": torch.ones(5, 3), "2.weight": torch.ones(1)}
-    report = load_matching(model, source)
-    assert report.loaded == ["0.bias", "0.weight"]
-    assert report.reinitialised == ["1.bias", "1.weight"]
-    assert report.unused == ["1.weight", "2.weight"]
-    assert torch.equal(model.state_dict()["0.weight"], torch.ones(3, 2))

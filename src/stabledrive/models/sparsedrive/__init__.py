@@ -10,4 +10,7 @@
     detection_blocks.py  box anchors: encoder, key points, refinement, decoding
     map_blocks.py        polyline anchors: encoder, key points, refinement, decoding
     checkpoint_import.py upstream (mmcv) checkpoint -> a stabledrive checkpoint
+
+The motion-planning head (its own modules): motion_planning_head.py, instance_queue.py,
+motion_blocks.py, motion_boxes.py, motion_decoder.py, planning_decoder.py.
 """

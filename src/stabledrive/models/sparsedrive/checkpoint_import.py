@@ -4,11 +4,14 @@ Our module tree mirrors upstream's, so the key mapping is the identity except fo
 in `UPSTREAM_RENAMES` (none today). A file is accepted only if every upstream key maps to one of
 ours with the same shape and every one of ours is covered; anything else is refused with one
 line naming the offending keys.
+
+Loading a 3 s Stage-2 file into the 6 s model (issue #24 item 2: every same-shape tensor, the
+rest re-initialised and listed) is `stabledrive.checkpoint.partial_load.load_matching` over
+`read_upstream(path).state_dict` mapped by `our_name`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -158,33 +161,3 @@ def sparsedrive_from_checkpoint(checkpoint: Mapping[str, object],
     model = build(config)
     model.load_state_dict(checkpoint["planner"])  # type: ignore[arg-type]
     return model
-
-
-@dataclasses.dataclass(frozen=True)
-class PartialLoad:
-    """What `load_matching` did: tensors loaded, and ours left at their initialisation.
-
-    Attributes:
-        loaded: our keys filled from the source (same name and shape).
-        reinitialised: our keys without a same-shape source tensor (kept as initialised).
-        unused: source keys not loaded (absent in ours or of another shape).
-    """
-
-    loaded: list[str]
-    reinitialised: list[str]
-    unused: list[str]
-
-
-def load_matching(model: nn.Module, source: Mapping[str, torch.Tensor]) -> PartialLoad:
-    """Load every source tensor whose name and shape match one of ``model``'s; list the rest.
-
-    For issue #24 item 2: a 3 s (6-step) Stage-2 checkpoint into the 6 s (12-step) model keeps
-    all shared weights and re-initialises only the horizon-sized layers.
-    """
-    ours = model.state_dict()
-    matching = {name: tensor for name, tensor in source.items()
-                if name in ours and ours[name].shape == tensor.shape}
-    model.load_state_dict(matching, strict=False)
-    return PartialLoad(loaded=sorted(matching),
-                       reinitialised=sorted(set(ours) - set(matching)),
-                       unused=sorted(set(source) - set(matching)))
