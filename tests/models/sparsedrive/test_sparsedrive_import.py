@@ -54,7 +54,7 @@ def test_unmapped_and_misshaped_keys_are_refused_in_one_line(tmp_path: Path) -> 
     assert "\n" not in message
     assert "unmapped (1): ['head.det_head.unknown.weight']" in message
     assert "missing (1): ['img_backbone.conv1.weight']" in message
-    assert "shape mismatch (1): ['img_neck.fpn_convs.0.conv.bias (3,) != (64,)']" in message
+    assert "shape mismatch (1): ['img_neck.fpn_convs.0.conv.bias (3,) != (32,)']" in message
 
 
 def test_the_cli_refuses_a_file_of_another_configuration(
