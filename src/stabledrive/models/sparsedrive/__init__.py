@@ -1,0 +1,1 @@
+"""SparseDrive, module for module in pure PyTorch."""
