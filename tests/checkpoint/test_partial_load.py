@@ -22,7 +22,7 @@ def test_a_3s_state_fills_the_6s_head_except_the_plan_regression() -> None:
     fresh = {k: v.clone() for k, v in six.state_dict().items()}
     report = load_matching(six, three)
     assert report.reinitialised == ((f"{PLAN_LAST}.bias", (12,), (24,)),
-                                    (f"{PLAN_LAST}.weight", (12, 64), (24, 64)))
+                                    (f"{PLAN_LAST}.weight", (12, 32), (24, 32)))
     assert report.missing == () and report.unexpected == ("not.in.the.model",)
     assert len(report.loaded) == len(fresh) - 2
     after = six.state_dict()

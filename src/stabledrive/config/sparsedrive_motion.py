@@ -4,7 +4,7 @@ Field defaults are the numbers of SparseDrive's ``projects/configs/sparsedrive_s
 (``motion_plan_head``); each docstring names the upstream setting it stands for. Presets:
 ``SPARSEDRIVE_STAGE2_MOTION`` (the official 3 s checkpoint), ``SPARSEDRIVE_6S_MOTION`` (12 plan
 steps, MomAD's 6 s variant of the same head) and ``REDUCED_MOTION`` (the golden-equality model
-of ``REDUCED.md``: embed_dims 64).
+of ``REDUCED.md``: embed_dims 32).
 """
 
 from __future__ import annotations
@@ -118,6 +118,8 @@ class MotionPlanningConfig:
 SPARSEDRIVE_STAGE2_MOTION = MotionPlanningConfig()
 #: The same head planning 6 s (MomAD's ``sparsedrive_small_stage2_6s.py``: ego_fut_ts = 12).
 SPARSEDRIVE_6S_MOTION = replace(SPARSEDRIVE_STAGE2_MOTION, ego_steps=12)
-#: The golden-equality model of ``REDUCED.md`` (64-wide; 64 x 176 input -> (1, 2) ego pool).
-REDUCED_MOTION = replace(SPARSEDRIVE_STAGE2_MOTION, embed_dims=64, ffn_hidden_dims=128,
-                         ego_pool_kernel=(1, 2), motion_decoder_num_output=30)
+#: The golden-equality model of ``REDUCED.md`` (32 wide, 4 heads; a 64 x 176 input's stride-32
+#: map is 2 x 6, pooled by (1, 3) after the stride-2 conv; the sine embedding follows the width).
+REDUCED_MOTION = replace(SPARSEDRIVE_STAGE2_MOTION, embed_dims=32, num_heads=4,
+                         ffn_hidden_dims=64, ego_pool_kernel=(1, 3), sine_embed_dims=32,
+                         motion_decoder_num_output=30)

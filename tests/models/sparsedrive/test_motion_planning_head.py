@@ -23,8 +23,8 @@ def test_paper_size_tensors_equal_upstream_stage2_key_for_key() -> None:
     path = golden_folder() / "stage2_state_shapes.json"
     if not path.exists():
         pytest.skip(f"golden data absent: {path} (scripts/ generator of issue #24 item 6a)")
-    upstream = {key[len(MOTION_PREFIX):]: list(shape)
-                for key, shape in json.loads(path.read_text()).items()
+    upstream = {key[len(MOTION_PREFIX):]: entry["shape"]
+                for key, entry in json.loads(path.read_text())["state_dict"].items()
                 if key.startswith(MOTION_PREFIX)}
     ours = {key: list(value.shape)
             for key, value in MotionPlanningHead(SPARSEDRIVE_STAGE2_MOTION).state_dict().items()}
@@ -62,7 +62,7 @@ def test_motion_anchors_turn_with_the_detected_heading() -> None:
     anchors = torch.zeros_like(head.motion_anchor)
     anchors[3, :, :, 0] = 1.0  # class 3 moves along its own heading
     head.set_anchors(anchors, torch.zeros_like(head.plan_anchor))
-    detections, _ = _inputs(1, 2, 64, 0)
+    detections, _ = _inputs(1, 2, 32, 0)
     logits = torch.full((1, 2, 10), -5.0)
     logits[0, :, 3] = 5.0
     boxes = torch.zeros(1, 2, 11)
@@ -77,12 +77,12 @@ def test_motion_anchors_turn_with_the_detected_heading() -> None:
 @pytest.mark.parametrize("config", [REDUCED_MOTION, replace(REDUCED_MOTION, ego_steps=12)])
 def test_forward_shapes_and_the_queue_over_frames(config: MotionPlanningConfig) -> None:
     head = MotionPlanningHead(config).eval()
-    encoder = torch.nn.Linear(11, 64)
+    encoder = torch.nn.Linear(11, 32)
     state: MotionQueueState | None = None
     for frame in range(3):
-        detections, map_instances = _inputs(2, 50, 64, frame)
+        detections, map_instances = _inputs(2, 50, 32, frame)
         with torch.no_grad():
-            output, state = head(detections, map_instances, torch.randn(2, 64, 2, 6),
+            output, state = head(detections, map_instances, torch.randn(2, 32, 2, 6),
                                  torch.eye(4, dtype=torch.float64).repeat(2, 1, 1),
                                  None if frame == 0 else torch.tensor([True, False]), encoder,
                                  state)
