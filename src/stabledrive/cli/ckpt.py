@@ -89,9 +89,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     importer.add_argument("input", type=Path, metavar="FILE", help="upstream .pth file")
     importer.add_argument("--from", dest="source", choices=["sparsedrive"], required=True,
                           help="the upstream codebase the file comes from")
-    importer.add_argument("--variant", choices=["stage1", "stage2", "reduced"], default=None,
+    importer.add_argument("--variant", choices=["stage1", "stage2", "stage2-6s", "reduced"],
+                          default=None,
                           help="the upstream config it was trained with (default: stage2 if "
-                               "it has motion-planning weights, else stage1)")
+                               "it has motion-planning weights, else stage1); stage2-6s loads "
+                               "a 3 s stage-2 file into the 6 s model: every tensor of "
+                               "matching shape, the rest re-initialised and listed")
     importer.add_argument("--out", type=Path, required=True, metavar="OUT",
                           help="where to write the stabledrive checkpoint")
     importer.add_argument("--force", action="store_true", help="replace an existing OUT")
@@ -181,8 +184,11 @@ def run_import(args: argparse.Namespace) -> int:
     payload = import_sparsedrive(args.input, variant)
     save_checkpoint(args.out, payload)
     record = payload["extra"]["import"]  # type: ignore[index]
+    reinitialised = record["reinitialised"]
+    shapes = (f"re-initialised {len(reinitialised)}: {', '.join(reinitialised)}"
+              if reinitialised else "every key mapped with equal shapes")
     print(f"ckpt import: {args.input} ({args.source} {record['variant']}) -> {args.out}: "
-          f"{record['num_tensors']} tensors, every key mapped with equal shapes")
+          f"{record['num_tensors']} tensors, {shapes}")
     return 0
 
 

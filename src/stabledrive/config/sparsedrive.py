@@ -10,6 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from stabledrive.config.base import check_positive
+from stabledrive.config.sparsedrive_motion import (REDUCED_MOTION, SPARSEDRIVE_6S_MOTION,
+                                                   MotionPlanningConfig)
 
 # Seven fixed key points of a box, in units of its size (centre and the six face centres).
 DETECTION_FIX_SCALE: tuple[tuple[float, ...], ...] = (
@@ -115,7 +117,8 @@ class SparseDriveConfig:
         max_time_interval: carried instances are merged only when |dt| <= this [s].
         default_time_interval: dt used when there is no (valid) previous frame [s].
         with_motion_plan: the model has the motion-planning head (stage 2).
-        det, map: the two Sparse4D heads.
+        det, map: the two Sparse4D heads. motion: the motion-planning head (read only with
+            ``with_motion_plan``).
     """
 
     embed_dims: int = 256
@@ -133,6 +136,7 @@ class SparseDriveConfig:
     with_motion_plan: bool = True
     det: SparseDetectionConfig = field(default_factory=SparseDetectionConfig)
     map: SparseMapConfig = field(default_factory=SparseMapConfig)
+    motion: MotionPlanningConfig = field(default_factory=MotionPlanningConfig)
 
     def __post_init__(self) -> None:
         check_positive(self, "embed_dims", "num_groups", "num_decoder", "base_channels",
@@ -152,6 +156,13 @@ class SparseDriveConfig:
                              f"four stages), got {self.num_levels}")
         if not 0 <= self.num_depth_layers <= self.num_levels:
             raise ValueError("SparseDriveConfig.num_depth_layers must be in [0, num_levels]")
+        if self.with_motion_plan and self.motion.embed_dims != self.embed_dims:
+            raise ValueError(f"SparseDriveConfig.motion.embed_dims ({self.motion.embed_dims}) "
+                             f"must equal embed_dims ({self.embed_dims})")
+        if self.with_motion_plan and self.motion.num_agent_classes != self.det.num_classes:
+            raise ValueError(f"SparseDriveConfig.motion.num_agent_classes "
+                             f"({self.motion.num_agent_classes}) must equal det.num_classes "
+                             f"({self.det.num_classes})")
 
     @classmethod
     def stage1(cls) -> SparseDriveConfig:
@@ -164,6 +175,11 @@ class SparseDriveConfig:
         return cls()
 
     @classmethod
+    def stage2_6s(cls) -> SparseDriveConfig:
+        """Stage 2 planning 6 s (12 steps; MomAD's variant of the same head)."""
+        return cls(motion=SPARSEDRIVE_6S_MOTION)
+
+    @classmethod
     def reduced(cls) -> SparseDriveConfig:
         """The golden-equality model (REDUCED.md): stage 2 at D = 32 with 4 groups, ResNet width
         8, 50 box and 20 polyline instances (30 and 7 carried), 30 detections kept."""
@@ -173,4 +189,5 @@ class SparseDriveConfig:
             det=replace(stage2.det, num_anchor=50, num_temp_instances=30,
                         anchor_embed_dims=(16, 4, 4, 8), num_output=30),
             map=replace(stage2.map, num_anchor=20, num_temp_instances=7),
+            motion=REDUCED_MOTION,
         )

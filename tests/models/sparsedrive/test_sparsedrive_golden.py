@@ -4,7 +4,8 @@ Reference data (``tests/data/sparsedrive/reduced_stage2.pth`` + ``reduced_stage2
 ``.json``) come from upstream's own model code run by ``scripts/sparsedrive_golden.py`` on
 scene-0916 keyframes 0, 1, 2 in sequence (frames 1 and 2 use the carried instances). The image
 tensors are rebuilt here by our camera data path from the bundled JPEGs, as that script did
-(checked by their sha256). Perception only: the motion-planning head has its own golden test.
+(checked by their sha256). The weights go through ``stabledrive ckpt import`` (every key
+mapped), and the whole model runs: perception, motion forecasts and plans.
 """
 
 from __future__ import annotations
@@ -18,10 +19,10 @@ import numpy as np
 import pytest
 import torch
 
-from stabledrive.config import CameraInputConfig, replace
-from stabledrive.config.sparsedrive import SparseDriveConfig
-from stabledrive.models.sparsedrive.checkpoint_import import (MOTION_PREFIX, mapped_state_dict,
-                                                              read_upstream)
+from stabledrive.checkpoint import load_checkpoint
+from stabledrive.cli import main
+from stabledrive.config import CameraInputConfig
+from stabledrive.models.sparsedrive.checkpoint_import import sparsedrive_from_checkpoint
 from stabledrive.models.sparsedrive.head import FrameInputs, HeadOutput
 from stabledrive.models.sparsedrive.model import SparseDrive, SparseDriveState
 
@@ -33,6 +34,11 @@ IMAGE_HEIGHT, IMAGE_WIDTH = 64, 176
 # fp32 through a ResNet-50, 6 decoder layers and 3 frames; different op orders (our grid_sample
 # batching, attention kernels) give ~1e-6 relative differences; the bound is the issue's 1e-4.
 RELATIVE = 1e-4
+# The motion head's raw per-step increments amplify the perception's ~1e-6..1e-5 differences:
+# fed upstream's recorded perception outputs the head matches to ~4e-7 (test_motion_golden.py,
+# and measured on these frames), behind our perception to 0.7e-4..1.6e-4 of the largest value
+# (measured 2026-12-24). The decoded trajectories and plans stay within 2e-6 (bound RELATIVE).
+CHAIN_RELATIVE = 5e-4
 
 
 def require(path: Path) -> None:
@@ -54,15 +60,12 @@ def frames_index() -> list[dict[str, Any]]:
     return json.loads(INDEX.read_text())["frames"]
 
 
-def reduced_perception_model() -> SparseDrive:
-    """The reduced model with the golden weights, loaded through the import's key mapping."""
-    upstream = read_upstream(WEIGHTS).state_dict
-    perception = {name: tensor for name, tensor in upstream.items()
-                  if not name.startswith(MOTION_PREFIX)}
-    assert len(upstream) - len(perception) > 0  # the motion head's keys, tested elsewhere
-    model = SparseDrive(replace(SparseDriveConfig.reduced(), with_motion_plan=False))
-    model.load_state_dict(mapped_state_dict(perception, model.state_dict(), str(WEIGHTS)))
-    return model.eval()
+def imported_model(folder: Path) -> SparseDrive:
+    """The reduced model with the golden weights, through ``stabledrive ckpt import``."""
+    out = folder / "reduced.pt"
+    assert main(["ckpt", "import", "--from", "sparsedrive", str(WEIGHTS), "--variant",
+                 "reduced", "--out", str(out)]) == 0
+    return sparsedrive_from_checkpoint(load_checkpoint(out)).eval()
 
 
 def frame_images(mini_cache: Any, dataroot: Path, frames: list[dict[str, Any]]
@@ -89,15 +92,17 @@ def frame_inputs(reference: dict[str, np.ndarray], index: int) -> FrameInputs:
     return FrameInputs(projection_mat=array("projection_mat"), image_wh=array("image_wh"),
                        timestamp=array("timestamp").double(),
                        global_from_lidar=array("img_metas/T_global")[None].double(),
-                       lidar_from_global=array("img_metas/T_global_inv")[None].double())
+                       lidar_from_global=array("img_metas/T_global_inv")[None].double(),
+                       command=array("gt_ego_fut_cmd"))
 
 
-def assert_close(ours: torch.Tensor, theirs: np.ndarray, name: str) -> None:
-    """Equal to ``RELATIVE`` of the reference's magnitude (elementwise, plus that fraction of the
+def assert_close(ours: torch.Tensor, theirs: np.ndarray, name: str,
+                 relative: float = RELATIVE) -> None:
+    """Equal to ``relative`` of the reference's magnitude (elementwise, plus that fraction of the
     array's largest value for entries near zero)."""
     expected = torch.from_numpy(np.asarray(theirs)).to(ours.dtype)
     scale = float(expected.abs().max()) if expected.numel() else 0.0
-    torch.testing.assert_close(ours.detach(), expected, rtol=RELATIVE, atol=RELATIVE * scale,
+    torch.testing.assert_close(ours.detach(), expected, rtol=relative, atol=relative * scale,
                                msg=lambda message: f"{name}: {message}")
 
 
@@ -115,10 +120,30 @@ def compare_head(output: HeadOutput, reference: dict[str, np.ndarray], prefix: s
                  f"{prefix}/instance_feature")
 
 
+def compare_motion_and_plans(output: Any, reference: dict[str, np.ndarray], tag: str) -> None:
+    motion, agents, planning = output.motion, output.agent_motion, output.planning
+    assert motion is not None and agents is not None and planning is not None
+    raw = {"motion/classification/0": motion.motion_logits[-1],
+           "motion/prediction/0": motion.motion_increments[-1],
+           "planning/classification/0": motion.plan_logits[-1],
+           "planning/prediction/0": motion.plan_increments[-1],
+           "planning/status/0": motion.plan_status[-1]}
+    decoded = {"result/trajs_3d": agents.trajectories[0],
+               "result/trajs_score": agents.trajectory_scores[0],
+               "result/planning_score": planning.scores[0],
+               "result/planning": planning.plans[0],
+               "result/final_planning": planning.final_plan[0]}
+    for name, ours in raw.items():
+        assert_close(ours, reference[f"{tag}/{name}"], f"{tag}/{name}", CHAIN_RELATIVE)
+    for name, ours in decoded.items():
+        assert_close(ours, reference[f"{tag}/{name}"], f"{tag}/{name}")
+    assert agents.period[0].tolist() == reference[f"{tag}/result/period"].tolist()
+
+
 def test_reduced_model_reproduces_upstream_on_three_frames(
         reference: dict[str, np.ndarray], frames_index: list[dict[str, Any]], mini_cache: Any,
-        dataroot: Path) -> None:
-    model = reduced_perception_model()
+        dataroot: Path, tmp_path: Path) -> None:
+    model = imported_model(tmp_path)
     images = frame_images(mini_cache, dataroot, frames_index)
     state: SparseDriveState | None = None
     for index, frame_images_tensor in enumerate(images):
@@ -160,6 +185,7 @@ def test_reduced_model_reproduces_upstream_on_three_frames(
         # New ids count up from the previous frame's next id. (The stored prev_id arrays all hold
         # the last frame's value: upstream bumps that tensor in place after it was recorded.)
         assert state.det.next_id == int(reference[f"{tag}/det/instance_id"].max()) + 1
+        compare_motion_and_plans(output, reference, tag)
         if index > 0:
             assert output.det.temporal_mask is not None
             assert output.det.temporal_mask.tolist() == reference[

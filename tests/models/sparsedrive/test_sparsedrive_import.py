@@ -67,3 +67,20 @@ def test_the_cli_refuses_a_file_of_another_configuration(
     assert len(error.splitlines()) == 1
     assert "shape mismatch" in error and "and " in error and "more" in error
     assert not out.exists()
+
+
+def test_a_3s_stage2_file_loads_into_the_6s_model_with_the_rest_listed(tmp_path: Path) -> None:
+    three_s = SparseDriveConfig.reduced()
+    six_s = replace(three_s, motion=replace(three_s.motion, ego_steps=12))
+    torch.manual_seed(0)
+    state = dict(SparseDrive(three_s).state_dict())
+    path = upstream_file(tmp_path / "stage2_3s.pth", state)
+    payload = import_sparsedrive(path, config=six_s, partial=True)
+    loaded = payload["planner"]
+    assert isinstance(loaded, dict) and loaded.keys() == state.keys()
+    changed = sorted(name for name in state if loaded[name].shape != state[name].shape)
+    # Only the plan regression's last layer depends on the horizon (6 -> 12 steps x 2).
+    assert changed and all("plan_reg_branch" in name for name in changed), changed
+    assert all(torch.equal(loaded[name], state[name]) for name in state if name not in changed)
+    record = payload["extra"]["import"]  # type: ignore[index]
+    assert [entry.split(" ")[0] for entry in record["reinitialised"]] == changed

@@ -1,65 +1,61 @@
 """Our paper-size SparseDrive has upstream's state dict, key for key and shape for shape.
 
 The reference is ``tests/data/sparsedrive/stage{1,2}_state_shapes.json``, written by
-``scripts/sparsedrive_golden.py`` from upstream's own classes and configs. The motion-planning
-keys of stage 2 (``head.motion_plan_head.*``) belong to that head's own test; here every other
-key is checked.
+``scripts/sparsedrive_golden.py`` from upstream's own classes and configs (every parameter and
+buffer, the motion-planning head's included).
 """
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
 
-from stabledrive.config import replace
 from stabledrive.config.sparsedrive import SparseDriveConfig
 from stabledrive.models.sparsedrive.model import SparseDrive
 
 DATA = Path(__file__).resolve().parents[2] / "data" / "sparsedrive"
-MOTION_PREFIX = "head.motion_plan_head."
 
 
-def reference_shapes(stage: int) -> dict[str, list[int]]:
+def reference(stage: int) -> dict[str, Any]:
     path = DATA / f"stage{stage}_state_shapes.json"
     if not path.exists():
         pytest.skip(f"{path} is absent (written by scripts/sparsedrive_golden.py)")
-    reference = json.loads(path.read_text())["state_dict"]
-    return {key: entry["shape"] for key, entry in reference.items()
-            if not key.startswith(MOTION_PREFIX)}
+    return json.loads(path.read_text())
 
 
-def perception_model(config: SparseDriveConfig) -> SparseDrive:
-    # The meta device: shapes without memory or initialisation (85 M parameters).
+def meta_model(config: SparseDriveConfig) -> SparseDrive:
+    # The meta device: shapes without memory or initialisation (86 M parameters).
     with torch.device("meta"):
-        return SparseDrive(replace(config, with_motion_plan=False))
+        return SparseDrive(config)
+
+
+STAGES = {1: SparseDriveConfig.stage1, 2: SparseDriveConfig.stage2}
 
 
 @pytest.mark.parametrize("stage", [1, 2])
-def test_keys_and_shapes_equal_upstream(stage: int) -> None:
-    reference = reference_shapes(stage)
-    config = SparseDriveConfig.stage1() if stage == 1 else SparseDriveConfig.stage2()
-    ours = {key: list(value.shape)
-            for key, value in perception_model(config).state_dict().items()}
-    assert sorted(set(reference) - set(ours)) == []
-    assert sorted(set(ours) - set(reference)) == []
-    assert {key: shape for key, shape in ours.items() if reference[key] != shape} == {}
+def test_keys_shapes_and_dtypes_equal_upstream(stage: int) -> None:
+    expected = reference(stage)["state_dict"]
+    ours = meta_model(STAGES[stage]()).state_dict()
+    assert sorted(set(expected) - set(ours)) == []
+    assert sorted(set(ours) - set(expected)) == []
+    assert {key: list(value.shape) for key, value in ours.items()
+            if expected[key]["shape"] != list(value.shape)} == {}
+    assert {key: str(value.dtype) for key, value in ours.items()
+            if f"torch.{expected[key]['dtype']}" != str(value.dtype)} == {}
 
 
-def test_parameter_count_per_part_of_stage1() -> None:
-    """75,675,882 parameters as upstream's file says; the split per part documents the model."""
-    path = DATA / "stage1_state_shapes.json"
-    if not path.exists():
-        pytest.skip(f"{path} is absent")
-    model = perception_model(SparseDriveConfig.stage1())
+def test_parameter_count_per_part_of_stage2() -> None:
+    """86,142,365 parameters as upstream's file says; the split per part documents the model."""
+    model = meta_model(SparseDriveConfig.stage2())
     parts = {name: sum(p.numel() for p in module.parameters())
-             for name, module in [("img_backbone", model.img_backbone),
-                                  ("img_neck", model.img_neck),
-                                  ("depth_branch", model.depth_branch),
-                                  ("det_head", model.head.det_head),
-                                  ("map_head", model.head.map_head)]}
+             for name, module in model.named_children() if name != "head"}
+    parts |= {name: sum(p.numel() for p in module.parameters())
+              for name, module in model.head.named_children()}
     assert parts == {"img_backbone": 23_508_032, "img_neck": 3_344_384, "depth_branch": 771,
-                     "det_head": 21_303_045, "map_head": 27_519_650}
-    assert sum(parts.values()) == json.loads(path.read_text())["num_parameters"]
+                     "det_head": 21_303_045, "map_head": 27_519_650,
+                     "motion_plan_head": 10_466_483}
+    assert sum(parts.values()) == reference(2)["num_parameters"]

@@ -5,9 +5,9 @@ in `UPSTREAM_RENAMES` (none today). A file is accepted only if every upstream ke
 ours with the same shape and every one of ours is covered; anything else is refused with one
 line naming the offending keys.
 
-Loading a 3 s Stage-2 file into the 6 s model (issue #24 item 2: every same-shape tensor, the
-rest re-initialised and listed) is `stabledrive.checkpoint.partial_load.load_matching` over
-`read_upstream(path).state_dict` mapped by `our_name`.
+A 3 s Stage-2 file imported into the 6 s model (issue #24 item 2, variant ``stage2-6s``) loads
+every same-shape tensor into a freshly initialised model and lists the re-initialised rest
+(`stabledrive.checkpoint.partial_load.load_matching`); names must still all map.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from torch import nn
 
 from stabledrive.checkpoint import CheckpointError, CheckpointKind, Stage, file_sha256
 from stabledrive.checkpoint.io import ModelFile, name_list, read_model_file
+from stabledrive.checkpoint.partial_load import load_matching
 from stabledrive.config.base import from_dict, to_dict
 from stabledrive.config.sparsedrive import SparseDriveConfig
 from stabledrive.models.sparsedrive.model import SparseDrive
@@ -38,12 +39,14 @@ class SparseDriveVariant(str, enum.Enum):
 
     STAGE1 = "stage1"
     STAGE2 = "stage2"
+    STAGE2_6S = "stage2-6s"  # a 3 s stage-2 file into the 6 s model: shape-matching tensors
     REDUCED = "reduced"  # the golden-equality model of issue #24
 
     def config(self) -> SparseDriveConfig:
         builders: dict[SparseDriveVariant, Callable[[], SparseDriveConfig]] = {
             SparseDriveVariant.STAGE1: SparseDriveConfig.stage1,
             SparseDriveVariant.STAGE2: SparseDriveConfig.stage2,
+            SparseDriveVariant.STAGE2_6S: SparseDriveConfig.stage2_6s,
             SparseDriveVariant.REDUCED: SparseDriveConfig.reduced,
         }
         return builders[self]()
@@ -58,8 +61,9 @@ def our_name(upstream_name: str) -> str:
 
 
 def mapped_state_dict(upstream: Mapping[str, torch.Tensor], expected: Mapping[str, torch.Tensor],
-                      source: str) -> dict[str, torch.Tensor]:
-    """``upstream`` under our names, checked to cover ``expected`` exactly, shape for shape.
+                      source: str, check_shapes: bool = True) -> dict[str, torch.Tensor]:
+    """``upstream`` under our names, checked to cover ``expected`` exactly, shape for shape
+    (names only without ``check_shapes``).
 
     Raises:
         CheckpointError: one line listing the unmapped, missing and mis-shaped keys (the first
@@ -70,7 +74,7 @@ def mapped_state_dict(upstream: Mapping[str, torch.Tensor], expected: Mapping[st
     missing = sorted(set(expected) - set(mapped))
     misshaped = sorted(f"{name} {tuple(mapped[name].shape)} != {tuple(expected[name].shape)}"
                        for name in set(mapped) & set(expected)
-                       if mapped[name].shape != expected[name].shape)
+                       if check_shapes and mapped[name].shape != expected[name].shape)
     problems = [f"{label} ({len(names)}): {name_list(names)}"
                 for label, names in (("unmapped", unmapped), ("missing", missing),
                                      ("shape mismatch", misshaped)) if names]
@@ -87,16 +91,7 @@ def guess_variant(state_dict: Mapping[str, torch.Tensor]) -> SparseDriveVariant:
 
 
 def build_model(config: SparseDriveConfig) -> SparseDrive:
-    """Our SparseDrive for ``config``.
-
-    Raises:
-        CheckpointError: ``config.with_motion_plan`` and the motion-planning head is not
-            available in this build.
-    """
-    if config.with_motion_plan:
-        raise CheckpointError(
-            "the SparseDrive motion-planning head (head.motion_plan_head) is not available in "
-            "this build; only stage-1 (perception) checkpoints can be imported")
+    """Our SparseDrive for ``config`` (the default model constructor of the import)."""
     return SparseDrive(config)
 
 
@@ -111,8 +106,8 @@ def read_upstream(path: Path) -> ModelFile:
 
 def import_sparsedrive(path: Path, variant: SparseDriveVariant | None = None,
                        config: SparseDriveConfig | None = None,
-                       build: Callable[[SparseDriveConfig], nn.Module] = build_model
-                       ) -> dict[str, object]:
+                       build: Callable[[SparseDriveConfig], nn.Module] = build_model,
+                       partial: bool | None = None) -> dict[str, object]:
     """An upstream SparseDrive checkpoint as a stabledrive checkpoint payload.
 
     Args:
@@ -120,6 +115,8 @@ def import_sparsedrive(path: Path, variant: SparseDriveVariant | None = None,
         variant: the upstream config it was trained with; None guesses the paper-size stage.
         config: an explicit config instead of ``variant``'s (other sizes).
         build: model constructor for the config (the expected keys and shapes come from it).
+        partial: load only same-shape tensors into a freshly built model and list the rest
+            (default: for the ``stage2-6s`` variant); names must map either way.
 
     Returns:
         ``{"config": {"sparsedrive": ...}, "stage", "step": 0, "planner": state dict,
@@ -133,13 +130,25 @@ def import_sparsedrive(path: Path, variant: SparseDriveVariant | None = None,
     if config is None:
         variant = guess_variant(model_file.state_dict) if variant is None else variant
         config = variant.config()
-    with torch.device("meta"):  # only names and shapes are needed: no memory, no init
-        expected = build(config).state_dict()
-    state = mapped_state_dict(model_file.state_dict, expected, str(path))
+    partial = variant is SparseDriveVariant.STAGE2_6S if partial is None else partial
+    reinitialised: list[str] = []
+    if partial:
+        model = build(config)
+        renamed = mapped_state_dict(model_file.state_dict, model.state_dict(), str(path),
+                                    check_shapes=False)
+        report = load_matching(model, renamed)
+        reinitialised = [f"{name} {list(old)} -> {list(new)}"
+                         for name, old, new in report.reinitialised]
+        state = dict(model.state_dict())
+    else:
+        with torch.device("meta"):  # only names and shapes are needed: no memory, no init
+            expected = build(config).state_dict()
+        state = mapped_state_dict(model_file.state_dict, expected, str(path))
     meta = model_file.container.get("meta")
     provenance: dict[str, object] = {
         "source": "sparsedrive", "file": str(path), "sha256": file_sha256(path),
         "variant": None if variant is None else variant.value, "num_tensors": len(state),
+        "reinitialised": reinitialised,
     }
     if isinstance(meta, dict):
         plain = {key: value for key, value in meta.items()
@@ -151,8 +160,8 @@ def import_sparsedrive(path: Path, variant: SparseDriveVariant | None = None,
 
 
 def sparsedrive_from_checkpoint(checkpoint: Mapping[str, object],
-                                build: Callable[[SparseDriveConfig], nn.Module] = build_model
-                                ) -> nn.Module:
+                                build: Callable[[SparseDriveConfig], SparseDrive] = build_model
+                                ) -> SparseDrive:
     """Rebuild the model of an imported checkpoint and load its weights strict=True."""
     config_section = checkpoint["config"]
     if not isinstance(config_section, dict) or CONFIG_KEY not in config_section:

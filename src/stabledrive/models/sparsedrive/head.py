@@ -41,6 +41,8 @@ class FrameInputs:
         timestamp: (B,) time [s] (float64: differences of seconds since 1970 need it).
         global_from_lidar: (B, 4, 4) float64 current lidar -> global (upstream T_global).
         lidar_from_global: (B, 4, 4) float64 its inverse (upstream T_global_inv).
+        command: (B, 3) one-hot driving command [right, left, straight] (upstream
+            gt_ego_fut_cmd), read only by the planning decoder; None without planning.
     """
 
     projection_mat: torch.Tensor
@@ -48,6 +50,7 @@ class FrameInputs:
     timestamp: torch.Tensor
     global_from_lidar: torch.Tensor
     lidar_from_global: torch.Tensor
+    command: torch.Tensor | None = None
 
 
 @dataclasses.dataclass(frozen=True)

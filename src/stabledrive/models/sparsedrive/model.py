@@ -2,8 +2,7 @@
 
 The module tree mirrors upstream's (``img_backbone``, ``img_neck``, ``depth_branch``,
 ``head.det_head``, ``head.map_head``, ``head.motion_plan_head``), so an upstream state dict
-maps onto ours by identity. The motion-planning head is passed in by its builder (its own
-modules); without it the model is stage 1 / perception only.
+maps onto ours by identity. Without ``with_motion_plan`` the model is stage 1 (perception).
 """
 
 from __future__ import annotations
@@ -22,10 +21,16 @@ from stabledrive.models.sparsedrive.detection_blocks import (BOX_DIMS, SparseBox
 from stabledrive.models.sparsedrive.head import (FrameInputs, HeadOutput, Sparse4DHead,
                                                  make_op_builders, operation_order)
 from stabledrive.models.sparsedrive.instance_bank import InstanceBank, InstanceBankState
+from stabledrive.models.sparsedrive.instance_queue import MotionQueueState
 from stabledrive.models.sparsedrive.map_blocks import (SparsePoint3DEncoder,
                                                        SparsePoint3DKeyPointsGenerator,
                                                        SparsePoint3DRefinementModule,
                                                        decode_map)
+from stabledrive.models.sparsedrive.motion_decoder import MotionDecoding, decode_motion
+from stabledrive.models.sparsedrive.motion_planning_head import (HeadInstances,
+                                                                 MotionPlanningHead,
+                                                                 MotionPlanningOutput)
+from stabledrive.models.sparsedrive.planning_decoder import PlanningDecision, decode_planning
 
 # The detection op list drops its first gnn + norm (upstream's ``[2:]``); the map keeps all.
 DETECTION_SKIPPED_OPS = 2
@@ -73,14 +78,12 @@ def build_map_head(config: SparseDriveConfig) -> Sparse4DHead:
 
 @dataclasses.dataclass(frozen=True)
 class SparseDriveState:
-    """The instances each head carries to the next frame (None: nothing carried yet).
-
-    ``motion`` is the motion-planning head's own state (its instance queue), opaque here.
-    """
+    """The instances each head carries to the next frame (None: nothing carried yet);
+    ``motion`` is the motion-planning head's instance queue."""
 
     det: InstanceBankState | None = None
     map: InstanceBankState | None = None
-    motion: object | None = None
+    motion: MotionQueueState | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,21 +95,24 @@ class SparseDriveOutput:
         detections: per sample, `decode_detections` (boxes_3d (K, 10), scores_3d, labels_3d,
             instance_ids).
         map_elements: per sample, `decode_map` (vectors (A, N, 2) [m], scores, labels).
-        motion: the motion-planning head's output, or None without it.
+        motion: the motion-planning head's raw output; agent_motion: its decoded forecasts;
+            planning: the decoded plans (needs ``FrameInputs.command``). None without the head.
     """
 
     det: HeadOutput
     map: HeadOutput
     detections: list[dict[str, torch.Tensor]]
     map_elements: list[dict[str, torch.Tensor]]
-    motion: object | None = None
+    motion: MotionPlanningOutput | None = None
+    agent_motion: MotionDecoding | None = None
+    planning: PlanningDecision | None = None
 
 
 class SparseDriveHead(nn.Module):
     """Container of the task heads (attribute names as upstream's ``SparseDriveHead``)."""
 
     def __init__(self, det_head: Sparse4DHead, map_head: Sparse4DHead,
-                 motion_plan_head: nn.Module | None = None) -> None:
+                 motion_plan_head: MotionPlanningHead | None = None) -> None:
         super().__init__()
         self.det_head = det_head
         self.map_head = map_head
@@ -119,16 +125,18 @@ class SparseDrive(nn.Module):
     and not part of this module).
 
     ``forward(images, frame, state)`` -> (output, new state). Images: (B, Ncam, 3, H, W)
-    normalised as upstream (RGB, mean/std of ImageNet in 0..255 units).
+    normalised as upstream (RGB, mean/std of ImageNet in 0..255 units); camera 0 must be the
+    front camera (the ego instance reads its stride-32 features).
     """
 
-    def __init__(self, config: SparseDriveConfig,
-                 motion_plan_head: nn.Module | None = None) -> None:
+    def __init__(self, config: SparseDriveConfig) -> None:
         super().__init__()
         self.config = config
         self.img_backbone = ResNet(config.base_channels)
         self.img_neck = FPN(self.img_backbone.out_channels, config.embed_dims)
         self.depth_branch = DenseDepthNet(config.embed_dims, config.num_depth_layers)
+        motion_plan_head = (MotionPlanningHead(config.motion) if config.with_motion_plan
+                            else None)
         self.head = SparseDriveHead(build_detection_head(config), build_map_head(config),
                                     motion_plan_head)
 
@@ -141,8 +149,7 @@ class SparseDrive(nn.Module):
     def forward(self, images: torch.Tensor, frame: FrameInputs,
                 state: SparseDriveState | None = None
                 ) -> tuple[SparseDriveOutput, SparseDriveState]:
-        """Perceive one frame (the motion-planning head, when present, is run by its caller
-        from the returned feature-level outputs until its interface is merged)."""
+        """Perceive (and, with the motion-planning head, forecast and plan) one frame."""
         state = SparseDriveState() if state is None else state
         feature_maps = self.extract_feat(images)
         det_output, det_state = self.head.det_head(feature_maps, frame, state.det)
@@ -158,4 +165,46 @@ class SparseDrive(nn.Module):
                                   map_output.prediction[last])
         output = SparseDriveOutput(det=det_output, map=map_output, detections=detections,
                                    map_elements=map_elements)
-        return output, SparseDriveState(det=det_state, map=map_state, motion=state.motion)
+        if not hasattr(self.head, "motion_plan_head"):
+            return output, SparseDriveState(det=det_state, map=map_state)
+        motion, agent_motion, planning, motion_state = self.plan(
+            feature_maps, frame, det_output, map_output, state.motion)
+        output = dataclasses.replace(output, motion=motion, agent_motion=agent_motion,
+                                     planning=planning)
+        return output, SparseDriveState(det=det_state, map=map_state, motion=motion_state)
+
+    def plan(self, feature_maps: list[torch.Tensor], frame: FrameInputs, det: HeadOutput,
+             map_output: HeadOutput, state: MotionQueueState | None
+             ) -> tuple[MotionPlanningOutput, MotionDecoding, PlanningDecision | None,
+                        MotionQueueState]:
+        """The motion-planning head on the last layer of both heads, and its decoders (plans
+        only with ``frame.command``)."""
+        head: MotionPlanningHead = self.head.motion_plan_head
+        last = -1
+        detections = HeadInstances(features=det.instance_feature,
+                                   anchor_embed=det.anchor_embed,
+                                   logits=det.classification[last],
+                                   anchors=det.prediction[last], instance_id=det.instance_id,
+                                   quality=det.quality[last])
+        map_instances = HeadInstances(features=map_output.instance_feature,
+                                      anchor_embed=map_output.anchor_embed,
+                                      logits=map_output.classification[last],
+                                      anchors=map_output.prediction[last])
+        front_feature = feature_maps[-1][:, 0]  # (B, D, H / 32, W / 32) of camera 0
+        motion, motion_state = head(detections, map_instances, front_feature,
+                                    frame.global_from_lidar, det.temporal_mask,
+                                    self.head.det_head.anchor_encoder, state)
+        motion_cfg = self.config.motion
+        agent_motion = decode_motion(
+            detections.logits, detections.anchors, detections.quality,
+            motion.motion_logits[last], motion.motion_increments[last],
+            motion_state.agent_anchors, motion_state.agent_period,
+            motion_cfg.motion_decoder_num_output)
+        planning = None
+        if frame.command is not None:
+            planning = decode_planning(
+                motion.plan_logits[last], motion.plan_increments[last], frame.command,
+                motion.motion_logits[last], motion.motion_increments[last],
+                detections.anchors, detections.confidence, motion_cfg.ego_modes,
+                motion_cfg.use_rescore)
+        return motion, agent_motion, planning, motion_state
