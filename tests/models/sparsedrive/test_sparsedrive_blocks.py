@@ -170,7 +170,7 @@ def previous_state(timestamp: float) -> InstanceBankState:
     return InstanceBankState(
         feature=torch.tensor([[[10.0], [11.0]]]),
         anchor=torch.stack([box(5.0, 0.0, 0.0), box(6.0, 0.0, 0.0)])[None],
-        confidence=torch.tensor([[0.9, 0.7]]), timestamp=torch.tensor([timestamp],
+        confidence=torch.tensor([[0.99, 0.7]]), timestamp=torch.tensor([timestamp],
                                                                       dtype=torch.float64),
         global_from_lidar=torch.eye(4, dtype=torch.float64)[None],
         instance_id=torch.tensor([[3, 4, -1, -1]]), next_id=5)
@@ -186,9 +186,9 @@ def test_carried_instances_replace_the_least_confident_within_two_seconds(
     torch.testing.assert_close(dt, torch.tensor([gap_s if merged else 0.5]))
     feature = torch.tensor([[[0.0], [1.0], [2.0], [3.0]]])
     anchor = torch.stack([box(float(i), 0.0, 0.0) for i in range(4)])[None]
-    logits = torch.tensor([[[0.1], [3.0], [0.2], [2.0]]])
+    logits = torch.tensor([[[0.1], [3.0], [0.2], [-2.0]]])
     new_feature, new_anchor = bank.update(feature, anchor, logits, carried)
-    expected = [10.0, 11.0, 1.0, 3.0] if merged else [0.0, 1.0, 2.0, 3.0]
+    expected = [10.0, 11.0, 1.0, 2.0] if merged else [0.0, 1.0, 2.0, 3.0]
     assert new_feature[0, :, 0].tolist() == expected
     ids, next_id = bank.assign_instance_id(logits, carried)
     assert ids.tolist() == ([[3, 4, 5, 6]] if merged else [[0 + 5, 1 + 5, 2 + 5, 3 + 5]])
@@ -197,7 +197,8 @@ def test_carried_instances_replace_the_least_confident_within_two_seconds(
                        torch.eye(4, dtype=torch.float64)[None], ids, next_id)
     assert state is not None
     # Slots 0, 1 keep max(0.6 x previous, current); a gap > 2 s zeroed the previous ones.
-    slot_confidence = torch.maximum(torch.tensor([0.9, 0.7]) * (0.6 if merged else 0.0),
+    # (Merged, slot 0's decayed 0.594 beats its current 0.525 and is carried on.)
+    slot_confidence = torch.maximum(torch.tensor([0.99, 0.7]) * (0.6 if merged else 0.0),
                                     torch.sigmoid(logits[0, :2, 0]))
     all_confidence = torch.cat([slot_confidence, torch.sigmoid(logits[0, 2:, 0])])
     torch.testing.assert_close(state.confidence[0], all_confidence.topk(2).values)
