@@ -20,7 +20,7 @@ from stabledrive.models.sparsedrive.model import SparseDrive
 DATA = Path(__file__).resolve().parents[2] / "data" / "sparsedrive"
 
 
-def reference(stage: int) -> dict[str, Any]:
+def reference(stage: str) -> dict[str, Any]:
     path = DATA / f"stage{stage}_state_shapes.json"
     if not path.exists():
         pytest.skip(f"{path} is absent (written by scripts/sparsedrive_golden.py)")
@@ -33,11 +33,12 @@ def meta_model(config: SparseDriveConfig) -> SparseDrive:
         return SparseDrive(config)
 
 
-STAGES = {1: SparseDriveConfig.stage1, 2: SparseDriveConfig.stage2}
+STAGES = {"1": SparseDriveConfig.stage1, "2": SparseDriveConfig.stage2,
+          "2_6s": SparseDriveConfig.stage2_6s}
 
 
-@pytest.mark.parametrize("stage", [1, 2])
-def test_keys_shapes_and_dtypes_equal_upstream(stage: int) -> None:
+@pytest.mark.parametrize("stage", sorted(STAGES))
+def test_keys_shapes_and_dtypes_equal_upstream(stage: str) -> None:
     expected = reference(stage)["state_dict"]
     ours = meta_model(STAGES[stage]()).state_dict()
     assert sorted(set(expected) - set(ours)) == []
@@ -58,4 +59,4 @@ def test_parameter_count_per_part_of_stage2() -> None:
     assert parts == {"img_backbone": 23_508_032, "img_neck": 3_344_384, "depth_branch": 771,
                      "det_head": 21_303_045, "map_head": 27_519_650,
                      "motion_plan_head": 10_466_483}
-    assert sum(parts.values()) == reference(2)["num_parameters"]
+    assert sum(parts.values()) == reference("2")["num_parameters"]
