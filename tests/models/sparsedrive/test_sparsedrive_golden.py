@@ -31,14 +31,10 @@ WEIGHTS = DATA / "reduced_stage2.pth"
 OUTPUTS = DATA / "reduced_stage2_outputs.npz"
 INDEX = DATA / "reduced_stage2_outputs.json"
 IMAGE_HEIGHT, IMAGE_WIDTH = 64, 176
-# fp32 through a ResNet-50, 6 decoder layers and 3 frames; different op orders (our grid_sample
-# batching, attention kernels) give ~1e-6 relative differences; the bound is the issue's 1e-4.
+# fp32 through a ResNet-50, 6 decoder layers and 3 frames. Measured 2026-12-24 on this machine:
+# the perception equals upstream to the bit, the motion/plan outputs to <= 5e-7 of their largest
+# value (the motion head's attention kernel); the bound is the issue's 1e-4.
 RELATIVE = 1e-4
-# The motion head's raw per-step increments amplify the perception's ~1e-6..1e-5 differences:
-# fed upstream's recorded perception outputs the head matches to ~4e-7 (test_motion_golden.py,
-# and measured on these frames), behind our perception to 0.7e-4..1.6e-4 of the largest value
-# (measured 2026-12-24). The decoded trajectories and plans stay within 2e-6 (bound RELATIVE).
-CHAIN_RELATIVE = 5e-4
 
 
 def require(path: Path) -> None:
@@ -96,13 +92,12 @@ def frame_inputs(reference: dict[str, np.ndarray], index: int) -> FrameInputs:
                        command=array("gt_ego_fut_cmd"))
 
 
-def assert_close(ours: torch.Tensor, theirs: np.ndarray, name: str,
-                 relative: float = RELATIVE) -> None:
-    """Equal to ``relative`` of the reference's magnitude (elementwise, plus that fraction of the
+def assert_close(ours: torch.Tensor, theirs: np.ndarray, name: str) -> None:
+    """Equal to ``RELATIVE`` of the reference's magnitude (elementwise, plus that fraction of the
     array's largest value for entries near zero)."""
     expected = torch.from_numpy(np.asarray(theirs)).to(ours.dtype)
     scale = float(expected.abs().max()) if expected.numel() else 0.0
-    torch.testing.assert_close(ours.detach(), expected, rtol=relative, atol=relative * scale,
+    torch.testing.assert_close(ours.detach(), expected, rtol=RELATIVE, atol=RELATIVE * scale,
                                msg=lambda message: f"{name}: {message}")
 
 
@@ -133,9 +128,7 @@ def compare_motion_and_plans(output: Any, reference: dict[str, np.ndarray], tag:
                "result/planning_score": planning.scores[0],
                "result/planning": planning.plans[0],
                "result/final_planning": planning.final_plan[0]}
-    for name, ours in raw.items():
-        assert_close(ours, reference[f"{tag}/{name}"], f"{tag}/{name}", CHAIN_RELATIVE)
-    for name, ours in decoded.items():
+    for name, ours in (raw | decoded).items():
         assert_close(ours, reference[f"{tag}/{name}"], f"{tag}/{name}")
     assert agents.period[0].tolist() == reference[f"{tag}/result/period"].tolist()
 

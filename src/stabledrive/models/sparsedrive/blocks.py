@@ -7,6 +7,7 @@ Attribute names follow upstream's modules (``attn.in_proj_weight``, ``pre_norm``
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -45,19 +46,24 @@ class MultiheadFlashAttention(nn.Module):
     Without ``key`` the query attends to itself; without ``value`` the key (before its position
     is added) is the value; without ``key_pos`` the query's position is used for the key when
     their shapes agree. All tensors are batch-first, (B, Nq | Nk, D).
+
+    The parameters live in ``attn``, an ``nn.MultiheadAttention`` (``in_proj_weight``,
+    ``in_proj_bias``, ``out_proj``: upstream's names), but the product is computed explicitly as
+    softmax(q k^T / sqrt(d)) v per head: fused kernels round differently, and 1e-7 changes in
+    attention grow to 1e-4 over the decoder layers and frames of the golden test.
     """
 
     def __init__(self, embed_dims: int, num_heads: int, dropout: float = 0.0) -> None:
         super().__init__()
         self.embed_dims = embed_dims
+        self.num_heads = num_heads
         self.attn = nn.MultiheadAttention(embed_dims, num_heads, dropout=dropout,
                                           batch_first=True)
         self.dropout_layer = nn.Dropout(dropout)
 
     def forward(self, query: torch.Tensor, key: torch.Tensor | None = None,
                 value: torch.Tensor | None = None, query_pos: torch.Tensor | None = None,
-                key_pos: torch.Tensor | None = None,
-                attn_mask: torch.Tensor | None = None) -> torch.Tensor:
+                key_pos: torch.Tensor | None = None) -> torch.Tensor:
         """(B, Nq, D) queries attending to (B, Nk, D) keys -> (B, Nq, D)."""
         key = query if key is None else key
         value = key if value is None else value
@@ -68,8 +74,22 @@ class MultiheadFlashAttention(nn.Module):
             query = query + query_pos
         if key_pos is not None:
             key = key + key_pos
-        out = self.attn(query, key, value, attn_mask=attn_mask, need_weights=False)[0]
-        return identity + self.dropout_layer(out)
+        return identity + self.dropout_layer(self.attention(query, key, value))
+
+    def attention(self, query: torch.Tensor, key: torch.Tensor,
+                  value: torch.Tensor) -> torch.Tensor:
+        """Scaled dot-product attention of (B, Nq, D) on (B, Nk, D) with ``attn``'s weights."""
+        weight_q, weight_k, weight_v = self.attn.in_proj_weight.chunk(3)
+        bias_q, bias_k, bias_v = self.attn.in_proj_bias.chunk(3)
+        batch, num_query, width = query.shape
+        head_dims = width // self.num_heads
+        q = F.linear(query, weight_q, bias_q).reshape(batch, num_query, self.num_heads, -1)
+        k = F.linear(key, weight_k, bias_k).reshape(batch, key.shape[1], self.num_heads, -1)
+        v = F.linear(value, weight_v, bias_v).reshape(batch, key.shape[1], self.num_heads, -1)
+        logits = torch.einsum("bqhd,bkhd->bhqk", q, k) * head_dims**-0.5  # (B, h, Nq, Nk)
+        weights = F.dropout(logits.softmax(dim=-1), self.attn.dropout, self.training)
+        heads = torch.einsum("bhqk,bkhd->bqhd", weights, v)  # (B, Nq, h, D / h)
+        return self.attn.out_proj(heads.reshape(batch, num_query, width))
 
 
 class AsymmetricFFN(nn.Module):
