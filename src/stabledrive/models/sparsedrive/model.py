@@ -3,6 +3,22 @@
 The module tree mirrors upstream's (``img_backbone``, ``img_neck``, ``depth_branch``,
 ``head.det_head``, ``head.map_head``, ``head.motion_plan_head``), so an upstream state dict
 maps onto ours by identity. Without ``with_motion_plan`` the model is stage 1 (perception).
+
+Known differences from upstream (swc-17/SparseDrive), each deliberate:
+
+- Eval-mode forward only: GridMask, the training targets and losses (and the denoising groups,
+  0 in the configs) are not here; `DenseDepthNet` computes depths, its loss is not here.
+- Carried instances are explicit state (`SparseDriveState`), not module attributes.
+- The aggregation is upstream's ``use_deformable_func=False`` path (``grid_sample``); no
+  compiled op. Attention is exact fp32 softmax(q k^T / sqrt(d)) v where upstream runs fp16
+  flash attention on CUDA (the golden data uses the exact form).
+- Fresh models start with zero anchors (upstream reads k-means ``.npy`` files) and PyTorch's
+  default initialisation, not upstream's ``init_weights``: weights come from a checkpoint.
+- Detection decoding drops upstream's ``cls_scores`` output (it is left in pre-sort order
+  there); boxes, scores, labels and ids are upstream's (one class per instance: upstream
+  squeezes classes whenever instance ids exist, which the detection head always has).
+- ResNet-50 only (pytorch style, plain BatchNorm; no frozen stages, norm_eval or checkpointing)
+  and an FPN without extra levels (the configs' num_outs equals the number of inputs).
 """
 
 from __future__ import annotations
