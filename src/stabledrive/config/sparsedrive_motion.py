@@ -123,3 +123,25 @@ SPARSEDRIVE_6S_MOTION = replace(SPARSEDRIVE_STAGE2_MOTION, ego_steps=12)
 REDUCED_MOTION = replace(SPARSEDRIVE_STAGE2_MOTION, embed_dims=32, num_heads=4,
                          ffn_hidden_dims=64, ego_pool_kernel=(1, 3), sine_embed_dims=32,
                          motion_decoder_num_output=30)
+
+
+@dataclass(frozen=True)
+class MotionPlanningLossConfig:
+    """Loss weights of the motion-planning head (upstream ``motion_plan_head`` losses).
+
+    Attributes:
+        motion_classification: focal loss on the agents' winner mode [motion_loss_cls 0.2].
+        motion_regression: L1 on the winner's positions [motion_loss_reg 0.2].
+        plan_classification: focal loss on the commanded branch's winner [plan_loss_cls 0.5].
+        plan_regression: L1 on the winner's increments [plan_loss_reg 1.0].
+        plan_status: L1 on the predicted ego status [plan_loss_status 1.0].
+        focal_alpha, focal_gamma: both focal losses' alpha and gamma.
+    """
+
+    motion_classification: float = 0.2
+    motion_regression: float = 0.2
+    plan_classification: float = 0.5
+    plan_regression: float = 1.0
+    plan_status: float = 1.0
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0

@@ -107,3 +107,16 @@ def test_yaw_follows_the_track_unless_it_stands() -> None:
                                              math.pi / 2], atol=1e-6)
     standing = torch.tensor([[0.0, 0.0], [0.2, 0.1], [0.1, 0.3], [0.3, 0.2]])
     np.testing.assert_allclose(trajectory_yaw(standing, 0.7).numpy(), [0.7] * 4, atol=1e-7)
+
+
+def test_upstream_misplaced_forward_shift_is_kept() -> None:
+    """Upstream shifts rows 0 and 1 of the flattened (agent, mode, step) box table by 0.5 x
+    cos / sin of row 6 instead of each box's x / y by its heading: here only that shift (mode
+    0, step 1, x + 0.5 and narrower) reaches a small agent just right of mode 0's first box."""
+    logits = torch.zeros(3, K)
+    logits[2] = torch.tensor([6.0, 5.0, 4.0, 3.0, 2.0, 1.0])
+    plans = torch.stack([_straight_plans([0.0, 0.0, -1.0, -1.5, -2.0, -2.5])] * 3)
+    motion_logits, motion_increments, anchors, confidence = _agents([(1.3, 2.0)], [0.9])
+    anchors[0, :, 3:6] = torch.tensor([0.4, 0.4, 1.0]).log()
+    decision = _decode(logits, plans, 2, (motion_logits, motion_increments, anchors, confidence))
+    assert decision.mode.tolist() == [1]  # mode 0 vetoed by the shifted box alone
