@@ -9,11 +9,14 @@ Frames 1 and 2 use the instance queue.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
 from helpers.sparsedrive_golden import MOTION_PREFIX, BoxAnchorEncoder, golden_folder
 
+from stabledrive.checkpoint.partial_load import load_matching
 from stabledrive.config.sparsedrive_motion import REDUCED_MOTION
 from stabledrive.models.sparsedrive.instance_queue import InstanceQueue, MotionQueueState
 from stabledrive.models.sparsedrive.motion_decoder import decode_motion
@@ -182,3 +185,15 @@ def test_head_equals_upstream_over_three_frames(golden) -> None:
         _close(decision.scores[0], recorded[f"frame{frame}/result/planning_score"],
                f"frame {frame} plan scores")
     assert state is not None and int(state.ego_period) == 3
+
+
+def test_the_3s_upstream_head_loads_into_the_6s_head(golden) -> None:
+    state_dict, _ = golden
+    head_state = {k[len(MOTION_PREFIX):]: v for k, v in state_dict.items()
+                  if k.startswith(MOTION_PREFIX)}
+    six = MotionPlanningHead(replace(REDUCED_MOTION, ego_steps=12))
+    report = load_matching(six, head_state)
+    assert [name for name, _, _ in report.reinitialised] == [
+        "layers.21.plan_reg_branch.4.bias", "layers.21.plan_reg_branch.4.weight"]
+    assert report.missing == () and report.unexpected == ()
+    assert len(report.loaded) == len(head_state) - 2
