@@ -9,7 +9,9 @@ Frames 1 and 2 use the instance queue.
 
 from __future__ import annotations
 
+import os
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,6 +26,7 @@ from stabledrive.models.sparsedrive.motion_planning_head import HeadInstances, M
 from stabledrive.models.sparsedrive.planning_decoder import decode_planning
 
 FRAMES = (0, 1, 2)
+EGO_MAPS_ENV = "STABLEDRIVE_SPARSEDRIVE_EGO_MAPS"
 LAST_DET_LAYER = 5  # six decoder layers
 
 
@@ -148,11 +151,26 @@ def test_decoders_equal_upstream_on_recorded_head_outputs(golden) -> None:
         _close(motion.period[0], recorded[result + "period"], f"frame {frame} period")
 
 
+def _ego_feature_maps(recorded: dict[str, torch.Tensor]) -> dict[str, torch.Tensor] | None:
+    """The front camera's stride-32 maps ``frameN/input/ego_feature_map`` (1, D, 2, 6): not in
+    the committed data (a derivative of the images), so from ``STABLEDRIVE_SPARSEDRIVE_EGO_MAPS``
+    (the npz ``scripts/sparsedrive_ego_maps.py`` writes outside the repository)."""
+    names = [f"frame{frame}/input/ego_feature_map" for frame in FRAMES]
+    if all(name in recorded for name in names):
+        return {name: recorded[name] for name in names}
+    path = os.environ.get(EGO_MAPS_ENV)
+    if not path or not Path(path).exists():
+        return None
+    with np.load(path) as arrays:
+        return {name: torch.from_numpy(arrays[name]) for name in names}
+
+
 def test_head_equals_upstream_over_three_frames(golden) -> None:
     state_dict, recorded = golden
-    if "frame0/input/ego_feature_map" not in recorded:
-        pytest.skip("golden data lacks frameN/input/ego_feature_map (the front camera's "
-                    "stride-32 map the ego instance is encoded from)")
+    ego_maps = _ego_feature_maps(recorded)
+    if ego_maps is None:
+        pytest.skip(f"needs the front camera's stride-32 feature maps the ego instance is "
+                    f"encoded from (not committed: image derivatives); set {EGO_MAPS_ENV}")
     head = MotionPlanningHead(REDUCED_MOTION).eval()
     head.load_state_dict({k[len(MOTION_PREFIX):]: v for k, v in state_dict.items()
                           if k.startswith(MOTION_PREFIX)}, strict=True)
@@ -162,7 +180,7 @@ def test_head_equals_upstream_over_three_frames(golden) -> None:
         detections = _detections(recorded, frame)
         with torch.no_grad():
             output, state = head(detections, _map_instances(recorded, frame),
-                                 recorded[f"frame{frame}/input/ego_feature_map"],
+                                 ego_maps[f"frame{frame}/input/ego_feature_map"],
                                  _pose(recorded, frame), _continuous(recorded, frame), encoder,
                                  state)
         raw = {"motion/classification/0": output.motion_logits[-1],
