@@ -15,8 +15,7 @@ from torch import nn
 
 from stabledrive.models.sparsedrive.aggregation import DeformableFeatureAggregation
 from stabledrive.models.sparsedrive.blocks import AsymmetricFFN, MultiheadFlashAttention
-from stabledrive.models.sparsedrive.instance_bank import (CarriedInstances, InstanceBank,
-                                                          InstanceBankState)
+from stabledrive.models.sparsedrive.instance_bank import InstanceBank, InstanceBankState
 
 SINGLE_FRAME_BLOCK = ("gnn", "norm", "deformable", "ffn", "norm", "refine")
 TEMPORAL_BLOCK = ("temp_gnn", "gnn", "norm", "deformable", "ffn", "norm", "refine")
@@ -200,5 +199,4 @@ def make_op_builders(embed_dims: int, num_groups: int, num_levels: int, num_cams
     }
 
 
-__all__ = ["CarriedInstances", "FrameInputs", "HeadOutput", "Sparse4DHead", "make_op_builders",
-           "operation_order"]
+__all__ = ["FrameInputs", "HeadOutput", "Sparse4DHead", "make_op_builders", "operation_order"]

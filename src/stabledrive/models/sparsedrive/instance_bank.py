@@ -8,15 +8,9 @@ What upstream keeps in module attributes between frames is an explicit, frozen
 from __future__ import annotations
 
 import dataclasses
-from typing import Protocol
 
 import torch
 from torch import nn
-
-
-class AnchorProjector(Protocol):
-    def anchor_projection(self, anchor: torch.Tensor, current_from_previous: torch.Tensor,
-                          time_interval: torch.Tensor) -> torch.Tensor: ...
 
 
 @dataclasses.dataclass(frozen=True)
@@ -188,12 +182,9 @@ class InstanceBank(nn.Module):
         """
         instance_id = torch.full(cls_logits.shape[:2], -1, dtype=torch.long,
                                  device=cls_logits.device)
-        next_id = 0
+        next_id = 0 if carried is None else carried.next_id
         if carried is not None and carried.instance_id is not None:
             instance_id[:, :carried.instance_id.shape[1]] = carried.instance_id
-            next_id = carried.next_id
-        elif carried is not None:
-            next_id = carried.next_id
         new = instance_id < 0
         count = int(new.sum())
         instance_id[new] = torch.arange(count, device=instance_id.device) + next_id
