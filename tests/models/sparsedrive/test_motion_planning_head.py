@@ -19,15 +19,20 @@ from stabledrive.models.sparsedrive.motion_planning_head import (HeadInstances,
                                                                  sine_embedding)
 
 
-def test_paper_size_tensors_equal_upstream_stage2_key_for_key() -> None:
-    path = golden_folder() / "stage2_state_shapes.json"
+@pytest.mark.parametrize(("file_name", "config"), [
+    ("stage2_state_shapes.json", SPARSEDRIVE_STAGE2_MOTION),  # the official 3 s Stage 2
+    ("stage2_6s_state_shapes.json", SPARSEDRIVE_6S_MOTION),  # MomAD's 6 s config of it
+])
+def test_paper_size_tensors_equal_upstream_key_for_key(file_name: str,
+                                                       config: MotionPlanningConfig) -> None:
+    path = golden_folder() / file_name
     if not path.exists():
         pytest.skip(f"golden data absent: {path} (scripts/ generator of issue #24 item 6a)")
     upstream = {key[len(MOTION_PREFIX):]: entry["shape"]
                 for key, entry in json.loads(path.read_text())["state_dict"].items()
                 if key.startswith(MOTION_PREFIX)}
     ours = {key: list(value.shape)
-            for key, value in MotionPlanningHead(SPARSEDRIVE_STAGE2_MOTION).state_dict().items()}
+            for key, value in MotionPlanningHead(config).state_dict().items()}
     assert sorted(set(upstream) - set(ours)) == [] and sorted(set(ours) - set(upstream)) == []
     assert {k: v for k, v in ours.items() if upstream[k] != v} == {}
 
