@@ -19,14 +19,16 @@ import torch
 from helpers.sparsedrive_golden import MOTION_PREFIX, BoxAnchorEncoder, golden_folder
 
 from stabledrive.checkpoint.partial_load import load_matching
-from stabledrive.config.sparsedrive_motion import REDUCED_MOTION
+from stabledrive.config.sparsedrive_motion import REDUCED_MOTION, MotionPlanningLossConfig
 from stabledrive.models.sparsedrive.instance_queue import InstanceQueue, MotionQueueState
 from stabledrive.models.sparsedrive.motion_decoder import decode_motion
 from stabledrive.models.sparsedrive.motion_planning_head import HeadInstances, MotionPlanningHead
 from stabledrive.models.sparsedrive.planning_decoder import decode_planning
+from stabledrive.training.sparsedrive.motion_losses import motion_losses, planning_losses
 
 FRAMES = (0, 1, 2)
 EGO_MAPS_ENV = "STABLEDRIVE_SPARSEDRIVE_EGO_MAPS"
+TRAIN_INPUTS_ENV = "STABLEDRIVE_SPARSEDRIVE_MOTION_TRAIN"
 LAST_DET_LAYER = 5  # six decoder layers
 
 
@@ -215,3 +217,47 @@ def test_the_3s_upstream_head_loads_into_the_6s_head(golden) -> None:
         "layers.21.plan_reg_branch.4.bias", "layers.21.plan_reg_branch.4.weight"]
     assert report.missing == () and report.unexpected == ()
     assert len(report.loaded) == len(head_state) - 2
+
+
+def test_train_step_outputs_and_losses_equal_upstream(golden) -> None:
+    """Frame 0 in training mode (dropout 0, batch-statistics norms): the head's outputs on the
+    inputs upstream's training forward gave it, and the five motion / planning loss terms on
+    its ground truth and detection assignment. Inputs and ground truth derive from the images
+    and annotations, so they are not committed: ``scripts/sparsedrive_ego_maps.py`` writes them."""
+    state_dict, _ = golden
+    path = os.environ.get(TRAIN_INPUTS_ENV)
+    if not path or not Path(path).exists():
+        pytest.skip(f"needs the training step's recorded head inputs and ground truth (not "
+                    f"committed: image and annotation derivatives); set {TRAIN_INPUTS_ENV}")
+    with np.load(path) as arrays:
+        recorded = {name: torch.from_numpy(arrays[name]) for name in arrays.files}
+    head = MotionPlanningHead(replace(REDUCED_MOTION, dropout=0.0)).train()
+    head.load_state_dict({k[len(MOTION_PREFIX):]: v for k, v in state_dict.items()
+                          if k.startswith(MOTION_PREFIX)}, strict=True)
+
+    def instances(name: str) -> HeadInstances:
+        return HeadInstances(recorded[f"{name}/instance_feature"],
+                             recorded[f"{name}/anchor_embed"], recorded[f"{name}/classification"],
+                             recorded[f"{name}/prediction"], recorded.get(f"{name}/instance_id"))
+
+    output, _ = head(instances("det"), instances("map"), recorded["input/ego_feature_map"],
+                     torch.eye(4, dtype=torch.float64)[None], None,
+                     BoxAnchorEncoder.from_checkpoint(state_dict), None)
+    for name, ours in (("motion/classification", output.motion_logits[-1]),
+                       ("motion/prediction", output.motion_increments[-1]),
+                       ("planning/classification", output.plan_logits[-1]),
+                       ("planning/prediction", output.plan_increments[-1]),
+                       ("planning/status", output.plan_status[-1])):
+        _close(ours.detach(), recorded[name], f"train {name}")
+    cfg = MotionPlanningLossConfig()
+    terms = planning_losses(output, recorded["target/gt_ego_fut_trajs"],
+                            recorded["target/gt_ego_fut_masks"],
+                            recorded["target/gt_ego_fut_cmd"], recorded["target/ego_status"], cfg)
+    terms |= motion_losses(output, [(recorded["matches/0/detection"],
+                                     recorded["matches/0/truth"])],
+                           [recorded["target/gt_agent_fut_trajs"]],
+                           [recorded["target/gt_agent_fut_masks"]], cfg)
+    assert len(terms) == 5
+    for name, value in terms.items():
+        upstream = recorded[f"loss/{name}"]  # () or (1,): mmdet keeps num_pos's shape
+        _close(value.detach().reshape(upstream.shape), upstream, f"train {name}")
