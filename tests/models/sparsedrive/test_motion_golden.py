@@ -156,7 +156,7 @@ def test_decoders_equal_upstream_on_recorded_head_outputs(golden) -> None:
 def _ego_feature_maps(recorded: dict[str, torch.Tensor]) -> dict[str, torch.Tensor] | None:
     """The front camera's stride-32 maps ``frameN/input/ego_feature_map`` (1, D, 2, 6): not in
     the committed data (a derivative of the images), so from ``STABLEDRIVE_SPARSEDRIVE_EGO_MAPS``
-    (the npz ``scripts/sparsedrive_ego_maps.py`` writes outside the repository)."""
+    (the npz ``scripts/sparsedrive_motion_inputs.py`` writes outside the repository)."""
     names = [f"frame{frame}/input/ego_feature_map" for frame in FRAMES]
     if all(name in recorded for name in names):
         return {name: recorded[name] for name in names}
@@ -223,7 +223,7 @@ def test_train_step_outputs_and_losses_equal_upstream(golden) -> None:
     """Frame 0 in training mode (dropout 0, batch-statistics norms): the head's outputs on the
     inputs upstream's training forward gave it, and the five motion / planning loss terms on
     its ground truth and detection assignment. Inputs and ground truth derive from the images
-    and annotations, so they are not committed: ``scripts/sparsedrive_ego_maps.py`` writes them."""
+    and annotations, so they are not committed: ``scripts/sparsedrive_motion_inputs.py`` writes them."""
     state_dict, _ = golden
     path = os.environ.get(TRAIN_INPUTS_ENV)
     if not path or not Path(path).exists():

@@ -1,4 +1,4 @@
-"""Write the ego instance's input maps of the golden upstream run, for the motion-head test.
+"""Write the motion head's golden inputs that cannot be committed (image / annotation derivatives).
 
 The committed golden data (``tests/data/sparsedrive``, ``scripts/sparsedrive_golden.py``) holds no
 feature maps: they derive from the nuScenes images (CC BY-NC-SA). The motion-planning head's
@@ -14,8 +14,8 @@ ground truth the losses read (annotation derivatives, hence also local only); po
 Same environment and checkout as ``sparsedrive_golden.py``; from the repository root::
 
     PYTHONPATH=src:scripts OMP_NUM_THREADS=1 /work/venv-upstream/bin/python \
-        scripts/sparsedrive_ego_maps.py --sparsedrive-repo /work/upstream/SparseDrive \
-        --cache CACHE --out /tmp/sparsedrive-ego-maps
+        scripts/sparsedrive_motion_inputs.py --sparsedrive-repo /work/upstream/SparseDrive \
+        --cache CACHE --out /tmp/sparsedrive-motion-inputs
 """
 
 from __future__ import annotations
