@@ -1,20 +1,14 @@
 """SparseDrive's instance queue: each agent's and the ego's last few frames, and the ego instance.
 
-The queue is state passed in and returned (``MotionQueueState``), never kept in the module;
-``InstanceQueue`` holds only the ego's parameters: the encoder of the front camera's stride-32
-feature map and the fixed ego anchor. Per frame (upstream ``InstanceQueue.get`` then
-``cache_motion`` / ``cache_planning``):
-
-1. previous anchors are moved into the current lidar frame (``project_anchors``);
-2. agents continue their queue by tracking id (previous confidence above a threshold), new
-   ones start empty; the current detection features and anchors are appended;
-3. the ego feature comes from the front camera, the ego anchor is the fixed box with vy = the
-   previous frame's *predicted* forward speed (zero after a time gap) - no pose history;
-4. after the head has run, the ego's queued feature is replaced by its refined feature and the
-   predicted ego status, ids and confidences are kept for the next frame.
-
-A time gap (the detection instance bank's continuity mask false) restarts the ego's period; a
-missing state or a changed batch size restarts everything.
+The queue is state passed in and returned (``MotionQueueState``); ``InstanceQueue`` holds only
+the ego's parameters (the front-camera feature encoder, the fixed ego anchor). Per frame
+(upstream ``InstanceQueue.get``, ``cache_motion``, ``cache_planning``): previous anchors move into
+the current lidar frame (``project_anchors``); agents continue their queue by tracking id when
+the previous confidence passes the threshold; the current detections are appended; the ego
+feature comes from the front camera and the ego anchor is the fixed box with vy = the previous
+frame's *predicted* forward speed - no pose history. After the head, the ego's queued feature is
+replaced by its refined one. A time gap (the detection bank's continuity mask false) zeroes the
+ego speed and restarts its period; no state or a new batch size restarts everything.
 """
 
 from __future__ import annotations
