@@ -113,6 +113,10 @@ def collision_rescore(plan_logits: Tensor, plans: Tensor, motion_scores: Tensor,
             ``detection_confidence`` (B, N) are moved out of the way (1e6).
     """
     batch, num_modes, steps = plans.shape[:3]
+    if motion_increments.shape[-2] < steps:
+        raise ValueError(f"collision_rescore: the agents' forecasts have "
+                         f"{motion_increments.shape[-2]} steps, the plans {steps}; the check "
+                         f"needs a forecast for every planned step")
     ego_track = _with_origin(plans)  # (B, K, T + 1, 2)
     ego = plans.new_zeros(batch, num_modes, steps + 1, 7)
     ego[..., :2] = ego_track
