@@ -223,7 +223,8 @@ def test_train_step_outputs_and_losses_equal_upstream(golden) -> None:
     """Frame 0 in training mode (dropout 0, batch-statistics norms): the head's outputs on the
     inputs upstream's training forward gave it, and the five motion / planning loss terms on
     its ground truth and detection assignment. Inputs and ground truth derive from the images
-    and annotations, so they are not committed: ``scripts/sparsedrive_motion_inputs.py`` writes them."""
+    and annotations, so they are not committed: ``scripts/sparsedrive_motion_inputs.py``
+    writes them."""
     state_dict, _ = golden
     path = os.environ.get(TRAIN_INPUTS_ENV)
     if not path or not Path(path).exists():
