@@ -22,6 +22,9 @@ import pytest
 
 from stabledrive.data.nuscenes import dataroot_from_env
 
+#: Fixtures shared by the test files of one subject (imported by name from tests/helpers).
+pytest_plugins = ["helpers.sparsedrive_fixtures"]
+
 #: Under pytest-xdist these test files start first, longest first (one test file runs on one
 #: worker with ``--dist loadfile``), so the last file to finish is a short one. Seconds of one
 #: run each, 2026-12-23, one process on this 2-core machine at load 7-10 (several times an idle

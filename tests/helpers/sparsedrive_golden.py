@@ -1,26 +1,32 @@
-"""Where the SparseDrive golden data lives, and the detection anchor encoder the motion head needs.
+"""Where the SparseDrive golden data lives, and how the tests rebuild its model and inputs.
 
-The data (``scripts/`` generator, issue #24 item 6) sits in ``tests/data/sparsedrive/``;
+The data (``scripts/sparsedrive_golden.py``, issue #24 item 6) sits in ``tests/data/sparsedrive/``;
 ``STABLEDRIVE_SPARSEDRIVE_GOLDEN`` points elsewhere (e.g. the folder the generator writes to
-before the files are committed). ``BoxAnchorEncoder`` is a test-side stand-in for the detection
-head's anchor encoder (upstream ``SparseBox3DEncoder`` in its decoupled "cat" form), built from
-its checkpoint keys, so the motion head can be checked on recorded detection outputs alone.
+before the files are committed). The reduced model is our own, with upstream's weights through
+``stabledrive ckpt import``; the images are rebuilt by our camera data path from the bundled
+JPEGs, as the generator did (checked by their sha256).
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
-from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import torch
-from torch import Tensor, nn
 
-from stabledrive.models.sparsedrive.motion_blocks import linear_relu_norm
+from stabledrive.checkpoint import load_checkpoint
+from stabledrive.cli import main
+from stabledrive.config import CameraInputConfig
+from stabledrive.models.sparsedrive.checkpoint_import import sparsedrive_from_checkpoint
+from stabledrive.models.sparsedrive.head import FrameInputs
+from stabledrive.models.sparsedrive.model import SparseDrive
 
 GOLDEN_ENV = "STABLEDRIVE_SPARSEDRIVE_GOLDEN"
 MOTION_PREFIX = "head.motion_plan_head."
-ENCODER_PREFIX = "head.det_head.anchor_encoder."
+IMAGE_HEIGHT, IMAGE_WIDTH = 64, 176
 
 
 def golden_folder() -> Path:
@@ -29,30 +35,39 @@ def golden_folder() -> Path:
     return Path(os.environ.get(GOLDEN_ENV, default))
 
 
-class BoxAnchorEncoder(nn.Module):
-    """Anchors (..., 11) -> (..., sum of widths): position, size, (sin, cos) yaw and velocity
-    parts, each ``num_norms`` x (Linear, ReLU, LayerNorm), concatenated."""
+def imported_model(weights: Path, folder: Path) -> SparseDrive:
+    """The reduced model with the golden weights, through ``stabledrive ckpt import``."""
+    out = folder / "reduced.pt"
+    assert main(["ckpt", "import", "--from", "sparsedrive", str(weights), "--variant",
+                 "reduced", "--out", str(out)]) == 0
+    return sparsedrive_from_checkpoint(load_checkpoint(out)).eval()
 
-    def __init__(self, widths: tuple[int, int, int, int], num_norms: int = 4) -> None:
-        super().__init__()
-        self.pos_fc = nn.Sequential(*linear_relu_norm(widths[0], 1, num_norms, 3))
-        self.size_fc = nn.Sequential(*linear_relu_norm(widths[1], 1, num_norms, 3))
-        self.yaw_fc = nn.Sequential(*linear_relu_norm(widths[2], 1, num_norms, 2))
-        self.vel_fc = nn.Sequential(*linear_relu_norm(widths[3], 1, num_norms, 3))
 
-    def forward(self, anchors: Tensor) -> Tensor:
-        return torch.cat([self.pos_fc(anchors[..., 0:3]), self.size_fc(anchors[..., 3:6]),
-                          self.yaw_fc(anchors[..., [6, 7]]), self.vel_fc(anchors[..., 8:11])],
-                         dim=-1)
+def frame_images(mini_cache: Any, dataroot: Path, frames: list[dict[str, Any]]
+                 ) -> list[torch.Tensor]:
+    """The golden frames' (1, Ncam, 3, H, W) image tensors, rebuilt from the bundled JPEGs."""
+    from stabledrive.data.camera_dataset import CameraDataset
 
-    @classmethod
-    def from_checkpoint(cls, state: Mapping[str, Tensor]) -> BoxAnchorEncoder:
-        """The encoder of an mmcv SparseDrive state dict (``head.det_head.anchor_encoder.*``)."""
-        sub = {k[len(ENCODER_PREFIX):]: v for k, v in state.items()
-               if k.startswith(ENCODER_PREFIX)}
-        widths = tuple(int(sub[f"{part}.0.weight"].shape[0])
-                       for part in ("pos_fc", "size_fc", "yaw_fc", "vel_fc"))
-        num_norms = sum(1 for k in sub if k.startswith("pos_fc.") and k.endswith(".bias")) // 2
-        encoder = cls(widths, num_norms)  # type: ignore[arg-type]
-        encoder.load_state_dict(sub, strict=True)
-        return encoder.eval()
+    dataset = CameraDataset(mini_cache, CameraInputConfig(image_width=IMAGE_WIDTH,
+                                                          image_height=IMAGE_HEIGHT),
+                            dataroot=dataroot)
+    images = []
+    for frame in frames:
+        item = dataset[int(frame["cache_index"])]
+        tensor = item.cameras.images.contiguous()
+        assert hashlib.sha256(tensor.numpy().tobytes()).hexdigest() == frame["image_sha256"], (
+            "our camera pipeline no longer builds the golden input images")
+        images.append(tensor)
+    return images
+
+
+def frame_inputs(reference: dict[str, np.ndarray], index: int) -> FrameInputs:
+    """Frame ``index``'s recorded head inputs (projections, image size, time, pose, command)."""
+    def array(name: str) -> torch.Tensor:
+        return torch.from_numpy(np.asarray(reference[f"frame{index}/input/{name}"]))
+
+    return FrameInputs(projection_mat=array("projection_mat"), image_wh=array("image_wh"),
+                       timestamp=array("timestamp").double(),
+                       global_from_lidar=array("img_metas/T_global")[None].double(),
+                       lidar_from_global=array("img_metas/T_global_inv")[None].double(),
+                       command=array("gt_ego_fut_cmd"))

@@ -2,8 +2,11 @@
 
 The golden data (issue #24 item 6b: the reduced SparseDrive model's weights and its recorded head
 inputs, outputs and instance-queue states) is fed to our head alone: the recorded detection and
-map head outputs in, motion / plan predictions and the decoded plan out. "Equal" is a relative
-error max|ours - upstream| / max|upstream| <= 1e-4 per tensor (fp32, CPU); integers are exact.
+map head outputs in, motion / plan predictions and the decoded plan out. The ego instance's
+front-camera feature map (an image derivative, not committed) and the detection anchor encoder
+come from our reduced model with the golden weights (its backbone + FPN equal upstream's).
+"Equal" is a relative error max|ours - upstream| / max|upstream| <= 1e-4 per tensor (fp32,
+CPU); integers are exact.
 Frames 1 and 2 use the instance queue.
 """
 
@@ -16,32 +19,28 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers.sparsedrive_golden import MOTION_PREFIX, BoxAnchorEncoder, golden_folder
+from helpers.sparsedrive_golden import MOTION_PREFIX
 
 from stabledrive.checkpoint.partial_load import load_matching
 from stabledrive.config.sparsedrive_motion import REDUCED_MOTION, MotionPlanningLossConfig
 from stabledrive.models.sparsedrive.instance_queue import InstanceQueue, MotionQueueState
+from stabledrive.models.sparsedrive.model import SparseDrive
 from stabledrive.models.sparsedrive.motion_decoder import decode_motion
 from stabledrive.models.sparsedrive.motion_planning_head import HeadInstances, MotionPlanningHead
 from stabledrive.models.sparsedrive.planning_decoder import decode_planning
 from stabledrive.training.sparsedrive.motion_losses import motion_losses, planning_losses
 
 FRAMES = (0, 1, 2)
-EGO_MAPS_ENV = "STABLEDRIVE_SPARSEDRIVE_EGO_MAPS"
 TRAIN_INPUTS_ENV = "STABLEDRIVE_SPARSEDRIVE_MOTION_TRAIN"
 LAST_DET_LAYER = 5  # six decoder layers
 
 
 @pytest.fixture(scope="module")
-def golden() -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-    folder = golden_folder()
-    weights, outputs = folder / "reduced_stage2.pth", folder / "reduced_stage2_outputs.npz"
-    if not (weights.exists() and outputs.exists()):
-        pytest.skip(f"golden data absent: {weights} / {outputs} (issue #24 item 6b generator)")
-    state = torch.load(weights, map_location="cpu", weights_only=True)["state_dict"]
-    with np.load(outputs) as arrays:
-        recorded = {name: torch.from_numpy(arrays[name]) for name in arrays.files}
-    return state, recorded
+def golden(golden_state_dict: dict[str, torch.Tensor], golden_reference: dict[str, np.ndarray]
+           ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    recorded = {name: torch.from_numpy(np.asarray(value))
+                for name, value in golden_reference.items()}
+    return golden_state_dict, recorded
 
 
 def _close(ours: torch.Tensor, upstream: torch.Tensor, what: str) -> None:
@@ -153,36 +152,19 @@ def test_decoders_equal_upstream_on_recorded_head_outputs(golden) -> None:
         _close(motion.period[0], recorded[result + "period"], f"frame {frame} period")
 
 
-def _ego_feature_maps(recorded: dict[str, torch.Tensor]) -> dict[str, torch.Tensor] | None:
-    """The front camera's stride-32 maps ``frameN/input/ego_feature_map`` (1, D, 2, 6): not in
-    the committed data (a derivative of the images), so from ``STABLEDRIVE_SPARSEDRIVE_EGO_MAPS``
-    (the npz ``scripts/sparsedrive_motion_inputs.py`` writes outside the repository)."""
-    names = [f"frame{frame}/input/ego_feature_map" for frame in FRAMES]
-    if all(name in recorded for name in names):
-        return {name: recorded[name] for name in names}
-    path = os.environ.get(EGO_MAPS_ENV)
-    if not path or not Path(path).exists():
-        return None
-    with np.load(path) as arrays:
-        return {name: torch.from_numpy(arrays[name]) for name in names}
-
-
-def test_head_equals_upstream_over_three_frames(golden) -> None:
+def test_head_equals_upstream_over_three_frames(golden, golden_model: SparseDrive,
+                                                golden_front_maps: list[torch.Tensor]) -> None:
     state_dict, recorded = golden
-    ego_maps = _ego_feature_maps(recorded)
-    if ego_maps is None:
-        pytest.skip(f"needs the front camera's stride-32 feature maps the ego instance is "
-                    f"encoded from (not committed: image derivatives); set {EGO_MAPS_ENV}")
     head = MotionPlanningHead(REDUCED_MOTION).eval()
     head.load_state_dict({k[len(MOTION_PREFIX):]: v for k, v in state_dict.items()
                           if k.startswith(MOTION_PREFIX)}, strict=True)
-    encoder = BoxAnchorEncoder.from_checkpoint(state_dict)
+    encoder = golden_model.head.det_head.anchor_encoder
     state = None
     for frame in FRAMES:
         detections = _detections(recorded, frame)
         with torch.no_grad():
             output, state = head(detections, _map_instances(recorded, frame),
-                                 ego_maps[f"frame{frame}/input/ego_feature_map"],
+                                 golden_front_maps[frame],
                                  _pose(recorded, frame), _continuous(recorded, frame), encoder,
                                  state)
         raw = {"motion/classification/0": output.motion_logits[-1],
@@ -219,7 +201,7 @@ def test_the_3s_upstream_head_loads_into_the_6s_head(golden) -> None:
     assert len(report.loaded) == len(head_state) - 2
 
 
-def test_train_step_outputs_and_losses_equal_upstream(golden) -> None:
+def test_train_step_outputs_and_losses_equal_upstream(golden, golden_model: SparseDrive) -> None:
     """Frame 0 in training mode (dropout 0, batch-statistics norms): the head's outputs on the
     inputs upstream's training forward gave it, and the five motion / planning loss terms on
     its ground truth and detection assignment. Inputs and ground truth derive from the images
@@ -243,7 +225,7 @@ def test_train_step_outputs_and_losses_equal_upstream(golden) -> None:
 
     output, _ = head(instances("det"), instances("map"), recorded["input/ego_feature_map"],
                      torch.eye(4, dtype=torch.float64)[None], None,
-                     BoxAnchorEncoder.from_checkpoint(state_dict), None)
+                     golden_model.head.det_head.anchor_encoder, None)
     for name, ours in (("motion/classification", output.motion_logits[-1]),
                        ("motion/prediction", output.motion_increments[-1]),
                        ("planning/classification", output.plan_logits[-1]),

@@ -11,11 +11,9 @@ from stabledrive.models.sparsedrive.aggregation import (project_points, sample_p
                                                         sample_points_reference)
 from stabledrive.models.sparsedrive.blocks import AsymmetricFFN, MultiheadFlashAttention
 from stabledrive.models.sparsedrive.detection_blocks import (SparseBox3DKeyPointsGenerator,
-                                                             SparseBox3DRefinementModule,
-                                                             decode_detections)
+                                                             SparseBox3DRefinementModule)
 from stabledrive.models.sparsedrive.instance_bank import InstanceBank, InstanceBankState
-from stabledrive.models.sparsedrive.map_blocks import (SparsePoint3DKeyPointsGenerator,
-                                                       decode_map)
+from stabledrive.models.sparsedrive.map_blocks import SparsePoint3DKeyPointsGenerator
 
 
 def test_grid_sampling_equals_a_per_point_bilinear_loop() -> None:
@@ -59,6 +57,13 @@ def test_attention_equals_softmax_of_scaled_products_with_the_residual() -> None
         # Self attention: the key is the query, and the value the query without position.
         own = layer(query, query_pos=pos)
         torch.testing.assert_close(own, query + expected(query + pos, query + pos, query))
+        # Masked keys (True) get no weight: the same as attending to the kept keys only.
+        ignore = torch.tensor([[False, True, False, True]])
+        masked = layer(query, key, value, query_pos=pos, key_pos=key_pos,
+                       key_padding_mask=ignore)
+        kept = [0, 2]
+        torch.testing.assert_close(masked, query + expected(
+            query + pos, (key + key_pos)[:, kept], value[:, kept]))
 
 
 def test_asymmetric_ffn_takes_its_identity_after_the_pre_norm() -> None:
@@ -131,31 +136,6 @@ def test_map_key_points_offsets_at_fixed_heights_above_ground() -> None:
     points = generator(anchor, torch.zeros(1, 1, 3))[0, 0]
     torch.testing.assert_close(points, torch.tensor(
         [[1.1, 2.2, -2.0], [1.3, 2.4, -1.0], [3.5, 4.6, -2.0], [3.7, 4.8, -1.0]]))
-
-
-def test_detections_are_rescored_by_centerness_and_resorted() -> None:
-    logits = torch.logit(torch.tensor([[[0.9, 0.1], [0.2, 0.8], [0.3, 0.4]]]))
-    centerness = torch.logit(torch.tensor([[0.1, 1.0 - 1e-6, 0.5]]))
-    quality = torch.stack([centerness, torch.zeros_like(centerness)], dim=-1)
-    boxes = torch.stack([box(float(i), 0.0, 0.0) for i in range(3)])[None]
-    out = decode_detections(logits, boxes, quality, num_output=2,
-                            instance_id=torch.tensor([[7, 8, 9]]))[0]
-    # Top-2 instances by best class: 0 (0.9) and 1 (0.8); times centerness 0.09 and ~0.8.
-    torch.testing.assert_close(out["scores_3d"], torch.tensor([0.8, 0.09]), atol=1e-5,
-                               rtol=0)
-    assert out["labels_3d"].tolist() == [1, 0]
-    assert out["instance_ids"].tolist() == [8, 7]
-    torch.testing.assert_close(out["boxes_3d"][:, 0], torch.tensor([1.0, 0.0]))
-    torch.testing.assert_close(out["boxes_3d"][0, 3:6], torch.tensor([2.0, 2.0, 2.0]))
-
-
-def test_map_elements_are_the_best_instance_class_pairs() -> None:
-    logits = torch.logit(torch.tensor([[[0.9, 0.8], [0.1, 0.2]]]))
-    points = torch.arange(8.0).reshape(1, 2, 4)
-    out = decode_map(logits, points)[0]
-    torch.testing.assert_close(out["scores"], torch.tensor([0.9, 0.8]))
-    assert out["labels"].tolist() == [0, 1]
-    torch.testing.assert_close(out["vectors"], torch.tensor([[[0.0, 1.0], [2.0, 3.0]]] * 2))
 
 
 def make_bank() -> InstanceBank:

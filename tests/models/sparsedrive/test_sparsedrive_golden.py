@@ -10,86 +10,17 @@ mapped), and the whole model runs: perception, motion forecasts and plans.
 
 from __future__ import annotations
 
-import hashlib
-import json
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pytest
 import torch
+from helpers.sparsedrive_golden import frame_inputs
 
-from stabledrive.checkpoint import load_checkpoint
-from stabledrive.cli import main
-from stabledrive.config import CameraInputConfig
-from stabledrive.models.sparsedrive.checkpoint_import import sparsedrive_from_checkpoint
-from stabledrive.models.sparsedrive.head import FrameInputs, HeadOutput
+from stabledrive.models.sparsedrive.head import HeadOutput
 from stabledrive.models.sparsedrive.model import SparseDrive, SparseDriveState
 
-DATA = Path(__file__).resolve().parents[2] / "data" / "sparsedrive"
-WEIGHTS = DATA / "reduced_stage2.pth"
-OUTPUTS = DATA / "reduced_stage2_outputs.npz"
-INDEX = DATA / "reduced_stage2_outputs.json"
-IMAGE_HEIGHT, IMAGE_WIDTH = 64, 176
-# fp32 through a ResNet-50, 6 decoder layers and 3 frames. Measured 2026-12-24 on this machine:
-# the perception equals upstream to the bit, the motion/plan outputs to <= 5e-7 of their largest
-# value (the motion head's attention kernel); the bound is the issue's 1e-4.
+# fp32 through a ResNet-50, 6 decoder layers and 3 frames; the bound is the issue's 1e-4.
 RELATIVE = 1e-4
-
-
-def require(path: Path) -> None:
-    if not path.exists():
-        pytest.skip(f"{path} is absent (written by scripts/sparsedrive_golden.py)")
-
-
-@pytest.fixture(scope="module")
-def reference() -> dict[str, np.ndarray]:
-    for path in (WEIGHTS, OUTPUTS, INDEX):
-        require(path)
-    with np.load(OUTPUTS) as arrays:
-        return dict(arrays)
-
-
-@pytest.fixture(scope="module")
-def frames_index() -> list[dict[str, Any]]:
-    require(INDEX)
-    return json.loads(INDEX.read_text())["frames"]
-
-
-def imported_model(folder: Path) -> SparseDrive:
-    """The reduced model with the golden weights, through ``stabledrive ckpt import``."""
-    out = folder / "reduced.pt"
-    assert main(["ckpt", "import", "--from", "sparsedrive", str(WEIGHTS), "--variant",
-                 "reduced", "--out", str(out)]) == 0
-    return sparsedrive_from_checkpoint(load_checkpoint(out)).eval()
-
-
-def frame_images(mini_cache: Any, dataroot: Path, frames: list[dict[str, Any]]
-                 ) -> list[torch.Tensor]:
-    from stabledrive.data.camera_dataset import CameraDataset
-
-    dataset = CameraDataset(mini_cache, CameraInputConfig(image_width=IMAGE_WIDTH,
-                                                          image_height=IMAGE_HEIGHT),
-                            dataroot=dataroot)
-    images = []
-    for frame in frames:
-        item = dataset[int(frame["cache_index"])]
-        tensor = item.cameras.images.contiguous()
-        assert hashlib.sha256(tensor.numpy().tobytes()).hexdigest() == frame["image_sha256"], (
-            "our camera pipeline no longer builds the golden input images")
-        images.append(tensor)
-    return images
-
-
-def frame_inputs(reference: dict[str, np.ndarray], index: int) -> FrameInputs:
-    def array(name: str) -> torch.Tensor:
-        return torch.from_numpy(reference[f"frame{index}/input/{name}"])
-
-    return FrameInputs(projection_mat=array("projection_mat"), image_wh=array("image_wh"),
-                       timestamp=array("timestamp").double(),
-                       global_from_lidar=array("img_metas/T_global")[None].double(),
-                       lidar_from_global=array("img_metas/T_global_inv")[None].double(),
-                       command=array("gt_ego_fut_cmd"))
 
 
 def assert_close(ours: torch.Tensor, theirs: np.ndarray, name: str) -> None:
@@ -134,10 +65,9 @@ def compare_motion_and_plans(output: Any, reference: dict[str, np.ndarray], tag:
 
 
 def test_reduced_model_reproduces_upstream_on_three_frames(
-        reference: dict[str, np.ndarray], frames_index: list[dict[str, Any]], mini_cache: Any,
-        dataroot: Path, tmp_path: Path) -> None:
-    model = imported_model(tmp_path)
-    images = frame_images(mini_cache, dataroot, frames_index)
+        golden_reference: dict[str, np.ndarray], golden_model: SparseDrive,
+        golden_images: list[torch.Tensor]) -> None:
+    reference, model, images = golden_reference, golden_model, golden_images
     state: SparseDriveState | None = None
     for index, frame_images_tensor in enumerate(images):
         tag = f"frame{index}"
@@ -154,15 +84,15 @@ def test_reduced_model_reproduces_upstream_on_three_frames(
         compare_head(output.map, reference, f"{tag}/map")
         assert output.det.instance_id is not None
         assert output.det.instance_id.tolist() == reference[f"{tag}/det/instance_id"].tolist()
-        detections, elements = output.detections[0], output.map_elements[0]
-        for name in ("boxes_3d", "scores_3d"):
-            assert_close(detections[name], reference[f"{tag}/result/{name}"], f"{tag}/{name}")
-        assert detections["labels_3d"].tolist() == reference[f"{tag}/result/labels_3d"].tolist()
-        assert (detections["instance_ids"].tolist()
+        detections, elements = output.detections, output.map_elements
+        assert_close(detections.boxes[0], reference[f"{tag}/result/boxes_3d"], f"{tag}/boxes")
+        assert_close(detections.scores[0], reference[f"{tag}/result/scores_3d"], f"{tag}/scores")
+        assert detections.labels[0].tolist() == reference[f"{tag}/result/labels_3d"].tolist()
+        assert (output.det.instance_id[0, detections.indices[0]].tolist()
                 == reference[f"{tag}/result/instance_ids"].tolist())
-        assert_close(elements["vectors"], reference[f"{tag}/result/vectors"], f"{tag}/vectors")
-        assert_close(elements["scores"], reference[f"{tag}/result/scores"], f"{tag}/scores")
-        assert elements["labels"].tolist() == reference[f"{tag}/result/labels"].tolist()
+        assert_close(elements.points[0], reference[f"{tag}/result/vectors"], f"{tag}/vectors")
+        assert_close(elements.scores[0], reference[f"{tag}/result/scores"], f"{tag}/scores")
+        assert elements.labels[0].tolist() == reference[f"{tag}/result/labels"].tolist()
         # The carried instances after the frame (what frames 1 and 2 start from).
         for head, bank in (("det_bank", state.det), ("map_bank", state.map)):
             assert bank is not None

@@ -45,7 +45,9 @@ class MultiheadFlashAttention(nn.Module):
 
     Without ``key`` the query attends to itself; without ``value`` the key (before its position
     is added) is the value; without ``key_pos`` the query's position is used for the key when
-    their shapes agree. All tensors are batch-first, (B, Nq | Nk, D).
+    their shapes agree (mmcv's rule); ``key_padding_mask`` (B, Nk) bool marks keys to ignore
+    (True). All tensors are batch-first, (B, Nq | Nk, D). The motion-planning head's attention
+    ops (upstream: mmcv's ``MultiheadAttention``, the same softmax attention) use it too.
 
     The parameters live in ``attn``, an ``nn.MultiheadAttention`` (``in_proj_weight``,
     ``in_proj_bias``, ``out_proj``: upstream's names), but the product is computed explicitly as
@@ -63,7 +65,8 @@ class MultiheadFlashAttention(nn.Module):
 
     def forward(self, query: torch.Tensor, key: torch.Tensor | None = None,
                 value: torch.Tensor | None = None, query_pos: torch.Tensor | None = None,
-                key_pos: torch.Tensor | None = None) -> torch.Tensor:
+                key_pos: torch.Tensor | None = None,
+                key_padding_mask: torch.Tensor | None = None) -> torch.Tensor:
         """(B, Nq, D) queries attending to (B, Nk, D) keys -> (B, Nq, D)."""
         key = query if key is None else key
         value = key if value is None else value
@@ -74,11 +77,12 @@ class MultiheadFlashAttention(nn.Module):
             query = query + query_pos
         if key_pos is not None:
             key = key + key_pos
-        return identity + self.dropout_layer(self.attention(query, key, value))
+        return identity + self.dropout_layer(self.attention(query, key, value, key_padding_mask))
 
-    def attention(self, query: torch.Tensor, key: torch.Tensor,
-                  value: torch.Tensor) -> torch.Tensor:
-        """Scaled dot-product attention of (B, Nq, D) on (B, Nk, D) with ``attn``'s weights."""
+    def attention(self, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
+                  key_padding_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Scaled dot-product attention of (B, Nq, D) on (B, Nk, D) with ``attn``'s weights;
+        keys where ``key_padding_mask`` (B, Nk) is True get zero weight."""
         weight_q, weight_k, weight_v = self.attn.in_proj_weight.chunk(3)
         bias_q, bias_k, bias_v = self.attn.in_proj_bias.chunk(3)
         batch, num_query, width = query.shape
@@ -87,6 +91,8 @@ class MultiheadFlashAttention(nn.Module):
         k = F.linear(key, weight_k, bias_k).reshape(batch, key.shape[1], self.num_heads, -1)
         v = F.linear(value, weight_v, bias_v).reshape(batch, key.shape[1], self.num_heads, -1)
         logits = torch.einsum("bqhd,bkhd->bhqk", q, k) * head_dims**-0.5  # (B, h, Nq, Nk)
+        if key_padding_mask is not None:
+            logits = logits.masked_fill(key_padding_mask[:, None, None, :], float("-inf"))
         weights = F.dropout(logits.softmax(dim=-1), self.attn.dropout, self.training)
         heads = torch.einsum("bhqk,bkhd->bqhd", weights, v)  # (B, Nq, h, D / h)
         return self.attn.out_proj(heads.reshape(batch, num_query, width))

@@ -1,7 +1,8 @@
-"""Box-anchor pieces of the detection head: anchor encoder, key points, refinement, decoding.
+"""Box-anchor pieces of the detection head: anchor encoder, key points, refinement.
 
 A box anchor is (..., 11) in the current lidar frame: x, y, z [m], log w, log l, log h,
 sin yaw, cos yaw, vx, vy, vz [m/s]. The quality head predicts (centerness, yawness) logits.
+Decoding (boxes, scores) is upstream's post-processing in ``perception.sparsedrive_outputs``.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ from stabledrive.models.sparsedrive.blocks import Scale, linear_relu_norm
 
 X, Y, Z, W, L, H, SIN_YAW, COS_YAW, VX = 0, 1, 2, 3, 4, 5, 6, 7, 8
 BOX_DIMS = 11
-CENTERNESS = 0
 
 
 class SparseBox3DEncoder(nn.Module):
@@ -122,41 +122,3 @@ class SparseBox3DRefinementModule(nn.Module):
         box = torch.cat([refined, velocity], dim=-1)
         return box, self.cls_layers(instance_feature), self.quality_layers(feature)
 
-
-def decode_box(box: torch.Tensor) -> torch.Tensor:
-    """(..., 11) anchors -> (..., 10) boxes: x, y, z, w, l, h [m], yaw [rad], vx, vy, vz."""
-    yaw = torch.atan2(box[..., SIN_YAW], box[..., COS_YAW])
-    return torch.cat([box[..., [X, Y, Z]], box[..., [W, L, H]].exp(), yaw[..., None],
-                      box[..., VX:]], dim=-1)
-
-
-def decode_detections(cls_logits: torch.Tensor, boxes: torch.Tensor, quality: torch.Tensor,
-                      num_output: int, instance_id: torch.Tensor | None = None
-                      ) -> list[dict[str, torch.Tensor]]:
-    """Final detections of each sample, as upstream's ``SparseBox3DDecoder`` with ids.
-
-    Each instance keeps its best class (upstream squeezes classes whenever instance ids are
-    given, which the detection head always does); the ``num_output`` best by sigmoid(class)
-    are kept, rescored by x sigmoid(centerness) and re-sorted.
-
-    Args:
-        cls_logits: (B, A, C); boxes: (B, A, 11); quality: (B, A, 2) of the last layer.
-        instance_id: (B, A) track ids or None.
-
-    Returns:
-        Per sample, best first: ``boxes_3d`` (K, 10), ``scores_3d`` (K,), ``labels_3d`` (K,),
-        ``instance_ids`` (K,) if given.
-    """
-    scores, labels = cls_logits.sigmoid().max(dim=-1)  # (B, A)
-    scores, indices = scores.topk(num_output, dim=1)
-    centerness = torch.gather(quality[..., CENTERNESS], 1, indices).sigmoid()
-    scores, order = torch.sort(scores * centerness, dim=1, descending=True)
-    indices = torch.gather(indices, 1, order)
-    out = []
-    for b in range(cls_logits.shape[0]):
-        result = {"boxes_3d": decode_box(boxes[b, indices[b]]), "scores_3d": scores[b],
-                  "labels_3d": labels[b, indices[b]]}
-        if instance_id is not None:
-            result["instance_ids"] = instance_id[b, indices[b]]
-        out.append(result)
-    return out

@@ -1,4 +1,4 @@
-"""Polyline-anchor pieces of the map head: anchor encoder, key points, refinement, decoding.
+"""Polyline-anchor pieces of the map head: anchor encoder, key points, refinement.
 
 A map anchor is (..., N * 2): N (x, y) BEV points [m] of one polyline in the current lidar
 frame, flattened.
@@ -85,22 +85,3 @@ class SparsePoint3DRefinementModule(nn.Module):
         points = self.layers(instance_feature + anchor_embed) + anchor
         return points, self.cls_layers(instance_feature), None
 
-
-def decode_map(cls_logits: torch.Tensor, points: torch.Tensor
-               ) -> list[dict[str, torch.Tensor]]:
-    """Map elements of each sample, as upstream's ``SparsePoint3DDecoder``.
-
-    The A best (instance, class) pairs by sigmoid score (an instance may appear once per
-    class), best first.
-
-    Args:
-        cls_logits: (B, A, C); points: (B, A, N * 2) of the last layer.
-
-    Returns:
-        Per sample: ``vectors`` (A, N, 2) [m], ``scores`` (A,), ``labels`` (A,).
-    """
-    batch, num_pred, num_cls = cls_logits.shape
-    scores, indices = cls_logits.sigmoid().flatten(start_dim=1).topk(num_pred, dim=1)
-    polylines = points.reshape(batch, num_pred, -1, 2)
-    return [{"vectors": polylines[b, indices[b] // num_cls], "scores": scores[b],
-             "labels": indices[b] % num_cls} for b in range(batch)]

@@ -29,19 +29,20 @@ import torch
 from torch import nn
 
 from stabledrive.config.sparsedrive import SparseDriveConfig
+from stabledrive.models.perception.sparsedrive_outputs import (TopDetections, TopMapInstances,
+                                                               top_detections,
+                                                               top_map_instances)
 from stabledrive.models.sparsedrive.backbone import FPN, DenseDepthNet, ResNet
 from stabledrive.models.sparsedrive.detection_blocks import (BOX_DIMS, SparseBox3DEncoder,
                                                              SparseBox3DKeyPointsGenerator,
-                                                             SparseBox3DRefinementModule,
-                                                             decode_detections)
+                                                             SparseBox3DRefinementModule)
 from stabledrive.models.sparsedrive.head import (FrameInputs, HeadOutput, Sparse4DHead,
                                                  make_op_builders, operation_order)
 from stabledrive.models.sparsedrive.instance_bank import InstanceBank, InstanceBankState
 from stabledrive.models.sparsedrive.instance_queue import MotionQueueState
 from stabledrive.models.sparsedrive.map_blocks import (SparsePoint3DEncoder,
                                                        SparsePoint3DKeyPointsGenerator,
-                                                       SparsePoint3DRefinementModule,
-                                                       decode_map)
+                                                       SparsePoint3DRefinementModule)
 from stabledrive.models.sparsedrive.motion_decoder import MotionDecoding, decode_motion
 from stabledrive.models.sparsedrive.motion_planning_head import (HeadInstances,
                                                                  MotionPlanningHead,
@@ -108,17 +109,19 @@ class SparseDriveOutput:
 
     Attributes:
         det, map: `HeadOutput` of the two Sparse4D heads.
-        detections: per sample, `decode_detections` (boxes_3d (K, 10), scores_3d, labels_3d,
-            instance_ids).
-        map_elements: per sample, `decode_map` (vectors (A, N, 2) [m], scores, labels).
+        detections: upstream's post-processing of the last detection layer
+            (``perception.sparsedrive_outputs.top_detections``: boxes (B, K, 10), scores,
+            labels, indices; a kept detection's track id is ``det.instance_id`` at its index).
+        map_elements: the map head's ranked (instance, class) pairs (``top_map_instances``:
+            points (B, M, N, 2) [m], scores, labels, indices).
         motion: the motion-planning head's raw output; agent_motion: its decoded forecasts;
             planning: the decoded plans (needs ``FrameInputs.command``). None without the head.
     """
 
     det: HeadOutput
     map: HeadOutput
-    detections: list[dict[str, torch.Tensor]]
-    map_elements: list[dict[str, torch.Tensor]]
+    detections: TopDetections
+    map_elements: TopMapInstances
     motion: MotionPlanningOutput | None = None
     agent_motion: MotionDecoding | None = None
     planning: PlanningDecision | None = None
@@ -174,11 +177,10 @@ class SparseDrive(nn.Module):
         quality = det_output.quality[last]
         if quality is None:
             raise ValueError("SparseDrive: the detection head returned no quality estimate")
-        detections = decode_detections(det_output.classification[last],
-                                       det_output.prediction[last], quality,
-                                       self.config.det.num_output, det_output.instance_id)
-        map_elements = decode_map(map_output.classification[last],
-                                  map_output.prediction[last])
+        detections = top_detections(det_output.classification[last], quality,
+                                    det_output.prediction[last], self.config.det.num_output)
+        map_elements = top_map_instances(map_output.classification[last],
+                                         map_output.prediction[last])
         output = SparseDriveOutput(det=det_output, map=map_output, detections=detections,
                                    map_elements=map_elements)
         if not hasattr(self.head, "motion_plan_head"):

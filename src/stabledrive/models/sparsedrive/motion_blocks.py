@@ -1,9 +1,8 @@
-"""Building blocks of SparseDrive's motion-planning head, named as upstream names them.
+"""The refinement module of SparseDrive's motion-planning head, named as upstream names it.
 
-The attribute names are chosen so the state-dict keys equal upstream's: an attention op keeps
-its ``torch.nn.MultiheadAttention`` as ``attn`` (mmcv's ``MultiheadAttention`` and SparseDrive's
-``MultiheadFlashAttention`` both do; the flash variant computes the same softmax attention), the
-FFN has ``pre_norm`` / ``layers`` / ``identity_fc``, the refinement module five branches.
+Its five branches keep upstream's attribute names so the state-dict keys equal upstream's; the
+head's attention and FFN ops are the shared ``blocks.MultiheadFlashAttention`` /
+``blocks.AsymmetricFFN``.
 """
 
 from __future__ import annotations
@@ -12,87 +11,9 @@ import math
 
 from torch import Tensor, nn
 
-__all__ = ["AsymmetricFFN", "MotionPlanningRefinementModule", "ResidualAttention",
-           "linear_relu_norm"]
+from stabledrive.models.sparsedrive.blocks import linear_relu_norm
 
-
-def linear_relu_norm(width: int, linear_per_norm: int, num_norms: int,
-                     input_width: int | None = None) -> list[nn.Module]:
-    """``num_norms`` x (``linear_per_norm`` x (Linear, ReLU), LayerNorm) as a flat layer list.
-
-    The flat list keeps upstream's Sequential indices (Linear at 0, LayerNorm at 2, ...).
-    """
-    layers: list[nn.Module] = []
-    in_width = width if input_width is None else input_width
-    for _ in range(num_norms):
-        for _ in range(linear_per_norm):
-            layers += [nn.Linear(in_width, width), nn.ReLU(inplace=True)]
-            in_width = width
-        layers.append(nn.LayerNorm(width))
-    return layers
-
-
-class ResidualAttention(nn.Module):
-    """Multi-head attention with the query as residual: ``query + attn(q + q_pos, k + k_pos, v)``.
-
-    Args:
-        width: the attention width (2D for the decoupled ops).
-        num_heads: heads.
-        dropout: attention-weight dropout and output dropout (training only).
-    """
-
-    def __init__(self, width: int, num_heads: int, dropout: float) -> None:
-        super().__init__()
-        self.attn = nn.MultiheadAttention(width, num_heads, dropout=dropout, batch_first=True)
-        self.output_dropout = nn.Dropout(dropout)
-
-    def forward(self, query: Tensor, key: Tensor | None = None, value: Tensor | None = None,
-                query_pos: Tensor | None = None, key_pos: Tensor | None = None,
-                key_padding_mask: Tensor | None = None) -> Tensor:
-        """``query`` (B, Q, W); ``key`` (B, S, W), default ``query``; ``value`` (B, S, W), default
-        ``key`` (before its position is added); ``key_padding_mask`` (B, S) bool, True = ignore.
-        A missing ``key_pos`` takes ``query_pos`` when the shapes agree (mmcv's rule).
-        Returns (B, Q, W)."""
-        key = query if key is None else key
-        value = key if value is None else value
-        if key_pos is None and query_pos is not None and query_pos.shape == key.shape:
-            key_pos = query_pos
-        attended_query = query if query_pos is None else query + query_pos
-        attended_key = key if key_pos is None else key + key_pos
-        out = self.attn(attended_query, attended_key, value, key_padding_mask=key_padding_mask,
-                        need_weights=False)[0]
-        return query + self.output_dropout(out)
-
-
-class AsymmetricFFN(nn.Module):
-    """Pre-norm two-layer FFN with a projected identity: ``fc(norm(x)) + identity_fc(norm(x))``.
-
-    Upstream decides whether ``identity_fc`` is a Linear by comparing the *hidden* width with the
-    output width, so it is a Linear whenever ``hidden_width != width`` (the motion head's
-    512 vs 256) even though input and output widths agree; kept, the checkpoint has its weights.
-
-    Args:
-        width: input and output width D.
-        hidden_width: the hidden layer's width.
-        dropout: dropout after each layer (training only).
-    """
-
-    def __init__(self, width: int, hidden_width: int, dropout: float) -> None:
-        super().__init__()
-        self.pre_norm = nn.LayerNorm(width)
-        self.layers = nn.Sequential(
-            nn.Sequential(nn.Linear(width, hidden_width), nn.ReLU(inplace=True),
-                          nn.Dropout(dropout)),
-            nn.Linear(hidden_width, width),
-            nn.Dropout(dropout),
-        )
-        self.identity_fc: nn.Module = (nn.Identity() if hidden_width == width
-                                       else nn.Linear(width, width))
-
-    def forward(self, x: Tensor) -> Tensor:
-        """(..., D) -> (..., D)."""
-        normed = self.pre_norm(x)
-        return self.identity_fc(normed) + self.layers(normed)
+__all__ = ["MotionPlanningRefinementModule"]
 
 
 class MotionPlanningRefinementModule(nn.Module):

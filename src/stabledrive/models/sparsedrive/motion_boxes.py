@@ -13,7 +13,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["COS_YAW", "SIN_YAW", "SIZE", "VX", "VY", "X", "Y", "YAW", "Z",
-           "current_from_previous", "decode_boxes", "project_anchors"]
+           "current_from_previous", "project_anchors"]
 
 X, Y, Z = 0, 1, 2
 SIZE = slice(3, 6)  # log w, log l, log h (anchors); w, l, h (decoded)
@@ -51,9 +51,3 @@ def project_anchors(anchors: Tensor, transform: Tensor) -> Tensor:
     projected = torch.cat([centre, flat[..., SIZE], heading[..., [1, 0]], velocity], dim=-1)
     return projected.reshape(anchors.shape)
 
-
-def decode_boxes(anchors: Tensor) -> Tensor:
-    """Anchors (..., 11) -> decoded boxes (..., 10): sizes exp'd [m], yaw = atan2(sin, cos)."""
-    yaw = torch.atan2(anchors[..., SIN_YAW], anchors[..., COS_YAW])
-    return torch.cat([anchors[..., X:Z + 1], anchors[..., SIZE].exp(), yaw[..., None],
-                      anchors[..., VX:]], dim=-1)

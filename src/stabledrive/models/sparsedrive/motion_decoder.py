@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from stabledrive.models.sparsedrive.motion_boxes import X, Y, decode_boxes
+from stabledrive.models.perception.sparsedrive_outputs import decode_sparsedrive_boxes
+from stabledrive.models.sparsedrive.motion_boxes import X, Y
 
 __all__ = ["MotionDecoding", "decode_motion"]
 
@@ -28,7 +29,7 @@ class MotionDecoding:
         labels: (B, O) int64 best class.
         trajectories: (B, O, Km, Ta, 2) future positions.
         trajectory_scores: (B, O, Km) sigmoid mode scores.
-        anchor_queue: (B, O, L, 10) the queued anchors, decoded (``decode_boxes``).
+        anchor_queue: (B, O, L, 10) the queued anchors, decoded (``decode_sparsedrive_boxes``).
         period: (B, O) int64 queued frames of each.
     """
 
@@ -64,10 +65,10 @@ def decode_motion(detection_logits: Tensor, detection_anchors: Tensor, quality: 
         view = index.reshape(*index.shape, *([1] * (values.dim() - 2)))
         return torch.gather(values, 1, view.expand(-1, -1, *values.shape[2:]))
 
-    boxes = decode_boxes(take(detection_anchors))  # (B, O, 10)
+    boxes = decode_sparsedrive_boxes(take(detection_anchors))  # (B, O, 10)
     trajectories = take(motion_increments).cumsum(dim=-2) + boxes[:, :, None, None, X:Y + 1]
     return MotionDecoding(instance_index=index, scores=scores,
                           labels=take(labels[..., None])[..., 0], trajectories=trajectories,
                           trajectory_scores=take(motion_logits.sigmoid()),
-                          anchor_queue=decode_boxes(take(agent_anchor_queue)),
+                          anchor_queue=decode_sparsedrive_boxes(take(agent_anchor_queue)),
                           period=take(agent_period[..., None])[..., 0])

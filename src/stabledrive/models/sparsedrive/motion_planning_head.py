@@ -21,9 +21,9 @@ from torch import Tensor, nn
 from stabledrive.config.sparsedrive_motion import MotionOperation, MotionPlanningConfig
 from stabledrive.models.sparsedrive.instance_queue import (InstanceQueue, MotionQueueState,
                                                            QueueReadout)
-from stabledrive.models.sparsedrive.motion_blocks import (AsymmetricFFN,
-                                                          MotionPlanningRefinementModule,
-                                                          ResidualAttention, linear_relu_norm)
+from stabledrive.models.sparsedrive.blocks import (AsymmetricFFN, MultiheadFlashAttention,
+                                                   linear_relu_norm)
+from stabledrive.models.sparsedrive.motion_blocks import MotionPlanningRefinementModule
 from stabledrive.models.sparsedrive.motion_boxes import COS_YAW, SIN_YAW
 
 __all__ = ["HeadInstances", "MotionPlanningHead", "MotionPlanningOutput", "sine_embedding",
@@ -130,26 +130,26 @@ class MotionPlanningHead(nn.Module):
             config.num_agent_classes, config.agent_modes, config.agent_steps, 2),
             requires_grad=False)
         self.motion_anchor_encoder = nn.Sequential(
-            *linear_relu_norm(width, 1, 1, input_width=config.sine_embed_dims),
+            *linear_relu_norm(width, 1, 1, input_dims=config.sine_embed_dims),
             nn.Linear(width, width))
         self.plan_anchor = nn.Parameter(torch.zeros(
             config.num_commands, config.ego_modes, config.plan_anchor_steps, 2),
             requires_grad=False)
         self.plan_anchor_encoder = nn.Sequential(
-            *linear_relu_norm(width, 1, 1, input_width=config.sine_embed_dims),
+            *linear_relu_norm(width, 1, 1, input_dims=config.sine_embed_dims),
             nn.Linear(width, width))
         self.reset_parameters()
 
     def _build(self, op: MotionOperation, attention_width: int) -> nn.Module:
         c = self.config
         if op in (MotionOperation.TEMPORAL_ATTENTION, MotionOperation.AGENT_ATTENTION):
-            return ResidualAttention(attention_width, c.num_heads, c.dropout)
+            return MultiheadFlashAttention(attention_width, c.num_heads, c.dropout)
         if op is MotionOperation.MAP_ATTENTION:
-            return ResidualAttention(c.embed_dims, c.num_heads, c.dropout)
+            return MultiheadFlashAttention(c.embed_dims, c.num_heads, c.dropout)
         if op is MotionOperation.NORM:
             return nn.LayerNorm(c.embed_dims)
         if op is MotionOperation.FFN:
-            return AsymmetricFFN(c.embed_dims, c.ffn_hidden_dims, c.dropout)
+            return AsymmetricFFN(c.embed_dims, c.embed_dims, c.ffn_hidden_dims, c.dropout)
         return MotionPlanningRefinementModule(c.embed_dims, c.agent_steps, c.agent_modes,
                                               c.ego_steps, c.ego_modes, c.num_commands,
                                               c.status_dims)
