@@ -12,13 +12,13 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from stabledrive.models.sparsedrive.detection_blocks import COS_YAW, SIN_YAW, VX, X, Y, Z
+
 __all__ = ["COS_YAW", "SIN_YAW", "SIZE", "VX", "VY", "X", "Y", "YAW", "Z",
            "current_from_previous", "project_anchors"]
 
-X, Y, Z = 0, 1, 2
 SIZE = slice(3, 6)  # log w, log l, log h (anchors); w, l, h (decoded)
-SIN_YAW, COS_YAW = 6, 7
-VX, VY = 8, 9
+VY = VX + 1
 YAW = 6  # in a decoded box
 
 
