@@ -57,7 +57,8 @@ if TYPE_CHECKING:  # the camera front end needs torchvision, an optional extra
 
 __all__ = ["CycleCost", "InferenceCost", "PartCost", "checkpoint_cost",
            "checkpoint_cost_isolated", "cost_report", "cost_table", "count_flops",
-           "count_parameters", "cycle_times_s", "measure_cost", "parts_table"]
+           "count_parameters", "cycle_times_s", "measure_cost", "median_latency_ms",
+           "parts_table"]
 
 
 @dataclass(frozen=True)
@@ -211,7 +212,9 @@ def cycle_times_s(cycle: Callable[[], Any], warmup: int, repeats: int,
     return times
 
 
-def _median_ms(fn: Callable[[], Any], warmup: int, repeats: int, device: torch.device) -> float:
+def median_latency_ms(fn: Callable[[], Any], warmup: int, repeats: int,
+                      device: torch.device) -> float:
+    """Median wall time [ms] of ``repeats`` calls of ``fn`` after ``warmup`` (no grad)."""
     with torch.no_grad():
         return 1e3 * statistics.median(cycle_times_s(fn, warmup, repeats, device))
 
@@ -387,7 +390,7 @@ def camera_part_costs(model: CameraPlanner, measured: CycleInputs, state: Any,
         ("memory", lambda: model.planner.memory(*captured["memory"]), [model.planner.memory]),
     ]
     return tuple(PartCost(part, count_parameters(owners), count_flops(fn),
-                          _median_ms(fn, warmup, repeats, device))
+                          median_latency_ms(fn, warmup, repeats, device))
                  for part, fn, owners in parts)
 
 
