@@ -6,7 +6,9 @@ golden test (``tests/models/sparsedrive/test_motion_golden.py``) needs one: the 
 stride-32 FPN map (1, 32, 2, 6) that upstream's ``InstanceQueue`` encodes into the ego feature.
 This reruns the golden generator's reduced run with a hook on that encoder's input and writes
 ``ego_feature_maps.npz`` (plus a full copy of the reduced outputs, to compare with the committed
-ones) into ``--out``, outside the repository; point ``STABLEDRIVE_SPARSEDRIVE_EGO_MAPS`` at it.
+ones) into ``--out``, outside the repository. The test no longer reads it: our backbone + FPN
+equal upstream's, so it takes the map from our model on the rebuilt images (equal to this file
+to the bit, checked 2026-12-24); the file stays a cross-check.
 It also reruns the golden one-step training run and writes ``motion_train_inputs.npz``: the
 motion head's train-mode inputs and raw outputs, the detection matcher's last assignment and the
 ground truth the losses read (annotation derivatives, hence also local only); point
