@@ -14,9 +14,15 @@ Known differences from upstream (swc-17/SparseDrive), each deliberate:
   flash attention on CUDA (the golden data uses the exact form).
 - Fresh models start with zero anchors (upstream reads k-means ``.npy`` files) and PyTorch's
   default initialisation, not upstream's ``init_weights``: weights come from a checkpoint.
-- Detection decoding drops upstream's ``cls_scores`` output (it is left in pre-sort order
-  there); boxes, scores, labels and ids are upstream's (one class per instance: upstream
-  squeezes classes whenever instance ids exist, which the detection head always has).
+- Detection and map decoding are ``perception.sparsedrive_outputs`` (``top_detections``,
+  ``top_map_instances``): upstream's boxes, scores, labels and ranking (one class per
+  instance: upstream squeezes classes whenever instance ids exist, which the detection head
+  always has); ``class_scores`` is aligned with the boxes (upstream leaves its ``cls_scores``
+  in pre-sort order), and a kept detection's track id is ``det.instance_id`` at its index.
+- The motion-planning head's attention ops use the same explicit softmax attention as the
+  perception heads (upstream: mmcv's ``MultiheadAttention``). On the golden frames its outputs
+  equal upstream's to <= 6e-7 of their largest value, not to the bit; the difference is not the
+  attention (torch's kernel gives the same size) and its source is not yet found.
 - ResNet-50 only (pytorch style, plain BatchNorm; no frozen stages, norm_eval or checkpointing)
   and an FPN without extra levels (the configs' num_outs equals the number of inputs).
 """
