@@ -10,6 +10,7 @@ import pytest
 from helpers.sparsedrive_golden import golden_folder
 
 from stabledrive.cli import main
+from stabledrive.evaluation.cost import CycleCost
 from stabledrive.evaluation.sparsedrive_cost import (is_sparsedrive_checkpoint,
                                                      sparsedrive_cycle_cost)
 from stabledrive.models.sparsedrive.checkpoint_import import (SparseDriveVariant,
@@ -35,6 +36,7 @@ def test_the_parts_add_up_to_the_cycle(reduced_checkpoint) -> None:
     assert sum(part.parameters for part in cost.parts) == cost.cycle.parameters
     assert sum(part.flops for part in cost.parts) == cost.cycle.flops > 0
     assert all(part.latency_ms > 0 for part in cost.parts)
+    assert CycleCost.from_dict(cost.to_dict()) == cost  # what `cost --json` writes
 
 
 def test_the_cli_refuses_an_image_size_off_the_stride(tmp_path: Path, capsys) -> None:

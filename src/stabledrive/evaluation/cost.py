@@ -140,13 +140,16 @@ class CycleCost:
 
     def to_dict(self) -> dict[str, Any]:
         """The cycle's ``InferenceCost`` fields, or with parts the cycle, the parts, the
-        memory kind, the image size and the memory's share."""
+        memory kind, the image size and the memory's share (where a part is the memory: not
+        for an imported SparseDrive, which has none)."""
         if not self.parts:
             return self.cycle.to_dict()
         assert self.image_size is not None
-        return {"cycle": self.cycle.to_dict(), "parts": [asdict(p) for p in self.parts],
-                "memory_kind": self.memory_kind, "image_size": list(self.image_size),
-                "memory_share": self.memory_share()}
+        values = {"cycle": self.cycle.to_dict(), "parts": [asdict(p) for p in self.parts],
+                  "memory_kind": self.memory_kind, "image_size": list(self.image_size)}
+        if any(p.name == "memory" for p in self.parts):
+            values["memory_share"] = self.memory_share()
+        return values
 
     @staticmethod
     def from_dict(values: dict[str, Any]) -> CycleCost:
