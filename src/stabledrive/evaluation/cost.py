@@ -57,7 +57,8 @@ if TYPE_CHECKING:  # the camera front end needs torchvision, an optional extra
 
 __all__ = ["CycleCost", "InferenceCost", "PartCost", "checkpoint_cost",
            "checkpoint_cost_isolated", "cost_report", "cost_table", "count_flops",
-           "count_parameters", "cycle_times_s", "measure_cost", "parts_table"]
+           "count_parameters", "cycle_times_s", "measure_cost", "median_latency_ms",
+           "parts_table"]
 
 
 @dataclass(frozen=True)
@@ -139,13 +140,16 @@ class CycleCost:
 
     def to_dict(self) -> dict[str, Any]:
         """The cycle's ``InferenceCost`` fields, or with parts the cycle, the parts, the
-        memory kind, the image size and the memory's share."""
+        memory kind, the image size and the memory's share (where a part is the memory: not
+        for an imported SparseDrive, which has none)."""
         if not self.parts:
             return self.cycle.to_dict()
         assert self.image_size is not None
-        return {"cycle": self.cycle.to_dict(), "parts": [asdict(p) for p in self.parts],
-                "memory_kind": self.memory_kind, "image_size": list(self.image_size),
-                "memory_share": self.memory_share()}
+        values = {"cycle": self.cycle.to_dict(), "parts": [asdict(p) for p in self.parts],
+                  "memory_kind": self.memory_kind, "image_size": list(self.image_size)}
+        if any(p.name == "memory" for p in self.parts):
+            values["memory_share"] = self.memory_share()
+        return values
 
     @staticmethod
     def from_dict(values: dict[str, Any]) -> CycleCost:
@@ -211,7 +215,9 @@ def cycle_times_s(cycle: Callable[[], Any], warmup: int, repeats: int,
     return times
 
 
-def _median_ms(fn: Callable[[], Any], warmup: int, repeats: int, device: torch.device) -> float:
+def median_latency_ms(fn: Callable[[], Any], warmup: int, repeats: int,
+                      device: torch.device) -> float:
+    """Median wall time [ms] of ``repeats`` calls of ``fn`` after ``warmup`` (no grad)."""
     with torch.no_grad():
         return 1e3 * statistics.median(cycle_times_s(fn, warmup, repeats, device))
 
@@ -387,7 +393,7 @@ def camera_part_costs(model: CameraPlanner, measured: CycleInputs, state: Any,
         ("memory", lambda: model.planner.memory(*captured["memory"]), [model.planner.memory]),
     ]
     return tuple(PartCost(part, count_parameters(owners), count_flops(fn),
-                          _median_ms(fn, warmup, repeats, device))
+                          median_latency_ms(fn, warmup, repeats, device))
                  for part, fn, owners in parts)
 
 

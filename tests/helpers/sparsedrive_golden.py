@@ -1,0 +1,73 @@
+"""Where the SparseDrive golden data lives, and how the tests rebuild its model and inputs.
+
+The data (``scripts/sparsedrive_golden.py``, issue #24 item 6) sits in ``tests/data/sparsedrive/``;
+``STABLEDRIVE_SPARSEDRIVE_GOLDEN`` points elsewhere (e.g. the folder the generator writes to
+before the files are committed). The reduced model is our own, with upstream's weights through
+``stabledrive ckpt import``; the images are rebuilt by our camera data path from the bundled
+JPEGs, as the generator did (checked by their sha256).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from stabledrive.checkpoint import load_checkpoint
+from stabledrive.cli import main
+from stabledrive.config import CameraInputConfig
+from stabledrive.models.sparsedrive.checkpoint_import import sparsedrive_from_checkpoint
+from stabledrive.models.sparsedrive.head import FrameInputs
+from stabledrive.models.sparsedrive.model import SparseDrive
+
+GOLDEN_ENV = "STABLEDRIVE_SPARSEDRIVE_GOLDEN"
+MOTION_PREFIX = "head.motion_plan_head."
+IMAGE_HEIGHT, IMAGE_WIDTH = 64, 176
+
+
+def golden_folder() -> Path:
+    """The folder holding the SparseDrive golden files."""
+    default = Path(__file__).resolve().parents[1] / "data" / "sparsedrive"
+    return Path(os.environ.get(GOLDEN_ENV, default))
+
+
+def imported_model(weights: Path, folder: Path) -> SparseDrive:
+    """The reduced model with the golden weights, through ``stabledrive ckpt import``."""
+    out = folder / "reduced.pt"
+    assert main(["ckpt", "import", "--from", "sparsedrive", str(weights), "--variant",
+                 "reduced", "--out", str(out)]) == 0
+    return sparsedrive_from_checkpoint(load_checkpoint(out)).eval()
+
+
+def frame_images(mini_cache: Any, dataroot: Path, frames: list[dict[str, Any]]
+                 ) -> list[torch.Tensor]:
+    """The golden frames' (1, Ncam, 3, H, W) image tensors, rebuilt from the bundled JPEGs."""
+    from stabledrive.data.camera_dataset import CameraDataset
+
+    dataset = CameraDataset(mini_cache, CameraInputConfig(image_width=IMAGE_WIDTH,
+                                                          image_height=IMAGE_HEIGHT),
+                            dataroot=dataroot)
+    images = []
+    for frame in frames:
+        item = dataset[int(frame["cache_index"])]
+        tensor = item.cameras.images.contiguous()
+        assert hashlib.sha256(tensor.numpy().tobytes()).hexdigest() == frame["image_sha256"], (
+            "our camera pipeline no longer builds the golden input images")
+        images.append(tensor)
+    return images
+
+
+def frame_inputs(reference: dict[str, np.ndarray], index: int) -> FrameInputs:
+    """Frame ``index``'s recorded head inputs (projections, image size, time, pose, command)."""
+    def array(name: str) -> torch.Tensor:
+        return torch.from_numpy(np.asarray(reference[f"frame{index}/input/{name}"]))
+
+    return FrameInputs(projection_mat=array("projection_mat"), image_wh=array("image_wh"),
+                       timestamp=array("timestamp").double(),
+                       global_from_lidar=array("img_metas/T_global")[None].double(),
+                       lidar_from_global=array("img_metas/T_global_inv")[None].double(),
+                       command=array("gt_ego_fut_cmd"))
