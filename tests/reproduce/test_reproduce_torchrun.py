@@ -1,8 +1,8 @@
 """``reproduce`` under torchrun (2 gloo ranks) and under faults, end to end at tiny budgets.
 
 * Two ranks write the one-process run's files, each by rank 0 (rank 1's writes are recorded by
-  an audit wrapper and must be none), and train every stage to the one-process run's log within
-  the tolerance of DDP's per-rank loss normalisation (docs/reproduce.md).
+  an audit wrapper and must be none), and train every stage to the one-process run's log to
+  float tolerance: every loss is normalised by the global batch's counts (docs/reproduce.md).
 * One rank SIGKILLed mid-stage (torchrun then tears the job down), then the whole job (every
   rank) SIGKILLed mid-stage, rerun with the same command, end with the uninterrupted run's
   tables byte for byte (fault-injection hook: `stabledrive.training.fault_injection`).
@@ -43,6 +43,8 @@ BATCH = ["train.batch_size=0", "train.global_batch_size=8"]
 TINY = ["reproduce.base_steps=4", "reproduce.smm_init_steps=2", "reproduce.branch_steps=4",
         "reproduce.cv_folds=0", "reproduce.cost_repeats=1", "reproduce.bootstrap_resamples=20",
         "reproduce.alphas=[0.0,1.0]", *BATCH, "train.checkpoint_every=2"]
+LOGGED = ("loss", "plan_cls", "plan_reg", "agent_reg", "agent_cls", "base", "phase", "far",
+          "long", "long_y", "long_vy", "long_ay")
 STAGES = ("base", "smm_init", "t0_smm", "t1_msts", "no_memory", "momad", "smm_init_2f",
           "t0_smm_2f", "t1_msts_2f", "smm_init_4f", "t0_smm_4f", "t1_msts_4f")
 
@@ -174,30 +176,32 @@ def test_two_ranks_write_the_one_process_files_once_and_train_alike(
         assert [r["step"] for r in two] == [r["step"] for r in one], stage
         for a, b in zip(one, two):
             assert b["lr"] == a["lr"], stage
-            # 3-5 % apart at these budgets: the per-rank normalisation below.
-            assert b["loss"] == pytest.approx(a["loss"], rel=0.1), (stage, a["step"])
+            # Only the order of the float sums differs (gradient all-reduce, counts).
+            for name in LOGGED:
+                if name in a:
+                    assert b[name] == pytest.approx(a[name], rel=1e-5, abs=1e-7), (
+                        stage, a["step"], name)
         checkpoint = load_checkpoint(two_ranks / "main" / "train" / stage / "checkpoint.pt")
         assert checkpoint["extra"]["world_size"] == 2
         assert checkpoint["extra"]["batch_size_per_rank"] == 4
 
 
 @pytest.mark.slow
-def test_two_ranks_differ_from_one_process_only_by_the_per_rank_loss_mean(
+def test_two_ranks_log_the_global_batch_loss_of_step_one(
         one_rank: Path, two_ranks: Path, mini_cache) -> None:
     """Step 1 of the base stage, recomputed by hand: the same weights on the same 8 rows; one
-    process logs their loss, two ranks the mean of two 4-row losses. The losses are means
-    normalised by the valid targets of the rows at hand (agents, future steps), so the two
-    differ where the ranks' counts do; rows' unweighted means (plan_cls) agree."""
+    process logs their loss, two ranks the mean of two 4-row losses. Each rank's terms are
+    normalised by the global batch's counts over the world size, so that mean is the 8-row
+    loss; normalised by each rank's own counts (agents, future steps) it would not be."""
     cfg = config_for_stage(with_overrides(get_preset("mini-cpu"), BATCH), "base")
     one = _log(one_rank / "main" / "train" / "base" / "train_log.csv")[0]
     two = _log(two_ranks / "main" / "train" / "base" / "train_log.csv")[0]
     alone, = _step_one_losses(mini_cache, cfg, world_size=1)
-    ranks = _step_one_losses(mini_cache, cfg, world_size=2)
+    own = _step_one_losses(mini_cache, cfg, world_size=2)
     assert one["loss"] == pytest.approx(alone.total.item(), rel=1e-6)
-    assert two["loss"] == pytest.approx((ranks[0].total.item() + ranks[1].total.item()) / 2,
-                                        rel=1e-6)
-    assert abs(two["loss"] - one["loss"]) > 1e-3 * one["loss"]  # the difference is this
-    assert two["plan_cls"] == pytest.approx(one["plan_cls"], rel=1e-6)
+    assert two["loss"] == pytest.approx(one["loss"], rel=1e-6)
+    own_mean = (own[0].total.item() + own[1].total.item()) / 2
+    assert abs(own_mean - one["loss"]) > 1e-3 * one["loss"]  # what the global counts remove
 
 
 def _step_one_losses(cache: Any, cfg: Any, world_size: int) -> list[Any]:

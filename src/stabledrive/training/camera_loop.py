@@ -313,8 +313,11 @@ def _restore_camera(run: _CameraRun, checkpoint: dict[str, Any],
 
 def camera_losses(output: CameraPlanOutput, refined: ScaffoldOutput | None, targets: Targets,
                   rows: CameraStep, futures: DetectionFutures, matcher: HungarianMatcher,
-                  cfg: StableDriveConfig) -> Losses:
+                  cfg: StableDriveConfig, context: DistributedContext | None = None) -> Losses:
     """Planning loss (base, or MSTS with ``refined``) + perception losses of one cycle.
+
+    Under several ranks (``context``) the planning terms are normalised by the global batch's
+    counts (`losses.base_loss`); the perception terms still by the rank's own matches.
 
     Returns:
         ``Losses`` whose terms are the planning terms, ``DETECTION_TERMS`` and ``MAP_TERMS``.
@@ -326,9 +329,10 @@ def camera_losses(output: CameraPlanOutput, refined: ScaffoldOutput | None, targ
     plan, agents = in_float32(output.plan), output.scene.batch
     if refined is not None:
         planning = msts_loss(plan, refined.increments.float(), refined.phase_logits.float(),
-                             motion, agents.agent_xy, agents.agent_mask, cfg.loss)
+                             motion, agents.agent_xy, agents.agent_mask, cfg.loss, context)
     else:
-        planning = base_loss(plan, motion, agents.agent_xy, agents.agent_mask, cfg.loss)
+        planning = base_loss(plan, motion, agents.agent_xy, agents.agent_mask, cfg.loss,
+                             context)
     return Losses(total=planning.total + perception.total,
                   terms={**planning.terms, **perception.terms})
 
@@ -393,7 +397,8 @@ def _camera_loop(run: _CameraRun, cfg: StableDriveConfig, stage: Stage, cache: P
             with autocast(amp, device):
                 output, memory, state, refined = run.cycle(batch, rows.cameras, run.state,
                                                            run.memory, targets.command)
-            losses = camera_losses(output, refined, targets, rows, futures, matcher, cfg)
+            losses = camera_losses(output, refined, targets, rows, futures, matcher, cfg,
+                                   context)
             tokens = list(batch.sample_tokens)
             grad_norm, lr = optimise(run, losses, parameters, cfg, step, tokens, context,
                                      average=not ddp, scaler=scaler)

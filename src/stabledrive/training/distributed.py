@@ -12,6 +12,11 @@ history and the scaffold is a second module, and a plain average of every parame
 (zeros where a rank did not use it) is the same update DDP computes, without its unused-parameter
 search. Rank 0 writes checkpoints, logs and progress; the other ranks only train.
 
+A loss normalised by a count of the rows at hand (valid steps, valid agents) would make the
+average of the ranks' gradients differ from the one-process gradient of the global batch:
+`global_mean_count` gives such a loss the count of the whole global batch over the world size
+instead, so that the average over ranks is the global batch's loss and gradient.
+
 Rank 0 also decides what the ranks must agree on (whether a stage resumes, from which step):
 `broadcast_object` hands its value to every rank; `barrier` waits for its files.
 """
@@ -28,7 +33,8 @@ import torch.distributed as dist
 from torch import nn
 
 __all__ = ["DistributedContext", "all_reduce_mean", "average_gradients", "barrier",
-           "broadcast_object", "broadcast_parameters", "gather_objects", "init_distributed",
+           "broadcast_object", "broadcast_parameters", "gather_objects", "global_mean_count",
+           "init_distributed",
            "resolve_device", "shutdown_distributed"]
 
 
@@ -171,6 +177,31 @@ def all_reduce_mean(values: torch.Tensor, context: DistributedContext) -> torch.
         dist.all_reduce(result, op=dist.ReduceOp.SUM)
         result /= context.world_size
     return result
+
+
+def global_mean_count(count: torch.Tensor, context: DistributedContext | None) -> torch.Tensor:
+    """The denominator of a loss normalised by a count: max(1, count) for one process;
+    max(1, the count summed over ranks) / world size under several.
+
+    A rank's loss ``sum_rank / global_mean_count(count_rank)`` averaged over the ranks (DDP's
+    gradient average, the logged mean) is ``sum_global / max(1, count_global)``, the loss of
+    the global batch in one process. Every rank must call it for the same terms in the same
+    order (it is a collective).
+
+    Args:
+        count: () float the rank's count (e.g. the number of valid steps of its rows), without
+            gradient.
+        context: the job (None: one process).
+
+    Returns:
+        () float on the device of ``count``; without a process group exactly
+        ``count.clamp(min=1.0)``.
+    """
+    if context is None or not context.is_distributed:
+        return count.clamp(min=1.0)
+    total = count.detach().clone()
+    dist.all_reduce(total, op=dist.ReduceOp.SUM)
+    return total.clamp(min=1.0) / context.world_size
 
 
 def gather_objects(value: Any, context: DistributedContext) -> list[Any]:

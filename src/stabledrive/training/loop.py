@@ -271,9 +271,10 @@ def _loop(run: PlannerRun, cfg: StableDriveConfig, stage: Stage, cache: Planning
                 refined = run.scaffold(output.queries, output.increments,
                                        output.previous_queries, output.history_valid)
                 losses = msts_loss(output, refined.increments, refined.phase_logits, targets,
-                                   batch.agent_xy, batch.agent_mask, cfg.loss)
+                                   batch.agent_xy, batch.agent_mask, cfg.loss, context)
             else:
-                losses = base_loss(output, targets, batch.agent_xy, batch.agent_mask, cfg.loss)
+                losses = base_loss(output, targets, batch.agent_xy, batch.agent_mask, cfg.loss,
+                                   context)
             tokens = list(batch.sample_tokens)
             grad_norm, lr = optimise(run, losses, parameters, cfg, step, tokens, context)
             run.memory = new_memory.detach()

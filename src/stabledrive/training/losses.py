@@ -15,6 +15,11 @@ number of rows (agents) with a valid future, i.e. by the number of positives, as
 cross-entropy is a mean over valid steps. The "winner" is the mode with the smallest masked mean
 Euclidean position error to the GT; it is chosen without gradient.
 
+Under torchrun every count above is the global batch's (`distributed.global_mean_count`, given
+the job's ``context``): each rank divides its sum by the global count over the world size, so
+the mean over ranks of the losses and of their gradients is the one-process value of the global
+batch. Without a process group (``context`` None or a world of one) the counts are the rows'.
+
 Frames and units: current LIDAR_TOP frame (x right, y forward), metres, seconds.
 """
 
@@ -28,6 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from stabledrive.config import LossConfig
+from stabledrive.training.distributed import DistributedContext, global_mean_count
 from stabledrive.types import PlanOutput, Targets
 
 __all__ = [
@@ -75,21 +81,24 @@ class Losses:
 # ---------------------------------------------------------------------------------------------
 
 
-def masked_l1(prediction: Tensor, target: Tensor, mask: Tensor) -> Tensor:
+def masked_l1(prediction: Tensor, target: Tensor, mask: Tensor,
+              context: DistributedContext | None = None) -> Tensor:
     """Mean |prediction - target| over the elements where ``mask`` is True (0 if none).
 
     Args:
         prediction, target: (..., F) float tensors of the same shape.
         mask: (...) bool, broadcast over the trailing F, or the full shape.
+        context: the job; under several ranks the mean is over the global batch's elements
+            (module docstring).
     """
     if mask.dim() == prediction.dim() - 1:
         mask = mask[..., None].expand_as(prediction)
     weight = mask.to(prediction.dtype)
-    return ((prediction - target).abs() * weight).sum() / weight.sum().clamp(min=1.0)
+    return ((prediction - target).abs() * weight).sum() / global_mean_count(weight.sum(), context)
 
 
 def focal_loss(logits: Tensor, positive: Tensor, valid: Tensor, gamma: float,
-               alpha: float) -> Tensor:
+               alpha: float, context: DistributedContext | None = None) -> Tensor:
     """Sigmoid focal loss (Lin et al.) over modes, normalised by the number of valid rows.
 
     Args:
@@ -97,6 +106,7 @@ def focal_loss(logits: Tensor, positive: Tensor, valid: Tensor, gamma: float,
         positive: (R,) int64 index of the positive mode of each row.
         valid: (R,) bool rows that take part (each has exactly one positive).
         gamma, alpha: focusing exponent and positive-class weight.
+        context: the job; under several ranks the count is the global batch's.
 
     Returns:
         () the summed loss of the valid rows over their M modes / max(1, number of valid rows).
@@ -108,7 +118,7 @@ def focal_loss(logits: Tensor, positive: Tensor, valid: Tensor, gamma: float,
     alpha_true = alpha * target + (1 - alpha) * (1 - target)
     loss = alpha_true * (1 - p_true) ** gamma * cross_entropy  # (R, M)
     weight = valid.to(logits.dtype)
-    return (loss.sum(-1) * weight).sum() / weight.sum().clamp(min=1.0)
+    return (loss.sum(-1) * weight).sum() / global_mean_count(weight.sum(), context)
 
 
 def command_branch(values: Tensor, command: Tensor) -> Tensor:
@@ -195,7 +205,8 @@ def motion_stage_labels(increments: Tensor, cfg: LossConfig) -> Tensor:
 # ---------------------------------------------------------------------------------------------
 
 
-def plan_losses(increments: Tensor, logits: Tensor, targets: Targets, cfg: LossConfig
+def plan_losses(increments: Tensor, logits: Tensor, targets: Targets, cfg: LossConfig,
+                context: DistributedContext | None = None
                 ) -> tuple[dict[str, Tensor], Tensor, Tensor]:
     """Ego plan classification and regression on the GT-command branch.
 
@@ -204,6 +215,7 @@ def plan_losses(increments: Tensor, logits: Tensor, targets: Targets, cfg: LossC
         logits: (B, C, K) slot scores before sigmoid.
         targets: the GT of the rows.
         cfg: focal parameters.
+        context: the job (counts of the global batch under several ranks).
 
     Returns:
         ({"plan_cls", "plan_reg"} unweighted scalars, winner (B,) int64 mode of the command
@@ -216,16 +228,16 @@ def plan_losses(increments: Tensor, logits: Tensor, targets: Targets, cfg: LossC
     row_valid = mask.any(-1)
     terms = {
         "plan_cls": focal_loss(branch_logits, winner, row_valid, cfg.focal_gamma,
-                               cfg.focal_alpha),
+                               cfg.focal_alpha, context),
         "plan_reg": masked_l1(_pick(branch_increments, winner), targets.ego_future_increments,
-                              mask),
+                              mask, context),
     }
     return terms, winner, row_valid
 
 
 def agent_motion_losses(agent_increments: Tensor, agent_logits: Tensor, agent_xy: Tensor,
-                        agent_mask: Tensor, targets: Targets, cfg: LossConfig
-                        ) -> dict[str, Tensor]:
+                        agent_mask: Tensor, targets: Targets, cfg: LossConfig,
+                        context: DistributedContext | None = None) -> dict[str, Tensor]:
     """Agent forecast losses: winner-mode L1 on positions and focal scores.
 
     Forecast positions are the agent's current centre plus the cumulative increments; the GT is
@@ -238,6 +250,7 @@ def agent_motion_losses(agent_increments: Tensor, agent_logits: Tensor, agent_xy
         agent_mask: (B, A) bool real agents.
         targets: ``agent_future_xy`` (B, A, T, 2) and ``agent_future_mask`` (B, A, T).
         cfg: focal parameters.
+        context: the job (counts of the global batch under several ranks).
 
     Returns:
         {"agent_reg", "agent_cls"} unweighted scalars.
@@ -248,9 +261,9 @@ def agent_motion_losses(agent_increments: Tensor, agent_logits: Tensor, agent_xy
     target = (targets.agent_future_xy - agent_xy[:, :, None]).reshape(B * A, T, 2)
     winner = winner_modes(displacement, target, mask)  # (B*A,)
     return {
-        "agent_reg": masked_l1(_pick(displacement, winner), target, mask),
+        "agent_reg": masked_l1(_pick(displacement, winner), target, mask, context),
         "agent_cls": focal_loss(agent_logits.reshape(B * A, M), winner, mask.any(-1),
-                                cfg.focal_gamma, cfg.focal_alpha),
+                                cfg.focal_gamma, cfg.focal_alpha, context),
     }
 
 
@@ -261,7 +274,7 @@ def _weighted_base(terms: dict[str, Tensor], cfg: LossConfig) -> Tensor:
 
 
 def base_loss(output: PlanOutput, targets: Targets, agent_xy: Tensor, agent_mask: Tensor,
-              cfg: LossConfig) -> Losses:
+              cfg: LossConfig, context: DistributedContext | None = None) -> Losses:
     """The base planning objective L_base of one cycle (SPEC §4).
 
     Args:
@@ -270,10 +283,12 @@ def base_loss(output: PlanOutput, targets: Targets, agent_xy: Tensor, agent_mask
         agent_xy: (B, A, 2) current agent centres [m] (``SceneBatch.agent_xy``).
         agent_mask: (B, A) bool (``SceneBatch.agent_mask``).
         cfg: weights.
+        context: the job: under several ranks every term is normalised by the global batch's
+            counts (module docstring); None: one process.
     """
-    terms, _, _ = plan_losses(output.increments, output.logits, targets, cfg)
+    terms, _, _ = plan_losses(output.increments, output.logits, targets, cfg, context)
     terms.update(agent_motion_losses(output.agent_increments, output.agent_logits, agent_xy,
-                                     agent_mask, targets, cfg))
+                                     agent_mask, targets, cfg, context))
     total = _weighted_base(terms, cfg)
     terms["base"] = total.detach()
     return Losses(total=total, terms=terms)
@@ -286,7 +301,7 @@ def base_loss(output: PlanOutput, targets: Targets, agent_xy: Tensor, agent_mask
 
 def msts_loss(output: PlanOutput, refined_increments: Tensor, phase_logits: Tensor,
               targets: Targets, agent_xy: Tensor, agent_mask: Tensor,
-              cfg: LossConfig) -> Losses:
+              cfg: LossConfig, context: DistributedContext | None = None) -> Losses:
     """The MSTS-assisted objective (paper Eq. msts_objective, SPEC §4).
 
     L_base is evaluated on the refined plan (the planner's logits and agent forecasts as they
@@ -299,11 +314,12 @@ def msts_loss(output: PlanOutput, refined_increments: Tensor, phase_logits: Tens
         targets: GT of the rows (GT motion stages are derived here, never given to a model).
         agent_xy, agent_mask: as for `base_loss`.
         cfg: weights, the far-horizon start and motion-stage thresholds.
+        context: as for `base_loss`.
     """
     mask = targets.ego_future_mask  # (B, T)
-    terms, winner, _ = plan_losses(refined_increments, output.logits, targets, cfg)
+    terms, winner, _ = plan_losses(refined_increments, output.logits, targets, cfg, context)
     terms.update(agent_motion_losses(output.agent_increments, output.agent_logits, agent_xy,
-                                     agent_mask, targets, cfg))
+                                     agent_mask, targets, cfg, context))
     base = _weighted_base(terms, cfg)
     terms["base"] = base.detach()
 
@@ -311,17 +327,18 @@ def msts_loss(output: PlanOutput, refined_increments: Tensor, phase_logits: Tens
     cross_entropy = F.cross_entropy(phase_logits.reshape(-1, phase_logits.shape[-1]),
                                     labels.reshape(-1), reduction="none")  # (B*T,)
     step_weight = mask.reshape(-1).to(cross_entropy.dtype)
-    terms["phase"] = (cross_entropy * step_weight).sum() / step_weight.sum().clamp(min=1.0)
+    terms["phase"] = ((cross_entropy * step_weight).sum()
+                      / global_mean_count(step_weight.sum(), context))
 
     increments = _pick(command_branch(refined_increments, targets.command), winner)  # (B,T,2)
     first = cfg.far_first_step - 1  # 1-based step -> index
     terms["far"] = masked_l1(increments.cumsum(-2)[:, first:], targets.ego_future_xy[:, first:],
-                             mask[:, first:])
+                             mask[:, first:], context)
 
     predicted = longitudinal_kinematics(increments, cfg.step_s)
     actual = longitudinal_kinematics(targets.ego_future_increments, cfg.step_s)
     for name, p, a in zip(("long_y", "long_vy", "long_ay"), predicted, actual, strict=True):
-        terms[name] = masked_l1(p[..., None], a[..., None], mask)
+        terms[name] = masked_l1(p[..., None], a[..., None], mask, context)
     terms["long"] = (cfg.long_y_weight * terms["long_y"] + cfg.long_vy_weight * terms["long_vy"]
                      + cfg.long_ay_weight * terms["long_ay"])
     total = (base + cfg.phase_weight * terms["phase"] + cfg.far_weight * terms["far"]
