@@ -43,7 +43,7 @@ BATCH = ["train.batch_size=0", "train.global_batch_size=8"]
 TINY = ["reproduce.base_steps=4", "reproduce.smm_init_steps=2", "reproduce.branch_steps=4",
         "reproduce.cv_folds=0", "reproduce.cost_repeats=1", "reproduce.bootstrap_resamples=20",
         "reproduce.alphas=[0.0,1.0]", *BATCH, "train.checkpoint_every=2"]
-LOGGED = ("loss", "plan_cls", "plan_reg", "agent_reg", "agent_cls", "base", "phase", "far",
+LOGGED = ("plan_cls", "plan_reg", "agent_reg", "agent_cls", "base", "phase", "far",
           "long", "long_y", "long_vy", "long_ay")
 STAGES = ("base", "smm_init", "t0_smm", "t1_msts", "no_memory", "momad", "smm_init_2f",
           "t0_smm_2f", "t1_msts_2f", "smm_init_4f", "t0_smm_4f", "t1_msts_4f")
@@ -176,11 +176,13 @@ def test_two_ranks_write_the_one_process_files_once_and_train_alike(
         assert [r["step"] for r in two] == [r["step"] for r in one], stage
         for a, b in zip(one, two):
             assert b["lr"] == a["lr"], stage
-            # Only the order of the float sums differs (gradient all-reduce, counts).
+            # Only the order of the float32 sums differs (per rank, then over ranks): measured
+            # <= 2.8e-6 relative on the loss; <= 1.4e-5 on a term, long_ay (accelerations,
+            # sums of large terms of either sign).
+            assert b["loss"] == pytest.approx(a["loss"], rel=1e-5), (stage, a["step"])
             for name in LOGGED:
                 if name in a:
-                    assert b[name] == pytest.approx(a[name], rel=1e-5, abs=1e-7), (
-                        stage, a["step"], name)
+                    assert b[name] == pytest.approx(a[name], rel=5e-5), (stage, a["step"], name)
         checkpoint = load_checkpoint(two_ranks / "main" / "train" / stage / "checkpoint.pt")
         assert checkpoint["extra"]["world_size"] == 2
         assert checkpoint["extra"]["batch_size_per_rank"] == 4

@@ -69,7 +69,7 @@ def test_two_ranks_average_to_the_global_batch_loss_and_gradient(tmp_path: Path)
 
     sys.path.insert(0, str(tmp_path))
     try:
-        from rows import rows_and_loss  # type: ignore[import-not-found]
+        from rows import rows_and_loss
     finally:
         sys.path.remove(str(tmp_path))
     alone, weight = rows_and_loss(None, masked_l1, focal_loss, 0, 8)

@@ -317,13 +317,13 @@ def camera_losses(output: CameraPlanOutput, refined: ScaffoldOutput | None, targ
     """Planning loss (base, or MSTS with ``refined``) + perception losses of one cycle.
 
     Under several ranks (``context``) the planning terms are normalised by the global batch's
-    counts (`losses.base_loss`); the perception terms still by the rank's own matches.
+    counts (`losses.base_loss`), and so are the perception terms (`perception_losses`).
 
     Returns:
         ``Losses`` whose terms are the planning terms, ``DETECTION_TERMS`` and ``MAP_TERMS``.
     """
     perception = perception_losses(output.detections, output.map, rows, matcher,
-                                   cfg.perception)
+                                   cfg.perception, context=context)
     motion = detected_agent_targets(targets, output.scene, perception.matches, futures,
                                     output.detections.final.boxes.shape[1])
     plan, agents = in_float32(output.plan), output.scene.batch

@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from stabledrive.camera_types import DetectionTargets
+from stabledrive.training.distributed import DistributedContext, global_mean_count
 
 __all__ = ["box_corners_3d", "heatmap_loss", "heatmap_targets"]
 
@@ -99,8 +100,11 @@ def heatmap_targets(targets: DetectionTargets, lidar2img: Tensor, image_size: tu
     return heat
 
 
-def heatmap_loss(logits: Tensor, heat: Tensor, camera_mask: Tensor | None = None) -> Tensor:
-    """CenterNet focal loss of (B, V, NC, h, w) logits against ``heatmap_targets`` (scalar)."""
+def heatmap_loss(logits: Tensor, heat: Tensor, camera_mask: Tensor | None = None,
+                 context: DistributedContext | None = None) -> Tensor:
+    """CenterNet focal loss of (B, V, NC, h, w) logits against ``heatmap_targets`` (scalar),
+    normalised by the number of positive cells (under several ranks ``context``: the global
+    batch's over the world size, `distributed.global_mean_count`)."""
     logits, heat = logits.float(), heat.float()
     probability = logits.sigmoid().clamp(1e-4, 1 - 1e-4)
     positive = heat >= 1.0
@@ -111,4 +115,4 @@ def heatmap_loss(logits: Tensor, heat: Tensor, camera_mask: Tensor | None = None
     negative_loss = -((1 - probability).log() * probability ** FOCAL_ALPHA
                       * (1 - heat) ** FOCAL_BETA)
     total = torch.where(positive, positive_loss, negative_loss) * weight
-    return total.sum() / (positive & (weight > 0)).sum().clamp(min=1)
+    return total.sum() / global_mean_count((positive & (weight > 0)).sum().float(), context)

@@ -376,7 +376,7 @@ def _loop(run: _PerceptionRun, cfg: StableDriveConfig, stream: CameraStream, sta
             with autocast(amp, device):
                 cycle, heatmap = run.cycle(rows.cameras, run.state)
             losses = perception_losses(cycle.detections, cycle.map, rows, matcher,
-                                       cfg.perception, heatmap)
+                                       cfg.perception, heatmap, context)
             tokens = list(rows.cameras.sample_tokens)
             # average=False: one process, or DDP, which averaged during the backward pass.
             step_losses = Losses(losses.total, losses.terms)
@@ -415,7 +415,8 @@ def logged_terms(model: CameraPerception) -> tuple[str, ...]:
 
 def perception_losses(detections: DetectorOutput, polylines: MapHeadOutput, rows: CameraStep,
                       matcher: HungarianMatcher, cfg: PerceptionConfig,
-                      heatmap: Tensor | None = None) -> PerceptionLosses:
+                      heatmap: Tensor | None = None,
+                      context: DistributedContext | None = None) -> PerceptionLosses:
     """Detection loss + map loss of one cycle (every decoder layer of both heads), in float32,
     plus ``loss.heatmap_weight`` x the centre-heatmap loss where the (B, V, NC, h, w)
     ``heatmap`` logits of the perception stage's auxiliary head are given.
@@ -425,13 +426,16 @@ def perception_losses(detections: DetectorOutput, polylines: MapHeadOutput, rows
     costs of neighbouring candidates round to the same value, so the assignment would change
     with rounding, and the focal terms' log(p) and (1 - p)^gamma lose the small probabilities
     that most of the Q x NC background terms consist of; float16 would also overflow.
+
+    Under several ranks (``context``) every term is normalised by the global batch's counts
+    (`distributed.global_mean_count`), so that DDP's gradient average is the global batch's.
     """
     detections = dataclasses.replace(
         detections, layers=tuple(in_float32(layer) for layer in detections.layers))
     polylines = dataclasses.replace(
         polylines, layers=tuple(in_float32(layer) for layer in polylines.layers))
-    detection = detection_loss(detections, rows.detection, matcher, cfg.loss)
-    mapping = map_loss(polylines, rows.map, cfg.map, cfg.map_loss)
+    detection = detection_loss(detections, rows.detection, matcher, cfg.loss, context)
+    mapping = map_loss(polylines, rows.map, cfg.map, cfg.map_loss, context)
     terms = {name: value.detach() for name, value in detection.terms.items()}
     terms.update({"map_classification": mapping.classification.detach(),
                   "map_points": mapping.points.detach()})
@@ -442,7 +446,7 @@ def perception_losses(detections: DetectorOutput, polylines: MapHeadOutput, rows
                                  (heatmap.shape[-2], heatmap.shape[-1]),
                                  BACKBONE_LEVEL_STRIDES[cfg.loss.heatmap_level],
                                  heatmap.shape[2], cameras.camera_mask, cfg.detector.min_depth_m)
-        auxiliary = heatmap_loss(heatmap, target, cameras.camera_mask)
+        auxiliary = heatmap_loss(heatmap, target, cameras.camera_mask, context)
         terms["heatmap"] = auxiliary.detach()
         total = total + cfg.loss.heatmap_weight * auxiliary
     return PerceptionLosses(total=total, terms=terms, matches=detection.matches)

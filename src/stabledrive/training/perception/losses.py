@@ -27,6 +27,7 @@ from stabledrive.camera_types import DetectionTargets
 from stabledrive.config import DetectionLossConfig
 from stabledrive.models.perception.instance_bank import COS, SIN, X, Z
 from stabledrive.models.perception.state import DetectorOutput, Detections
+from stabledrive.training.distributed import DistributedContext, global_mean_count
 from stabledrive.training.perception.matcher import HungarianMatcher, Match, encode_targets
 
 __all__ = ["DETECTION_TERMS", "DetectionLosses", "detection_loss", "focal_loss", "layer_losses"]
@@ -59,8 +60,11 @@ def focal_loss(logits: Tensor, targets: Tensor, alpha: float, gamma: float) -> T
 
 
 def layer_losses(detections: Detections, targets: DetectionTargets, matches: list[Match],
-                 cfg: DetectionLossConfig) -> dict[str, Tensor]:
-    """The unweighted terms of one decoder layer given its assignment."""
+                 cfg: DetectionLossConfig, context: DistributedContext | None = None
+                 ) -> dict[str, Tensor]:
+    """The unweighted terms of one decoder layer given its assignment, normalised by the number
+    of GT boxes (under several ranks ``context``: the global batch's over the world size,
+    `distributed.global_mean_count`)."""
     target_boxes, known = encode_targets(targets)
     # losses in float32 also when the detector ran under autocast
     class_logits = detections.class_logits.float()
@@ -72,7 +76,7 @@ def layer_losses(detections: Detections, targets: DetectionTargets, matches: lis
     instances = torch.cat([m.instances for m in matches]).to(device)
     gts = torch.cat([m.targets for m in matches]).to(device)
     rows = rows.to(device)
-    normaliser = max(1.0, float(targets.mask.sum()))
+    normaliser = float(global_mean_count(targets.mask.sum().float().to(device), context))
 
     class_target = torch.zeros(B, Q, NC, device=device)
     class_target[rows, instances, targets.label[rows, gts]] = 1.0
@@ -97,13 +101,15 @@ def layer_losses(detections: Detections, targets: DetectionTargets, matches: lis
 
 
 def detection_loss(output: DetectorOutput, targets: DetectionTargets,
-                   matcher: HungarianMatcher, cfg: DetectionLossConfig) -> DetectionLosses:
-    """Match and score every decoder layer; sum the terms over layers."""
+                   matcher: HungarianMatcher, cfg: DetectionLossConfig,
+                   context: DistributedContext | None = None) -> DetectionLosses:
+    """Match and score every decoder layer; sum the terms over layers (``context``: as for
+    `layer_losses`)."""
     terms = {name: torch.zeros((), device=output.final.boxes.device) for name in DETECTION_TERMS}
     matches: list[Match] = []
     for detections in output.layers:
         matches = matcher(detections.class_logits, detections.boxes, targets)
-        for name, value in layer_losses(detections, targets, matches, cfg).items():
+        for name, value in layer_losses(detections, targets, matches, cfg, context).items():
             terms[name] = terms[name] + value
     total = (cfg.class_weight * terms["classification"] + cfg.box_weight * terms["box"]
              + cfg.quality_weight * (terms["centerness"] + terms["yawness"]))

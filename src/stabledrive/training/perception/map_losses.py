@@ -20,14 +20,15 @@ from torch import Tensor
 from stabledrive.config import MapHeadConfig, MapLossConfig
 from stabledrive.data.map_targets import MapTargets
 from stabledrive.models.perception.map_head import MapHeadOutput
+from stabledrive.training.distributed import DistributedContext, global_mean_count
 from stabledrive.training.perception.losses import focal_loss
 from stabledrive.training.perception.map_matching import (MapHungarianMatcher, MapMatch,
                                                           normalise_points)
 
 
 def map_layer_losses(logits: Tensor, points: Tensor, matches: list[MapMatch], target_labels: Tensor,
-                     roi_m: tuple[float, float], alpha: float = 0.25, gamma: float = 2.0
-                     ) -> tuple[Tensor, Tensor]:
+                     roi_m: tuple[float, float], alpha: float = 0.25, gamma: float = 2.0,
+                     context: DistributedContext | None = None) -> tuple[Tensor, Tensor]:
     """Classification and points losses of one decoder layer.
 
     Args:
@@ -37,6 +38,8 @@ def map_layer_losses(logits: Tensor, points: Tensor, matches: list[MapMatch], ta
         target_labels: (B, G) int64 GT classes.
         roi_m: (x, y) ROI extent that normalises coordinates [m].
         alpha, gamma: focal parameters.
+        context: the job; under several ranks the number of matches is the global batch's
+            over the world size (`distributed.global_mean_count`).
 
     Returns:
         classification (), points () (unweighted).
@@ -48,7 +51,8 @@ def map_layer_losses(logits: Tensor, points: Tensor, matches: list[MapMatch], ta
         difference = normalise_points(points[b, match.prediction], roi_m) \
             - normalise_points(match.target_points, roi_m)  # (G', N, 2)
         point_terms.append(difference.abs().sum(-1).mean(-1).sum())
-    num_matched = max(1, sum(len(m.prediction) for m in matches))
+    num_matched = float(global_mean_count(
+        logits.new_tensor(float(sum(len(m.prediction) for m in matches))), context))
     classification = focal_loss(logits, class_target, alpha, gamma).sum() / num_matched
     points_loss = torch.stack(point_terms).sum() / num_matched
     return classification, points_loss
@@ -75,7 +79,7 @@ def direction_free_classes(cfg: MapHeadConfig, device: torch.device | str = "cpu
 
 
 def map_loss(output: MapHeadOutput, targets: MapTargets, head: MapHeadConfig,
-             cfg: MapLossConfig) -> MapLosses:
+             cfg: MapLossConfig, context: DistributedContext | None = None) -> MapLosses:
     """Match and supervise every decoder layer of the map head (module docstring).
 
     Args:
@@ -83,6 +87,7 @@ def map_loss(output: MapHeadOutput, targets: MapTargets, head: MapHeadConfig,
         targets: the batch's map GT (``data.map_targets.MapTargetBuilder``).
         head: the head config (classes, directed classes, ROI).
         cfg: matching and loss weights.
+        context: as for `map_layer_losses`.
     """
     matcher = MapHungarianMatcher(cfg.match_class_weight, cfg.match_points_weight, head.roi_m,
                                   cfg.focal_alpha, cfg.focal_gamma)
@@ -95,7 +100,7 @@ def map_loss(output: MapHeadOutput, targets: MapTargets, head: MapHeadConfig,
                           direction_free)
         layer_class, layer_points = map_layer_losses(logits, predicted, matches, targets.labels,
                                                      head.roi_m, cfg.focal_alpha,
-                                                     cfg.focal_gamma)
+                                                     cfg.focal_gamma, context)
         classification = classification + layer_class
         points = points + layer_points
     return MapLosses(total=cfg.class_weight * classification + cfg.points_weight * points,
