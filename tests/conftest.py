@@ -30,10 +30,11 @@ pytest_plugins = ["helpers.sparsedrive_fixtures"]
 #: run each, 2026-12-23, one process on this 2-core machine at load 7-10 (several times an idle
 #: machine's): test_camera_reproduce 706, test_perception_training 687, test_reproduce 684,
 #: test_camera_training 653, test_perception_ddp 223, test_ddp 222; test_tiny_reproduce_pinned
-#: 218 (2026-12-24, load ~7). The other files with a slow test follow, then the rest.
-LONGEST_FIRST = ("test_camera_reproduce.py", "test_perception_training.py", "test_reproduce.py",
-                 "test_camera_training.py", "test_perception_ddp.py", "test_ddp.py",
-                 "test_tiny_reproduce_pinned.py")
+#: 218 (2026-12-24, load ~7); test_reproduce_torchrun ~490 (2026-12-24, load 7-9). The other
+#: files with a slow test follow, then the rest.
+LONGEST_FIRST = ("test_reproduce_torchrun.py", "test_camera_reproduce.py",
+                 "test_perception_training.py", "test_reproduce.py", "test_camera_training.py",
+                 "test_perception_ddp.py", "test_ddp.py", "test_tiny_reproduce_pinned.py")
 
 
 def pytest_configure(config: pytest.Config) -> None:
