@@ -21,8 +21,8 @@ import torch
 
 from stabledrive.config import get_preset
 from stabledrive.data.cache import PlanningCache
-from stabledrive.training.run import config_for_stage, train
 from stabledrive.training.step_log import read_log
+from stage_runs import run_stage
 
 
 def stage_throughput(log: Path, warmup: int) -> tuple[float, float]:
@@ -54,10 +54,7 @@ def main() -> None:
         root = Path(tmp)
 
         def run(stage: str, steps: int, name: str, init: Path | None) -> Path:
-            cfg = config_for_stage(preset, stage, [f"train.steps={steps}",
-                                                   f"train.checkpoint_every={max(steps, 1)}"])
-            train(cfg, stage, cache, root / name, init=init, show_progress=False)
-            return root / name
+            return run_stage(preset, cache, root, stage, steps, name, init)
 
         base = run("base", args.steps, "base", None)
         results["base"] = stage_throughput(base / "train_log.csv", args.warmup)
