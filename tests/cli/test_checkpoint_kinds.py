@@ -93,6 +93,17 @@ def test_eval_reads_an_oracle_checkpoint_once(tmp_path: Path, mini_cache_dir: Pa
     assert metrics["checkpoint"] == str(path) and metrics["num_samples"] == 57
 
 
+def test_cost_reads_an_oracle_checkpoint_once(tmp_path: Path, mini_cache_dir: Path,
+                                             monkeypatch: pytest.MonkeyPatch,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    path = save_oracle_checkpoint(tmp_path / "base.pt")
+    loads = _count_loads(monkeypatch, path)
+    assert main(["cost", str(path), "--cache", str(mini_cache_dir), "--warmup", "0",
+                 "--repeats", "1"]) == 0
+    assert len(loads) == 1  # read once, the loaded dict passed down
+    assert "base" in capsys.readouterr().out  # the row is named for the file's stem
+
+
 def test_eval_says_a_perception_checkpoint_without_a_map_head_has_no_map(
         tmp_path: Path, mini_cache_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import torch

@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         scaffold_on = path.endswith(":on")
         path = path[:-3] if scaffold_on else path
         name = name or Path(path).stem
-        loaded = open_checkpoint(Path(path))
+        loaded = open_checkpoint(Path(path))  # read once; the dict is passed down
         if is_sparsedrive_checkpoint(loaded):
             costs.append(sparsedrive_cycle_cost(name, loaded, image_size, args.device,
                                                 args.warmup, args.repeats))
@@ -84,10 +84,10 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"{path}: --cache is required for a StableDrive planner "
                              "checkpoint (only an imported SparseDrive one runs without)")
         frames = cache.split_indices(args.split)
-        camera = checkpoint_perception(Path(path)) == Perception.CAMERA
+        camera = checkpoint_perception(Path(path), loaded) == Perception.CAMERA
         runs_on = camera_run_indices(cache, frames, Path(path)) if camera else frames
         costs.append(checkpoint_cost(name, cache, Path(path), runs_on, scaffold_on,
-                                     args.device, args.warmup, args.repeats))
+                                     args.device, args.warmup, args.repeats, ckpt=loaded))
     print(cost_report(costs))
     if args.json:
         write_text(args.json, json.dumps([c.to_dict() for c in costs], indent=2))

@@ -272,7 +272,8 @@ def cost_table(costs: Iterable[InferenceCost]) -> str:
 
 def checkpoint_cost(name: str, cache: PlanningCache, checkpoint: str | Path | dict,
                     frames: NDArray[np.int64], scaffold_on: bool = False, device: str = "cpu",
-                    warmup: int = 10, repeats: int = 50, camera_items: Any = None) -> CycleCost:
+                    warmup: int = 10, repeats: int = 50, camera_items: Any = None,
+                    ckpt: dict | None = None) -> CycleCost:
     """Cost of one cycle of a checkpoint's planner on real data (batch 1, valid state), and
     with camera perception of each part (module docstring).
 
@@ -290,13 +291,15 @@ def checkpoint_cost(name: str, cache: PlanningCache, checkpoint: str | Path | di
         warmup, repeats: untimed and timed runs of the cycle (and of each part).
         camera_items: camera planner only: the camera items (default ``CameraDataset`` with
             the checkpoint's pipeline).
+        ckpt: ``checkpoint`` already loaded (`open_checkpoint`): its file is not read again,
+            and messages still name it.
     """
     if len(frames) < 12:
         raise ValueError(f"cost: need at least 12 frames of one scene, got {len(frames)}")
     previous, current = int(frames[10]), int(frames[11])
     if cache.arrays["scene_id"][previous] != cache.arrays["scene_id"][current]:
         raise ValueError("cost: frames 10 and 11 must be consecutive samples of one scene")
-    planner, cfg, ckpt = load_planner(checkpoint)
+    planner, cfg, ckpt = load_planner(checkpoint, ckpt=ckpt)
     model = planner.model.to(device).eval()
     modules: list[nn.Module] = [model]
     refine = None
