@@ -106,11 +106,8 @@ def run_train(args: argparse.Namespace) -> int:
     if args.steps is not None:
         overrides.append(f"train.steps={args.steps}")
     perception = args.stage == Stage.PERCEPTION.value
-    if perception:
-        cfg = resolve_config(args.preset, args.config, overrides)
-    else:
-        cfg = config_for_stage(resolve_config(args.preset, args.config), Stage(args.stage),
-                               overrides)
+    cfg = config_for_stage(resolve_config(args.preset, args.config), Stage(args.stage),
+                           overrides)
     if args.eval_split and cfg.model.perception != Perception.CAMERA and not perception:
         raise ValueError("--eval-split scores a camera detector: it needs --stage perception "
                          "or --set model.perception=camera")

@@ -36,12 +36,23 @@ TRAINABLE_STAGES = tuple(STAGE_MEMORY)
 
 def config_for_stage(cfg: StableDriveConfig, stage: Stage | str,
                      overrides: Sequence[str] = ()) -> StableDriveConfig:
-    """The resolved config of a stage: the stage's memory kind, then the user's overrides.
+    """The resolved config of a stage: the stage's memory kind (the perception stage: camera
+    perception, whatever the preset says, as its checkpoint saves it), then the user's
+    overrides.
 
     Raises:
-        ValueError: an override sets ``model.memory`` to another kind than the stage trains.
+        ValueError: an override sets ``model.memory`` to another kind than the stage trains,
+            or ``model.perception`` to oracle for the perception stage.
     """
     stage = Stage(stage)
+    if stage == Stage.PERCEPTION:
+        resolved = with_overrides(cfg, [f"model.perception={Perception.CAMERA.value}",
+                                        *overrides])
+        if resolved.model.perception != Perception.CAMERA:
+            raise ValueError("stage 'perception' trains the camera front end "
+                             "(model.perception=camera); the override model.perception="
+                             f"{resolved.model.perception.value!r} contradicts it")
+        return resolved
     if stage not in STAGE_MEMORY:
         raise ValueError(f"stage {stage.value!r} is not a training stage; use one of "
                          f"{[s.value for s in TRAINABLE_STAGES]}")

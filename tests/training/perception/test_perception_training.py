@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 
+import json
 import os
 import subprocess
 import sys
@@ -15,13 +16,14 @@ import torch
 
 from helpers.killed_runs import kill_after_first_checkpoint
 from stabledrive.checkpoint import Stage, load_checkpoint
-from stabledrive.config import get_preset, with_overrides
+from stabledrive.config import Perception, get_preset, replace, with_overrides
 from stabledrive.data.camera_dataset import detection_targets
 from stabledrive.models.perception.backbone import backbone_parameters
 from stabledrive.models.perception.detector import CameraDetector
 from stabledrive.training import run_state
 from stabledrive.training.perception import loop as perception_loop
-from stabledrive.models.loading import detector_from_checkpoint, perception_from_checkpoint
+from stabledrive.models.loading import (detector_from_checkpoint, is_perception_checkpoint,
+                                        perception_from_checkpoint)
 from stabledrive.training.perception.loop import (PerceptionTrainResult,
                                                   build_perception_optimizer, camera_indices,
                                                   detection_training_anchors, train_perception)
@@ -121,6 +123,25 @@ def test_the_one_train_entry_runs_the_perception_stage(mini_cache, tmp_path) -> 
     assert isinstance(result, PerceptionTrainResult)
     assert result.step == 1 and result.num_samples == 1
     assert read_log(result.log)["loss"].shape == (1,)
+
+
+def test_an_oracle_preset_saves_a_camera_perception_checkpoint(mini_cache, tmp_path) -> None:
+    from stabledrive.training.run import config_for_stage, train
+
+    camera = _config(1)
+    oracle = replace(camera, model=replace(camera.model, perception=Perception.ORACLE))
+    assert config_for_stage(oracle, "perception").model.perception == Perception.CAMERA
+    with pytest.raises(ValueError, match=r"model\.perception='oracle' contradicts it"):
+        config_for_stage(camera, "perception", ["model.perception=oracle"])
+    # The one train entry, given the oracle config as it is (the Python API's path).
+    result = train(oracle, "perception", mini_cache, tmp_path / "run", split=["scene-0061"],
+                   show_progress=False)
+    saved = load_checkpoint(result.checkpoint)
+    assert saved["stage"] == Stage.PERCEPTION.value
+    assert saved["config"]["model"]["perception"] == Perception.CAMERA.value
+    written = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert written["model"]["perception"] == Perception.CAMERA.value
+    assert is_perception_checkpoint(result.checkpoint)
 
 
 @pytest.mark.slow

@@ -68,7 +68,7 @@ from torch import Tensor, nn
 
 from stabledrive.camera_types import CameraBatch
 from stabledrive.checkpoint import (Stage, restore_rng_state)
-from stabledrive.config import PerceptionConfig, StableDriveConfig
+from stabledrive.config import Perception, PerceptionConfig, StableDriveConfig, replace
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.camera_dataset import detection_targets
 from stabledrive.data.map_targets import MapTargetBuilder
@@ -203,7 +203,8 @@ def train_perception(cfg: StableDriveConfig, cache: PlanningCache | str | Path,
     """Train the camera front end for ``cfg.train.steps`` steps (module docstring).
 
     Args:
-        cfg: the resolved config (``perception``, ``optim``, ``train`` and ``data`` are read).
+        cfg: the resolved config (``perception``, ``optim``, ``train`` and ``data`` are read);
+            saved with ``model.perception=camera`` whatever it says (an oracle preset too).
         cache: an open planning cache (builder version with camera fields) or its root.
         out_dir: DIR; a ``DIR/checkpoint.pt`` of the same config, split and number of ranks is
             resumed.
@@ -222,6 +223,9 @@ def train_perception(cfg: StableDriveConfig, cache: PlanningCache | str | Path,
     """
     context = context or DistributedContext(device=torch.device(device))
     check_precision(cfg.train.amp, context.device)
+    # The stage trains the camera front end whatever the preset's planner is: its config.json
+    # and checkpoint say camera perception, so loaders take it for what it is.
+    cfg = replace(cfg, model=replace(cfg.model, perception=Perception.CAMERA))
     if not isinstance(cache, PlanningCache):
         cache = PlanningCache.open(cache, expected=cfg.data)
     out_dir = Path(out_dir)
