@@ -201,6 +201,30 @@ def test_merging_checkpoints_of_other_models_names_both_files(oracle_checkpoint,
                     f"A = {a}, B = {b}: cannot merge", "model.dropout")
 
 
+def test_merging_state_dicts_that_do_not_match_is_one_line_naming_both_files(
+        oracle_checkpoint, tmp_path, capsys) -> None:
+    from stabledrive.checkpoint import StateDictMismatchError, merge_checkpoints
+
+    a, b = tmp_path / "a.pt", tmp_path / "b.pt"
+    torch.save(oracle_checkpoint, a)
+    other = _broken_checkpoint(oracle_checkpoint, "missing tensor")  # two problems at once
+    resized = next(n for n, t in other["planner"].items() if t.dim() == 2 and n != "anchors")
+    other["planner"][resized] = torch.zeros(3, 3)
+    torch.save(other, b)
+    err = _one_line_error(["ckpt", "merge", str(a), str(b), "--out", str(tmp_path / "m.pt")],
+                          capsys, f"A = {a}, B = {b}: cannot merge state dicts: ",
+                          "1 names only in A: [", "; 1 shape mismatches (A vs B): [")
+    assert len(err) < 400, err  # the first few names, not every one
+    assert not (tmp_path / "m.pt").exists()
+    # Code that wants every name reads them from the error.
+    with pytest.raises(StateDictMismatchError) as error:
+        merge_checkpoints(a, b, 0.5, tmp_path / "m.pt")
+    missing = [n for n in oracle_checkpoint["planner"] if n not in other["planner"]]
+    assert error.value.problems["names only in A"] == missing
+    assert list(error.value.problems) == ["names only in A", "shape mismatches (A vs B)"]
+    assert error.value.problems["shape mismatches (A vs B)"][0].startswith(f"{resized} ")
+
+
 def _edit_manifest(cache: Path, how: str) -> Path:
     manifest = json.loads((cache / "manifest.json").read_text())
     if how == "no data_config":

@@ -112,7 +112,27 @@ def _require_safetensors(action: str) -> None:
 
 
 class StateDictMismatchError(ValueError):
-    """Two state dicts cannot be merged: names, shapes, dtypes or non-floating values differ."""
+    """Two state dicts cannot be merged: names, shapes, dtypes or non-floating values differ.
+
+    The message is one line: each problem counted with its first few names. Code that wants
+    every name reads ``problems``.
+
+    Attributes:
+        problems: every name of each problem, keyed by what is wrong as the message says it
+            (e.g. ``"names only in A"``, ``"shape mismatches (A vs B)"``), in the order found.
+        sources: what the message starts with ("" or e.g. ``"A = a.pt, B = b.pt: "``).
+    """
+
+    def __init__(self, problems: Mapping[str, Sequence[str]], sources: str = "") -> None:
+        self.problems = {what: list(names) for what, names in problems.items() if names}
+        self.sources = sources
+        found = "; ".join(f"{len(names)} {what}: {name_list(names)}"
+                          for what, names in self.problems.items())
+        super().__init__(f"{sources}cannot merge state dicts: {found}")
+
+    def from_sources(self, sources: str) -> StateDictMismatchError:
+        """The same problems, the message starting with ``sources`` (the files A and B are)."""
+        return StateDictMismatchError(self.problems, sources)
 
 
 # --------------------------------------------------------------------------------------------

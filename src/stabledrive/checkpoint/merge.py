@@ -90,55 +90,40 @@ def _check_alpha(alpha: float) -> float:
 
 
 def _check_mergeable(a: Mapping[str, Any], b: Mapping[str, Any]) -> None:
-    """Raise one StateDictMismatchError listing every reason `a` and `b` cannot be merged."""
-    problems = []
+    """Raise one StateDictMismatchError naming every reason `a` and `b` cannot be merged."""
+    problems: dict[str, list[str]] = {}
     for side, state_dict in (("A", a), ("B", b)):
-        not_tensors = [
+        problems[f"entries of {side} are not tensors"] = [
             str(name) for name, value in state_dict.items() if not isinstance(value, torch.Tensor)
         ]
-        if not_tensors:
-            problems.append(
-                f"{len(not_tensors)} entries of {side} are not tensors: {name_list(not_tensors)}"
-            )
-    only_a = [name for name in a if name not in b]
-    only_b = [name for name in b if name not in a]
-    if only_a:
-        problems.append(f"{len(only_a)} names only in A: {name_list(only_a)}")
-    if only_b:
-        problems.append(f"{len(only_b)} names only in B: {name_list(only_b)}")
+    problems["names only in A"] = [name for name in a if name not in b]
+    problems["names only in B"] = [name for name in b if name not in a]
     shared = [
         name
         for name in a
         if name in b and isinstance(a[name], torch.Tensor) and isinstance(b[name], torch.Tensor)
     ]
-    shapes = [
+    problems["shape mismatches (A vs B)"] = [
         f"{name} {tuple(a[name].shape)} vs {tuple(b[name].shape)}"
         for name in shared
         if a[name].shape != b[name].shape
     ]
-    dtypes = [
+    problems["dtype mismatches (A vs B)"] = [
         f"{name} {a[name].dtype} vs {b[name].dtype}"
         for name in shared
         if a[name].dtype != b[name].dtype
     ]
-    if shapes:
-        problems.append(f"{len(shapes)} shape mismatches (A vs B): {name_list(shapes)}")
-    if dtypes:
-        problems.append(f"{len(dtypes)} dtype mismatches (A vs B): {name_list(dtypes)}")
-    unequal = [
+    problems[
+        "non-floating tensors differ between A and B (they are copied, so they must be equal)"
+    ] = [
         name
         for name in shared
         if not a[name].is_floating_point()
         and (a[name].shape, a[name].dtype) == (b[name].shape, b[name].dtype)
         and not torch.equal(a[name], b[name].to(a[name].device))
     ]
-    if unequal:
-        problems.append(
-            f"{len(unequal)} non-floating tensors differ between A and B (they are copied, so "
-            f"they must be equal): {name_list(unequal)}"
-        )
-    if problems:
-        raise StateDictMismatchError("cannot merge state dicts:\n  " + "\n  ".join(problems))
+    if any(problems.values()):
+        raise StateDictMismatchError(problems)
 
 
 def _squared_distance(x: torch.Tensor, y: torch.Tensor) -> float:
@@ -331,8 +316,10 @@ def merge_checkpoints(
         if file_a.kind is CheckpointKind.STABLEDRIVE and file_b.kind is CheckpointKind.STABLEDRIVE:
             _check_same_architecture(file_a.container["config"], file_b.container["config"])
         merged, report = merge_state_dicts(file_a.state_dict, file_b.state_dict, alpha)
-    except (CheckpointError, StateDictMismatchError) as error:
+    except StateDictMismatchError as error:
         # The messages say A and B: name the files they are.
+        raise error.from_sources(f"A = {path_a}, B = {path_b}: ") from None
+    except CheckpointError as error:
         raise type(error)(f"A = {path_a}, B = {path_b}: {error}") from None
     report = dataclasses.replace(
         report, excluded=tuple(_excluded_entries("A", file_a) + _excluded_entries("B", file_b))
