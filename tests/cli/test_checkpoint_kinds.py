@@ -104,6 +104,22 @@ def test_cost_reads_an_oracle_checkpoint_once(tmp_path: Path, mini_cache_dir: Pa
     assert "base" in capsys.readouterr().out  # the row is named for the file's stem
 
 
+def test_cost_of_a_checkpoint_that_does_not_fit_its_config_names_the_file(
+        tmp_path: Path, mini_cache_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import torch
+
+    path = save_oracle_checkpoint(tmp_path / "base.pt")
+    ckpt = torch.load(path, weights_only=True)
+    name = next(n for n, t in ckpt["planner"].items() if t.dim() == 2 and n != "anchors")
+    ckpt["planner"][name] = torch.zeros(3, 3)
+    torch.save(ckpt, path)
+    assert main(["cost", str(path), "--cache", str(mini_cache_dir), "--warmup", "0",
+                 "--repeats", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"checkpoint {path}: " in err, err
+    assert "1 of another shape" in err, err
+
+
 def test_eval_says_a_perception_checkpoint_without_a_map_head_has_no_map(
         tmp_path: Path, mini_cache_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import torch
