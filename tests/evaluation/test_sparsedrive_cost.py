@@ -42,3 +42,19 @@ def test_the_parts_add_up_to_the_cycle(reduced_checkpoint) -> None:
 def test_the_cli_refuses_an_image_size_off_the_stride(tmp_path: Path, capsys) -> None:
     assert main(["cost", str(tmp_path / "x.pt"), "--image-size", "100x64"]) != 0
     assert "--image-size must be WxH with positive multiples of 32" in capsys.readouterr().err
+
+
+def test_an_imported_checkpoint_that_does_not_fit_its_config_is_named_in_one_line(
+        reduced_checkpoint, tmp_path: Path, capsys) -> None:
+    from stabledrive.checkpoint import save_checkpoint
+
+    planner = dict(reduced_checkpoint["planner"])  # type: ignore[call-overload]
+    name = "head.det_head.instance_bank.anchor"
+    planner[name] = planner[name][:-1]
+    path = tmp_path / "cut.pt"
+    save_checkpoint(path, {**reduced_checkpoint, "planner": planner})
+    assert main(["cost", str(path), "--image-size", "192x64", "--warmup", "0",
+                 "--repeats", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert f"checkpoint {path}" in err and name in err and "of another shape" in err

@@ -78,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
         loaded = open_checkpoint(Path(path))  # read once; the dict is passed down
         if is_sparsedrive_checkpoint(loaded):
             costs.append(sparsedrive_cycle_cost(name, loaded, image_size, args.device,
-                                                args.warmup, args.repeats))
+                                                args.warmup, args.repeats,
+                                                source=f"checkpoint {path}"))
             continue
         if cache is None:
             raise ValueError(f"{path}: --cache is required for a StableDrive planner "

@@ -84,8 +84,8 @@ def synthetic_frame(width: int, height: int, timestamp: float,
 
 
 def sparsedrive_cycle_cost(name: str, checkpoint: Mapping[str, Any], image_size: tuple[int, int],
-                           device: str = "cpu", warmup: int = 1, repeats: int = 3
-                           ) -> CycleCost:
+                           device: str = "cpu", warmup: int = 1, repeats: int = 3,
+                           source: str = "checkpoint") -> CycleCost:
     """The cycle's and each part's parameters, FLOPs and latency (module docstring).
 
     Args:
@@ -94,9 +94,10 @@ def sparsedrive_cycle_cost(name: str, checkpoint: Mapping[str, Any], image_size:
         image_size: (width, height) of the network input [px]: the paper's 704 x 256, or less
             to measure faster (the report says which).
         device: torch device; warmup / repeats: untimed and timed runs of each measurement.
+        source: the checkpoint's file, named by the errors of `sparsedrive_from_checkpoint`.
     """
     target = torch.device(device)
-    model = sparsedrive_from_checkpoint(checkpoint).eval().to(target)
+    model = sparsedrive_from_checkpoint(checkpoint, source=source).eval().to(target)
     for parameter in model.parameters():
         parameter.requires_grad_(False)
     width, height = image_size

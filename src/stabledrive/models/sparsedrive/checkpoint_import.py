@@ -20,7 +20,8 @@ import torch
 from torch import nn
 
 from stabledrive.checkpoint import CheckpointError, CheckpointKind, Stage, file_sha256
-from stabledrive.checkpoint.io import ModelFile, name_list, read_model_file
+from stabledrive.checkpoint.io import (ModelFile, check_state_dict_fits, name_list,
+                                       read_model_file)
 from stabledrive.checkpoint.partial_load import load_matching
 from stabledrive.config.base import from_dict, to_dict
 from stabledrive.config.sparsedrive import SparseDriveConfig
@@ -160,13 +161,23 @@ def import_sparsedrive(path: Path, variant: SparseDriveVariant | None = None,
 
 
 def sparsedrive_from_checkpoint(checkpoint: Mapping[str, object],
-                                build: Callable[[SparseDriveConfig], SparseDrive] = build_model
-                                ) -> SparseDrive:
-    """Rebuild the model of an imported checkpoint and load its weights strict=True."""
-    config_section = checkpoint["config"]
+                                build: Callable[[SparseDriveConfig], SparseDrive] = build_model,
+                                source: str = "checkpoint") -> SparseDrive:
+    """Rebuild the model of an imported checkpoint and load its weights strict=True.
+
+    Raises:
+        CheckpointError: one line starting with ``source`` (the file): no ``config.sparsedrive``
+            section, or tensors that do not fit the model of that config.
+    """
+    config_section = checkpoint.get("config")
     if not isinstance(config_section, dict) or CONFIG_KEY not in config_section:
-        raise CheckpointError(f"not an imported SparseDrive checkpoint: no config.{CONFIG_KEY}")
+        raise CheckpointError(f"{source}: not an imported SparseDrive checkpoint: no "
+                              f"config.{CONFIG_KEY}")
     config = from_dict(SparseDriveConfig, config_section[CONFIG_KEY], f".{CONFIG_KEY}")
     model = build(config)
-    model.load_state_dict(checkpoint["planner"])  # type: ignore[arg-type]
+    weights = checkpoint.get("planner")
+    if not isinstance(weights, Mapping):
+        raise CheckpointError(f"{source}: no 'planner' tensors")
+    check_state_dict_fits(model.state_dict(), weights, source)
+    model.load_state_dict(weights)  # type: ignore[arg-type]
     return model
