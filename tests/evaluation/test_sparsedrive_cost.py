@@ -48,7 +48,7 @@ def test_an_imported_checkpoint_that_does_not_fit_its_config_is_named_in_one_lin
         reduced_checkpoint, tmp_path: Path, capsys) -> None:
     from stabledrive.checkpoint import save_checkpoint
 
-    planner = dict(reduced_checkpoint["planner"])  # type: ignore[call-overload]
+    planner = dict(reduced_checkpoint["planner"])
     name = "head.det_head.instance_bank.anchor"
     planner[name] = planner[name][:-1]
     path = tmp_path / "cut.pt"

@@ -179,5 +179,5 @@ def sparsedrive_from_checkpoint(checkpoint: Mapping[str, object],
     if not isinstance(weights, Mapping):
         raise CheckpointError(f"{source}: no 'planner' tensors")
     check_state_dict_fits(model.state_dict(), weights, source)
-    model.load_state_dict(weights)  # type: ignore[arg-type]
+    model.load_state_dict(weights)
     return model
