@@ -1,0 +1,79 @@
+"""The detection and map losses of one training step equal upstream's (golden train file)."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from helpers.sparsedrive_fixtures import require
+from helpers.sparsedrive_golden import frame_inputs, golden_folder
+from helpers.sparsedrive_train_targets import train_targets
+from torch import nn
+
+from stabledrive.config.sparsedrive_losses import DetectionLossConfig, MapLossConfig
+from stabledrive.models.sparsedrive.aggregation import DeformableFeatureAggregation
+from stabledrive.models.sparsedrive.model import SparseDrive
+from stabledrive.training.sparsedrive.detection_losses import detection_losses
+from stabledrive.training.sparsedrive.map_losses import map_losses
+
+RELATIVE_TOLERANCE = 1e-4
+
+
+def training_copy(model: SparseDrive) -> SparseDrive:
+    """A train-mode copy (BatchNorm on batch statistics) with every dropout off, as the golden
+    step ran."""
+    trained = copy.deepcopy(model).train()
+    for module in trained.modules():
+        if isinstance(module, nn.Dropout):
+            module.p = 0.0
+        elif isinstance(module, nn.MultiheadAttention):
+            module.dropout = 0.0
+        elif isinstance(module, DeformableFeatureAggregation):
+            module.attn_drop = 0.0
+    return trained
+
+
+@pytest.fixture(scope="module")
+def train_golden() -> dict[str, Any]:
+    with np.load(require(golden_folder() / "reduced_stage2_train.npz")) as arrays:
+        losses = {name[len("loss/"):]: float(np.asarray(value).reshape(()))
+                  for name, value in arrays.items()
+                  if name.startswith("loss/") and name != "loss/total"}
+    index = json.loads((golden_folder() / "reduced_stage2_train.json").read_text())
+    return {"losses": losses, "frame": index["frame"], "num_gt": index["num_gt"]}
+
+
+@pytest.fixture(scope="module")
+def our_losses(golden_model: SparseDrive, golden_images: list[torch.Tensor],
+               golden_reference: dict[str, np.ndarray], train_golden: dict[str, Any],
+               mini_cache: Any, dataroot: Path) -> dict[str, float]:
+    targets = train_targets(mini_cache, dataroot, int(train_golden["frame"]["cache_index"]))
+    assert len(targets.labels) == train_golden["num_gt"]["boxes"]
+    assert len(targets.map_labels) == train_golden["num_gt"]["map"]
+    model = training_copy(golden_model)
+    frame = frame_inputs(golden_reference, 0)
+    with torch.no_grad():
+        features = model.extract_feat(golden_images[0])
+        det, _ = model.head.det_head(features, frame, None)
+        map_output, _ = model.head.map_head(features, frame, None)
+    terms, _ = detection_losses(det, [targets.labels], [targets.boxes], DetectionLossConfig())
+    terms |= map_losses(map_output, [targets.map_labels], [targets.map_orderings],
+                        MapLossConfig())
+    return {name: float(value) for name, value in terms.items()}
+
+
+def test_every_detection_and_map_term_equals_upstream(our_losses: dict[str, float],
+                                                      train_golden: dict[str, Any]) -> None:
+    expected = {name: value for name, value in train_golden["losses"].items()
+                if name.startswith(("det_", "map_"))}
+    assert sorted(our_losses) == sorted(expected)
+    errors = {name: abs(our_losses[name] - value) / max(abs(value), 1e-12)
+              for name, value in expected.items()}
+    worst = max(errors, key=errors.__getitem__)
+    assert errors[worst] <= RELATIVE_TOLERANCE, (
+        f"{worst}: ours {our_losses[worst]:.8g}, upstream {expected[worst]:.8g}")
