@@ -35,7 +35,7 @@ _EXTENT_EPS = 1e-5
 
 def normalise_points(points: Tensor, roi_size: tuple[float, float]) -> Tensor:
     """(..., 2N) polylines [m] -> (..., 2N) in the region's unit square."""
-    pairs = points.reshape(points.shape[:-1] + (-1, 2))
+    pairs = points.reshape(points.shape[:-1] + (points.shape[-1] // 2, 2))
     half = pairs.new_tensor([roi_size[0] / 2, roi_size[1] / 2])
     extent = pairs.new_tensor([roi_size[0], roi_size[1]]) + _EXTENT_EPS
     return ((pairs + half) / extent).flatten(-2)
