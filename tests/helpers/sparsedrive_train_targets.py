@@ -19,16 +19,23 @@ BOX_RANGE_M = 55.0
 MAP_ROI_M = (30.0, 60.0)
 MAP_POINTS = 20
 ORDERING_PADDING = 1e5
+EGO_STEPS = 6
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainTargets:
-    """Boxes (G, 9), labels (G,), map element orderings (M, P, N, 2), map labels (M,)."""
+    """Boxes (G, 9), labels (G,), agents' future increments (G, Ta, 2) and their mask (G, Ta),
+    map element orderings (M, P, N, 2), map labels (M,), the ego's future increments (1, T, 2)
+    and their mask (1, T)."""
 
     boxes: torch.Tensor
     labels: torch.Tensor
+    agent_increments: torch.Tensor
+    agent_mask: torch.Tensor
     map_orderings: torch.Tensor
     map_labels: torch.Tensor
+    ego_increments: torch.Tensor
+    ego_mask: torch.Tensor
 
 
 def point_orderings(line: np.ndarray, padding: float = ORDERING_PADDING) -> np.ndarray:
@@ -62,6 +69,10 @@ def train_targets(cache: Any, dataroot: Path, index: int) -> TrainTargets:
     boxes = np.concatenate([arrays["agent_xy"][rows], arrays["agent_z"][rows][:, None],
                             arrays["agent_size"][rows], arrays["agent_yaw"][rows][:, None],
                             velocity], axis=-1)
+    positions = np.concatenate([arrays["agent_xy"][rows][:, None],
+                                arrays["agent_future_xy"][rows]], axis=1)
+    agent_mask = arrays["agent_future_mask"][rows]
+    agent_increments = np.where(agent_mask[..., None], np.diff(positions, axis=1), 0.0)
     builder = MapTargetBuilder(cache, LanesJsonMapSource(dataroot / "maps"), TRAIN_MAP_CLASSES,
                                MAP_ROI_M, MAP_POINTS)
     sample_map = builder.sample(index)
@@ -69,5 +80,11 @@ def train_targets(cache: Any, dataroot: Path, index: int) -> TrainTargets:
                           for line in sample_map.points])
     return TrainTargets(boxes=torch.from_numpy(boxes).float(),
                         labels=torch.from_numpy(labels).long(),
+                        agent_increments=torch.from_numpy(agent_increments).float(),
+                        agent_mask=torch.from_numpy(agent_mask).float(),
                         map_orderings=torch.from_numpy(orderings).float(),
-                        map_labels=torch.from_numpy(sample_map.labels).long())
+                        map_labels=torch.from_numpy(sample_map.labels).long(),
+                        ego_increments=torch.from_numpy(
+                            arrays["ego_future_increments"][index][None, :EGO_STEPS]).float(),
+                        ego_mask=torch.from_numpy(
+                            arrays["ego_future_mask"][index][None, :EGO_STEPS]).float())

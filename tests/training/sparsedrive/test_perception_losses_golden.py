@@ -1,4 +1,5 @@
-"""The detection and map losses of one training step equal upstream's (golden train file)."""
+"""The losses of one training step equal upstream's (golden train file): every detection and map
+term, and with the motion-planning head on our detection matches, all 41 terms and their sum."""
 
 from __future__ import annotations
 
@@ -16,10 +17,12 @@ from helpers.sparsedrive_train_targets import train_targets
 from torch import nn
 
 from stabledrive.config.sparsedrive_losses import DetectionLossConfig, MapLossConfig
+from stabledrive.config.sparsedrive_motion import MotionPlanningLossConfig
 from stabledrive.models.sparsedrive.aggregation import DeformableFeatureAggregation
 from stabledrive.models.sparsedrive.model import SparseDrive
 from stabledrive.training.sparsedrive.detection_losses import detection_losses
 from stabledrive.training.sparsedrive.map_losses import map_losses
+from stabledrive.training.sparsedrive.motion_losses import motion_losses, planning_losses
 
 RELATIVE_TOLERANCE = 1e-4
 
@@ -42,8 +45,7 @@ def training_copy(model: SparseDrive) -> SparseDrive:
 def train_golden() -> dict[str, Any]:
     with np.load(require(golden_folder() / "reduced_stage2_train.npz")) as arrays:
         losses = {name[len("loss/"):]: float(np.asarray(value).reshape(()))
-                  for name, value in arrays.items()
-                  if name.startswith("loss/") and name != "loss/total"}
+                  for name, value in arrays.items() if name.startswith("loss/")}
     index = json.loads((golden_folder() / "reduced_stage2_train.json").read_text())
     return {"losses": losses, "frame": index["frame"], "num_gt": index["num_gt"]}
 
@@ -61,19 +63,43 @@ def our_losses(golden_model: SparseDrive, golden_images: list[torch.Tensor],
         features = model.extract_feat(golden_images[0])
         det, _ = model.head.det_head(features, frame, None)
         map_output, _ = model.head.map_head(features, frame, None)
-    terms, _ = detection_losses(det, [targets.labels], [targets.boxes], DetectionLossConfig())
+        motion, _, _, _ = model.plan(features, frame, det, map_output, None)
+    terms, matches = detection_losses(det, [targets.labels], [targets.boxes],
+                                      DetectionLossConfig())
     terms |= map_losses(map_output, [targets.map_labels], [targets.map_orderings],
                         MapLossConfig())
-    return {name: float(value) for name, value in terms.items()}
+    motion_cfg = MotionPlanningLossConfig()
+    terms |= motion_losses(motion, matches, [targets.agent_increments], [targets.agent_mask],
+                           motion_cfg)
+    assert frame.command is not None
+    terms |= planning_losses(motion, targets.ego_increments, targets.ego_mask, frame.command,
+                             torch.zeros(1, 10), motion_cfg)
+    values = {name: float(value) for name, value in terms.items()}
+    values["total"] = sum(values.values())
+    return values
+
+
+def relative_errors(ours: dict[str, float], expected: dict[str, float]) -> dict[str, float]:
+    return {name: abs(ours[name] - value) / max(abs(value), 1e-12)
+            for name, value in expected.items()}
 
 
 def test_every_detection_and_map_term_equals_upstream(our_losses: dict[str, float],
                                                       train_golden: dict[str, Any]) -> None:
     expected = {name: value for name, value in train_golden["losses"].items()
                 if name.startswith(("det_", "map_"))}
-    assert sorted(our_losses) == sorted(expected)
-    errors = {name: abs(our_losses[name] - value) / max(abs(value), 1e-12)
-              for name, value in expected.items()}
+    assert len(expected) == 36
+    errors = relative_errors(our_losses, expected)
+    worst = max(errors, key=errors.__getitem__)
+    assert errors[worst] <= RELATIVE_TOLERANCE, (
+        f"{worst}: ours {our_losses[worst]:.8g}, upstream {expected[worst]:.8g}")
+
+
+def test_all_41_terms_and_their_sum_equal_upstream(our_losses: dict[str, float],
+                                                  train_golden: dict[str, Any]) -> None:
+    expected = train_golden["losses"]
+    assert sorted(our_losses) == sorted(expected) and len(expected) == 42
+    errors = relative_errors(our_losses, expected)
     worst = max(errors, key=errors.__getitem__)
     assert errors[worst] <= RELATIVE_TOLERANCE, (
         f"{worst}: ours {our_losses[worst]:.8g}, upstream {expected[worst]:.8g}")

@@ -9,6 +9,7 @@ A cost matrix (A predictions x G targets) per sample is solved with
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -21,9 +22,9 @@ __all__ = ["DenseTargets", "Match", "focal_cost", "solve_assignment"]
 _INVALID_COST = 1e8
 
 
-@dataclasses.dataclass(frozen=True)
-class Match:
-    """One sample's matched pairs: ``predictions[k]`` is assigned ``targets[k]`` (int64)."""
+class Match(NamedTuple):
+    """One sample's matched pairs: ``predictions[k]`` is assigned ``targets[k]`` (int64); a
+    (detections, ground truth) pair as ``motion_losses`` reads it."""
 
     predictions: Tensor
     targets: Tensor
