@@ -10,6 +10,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from stabledrive.config.sparsedrive_motion import MotionPlanningLossConfig
+
+#: Box state slots (x, y, z, log w, log l, log h, sin, cos, vx, vy).
+BOX_STATE_DIMS = 10
+
 #: Box layout weights of the matching cost: x, y, z, log w, l, h, sin, cos, vx, vy.
 UPSTREAM_BOX_COST_WEIGHTS: tuple[float, ...] = (2.0,) * 3 + (0.5,) * 3 + (0.0,) * 4
 #: The loss's weights of the same slots.
@@ -58,6 +63,16 @@ class DetectionLossConfig:
     regression_score_threshold: float = 0.05
     reversible_classes: tuple[int, ...] = (5,)
 
+    def __post_init__(self) -> None:
+        rows = {"cost_box_weights": self.cost_box_weights,
+                "box_loss_weights": self.box_loss_weights}
+        rows |= {f"class_box_weights[{label}]": row for label, row in self.class_box_weights}
+        for name, row in rows.items():
+            if len(row) != BOX_STATE_DIMS:
+                raise ValueError(f"DetectionLossConfig.{name} has {len(row)} weights; expected "
+                                 f"{BOX_STATE_DIMS} (one per box state slot)")
+        _check_probability("DetectionLossConfig", self.regression_score_threshold)
+
 
 @dataclass(frozen=True)
 class MapLossConfig:
@@ -86,3 +101,24 @@ class MapLossConfig:
     points_beta: float = 0.01
     roi_size: tuple[float, float] = field(default=(30.0, 60.0))
     regression_score_threshold: float = 0.05
+
+    def __post_init__(self) -> None:
+        if len(self.roi_size) != 2 or min(self.roi_size) <= 0:
+            raise ValueError(f"MapLossConfig.roi_size {self.roi_size} must be two positive "
+                             "extents (x, y) [m]")
+        _check_probability("MapLossConfig", self.regression_score_threshold)
+
+
+@dataclass(frozen=True)
+class SparseDriveLossConfig:
+    """Every loss of SparseDrive's training: box head, map head, motion-planning head."""
+
+    det: DetectionLossConfig = field(default_factory=DetectionLossConfig)
+    map: MapLossConfig = field(default_factory=MapLossConfig)
+    motion: MotionPlanningLossConfig = field(default_factory=MotionPlanningLossConfig)
+
+
+def _check_probability(owner: str, threshold: float) -> None:
+    if not 0.0 <= threshold < 1.0:
+        raise ValueError(f"{owner}.regression_score_threshold ({threshold}) must be a "
+                         "probability in [0, 1)")

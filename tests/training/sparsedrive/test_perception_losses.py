@@ -5,9 +5,11 @@ from __future__ import annotations
 import itertools
 import math
 
+import pytest
 import torch
 
-from stabledrive.config.sparsedrive_losses import DetectionLossConfig, MapLossConfig
+from stabledrive.config.sparsedrive_losses import (DetectionLossConfig, MapLossConfig,
+                                                   SparseDriveLossConfig)
 from stabledrive.models.sparsedrive.head import HeadOutput
 from stabledrive.training.sparsedrive.detection_losses import (box_states, detection_losses,
                                                                detection_targets,
@@ -131,3 +133,11 @@ def test_map_matching_takes_the_best_ordering_and_gates_on_score() -> None:
     assert math.isclose(_map_terms(CONFIDENT, shifted)["map_loss_line_0"], expected,
                         rel_tol=1e-4)
     assert _map_terms(UNSURE, shifted)["map_loss_line_0"] == 0.0
+
+
+def test_loss_configs_refuse_malformed_weights() -> None:
+    assert SparseDriveLossConfig().det.classification == 2.0
+    with pytest.raises(ValueError, match=r"class_box_weights\[9\] has 9 weights"):
+        DetectionLossConfig(class_box_weights=((9, (1.0,) * 9),))
+    with pytest.raises(ValueError, match="regression_score_threshold"):
+        MapLossConfig(regression_score_threshold=1.5)
