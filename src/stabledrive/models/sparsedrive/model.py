@@ -6,9 +6,11 @@ maps onto ours by identity. Without ``with_motion_plan`` the model is stage 1 (p
 
 Known differences from upstream (swc-17/SparseDrive), each deliberate:
 
-- Eval-mode forward only: GridMask and the denoising groups (0 in the configs) are not here;
-  the detection, map and motion-planning targets and losses are in
-  ``stabledrive.training.sparsedrive``; `DenseDepthNet` computes depths, its loss is not written.
+- GridMask and the denoising groups (0 in the configs) are not here; the detection, map and
+  motion-planning targets and losses are in ``stabledrive.training.sparsedrive`` (in train mode
+  with dropout 0, one step's 41 loss terms and 1142 gradient norms equal upstream's to <= 3e-7
+  and <= 2.1e-6 relative: ``tests/training/sparsedrive/test_perception_losses_golden.py``);
+  `DenseDepthNet` computes depths, its loss is not written.
 - Carried instances are explicit state (`SparseDriveState`), not module attributes.
 - The aggregation is upstream's ``use_deformable_func=False`` path (``grid_sample``); no
   compiled op. Attention is exact fp32 softmax(q k^T / sqrt(d)) v where upstream runs fp16
