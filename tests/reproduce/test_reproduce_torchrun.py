@@ -45,8 +45,8 @@ TINY = ["reproduce.base_steps=4", "reproduce.smm_init_steps=2", "reproduce.branc
         "reproduce.alphas=[0.0,1.0]", *BATCH, "train.checkpoint_every=2"]
 LOGGED = ("plan_cls", "plan_reg", "agent_reg", "agent_cls", "base", "phase", "far",
           "long", "long_y", "long_vy", "long_ay")
-STAGES = ("base", "smm_init", "t0_smm", "t1_msts", "no_memory", "momad", "smm_init_2f",
-          "t0_smm_2f", "t1_msts_2f", "smm_init_4f", "t0_smm_4f", "t1_msts_4f")
+# The training stages of mini-cpu's main fold (the history study is mini-cpu-full's).
+STAGES = ("base", "smm_init", "t0_smm", "t1_msts", "no_memory", "momad")
 
 # Runs ``stabledrive`` recording every file or folder the process creates or changes under
 # RUN_DIR (os.open for writing, builtin open for writing, os.replace, os.mkdir) into
@@ -170,6 +170,9 @@ def test_two_ranks_write_the_one_process_files_once_and_train_alike(
     assert (audit / "rank0.txt").read_text()
     assert not (audit / "rank1.txt").exists()  # rank 1 created or changed nothing in RUN_DIR
     assert (two_ranks / "config.json").read_bytes() == (one_rank / "config.json").read_bytes()
+    for run in (one_rank, two_ranks):
+        trained = {log.parent.name for log in (run / "main" / "train").glob("*/train_log.csv")}
+        assert trained == set(STAGES)
     for stage in STAGES:
         one = _log(one_rank / "main" / "train" / stage / "train_log.csv")
         two = _log(two_ranks / "main" / "train" / stage / "train_log.csv")
