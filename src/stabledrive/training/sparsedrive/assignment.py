@@ -52,6 +52,10 @@ def focal_cost(logits: Tensor, labels: Tensor, alpha: float, gamma: float,
     """Focal matching cost (A, G): for each prediction and target, the focal loss of
     predicting the target's class minus that of not predicting it.
 
+    The same cost as `training.perception.matcher.focal_class_cost` in upstream's operation
+    order: that one rounds differently, which moves one match of the golden training step and
+    its motion loss by 1.4e-3, beyond the golden test's 1e-4.
+
     Args:
         logits: (A, C) class logits; labels: (G,) int64 target classes.
     """
