@@ -71,3 +71,16 @@ def frame_inputs(reference: dict[str, np.ndarray], index: int) -> FrameInputs:
                        global_from_lidar=array("img_metas/T_global")[None].double(),
                        lidar_from_global=array("img_metas/T_global_inv")[None].double(),
                        command=array("gt_ego_fut_cmd"))
+
+
+# fp32 through a ResNet-50, 6 decoder layers and 3 frames; the bound is the issue's 1e-4.
+RELATIVE = 1e-4
+
+
+def assert_close(ours: torch.Tensor, theirs: np.ndarray, name: str) -> None:
+    """Equal to ``RELATIVE`` of the reference's magnitude (elementwise, plus that fraction of the
+    array's largest value for entries near zero)."""
+    expected = torch.from_numpy(np.asarray(theirs)).to(ours.dtype)
+    scale = float(expected.abs().max()) if expected.numel() else 0.0
+    torch.testing.assert_close(ours.detach(), expected, rtol=RELATIVE, atol=RELATIVE * scale,
+                               msg=lambda message: f"{name}: {message}")

@@ -22,7 +22,8 @@ from stabledrive.config.map_head import MapHeadConfig, MapLossConfig
 from stabledrive.config.model import (MambaConfig, MemoryKind, ModelConfig, NormStyle,
                                       Perception, PlanPrior, ScaffoldConfig)
 from stabledrive.config.overrides import with_mapping, with_overrides
-from stabledrive.config.perception import (BackboneKind, BackboneNorm, CameraInputConfig,
+from stabledrive.config.perception import (BackboneKind, BackboneNorm, CameraArchitecture,
+                                           CameraInputConfig,
                                            DetectionLossConfig, DetectorConfig,
                                            PerceptionConfig)
 from stabledrive.config.presets import (CAMERA_LEARN, CAMERA_SMOKE, MINI_CPU, MINI_CPU_FULL,
@@ -33,7 +34,8 @@ from stabledrive.config.root import StableDriveConfig
 from stabledrive.config.train import LossConfig, OptimConfig, Precision, TrainConfig
 
 __all__ = [
-    "BackboneKind", "BackboneNorm", "CAMERA_LEARN", "CAMERA_SMOKE", "CameraInputConfig",
+    "BackboneKind", "BackboneNorm", "CAMERA_LEARN", "CAMERA_SMOKE", "CameraArchitecture",
+    "CameraInputConfig",
     "DataConfig", "DatasetConfig", "DetectionLossConfig", "DetectorConfig", "EvalConfig",
     "LTConfig", "LossConfig", "MINI_CPU", "MINI_CPU_FULL", "MambaConfig", "MapHeadConfig",
     "MapLossConfig",

@@ -9,6 +9,17 @@ from stabledrive.config.base import check_positive
 from stabledrive.config.map_head import MapHeadConfig, MapLossConfig
 
 
+class CameraArchitecture(str, enum.Enum):
+    """Which camera model ``model.perception=camera`` builds."""
+
+    # Ours: the compact front end (models/perception) feeding the oracle planner's heads.
+    COMPACT = "compact"
+    # SparseDrive-S module for module (models/sparsedrive; sizes in the root config's
+    # ``sparsedrive`` section), the planning memory on its plan queries; official
+    # checkpoints load through ``ckpt import --from sparsedrive``.
+    SPARSEDRIVE = "sparsedrive"
+
+
 class BackboneKind(str, enum.Enum):
     """Which torchvision ResNet the camera backbone is."""
 
@@ -182,6 +193,8 @@ class PerceptionConfig:
         loss: its matching and losses.
         images: the camera image pipeline (sizes, train-time augmentation).
         map: the online map head. map_loss: its matching and losses.
+        architecture: ``compact`` (every field above) or ``sparsedrive`` (the root config's
+            ``sparsedrive`` section instead; ``images`` still sets the image pipeline).
     """
 
     backbone: BackboneKind = BackboneKind.RESNET50
@@ -194,6 +207,7 @@ class PerceptionConfig:
     images: CameraInputConfig = field(default_factory=CameraInputConfig)
     map: MapHeadConfig = field(default_factory=MapHeadConfig)
     map_loss: MapLossConfig = field(default_factory=MapLossConfig)
+    architecture: CameraArchitecture = CameraArchitecture.COMPACT
 
     def __post_init__(self) -> None:
         check_positive(self, "d_model")

@@ -9,7 +9,9 @@ from typing import Any
 from stabledrive.config.base import from_dict, to_dict
 from stabledrive.config.data import DataConfig, DatasetConfig
 from stabledrive.config.model import ModelConfig, ScaffoldConfig
-from stabledrive.config.perception import PerceptionConfig
+from stabledrive.config.model import Perception
+from stabledrive.config.perception import CameraArchitecture, PerceptionConfig
+from stabledrive.config.sparsedrive import SparseDriveConfig, check_planner_sizes
 from stabledrive.config.protocol import EvalConfig, LTConfig, ReproduceConfig
 from stabledrive.config.train import LossConfig, OptimConfig, TrainConfig
 
@@ -29,6 +31,9 @@ class StableDriveConfig:
     reproduce: ReproduceConfig = field(default_factory=ReproduceConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
+    # The SparseDrive-S camera model (``perception.architecture=sparsedrive``): the 6 s
+    # stage-2 model at the paper's sizes unless a preset or an imported checkpoint says else.
+    sparsedrive: SparseDriveConfig = field(default_factory=SparseDriveConfig.stage2_6s)
 
     def __post_init__(self) -> None:
         if self.model.horizon_steps != self.data.horizon_steps:
@@ -46,9 +51,17 @@ class StableDriveConfig:
             raise ValueError(
                 f"model.map_points_per_polyline ({self.model.map_points_per_polyline}) must "
                 f"equal data.map_points_per_polyline ({self.data.map_points_per_polyline})")
+        if self.uses_sparsedrive:
+            check_planner_sizes(self.sparsedrive, self.model)
         if self.scaffold.d_model != self.model.d_model:
             raise ValueError(f"scaffold.d_model ({self.scaffold.d_model}) must equal "
                              f"model.d_model ({self.model.d_model})")
+
+    @property
+    def uses_sparsedrive(self) -> bool:
+        """The camera planner is SparseDrive-S (``perception.architecture=sparsedrive``)."""
+        return (self.model.perception == Perception.CAMERA
+                and self.perception.architecture == CameraArchitecture.SPARSEDRIVE)
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form (`to_dict`), saved as ``config.json`` and in every checkpoint."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from stabledrive.config.base import check_positive
+from stabledrive.config.model import ModelConfig
 from stabledrive.config.sparsedrive_motion import (REDUCED_MOTION, SPARSEDRIVE_6S_MOTION,
                                                    MotionPlanningConfig)
 
@@ -191,3 +192,35 @@ class SparseDriveConfig:
             map=replace(stage2.map, num_anchor=20, num_temp_instances=7),
             motion=REDUCED_MOTION,
         )
+
+
+def check_planner_sizes(sparsedrive: SparseDriveConfig, model: ModelConfig) -> None:
+    """The planner fields of ``model`` must describe the motion-planning head of
+    ``sparsedrive``: StableDrive's memory and scaffold read its plan queries, the protocol its
+    plans and agent forecasts (``model.perception=camera`` with the ``sparsedrive``
+    architecture).
+
+    Raises:
+        ValueError: naming both fields and their values.
+    """
+    if not sparsedrive.with_motion_plan:
+        raise ValueError("sparsedrive.with_motion_plan must be true for the camera planner "
+                         "(a stage-1 model has no plan queries)")
+    motion = sparsedrive.motion
+    pairs = (("model.d_model", model.d_model, "sparsedrive.embed_dims", sparsedrive.embed_dims),
+             ("model.num_commands", model.num_commands, "sparsedrive.motion.num_commands",
+              motion.num_commands),
+             ("model.num_modes", model.num_modes, "sparsedrive.motion.ego_modes",
+              motion.ego_modes),
+             ("model.horizon_steps", model.horizon_steps, "sparsedrive.motion.ego_steps",
+              motion.ego_steps),
+             ("model.agent_modes", model.agent_modes, "sparsedrive.motion.agent_modes",
+              motion.agent_modes))
+    for ours, value, theirs, expected in pairs:
+        if value != expected:
+            raise ValueError(f"{ours} ({value}) must equal {theirs} ({expected}) for the "
+                             "SparseDrive camera planner")
+    if motion.agent_steps < model.horizon_steps:
+        raise ValueError(f"sparsedrive.motion.agent_steps ({motion.agent_steps}) must be >= "
+                         f"model.horizon_steps ({model.horizon_steps}): the protocol reads the "
+                         "agents' forecasts over the plan's horizon")

@@ -46,13 +46,14 @@ from torch import Tensor, nn
 from stabledrive.config import MemoryKind, ModelConfig
 from stabledrive.models.scene_encoder import MaskedAttention, mlp
 from stabledrive.models.ssm import MambaBlock
+from stabledrive.camera_types import CameraBatch
 from stabledrive.types import MemoryState, SceneBatch
 
 #: Continuity rule of SPEC §2: same scene and 0 < dt <= 1.0 s.
 MAX_HISTORY_GAP_S = 1.0
 
 
-def history_validity(memory: MemoryState, batch: SceneBatch,
+def history_validity(memory: MemoryState, batch: SceneBatch | CameraBatch,
                      max_gap_s: float = MAX_HISTORY_GAP_S) -> Tensor:
     """r_t per row: the cache holds this row's continuous previous cycle.
 
@@ -88,7 +89,7 @@ def clear_invalid_rows(memory: MemoryState, keep: Tensor) -> MemoryState:
 
 
 def write_memory(memory: MemoryState, queries: Tensor, logits: Tensor,
-                 batch: SceneBatch) -> MemoryState:
+                 batch: SceneBatch | CameraBatch) -> MemoryState:
     """The next cycle's memory: this cycle's q~ and logits (detached) shifted in as newest.
 
     Args:

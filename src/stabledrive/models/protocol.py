@@ -102,10 +102,16 @@ class CyclePlanner(Protocol[State]):
 
 
 def state_rows(state: State, rows: Tensor) -> State:
-    """The rows ``rows`` (an index tensor) of a state (a new state; ``state`` untouched)."""
+    """The rows ``rows`` (an index tensor) of a state (a new state; ``state`` untouched).
+
+    A tensor's rows are its first dim; a tuple holds one entry per row (any value: e.g. a
+    row's own carried instances, which other rows cannot share a tensor with).
+    """
     value: Any = state
     if isinstance(value, Tensor):
         return cast(State, value[rows])
+    if isinstance(value, tuple):
+        return cast(State, tuple(value[int(row)] for row in rows.tolist()))
     return cast(State, dataclasses.replace(value, **{
         f.name: state_rows(getattr(value, f.name), rows) for f in dataclasses.fields(value)}))
 
@@ -117,6 +123,11 @@ def put_state_rows(full: State, rows: Tensor, part: State) -> State:
         value = value.clone()
         value[rows] = part
         return cast(State, value)
+    if isinstance(value, tuple):
+        entries = list(value)
+        for row, entry in zip(rows.tolist(), cast(tuple, part)):
+            entries[int(row)] = entry
+        return cast(State, tuple(entries))
     return cast(State, dataclasses.replace(value, **{
         f.name: put_state_rows(getattr(value, f.name), rows, getattr(part, f.name))
         for f in dataclasses.fields(value)}))

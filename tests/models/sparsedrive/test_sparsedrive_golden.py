@@ -14,23 +14,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from helpers.sparsedrive_golden import frame_inputs
+from helpers.sparsedrive_golden import assert_close, frame_inputs
 
 from stabledrive.models.sparsedrive.head import HeadOutput
 from stabledrive.models.sparsedrive.model import SparseDrive, SparseDriveState
-
-# fp32 through a ResNet-50, 6 decoder layers and 3 frames; the bound is the issue's 1e-4.
-RELATIVE = 1e-4
-
-
-def assert_close(ours: torch.Tensor, theirs: np.ndarray, name: str) -> None:
-    """Equal to ``RELATIVE`` of the reference's magnitude (elementwise, plus that fraction of the
-    array's largest value for entries near zero)."""
-    expected = torch.from_numpy(np.asarray(theirs)).to(ours.dtype)
-    scale = float(expected.abs().max()) if expected.numel() else 0.0
-    torch.testing.assert_close(ours.detach(), expected, rtol=RELATIVE, atol=RELATIVE * scale,
-                               msg=lambda message: f"{name}: {message}")
-
 
 def compare_head(output: HeadOutput, reference: dict[str, np.ndarray], prefix: str) -> None:
     for layer, logits in enumerate(output.classification):

@@ -21,7 +21,8 @@ def _output(plan_increments: torch.Tensor, motion_increments: torch.Tensor,
     return MotionPlanningOutput(
         motion_logits=(torch.zeros(motion_increments.shape[:3]),),
         motion_increments=(motion_increments,), plan_logits=(torch.zeros(1, 1, 18),),
-        plan_increments=(plan_increments,), plan_status=(status,))
+        plan_increments=(plan_increments,), plan_status=(status,),
+        plan_queries=(torch.zeros(1, 1, 18, 8),))
 
 
 def test_planning_winner_uses_masked_positions_of_the_commanded_branch() -> None:

@@ -42,6 +42,9 @@ class FrameInputs:
         lidar_from_global: (B, 4, 4) float64 its inverse (upstream T_global_inv).
         command: (B, 3) one-hot driving command [right, left, straight] (upstream
             gt_ego_fut_cmd), read only by the planning decoder; None without planning.
+        keep_history: (B,) bool, False where the carried instances must be dropped whatever
+            the time gap (a new scene or a reset row; ours: upstream relies on the 2 s gap
+            between its scenes); None keeps every row (upstream).
     """
 
     projection_mat: torch.Tensor
@@ -50,6 +53,7 @@ class FrameInputs:
     global_from_lidar: torch.Tensor
     lidar_from_global: torch.Tensor
     command: torch.Tensor | None = None
+    keep_history: torch.Tensor | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,7 +138,8 @@ class Sparse4DHead(nn.Module):
         batch = feature_maps[0].shape[0]
         bank = self.instance_bank
         instance_feature, anchor = bank.initial(batch)
-        carried, time_interval = bank.carry(state, frame.timestamp, frame.lidar_from_global)
+        carried, time_interval = bank.carry(state, frame.timestamp, frame.lidar_from_global,
+                                            frame.keep_history)
         temp_feature = None if carried is None else carried.feature
         anchor_embed = self.anchor_encoder(anchor)
         temp_anchor_embed = None if carried is None else self.anchor_encoder(carried.anchor)

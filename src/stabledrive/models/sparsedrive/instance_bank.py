@@ -93,13 +93,15 @@ class InstanceBank(nn.Module):
                 self.anchor[None].expand(batch_size, -1, -1))
 
     def carry(self, state: InstanceBankState | None, timestamp: torch.Tensor,
-              lidar_from_global: torch.Tensor
+              lidar_from_global: torch.Tensor, keep: torch.Tensor | None = None
               ) -> tuple[CarriedInstances | None, torch.Tensor]:
         """The previous frame's instances in the current frame, and dt per sample.
 
         Args:
             state: the previous frame's state, or None (a new sequence).
             timestamp: (B,) current time [s]. lidar_from_global: (B, 4, 4) current pose inverse.
+            keep: (B,) bool, False drops a row's carried instances whatever its time gap
+                (`FrameInputs.keep_history`); None keeps every row.
 
         Returns:
             (carried or None, time_interval (B,) [s]): dt is the real gap when it is non-zero
@@ -112,6 +114,8 @@ class InstanceBank(nn.Module):
                                     device=timestamp.device)
         time_interval = (timestamp - state.timestamp).to(dtype)
         mask = torch.abs(time_interval) <= self.max_time_interval
+        if keep is not None:
+            mask = mask & keep.to(mask.device)
         current_from_previous = (lidar_from_global.double()
                                  @ state.global_from_lidar.double())
         anchor = self.anchor_handler.anchor_projection(  # type: ignore[operator]

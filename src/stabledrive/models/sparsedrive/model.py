@@ -55,7 +55,8 @@ from stabledrive.models.sparsedrive.map_blocks import (SparsePoint3DEncoder,
 from stabledrive.models.sparsedrive.motion_decoder import MotionDecoding, decode_motion
 from stabledrive.models.sparsedrive.motion_planning_head import (HeadInstances,
                                                                  MotionPlanningHead,
-                                                                 MotionPlanningOutput)
+                                                                 MotionPlanningOutput,
+                                                                 PlanQueryHook)
 from stabledrive.models.sparsedrive.planning_decoder import PlanningDecision, decode_planning
 
 # The detection op list drops its first gnn + norm (upstream's ``[2:]``); the map keeps all.
@@ -175,9 +176,10 @@ class SparseDrive(nn.Module):
         return [level.reshape((batch, num_cams) + level.shape[1:]) for level in levels]
 
     def forward(self, images: torch.Tensor, frame: FrameInputs,
-                state: SparseDriveState | None = None
+                state: SparseDriveState | None = None, plan_memory: PlanQueryHook | None = None
                 ) -> tuple[SparseDriveOutput, SparseDriveState]:
-        """Perceive (and, with the motion-planning head, forecast and plan) one frame."""
+        """Perceive (and, with the motion-planning head, forecast and plan) one frame;
+        ``plan_memory`` is the motion head's plan-query hook (`MotionPlanningHead.forward`)."""
         state = SparseDriveState() if state is None else state
         feature_maps = self.extract_feat(images)
         det_output, det_state = self.head.det_head(feature_maps, frame, state.det)
@@ -195,13 +197,14 @@ class SparseDrive(nn.Module):
         if not hasattr(self.head, "motion_plan_head"):
             return output, SparseDriveState(det=det_state, map=map_state)
         motion, agent_motion, planning, motion_state = self.plan(
-            feature_maps, frame, det_output, map_output, state.motion)
+            feature_maps, frame, det_output, map_output, state.motion, plan_memory)
         output = dataclasses.replace(output, motion=motion, agent_motion=agent_motion,
                                      planning=planning)
         return output, SparseDriveState(det=det_state, map=map_state, motion=motion_state)
 
     def plan(self, feature_maps: list[torch.Tensor], frame: FrameInputs, det: HeadOutput,
-             map_output: HeadOutput, state: MotionQueueState | None
+             map_output: HeadOutput, state: MotionQueueState | None,
+             plan_memory: PlanQueryHook | None = None
              ) -> tuple[MotionPlanningOutput, MotionDecoding, PlanningDecision | None,
                         MotionQueueState]:
         """The motion-planning head on the last layer of both heads, and its decoders (plans
@@ -220,7 +223,7 @@ class SparseDrive(nn.Module):
         front_feature = feature_maps[-1][:, 0]  # (B, D, H / 32, W / 32) of camera 0
         motion, motion_state = head(detections, map_instances, front_feature,
                                     frame.global_from_lidar, det.temporal_mask,
-                                    self.head.det_head.anchor_encoder, state)
+                                    self.head.det_head.anchor_encoder, state, plan_memory)
         motion_cfg = self.config.motion
         agent_motion = decode_motion(
             detections.logits, detections.anchors, detections.quality,

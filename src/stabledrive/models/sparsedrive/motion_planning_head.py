@@ -70,6 +70,8 @@ class MotionPlanningOutput:
         plan_logits: each (B, 1, C*K), command-major (index c*K + k).
         plan_increments: each (B, 1, C*K, T, 2).
         plan_status: each (B, 1, S) the predicted ego status.
+        plan_queries: each (B, 1, C*K, D) the plan queries the refinement read (after the
+            ``plan_memory`` hook of `MotionPlanningHead.forward`, when one was given).
     """
 
     motion_logits: tuple[Tensor, ...]
@@ -77,9 +79,12 @@ class MotionPlanningOutput:
     plan_logits: tuple[Tensor, ...]
     plan_increments: tuple[Tensor, ...]
     plan_status: tuple[Tensor, ...]
+    plan_queries: tuple[Tensor, ...]
 
 
 AnchorEncoder = Callable[[Tensor], Tensor]
+#: (B, 1, C*K, D) plan queries -> the same shape (StableDrive's planning memory, ours).
+PlanQueryHook = Callable[[Tensor], Tensor]
 
 
 def sine_embedding(position: Tensor, width: int) -> Tensor:
@@ -202,6 +207,7 @@ class MotionPlanningHead(nn.Module):
     def forward(self, detections: HeadInstances, map_instances: HeadInstances,
                 front_feature: Tensor, global_from_lidar: Tensor, continuous: Tensor | None,
                 anchor_encoder: AnchorEncoder, state: MotionQueueState | None,
+                plan_memory: PlanQueryHook | None = None,
                 ) -> tuple[MotionPlanningOutput, MotionQueueState]:
         """One frame.
 
@@ -214,6 +220,8 @@ class MotionPlanningHead(nn.Module):
                 first frame).
             anchor_encoder: the detection head's anchor encoder, (..., 11) -> (..., D).
             state: the previous frame's queue, or None.
+            plan_memory: applied to the plan queries right before each ``refine`` op (ours:
+                StableDrive's SMM / momentum memory, `sparsedrive.planner`); None = upstream.
 
         Returns:
             The predictions and the queue state for the next frame.
@@ -248,6 +256,7 @@ class MotionPlanningHead(nn.Module):
         pos = torch.cat([detections.anchor_embed, ego_pos], dim=1)
 
         outputs: list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor]] = []
+        plan_queries: list[Tensor] = []
         for index, op in enumerate(c.operation_order):
             layer = self.layers[index]
             if op is MotionOperation.TEMPORAL_ATTENTION:
@@ -265,6 +274,9 @@ class MotionPlanningHead(nn.Module):
                 embedded = feature + pos
                 motion_query = motion_mode_query + embedded[:, :num_agents, None]
                 plan_query = plan_mode_query + embedded[:, num_agents:, None]
+                if plan_memory is not None:
+                    plan_query = plan_memory(plan_query)
+                plan_queries.append(plan_query)
                 outputs.append(layer(motion_query, plan_query, feature[:, num_agents:],
                                      pos[:, num_agents:]))
 
@@ -274,4 +286,5 @@ class MotionPlanningHead(nn.Module):
         return MotionPlanningOutput(motion_logits=motion_logits,
                                     motion_increments=motion_increments,
                                     plan_logits=plan_logits, plan_increments=plan_increments,
-                                    plan_status=status), next_state
+                                    plan_status=status,
+                                    plan_queries=tuple(plan_queries)), next_state
