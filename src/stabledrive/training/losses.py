@@ -306,31 +306,23 @@ def base_loss(output: PlanOutput, targets: Targets, agent_xy: Tensor, agent_mask
 # ---------------------------------------------------------------------------------------------
 
 
-def msts_loss(output: PlanOutput, refined_increments: Tensor, phase_logits: Tensor,
-              targets: Targets, agent_xy: Tensor, agent_mask: Tensor,
-              cfg: LossConfig, context: DistributedContext | None = None) -> Losses:
-    """The MSTS-assisted objective (paper Eq. msts_objective, SPEC §4).
-
-    L_base is evaluated on the refined plan (the planner's logits and agent forecasts as they
-    are); the winner of the refined GT-command branch also carries L_far and L_long.
+def scaffold_terms(refined_increments: Tensor, phase_logits: Tensor, winner: Tensor,
+                   targets: Targets, cfg: LossConfig,
+                   context: DistributedContext | None = None) -> dict[str, Tensor]:
+    """The scaffold's own MSTS terms: ``phase`` (cross-entropy of the phase logits against the
+    GT motion stages), ``far`` (L1 of the winner's refined positions from ``far_first_step``
+    on) and ``long`` (its longitudinal position, velocity and acceleration, with ``long_y``,
+    ``long_vy``, ``long_ay``); the objective adds ``phase_weight * phase + far_weight * far +
+    long_weight * long`` to L_base.
 
     Args:
-        output: the planner's output (logits, agent forecasts).
-        refined_increments: (B, C, K, T, 2) the scaffold's refined increments [m], or
-            (B, 1, K, T, 2) those of the GT command's branch alone (all the loss reads).
-        phase_logits: (B, T, P) the scaffold's phase logits, P = 4 in `MotionStage` order.
-        targets: GT of the rows (GT motion stages are derived here, never given to a model).
-        agent_xy, agent_mask: as for `base_loss`.
-        cfg: weights, the far-horizon start and motion-stage thresholds.
-        context: as for `base_loss`.
+        refined_increments: (B, C, K, T, 2) or (B, 1, K, T, 2) (the GT command's branch).
+        phase_logits: (B, T, P) the scaffold's phase logits.
+        winner: (B,) int64 the winning mode of the GT command's refined branch.
+        targets, cfg, context: as for `msts_loss`.
     """
+    terms: dict[str, Tensor] = {}
     mask = targets.ego_future_mask  # (B, T)
-    terms, winner, _ = plan_losses(refined_increments, output.logits, targets, cfg, context)
-    terms.update(agent_motion_losses(output.agent_increments, output.agent_logits, agent_xy,
-                                     agent_mask, targets, cfg, context))
-    base = _weighted_base(terms, cfg)
-    terms["base"] = base.detach()
-
     labels = motion_stage_labels(targets.ego_future_increments, cfg)  # (B, T)
     cross_entropy = F.cross_entropy(phase_logits.reshape(-1, phase_logits.shape[-1]),
                                     labels.reshape(-1), reduction="none")  # (B*T,)
@@ -349,6 +341,35 @@ def msts_loss(output: PlanOutput, refined_increments: Tensor, phase_logits: Tens
         terms[name] = masked_l1(p[..., None], a[..., None], mask, context)
     terms["long"] = (cfg.long_y_weight * terms["long_y"] + cfg.long_vy_weight * terms["long_vy"]
                      + cfg.long_ay_weight * terms["long_ay"])
+    return terms
+
+
+def msts_loss(output: PlanOutput, refined_increments: Tensor, phase_logits: Tensor,
+              targets: Targets, agent_xy: Tensor, agent_mask: Tensor,
+              cfg: LossConfig, context: DistributedContext | None = None) -> Losses:
+    """The MSTS-assisted objective (paper Eq. msts_objective, SPEC §4).
+
+    L_base is evaluated on the refined plan (the planner's logits and agent forecasts as they
+    are); the winner of the refined GT-command branch also carries L_far and L_long.
+
+    Args:
+        output: the planner's output (logits, agent forecasts).
+        refined_increments: (B, C, K, T, 2) the scaffold's refined increments [m], or
+            (B, 1, K, T, 2) those of the GT command's branch alone (all the loss reads).
+        phase_logits: (B, T, P) the scaffold's phase logits, P = 4 in `MotionStage` order.
+        targets: GT of the rows (GT motion stages are derived here, never given to a model).
+        agent_xy, agent_mask: as for `base_loss`.
+        cfg: weights, the far-horizon start and motion-stage thresholds.
+        context: as for `base_loss`.
+    """
+    terms, winner, _ = plan_losses(refined_increments, output.logits, targets, cfg, context)
+    terms.update(agent_motion_losses(output.agent_increments, output.agent_logits, agent_xy,
+                                     agent_mask, targets, cfg, context))
+    base = _weighted_base(terms, cfg)
+    terms["base"] = base.detach()
+
+    terms.update(scaffold_terms(refined_increments, phase_logits, winner, targets, cfg,
+                                context))
     total = (base + cfg.phase_weight * terms["phase"] + cfg.far_weight * terms["far"]
              + cfg.long_weight * terms["long"])
     return Losses(total=total, terms=terms)

@@ -6,6 +6,8 @@ on the stage and the perception kind.
                                       alone: detector + map head, no planner)
       model.perception == oracle  ->  loop.train_oracle        (scene tensors in)
       model.perception == camera  ->  camera_loop.train_camera (six camera images in)
+        and perception.architecture == sparsedrive -> sparsedrive.loop.train_sparsedrive
+                                      (SparseDrive-S with the planning memory)
 
 The oracle path imports without torchvision (the camera stages need the ``camera`` extra).
 """
@@ -131,7 +133,7 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
     out_dir = Path(out_dir)
     checkpoint_path = out_dir / CHECKPOINT_NAME
     sections = RESUME_SECTIONS + (("perception",) if cfg.model.perception == Perception.CAMERA
-                                  else ())
+                                  else ()) + (("sparsedrive",) if cfg.uses_sparsedrive else ())
     resume = read_resume(checkpoint_path, cfg, stage, split, context, sections)
     if resume is None and init is None and stage != Stage.BASE:
         raise ValueError(f"stage {stage.value!r} starts from a checkpoint: pass init (--init), "
@@ -142,6 +144,12 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
         raise ValueError(f"cache {cache.root} was built with data settings "
                          f"{to_dict(cache.data_config)}, the config has {to_dict(cfg.data)}")
     with deterministic(context.device.type == "cpu"):
+        if cfg.uses_sparsedrive:
+            from stabledrive.training.sparsedrive.loop import train_sparsedrive
+
+            return train_sparsedrive(cfg, stage, cache, out_dir, Path(init) if init else None,
+                                     split, context, resume, show_progress, log_samples,
+                                     num_workers)
         if cfg.model.perception == Perception.CAMERA:
             # Imported here: the camera planner needs torchvision (the optional ``camera``
             # extra), the oracle planner does not.
