@@ -222,10 +222,11 @@ def default_map_source(nusc: Any, dataroot: str | Path) -> MapSourceChain:
                            LanesJsonMapSource(Path(dataroot) / "maps")])
 
 
-def map_source_for_cache(cache: Any) -> MapSourceChain:
-    """The map source a planning cache was built from (its manifest's dataroot and scene
-    locations; the scenes' ego positions from its samples), for pdm-lite."""
-    dataroot = Path(cache.manifest["dataroot"])
+def map_source_for_cache(cache: Any, dataroot: str | Path | None = None) -> MapSourceChain:
+    """The map source a planning cache was built from (its manifest's dataroot, or
+    ``dataroot`` where given, and scene locations; the scenes' ego positions from its
+    samples), for pdm-lite and the map training targets."""
+    dataroot = Path(cache.manifest["dataroot"] if dataroot is None else dataroot)
     xy = np.asarray(cache.arrays["lidar2global"])[:, :2, 3]
     positions = {name: xy[rows] for name, rows in cache.scene_rows().items()}
     return MapSourceChain([

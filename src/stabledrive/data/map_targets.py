@@ -250,13 +250,15 @@ class MapTargetBuilder:
         cache: the planning cache (scene names and lidar poses of its samples).
         source: the map source (``LanesJsonMapSource`` for the bundled data).
         class_names, roi_m, num_points: the map head's classes, ROI [m] and points (N).
+        min_length_m: clipped pieces shorter than this are dropped [m].
     """
 
     def __init__(self, cache: PlanningCache, source: MapSource, class_names: Sequence[str],
-                 roi_m: tuple[float, float], num_points: int) -> None:
+                 roi_m: tuple[float, float], num_points: int, min_length_m: float = 1.0) -> None:
         class_kind_indices(class_names)  # a clear error for an unknown class, now
         self.cache, self.source = cache, source
         self.class_names, self.roi_m, self.num_points = tuple(class_names), roi_m, num_points
+        self.min_length_m = min_length_m
         self._scenes: dict[str, ScenePolylines] = {}
 
     def sample(self, index: int) -> SampleMapTargets:
@@ -269,7 +271,8 @@ class MapTargetBuilder:
             return SampleMapTargets(np.zeros((0, self.num_points, 2), np.float32),
                                     np.zeros(0, np.int64))
         return sample_map_targets(polylines, self.cache.arrays["lidar2global"][index],
-                                  self.class_names, self.roi_m, self.num_points)
+                                  self.class_names, self.roi_m, self.num_points,
+                                  self.min_length_m)
 
     def batch(self, indices: Sequence[int]) -> MapTargets:
         """``MapTargets`` of the given samples, padded."""

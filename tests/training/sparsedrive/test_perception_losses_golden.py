@@ -79,8 +79,8 @@ def our_losses(golden_model: SparseDrive, golden_images: list[torch.Tensor],
     terms |= motion_losses(motion, matches, [targets.agent_increments], [targets.agent_mask],
                            motion_cfg)
     assert frame.command is not None
-    terms |= planning_losses(motion, targets.ego_increments, targets.ego_mask, frame.command,
-                             torch.zeros(1, 10), motion_cfg)
+    terms |= planning_losses(motion, targets.ego_increments[None], targets.ego_mask[None],
+                             frame.command, targets.ego_status[None], motion_cfg)
     total = torch.stack([value.sum() for value in terms.values()]).sum()
     total.backward()
     values = {name: float(value) for name, value in terms.items()}
