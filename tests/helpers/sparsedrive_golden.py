@@ -9,6 +9,7 @@ JPEGs, as the generator did (checked by their sha256).
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import os
 from pathlib import Path
@@ -16,10 +17,12 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
 from stabledrive.checkpoint import load_checkpoint
 from stabledrive.cli import main
 from stabledrive.config import CameraInputConfig
+from stabledrive.models.sparsedrive.aggregation import DeformableFeatureAggregation
 from stabledrive.models.sparsedrive.checkpoint_import import sparsedrive_from_checkpoint
 from stabledrive.models.sparsedrive.head import FrameInputs
 from stabledrive.models.sparsedrive.model import SparseDrive
@@ -71,3 +74,17 @@ def frame_inputs(reference: dict[str, np.ndarray], index: int) -> FrameInputs:
                        global_from_lidar=array("img_metas/T_global")[None].double(),
                        lidar_from_global=array("img_metas/T_global_inv")[None].double(),
                        command=array("gt_ego_fut_cmd"))
+
+
+def training_copy(model: SparseDrive) -> SparseDrive:
+    """A train-mode copy (BatchNorm on batch statistics) with every dropout off, as the golden
+    step ran."""
+    trained = copy.deepcopy(model).train()
+    for module in trained.modules():
+        if isinstance(module, nn.Dropout):
+            module.p = 0.0
+        elif isinstance(module, nn.MultiheadAttention):
+            module.dropout = 0.0
+        elif isinstance(module, DeformableFeatureAggregation):
+            module.attn_drop = 0.0
+    return trained

@@ -4,7 +4,6 @@ the gradient norm of every parameter after the backward pass of that sum."""
 
 from __future__ import annotations
 
-import copy
 import json
 from pathlib import Path
 from typing import Any
@@ -13,13 +12,11 @@ import numpy as np
 import pytest
 import torch
 from helpers.sparsedrive_fixtures import require
-from helpers.sparsedrive_golden import frame_inputs, golden_folder
+from helpers.sparsedrive_golden import frame_inputs, golden_folder, training_copy
 from helpers.sparsedrive_train_targets import train_targets
-from torch import nn
 
 from stabledrive.config.sparsedrive_losses import DetectionLossConfig, MapLossConfig
 from stabledrive.config.sparsedrive_motion import MotionPlanningLossConfig
-from stabledrive.models.sparsedrive.aggregation import DeformableFeatureAggregation
 from stabledrive.models.sparsedrive.model import SparseDrive
 from stabledrive.training.sparsedrive.detection_losses import detection_losses
 from stabledrive.training.sparsedrive.map_losses import map_losses
@@ -28,20 +25,6 @@ from stabledrive.training.sparsedrive.motion_losses import motion_losses, planni
 RELATIVE_TOLERANCE = 1e-4
 #: Our measurements: "losses" (term -> value) and "gradients" (parameter -> gradient norm).
 Measured = dict[str, dict[str, float]]
-
-
-def training_copy(model: SparseDrive) -> SparseDrive:
-    """A train-mode copy (BatchNorm on batch statistics) with every dropout off, as the golden
-    step ran."""
-    trained = copy.deepcopy(model).train()
-    for module in trained.modules():
-        if isinstance(module, nn.Dropout):
-            module.p = 0.0
-        elif isinstance(module, nn.MultiheadAttention):
-            module.dropout = 0.0
-        elif isinstance(module, DeformableFeatureAggregation):
-            module.attn_drop = 0.0
-    return trained
 
 
 @pytest.fixture(scope="module")
