@@ -102,7 +102,8 @@ class SparseDriveTargets(TensorContainer):
         map_orderings: (M, P, N, 2) float32 every point ordering of each element [m]
             (``point_orderings``).
         map_labels: (M,) int64 index into the map classes.
-        ego_increments: (T, 2) float32 the ego's future per-step displacements [m].
+        ego_increments: (T, 2) float32 the ego's future per-step displacements [m] (0 where
+            the step is unknown).
         ego_mask: (T,) bool known future steps (False past the scene's end).
         command: (3,) float32 one-hot driving command [right, left, straight].
         ego_status: (10,) float32 the ego-status target: zeros (the cache has no CAN bus;
@@ -258,15 +259,17 @@ class SparseDriveTargetBuilder:
                                                      self.map_builder.num_points, 2))
         command = torch.zeros(NUM_COMMANDS)
         command[int(arrays["command"][index])] = 1.0
-        ego = slice(0, self.ego_steps)
+        ego_mask = arrays["ego_future_mask"][index][:self.ego_steps].astype(bool)
+        ego_increments = np.where(ego_mask[:, None],
+                                  arrays["ego_future_increments"][index][:self.ego_steps], 0.0)
         return SparseDriveTargets(
             boxes=torch.from_numpy(boxes).float(), labels=torch.from_numpy(labels).long(),
             agent_increments=torch.from_numpy(agent_increments).float(),
             agent_mask=torch.from_numpy(agent_mask),
             map_orderings=torch.from_numpy(orderings).float(),
             map_labels=self.label_of_kind[torch.from_numpy(sample_map.labels)],
-            ego_increments=torch.from_numpy(arrays["ego_future_increments"][index][ego]).float(),
-            ego_mask=torch.from_numpy(arrays["ego_future_mask"][index][ego].astype(bool)),
+            ego_increments=torch.from_numpy(ego_increments).float(),
+            ego_mask=torch.from_numpy(ego_mask),
             command=command, ego_status=torch.zeros(EGO_STATUS_DIMS),
             map_classes_label=self.map_classes_label(index))
 
