@@ -66,7 +66,7 @@ def our_losses(golden_model: SparseDrive, golden_images: list[torch.Tensor],
                              frame.command, targets.ego_status[None], motion_cfg)
     total = torch.stack([value.sum() for value in terms.values()]).sum()
     total.backward()
-    values = {name: float(value) for name, value in terms.items()}
+    values = {name: float(value.detach()) for name, value in terms.items()}
     values["total"] = float(total)
     gradients = {name: float(parameter.grad.norm()) for name, parameter
                  in model.named_parameters() if parameter.grad is not None}
