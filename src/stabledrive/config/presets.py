@@ -11,10 +11,12 @@ import dataclasses
 from stabledrive.config.data import DatasetConfig
 from stabledrive.config.map_head import MapHeadConfig
 from stabledrive.config.model import ModelConfig, Perception, PlanPrior, ScaffoldConfig
-from stabledrive.config.perception import (BackboneKind, CameraInputConfig, DetectorConfig,
+from stabledrive.config.perception import (BackboneKind, CameraArchitecture, CameraInputConfig,
+                                           DetectorConfig,
                                            PerceptionConfig)
 from stabledrive.config.protocol import ReproduceConfig
 from stabledrive.config.root import StableDriveConfig
+from stabledrive.config.sparsedrive import SparseDriveConfig
 from stabledrive.config.train import OptimConfig, TrainConfig
 
 
@@ -99,6 +101,21 @@ CAMERA_SMOKE = dataclasses.replace(
                               branch_steps=60, cv_folds=0, cost_repeats=5),
 )
 
+#: The SparseDrive-S camera planner (``perception.architecture=sparsedrive``) on a CPU with the
+#: bundled real images: `SparseDriveConfig.smoke` (D = 32, ResNet-50 at width 8, 100 box and 20
+#: polyline instances, 6 s plans) at 176 x 64 from random weights, anchors fitted on the split;
+#: the planner fields follow the head (D = 32). Budgets as ``camera-smoke``'s. All values ours.
+SPARSEDRIVE_SMOKE = dataclasses.replace(
+    CAMERA_SMOKE,
+    model=dataclasses.replace(CAMERA_SMOKE.model, d_model=32, num_heads=4),
+    scaffold=dataclasses.replace(CAMERA_SMOKE.scaffold, d_model=32),
+    perception=dataclasses.replace(
+        CAMERA_SMOKE.perception, architecture=CameraArchitecture.SPARSEDRIVE,
+        images=dataclasses.replace(CAMERA_SMOKE.perception.images, image_width=176,
+                                   image_height=64)),
+    sparsedrive=SparseDriveConfig.smoke(),
+)
+
 #: The perception learning check (``train --stage perception --preset camera-learn``): the
 #: camera-smoke front end at 192 x 64 with 900 anchors, single frame (no carried instances),
 #: the training-only centre-heatmap head, 150 steps at batch 4 on 2 threads (~3 min on an
@@ -134,6 +151,7 @@ NUSCENES_FULL_CAMERA = dataclasses.replace(
 PRESETS: dict[str, StableDriveConfig] = {
     "mini-cpu": MINI_CPU, "mini-cpu-full": MINI_CPU_FULL, "nuscenes-full": NUSCENES_FULL,
     "camera-smoke": CAMERA_SMOKE, "camera-learn": CAMERA_LEARN,
+    "sparsedrive-smoke": SPARSEDRIVE_SMOKE,
     "nuscenes-full-camera": NUSCENES_FULL_CAMERA,
 }
 

@@ -193,6 +193,17 @@ class SparseDriveConfig:
             motion=REDUCED_MOTION,
         )
 
+    @classmethod
+    def smoke(cls) -> SparseDriveConfig:
+        """The CPU smoke model (preset ``sparsedrive-smoke``, ours): the reduced sizes planning
+        6 s (12 steps), 100 box instances (60 carried), no dropout (a few hundred batch-1 steps
+        from random weights)."""
+        reduced = cls.reduced()
+        return replace(reduced, dropout=0.0, attn_drop=0.0,
+                       det=replace(reduced.det, num_anchor=100, num_temp_instances=60,
+                                   num_output=50),
+                       motion=replace(reduced.motion, ego_steps=12, dropout=0.0))
+
 
 def check_planner_sizes(sparsedrive: SparseDriveConfig, model: ModelConfig) -> None:
     """The planner fields of ``model`` must describe the motion-planning head of

@@ -61,7 +61,7 @@ from stabledrive.training.perception.stream import CameraStream, map_target_buil
 from stabledrive.training.run_state import (CHECKPOINT_NAME, PlannerRun, memory_tensors,
                                             restore_planner_run, split_record)
 from stabledrive.training.scaffold import MotionStageScaffold, ScaffoldOutput
-from stabledrive.training.sparsedrive.anchors import fit_sparsedrive_anchors
+
 from stabledrive.training.sparsedrive.total_loss import sparsedrive_losses, total_loss
 from stabledrive.training.step_log import LOG_NAME, Meter, StepLog
 from stabledrive.types import Targets
@@ -166,6 +166,8 @@ def _initialise(model: SparseDrivePlanner, cfg: StableDriveConfig, stage: Stage,
                 ) -> dict[str, Any]:
     """Weights of a fresh run (module docstring); returns the run record's entry."""
     if init is None:
+        from stabledrive.models.sparsedrive.anchors import fit_sparsedrive_anchors  # TODO merge
+
         return {"anchors": fit_sparsedrive_anchors(model, cache, indices, cfg.train.seed)}
     checkpoint = load_checkpoint(init)
     theirs = checkpoint.get("config", {}).get("sparsedrive")
