@@ -6,8 +6,10 @@ maps onto ours by identity. Without ``with_motion_plan`` the model is stage 1 (p
 
 Known differences from upstream (swc-17/SparseDrive), each deliberate:
 
-- GridMask and the denoising groups (0 in the configs) are not here; the detection, map and
-  motion-planning targets and losses are in ``stabledrive.training.sparsedrive`` (in train mode
+- GridMask (``training.sparsedrive.grid_mask``, applied to the images before ``forward``)
+  and the denoising groups (0 in the configs) are not here; the targets are
+  ``data.sparsedrive_targets``, the detection, map and motion-planning losses
+  ``stabledrive.training.sparsedrive`` (``total_loss.sparsedrive_losses``; in train mode
   with dropout 0, one step's 41 loss terms and 1142 gradient norms equal upstream's to <= 3e-7
   and <= 2.1e-6 relative: ``tests/training/sparsedrive/test_perception_losses_golden.py``);
   `DenseDepthNet` computes depths, its loss is not written.
