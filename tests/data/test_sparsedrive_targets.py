@@ -103,6 +103,8 @@ def test_boxes_futures_and_the_ego_on_a_hand_built_sample(tmp_path: Path) -> Non
     assert targets.map_classes_label == NO_MAP_LABEL
     with pytest.raises(ValueError, match="ego_steps=5 must be in 1..4"):
         sparsedrive_targets(cache, tmp_path, 0, ego_steps=5, agent_steps=3)
+    with pytest.raises(ValueError, match="index 1 is not a sample of the cache"):
+        sparsedrive_targets(cache, tmp_path, 1, ego_steps=4, agent_steps=3)
     with pytest.raises(ValueError, match="name a map kind twice"):
         sparsedrive_targets(cache, tmp_path, 0, ego_steps=4, agent_steps=3,
                             map_classes={"a": ("lane_divider",), "b": ("lane_divider",)})

@@ -236,6 +236,9 @@ class SparseDriveTargetBuilder:
 
     def sample(self, index: int) -> SparseDriveTargets:
         """The targets of cache sample ``index``."""
+        if not 0 <= index < self.cache.num_samples:
+            raise ValueError(f"SparseDriveTargetBuilder.sample: index {index} is not a sample "
+                             f"of the cache ({self.cache.num_samples} samples)")
         arrays = self.cache.arrays
         start, stop = (int(x) for x in self.cache.offsets["agent_counts"][index:index + 2])
         rows = np.arange(start, stop)

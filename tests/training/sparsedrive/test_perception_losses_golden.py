@@ -67,7 +67,7 @@ def our_losses(golden_model: SparseDrive, golden_images: list[torch.Tensor],
     total = torch.stack([value.sum() for value in terms.values()]).sum()
     total.backward()
     values = {name: float(value.detach()) for name, value in terms.items()}
-    values["total"] = float(total)
+    values["total"] = float(total.detach())
     gradients = {name: float(parameter.grad.norm()) for name, parameter
                  in model.named_parameters() if parameter.grad is not None}
     return {"losses": values, "gradients": gradients}
