@@ -490,7 +490,8 @@ def _camera_perception(args: argparse.Namespace, cache: PlanningCache, camera_ru
     if stale.exists():
         stale.unlink()  # the directory is incomplete until the new metrics.json lands
     cfg = StableDriveConfig.from_dict(ckpt["config"])
-    return evaluate_camera_perception(cache, camera_run, cfg.perception.map, args.out, name)
+    return evaluate_camera_perception(cache, camera_run, cfg.evaluated_map_head, args.out,
+                                      name)
 
 
 def _detection(args: argparse.Namespace, cache: PlanningCache) -> int:

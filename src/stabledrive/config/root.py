@@ -8,6 +8,7 @@ from typing import Any
 
 from stabledrive.config.base import from_dict, to_dict
 from stabledrive.config.data import DataConfig, DatasetConfig
+from stabledrive.config.map_head import MapHeadConfig
 from stabledrive.config.model import ModelConfig, ScaffoldConfig
 from stabledrive.config.model import Perception
 from stabledrive.config.perception import CameraArchitecture, PerceptionConfig
@@ -62,6 +63,20 @@ class StableDriveConfig:
         """The camera planner is SparseDrive-S (``perception.architecture=sparsedrive``)."""
         return (self.model.perception == Perception.CAMERA
                 and self.perception.architecture == CameraArchitecture.SPARSEDRIVE)
+
+    @property
+    def evaluated_map_head(self) -> MapHeadConfig:
+        """The map head the map AP scores: ``perception.map``, or for SparseDrive-S its head
+        described in those terms (classes ped_crossing / divider / boundary, its points, the
+        upstream protocol: no length filter, ``simplify(0.2)`` GT; the divider logit is
+        scored against the lane dividers, as ``lane_divider``)."""
+        if not self.uses_sparsedrive:
+            return self.perception.map
+        head = self.sparsedrive.map
+        return MapHeadConfig(classes=("ped_crossing", "lane_divider", "road_boundary"),
+                             directed_classes=(), num_instances=head.num_anchor,
+                             num_temporal_instances=head.num_temp_instances,
+                             num_points=head.num_sample, evaluation_protocol="upstream")
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form (`to_dict`), saved as ``config.json`` and in every checkpoint."""

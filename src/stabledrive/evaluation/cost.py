@@ -340,13 +340,21 @@ def checkpoint_cost(name: str, cache: PlanningCache, checkpoint: str | Path | di
                          warmup=warmup, repeats=repeats)
     if not camera:
         return CycleCost(whole)
+    image_size = (cfg.perception.images.image_width, cfg.perception.images.image_height)
+    if cfg.uses_sparsedrive:
+        from stabledrive.evaluation.sparsedrive_cost import planner_part_costs
+        from stabledrive.models.sparsedrive.planner import SparseDrivePlanner
+
+        assert isinstance(model, SparseDrivePlanner)
+        parts = planner_part_costs(model, measured.camera, measured.command, state, cycle,
+                                   warmup, repeats, torch.device(device))
+        return CycleCost(whole, parts, cfg.model.memory.value, image_size)
     from stabledrive.models.camera_planner import CameraPlanner
 
     assert isinstance(model, CameraPlanner)
     return CycleCost(whole, camera_part_costs(model, measured, state, cycle, modules[1:],
                                               refine, warmup, repeats, torch.device(device)),
-                     cfg.model.memory.value,
-                     (cfg.perception.images.image_width, cfg.perception.images.image_height))
+                     cfg.model.memory.value, image_size)
 
 
 def camera_part_costs(model: CameraPlanner, measured: CycleInputs, state: Any,

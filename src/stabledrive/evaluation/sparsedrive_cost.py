@@ -37,9 +37,13 @@ from stabledrive.evaluation.cost import (CycleCost, PartCost, count_flops, count
 from stabledrive.models.perception.sparsedrive_outputs import top_detections, top_map_instances
 from stabledrive.models.sparsedrive.checkpoint_import import CONFIG_KEY, sparsedrive_from_checkpoint
 from stabledrive.models.sparsedrive.head import FrameInputs
+from stabledrive.camera_types import CameraBatch
 from stabledrive.models.sparsedrive.model import SparseDrive, SparseDriveState
+from stabledrive.models.sparsedrive.planner import (SparseDriveCycleState, SparseDrivePlanner,
+                                                    frame_inputs)
 
-__all__ = ["is_sparsedrive_checkpoint", "sparsedrive_cycle_cost", "synthetic_frame"]
+__all__ = ["is_sparsedrive_checkpoint", "planner_part_costs", "sparsedrive_cycle_cost",
+           "synthetic_frame"]
 
 NUM_CAMERAS = 6
 FRAME_INTERVAL_S = 0.5  # nuScenes keyframes
@@ -153,3 +157,30 @@ def part_costs(model: SparseDrive, images: torch.Tensor, frame: FrameInputs,
     return tuple(PartCost(part, count_parameters(owners), count_flops(fn),
                           median_latency_ms(fn, warmup, repeats, device))
                  for part, fn, owners in parts)
+
+
+def planner_part_costs(model: SparseDrivePlanner, camera: CameraBatch, command: torch.Tensor,
+                       state: SparseDriveCycleState, cycle: Callable[[], Any],
+                       warmup: int, repeats: int, device: torch.device) -> tuple[PartCost, ...]:
+    """The parts of a SparseDrive planner's cycle (one row, ``state`` its previous cycle):
+    upstream's parts (`part_costs`) and the planning memory alone on the inputs it had in
+    ``cycle`` (SMM's share; the motion-planning head part runs without it)."""
+    captured: dict[str, Any] = {}
+
+    def keep(module: nn.Module, args: tuple[Any, ...]) -> None:
+        captured["memory"] = args
+
+    hook = model.memory.register_forward_pre_hook(keep)
+    try:
+        with torch.no_grad():
+            cycle()
+    finally:
+        hook.remove()
+    previous = state.perception[0] or SparseDriveState()
+    parts = part_costs(model, camera.images, frame_inputs(camera, command), previous, warmup,
+                       repeats, device)
+    memory = PartCost("memory", count_parameters([model.memory]),
+                      count_flops(lambda: model.memory(*captured["memory"])),
+                      median_latency_ms(lambda: model.memory(*captured["memory"]), warmup,
+                                        repeats, device))
+    return parts + (memory,)

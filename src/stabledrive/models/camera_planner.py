@@ -157,6 +157,7 @@ class CameraCyclePlanner:
     def __init__(self, model: CameraPlanner) -> None:
         self.model = model
         self.model_config = model.model_cfg
+        self.camera_inputs = model.perception_cfg.images  # the image pipeline it was trained on
 
     def initial_state(self, batch_size: int, device: Device = None) -> CameraPlannerState:
         return CameraPlannerState(self.model.initial_memory(batch_size, device),

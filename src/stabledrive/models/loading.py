@@ -43,8 +43,10 @@ __all__ = ["CAMERA_PREFIXES", "PERCEPTION_CHECKPOINT_NOTE", "PERCEPTION_PARTS",
            "load_perception_weights", "load_planner", "open_checkpoint",
            "is_perception_checkpoint", "perception_from_checkpoint"]
 
-#: State-dict names that only a camera planner has (its perception parts).
-CAMERA_PREFIXES = ("backbone.", "detector.", "map_head.", "ego_instance.")
+#: State-dict names that only a camera planner has (its perception parts): the compact front
+#: end's, and SparseDrive-S's (upstream's names).
+CAMERA_PREFIXES = ("backbone.", "detector.", "map_head.", "ego_instance.", "img_backbone.",
+                   "head.det_head.")
 #: The camera front end's submodules, named as in `CameraPerception` and `CameraPlanner`.
 PERCEPTION_PARTS = ("backbone", "detector", "map_head")
 #: Checkpoints written before the map head held ``perception.backbone.*`` and
@@ -168,7 +170,15 @@ def load_planner(checkpoint: Checkpoint, map_location: str = "cpu",
                               "(train with --set model.perception=camera)")
     cfg = checkpoint_config(checkpoint, ckpt)
     planner: CyclePlanner[Any]
-    if kind == Perception.CAMERA:
+    if cfg.uses_sparsedrive:
+        from stabledrive.models.sparsedrive.planner import (SparseDriveCyclePlanner,
+                                                            SparseDrivePlanner)
+
+        model = SparseDrivePlanner(cfg.sparsedrive, cfg.model)
+        check_state_dict_fits(model.state_dict(), ckpt["planner"], label)
+        model.load_state_dict(ckpt["planner"], strict=True)
+        planner = SparseDriveCyclePlanner(model.eval(), cfg.perception.images)
+    elif kind == Perception.CAMERA:
         from stabledrive.models.camera_planner import CameraCyclePlanner
 
         planner = CameraCyclePlanner(camera_planner_from_state_dict(cfg, ckpt["planner"],

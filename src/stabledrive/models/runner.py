@@ -27,7 +27,7 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
-from stabledrive.config import ModelConfig, Perception
+from stabledrive.config import CameraInputConfig, ModelConfig, Perception
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.nuscenes import DataError
 from stabledrive.models.protocol import CycleInputs, CycleOutput, CyclePlanner, put_state_rows, \
@@ -177,9 +177,13 @@ def run_sequential(planner: CyclePlanner[Any], cache: PlanningCache,
         from stabledrive.data.camera_dataset import collate_camera_items
 
         collate = collate_camera_items
-        camera_model = cast("CameraPlanner", planner.model)
-        camera_items = _camera_items(camera_model, cache, idx, camera_items)
-        record = _empty_perception(camera_model, len(idx), max_boxes)
+        camera_items = _camera_items(cast(Any, planner).camera_inputs, cache, idx,
+                                     camera_items)
+        if hasattr(planner, "record_perception"):  # the planner records its own outputs
+            record = cast(Any, planner).empty_perception_record(len(idx), max_boxes)
+        else:  # the compact front end (CameraPlanner)
+            camera_model = cast("CameraPlanner", planner.model)
+            record = _empty_perception(camera_model, len(idx), max_boxes)
     model = planner.model
     was_training = model.training
     model.to(device).eval()
@@ -207,7 +211,9 @@ def run_sequential(planner: CyclePlanner[Any], cache: PlanningCache,
                     positions = refined_positions(scaffold_refine, plan, output.batch)
                     selected, mode = planner.reselect(output, positions, command)
                 record_cycle(result, where, plan, positions, selected, mode)
-                if record is not None:
+                if record is not None and hasattr(planner, "record_perception"):
+                    cast(Any, planner).record_perception(record, where, output)
+                elif record is not None:
                     _record_perception(record, where, output)
                 if bar is not None:
                     bar.update(len(rows))
@@ -308,7 +314,7 @@ def _progress_bar(total: int, enabled: bool) -> Any:
     return progress_bar(total=total, desc="planner cycles", unit="sample")
 
 
-def _camera_items(model: CameraPlanner, cache: PlanningCache, idx: NDArray[np.int64],
+def _camera_items(images: CameraInputConfig, cache: PlanningCache, idx: NDArray[np.int64],
                   camera_items: Any) -> Any:
     """The camera items of a camera run, after checking every sample has its six images."""
     have = samples_with_images(cache, idx)
@@ -321,7 +327,7 @@ def _camera_items(model: CameraPlanner, cache: PlanningCache, idx: NDArray[np.in
         return camera_items
     from stabledrive.data.camera_dataset import CameraDataset
 
-    return CameraDataset(cache, model.perception_cfg.images, train=False)
+    return CameraDataset(cache, images, train=False)
 
 
 def _empty_perception(model: CameraPlanner, count: int, max_boxes: int) -> PerceptionRecord:

@@ -356,7 +356,7 @@ class Reproduction:
         out = self.run_dir / fold.name / "perception" / name
         if self._nusc is None:
             self._nusc = load_nuscenes(cache.manifest["dataroot"], cache.manifest["version"])
-        block = evaluate_camera_perception(cache, result, self.cfg.perception.map, out,
+        block = evaluate_camera_perception(cache, result, self.cfg.evaluated_map_head, out,
                                            LABELS.get(name, name), nusc=self._nusc)
         write_text(out / "perception.json", json.dumps(block, indent=2))
 

@@ -60,7 +60,7 @@ def play(planner: SparseDrivePlanner, cameras: list[CameraBatch],
          reference: dict[str, np.ndarray], mini_cache: Any,
          golden_frames: list[dict[str, Any]]) -> list[Any]:
     """The frames through the cycle protocol (one row, state carried); each cycle's output."""
-    cycle = SparseDriveCyclePlanner(planner)
+    cycle = SparseDriveCyclePlanner(planner, CameraInputConfig())
     state = cycle.initial_state(1)
     outputs = []
     for index, camera in enumerate(cameras):
@@ -128,7 +128,7 @@ def test_smm_reads_the_cache_only_with_history_and_a_reset_forgets_it(
     assert torch.equal(smm[1].plan.previous_queries, smm[0].plan.queries)
     assert float((smm[1].plan.increments - base[1].plan.increments).abs().max()) > 1e-3
     # A reset at frame 1 equals frame 1 played first.
-    cycle = SparseDriveCyclePlanner(smm_planner)
+    cycle = SparseDriveCyclePlanner(smm_planner, CameraInputConfig())
     state = cycle.initial_state(1)
     rows = [int(frame["cache_index"]) for frame in golden_frames]
     with torch.no_grad():

@@ -34,15 +34,18 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor
 
 from stabledrive.camera_types import CameraBatch
-from stabledrive.config import ModelConfig, Perception
+from stabledrive.config import CameraInputConfig, ModelConfig, Perception
 from stabledrive.config.sparsedrive import SparseDriveConfig, check_planner_sizes
 from stabledrive.models.memory import (MemoryReadout, build_memory, clear_invalid_rows,
                                        history_validity, write_memory)
 from stabledrive.models.protocol import CycleInputs, CycleOutput, Device, state_rows
+from stabledrive.models.runner import PerceptionRecord
 from stabledrive.models.sparsedrive.head import FrameInputs
 from stabledrive.models.sparsedrive.model import SparseDrive, SparseDriveOutput, SparseDriveState
 from stabledrive.models.sparsedrive.planning_decoder import decode_planning
@@ -198,13 +201,18 @@ class SparseDriveCyclePlanner:
     ``CycleOutput.perception`` holds the rows' ``SparseDrivePlanOutput`` (a tuple) and
     ``CycleOutput.batch`` the input batch (the plan's agents are the detection instances,
     which a ``SceneBatch`` does not describe).
+
+    Args:
+        model: the planner.
+        camera_inputs: the image pipeline its checkpoint was trained with.
     """
 
     perception = Perception.CAMERA
 
-    def __init__(self, model: SparseDrivePlanner) -> None:
+    def __init__(self, model: SparseDrivePlanner, camera_inputs: CameraInputConfig) -> None:
         self.model = model
         self.model_config = model.model_cfg
+        self.camera_inputs = camera_inputs  # the image pipeline it was trained on
 
     def initial_state(self, batch_size: int, device: Device = None) -> SparseDriveCycleState:
         return SparseDriveCycleState(self.model.initial_memory(batch_size, device),
@@ -235,6 +243,46 @@ class SparseDriveCyclePlanner:
         plan = PlanOutput.collate([row.plan for row in rows])
         new_state = SparseDriveCycleState(MemoryState.collate(memories), tuple(perception))
         return CycleOutput(plan=plan, batch=inputs.batch, perception=tuple(rows)), new_state
+
+    def empty_perception_record(self, count: int, max_boxes: int) -> PerceptionRecord:
+        """A `PerceptionRecord` of zeros for ``count`` samples: the top ``max_boxes`` decoded
+        detections (of the ``num_output`` upstream keeps) and every map instance."""
+        cfg = self.model.config
+        Q = min(max_boxes, cfg.det.num_output)
+        M, Np, C = cfg.map.num_anchor, cfg.map.num_sample, cfg.map.num_classes
+        return PerceptionRecord(
+            detection_valid=np.zeros(count, bool), map_valid=np.zeros(count, bool),
+            box_center=np.zeros((count, Q, 3)), box_size=np.zeros((count, Q, 3)),
+            box_yaw=np.zeros((count, Q)), box_velocity=np.zeros((count, Q, 2)),
+            box_label=np.zeros((count, Q), np.int64), box_score=np.zeros((count, Q), np.float32),
+            map_points=np.zeros((count, M, Np, 2), np.float32),
+            map_class_logits=np.zeros((count, M, C), np.float32))
+
+    def record_perception(self, record: PerceptionRecord, where: NDArray[np.int64],
+                          output: CycleOutput) -> None:
+        """One cycle's detections and map into the rows ``where`` of ``record`` (in place).
+
+        Boxes are upstream's decoded detections, best first (`top_detections`: score = class x
+        centerness); their size slots (length, width, height) become the record's width,
+        length, height. Map instances are the last layer's polylines and class logits.
+        """
+        Q = record.box_score.shape[1]
+        for row, result in zip(where.tolist(), output.perception):
+            sd: SparseDriveOutput = result.sparsedrive
+            boxes = sd.detections.boxes[0, :Q].double().cpu()  # (Q, 10)
+            record.box_center[row] = boxes[:, 0:3].numpy()
+            record.box_size[row] = boxes[:, [4, 3, 5]].numpy()
+            record.box_yaw[row] = boxes[:, 6].numpy()
+            record.box_velocity[row] = boxes[:, 7:9].numpy()
+            record.box_label[row] = sd.detections.labels[0, :Q].cpu().numpy()
+            record.box_score[row] = sd.detections.scores[0, :Q].cpu().numpy()
+            record.detection_valid[row] = sd.det.temporal_mask is not None and bool(
+                sd.det.temporal_mask[0])
+            record.map_valid[row] = sd.map.temporal_mask is not None and bool(
+                sd.map.temporal_mask[0])
+            points = sd.map.prediction[-1][0].detach().cpu()  # (M, Np * 2)
+            record.map_points[row] = points.reshape(points.shape[0], -1, 2).numpy()
+            record.map_class_logits[row] = sd.map.classification[-1][0].detach().cpu().numpy()
 
     def reselect(self, output: CycleOutput, positions: Tensor, command: Tensor
                  ) -> tuple[Tensor, Tensor]:
