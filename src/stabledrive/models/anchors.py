@@ -75,10 +75,13 @@ def kmeans(points: NDArray[np.float64], num_clusters: int, seed: int) -> NDArray
 def _kmeans_plus_plus(x: NDArray[np.float64], k: int,
                       rng: np.random.Generator) -> NDArray[np.float64]:
     centres = [x[rng.integers(len(x))]]
+    # Each point's squared distance to its nearest chosen centre, updated with the newest centre
+    # only (O(N k) in all; the minimum is exact, so the draws equal a full recomputation's).
+    nearest = _squared_distances(x, centres[0][None])[:, 0]  # (N,)
     for _ in range(1, k):
-        nearest = _squared_distances(x, np.stack(centres)).min(axis=1)  # (N,)
         # Distinct points exist (checked by the caller), so some nearest distance is > 0.
         centres.append(x[rng.choice(len(x), p=nearest / nearest.sum())])
+        nearest = np.minimum(nearest, _squared_distances(x, centres[-1][None])[:, 0])
     return np.stack(centres).copy()
 
 
