@@ -10,6 +10,8 @@
     detection_blocks.py  box anchors: encoder, key points, refinement
     map_blocks.py        polyline anchors: encoder, key points, refinement
     checkpoint_import.py upstream (mmcv) checkpoint -> a stabledrive checkpoint
+    anchors.py           k-means anchors of a fresh model from a cache's GT (upstream's
+                         tools/kmeans formats)
     motion_planning_head.py  the motion-planning head: op list, mode queries, plan anchors
     instance_queue.py    the agents' and the ego's feature/anchor queue (explicit state)
     motion_blocks.py     the motion-planning refinement module (motion, plan, ego status)

@@ -234,7 +234,8 @@ def fit_sparsedrive_anchors(model: SparseDrive, cache: PlanningCache, indices: N
     descriptions["detection"] = (
         f"{config.det.num_anchor} k-means centres (seed {seed}) of {len(centres)} GT box centres "
         f"within {DETECTION_RANGE_M:g} m of {len(samples)} samples; log sizes "
-        f"{ANCHOR_LOG_SIZE:g}, sin/cos yaw {ANCHOR_SIN_COS_YAW}, zero velocity (kmeans_det)")
+        f"{ANCHOR_LOG_SIZE:g}, sin yaw {ANCHOR_SIN_COS_YAW[0]:g}, cos yaw "
+        f"{ANCHOR_SIN_COS_YAW[1]:g}, zero velocity (kmeans_det)")
 
     source = map_source_for_cache(cache) if map_source is None else map_source
     element_centres = map_element_centres(cache, samples, source, map_kinds)
