@@ -15,7 +15,8 @@ Known differences from upstream (swc-17/SparseDrive), each deliberate:
 - The aggregation is upstream's ``use_deformable_func=False`` path (``grid_sample``); no
   compiled op. Attention is exact fp32 softmax(q k^T / sqrt(d)) v where upstream runs fp16
   flash attention on CUDA (the golden data uses the exact form).
-- Fresh models start with zero anchors (upstream reads k-means ``.npy`` files) and PyTorch's
+- Fresh models start with zero anchors (upstream reads k-means ``.npy`` files;
+  ``anchors.fit_sparsedrive_anchors`` fits the same four from a cache's GT) and PyTorch's
   default initialisation, not upstream's ``init_weights``: weights come from a checkpoint.
 - Detection and map decoding are ``perception.sparsedrive_outputs`` (``top_detections``,
   ``top_map_instances``): upstream's boxes, scores, labels and ranking (one class per
