@@ -79,6 +79,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         metavar="SECTION.FIELD=VALUE",
                         help="override a config value, e.g. reproduce.cv_folds=0 (repeatable; "
                              "after --config)")
+    parser.add_argument("--init-from", type=Path, default=None, metavar="CKPT",
+                        help="SparseDrive planner presets (perception.architecture="
+                             "sparsedrive): the checkpoint the base stage starts from, e.g. "
+                             "`stabledrive ckpt import --from sparsedrive "
+                             "sparsedrive_stage2.pth --variant stage2-6s --out CKPT` (sets "
+                             "reproduce.init_from)")
     parser.add_argument("--device", default=None, choices=["cpu", "cuda"],
                         help="where every stage trains, runs and is costed (under torchrun "
                              "each rank takes cuda:LOCAL_RANK; default: cuda when available)")
@@ -104,6 +110,10 @@ def run(args: argparse.Namespace) -> int:
                          f"trains one stage: `stabledrive train --stage perception --preset "
                          f"{args.preset}`); reproduce takes {', '.join(REPRODUCE_PRESETS)}")
     changes = args.overrides + version_override(args.version)
+    if args.init_from is not None:
+        if not args.init_from.is_file():
+            raise ValueError(f"--init-from {args.init_from}: no such file")
+        changes = changes + [f"reproduce.init_from={args.init_from.resolve()}"]
     cfg = resolve_config(args.preset, args.config, changes)
     context = init_distributed(args.device,
                                datetime.timedelta(seconds=BARRIER_TIMEOUT_S))

@@ -73,7 +73,11 @@ class ReproduceConfig:
             differences (seeded, so reruns give the same intervals).
         perception_steps: camera planner only (``model.perception=camera``): steps of the
             perception stage (detector + map head) the camera base starts from (0 = the base
-            trains its front end from scratch).
+            trains its front end from scratch). The SparseDrive planner has no such stage.
+        init_from: SparseDrive planner only (``perception.architecture=sparsedrive``): the
+            checkpoint its base stage starts from (``ckpt import --from sparsedrive`` of the
+            official Stage-2 file; ``reproduce --init-from``); empty = from scratch, anchors
+            fitted on the fold's training scenes.
     """
 
     base_steps: int = 400
@@ -93,6 +97,7 @@ class ReproduceConfig:
     bootstrap_resamples: int = 2000
     bootstrap_seed: int = 0
     perception_steps: int = 0
+    init_from: str = ""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.midpoint_alpha <= 1.0:

@@ -32,8 +32,9 @@ from typing import Any
 import torch
 from torch import nn
 
-from stabledrive.evaluation.cost import (CycleCost, PartCost, count_flops, count_parameters,
-                                         measure_cost, median_latency_ms)
+from stabledrive.evaluation.cost_measurement import (CycleCost, PartCost, count_flops,
+                                                     count_parameters, measure_cost,
+                                                     median_latency_ms)
 from stabledrive.models.perception.sparsedrive_outputs import top_detections, top_map_instances
 from stabledrive.models.sparsedrive.checkpoint_import import CONFIG_KEY, sparsedrive_from_checkpoint
 from stabledrive.models.sparsedrive.head import FrameInputs
@@ -51,9 +52,10 @@ STRAIGHT = 2  # command one-hot index [right, left, straight]
 
 
 def is_sparsedrive_checkpoint(checkpoint: Mapping[str, Any]) -> bool:
-    """Whether a loaded checkpoint is an imported SparseDrive model (``config.sparsedrive``)."""
+    """Whether a loaded checkpoint is an imported SparseDrive model (``config.sparsedrive``
+    alone; a trained planner's config has every section, ``model`` among them)."""
     config = checkpoint.get("config")
-    return isinstance(config, dict) and CONFIG_KEY in config
+    return isinstance(config, dict) and CONFIG_KEY in config and "model" not in config
 
 
 def synthetic_frame(width: int, height: int, timestamp: float,

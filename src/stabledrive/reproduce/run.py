@@ -263,8 +263,13 @@ class Reproduction:
 
     def train_base(self, cache: PlanningCache, fold: Fold, budgets: Budgets) -> Path:
         """The base planner (no memory): from scratch, or with camera perception from the
-        perception stage's checkpoint."""
-        init = self.train_perception(cache, fold) if self.camera else None
+        perception stage's checkpoint (the SparseDrive planner: from ``reproduce.init_from``,
+        an imported upstream checkpoint, when given)."""
+        if self.cfg.uses_sparsedrive:
+            start = self.cfg.reproduce.init_from
+            init = Path(start) if start else None
+        else:
+            init = self.train_perception(cache, fold) if self.camera else None
         return self.train_stage(cache, fold, "base", "base", budgets.base, init)
 
     def train_perception(self, cache: PlanningCache, fold: Fold) -> Path | None:

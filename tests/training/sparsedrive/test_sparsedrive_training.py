@@ -6,7 +6,6 @@ The base stage starts from upstream's golden reduced weights (every tensor whose
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -87,8 +86,8 @@ def test_a_killed_run_resumes_to_the_uninterrupted_one(tmp_path: Path, mini_cach
     for name, value in mine["memory"].items():
         assert torch.equal(theirs["memory"][name], value), name
     for head in ("det", "map", "motion"):
-        for name, value in mine["sparsedrive"][head].items():
-            other = theirs["sparsedrive"][head][name]
+        for name, value in mine["sparsedrive"][0][head].items():
+            other = theirs["sparsedrive"][0][head][name]
             assert (torch.equal(other, value) if isinstance(value, torch.Tensor)
                     else other == value), (head, name)
     np.testing.assert_array_equal(read_log(straight.log)["loss"], read_log(resumed.log)["loss"])
@@ -110,10 +109,12 @@ def test_msts_trains_the_scaffold_on_the_planner_and_smm_reads_history(
     assert history[0] == 0.0 and max(history[1:]) == 1.0
 
 
-def test_more_than_one_row_per_rank_is_refused(tmp_path: Path, mini_cache: Any,
-                                               imported: Path) -> None:
-    cfg = dataclasses.replace(smoke_config("base"), train=dataclasses.replace(
-        smoke_config("base").train, batch_size=2))
-    with pytest.raises(ValueError, match="one row per rank"):
-        train(cfg, "base", mini_cache, tmp_path, init=imported, split=["scene-0916"],
-              show_progress=False)
+def test_two_rows_per_rank_each_carry_their_own_instances(tmp_path: Path, mini_cache: Any,
+                                                          imported: Path) -> None:
+    cfg = smoke_config("base", 2, "train.batch_size=2")
+    result = train(cfg, "base", mini_cache, tmp_path, init=imported, split=["scene-0916"],
+                   show_progress=False)
+    rows = load_checkpoint(result.checkpoint)["scheduler"]["data"][0]["sparsedrive"]
+    assert len(rows) == 2 and all(row is not None for row in rows)
+    # Two segments of scene-0916: the rows carry different frames' instances.
+    assert not torch.equal(rows[0]["det"]["timestamp"], rows[1]["det"]["timestamp"])

@@ -6,9 +6,11 @@ kinds, schedule, checkpoint cadence, step log and resume rules are the other pla
 (`training.engine`, `training.run_state`); what is SparseDrive's:
 
 - samples: the split's samples with all six images, scene-sequential rows
-  (`perception.stream.CameraStream`: its sampler, image pipeline and DataLoader), one row per
-  rank: the motion head's instance queue grows frame by frame, so rows that started at other
-  frames cannot share a batch (``train.batch_size`` must equal the number of ranks);
+  (`perception.stream.CameraStream`: its sampler, image pipeline and DataLoader); the motion
+  head's instance queue grows frame by frame, so rows that started at other frames cannot
+  share a tensor: the cycle plays a step's rows one after another inside one forward (one DDP
+  call) and the step's loss is the mean of the rows' losses (upstream normalises each term by
+  the batch's matches instead);
 - state: the row's planner memory and the heads' carried instances (`SparseDriveState`),
   detached after every step, both reset on a new segment;
 - loss: upstream's terms (`sparsedrive.total_loss.sparsedrive_losses`: every detection and map
@@ -24,8 +26,8 @@ kinds, schedule, checkpoint cadence, step log and resume rules are the other pla
   learning rate, the oracle's warm-up + cosine schedule.
 
 Checkpoint: the common layout with "planner" = the `SparseDrivePlanner` state dict (upstream's
-names plus ``memory.*``) and each rank's "data" = {"sampler", "memory", "sparsedrive"} (the
-carried head instances as nested tensors). Resume is exact on CPU.
+names plus ``memory.*``) and each rank's "data" = {"sampler", "memory", "sparsedrive"} (each
+row's carried head instances as nested tensors). Resume is exact on CPU.
 """
 
 from __future__ import annotations
@@ -40,16 +42,19 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from stabledrive.camera_types import CameraBatch
 from stabledrive.checkpoint import Stage, load_checkpoint, restore_rng_state
 from stabledrive.config import StableDriveConfig, to_dict
 from stabledrive.config.sparsedrive_losses import SparseDriveLossConfig
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.sampler import SceneSequentialSampler, scene_segments
 from stabledrive.data.sparsedrive_targets import SparseDriveTargetBuilder, SparseDriveTargets
+from stabledrive.models.sparsedrive.anchors import fit_sparsedrive_anchors
 from stabledrive.models.sparsedrive.instance_bank import InstanceBankState
 from stabledrive.models.sparsedrive.instance_queue import MotionQueueState
 from stabledrive.models.sparsedrive.model import SparseDriveState
 from stabledrive.models.sparsedrive.planner import SparseDrivePlanner, SparseDrivePlanOutput
+from stabledrive.models.protocol import state_rows
 from stabledrive.progress import progress_bar
 from stabledrive.training.distributed import DistributedContext
 from stabledrive.training.engine import (TrainResult, build_scheduler, finish_step,
@@ -64,7 +69,7 @@ from stabledrive.training.scaffold import MotionStageScaffold, ScaffoldOutput
 
 from stabledrive.training.sparsedrive.total_loss import sparsedrive_losses, total_loss
 from stabledrive.training.step_log import LOG_NAME, Meter, StepLog
-from stabledrive.types import Targets
+from stabledrive.types import MemoryState, Targets
 
 __all__ = ["SCAFFOLD_TERMS", "sparsedrive_state_from", "sparsedrive_state_tensors",
            "train_sparsedrive"]
@@ -110,36 +115,49 @@ def sparsedrive_state_from(record: dict[str, Any] | None,
 
 
 class _SparseDriveCycle(nn.Module):
-    """The planner and (msts) the scaffold as one module: one forward, one DDP."""
+    """The planner and (msts) the scaffold as one module: one forward over a step's rows, one
+    DDP call. Returns per row: the output, the heads' new state and the scaffold's refinement
+    (None without it); and the rows' new memory."""
 
     def __init__(self, model: SparseDrivePlanner, scaffold: MotionStageScaffold | None) -> None:
         super().__init__()
         self.model = model
         self.scaffold = scaffold
 
-    def forward(self, *inputs: Any) -> tuple[SparseDrivePlanOutput, SparseDriveState, Any,
-                                             ScaffoldOutput | None]:
-        output, state, memory = self.model(*inputs)
-        refined = None
-        if self.scaffold is not None:
-            plan, command = output.plan, inputs[1]
-            refined = self.scaffold(plan.queries, plan.increments, plan.previous_queries,
-                                    plan.history_valid, command=command)
-        return output, state, memory, refined
+    def forward(self, camera: CameraBatch, command: Tensor,
+                states: tuple[SparseDriveState | None, ...], memory: MemoryState
+                ) -> tuple[list[SparseDrivePlanOutput], tuple[SparseDriveState, ...],
+                           MemoryState, list[ScaffoldOutput | None]]:
+        outputs, carried, memories, refined = [], [], [], []
+        for row in range(camera.batch_size):
+            index = torch.tensor([row], device=command.device)
+            output, state, row_memory = self.model(state_rows(camera, index),
+                                                   command[row:row + 1], states[row],
+                                                   state_rows(memory, index))
+            refinement = None
+            if self.scaffold is not None:
+                plan = output.plan
+                refinement = self.scaffold(plan.queries, plan.increments, plan.previous_queries,
+                                           plan.history_valid, command=command[row:row + 1])
+            outputs.append(output)
+            carried.append(state)
+            memories.append(row_memory)
+            refined.append(refinement)
+        return outputs, tuple(carried), MemoryState.collate(memories), refined
 
 
 @dataclass
 class _SparseDriveRun(PlannerRun):
-    """`run_state.PlannerRun` plus the carried head instances, the (DDP-wrapped) cycle and the
-    sampler position of the last finished step."""
+    """`run_state.PlannerRun` plus each row's carried head instances, the (DDP-wrapped) cycle
+    and the sampler position of the last finished step."""
 
-    state: SparseDriveState | None
+    states: tuple[SparseDriveState | None, ...]
     cycle: nn.Module
     sampler_state: dict[str, Any]
 
     def rank_state(self) -> dict[str, Any]:
         return {"sampler": self.sampler_state, "memory": memory_tensors(self.memory),
-                "sparsedrive": sparsedrive_state_tensors(self.state)}
+                "sparsedrive": [sparsedrive_state_tensors(s) for s in self.states]}
 
 
 def build_sparsedrive_optimizer(model: nn.Module, lr: float, backbone_lr_mult: float,
@@ -166,8 +184,6 @@ def _initialise(model: SparseDrivePlanner, cfg: StableDriveConfig, stage: Stage,
                 ) -> dict[str, Any]:
     """Weights of a fresh run (module docstring); returns the run record's entry."""
     if init is None:
-        from stabledrive.models.sparsedrive.anchors import fit_sparsedrive_anchors  # TODO merge
-
         return {"anchors": fit_sparsedrive_anchors(model, cache, indices, cfg.train.seed)}
     checkpoint = load_checkpoint(init)
     theirs = checkpoint.get("config", {}).get("sparsedrive")
@@ -194,11 +210,6 @@ def _build_run(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
                split: str | Sequence[str], init: Path | None, context: DistributedContext,
                resumed: bool) -> _SparseDriveRun:
     rows = cfg.train.rows_per_rank(context.world_size)
-    if rows != 1:
-        raise ValueError(f"the SparseDrive planner trains one row per rank (train.batch_size "
-                         f"{cfg.train.batch_size} over {context.world_size} ranks gives {rows}): "
-                         "its instance queues differ in length between rows that started at "
-                         "different frames; set train.batch_size to the number of ranks")
     indices = camera_indices(cache, resolve_split(cache, split))
     segments = scene_segments(cache.arrays["scene_name"][indices], indices,
                               cfg.train.segments_per_scene)
@@ -228,8 +239,9 @@ def _build_run(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
     if context.is_distributed:
         cycle = nn.parallel.DistributedDataParallel(cycle, find_unused_parameters=True)
     return _SparseDriveRun(model, scaffold, optimizer, scheduler, sampler,
-                           model.initial_memory(rows, context.device), extra, state=None,
-                           cycle=cycle, sampler_state=sampler.state_dict())
+                           model.initial_memory(rows, context.device), extra,
+                           states=(None,) * rows, cycle=cycle,
+                           sampler_state=sampler.state_dict())
 
 
 def sparsedrive_step_losses(output: SparseDrivePlanOutput, refined: ScaffoldOutput | None,
@@ -264,6 +276,14 @@ def sparsedrive_step_losses(output: SparseDrivePlanOutput, refined: ScaffoldOutp
     return Losses(total=total, terms=terms)
 
 
+def mean_losses(rows: Sequence[Losses]) -> Losses:
+    """The mean of the rows' losses, term by term (every row has the same terms)."""
+    count = len(rows)
+    return Losses(total=torch.stack([row.total for row in rows]).sum() / count,
+                  terms={name: torch.stack([row.terms[name] for row in rows]).sum() / count
+                         for name in rows[0].terms})
+
+
 def train_sparsedrive(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache, out_dir: Path,
                       init: Path | None, split: str | Sequence[str],
                       context: DistributedContext, resume: dict[str, Any] | None,
@@ -277,7 +297,8 @@ def train_sparsedrive(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache
     if resume is not None:
         restore_planner_run(run, resume, context)
         data = resume["scheduler"]["data"][context.rank]
-        run.state = sparsedrive_state_from(data["sparsedrive"], context.device)
+        run.states = tuple(sparsedrive_state_from(record, context.device)
+                           for record in data["sparsedrive"])
         run.sampler_state = data["sampler"]
     stream = CameraStream(cache, run.sampler, cfg.perception.images, cfg.train.seed, start,
                           map_target_builder(cache, cfg.perception.map), context.device,
@@ -327,11 +348,15 @@ def _loop(run: _SparseDriveRun, cfg: StableDriveConfig, stage: Stage, cache: Pla
                 if int(index) not in targets_of:
                     targets_of[int(index)] = builder.sample(int(index)).to(device)
             targets = [targets_of[int(index)] for index in rows.indices]
-            state = None if bool(rows.reset.all()) else run.state
-            output, new_state, memory, refined = run.cycle(rows.cameras, plan_targets.command,
-                                                           state, run.memory)
-            losses = sparsedrive_step_losses(output, refined, targets, plan_targets, cfg,
-                                             context)
+            states = tuple(None if reset else state
+                           for reset, state in zip(rows.reset.tolist(), run.states))
+            outputs, new_states, memory, refined = run.cycle(rows.cameras, plan_targets.command,
+                                                             states, run.memory)
+            losses = mean_losses([
+                sparsedrive_step_losses(output, refinement, [targets[row]],
+                                        state_rows(plan_targets, torch.tensor([row])), cfg,
+                                        context)
+                for row, (output, refinement) in enumerate(zip(outputs, refined))])
             names = tuple(losses.terms)
             if log is None:
                 columns = ["step", "lr", "loss", *names, "grad_norm", "history_valid",
@@ -342,9 +367,10 @@ def _loop(run: _SparseDriveRun, cfg: StableDriveConfig, stage: Stage, cache: Pla
             ddp = isinstance(run.cycle, nn.parallel.DistributedDataParallel)
             grad_norm, lr = optimise(run, losses, parameters, cfg, step, tokens, context,
                                      average=not ddp)
-            run.memory, run.state = memory.detach(), detached(new_state)
+            run.memory = memory.detach()
+            run.states = tuple(detached(state) for state in new_states)
             run.sampler_state = rows.sampler_state
-            valid = output.plan.history_valid.detach()
+            valid = torch.cat([output.plan.history_valid for output in outputs]).detach()
             finish_step(run, cfg, stage, step, names, losses, {"history_valid": valid},
                         valid, tokens, rows.reset, grad_norm, lr, began, checkpoint_path,
                         context, log, progress, log_samples, meter)
