@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import IO, Any, Union
 
 __all__ = ["PathLike", "STDOUT", "open_output", "write_text", "write_bytes", "write_figure",
-           "make_folder", "output_folder", "file_sha256"]
+           "make_folder", "make_symlink", "output_folder", "file_sha256"]
 
 # typing.Union, not `|`: this alias is evaluated at import, and the agent path runs on 3.9.
 PathLike = Union[str, "os.PathLike[str]"]
@@ -93,6 +93,30 @@ def make_folder(path: PathLike) -> Path:
     with _errors_name(path):
         folder.mkdir(parents=True, exist_ok=True)
     return folder
+
+
+def make_symlink(link: PathLike, target: PathLike) -> Path:
+    """Make ``link`` a symbolic link to the absolute ``target`` (its folder created); return it.
+
+    A link already there that points at ``target`` stays; anything else at ``link`` (a file, a
+    folder, a link elsewhere) is never replaced.
+
+    Raises:
+        FileExistsError: ``link`` exists and is not a link to ``target`` (``filename`` = link).
+        ValueError: ``target`` is not an absolute path (a relative link would depend on where
+            ``link`` sits).
+    """
+    link, target = Path(link), Path(target)
+    if not target.is_absolute():
+        raise ValueError(f"make_symlink: target must be an absolute path, got {target}")
+    if link.is_symlink() and Path(os.readlink(link)) == target:
+        return link
+    if link.is_symlink() or link.exists():
+        raise _os_error(errno.EEXIST, link, "exists and is not a link to " + str(target))
+    make_folder(link.parent)
+    with _errors_name(link):
+        link.symlink_to(target)
+    return link
 
 
 def _regular_target(path: Path) -> Path:
