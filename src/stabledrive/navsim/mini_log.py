@@ -240,7 +240,8 @@ def _cameras(nusc: Any, sample: dict, ego_from_global_at_lidar: Array, log_name:
 
 
 def build_mini_log(dataroot: str | Path, out: str | Path, scene_name: str = DEFAULT_SCENE,
-                   version: str = "v1.0-mini", data_cfg: DataConfig | None = None) -> MiniLog:
+                   version: str = "v1.0-mini", data_cfg: DataConfig | None = None,
+                   nusc: Any = None) -> MiniLog:
     """Write the NAVSIM-format log of one nuScenes scene (see the module docstring) under
     ``out``: ``navsim_logs/mini/<log>.pkl`` and symlinks under ``sensor_blobs/mini/<log>/``.
 
@@ -251,13 +252,15 @@ def build_mini_log(dataroot: str | Path, out: str | Path, scene_name: str = DEFA
         version: the nuScenes version folder.
         data_cfg: the command rule's horizon and threshold (default ``DataConfig()``, as the
             planning cache).
+        nusc: the dataroot already opened with the devkit (default: open it here).
 
     Raises:
         DataError: unknown scene, or a keyframe without a camera or its image.
     """
     dataroot, out = Path(dataroot), Path(out)
     cfg = data_cfg or DataConfig()
-    nusc = load_nuscenes(dataroot, version)
+    if nusc is None:
+        nusc = load_nuscenes(dataroot, version)
     scenes = {s["name"]: s for s in nusc.scene}
     if scene_name not in scenes:
         raise DataError(f"{dataroot}: scene {scene_name!r} not found (scenes: "
