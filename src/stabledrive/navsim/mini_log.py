@@ -114,6 +114,15 @@ NAVSIM_CAMERA_KEYS: tuple[str, ...] = ("data_path", "sensor2lidar_rotation",
                                        "sensor2lidar_translation", "cam_intrinsic", "distortion")
 
 
+def navsim_heading(quaternion: Any) -> float:
+    """The ego heading NAVSIM reads from an ``ego2global_rotation`` (w, x, y, z) [rad]:
+    pyquaternion's ``yaw_pitch_roll[0]``, ``atan2(2 (w z - x y), 1 - 2 (y^2 + z^2))`` of the
+    normalised quaternion (it differs from the devkit's yaw, ``2 (w z + x y)``, by ~1e-5 rad at
+    the bundled poses' ~0.5 deg of pitch and roll)."""
+    w, x, y, z = np.asarray(quaternion, dtype=np.float64) / np.linalg.norm(quaternion)
+    return float(np.arctan2(2 * (w * z - x * y), 1 - 2 * (y * y + z * z)))
+
+
 def navsim_box_name(category: str) -> str:
     """NAVSIM's box class of a nuScenes category: the closest of nuPlan's ``vehicle``,
     ``bicycle`` (cycles, motorcycles included), ``pedestrian``, ``traffic_cone``, ``barrier``,
@@ -316,7 +325,7 @@ def build_mini_log(dataroot: str | Path, out: str | Path, scene_name: str = DEFA
             "cams": _cameras(nusc, sample, invert_se3(global_from_ego[k]), log_name, dataroot,
                              sensor_folder),
             "anns": _annotations(nusc, sample, global_from_ego[k],
-                                 float(devkit_yaw(np.asarray(ego_pose["rotation"], float)))),
+                                 navsim_heading(ego_pose["rotation"])),
         })
     log_path = logs_folder / f"{log_name}.pkl"
     with open_output(log_path, "wb") as handle:

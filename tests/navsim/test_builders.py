@@ -1,0 +1,265 @@
+"""The NAVSIM feature/target builders on the real images of the mini log, checked against our own
+nuScenes camera pipeline and planning cache (an independent path: the devkit's tables through
+``data/cameras.py`` and ``data/nuscenes.py``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pickle
+
+import numpy as np
+import pytest
+import torch
+from pyquaternion import Quaternion
+
+from helpers import navsim_loader as nl
+from stabledrive.camera_geometry import project_points
+from stabledrive.config import CameraInputConfig
+from stabledrive.data.camera_dataset import CameraDataset
+from stabledrive.geometry import se3_from_translation_quaternion
+from stabledrive.navsim import builders as nb
+from stabledrive.navsim.agent import ego_from_lidar, navsim_to_lidar_plan
+from stabledrive.navsim.mini_log import NAVSIM_FROM_NUSCENES_CAMERA, build_mini_log, read_log
+from stabledrive.nuscenes_names import CAMERA_CHANNELS
+
+SIX_CAMERAS = nl.SensorConfig(cam_f0=True, cam_l0=True, cam_l1=True, cam_l2=False, cam_r0=True,
+                              cam_r1=True, cam_r2=False, cam_b0=True, lidar_pc=False)
+CFG = CameraInputConfig()
+
+
+@pytest.fixture(scope="module")
+def mini_log(dataroot, nusc, tmp_path_factory):
+    return build_mini_log(dataroot, tmp_path_factory.mktemp("navsim"), nusc=nusc)
+
+
+@pytest.fixture(scope="module")
+def loader(mini_log):
+    return nl.SceneLoader(mini_log.logs_folder, mini_log.sensor_folder,
+                          nl.SceneFilter(has_route=False), sensor_config=SIX_CAMERAS)
+
+
+@pytest.fixture(scope="module")
+def token(loader):
+    return loader.tokens[1]  # frames 14..27 of scene-0916, the current one frame 17
+
+
+@pytest.fixture(scope="module")
+def features(loader, token):
+    return nb.agent_input_features(loader.get_agent_input_from_token(token), CFG)
+
+
+def _no_map(cls, name):
+    return None  # the log's map is nuScenes', not a nuPlan map (test_mini_log.py)
+
+
+@pytest.fixture(scope="module")
+def scene(loader, token):
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(nl.Scene, "_build_map_api", classmethod(_no_map))
+        return loader.get_scene_from_token(token)
+
+
+def _lidar_calibration(dataroot, sample_token: str) -> np.ndarray:
+    """ego_from_lidar of the sample's real LIDAR_TOP, read straight from the JSON tables."""
+    table = dataroot / "v1.0-mini"
+    record = next(r for r in json.loads((table / "sample_data.json").read_text())
+                  if r["sample_token"] == sample_token and "/LIDAR_TOP/" in r["filename"])
+    calib = next(c for c in json.loads((table / "calibrated_sensor.json").read_text())
+                 if c["token"] == record["calibrated_sensor_token"])
+    return se3_from_translation_quaternion(calib["translation"], calib["rotation"])
+
+
+def test_features_have_navsim_cameras_with_the_absent_ones_masked(features):
+    assert tuple(features) == nb.FEATURE_KEYS
+    F, V = 4, 8
+    assert features["camera_images"].shape == (F, V, 3, CFG.image_height, CFG.image_width)
+    assert features["camera_lidar2img"].shape == (F, V, 4, 4)
+    present = [name != "cam_l2" and name != "cam_r2" for name in nb.CAMERA_FIELDS]
+    assert features["camera_mask"].tolist() == [present] * F
+    absent = [nb.CAMERA_FIELDS.index("cam_l2"), nb.CAMERA_FIELDS.index("cam_r2")]
+    assert not features["camera_images"][:, absent].any()
+    assert torch.equal(features["camera_lidar2img"][:, absent], torch.eye(4).expand(F, 2, 4, 4))
+    # The current frame is the identity; frame k sits ~k * 0.5 s of driving behind.
+    assert torch.equal(features["current_from_frame"][-1], torch.eye(4, dtype=torch.float64))
+    assert (features["current_from_frame"][:-1, 1, 3] < 0).all()  # behind: -y in our frame
+
+
+def test_images_and_projections_equal_our_nuscenes_camera_pipeline(loader, token, features,
+                                                                   mini_cache, dataroot):
+    """Same frame, same camera: the builder's image is our CameraDataset's bit for bit, and its
+    lidar2img puts 3-D points where our cache's calibration path does (after moving the points
+    from the real LIDAR_TOP frame into the builder's virtual lidar frame)."""
+    a = mini_cache.arrays
+    i = int(np.nonzero(a["sample_token"] == token)[0][0])
+    item = CameraDataset(mini_cache, CFG, dataroot=dataroot)[i]
+    agent_input = loader.get_agent_input_from_token(token)
+    real = _lidar_calibration(dataroot, token)
+    virtual = ego_from_lidar()
+    points = np.array([[0, 10, 0.5], [3, 20, -1], [-4, 15, 1], [10, 1, 0], [-10, -1, 0],
+                       [0, -12, 0.3], [6, 6, 0], [-6, 6, 0], [6, -6, 0], [-6, -6, 0]], float)
+    moved = (np.linalg.inv(virtual) @ real @ np.c_[points, np.ones(len(points))].T).T[:, :3]
+    seen = 0
+    for v, channel in enumerate(CAMERA_CHANNELS):
+        name = NAVSIM_FROM_NUSCENES_CAMERA[channel].lower()
+        w = nb.CAMERA_FIELDS.index(name)
+        assert torch.equal(features["camera_images"][-1, w], item.cameras.images[0, v])
+        ours, depth = project_points(a["camera_lidar2img"][i, v], points)
+        theirs, their_depth = project_points(
+            nb.navsim_lidar2img(getattr(agent_input.cameras[-1], name)), moved)
+        visible = depth > 0.5
+        seen += int(visible.sum())
+        np.testing.assert_allclose(their_depth, depth, atol=1e-9)
+        np.testing.assert_allclose(theirs[visible], ours[visible], rtol=0, atol=1e-3)
+        # The float32 network-pixel matrices of both pipelines agree too.
+        net, _ = project_points(features["camera_lidar2img"][-1, w].double().numpy(), moved)
+        ref, _ = project_points(item.cameras.lidar2img[0, v].double().numpy(), points)
+        np.testing.assert_allclose(net[visible], ref[visible], rtol=0, atol=1e-2)
+    assert seen >= 10
+
+
+def test_trajectory_target_is_the_cache_future(scene, token, mini_cache, dataroot):
+    a = mini_cache.arrays
+    i = int(np.nonzero(a["sample_token"] == token)[0][0])
+    targets = nb.scene_targets(scene, _lidar_calibration(dataroot, token))
+    assert tuple(targets) == nb.TARGET_KEYS and targets["trajectory"].shape == (8, 3)
+    # NAVSIM's poses are 2-D; the cache moves the lidar (1.84 m up) with the full 3-D poses,
+    # whose ~1 deg of pitch and roll move its origin by a few centimetres.
+    np.testing.assert_allclose(targets["ego_future_xy"].numpy(), a["ego_future_xy"][i, :8],
+                               rtol=0, atol=0.1)
+    assert np.abs(targets["ego_future_xy"].numpy() - a["ego_future_xy"][i, :8]).max() > 1e-3
+    # With the virtual lidar, the target is the agent's own NAVSIM -> lidar conversion.
+    default = nb.scene_targets(scene)
+    np.testing.assert_allclose(default["ego_future_xy"].numpy(),
+                               navsim_to_lidar_plan(default["trajectory"].numpy()), atol=1e-5)
+
+
+def test_trajectory_target_from_2d_poses_of_the_tables(scene, token, dataroot):
+    """The 2-D check that explains the few centimetres above: the lidar origin moved by the
+    nuScenes ego poses reduced to (x, y, yaw) is the builder's target to float precision."""
+    frames = json.loads((dataroot / "v1.0-mini" / "sample_data.json").read_text())
+    poses = {p["token"]: p for p in json.loads((dataroot / "v1.0-mini" / "ego_pose.json")
+                                               .read_text())}
+    lidar = {r["sample_token"]: r for r in frames if "/LIDAR_TOP/" in r["filename"]}
+    real = _lidar_calibration(dataroot, token)
+    tokens = [f.token for f in scene.frames[3:12]]
+
+    def planar(sample: str) -> np.ndarray:
+        pose = poses[lidar[sample]["ego_pose_token"]]
+        yaw = Quaternion(*pose["rotation"]).yaw_pitch_roll[0]  # how NAVSIM reads a heading
+        return nb.se2_matrix([pose["translation"][0], pose["translation"][1], yaw])
+
+    current = np.linalg.inv(planar(tokens[0]) @ real)
+    expected = np.array([(current @ planar(t) @ real)[:2, 3] for t in tokens[1:]])
+    got = nb.scene_targets(scene, real)["ego_future_xy"].numpy()
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5)
+
+
+def test_box_targets_are_the_cache_agents_of_the_detection_classes(scene, token, mini_cache,
+                                                                   dataroot):
+    from stabledrive.navsim.agent import navsim_category
+    from stabledrive.navsim.mini_log import navsim_box_name
+    from stabledrive.nuscenes_names import CATEGORIES
+    from stabledrive.camera_types import detection_labels
+
+    a, offsets = mini_cache.arrays, mini_cache.offsets["agent_counts"]
+    i = int(np.nonzero(a["sample_token"] == token)[0][0])
+    rows = np.arange(int(offsets[i]), int(offsets[i + 1]))
+    names = [navsim_box_name(CATEGORIES[c]) if c < len(CATEGORIES) else "generic_object"
+             for c in a["agent_category"][rows]]
+    _, is_class = detection_labels(np.array([navsim_category(n) for n in names]))
+    rows = rows[is_class]
+    rows = rows[np.argsort(np.linalg.norm(a["agent_xy"][rows], axis=-1), kind="stable")]
+    targets = nb.scene_targets(scene, _lidar_calibration(dataroot, token), max_boxes=64)
+    n = min(len(rows), 64)
+    assert int(targets["box_mask"].sum()) == n and n > 20
+    np.testing.assert_allclose(targets["box_center"][:n, :2].numpy(), a["agent_xy"][rows[:n]],
+                               atol=1e-4)
+    np.testing.assert_allclose(targets["box_center"][:n, 2].numpy(), a["agent_z"][rows[:n]],
+                               atol=1e-4)
+    length, width, height = a["agent_size"][rows[:n]].T
+    np.testing.assert_allclose(targets["box_size"][:n].numpy(),
+                               np.stack([width, length, height], -1), atol=1e-5)
+    yaw_error = np.angle(np.exp(1j * (targets["box_yaw"][:n].numpy() - a["agent_yaw"][rows[:n]])))
+    assert np.abs(yaw_error).max() < 2e-3  # the lidar's ~1 deg tilt, as the log test says
+    known = targets["box_velocity_mask"][:n].numpy()
+    assert known.all()
+    # The log keeps the devkit's full (vx, vy, vz) (OpenScene's gt_velocity_3d), the cache
+    # rotates (vx, vy, 0): the annotations' vertical jitter leaks through the ~1 deg tilt.
+    error = np.abs(targets["box_velocity"][:n].numpy() - a["agent_box_velocity"][rows[:n]])
+    assert error.max() < 0.05 and np.median(error) < 5e-3
+    batched = {k: v[None] for k, v in targets.items() if k.startswith("box_")}
+    assert nb.detection_targets(batched).mask.shape == (1, 64)
+
+
+class _FutureFrame:
+    """A frame after the current one; features must never read it."""
+
+    def __init__(self, index: int) -> None:
+        self.index = index
+
+    def __getattr__(self, name: str):
+        raise AssertionError(f"the features read {name!r} of future frame {self.index}")
+
+
+def test_features_read_no_future_frame(scene, features, mini_log, tmp_path, token,
+                                      monkeypatch):
+    # 1. The Scene's own AgentInput with every future frame poisoned gives the same features
+    # (as the Scene's unpoisoned one; NAVSIM keeps its poses float64 there, float32 in the
+    # loader's AgentInput).
+    history = scene.scene_metadata.num_history_frames
+    poisoned = dataclasses.replace(
+        scene, frames=scene.frames[:history] + [_FutureFrame(k) for k in
+                                                range(history, len(scene.frames))])
+    again = nb.agent_input_features(poisoned.get_agent_input(), CFG)
+    reference = nb.agent_input_features(scene.get_agent_input(), CFG)
+    for key in nb.FEATURE_KEYS:
+        assert torch.equal(again[key], reference[key]), key
+    # 2. A log whose future frames have other images, poses and commands: the same features,
+    # other targets (the poisoning bites).
+    frames = read_log(mini_log.log_path)
+    current = next(k for k, f in enumerate(frames) if f["token"] == token)
+    for frame in frames[current + 1:]:
+        frame["ego2global_translation"] = frame["ego2global_translation"] + 50.0
+        frame["driving_command"] = np.array([0, 0, 0, 1])
+        frame["ego_dynamic_state"] = [99.0, 99.0, 99.0, 99.0]
+        for camera in frame["cams"].values():
+            if camera:
+                camera["data_path"] = frames[0]["cams"]["CAM_B0"]["data_path"]
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    (logs / mini_log.log_path.name).write_bytes(pickle.dumps(frames))
+    changed = nl.SceneLoader(logs, mini_log.sensor_folder, nl.SceneFilter(has_route=False),
+                             sensor_config=SIX_CAMERAS)
+    after = nb.agent_input_features(changed.get_agent_input_from_token(token), CFG)
+    for key in nb.FEATURE_KEYS:
+        assert torch.equal(after[key], features[key]), key
+    monkeypatch.setattr(nl.Scene, "_build_map_api", classmethod(_no_map))
+    future_scene = changed.get_scene_from_token(token)
+    assert not torch.equal(nb.scene_targets(future_scene)["trajectory"],
+                           nb.scene_targets(scene)["trajectory"])
+
+
+def test_camera_batch_of_a_history_frame(features, token):
+    batched = {k: v[None] for k, v in features.items()}
+    first = nb.camera_batch(batched, 0, (token,), torch.tensor([7]))
+    last = nb.camera_batch(batched, 3, (token,), torch.tensor([7]))
+    assert bool(first.reset[0]) and not bool(last.reset[0])
+    assert first.timestamps_us.tolist() == [-1_500_000] and last.timestamps_us.tolist() == [0]
+    assert torch.equal(last.lidar2global[0], torch.eye(4, dtype=torch.float64))
+    assert last.images.shape == (1, 8, 3, CFG.image_height, CFG.image_width)
+    with pytest.raises(ValueError, match="frame 4 outside the 4 history frames"):
+        nb.camera_batch(batched, 4, (token,), torch.tensor([7]))
+
+
+def test_a_camera_with_an_image_but_no_calibration_is_named(loader, token):
+    agent_input = loader.get_agent_input_from_token(token)
+    cameras = agent_input.cameras[-1]
+    broken = dataclasses.replace(cameras, cam_b0=dataclasses.replace(cameras.cam_b0,
+                                                                     intrinsics=None))
+    with pytest.raises(ValueError, match="Camera.intrinsics is None"):
+        nb.camera_inputs(broken, CFG)
+    wrong = dataclasses.replace(cameras, cam_f0=dataclasses.replace(
+        cameras.cam_f0, sensor2lidar_translation=np.zeros(4)))
+    with pytest.raises(ValueError, match=r"sensor2lidar_translation: expected shape \(3,\)"):
+        nb.camera_inputs(wrong, CFG)
