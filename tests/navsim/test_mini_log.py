@@ -162,7 +162,8 @@ def test_navsim_scene_loader_reads_the_log(mini_log, monkeypatch):
     assert len(agent_input.ego_statuses) == 4
     np.testing.assert_allclose(agent_input.ego_statuses[-1].ego_pose, 0.0, atol=0)
     current = agent_input.cameras[-1]
-    assert current.cam_f0.image.shape == (900, 1600, 3) and current.cam_l2.image is None
+    assert current.cam_f0.image is not None and current.cam_l2.image is None
+    assert current.cam_f0.image.shape == (900, 1600, 3)
     assert current.cam_f0.camera_path == frames[17]["cams"]["CAM_F0"]["data_path"]
     # The map is nuScenes', not a nuPlan map: NAVSIM's Scene loader refuses it...
     with pytest.raises(AssertionError, match="map name singapore-queenstown is invalid"):
@@ -189,3 +190,25 @@ def test_unknown_scene_is_a_clear_error(dataroot, nusc, tmp_path):
         build_mini_log(dataroot, tmp_path, scene_name="scene-9999", nusc=nusc)
     with pytest.raises(DataError, match="no CAM_FRONT keyframe"):
         build_mini_log(dataroot, tmp_path, scene_name="scene-0103", nusc=nusc)
+
+
+def test_ego_dynamic_state_reads_no_later_frame(frames):
+    """Velocity and acceleration from backward differences of the poses (never the next frame),
+    0 where no earlier frame exists."""
+    xy = np.array([f["ego2global_translation"][:2] for f in frames])
+    heading = np.array([nl._global_pose(f)[2] for f in frames])
+    dt = np.diff([f["timestamp"] for f in frames]) * 1e-6
+    velocity_global = np.zeros_like(xy)
+    velocity_global[1:] = np.diff(xy, axis=0) / dt[:, None]
+    acceleration_global = np.zeros_like(xy)
+    acceleration_global[2:] = np.diff(velocity_global[1:], axis=0) / dt[1:, None]
+    for k, frame in enumerate(frames):
+        c, s = np.cos(heading[k]), np.sin(heading[k])
+        to_ego = np.array([[c, s], [-s, c]])
+        state = np.asarray(frame["ego_dynamic_state"])
+        # The log rotates by the 3-D pose (~0.5 deg of pitch and roll), this check by the heading.
+        np.testing.assert_allclose(state[:2], to_ego @ velocity_global[k], rtol=1e-2, atol=1e-2)
+        np.testing.assert_allclose(state[2:], to_ego @ acceleration_global[k], rtol=1e-2,
+                                   atol=1e-2)
+    assert frames[0]["ego_dynamic_state"] == [0.0, 0.0, 0.0, 0.0]
+    assert frames[1]["ego_dynamic_state"][2:] == [0.0, 0.0]
