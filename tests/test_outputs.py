@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from stabledrive.outputs import (file_sha256, make_folder, open_output, output_folder,
-                                 write_bytes, write_text)
+from stabledrive.outputs import (file_sha256, make_folder, make_symlink, open_output,
+                                 output_folder, write_bytes, write_text)
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 
@@ -218,3 +218,21 @@ def test_every_writer_in_src_goes_through_outputs() -> None:
                  for number, line in enumerate(path.read_text().splitlines(), 1)
                  if _WRITE_CALLS.search(line)]
     assert offenders == [], f"write through stabledrive.outputs instead: {offenders}"
+
+
+def test_make_symlink_links_once_and_never_replaces(tmp_path) -> None:
+    real = tmp_path / "real.jpg"
+    real.write_bytes(b"jpeg")
+    link = tmp_path / "a" / "b" / "link.jpg"
+    assert make_symlink(link, real) == link and link.is_symlink() and link.read_bytes() == b"jpeg"
+    assert make_symlink(link, real) == link  # the same link again: kept
+    other = tmp_path / "other.jpg"
+    other.write_bytes(b"other")
+    with pytest.raises(FileExistsError) as error:
+        make_symlink(link, other)
+    assert error.value.filename == str(link) and link.resolve() == real
+    with pytest.raises(FileExistsError):
+        make_symlink(real, other)  # a file is never replaced by a link
+    assert real.read_bytes() == b"jpeg"
+    with pytest.raises(ValueError, match="absolute"):
+        make_symlink(tmp_path / "relative.jpg", Path("real.jpg"))

@@ -32,7 +32,7 @@ USER_ERRNOS = frozenset({errno.ENOENT, errno.EISDIR, errno.ENOTDIR, errno.ENOSPC
 CLOSED_STDOUT_STATUS = 1
 
 #: Subcommand modules, in the order ``--help`` lists them.
-COMMAND_MODULES = ("data", "eval", "convert", "train", "ckpt", "reproduce", "cost")
+COMMAND_MODULES = ("data", "eval", "convert", "train", "ckpt", "reproduce", "cost", "navsim")
 
 
 def build_parser() -> argparse.ArgumentParser:
