@@ -4,8 +4,12 @@
   conversions (NAVSIM itself is imported only when ``StableDriveAgent`` is asked for);
 * `tracking`: the kinematic ego model and LQR-style tracker used to roll a plan out at 10 Hz;
 * `pdm_lite/`: the unofficial local NAVSIM-style score (scene, map, comfort, score, aggregate);
-* `evaluate`: ``stabledrive eval --protocol pdm-lite`` over a planning cache, with its reports.
+* `evaluate`: ``stabledrive eval --protocol pdm-lite`` over a planning cache, with its reports;
+* `mini_log`: a NAVSIM / OpenScene-format log of a bundled nuScenes scene with images
+  (``stabledrive navsim build-log``);
+* `builders`: model-independent feature / target builders from NAVSIM's ``AgentInput`` /
+  ``Scene`` (camera images, ``lidar2img``, trajectory and box targets).
 
-May import: config, types, geometry, data, metrics, evaluation (for report writing). Only the
-CLI imports this package.
+May import: config, types, geometry, data, metrics, evaluation (for report writing and the
+restricted unpickler). Only the CLI imports this package.
 """
