@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pyquaternion import Quaternion
 
 from helpers import navsim_loader as nl
 from stabledrive.data.nuscenes import DataError
@@ -196,7 +197,7 @@ def test_ego_dynamic_state_reads_no_later_frame(frames):
     """Velocity and acceleration from backward differences of the poses (never the next frame),
     0 where no earlier frame exists."""
     xy = np.array([f["ego2global_translation"][:2] for f in frames])
-    heading = np.array([nl._global_pose(f)[2] for f in frames])
+    heading = np.array([Quaternion(*f["ego2global_rotation"]).yaw_pitch_roll[0] for f in frames])
     dt = np.diff([f["timestamp"] for f in frames]) * 1e-6
     velocity_global = np.zeros_like(xy)
     velocity_global[1:] = np.diff(xy, axis=0) / dt[:, None]
