@@ -1,0 +1,128 @@
+"""The stand-in loader (tests/helpers/navsim_loader.py) against NAVSIM's own loading code, on the
+mini log: the same scenes, and field for field the same ``AgentInput`` and ``Scene``.
+
+Runs (v1.1 or v2.x; v2.x's added fields are skipped on v1.1) where NAVSIM's code is: an installed ``navsim`` (a NAVSIM machine), or a source tree of it
+named by ``STABLEDRIVE_NAVSIM_SRC`` (e.g. ``git archive v2.2 navsim/common
+navsim/planning/simulation/planner/pdm_planner/utils`` of autonomousvision/navsim). Without
+nuplan-devkit, the few nuPlan names NAVSIM's ``dataclasses.py`` imports are stood in for by the
+helper's (``StateSE2``, ``TrajectorySampling``, ``MAP_LOCATIONS``) and empty placeholders (map
+factory, point cloud, detections), so NAVSIM's own loading logic is what runs. Skipped elsewhere.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+import types
+
+import numpy as np
+import pytest
+
+from helpers import navsim_loader as nl
+from stabledrive.navsim.mini_log import build_mini_log
+
+SIX_CAMERAS = dict(cam_f0=True, cam_l0=True, cam_l1=True, cam_l2=False, cam_r0=True,
+                   cam_r1=True, cam_r2=False, cam_b0=True, lidar_pc=False)
+
+
+def _nuplan_placeholders(monkeypatch: pytest.MonkeyPatch) -> None:
+    def module(name: str, **attrs) -> None:
+        mod = types.ModuleType(name)
+        mod.__dict__.update(attrs)
+        monkeypatch.setitem(sys.modules, name, mod)
+
+    for name in ("nuplan", "nuplan.common", "nuplan.common.actor_state", "nuplan.common.maps",
+                 "nuplan.common.maps.nuplan_map", "nuplan.database", "nuplan.database.maps_db",
+                 "nuplan.database.utils", "nuplan.database.utils.pointclouds",
+                 "nuplan.planning", "nuplan.planning.simulation",
+                 "nuplan.planning.simulation.observation",
+                 "nuplan.planning.simulation.trajectory", "navsim.planning.metric_caching"):
+        module(name)
+    module("nuplan.common.actor_state.state_representation", StateSE2=nl.StateSE2)
+    module("nuplan.common.maps.abstract_map", AbstractMap=object)
+    module("nuplan.common.maps.maps_datatypes", TrafficLightStatuses=object)
+    module("nuplan.common.maps.nuplan_map.map_factory", get_maps_api=None)
+    module("nuplan.database.maps_db.gpkg_mapsdb", MAP_LOCATIONS=nl.MAP_LOCATIONS)
+    module("nuplan.database.utils.pointclouds.lidar", LidarPointCloud=object)
+    module("nuplan.planning.simulation.observation.observation_type", DetectionsTracks=object)
+    module("nuplan.planning.simulation.trajectory.trajectory_sampling",
+           TrajectorySampling=nl.TrajectorySampling)
+    module("navsim.planning.metric_caching.metric_cache", MetricCache=object)
+
+
+@pytest.fixture()
+def navsim_code(monkeypatch):
+    """NAVSIM's ``dataclasses`` and ``dataloader`` modules, or a skip."""
+    source = os.environ.get("STABLEDRIVE_NAVSIM_SRC")
+    if source is None:
+        try:
+            import navsim.common.dataloader  # noqa: F401
+        except ImportError:
+            pytest.skip("NAVSIM not installed and STABLEDRIVE_NAVSIM_SRC not set")
+    else:
+        monkeypatch.syspath_prepend(source)
+        for name in [n for n in sys.modules if n == "navsim" or n.startswith("navsim.")]:
+            monkeypatch.delitem(sys.modules, name)
+        try:
+            importlib.import_module("nuplan.common.actor_state.state_representation")
+        except ImportError:
+            _nuplan_placeholders(monkeypatch)
+    return (importlib.import_module("navsim.common.dataclasses"),
+            importlib.import_module("navsim.common.dataloader"))
+
+
+#: Fields NAVSIM v2.x added to v1.1's dataclasses (the stand-in has v2.2's).
+V2_FIELDS = {"camera_path", "lidar_path", "corresponding_original_scene",
+             "corresponding_original_initial_token", "extended_traffic_light_data",
+             "extended_detections_tracks"}
+
+
+def _same(theirs, ours, path: str) -> None:
+    if hasattr(theirs, "__dataclass_fields__"):
+        assert type(theirs).__name__ == type(ours).__name__, path
+        fields = list(theirs.__dataclass_fields__)
+        assert fields == [f for f in ours.__dataclass_fields__
+                          if f in fields or f not in V2_FIELDS], path
+        for name in fields:
+            _same(getattr(theirs, name), getattr(ours, name), f"{path}.{name}")
+    elif isinstance(theirs, (list, tuple)):
+        assert len(theirs) == len(ours), path
+        for index, (a, b) in enumerate(zip(theirs, ours)):
+            _same(a, b, f"{path}[{index}]")
+    elif isinstance(theirs, np.ndarray) or isinstance(ours, np.ndarray):
+        assert np.asarray(theirs).dtype == np.asarray(ours).dtype, path
+        assert np.array_equal(theirs, ours), path
+    else:
+        assert theirs == ours, (path, theirs, ours)
+
+
+def test_the_stand_in_loads_the_mini_log_as_navsim_does(navsim_code, dataroot, nusc, tmp_path,
+                                                       monkeypatch):
+    dataclasses, dataloader = navsim_code
+    log = build_mini_log(dataroot, tmp_path, nusc=nusc)
+    assert len(dataloader.SceneLoader(log.logs_folder, log.sensor_folder,
+                                      dataclasses.SceneFilter())) == 0  # no route
+    theirs = dataloader.SceneLoader(log.logs_folder, log.sensor_folder,
+                                    dataclasses.SceneFilter(has_route=False),
+                                    sensor_config=dataclasses.SensorConfig(**SIX_CAMERAS))
+    ours = nl.SceneLoader(log.logs_folder, log.sensor_folder, nl.SceneFilter(has_route=False),
+                          sensor_config=nl.SensorConfig(**SIX_CAMERAS))
+    assert theirs.tokens == ours.tokens and len(ours.tokens) == 2
+    with pytest.raises(AssertionError, match="singapore-queenstown is invalid"):
+        theirs.get_scene_from_token(theirs.tokens[0])
+    for scene_class in (dataclasses.Scene, nl.Scene):
+        monkeypatch.setattr(scene_class, "_build_map_api", classmethod(lambda cls, name: None))
+    for token in ours.tokens:
+        _same(theirs.get_agent_input_from_token(token), ours.get_agent_input_from_token(token),
+              "agent_input")
+        scene, stand_in = theirs.get_scene_from_token(token), ours.get_scene_from_token(token)
+        _same(scene, stand_in, "scene")
+        _same(scene.get_future_trajectory(8), stand_in.get_future_trajectory(8), "future")
+        _same(scene.get_agent_input(), stand_in.get_agent_input(), "scene.get_agent_input()")
+    with_l2 = dataloader.SceneLoader(log.logs_folder, log.sensor_folder,
+                                     dataclasses.SceneFilter(has_route=False),
+                                     sensor_config=dataclasses.SensorConfig(
+                                         **{**SIX_CAMERAS, "cam_l2": True}))
+    with pytest.raises(KeyError, match="data_path"):
+        with_l2.get_agent_input_from_token(with_l2.tokens[0])
