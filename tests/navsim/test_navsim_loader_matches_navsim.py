@@ -1,8 +1,9 @@
 """The stand-in loader (tests/helpers/navsim_loader.py) against NAVSIM's own loading code, on the
 mini log: the same scenes, and field for field the same ``AgentInput`` and ``Scene``.
 
-Runs (v1.1 or v2.x; v2.x's added fields are skipped on v1.1) where NAVSIM's code is: an installed ``navsim`` (a NAVSIM machine), or a source tree of it
-named by ``STABLEDRIVE_NAVSIM_SRC`` (e.g. ``git archive v2.2 navsim/common
+Runs (v1.1 or v2.x; v2.x's added fields are skipped on v1.1) where NAVSIM's code is: an
+installed ``navsim`` (a NAVSIM machine), or a source tree of it named by
+``STABLEDRIVE_NAVSIM_SRC`` (e.g. ``git archive v2.2 navsim/common
 navsim/planning/simulation/planner/pdm_planner/utils`` of autonomousvision/navsim). Without
 nuplan-devkit, the few nuPlan names NAVSIM's ``dataclasses.py`` imports are stood in for by the
 helper's (``StateSE2``, ``TrajectorySampling``, ``MAP_LOCATIONS``) and empty placeholders (map
