@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pickle
+from typing import Any
 
 import numpy as np
 import pytest
@@ -263,3 +264,81 @@ def test_a_camera_with_an_image_but_no_calibration_is_named(loader, token):
         cameras.cam_f0, sensor2lidar_translation=np.zeros(4)))
     with pytest.raises(ValueError, match=r"sensor2lidar_translation: expected shape \(3,\)"):
         nb.camera_inputs(wrong, CFG)
+
+
+def _fake_training_builders(monkeypatch) -> tuple[Any, Any]:
+    """NAVSIM's ``navsim/planning/training/abstract_feature_target_builder.py`` (v1.1 = v2.2):
+    plain classes (not ABCs) with abstract ``get_unique_name`` and ``compute_features`` /
+    ``compute_targets``."""
+    import abc
+    import sys
+    import types
+
+    class AbstractFeatureBuilder:
+        def __init__(self):
+            pass
+
+        @abc.abstractmethod
+        def get_unique_name(self) -> str: ...
+
+        @abc.abstractmethod
+        def compute_features(self, agent_input): ...
+
+    class AbstractTargetBuilder:
+        def __init__(self):
+            pass
+
+        @abc.abstractmethod
+        def get_unique_name(self) -> str: ...
+
+        @abc.abstractmethod
+        def compute_targets(self, scene): ...
+
+    for name in ("navsim", "navsim.planning", "navsim.planning.training"):
+        monkeypatch.setitem(sys.modules, name, types.ModuleType(name))
+    module = types.ModuleType("navsim.planning.training.abstract_feature_target_builder")
+    module.__dict__.update(AbstractFeatureBuilder=AbstractFeatureBuilder,
+                           AbstractTargetBuilder=AbstractTargetBuilder)
+    monkeypatch.setitem(sys.modules, module.__name__, module)
+    return AbstractFeatureBuilder, AbstractTargetBuilder
+
+
+def test_navsim_builder_classes_wrap_the_functions(monkeypatch, loader, token, features, scene):
+    feature_base, target_base = _fake_training_builders(monkeypatch)
+    nb._builder_classes.cache_clear()
+    try:
+        feature_builder, target_builder = nb.StableDriveFeatureBuilder(), \
+            nb.StableDriveTargetBuilder()
+        assert isinstance(feature_builder, feature_base)
+        assert isinstance(target_builder, target_base)
+        assert feature_builder.get_unique_name() != target_builder.get_unique_name()
+        built = feature_builder.compute_features(loader.get_agent_input_from_token(token))
+        assert all(torch.equal(built[k], features[k]) for k in nb.FEATURE_KEYS)
+        targets = target_builder.compute_targets(scene)
+        assert all(torch.equal(targets[k], v) for k, v in nb.scene_targets(scene).items())
+    finally:
+        nb._builder_classes.cache_clear()
+
+
+def test_missing_navsim_for_the_builder_classes_names_what_to_install(monkeypatch):
+    import sys
+
+    nb._builder_classes.cache_clear()
+    monkeypatch.setitem(sys.modules, "navsim", None)
+    with pytest.raises(ImportError, match="NAVSIM devkit"):
+        nb.StableDriveFeatureBuilder  # noqa: B018 - the attribute access is the import
+    nb._builder_classes.cache_clear()
+
+
+def test_sensor_config_fields_load_the_history_cameras(mini_log):
+    fields = nb.sensor_config_fields(4, [c for c in nb.CAMERA_FIELDS
+                                         if c not in ("cam_l2", "cam_r2")])
+    config = nl.SensorConfig(**fields)
+    assert [config.get_sensors_at_iteration(k) for k in range(5)] == \
+        [["cam_f0", "cam_l0", "cam_l1", "cam_r0", "cam_r1", "cam_b0"]] * 4 + [[]]
+    assert nb.sensor_config_fields()["cam_l2"] == [0, 1, 2, 3]
+    loader = nl.SceneLoader(mini_log.logs_folder, mini_log.sensor_folder,
+                            nl.SceneFilter(has_route=False), sensor_config=config)
+    assert loader.get_agent_input_from_token(loader.tokens[0]).cameras[0].cam_b0.image is not None
+    with pytest.raises(ValueError, match="cameras must be among"):
+        nb.sensor_config_fields(4, ["CAM_F0"])

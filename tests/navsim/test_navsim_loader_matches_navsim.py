@@ -127,3 +127,35 @@ def test_the_stand_in_loads_the_mini_log_as_navsim_does(navsim_code, dataroot, n
                                          **{**SIX_CAMERAS, "cam_l2": True}))
     with pytest.raises(KeyError, match="data_path"):
         with_l2.get_agent_input_from_token(with_l2.tokens[0])
+
+
+def test_the_feature_builder_runs_on_navsims_own_agent_input(navsim_code, dataroot, nusc,
+                                                             tmp_path):
+    """NAVSIM's AgentInput (its code) -> our builder as NAVSIM's AbstractFeatureBuilder: the
+    features of the stand-in's AgentInput."""
+    import torch
+
+    from stabledrive.config import CameraInputConfig
+    from stabledrive.navsim import builders
+
+    dataclasses, dataloader = navsim_code
+    log = build_mini_log(dataroot, tmp_path, nusc=nusc)
+    fields = builders.sensor_config_fields(4, [c for c in builders.CAMERA_FIELDS
+                                               if c not in ("cam_l2", "cam_r2")])
+    theirs = dataloader.SceneLoader(log.logs_folder, log.sensor_folder,
+                                    dataclasses.SceneFilter(has_route=False),
+                                    sensor_config=dataclasses.SensorConfig(**fields))
+    ours = nl.SceneLoader(log.logs_folder, log.sensor_folder, nl.SceneFilter(has_route=False),
+                          sensor_config=nl.SensorConfig(**fields))
+    token = ours.tokens[0]
+    cfg = CameraInputConfig()
+    expected = builders.agent_input_features(ours.get_agent_input_from_token(token), cfg)
+    base = importlib.import_module("navsim.planning.training.abstract_feature_target_builder")
+    builders._builder_classes.cache_clear()
+    try:
+        feature_builder = builders.StableDriveFeatureBuilder(cfg)
+        assert isinstance(feature_builder, base.AbstractFeatureBuilder)
+        got = feature_builder.compute_features(theirs.get_agent_input_from_token(token))
+    finally:
+        builders._builder_classes.cache_clear()
+    assert all(torch.equal(got[key], expected[key]) for key in builders.FEATURE_KEYS)

@@ -36,6 +36,10 @@ current frame; V = NAVSIM's 8 cameras in ``NAVSIM_CAMERAS`` order:
                                              lidar axes [m/s, m/s^2]
     command (F,) int64                       our command index of the driving command
 
+``StableDriveFeatureBuilder`` / ``StableDriveTargetBuilder`` (imported from this module) are
+NAVSIM's ``AbstractFeatureBuilder`` / ``AbstractTargetBuilder`` around them; NAVSIM is imported
+only when they are asked for. ``sensor_config_fields`` gives the ``SensorConfig`` they need.
+
 Targets (``scene_targets``) read the current frame and the ``num_poses`` frames after it:
 
     trajectory (P, 3) float32                NAVSIM's own target: ``Scene.get_future_trajectory``
@@ -51,7 +55,8 @@ Targets (``scene_targets``) read the current frame and the ``num_poses`` frames 
 
 from __future__ import annotations
 
-from typing import Any, Dict, Optional, Sequence
+import functools
+from typing import Any, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -63,8 +68,8 @@ from stabledrive.camera_types import CameraBatch, DetectionTargets, detection_la
 from stabledrive.config import CameraInputConfig
 from stabledrive.data.camera_dataset import apply_geometry, normalize_imagenet
 from stabledrive.geometry import invert_se3, rotate_yaw, transform_points
-from stabledrive.navsim.agent import (NAVSIM_NUM_POSES, NAVSIM_STEP_S, ego_from_lidar,
-                                      navsim_category, navsim_command)
+from stabledrive.navsim.agent import (INSTALL_HINT, NAVSIM_NUM_POSES, NAVSIM_STEP_S,
+                                      ego_from_lidar, navsim_category, navsim_command)
 from stabledrive.navsim.mini_log import NAVSIM_CAMERAS
 
 Array = NDArray[np.float64]
@@ -289,3 +294,71 @@ def detection_targets(targets: Dict[str, Tensor]) -> DetectionTargets:
         label=targets["box_label"], mask=targets["box_mask"])
     result.validate()
     return result
+
+
+def sensor_config_fields(num_history_frames: int = 4, cameras: Sequence[str] = CAMERA_FIELDS
+                         ) -> Dict[str, Union[bool, List[int]]]:
+    """``SensorConfig(**fields)`` of the features: ``cameras`` at every history frame (NAVSIM
+    loads a sensor at iteration k when k is in its list), no point cloud. On the mini log, leave
+    out ``cam_l2`` and ``cam_r2`` (absent there: NAVSIM's loader fails on an absent camera it is
+    asked for)."""
+    unknown = [name for name in cameras if name not in CAMERA_FIELDS]
+    if unknown or num_history_frames < 1:
+        raise ValueError(f"sensor_config_fields: cameras must be among {CAMERA_FIELDS} and "
+                         f"num_history_frames >= 1 (got {list(cameras)}, {num_history_frames})")
+    frames = list(range(num_history_frames))
+    fields: Dict[str, Union[bool, List[int]]] = {
+        name: (list(frames) if name in cameras else False) for name in CAMERA_FIELDS}
+    fields["lidar_pc"] = False
+    return fields
+
+
+@functools.lru_cache(maxsize=None)
+def _builder_classes() -> tuple:
+    try:
+        from navsim.planning.training.abstract_feature_target_builder import (
+            AbstractFeatureBuilder, AbstractTargetBuilder)
+    except ImportError as error:
+        raise ImportError(f"{INSTALL_HINT} (import failed: {error})") from None
+
+    class StableDriveFeatureBuilder(AbstractFeatureBuilder):
+        """NAVSIM feature builder of :func:`agent_input_features`."""
+
+        def __init__(self, cfg: Optional[CameraInputConfig] = None,
+                     ego_from_lidar_: Optional[Array] = None) -> None:
+            super().__init__()
+            self._cfg = cfg or CameraInputConfig()
+            self._ego_from_lidar = _default_ego_from_lidar(ego_from_lidar_)
+
+        def get_unique_name(self) -> str:
+            return "stabledrive_camera_features"
+
+        def compute_features(self, agent_input: Any) -> Dict[str, Tensor]:
+            return agent_input_features(agent_input, self._cfg, self._ego_from_lidar)
+
+    class StableDriveTargetBuilder(AbstractTargetBuilder):
+        """NAVSIM target builder of :func:`scene_targets`."""
+
+        def __init__(self, ego_from_lidar_: Optional[Array] = None,
+                     num_poses: int = NAVSIM_NUM_POSES,
+                     max_boxes: int = DEFAULT_MAX_BOXES) -> None:
+            super().__init__()
+            self._ego_from_lidar = _default_ego_from_lidar(ego_from_lidar_)
+            self._num_poses = num_poses
+            self._max_boxes = max_boxes
+
+        def get_unique_name(self) -> str:
+            return "stabledrive_targets"
+
+        def compute_targets(self, scene: Any) -> Dict[str, Tensor]:
+            return scene_targets(scene, self._ego_from_lidar, self._num_poses, self._max_boxes)
+
+    return StableDriveFeatureBuilder, StableDriveTargetBuilder
+
+
+def __getattr__(name: str) -> Any:
+    if name == "StableDriveFeatureBuilder":
+        return _builder_classes()[0]
+    if name == "StableDriveTargetBuilder":
+        return _builder_classes()[1]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
