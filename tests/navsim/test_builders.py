@@ -342,3 +342,34 @@ def test_sensor_config_fields_load_the_history_cameras(mini_log):
     assert loader.get_agent_input_from_token(loader.tokens[0]).cameras[0].cam_b0.image is not None
     with pytest.raises(ValueError, match="cameras must be among"):
         nb.sensor_config_fields(4, ["CAM_F0"])
+
+
+def test_a_navsim_size_image_and_its_projection_stay_together():
+    """NAVSIM's 1920 x 1080: a bright square painted where a 3-D point projects lands, after the
+    image pipeline, where the builder's lidar2img puts that point."""
+    intrinsics = np.array([[1000.0, 0.0, 959.5], [0.0, 1000.0, 539.5], [0.0, 0.0, 1.0]])
+    # Camera axes (x right, y down, z forward) in the ego frame (x forward, y left, z up).
+    rotation = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    translation = np.array([1.5, 0.0, 1.5])
+    u, v = 700, 650  # the point that projects onto this pixel's centre, 20 m deep
+    point_ego = rotation @ (20.0 * np.linalg.inv(intrinsics) @ [u, v, 1.0]) + translation
+    image = np.zeros((1080, 1920, 3), dtype=np.uint8)
+    image[v - 6:v + 7, u - 6:u + 7] = 255
+    camera = nl.Camera(image=image, sensor2lidar_rotation=rotation,
+                       sensor2lidar_translation=translation, intrinsics=intrinsics,
+                       distortion=np.zeros(5))
+    cameras = nl.Cameras(**{name: (camera if name == "cam_f0" else nl.Camera())
+                            for name in nb.CAMERA_FIELDS})
+    images, projections, mask = nb.camera_inputs(cameras, CFG)
+    assert mask.tolist() == [True] + [False] * 7
+    point_lidar = np.linalg.inv(ego_from_lidar()) @ np.r_[point_ego, 1.0]
+    (expected,), _ = project_points(projections[0].double().numpy(), point_lidar[None, :3])
+    # The centroid of the square's light (pixel centres at k + 0.5 in edge pixels): the
+    # symmetric resampling filter keeps a centroid where the affine map sends it.
+    weights = images[0].sum(0).double().numpy()
+    weights = weights - weights.min()  # the black background weighs nothing
+    rows, cols = np.indices(weights.shape)
+    centre = np.array([np.average(cols + 0.5, weights=weights),
+                       np.average(rows + 0.5, weights=weights)])
+    np.testing.assert_allclose(centre, expected, atol=0.02)
+    assert 0 < expected[0] < CFG.image_width and 0 < expected[1] < CFG.image_height
