@@ -4,8 +4,10 @@ our planning and box targets from a ``Scene``.
 They read NAVSIM's dataclasses by attribute only (``navsim/common/dataclasses.py``: ``AgentInput``
 with per-history-frame ``ego_statuses`` and ``cameras``; ``Camera(image, sensor2lidar_rotation,
 sensor2lidar_translation, intrinsics, distortion)``; ``Scene`` with ``scene_metadata``,
-``frames`` and ``get_future_trajectory``), so nothing of NAVSIM is imported here; the agent's
-``AbstractFeatureBuilder`` / ``AbstractTargetBuilder`` subclasses call these functions. Every
+``frames`` and ``get_future_trajectory``), so the functions import nothing of NAVSIM;
+``StableDriveFeatureBuilder`` / ``StableDriveTargetBuilder`` (imported from this module) are
+NAVSIM's ``AbstractFeatureBuilder`` / ``AbstractTargetBuilder`` around them, NAVSIM imported only
+when they are asked for, and ``sensor_config_fields`` gives the ``SensorConfig`` they need. Every
 value is a tensor of a fixed shape, so NAVSIM's dataset caching and its DataLoader's default
 collation stack them (a leading batch axis B).
 
@@ -35,10 +37,6 @@ current frame; V = NAVSIM's 8 cameras in ``NAVSIM_CAMERAS`` order:
     ego_velocity, ego_acceleration (F, 2) f32  NAVSIM's ego status (rear axle) in frame k's
                                              lidar axes [m/s, m/s^2]
     command (F,) int64                       our command index of the driving command
-
-``StableDriveFeatureBuilder`` / ``StableDriveTargetBuilder`` (imported from this module) are
-NAVSIM's ``AbstractFeatureBuilder`` / ``AbstractTargetBuilder`` around them; NAVSIM is imported
-only when they are asked for. ``sensor_config_fields`` gives the ``SensorConfig`` they need.
 
 Targets (``scene_targets``) read the current frame and the ``num_poses`` frames after it:
 
