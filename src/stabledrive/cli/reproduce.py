@@ -58,7 +58,7 @@ Presets:
 
 #: The presets with a protocol (``reproduce``); ``camera-learn`` is the perception stage's only.
 REPRODUCE_PRESETS = ("mini-cpu", "mini-cpu-full", "nuscenes-full", "camera-smoke",
-                     "nuscenes-full-camera")
+                     "sparsedrive-smoke", "nuscenes-full-camera")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
