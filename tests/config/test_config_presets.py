@@ -117,7 +117,7 @@ def test_presets_are_complete_so_the_commands_add_nothing(monkeypatch, tmp_path,
     from stabledrive.cli import main
     from stabledrive.cli.reproduce import REPRODUCE_PRESETS
 
-    camera = {"camera-smoke", "camera-learn", "nuscenes-full-camera"}
+    camera = {"camera-smoke", "camera-learn", "sparsedrive-smoke", "nuscenes-full-camera"}
     for name, cfg in PRESETS.items():
         assert (cfg.model.perception == Perception.CAMERA) == (name in camera), name
         full = name.startswith("nuscenes-full")

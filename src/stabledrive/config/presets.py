@@ -138,12 +138,17 @@ CAMERA_LEARN = dataclasses.replace(
                               num_threads=2),
 )
 
-#: The paper's camera system (SPEC §9), the camera planner on v1.0-trainval: ResNet-50
-#: (ImageNet), 704 x 256, the full detector, batch 24 over 4 GPUs (6 per rank), AdamW 1.5e-4,
-#: wd 1e-3, 500 warm-up steps, cosine, clip 25.
+#: The paper's camera system (SPEC §9.1): SparseDrive-S as released (ResNet-50, 704 x 256,
+#: `SparseDriveConfig.stage2_6s`: the 6 s head of MomAD's variant) with the planning memory on
+#: its plan queries, on v1.0-trainval: batch 24 over 4 GPUs (6 per rank), AdamW 1.5e-4, wd 1e-3,
+#: 500 warm-up steps, cosine, clip 25. The base stage starts from the official Stage-2
+#: checkpoint: ``ckpt import --from sparsedrive sparsedrive_stage2.pth --variant stage2-6s``,
+#: then ``reproduce --preset nuscenes-full-camera --init-from`` that file.
 NUSCENES_FULL_CAMERA = dataclasses.replace(
     NUSCENES_FULL,
     model=dataclasses.replace(NUSCENES_FULL.model, perception=Perception.CAMERA),
+    perception=PerceptionConfig(architecture=CameraArchitecture.SPARSEDRIVE),
+    sparsedrive=SparseDriveConfig.stage2_6s(),
     optim=OptimConfig(lr=1.5e-4, weight_decay=1e-3, warmup_steps=500, grad_clip_norm=25.0),
     train=TrainConfig(steps=11_720, batch_size=6, segments_per_scene=4, checkpoint_every=1000),
 )

@@ -27,7 +27,11 @@ from torch import Tensor, nn
 
 from stabledrive.checkpoint import (CheckpointError, Stage, check_state_dict_fits,
                                     load_checkpoint)
-from stabledrive.config import Perception, StableDriveConfig
+from stabledrive.config import (CameraArchitecture, DataConfig, EvalConfig, MemoryKind,
+                               ModelConfig,
+                               Perception, PerceptionConfig, ScaffoldConfig, StableDriveConfig,
+                               from_dict)
+from stabledrive.config.sparsedrive import SparseDriveConfig
 from stabledrive.models.planner import OracleCyclePlanner, Planner
 from stabledrive.models.protocol import CyclePlanner
 
@@ -102,6 +106,25 @@ def open_checkpoint(checkpoint: Checkpoint, map_location: str = "cpu") -> dict:
     return ckpt
 
 
+def imported_sparsedrive_config(section: dict[str, Any]) -> StableDriveConfig:
+    """The config an imported SparseDrive checkpoint (``ckpt import --from sparsedrive``: only
+    a ``sparsedrive`` section) runs with: the SparseDrive planner without memory (upstream's
+    forward), its planner fields and the data horizon from the head, the image pipeline at
+    upstream's 704 x 256."""
+    sparsedrive = from_dict(SparseDriveConfig, section, ".sparsedrive")
+    motion = sparsedrive.motion
+    model = ModelConfig(perception=Perception.CAMERA, memory=MemoryKind.NONE, history_frames=1,
+                        d_model=sparsedrive.embed_dims, num_modes=motion.ego_modes,
+                        num_commands=motion.num_commands, horizon_steps=motion.ego_steps,
+                        agent_modes=motion.agent_modes)
+    return StableDriveConfig(
+        data=DataConfig(horizon_steps=motion.ego_steps), model=model,
+        eval=EvalConfig(horizon_steps=min(motion.ego_steps, EvalConfig().horizon_steps)),
+        scaffold=ScaffoldConfig(d_model=sparsedrive.embed_dims),
+        perception=PerceptionConfig(architecture=CameraArchitecture.SPARSEDRIVE),
+        sparsedrive=sparsedrive)
+
+
 def checkpoint_config(checkpoint: Checkpoint, ckpt: Optional[dict] = None) -> StableDriveConfig:
     """The resolved config a checkpoint saved (``ckpt``: it, loaded).
 
@@ -111,6 +134,8 @@ def checkpoint_config(checkpoint: Checkpoint, ckpt: Optional[dict] = None) -> St
     """
     ckpt = open_checkpoint(checkpoint) if ckpt is None else ckpt
     try:
+        if "model" not in ckpt["config"] and "sparsedrive" in ckpt["config"]:
+            return imported_sparsedrive_config(ckpt["config"]["sparsedrive"])
         return StableDriveConfig.from_dict(ckpt["config"])
     except (ValueError, TypeError) as error:
         raise CheckpointError(f"{checkpoint_label(checkpoint)}: its saved config is not one "

@@ -118,3 +118,29 @@ def test_two_rows_per_rank_each_carry_their_own_instances(tmp_path: Path, mini_c
     assert len(rows) == 2 and all(row is not None for row in rows)
     # Two segments of scene-0916: the rows carry different frames' instances.
     assert not torch.equal(rows[0]["det"]["timestamp"], rows[1]["det"]["timestamp"])
+
+
+def test_a_trained_and_an_imported_checkpoint_play_through_the_runner(
+        mini_cache: Any, imported: Path, base_run: Any) -> None:
+    from stabledrive.models.loading import load_planner
+    from stabledrive.models.runner import run_sequential
+    from stabledrive.models.sparsedrive.planner import SparseDriveCyclePlanner
+
+    from stabledrive.data.camera_dataset import CameraDataset
+
+    frames = np.flatnonzero(mini_cache.arrays["scene_name"] == "scene-0916")[:3]
+    result, _ = base_run
+    # An imported file says nothing of its images (704 x 256 by default): the smoke size here.
+    items = CameraDataset(mini_cache, smoke_config("base").perception.images, train=False)
+    for checkpoint in (result.checkpoint, imported):
+        loaded = load_planner(checkpoint)
+        assert isinstance(loaded.planner, SparseDriveCyclePlanner)
+        run = run_sequential(loaded.planner, mini_cache, frames, batch_rows=2, progress=False,
+                             camera_items=items)
+        assert np.isfinite(run.plans).all() and run.plans.shape == (3, 12, 2)
+        assert run.history_valid.tolist() == [False, True, True]
+        perceived = run.perception
+        assert perceived is not None
+        assert perceived.detection_valid.tolist() == [False, True, True]
+        assert (np.diff(perceived.box_score, axis=1) <= 0).all()  # best first
+        assert np.isfinite(perceived.map_points).all()
