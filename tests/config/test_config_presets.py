@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -12,6 +13,7 @@ from stabledrive.config import (
     NUSCENES_FULL,
     PRESETS,
     Perception,
+    StableDriveConfig,
     TrainConfig,
     get_preset,
     replace,
@@ -145,3 +147,9 @@ def test_presets_are_complete_so_the_commands_add_nothing(monkeypatch, tmp_path,
     assert version == cfg.dataset.version == "v1.0-trainval"
     # (the run writes it to RUN_DIR/config.json; stdout's one line names the override)
     assert '+ dataset.version="v1.0-trainval";' in capsys.readouterr().out
+
+
+def test_every_preset_survives_its_json_form() -> None:
+    # e.g. the SparseDrive loss's per-class box weights, tuple[tuple[int, tuple[float, ...]]]
+    for name, cfg in PRESETS.items():
+        assert StableDriveConfig.from_dict(json.loads(cfg.to_json())) == cfg, name

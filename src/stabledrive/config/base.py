@@ -64,7 +64,11 @@ def coerce(hint: Any, value: Any, path: str) -> Any:
         if not isinstance(value, (list, tuple)):
             raise ValueError(f"config{path}: expected a list, got {value!r}")
         args = hint.__args__
-        return tuple(coerce(args[0], v, path) for v in value)
+        if len(args) == 2 and args[1] is Ellipsis:  # tuple[X, ...]
+            return tuple(coerce(args[0], v, path) for v in value)
+        if len(value) != len(args):  # tuple[X, Y]: one entry per position
+            raise ValueError(f"config{path}: expected {len(args)} entries, got {value!r}")
+        return tuple(coerce(arg, v, path) for arg, v in zip(args, value))
     if hint is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if hint in (int, float, str, bool) and not isinstance(value, hint):

@@ -17,6 +17,7 @@ from stabledrive.config.perception import (BackboneKind, CameraArchitecture, Cam
 from stabledrive.config.protocol import ReproduceConfig
 from stabledrive.config.root import StableDriveConfig
 from stabledrive.config.sparsedrive import SparseDriveConfig
+from stabledrive.config.sparsedrive_train import GridMaskConfig, SparseDriveTrainConfig
 from stabledrive.config.train import OptimConfig, TrainConfig
 
 
@@ -104,7 +105,8 @@ CAMERA_SMOKE = dataclasses.replace(
 #: The SparseDrive-S camera planner (``perception.architecture=sparsedrive``) on a CPU with the
 #: bundled real images: `SparseDriveConfig.smoke` (D = 32, ResNet-50 at width 8, 100 box and 20
 #: polyline instances, 6 s plans) at 176 x 64 from random weights, anchors fitted on the split;
-#: the planner fields follow the head (D = 32). Budgets as ``camera-smoke``'s. All values ours.
+#: the planner fields follow the head (D = 32); no GridMask. Budgets as ``camera-smoke``'s. All
+#: values ours.
 SPARSEDRIVE_SMOKE = dataclasses.replace(
     CAMERA_SMOKE,
     model=dataclasses.replace(CAMERA_SMOKE.model, d_model=32, num_heads=4),
@@ -114,6 +116,8 @@ SPARSEDRIVE_SMOKE = dataclasses.replace(
         images=dataclasses.replace(CAMERA_SMOKE.perception.images, image_width=176,
                                    image_height=64)),
     sparsedrive=SparseDriveConfig.smoke(),
+    # No augmentation, as camera-smoke: a few hundred steps from random weights.
+    sparsedrive_train=SparseDriveTrainConfig(grid_mask=GridMaskConfig(enabled=False)),
 )
 
 #: The perception learning check (``train --stage perception --preset camera-learn``): the

@@ -13,6 +13,7 @@ from stabledrive.config.model import ModelConfig, ScaffoldConfig
 from stabledrive.config.model import Perception
 from stabledrive.config.perception import CameraArchitecture, PerceptionConfig
 from stabledrive.config.sparsedrive import SparseDriveConfig, check_planner_sizes
+from stabledrive.config.sparsedrive_train import SparseDriveTrainConfig
 from stabledrive.config.protocol import EvalConfig, LTConfig, ReproduceConfig
 from stabledrive.config.train import LossConfig, OptimConfig, TrainConfig
 
@@ -35,6 +36,7 @@ class StableDriveConfig:
     # The SparseDrive-S camera model (``perception.architecture=sparsedrive``): the 6 s
     # stage-2 model at the paper's sizes unless a preset or an imported checkpoint says else.
     sparsedrive: SparseDriveConfig = field(default_factory=SparseDriveConfig.stage2_6s)
+    sparsedrive_train: SparseDriveTrainConfig = field(default_factory=SparseDriveTrainConfig)
 
     def __post_init__(self) -> None:
         if self.model.horizon_steps != self.data.horizon_steps:

@@ -1,4 +1,4 @@
-"""Training-only settings of the SparseDrive camera model that are not losses (GridMask).
+"""Training-only settings of the SparseDrive camera model: GridMask and the losses.
 
 Field defaults are upstream's (``projects/configs/sparsedrive_small_stage2.py``:
 ``use_grid_mask=True``; ``models/sparsedrive.py``: ``GridMask(True, True, rotate=1,
@@ -7,9 +7,10 @@ offset=False, ratio=0.5, mode=1, prob=0.7)``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from stabledrive.config.base import check_positive
+from stabledrive.config.sparsedrive_losses import SparseDriveLossConfig
 
 
 @dataclass(frozen=True)
@@ -47,3 +48,18 @@ class GridMaskConfig:
         if self.mode not in (0, 1):
             raise ValueError(f"GridMaskConfig.mode ({self.mode}) must be 0 (zero the "
                              "stripes) or 1 (zero the cells between them)")
+
+
+@dataclass(frozen=True)
+class SparseDriveTrainConfig:
+    """How the SparseDrive planner trains (``perception.architecture=sparsedrive``; the
+    root config's ``sparsedrive_train`` section).
+
+    Attributes:
+        grid_mask: the image augmentation (drawn per step from ``train.seed`` and the step, so
+            a resumed run masks as an uninterrupted one).
+        loss: upstream's loss weights and matching (detection, map, motion, planning).
+    """
+
+    grid_mask: GridMaskConfig = field(default_factory=GridMaskConfig)
+    loss: SparseDriveLossConfig = field(default_factory=SparseDriveLossConfig)

@@ -13,6 +13,8 @@ kinds, schedule, checkpoint cadence, step log and resume rules are the other pla
   the batch's matches instead);
 - state: the row's planner memory and the heads' carried instances (`SparseDriveState`),
   detached after every step, both reset on a new segment;
+- images: GridMask (``sparsedrive_train.grid_mask``, upstream's settings) drawn per step from
+  the seed and the step;
 - loss: upstream's terms (`sparsedrive.total_loss.sparsedrive_losses`: every detection and map
   layer, agent motion, planning classification / regression / status) on the GT of
   `data.sparsedrive_targets`; with the scaffold (msts) the planning terms read the refined plan
@@ -45,7 +47,6 @@ from torch import Tensor, nn
 from stabledrive.camera_types import CameraBatch
 from stabledrive.checkpoint import Stage, load_checkpoint, restore_rng_state
 from stabledrive.config import StableDriveConfig, to_dict
-from stabledrive.config.sparsedrive_losses import SparseDriveLossConfig
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.sampler import SceneSequentialSampler, scene_segments
 from stabledrive.data.sparsedrive_targets import SparseDriveTargetBuilder, SparseDriveTargets
@@ -67,6 +68,7 @@ from stabledrive.training.run_state import (CHECKPOINT_NAME, PlannerRun, memory_
                                             restore_planner_run, split_record)
 from stabledrive.training.scaffold import MotionStageScaffold, ScaffoldOutput
 
+from stabledrive.training.sparsedrive.grid_mask import grid_mask
 from stabledrive.training.sparsedrive.total_loss import sparsedrive_losses, total_loss
 from stabledrive.training.step_log import LOG_NAME, Meter, StepLog
 from stabledrive.types import MemoryState, Targets
@@ -262,7 +264,7 @@ def sparsedrive_step_losses(output: SparseDrivePlanOutput, refined: ScaffoldOutp
         motion = dataclasses.replace(motion, plan_increments=motion.plan_increments[:-1] + (
             increments.reshape(B, 1, C * K, T, 2),))
         result = dataclasses.replace(result, motion=motion)
-    terms = sparsedrive_losses(result, targets, SparseDriveLossConfig())
+    terms = sparsedrive_losses(result, targets, cfg.sparsedrive_train.loss)
     total = total_loss(terms)
     if refined is not None:
         positions = refined.positions[:, 0]  # (B, K, T, 2) the GT command's branch
@@ -348,9 +350,14 @@ def _loop(run: _SparseDriveRun, cfg: StableDriveConfig, stage: Stage, cache: Pla
                 if int(index) not in targets_of:
                     targets_of[int(index)] = builder.sample(int(index)).to(device)
             targets = [targets_of[int(index)] for index in rows.indices]
+            cameras = rows.cameras
+            if cfg.sparsedrive_train.grid_mask.enabled:
+                draw = torch.Generator().manual_seed(cfg.train.seed * 1_000_003 + step)
+                cameras = dataclasses.replace(cameras, images=grid_mask(
+                    cameras.images, cfg.sparsedrive_train.grid_mask, draw))
             states = tuple(None if reset else state
                            for reset, state in zip(rows.reset.tolist(), run.states))
-            outputs, new_states, memory, refined = run.cycle(rows.cameras, plan_targets.command,
+            outputs, new_states, memory, refined = run.cycle(cameras, plan_targets.command,
                                                              states, run.memory)
             losses = mean_losses([
                 sparsedrive_step_losses(output, refinement, [targets[row]],
