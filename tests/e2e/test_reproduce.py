@@ -1,4 +1,9 @@
-"""``stabledrive reproduce`` end to end on the bundled data at a tiny budget."""
+"""``stabledrive reproduce`` end to end on the bundled data at a tiny budget.
+
+The run starts from a stand-in inference-cost table (`helpers.reproduce_runs`: the six cost
+subprocesses, ~30 s, are skipped and the table's reuse is checked);
+tests/e2e/test_tiny_reproduce_pinned.py measures the real one and checks it.
+"""
 
 from __future__ import annotations
 
@@ -10,13 +15,19 @@ from pathlib import Path
 
 import pytest
 
+from helpers.reproduce_runs import write_stand_in_costs
+
+#: One scene-interaction block over 8 agents and 4 polylines, an 8-state SMM: nothing checked
+#: below depends on the model's size.
 TINY = ["--set", "reproduce.base_steps=3", "--set", "reproduce.branch_steps=2",
         "--set", "reproduce.smm_init_steps=1", "--set", "reproduce.cv_smm_init_steps=1",
         "--set", "reproduce.cv_base_steps=2", "--set", "reproduce.cv_branch_steps=1",
         "--set", "reproduce.bootstrap_resamples=50", "--set", "reproduce.alphas=[0.0,1.0]",
-        "--set", "reproduce.cost_repeats=2", "--set", "train.batch_size=2",
+        "--set", "train.batch_size=2",
         "--set", "model.d_model=32", "--set", "scaffold.d_model=32",
-        "--set", "model.num_heads=2", "--set", "optim.warmup_steps=1"]
+        "--set", "model.num_heads=2", "--set", "model.num_blocks=1",
+        "--set", "model.max_agents=8", "--set", "model.max_polylines=4",
+        "--set", "model.mamba.d_state=8", "--set", "optim.warmup_steps=1"]
 
 TABLES = ("main_comparison", "component_ablation", "panel_a_train_retire_midpoint",
           "history_length", "lt_subset", "alpha_sweep", "cross_validation",
@@ -34,13 +45,17 @@ def _reproduce(out: Path, dataroot: Path, *extra: str) -> subprocess.CompletedPr
 @pytest.mark.slow
 def test_reproduce_writes_every_table_and_figure_and_resumes(dataroot, tmp_path):
     out = tmp_path / "run"
+    stand_in = write_stand_in_costs(out).read_bytes()
     run = _reproduce(out, dataroot, "--preset", "mini-cpu-full", "--set", "reproduce.cv_folds=2",
                      "--set", "reproduce.seeds=[1]")
     assert run.returncode == 0, run.stderr[-3000:]
     for table in TABLES:
         assert (out / "tables" / f"{table}.md").stat().st_size > 0, table
         json.loads((out / "tables" / f"{table}.json").read_text())
-    assert json.loads((out / "tables" / "cost.json").read_text())
+    # An existing cost table is reused, not measured again.
+    assert (out / "tables" / "cost.json").read_bytes() == stand_in
+    assert not [key for key in json.loads((out / "timings.json").read_text())
+                if key.startswith("cost/")]
     for figure in FIGURES:
         assert (out / "figures" / figure).stat().st_size > 0, figure
     summary = (out / "summary.md").read_text()
@@ -85,11 +100,6 @@ def test_reproduce_writes_every_table_and_figure_and_resumes(dataroot, tmp_path)
             assert block["counts"] == (block["seeds_exclude_zero"]
                                        and block["bootstrap_excludes_zero"])
     assert "[seed_spread](tables/seed_spread.md)" in summary
-    costs = {c["name"]: c for c in json.loads((out / "tables" / "cost.json").read_text())}
-    same = {(c["parameters"], c["flops"], c["num_state_dict_keys"])
-            for name, c in costs.items() if name.startswith(("SMM planner", "MSTS-trained",
-                                                             "StableDrive"))}
-    assert len(same) == 1
 
     # A rerun redoes nothing: every stage's output is there.
     timings = json.loads((out / "timings.json").read_text())
@@ -100,13 +110,12 @@ def test_reproduce_writes_every_table_and_figure_and_resumes(dataroot, tmp_path)
     assert "[reproduce] main/train/base" in again.stdout  # training stages resume as no-ops
     rerun_timings = json.loads((out / "timings.json").read_text())
     for key, seconds in timings.items():
-        if "/run/" in key or key.startswith("cost/"):
+        if "/run/" in key:
             assert rerun_timings[key] == seconds, key
 
     # Same seed, fresh directory: the same tables. Every stage is redone except the two whose
     # outputs the compared tables do not depend on: the cache build (its key is still checked)
-    # and the inference-cost subprocesses (wall-clock timings, ~30 s), whose reuse is the
-    # resume behaviour checked above.
+    # and the inference cost (the stand-in table, reused).
     fresh = tmp_path / "fresh"
     shutil.copytree(out / "cache", fresh / "cache")
     (fresh / "tables").mkdir()

@@ -42,6 +42,14 @@ def test_tiny_reproduce_tables_equal_the_pinned_ones(dataroot, mini_cache_dir, t
                           capture_output=True, text=True, check=False,
                           env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert done.returncode == 0, done.stderr[-3000:]
+    # The measured inference cost (the other reproduce tests start from a stand-in table): T0,
+    # T1-off and StableDrive are one architecture.
+    assert "identical parameters, FLOPs and state-dict keys: True" in (out / "summary.md"
+                                                                       ).read_text()
+    costs = json.loads((out / "tables" / "cost.json").read_text())
+    same = {(c["parameters"], c["flops"], c["num_state_dict_keys"]) for c in costs
+            if c["name"].startswith(("SMM planner", "MSTS-trained", "StableDrive"))}
+    assert len(same) == 1
     digests = table_digests(out)
     assert set(digests) == set(pinned["sha256"]), (
         f"the run wrote other tables than the pinned ones: {sorted(set(digests))} vs "

@@ -14,7 +14,6 @@ table (no cost subprocesses, ~35 s; tests/e2e/test_reproduce.py measures the rea
 from __future__ import annotations
 
 import csv
-import json
 import os
 import shutil
 import subprocess
@@ -25,6 +24,7 @@ from typing import Any
 import pytest
 import torch
 
+from helpers.reproduce_runs import write_stand_in_costs
 from stabledrive.checkpoint import load_checkpoint
 from stabledrive.config import get_preset, with_overrides
 from stabledrive.data.sampler import SceneSequentialSampler, scene_segments
@@ -32,17 +32,18 @@ from stabledrive.models.anchors import training_anchors
 from stabledrive.models.planner import Planner
 from stabledrive.training.losses import base_loss
 from stabledrive.training.run import config_for_stage
-from stabledrive.evaluation.cost import InferenceCost
-from stabledrive.reproduce.plan import COST_VARIANTS, LABELS
 from stabledrive.reproduce.run import global_batch_config
 from stabledrive.training.fault_injection import KILL_AFTER_STEP
 
-# Both runs share the global batch 8 (one rank x 8 rows, two ranks x 4); branches of 4 steps
-# checkpointed every 2, so a kill after step 3 resumes mid-stage from step 2.
+# Both runs share the global batch 8 (one rank x 8 rows, two ranks x 4) and a small model (one
+# block over 8 agents and 4 polylines); branches of 4 steps checkpointed every 2, so a kill
+# after step 3 resumes mid-stage from step 2. The alpha sweep is the midpoint alone.
 BATCH = ["train.batch_size=0", "train.global_batch_size=8"]
+MODEL = ["model.d_model=32", "scaffold.d_model=32", "model.num_heads=2", "model.num_blocks=1",
+         "model.max_agents=8", "model.max_polylines=4", "model.mamba.d_state=8"]
 TINY = ["reproduce.base_steps=4", "reproduce.smm_init_steps=2", "reproduce.branch_steps=4",
         "reproduce.cv_folds=0", "reproduce.cost_repeats=1", "reproduce.bootstrap_resamples=20",
-        "reproduce.alphas=[0.0,1.0]", *BATCH, "train.checkpoint_every=2"]
+        "reproduce.alphas=[0.5]", *MODEL, *BATCH, "train.checkpoint_every=2"]
 LOGGED = ("plan_cls", "plan_reg", "agent_reg", "agent_cls", "base", "phase", "far",
           "long", "long_y", "long_vy", "long_ay")
 # The training stages of mini-cpu's main fold (the history study is mini-cpu-full's).
@@ -114,12 +115,7 @@ def _seeded(folder: Path, cache_dir: Path) -> Path:
     """FOLDER/run holding a copy of the cache and a stand-in ``tables/cost.json`` (made-up
     costs, the same in every run), and an empty FOLDER/audit."""
     shutil.copytree(cache_dir, folder / "run" / "cache")
-    (folder / "run" / "tables").mkdir()
-    costs = [InferenceCost(name=LABELS[name], parameters=1000, flops=2000, latency_ms=1.0,
-                           latency_p90_ms=1.5, fps=1000.0, peak_memory_mb=0.0,
-                           memory_method="stand-in", device="cpu", batch_size=1, repeats=1,
-                           num_state_dict_keys=10).to_dict() for name in COST_VARIANTS]
-    (folder / "run" / "tables" / "cost.json").write_text(json.dumps(costs))
+    write_stand_in_costs(folder / "run")
     (folder / "audit").mkdir()
     return folder
 
@@ -180,8 +176,9 @@ def test_two_ranks_write_the_one_process_files_once_and_train_alike(
         for a, b in zip(one, two):
             assert b["lr"] == a["lr"], stage
             # Only the order of the float32 sums differs (per rank, then over ranks): measured
-            # <= 2.8e-6 relative on the loss; <= 1.4e-5 on a term, long_ay (accelerations,
-            # sums of large terms of either sign).
+            # <= 1e-7 relative on the loss, <= 2.4e-7 on a term (2026-12-24); with the preset's
+            # model (d_model 64, 2 blocks, 32 agents) <= 2.8e-6 and <= 1.4e-5, long_ay
+            # (accelerations, sums of large terms of either sign).
             assert b["loss"] == pytest.approx(a["loss"], rel=1e-5), (stage, a["step"])
             for name in LOGGED:
                 if name in a:
@@ -198,7 +195,7 @@ def test_two_ranks_log_the_global_batch_loss_of_step_one(
     process logs their loss, two ranks the mean of two 4-row losses. Each rank's terms are
     normalised by the global batch's counts over the world size, so that mean is the 8-row
     loss; normalised by each rank's own counts (agents, future steps) it would not be."""
-    cfg = config_for_stage(with_overrides(get_preset("mini-cpu"), BATCH), "base")
+    cfg = config_for_stage(with_overrides(get_preset("mini-cpu"), [*MODEL, *BATCH]), "base")
     one = _log(one_rank / "main" / "train" / "base" / "train_log.csv")[0]
     two = _log(two_ranks / "main" / "train" / "base" / "train_log.csv")[0]
     alone, = _step_one_losses(mini_cache, cfg, world_size=1)
