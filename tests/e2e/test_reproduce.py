@@ -58,6 +58,11 @@ def test_reproduce_writes_every_table_and_figure_and_resumes(dataroot, tmp_path)
                 if key.startswith("cost/")]
     for figure in FIGURES:
         assert (out / "figures" / figure).stat().st_size > 0, figure
+    # Each variant's evaluation: the three files of docs/reproduce.md (figures/comparison/ has
+    # the curves).
+    for folder in ("eval", "eval_lt"):
+        assert {p.name for p in (out / "main" / folder / "stabledrive").iterdir()} == {
+            "metrics.json", "metrics.md", "per_sample.csv"}, folder
     summary = (out / "summary.md").read_text()
     assert "identical parameters, FLOPs and state-dict keys: True" in summary
     assert "trained SMM initialisation theta_init (1 steps from the base)" in summary

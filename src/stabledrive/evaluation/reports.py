@@ -155,8 +155,9 @@ def plot_curves(runs: Sequence[tuple[str, dict[str, Any]]], path: Path) -> None:
 
 
 def write_eval_report(out_dir: Path, name: str, per: PerSample, summary: dict[str, Any],
-                      meta: dict[str, Any]) -> None:
-    """Write the four outputs of one evaluation run into ``out_dir`` (metrics.json last)."""
+                      meta: dict[str, Any], curves: bool = True) -> None:
+    """Write the outputs of one evaluation run into ``out_dir``: per_sample.csv, metrics.md,
+    with ``curves`` curves.png (`plot_curves`, ~0.5 s on a CPU), then metrics.json."""
     out_dir = make_folder(out_dir)
     stale = out_dir / "metrics.json"
     if stale.exists():
@@ -164,7 +165,8 @@ def write_eval_report(out_dir: Path, name: str, per: PerSample, summary: dict[st
     full = {"name": name, **provenance(), **meta, **summary}
     write_text(out_dir / "per_sample.csv", per_sample_csv(per))
     write_text(out_dir / "metrics.md", markdown_report(name, summary, meta))
-    plot_curves([(name, summary)], out_dir / "curves.png")
+    if curves:
+        plot_curves([(name, summary)], out_dir / "curves.png")
     write_text(out_dir / "metrics.json", json.dumps(full, indent=2))
 
 

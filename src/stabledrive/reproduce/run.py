@@ -378,7 +378,8 @@ class Reproduction:
         per, summary = evaluate(cache, indices, plans_of(indices), self.cfg.eval, scored=scored,
                                 tpc_needs_predecessor=subset is not None)
         if not (out / "metrics.json").is_file():
-            write_eval_report(out, LABELS.get(name, name), per, summary, meta)
+            # No curves.png per variant (docs/reproduce.md): figures/comparison/ draws them.
+            write_eval_report(out, LABELS.get(name, name), per, summary, meta, curves=False)
         return json.loads((out / "metrics.json").read_text()), per
 
     def evaluate_fold(self, cache: PlanningCache, fold: Fold,
