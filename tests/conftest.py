@@ -26,15 +26,16 @@ from stabledrive.data.nuscenes import dataroot_from_env
 pytest_plugins = ["helpers.sparsedrive_fixtures"]
 
 #: Under pytest-xdist these test files start first, longest first (one test file runs on one
-#: worker with ``--dist loadfile``), so the last file to finish is a short one. Seconds of one
-#: run each, 2026-12-23, one process on this 2-core machine at load 7-10 (several times an idle
-#: machine's): test_camera_reproduce 706, test_perception_training 687, test_reproduce 684,
-#: test_camera_training 653, test_perception_ddp 223, test_ddp 222; test_tiny_reproduce_pinned
-#: 218 (2026-12-24, load ~7); test_reproduce_torchrun ~490 (2026-12-24, load 7-9). The other
-#: files with a slow test follow, then the rest.
-LONGEST_FIRST = ("test_reproduce_torchrun.py", "test_camera_reproduce.py",
-                 "test_perception_training.py", "test_reproduce.py", "test_camera_training.py",
-                 "test_perception_ddp.py", "test_ddp.py", "test_tiny_reproduce_pinned.py")
+#: worker with ``--dist loadfile``), so the last file to finish is a short one. CPU seconds
+#: (user) of one run each, 2026-12-24, one process on this 2-core machine at load 2-4:
+#: test_reproduce_torchrun 78 (its two ranks run side by side: more wall time),
+#: test_perception_training 76, test_camera_training 71, test_camera_reproduce 64,
+#: test_reproduce 63, test_tiny_reproduce_pinned 48; test_perception_ddp and test_ddp (two
+#: ranks each) 35 s and 20 s for their slowest test in CI. The other files with a slow test
+#: follow, then the rest.
+LONGEST_FIRST = ("test_reproduce_torchrun.py", "test_perception_training.py",
+                 "test_camera_training.py", "test_camera_reproduce.py", "test_reproduce.py",
+                 "test_perception_ddp.py", "test_tiny_reproduce_pinned.py", "test_ddp.py")
 
 
 def pytest_configure(config: pytest.Config) -> None:
