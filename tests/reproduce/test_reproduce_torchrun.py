@@ -8,8 +8,8 @@
   tables byte for byte (fault-injection hook: `stabledrive.training.fault_injection`).
 
 Every run starts from a copy of the session's cache (no data build) and a stand-in inference-cost
-table (`helpers.reproduce_runs`: no cost subprocesses, ~30 s; tests/e2e/test_tiny_reproduce_pinned.py
-measures the real one).
+table (`helpers.reproduce_runs`: no cost subprocesses, ~30 s;
+tests/e2e/test_tiny_reproduce_pinned.py measures the real one).
 """
 
 from __future__ import annotations
