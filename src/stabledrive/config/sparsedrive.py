@@ -160,6 +160,13 @@ class SparseDriveConfig:
         if self.with_motion_plan and self.motion.embed_dims != self.embed_dims:
             raise ValueError(f"SparseDriveConfig.motion.embed_dims ({self.motion.embed_dims}) "
                              f"must equal embed_dims ({self.embed_dims})")
+        if self.with_motion_plan and (self.motion.num_detections > self.det.num_anchor
+                                      or self.motion.num_map_instances > self.map.num_anchor):
+            raise ValueError(f"SparseDriveConfig.motion.num_detections "
+                             f"({self.motion.num_detections}) and num_map_instances "
+                             f"({self.motion.num_map_instances}) must be at most det.num_anchor "
+                             f"({self.det.num_anchor}) and map.num_anchor "
+                             f"({self.map.num_anchor}): the motion head attends to that many")
         if self.with_motion_plan and self.motion.num_agent_classes != self.det.num_classes:
             raise ValueError(f"SparseDriveConfig.motion.num_agent_classes "
                              f"({self.motion.num_agent_classes}) must equal det.num_classes "

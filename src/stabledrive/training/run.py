@@ -133,7 +133,9 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
     out_dir = Path(out_dir)
     checkpoint_path = out_dir / CHECKPOINT_NAME
     sections = RESUME_SECTIONS + (("perception",) if cfg.model.perception == Perception.CAMERA
-                                  else ()) + (("sparsedrive",) if cfg.uses_sparsedrive else ())
+                                  else ())
+    if cfg.uses_sparsedrive:
+        sections += ("sparsedrive", "sparsedrive_train")
     resume = read_resume(checkpoint_path, cfg, stage, split, context, sections)
     if resume is None and init is None and stage != Stage.BASE:
         raise ValueError(f"stage {stage.value!r} starts from a checkpoint: pass init (--init), "

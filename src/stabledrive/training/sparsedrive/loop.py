@@ -266,6 +266,7 @@ def sparsedrive_step_losses(output: SparseDrivePlanOutput, refined: ScaffoldOutp
         result = dataclasses.replace(result, motion=motion)
     terms = sparsedrive_losses(result, targets, cfg.sparsedrive_train.loss)
     total = total_loss(terms)
+    terms["base"] = total.detach()  # L_base (the training-dynamics figure's left panel)
     if refined is not None:
         positions = refined.positions[:, 0]  # (B, K, T, 2) the GT command's branch
         winner = winner_modes(positions, plan_targets.ego_future_xy,
