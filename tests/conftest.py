@@ -31,10 +31,11 @@ pytest_plugins = ["helpers.sparsedrive_fixtures"]
 #: test_reproduce_torchrun 78 (its two ranks run side by side: more wall time),
 #: test_perception_training 76, test_camera_training 71, test_camera_reproduce 64,
 #: test_reproduce 63, test_tiny_reproduce_pinned 48; test_perception_ddp and test_ddp (two
-#: ranks each) 35 s and 20 s for their slowest test in CI. The other files with a slow test
-#: follow, then the rest.
+#: ranks each) 35 s and 20 s for their slowest test in CI; test_sparsedrive_reproduce 72 s and
+#: test_sparsedrive_training ~60 s wall. The other files with a slow test follow, then the rest.
 LONGEST_FIRST = ("test_reproduce_torchrun.py", "test_perception_training.py",
-                 "test_camera_training.py", "test_camera_reproduce.py", "test_reproduce.py",
+                 "test_sparsedrive_reproduce.py", "test_camera_training.py",
+                 "test_sparsedrive_training.py", "test_camera_reproduce.py", "test_reproduce.py",
                  "test_perception_ddp.py", "test_tiny_reproduce_pinned.py", "test_ddp.py")
 
 
