@@ -80,7 +80,7 @@ from stabledrive.training.precision import autocast, grad_scaler, in_float32
 from stabledrive.training.run_state import (CHECKPOINT_NAME, PlannerRun, config_differences,
                                             memory_tensors, restore_planner_run, save_run,
                                             split_record)
-from stabledrive.training.step_log import LOG_NAME, Meter, StepLog
+from stabledrive.training.step_log import Meter, StepLog
 from stabledrive.training.scaffold import MotionStageScaffold, ScaffoldOutput
 from stabledrive.types import Targets
 
@@ -365,11 +365,7 @@ def train_camera(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache, out
     finally:
         if log is not None:
             log.close()
-    return TrainResult(checkpoint=checkpoint_path, log=out_dir / LOG_NAME,
-                       step=max(start, cfg.train.steps),
-                       resumed_from=start if resume is not None else None,
-                       first_loss=meter.first, last_loss=meter.last,
-                       samples_per_s=meter.throughput)
+    return TrainResult.of_run(out_dir, cfg.train.steps, start, resume is not None, meter)
 
 
 def _camera_loop(run: _CameraRun, cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,

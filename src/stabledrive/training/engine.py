@@ -35,8 +35,9 @@ from stabledrive.training.distributed import (DistributedContext, all_reduce_mea
                                               average_gradients, gather_objects)
 from stabledrive.training.fault_injection import kill_if_requested
 from stabledrive.training.losses import Losses
-from stabledrive.training.run_state import Checkpointed, PlannerRun, Stepped, save_run
-from stabledrive.training.step_log import Meter, StepLog, sample_rows
+from stabledrive.training.run_state import (CHECKPOINT_NAME, Checkpointed, PlannerRun, Stepped,
+                                            save_run)
+from stabledrive.training.step_log import LOG_NAME, Meter, StepLog, sample_rows
 
 __all__ = ["CONFIG_NAME", "NonFiniteLossError", "TrainResult", "build_scheduler",
            "deterministic", "finish_step", "lr_factor", "open_step_log", "optimise",
@@ -71,6 +72,16 @@ class TrainResult:
     first_loss: float | None
     last_loss: float | None
     samples_per_s: float | None
+
+    @classmethod
+    def of_run(cls, out_dir: Path, steps: int, start: int, resumed: bool,
+               meter: Meter) -> TrainResult:
+        """The result of a stage call in ``out_dir`` that ran from step ``start`` (a resume
+        when ``resumed``) to ``steps``, its losses and throughput from ``meter``."""
+        return cls(checkpoint=out_dir / CHECKPOINT_NAME, log=out_dir / LOG_NAME,
+                   step=max(start, steps), resumed_from=start if resumed else None,
+                   first_loss=meter.first, last_loss=meter.last,
+                   samples_per_s=meter.throughput)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -70,7 +70,7 @@ from stabledrive.training.scaffold import MotionStageScaffold, ScaffoldOutput
 
 from stabledrive.training.sparsedrive.grid_mask import grid_mask
 from stabledrive.training.sparsedrive.total_loss import sparsedrive_losses, total_loss
-from stabledrive.training.step_log import LOG_NAME, Meter, StepLog
+from stabledrive.training.step_log import Meter, StepLog
 from stabledrive.types import MemoryState, Targets
 
 __all__ = ["SCAFFOLD_TERMS", "sparsedrive_state_from", "sparsedrive_state_tensors",
@@ -320,11 +320,7 @@ def train_sparsedrive(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache
     finally:
         if log is not None:
             log.close()
-    return TrainResult(checkpoint=checkpoint_path, log=out_dir / LOG_NAME,
-                       step=max(start, cfg.train.steps),
-                       resumed_from=start if resume is not None else None,
-                       first_loss=meter.first, last_loss=meter.last,
-                       samples_per_s=meter.throughput)
+    return TrainResult.of_run(out_dir, cfg.train.steps, start, resume is not None, meter)
 
 
 def _loop(run: _SparseDriveRun, cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
