@@ -49,12 +49,15 @@ Targets (``scene_targets``) read the current frame and the ``num_poses`` frames 
                                              frame's boxes of the ten detection classes, nearest
                                              first, padded to G = ``max_boxes`` (the
                                              ``DetectionTargets`` conventions)
+
+``box_future_targets`` adds each box's future motion from the frames after the current one
+(the SparseDrive motion head's target), for agents that train one.
 """
 
 from __future__ import annotations
 
 import functools
-from typing import Any, Dict, List, Optional, Sequence, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -256,12 +259,8 @@ def box_targets(annotations: Any, ego_from_lidar_: Optional[Array] = None,
     lidar_from_ego = invert_se3(_default_ego_from_lidar(ego_from_lidar_))
     boxes = np.asarray(annotations.boxes, dtype=np.float64).reshape(-1, 7)
     velocity_ego = np.asarray(annotations.velocity_3d, dtype=np.float64).reshape(-1, 3)
-    labels, is_class = detection_labels(
-        np.asarray([navsim_category(str(name)) for name in annotations.names], dtype=np.int64))
+    keep, labels = target_box_rows(annotations, lidar_from_ego, max_boxes)
     centre = transform_points(lidar_from_ego, boxes[:, :3])
-    keep = np.nonzero(is_class)[0]
-    keep = keep[np.argsort(np.linalg.norm(centre[keep, :2], axis=-1), kind="stable")]
-    keep = keep[:max_boxes]
     n = len(keep)
     velocity = velocity_ego[keep] @ lidar_from_ego[:3, :3].T
     known = np.isfinite(velocity[:, :2]).all(axis=-1)
@@ -282,6 +281,64 @@ def box_targets(annotations: Any, ego_from_lidar_: Optional[Array] = None,
         "box_label": padded(labels[keep], torch.int64),
         "box_mask": padded(np.ones(n, dtype=bool), torch.bool),
     }
+
+
+def target_box_rows(annotations: Any, lidar_from_ego: Array, max_boxes: int
+                    ) -> Tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The rows of ``annotations`` that are box targets, in target order (the ten detection
+    classes, nearest to the lidar origin first, at most ``max_boxes``), and every row's
+    detection label (``detection_labels``)."""
+    boxes = np.asarray(annotations.boxes, dtype=np.float64).reshape(-1, 7)
+    labels, is_class = detection_labels(
+        np.asarray([navsim_category(str(name)) for name in annotations.names], dtype=np.int64))
+    centre = transform_points(lidar_from_ego, boxes[:, :3])
+    keep = np.nonzero(is_class)[0]
+    keep = keep[np.argsort(np.linalg.norm(centre[keep, :2], axis=-1), kind="stable")]
+    return keep[:max_boxes], labels
+
+
+def box_future_targets(scene: Any, num_steps: int, ego_from_lidar_: Optional[Array] = None,
+                       max_boxes: int = DEFAULT_MAX_BOXES) -> Dict[str, Tensor]:
+    """Each box target's future motion (the rows of :func:`box_targets`), from the scene's
+    future frames: the same track's centre at the next ``num_steps`` frames (0.5 s apart), in
+    the current lidar frame.
+
+    Returns:
+        ``box_future_increments`` (G, num_steps, 2) float32 per-step displacements [m] (step 0
+        from the current centre; 0 where unknown) and ``box_future_mask`` (G, num_steps) bool:
+        a step is known while the track is seen in every frame up to it and the scene has
+        the frame (NAVSIM's scenes hold ``num_future_frames``, 10 by default: 5 s).
+    """
+    transform = _default_ego_from_lidar(ego_from_lidar_)
+    lidar_from_ego = invert_se3(transform)
+    history = scene.scene_metadata.num_history_frames
+    current = scene.frames[history - 1]
+    keep, _ = target_box_rows(current.annotations, lidar_from_ego, max_boxes)
+    tokens = [str(current.annotations.track_tokens[row]) for row in keep]
+    boxes = np.asarray(current.annotations.boxes, dtype=np.float64).reshape(-1, 7)
+    current_from_global = lidar_from_ego @ invert_se3(se2_matrix(current.ego_status.ego_pose))
+    positions = np.zeros((len(keep), num_steps + 1, 2))
+    seen = np.zeros((len(keep), num_steps + 1), dtype=bool)
+    positions[:, 0] = transform_points(lidar_from_ego, boxes[keep, :2])
+    seen[:, 0] = True
+    for step in range(1, min(num_steps, len(scene.frames) - history) + 1):
+        frame = scene.frames[history - 1 + step]
+        rows = {str(token): row for row, token in enumerate(frame.annotations.track_tokens)}
+        current_from_frame = current_from_global @ se2_matrix(frame.ego_status.ego_pose)
+        frame_boxes = np.asarray(frame.annotations.boxes, dtype=np.float64).reshape(-1, 7)
+        for index, token in enumerate(tokens):
+            if token in rows:
+                positions[index, step] = transform_points(
+                    current_from_frame, frame_boxes[rows[token], None, :2])[0]
+                seen[index, step] = True
+    known = np.cumprod(seen, axis=1).astype(bool)[:, 1:]  # (n, num_steps)
+    increments = np.where(known[..., None], np.diff(positions, axis=1), 0.0)
+    out_increments = np.zeros((max_boxes, num_steps, 2), dtype=np.float32)
+    out_mask = np.zeros((max_boxes, num_steps), dtype=bool)
+    out_increments[: len(keep)] = increments
+    out_mask[: len(keep)] = known
+    return {"box_future_increments": torch.from_numpy(out_increments),
+            "box_future_mask": torch.from_numpy(out_mask)}
 
 
 def detection_targets(targets: Dict[str, Tensor]) -> DetectionTargets:
