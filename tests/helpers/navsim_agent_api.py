@@ -223,7 +223,7 @@ def install(monkeypatch: Any, version: str) -> None:
                     not getattr(sys.modules[parent], "__stand_in__", False):
                 package = types.ModuleType(parent)
                 package.__stand_in__ = True  # type: ignore[attr-defined]
-                package.__path__ = []  # type: ignore[attr-defined]
+                package.__path__ = []
                 monkeypatch.setitem(sys.modules, parent, package)
         module = types.ModuleType(name)
         module.__dict__.update(values)

@@ -373,3 +373,29 @@ def test_a_navsim_size_image_and_its_projection_stay_together():
                        np.average(rows + 0.5, weights=weights)])
     np.testing.assert_allclose(centre, expected, atol=0.02)
     assert 0 < expected[0] < CFG.image_width and 0 < expected[1] < CFG.image_height
+
+
+def test_box_future_targets_are_the_cache_agent_futures(scene, token, mini_cache, dataroot):
+    """Each box target's future motion (the same rows as box_targets) is the cache's future of
+    that agent while the track is seen, through the scene's 10 future frames (5 s) only."""
+    real = _lidar_calibration(dataroot, token)
+    targets = nb.scene_targets(scene, real, max_boxes=64)
+    future = nb.box_future_targets(scene, 12, real, max_boxes=64)
+    assert future["box_future_increments"].shape == (64, 12, 2)
+    a = mini_cache.arrays
+    n = int(targets["box_mask"].sum())
+    rows_by_centre = {tuple(np.round(xy, 3)): r for r, xy in enumerate(a["agent_xy"])}
+    rows = [rows_by_centre[tuple(np.round(xy, 3))]
+            for xy in targets["box_center"][:n, :2].double().numpy()]
+    known = future["box_future_mask"][:n].numpy()
+    assert not known[:, 10:].any() and not future["box_future_mask"][n:].any()
+    seen = a["agent_future_mask"][rows][:, :10].astype(bool)
+    np.testing.assert_array_equal(known[:, :10], np.cumprod(seen, axis=1).astype(bool))
+    assert known.sum() > 5 * n  # most boxes are followed for several steps
+    positions = (targets["box_center"][:n, None, :2].double().numpy()
+                 + np.cumsum(future["box_future_increments"][:n].double().numpy(), axis=1))
+    error = np.linalg.norm(positions - a["agent_future_xy"][rows], axis=-1)[known]
+    # The cache moves the boxes with the frames' 3-D poses, NAVSIM with 2-D ones (no pitch or
+    # roll): tenths of a degree over tens of metres (measured: max 0.118 m, median 0.040 m).
+    assert error.max() < 0.15 and np.median(error) < 0.05
+    assert not future["box_future_increments"][:n].numpy()[~known].any()

@@ -319,7 +319,7 @@ def box_future_targets(scene: Any, num_steps: int, ego_from_lidar_: Optional[Arr
     current_from_global = lidar_from_ego @ invert_se3(se2_matrix(current.ego_status.ego_pose))
     positions = np.zeros((len(keep), num_steps + 1, 2))
     seen = np.zeros((len(keep), num_steps + 1), dtype=bool)
-    positions[:, 0] = transform_points(lidar_from_ego, boxes[keep, :2])
+    positions[:, 0] = transform_points(lidar_from_ego, boxes[keep, :3])[:, :2]  # box_center's
     seen[:, 0] = True
     for step in range(1, min(num_steps, len(scene.frames) - history) + 1):
         frame = scene.frames[history - 1 + step]
@@ -329,7 +329,7 @@ def box_future_targets(scene: Any, num_steps: int, ego_from_lidar_: Optional[Arr
         for index, token in enumerate(tokens):
             if token in rows:
                 positions[index, step] = transform_points(
-                    current_from_frame, frame_boxes[rows[token], None, :2])[0]
+                    current_from_frame, frame_boxes[rows[token], None, :3])[0, :2]
                 seen[index, step] = True
     known = np.cumprod(seen, axis=1).astype(bool)[:, 1:]  # (n, num_steps)
     increments = np.where(known[..., None], np.diff(positions, axis=1), 0.0)

@@ -1,0 +1,246 @@
+"""The NAVSIM camera training agent on the converted mini log (scene-0916, real images):
+NAVSIM's SceneLoader -> the agent's builders -> forward -> compute_loss -> optimiser steps
+through NAVSIM's Lightning module, all behind the stand-ins of ``helpers.navsim_loader`` and
+``helpers.navsim_agent_api`` (NAVSIM v1.1 and v2.2 agent APIs)."""
+
+from __future__ import annotations
+
+import dataclasses
+import pickle
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from helpers import navsim_agent_api as api
+from helpers import navsim_loader as nl
+from stabledrive.config import CameraInputConfig
+from stabledrive.models.protocol import CycleInputs
+from stabledrive.models.sparsedrive.planner import SparseDriveCyclePlanner
+from stabledrive.navsim import builders as nb
+from stabledrive.navsim import camera_agent as ca
+from stabledrive.navsim.agent import lidar_plan_to_navsim
+from stabledrive.navsim.mini_log import build_mini_log, read_log
+from stabledrive.types import SceneBatch
+
+#: The mini log has no CAM_L2 / CAM_R2 (nuScenes has six cameras).
+CAMERAS = tuple(name for name in nb.CAMERA_FIELDS if name not in ("cam_l2", "cam_r2"))
+#: A short schedule without warm-up, so a few steps move the weights.
+OVERRIDES = ("train.steps=4", "optim.warmup_steps=0")
+
+
+@pytest.fixture(scope="module")
+def mini_log(dataroot, nusc, tmp_path_factory):
+    return build_mini_log(dataroot, tmp_path_factory.mktemp("navsim"), nusc=nusc)
+
+
+def _no_map(cls, name):
+    return None  # the log's map is nuScenes', not a nuPlan map (test_mini_log.py)
+
+
+@pytest.fixture()
+def navsim(monkeypatch, request):
+    """NAVSIM's agent API of the version ``request.param`` (default v2.2), the agent class
+    rebuilt on it."""
+    api.install(monkeypatch, getattr(request, "param", "v2.2"))
+    monkeypatch.setattr(nl.Scene, "_build_map_api", classmethod(_no_map))
+    nb._builder_classes.cache_clear()
+    ca._agent_class.cache_clear()
+    yield
+    nb._builder_classes.cache_clear()
+    ca._agent_class.cache_clear()
+
+
+def _agent(stage: str = "smm"):
+    return ca.StableDriveCameraAgent(stage=stage, overrides=OVERRIDES, cameras=CAMERAS)
+
+
+def _loader(agent, logs_folder, sensor_folder) -> nl.SceneLoader:
+    return nl.SceneLoader(logs_folder, sensor_folder, nl.SceneFilter(has_route=False),
+                          sensor_config=agent.get_sensor_config())
+
+
+def test_training_through_navsims_lightning_module_lowers_the_loss(navsim, mini_log):
+    agent = _agent()
+    loader = _loader(agent, mini_log.logs_folder, mini_log.sensor_folder)
+    dataset = api.Dataset(loader, agent.get_feature_builders(), agent.get_target_builders())
+    features, targets = dataset[0]
+    assert set(features) == set(nb.FEATURE_KEYS)
+    assert targets["trajectory"].shape == (8, 3)
+    assert targets["box_future_increments"].shape == (nb.DEFAULT_MAX_BOXES, 12, 2)
+    batches = list(torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, [0]),
+                                               batch_size=1))
+    module = api.AgentLightningModule(agent)
+    before = {name: p.detach().clone() for name, p in agent.named_parameters()}
+    losses = api.fit(module, batches, max_steps=4, gradient_clip_val=agent.cfg.optim.grad_clip_norm)
+    assert all(np.isfinite(losses)) and losses[-1] < 0.9 * losses[0], losses
+    moved = [name for name, p in agent.named_parameters() if not torch.equal(p, before[name])]
+    assert any(name.startswith("model.img_backbone.") for name in moved)
+    assert any(name.startswith("model.memory.") for name in moved)  # SMM trains too
+
+
+def test_msts_adds_the_scaffold_terms_and_trains_the_scaffold(navsim, mini_log):
+    agent = _agent("msts")
+    assert agent.scaffold is not None
+    loader = _loader(agent, mini_log.logs_folder, mini_log.sensor_folder)
+    features, targets = api.Dataset(loader, agent.get_feature_builders(),
+                                    agent.get_target_builders())[0]
+    features = {k: v[None] for k, v in features.items()}
+    targets = {k: v[None] for k, v in targets.items()}
+    agent.train()
+    predictions = agent.forward(features)
+    (row,) = predictions[ca.OUTPUTS_KEY]
+    assert row.refined is not None
+    loss = agent.compute_loss(features, targets, predictions)
+    loss.backward()
+    assert all(p.grad is not None for p in agent.scaffold.parameters() if p.requires_grad)
+
+
+@pytest.mark.parametrize("navsim", api.VERSIONS, indirect=True)
+def test_compute_trajectory_returns_eight_poses(navsim, mini_log):
+    agent = _agent()
+    agent.initialize()
+    loader = _loader(agent, mini_log.logs_folder, mini_log.sensor_folder)
+    trajectory = agent.compute_trajectory(loader.get_agent_input_from_token(loader.tokens[0]))
+    assert isinstance(trajectory, nl.Trajectory)
+    assert trajectory.poses.shape == (8, 3) and np.isfinite(trajectory.poses).all()
+    sampling = trajectory.trajectory_sampling
+    assert (sampling.num_poses, sampling.interval_length) == (8, 0.5)
+    assert not agent.training  # compute_trajectory evaluates
+
+
+def _scene_batch(token: str, reset: bool) -> SceneBatch:
+    """A planner batch of one row that carries only what the camera planner reads from it
+    (its sample token and reset flag)."""
+    zeros = torch.zeros
+    return SceneBatch(
+        sample_tokens=(token,), scene_ids=torch.tensor([0]), timestamps_us=torch.tensor([0]),
+        lidar2global=torch.eye(4, dtype=torch.float64)[None], reset=torch.tensor([reset]),
+        ego_history_xy=zeros(1, 1, 2), ego_history_mask=zeros(1, 1, dtype=torch.bool),
+        agent_xy=zeros(1, 1, 2), agent_yaw=zeros(1, 1), agent_size=zeros(1, 1, 3),
+        agent_velocity=zeros(1, 1, 2), agent_velocity_mask=zeros(1, 1, dtype=torch.bool),
+        agent_category=zeros(1, 1, dtype=torch.int64), agent_history_xy=zeros(1, 1, 1, 2),
+        agent_history_mask=zeros(1, 1, 1, dtype=torch.bool),
+        agent_mask=zeros(1, 1, dtype=torch.bool), map_points=zeros(1, 1, 2, 2),
+        map_kind=zeros(1, 1, dtype=torch.int64), map_mask=zeros(1, 1, dtype=torch.bool))
+
+
+def test_agent_plans_equal_our_cycle_runner_on_the_same_frames(navsim, mini_log):
+    """The agent's trajectory is our planning-cycle runner's plan over the history frames
+    (oldest first, memory and head instances carried, the frame's command), converted."""
+    agent = _agent()
+    agent.eval()
+    loader = _loader(agent, mini_log.logs_folder, mini_log.sensor_folder)
+    token = loader.tokens[1]
+    features = agent.get_feature_builders()[0].compute_features(
+        loader.get_agent_input_from_token(token))
+    batched = {k: v[None] for k, v in features.items()}
+    with torch.no_grad():
+        predictions = agent.forward(batched)
+    present = torch.nonzero(features["camera_mask"][0]).flatten()
+    runner = SparseDriveCyclePlanner(agent.model, CameraInputConfig())
+    state = runner.initial_state(1)
+    for frame in range(features["camera_images"].shape[0]):
+        camera = nb.camera_batch(batched, frame, (f"frame{frame}",), torch.tensor([5]))
+        camera = dataclasses.replace(camera, images=camera.images[:, present],
+                                     lidar2img=camera.lidar2img[:, present],
+                                     camera_mask=camera.camera_mask[:, present])
+        command = torch.nn.functional.one_hot(features["command"][frame:frame + 1], 3).float()
+        with torch.no_grad():
+            output, state = runner.step(CycleInputs(_scene_batch(f"frame{frame}", frame == 0),
+                                                    command, camera), state)
+    (row,) = predictions[ca.OUTPUTS_KEY]
+    torch.testing.assert_close(row.output.plan.positions, output.plan.positions, rtol=0,
+                               atol=1e-5)
+    expected = lidar_plan_to_navsim(output.plan.selected[0].double().numpy())
+    np.testing.assert_allclose(predictions["trajectory"][0].numpy(), expected, rtol=0,
+                               atol=1e-5)
+    assert bool(output.plan.history_valid[0])  # the memory read the previous frame
+
+
+class _FutureFrame:
+    """A frame after the current one; the features must never read it."""
+
+    def __init__(self, index: int) -> None:
+        self.index = index
+
+    def __getattr__(self, name: str):
+        raise AssertionError(f"the features read {name!r} of future frame {self.index}")
+
+
+def test_features_and_plans_read_no_future_frame(navsim, mini_log, tmp_path):
+    agent = _agent()
+    loader = _loader(agent, mini_log.logs_folder, mini_log.sensor_folder)
+    token = loader.tokens[1]
+    builder = agent.get_feature_builders()[0]
+    scene = loader.get_scene_from_token(token)
+    history = scene.scene_metadata.num_history_frames
+    # 1. Future frames that raise when read: the Scene's own AgentInput builds the same features.
+    frames_read: list[Any] = scene.frames[:history]
+    poisoned = dataclasses.replace(scene, frames=frames_read + [
+        _FutureFrame(k) for k in range(history, len(scene.frames))])
+    reference = builder.compute_features(scene.get_agent_input())
+    again = builder.compute_features(poisoned.get_agent_input())
+    assert all(torch.equal(again[key], reference[key]) for key in nb.FEATURE_KEYS)
+    # 2. A log whose future frames have other images, poses and commands: the same features
+    # (forward reads nothing else), other targets (the poisoning bites).
+    frames = read_log(mini_log.log_path)
+    current = next(k for k, f in enumerate(frames) if f["token"] == token)
+    for frame in frames[current + 1:]:
+        frame["ego2global_translation"] = frame["ego2global_translation"] + 50.0
+        frame["driving_command"] = np.array([1, 0, 0, 0])
+        frame["ego_dynamic_state"] = [99.0, 99.0, 99.0, 99.0]
+        for camera in frame["cams"].values():
+            if camera:
+                camera["data_path"] = frames[0]["cams"]["CAM_B0"]["data_path"]
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    (logs / mini_log.log_path.name).write_bytes(pickle.dumps(frames))
+    changed = _loader(agent, logs, mini_log.sensor_folder)
+    after = builder.compute_features(changed.get_agent_input_from_token(token))
+    before = builder.compute_features(loader.get_agent_input_from_token(token))
+    assert all(torch.equal(after[key], before[key]) for key in nb.FEATURE_KEYS)
+    target_builder = agent.get_target_builders()[0]
+    old = target_builder.compute_targets(scene)
+    new = target_builder.compute_targets(changed.get_scene_from_token(token))
+    assert not torch.equal(old["trajectory"], new["trajectory"])
+
+
+def test_row_targets_hold_the_trajectory_and_boxes():
+    """The loss's GT of one row: the 8 trajectory poses as the first 8 of 12 plan steps, the
+    boxes in SparseDrive's [x, y, z, l, w, h, yaw, vx, vy], an empty map."""
+    G = 3
+    future = torch.cumsum(torch.tensor([[0.1, 1.0]]).expand(8, 2), dim=0)
+    targets = {
+        "ego_future_xy": future[None],
+        "box_center": torch.arange(G * 3.0).reshape(1, G, 3),
+        "box_size": torch.tensor([[[2.0, 4.5, 1.5], [0.7, 0.8, 1.8], [0.0, 0.0, 0.0]]]),
+        "box_yaw": torch.tensor([[0.1, 0.2, 0.0]]),
+        "box_velocity": torch.tensor([[[1.0, 2.0], [0.0, 0.5], [0.0, 0.0]]]),
+        "box_label": torch.tensor([[0, 8, 0]]), "box_mask": torch.tensor([[True, True, False]]),
+        "box_future_increments": torch.ones(1, G, 12, 2),
+        "box_future_mask": torch.ones(1, G, 12, dtype=torch.bool)}
+    sparsedrive, plan = ca.row_targets(targets, torch.tensor([2]), 0, 12, 20)
+    assert sparsedrive.ego_mask.tolist() == [True] * 8 + [False] * 4
+    torch.testing.assert_close(torch.cumsum(sparsedrive.ego_increments, 0)[:8], future)
+    assert not sparsedrive.ego_increments[8:].any()
+    torch.testing.assert_close(plan.ego_future_xy[0, 8:], future[-1:].expand(4, 2))
+    assert sparsedrive.command.tolist() == [0.0, 0.0, 1.0]  # straight
+    assert sparsedrive.boxes.shape == (2, 9)
+    assert sparsedrive.boxes[0].tolist() == pytest.approx(
+        [0, 1, 2, 4.5, 2.0, 1.5, 0.1, 1.0, 2.0])
+    assert sparsedrive.labels.tolist() == [0, 8]
+    assert sparsedrive.map_orderings.shape == (0, 38, 20, 2)
+    sparsedrive.validate()
+    plan.validate()
+
+
+def test_without_navsim_the_agent_class_names_what_to_install(monkeypatch):
+    import sys
+
+    ca._agent_class.cache_clear()
+    monkeypatch.setitem(sys.modules, "navsim", None)
+    with pytest.raises(ImportError, match="NAVSIM devkit"):
+        ca.StableDriveCameraAgent  # noqa: B018 - the attribute access is the import
+    ca._agent_class.cache_clear()
