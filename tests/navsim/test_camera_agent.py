@@ -236,6 +236,15 @@ def test_row_targets_hold_the_trajectory_and_boxes():
     plan.validate()
 
 
+def test_the_model_reads_as_many_cameras_as_the_agent_loads(navsim):
+    assert ca.agent_config(num_cameras=8).sparsedrive.num_cams == 8  # NAVSIM's full set
+    assert _agent().cfg.sparsedrive.num_cams == len(CAMERAS) == 6
+    with pytest.raises(ValueError, match="the agent loads 6 cameras"):
+        ca.agent_config(overrides=["sparsedrive.num_cams=8"], num_cameras=6)
+    with pytest.raises(ValueError, match="cameras: expected a non-empty subset"):
+        ca.camera_rows(["CAM_F0"])
+
+
 def test_without_navsim_the_agent_class_names_what_to_install(monkeypatch):
     import sys
 

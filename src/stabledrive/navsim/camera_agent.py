@@ -69,14 +69,21 @@ class AgentRow:
 
 
 def agent_config(preset: str = "sparsedrive-smoke", stage: str = Stage.SMM.value,
-                 overrides: Sequence[str] = ()) -> StableDriveConfig:
-    """The agent's resolved config: a SparseDrive preset at a training stage (its memory kind),
-    then ``section.field=value`` overrides.
+                 overrides: Sequence[str] = (), num_cameras: int = len(CAMERA_FIELDS)
+                 ) -> StableDriveConfig:
+    """The agent's resolved config: a SparseDrive preset at a training stage (its memory kind)
+    reading ``num_cameras`` cameras (``sparsedrive.num_cams``), then ``section.field=value``
+    overrides.
 
     Raises:
-        ValueError: the config is not the SparseDrive camera planner, or plans < 4 s.
+        ValueError: the config is not the SparseDrive camera planner, plans < 4 s, or an
+            override sets another camera count than the agent loads.
     """
-    cfg = config_for_stage(get_preset(preset), stage, overrides)
+    cfg = config_for_stage(get_preset(preset), stage,
+                           [f"sparsedrive.num_cams={num_cameras}", *overrides])
+    if cfg.sparsedrive.num_cams != num_cameras:
+        raise ValueError(f"sparsedrive.num_cams={cfg.sparsedrive.num_cams}: the agent loads "
+                         f"{num_cameras} cameras (its cameras argument)")
     if not cfg.uses_sparsedrive:
         raise ValueError(f"preset {preset!r}: the NAVSIM camera agent trains the SparseDrive "
                          "camera planner (perception.architecture=sparsedrive)")
@@ -310,8 +317,8 @@ def _agent_class() -> type:
                 super().__init__(trajectory_sampling=sampling, requires_scene=False)  # v2.x
             else:  # NAVSIM v1.x: AbstractAgent(requires_scene=False), 8 poses at 0.5 s fixed
                 super().__init__(requires_scene=False)
-            self.cfg = agent_config(preset, stage, list(overrides))
             self._cameras = tuple(CAMERA_FIELDS[i] for i in camera_rows(cameras))
+            self.cfg = agent_config(preset, stage, list(overrides), len(self._cameras))
             self._num_history_frames = num_history_frames
             self._checkpoint_path = checkpoint_path
             self._rear_axle_to_lidar_m = rear_axle_to_lidar_m
