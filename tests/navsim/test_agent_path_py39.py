@@ -3,7 +3,8 @@ torch 2.0.1), while the rest of stabledrive may use 3.10+.
 
 The path: every stabledrive module that importing ``stabledrive.navsim.agent`` (and its alias
 ``stabledrive.integrations.navsim``) runs, plus ``stabledrive.models.loading``, which the
-agent imports to load a checkpoint. Module-level imports are followed; imports inside functions
+agent imports to load a checkpoint; the training path adds ``stabledrive.navsim.camera_agent``
+(the camera training agent) and the training modules it imports. Module-level imports are followed; imports inside functions
 are not (they run only when their function does, e.g. the training scaffold for T1-on).
 
 Three checks: the sources parse with the 3.9 grammar; an AST scan finds no 3.10-only construct
@@ -28,6 +29,9 @@ import pytest
 SRC = Path(__file__).resolve().parents[2] / "src"
 ENTRY_POINTS = ("stabledrive.navsim.agent", "stabledrive.integrations.navsim",
                 "stabledrive.models.loading")
+#: The NAVSIM camera training agent runs there too, with the training modules it imports.
+TRAINING_ENTRY_POINTS = ENTRY_POINTS + ("stabledrive.navsim.camera_agent",)
+PATHS = {"inference": ENTRY_POINTS, "training": TRAINING_ENTRY_POINTS}
 PY39 = (3, 9)
 
 #: Calls with keywords that 3.10 added: (function name, keyword).
@@ -80,10 +84,10 @@ def _module_level_imports(tree: ast.Module, name: str, is_package: bool) -> set[
     return {m for m in found if m == "stabledrive" or m.startswith("stabledrive.")}
 
 
-def agent_path() -> dict[str, Path]:
-    """Module name -> file of everything the agent path runs."""
+def agent_path(entry_points: tuple[str, ...] = ENTRY_POINTS) -> dict[str, Path]:
+    """Module name -> file of everything the agent path of ``entry_points`` runs."""
     seen: dict[str, Path] = {}
-    todo = list(ENTRY_POINTS)
+    todo = list(entry_points)
     while todo:
         name = todo.pop()
         path = module_file(name)
@@ -189,10 +193,14 @@ def test_the_agent_path_is_what_the_agent_imports():
                  "stabledrive.checkpoint.io", "stabledrive.config", "stabledrive.data.maps"):
         assert name in path
     assert "stabledrive.training.loop" not in path  # training stays 3.10+
+    training = agent_path(TRAINING_ENTRY_POINTS)
+    assert "stabledrive.training.sparsedrive.loop" in training
+    assert "stabledrive.training.engine" in training and "stabledrive.cli" not in training
 
 
-def test_the_agent_path_has_no_python_310_only_code():
-    problems = [p for name, file in sorted(agent_path().items())
+@pytest.mark.parametrize("kind", sorted(PATHS))
+def test_the_agent_path_has_no_python_310_only_code(kind):
+    problems = [p for name, file in sorted(agent_path(PATHS[kind]).items())
                 for p in py310_constructs(file.read_text(), str(file.relative_to(SRC)))]
     assert problems == [], "\n".join(problems)
 
@@ -238,11 +246,12 @@ def _python39() -> str | None:
     return None
 
 
-def test_a_real_python_39_byte_compiles_the_agent_path(tmp_path):
+@pytest.mark.parametrize("kind", sorted(PATHS))
+def test_a_real_python_39_byte_compiles_the_agent_path(tmp_path, kind):
     python = _python39()
     if python is None:
         pytest.skip("no Python 3.9 interpreter found (set STABLEDRIVE_PYTHON39)")
-    files = [str(f) for f in agent_path().values()]
+    files = [str(f) for f in agent_path(PATHS[kind]).values()]
     script = ("import py_compile, sys\n"
               "for i, f in enumerate(sys.argv[1:]):\n"
               f"    py_compile.compile(f, cfile={str(tmp_path)!r} + f'/{{i}}.pyc', doraise=True)\n")

@@ -226,10 +226,13 @@ def finish_step(run: Checkpointed, cfg: StableDriveConfig, stage: Stage, step: i
     meter.add(loss_value, seconds, len(tokens) * context.world_size)
     if log is not None:
         count = len(names)
+        values, shares = reduced[1:1 + count], reduced[1 + count:]
+        # (no zip(strict=): the NAVSIM agent path runs on Python 3.9)
+        assert len(values) == count and len(shares) == len(fractions)
         row = {"step": step, "lr": lr, "loss": loss_value,
-               **{n: float(v) for n, v in zip(names, reduced[1:1 + count], strict=True)},
+               **{n: float(v) for n, v in zip(names, values)},
                "grad_norm": float(grad_norm),
-               **{n: float(v) for n, v in zip(fractions, reduced[1 + count:], strict=True)},
+               **{n: float(v) for n, v in zip(fractions, shares)},
                "samples_per_s": rate}
         log.write(row, samples, tensorboard=step % cfg.train.log_every == 0)
         if step % cfg.train.log_every == 0:

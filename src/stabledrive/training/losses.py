@@ -337,7 +337,8 @@ def scaffold_terms(refined_increments: Tensor, phase_logits: Tensor, winner: Ten
 
     predicted = longitudinal_kinematics(increments, cfg.step_s)
     actual = longitudinal_kinematics(targets.ego_future_increments, cfg.step_s)
-    for name, p, a in zip(("long_y", "long_vy", "long_ay"), predicted, actual, strict=True):
+    assert len(predicted) == len(actual) == 3  # (no zip(strict=): Python 3.9, NAVSIM's)
+    for name, p, a in zip(("long_y", "long_vy", "long_ay"), predicted, actual):
         terms[name] = masked_l1(p[..., None], a[..., None], mask, context)
     terms["long"] = (cfg.long_y_weight * terms["long_y"] + cfg.long_vy_weight * terms["long_vy"]
                      + cfg.long_ay_weight * terms["long_ay"])

@@ -155,8 +155,10 @@ def detection_losses(output: HeadOutput, labels: Sequence[Tensor], boxes: Sequen
     """
     terms: dict[str, Tensor] = {}
     matches: list[Match] = []
+    layers = len(output.classification)  # (no zip(strict=): Python 3.9, NAVSIM's)
+    assert len(output.prediction) == len(output.quality) == layers
     for index, (logits, states, quality) in enumerate(
-            zip(output.classification, output.prediction, output.quality, strict=True)):
+            zip(output.classification, output.prediction, output.quality)):
         width = len(cfg.box_loss_weights)
         targets = detection_targets(logits, states[..., :width], labels, boxes, cfg)
         terms.update(_layer_losses(logits, states, quality, targets, cfg, f"_{index}"))

@@ -110,8 +110,9 @@ def map_losses(output: HeadOutput, labels: Sequence[Tensor], element_points: Seq
                cfg: MapLossConfig) -> dict[str, Tensor]:
     """Every refine layer's map terms, already weighted (see ``map_targets`` for the inputs)."""
     terms: dict[str, Tensor] = {}
-    for index, (logits, points) in enumerate(zip(output.classification, output.prediction,
-                                                 strict=True)):
+    # (no zip(strict=): Python 3.9, NAVSIM's)
+    assert len(output.classification) == len(output.prediction)
+    for index, (logits, points) in enumerate(zip(output.classification, output.prediction)):
         targets = map_targets(logits, points, labels, element_points, cfg)
         terms.update(_layer_losses(logits, points, targets, cfg, f"_{index}"))
     return terms
