@@ -15,7 +15,9 @@ nuplan-devkit), written from autonomousvision/navsim at tags v1.1 and v2.2:
   ``agent.compute_loss(features, targets, prediction)``; ``configure_optimizers`` returns
   ``agent.get_optimizers()``) and, in place of ``pytorch_lightning.Trainer.fit``, the loop of
   Lightning's automatic optimisation for one optimiser (zero_grad, step's loss, backward,
-  optional norm clipping, optimiser step, the scheduler stepped per ``interval``).
+  optional norm clipping, optimiser step, the scheduler stepped per ``interval``);
+  ``lightning_module_class`` is the same module on the real ``pytorch_lightning`` where it is
+  installed.
 
 ``install(monkeypatch, version)`` puts them (and ``helpers.navsim_loader``'s dataclasses) into
 ``sys.modules`` under NAVSIM's and nuPlan's module names.
@@ -160,6 +162,37 @@ class AgentLightningModule(torch.nn.Module):
 
     def configure_optimizers(self) -> Any:
         return self.agent.get_optimizers()
+
+
+def lightning_module_class() -> type:
+    """NAVSIM's ``AgentLightningModule`` as a real ``pytorch_lightning.LightningModule`` (its
+    ``_step`` logging ``{prefix}/loss`` on step and epoch), for when Lightning is installed."""
+    import pytorch_lightning as pl
+
+    class LightningAgentModule(pl.LightningModule):
+        def __init__(self, agent: Any) -> None:
+            super().__init__()
+            self.agent = agent
+
+        def _step(self, batch: Tuple[Dict[str, torch.Tensor], Dict[str, torch.Tensor]],
+                  logging_prefix: str) -> torch.Tensor:
+            features, targets = batch
+            prediction = self.agent.forward(features)
+            loss = self.agent.compute_loss(features, targets, prediction)
+            self.log(f"{logging_prefix}/loss", loss, on_step=True, on_epoch=True,
+                     prog_bar=True, sync_dist=True)
+            return loss
+
+        def training_step(self, batch: Any, batch_idx: int) -> torch.Tensor:
+            return self._step(batch, "train")
+
+        def validation_step(self, batch: Any, batch_idx: int) -> torch.Tensor:
+            return self._step(batch, "val")
+
+        def configure_optimizers(self) -> Any:
+            return self.agent.get_optimizers()
+
+    return LightningAgentModule
 
 
 def fit(module: AgentLightningModule, loader: Any, max_steps: int,

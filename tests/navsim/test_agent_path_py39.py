@@ -4,8 +4,9 @@ torch 2.0.1), while the rest of stabledrive may use 3.10+.
 The path: every stabledrive module that importing ``stabledrive.navsim.agent`` (and its alias
 ``stabledrive.integrations.navsim``) runs, plus ``stabledrive.models.loading``, which the
 agent imports to load a checkpoint; the training path adds ``stabledrive.navsim.camera_agent``
-(the camera training agent) and the training modules it imports. Module-level imports are followed; imports inside functions
-are not (they run only when their function does, e.g. the training scaffold for T1-on).
+(the camera training agent) and the training modules it imports. Module-level imports are
+followed; imports inside functions are not (they run only when their function does, e.g. the
+training scaffold for T1-on).
 
 Three checks: the sources parse with the 3.9 grammar; an AST scan finds no 3.10-only construct
 that the 3.9 grammar accepts but 3.9 fails on at run time (``X | Y`` between types outside

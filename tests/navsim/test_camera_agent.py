@@ -80,6 +80,41 @@ def test_training_through_navsims_lightning_module_lowers_the_loss(navsim, mini_
     assert any(name.startswith("model.memory.") for name in moved)  # SMM trains too
 
 
+def test_training_with_the_real_lightning_trainer_and_evaluating_its_checkpoint(
+        navsim, mini_log, tmp_path):
+    """Where pytorch_lightning is installed: its Trainer fits the agent through NAVSIM's
+    Lightning module (the loss falls), and the checkpoint it writes loads into a fresh agent
+    (``initialize``, as NAVSIM's evaluation does) with the trained weights."""
+    pl = pytest.importorskip("pytorch_lightning")
+    agent = _agent()
+    loader = _loader(agent, mini_log.logs_folder, mini_log.sensor_folder)
+    dataset = torch.utils.data.Subset(
+        api.Dataset(loader, agent.get_feature_builders(), agent.get_target_builders()), [0])
+    losses: list[float] = []
+
+    class Record(pl.Callback):
+        def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+            losses.append(float(outputs["loss"]))
+
+    trainer = pl.Trainer(max_steps=3, accelerator="cpu", devices=1, logger=False,
+                         enable_progress_bar=False, enable_model_summary=False,
+                         default_root_dir=tmp_path,
+                         gradient_clip_val=agent.cfg.optim.grad_clip_norm,
+                         callbacks=[Record(), *agent.get_training_callbacks()])
+    trainer.fit(api.lightning_module_class()(agent),
+                torch.utils.data.DataLoader(dataset, batch_size=1))
+    assert len(losses) == 3 and losses[-1] < 0.9 * losses[0], losses
+    assert trainer.lr_scheduler_configs[0].scheduler.last_epoch == 3  # stepped every step
+    checkpoint = tmp_path / "trained.ckpt"
+    trainer.save_checkpoint(checkpoint)
+    evaluated = ca.StableDriveCameraAgent(overrides=OVERRIDES, cameras=CAMERAS,
+                                          checkpoint_path=str(checkpoint))
+    evaluated.initialize()
+    trained = agent.model.state_dict()
+    assert all(torch.equal(value, trained[name])
+               for name, value in evaluated.model.state_dict().items())
+
+
 def test_msts_adds_the_scaffold_terms_and_trains_the_scaffold(navsim, mini_log):
     agent = _agent("msts")
     assert agent.scaffold is not None
