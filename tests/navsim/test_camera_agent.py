@@ -85,7 +85,7 @@ def test_training_with_the_real_lightning_trainer_and_evaluating_its_checkpoint(
     """Where pytorch_lightning is installed: its Trainer fits the agent through NAVSIM's
     Lightning module (the loss falls), and the checkpoint it writes loads into a fresh agent
     (``initialize``, as NAVSIM's evaluation does) with the trained weights."""
-    pl = pytest.importorskip("pytorch_lightning")
+    pl: Any = pytest.importorskip("pytorch_lightning")
     agent = _agent()
     loader = _loader(agent, mini_log.logs_folder, mini_log.sensor_folder)
     dataset = torch.utils.data.Subset(
