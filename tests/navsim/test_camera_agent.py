@@ -115,6 +115,48 @@ def test_training_with_the_real_lightning_trainer_and_evaluating_its_checkpoint(
                for name, value in evaluated.model.state_dict().items())
 
 
+def _lightning_checkpoint(agent, path, step: int) -> None:
+    """What Lightning's ``save_checkpoint`` writes of NAVSIM's module (the parts read here):
+    the module's state dict (the agent under ``agent.``) and the step count."""
+    torch.save({"state_dict": {f"agent.{k}": v for k, v in agent.state_dict().items()},
+                "global_step": step, "epoch": 0}, path)
+
+
+def test_endpoints_trained_through_the_agent_retire_and_merge_as_on_nuscenes(navsim, tmp_path):
+    from stabledrive.checkpoint import load_checkpoint, merge_checkpoints, retire, save_checkpoint
+    from stabledrive.models.loading import load_planner
+
+    t0_agent = _agent("smm")
+    t1_agent = ca.StableDriveCameraAgent(stage="msts", cameras=CAMERAS,
+                                         overrides=(*OVERRIDES, "train.seed=1"))
+    _lightning_checkpoint(t0_agent, tmp_path / "t0.ckpt", 4)
+    _lightning_checkpoint(t1_agent, tmp_path / "t1.ckpt", 4)
+    t0 = t0_agent.export_checkpoint(tmp_path / "t0.ckpt", tmp_path / "t0.pt")
+    t1 = t1_agent.export_checkpoint(tmp_path / "t1.ckpt", tmp_path / "t1.pt")
+    exported = load_checkpoint(t1)
+    assert exported["stage"] == "msts" and exported["step"] == 4 and exported["scaffold"]
+    assert exported["extra"]["navsim"]["cameras"] == list(CAMERAS)
+    save_checkpoint(tmp_path / "t1_off.pt", retire(exported))
+    merge_checkpoints(t0, tmp_path / "t1_off.pt", 0.5, tmp_path / "midpoint.pt")
+    midpoint = load_checkpoint(tmp_path / "midpoint.pt")
+    a, b = t0_agent.model.state_dict(), t1_agent.model.state_dict()
+    assert set(midpoint["planner"]) == set(a)
+    differ = 0
+    for name, value in midpoint["planner"].items():
+        if value.is_floating_point():
+            torch.testing.assert_close(value, 0.5 * a[name] + 0.5 * b[name])
+            differ += int(not torch.equal(a[name], b[name]))
+    assert differ > 10  # the endpoints differ (other seeds), so the merge did something
+    # The midpoint evaluates in NAVSIM (strict load) and in our own runner.
+    evaluated = ca.StableDriveCameraAgent(cameras=CAMERAS, overrides=OVERRIDES,
+                                          checkpoint_path=str(tmp_path / "midpoint.pt"))
+    evaluated.initialize()
+    assert all(torch.equal(v, midpoint["planner"][k])
+               for k, v in evaluated.model.state_dict().items())
+    planner, cfg, _ = load_planner(tmp_path / "midpoint.pt")
+    assert isinstance(planner, SparseDriveCyclePlanner) and cfg.sparsedrive.num_cams == 6
+
+
 def test_msts_adds_the_scaffold_terms_and_trains_the_scaffold(navsim, mini_log):
     agent = _agent("msts")
     assert agent.scaffold is not None

@@ -26,14 +26,15 @@ from __future__ import annotations
 import functools
 import inspect
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from stabledrive.checkpoint import Stage, load_checkpoint
-from stabledrive.config import StableDriveConfig, get_preset
+from stabledrive.checkpoint import Stage, load_checkpoint, save_checkpoint
+from stabledrive.config import StableDriveConfig, get_preset, to_dict
 from stabledrive.data.sparsedrive_targets import (EGO_STATUS_DIMS, NO_MAP_LABEL, NUM_COMMANDS,
                                                   SparseDriveTargets)
 from stabledrive.models.sparsedrive.planner import SparseDrivePlanner, SparseDrivePlanOutput
@@ -258,6 +259,45 @@ def planner_weights(state_dict: Dict[str, Tensor]) -> Tuple[Dict[str, Tensor], D
     return planner, scaffold
 
 
+def trained_weights(path: Union[str, Path]) -> Tuple[Dict[str, Tensor], Dict[str, Tensor], int]:
+    """The planner's and scaffold's tensors and the step count of a checkpoint of this agent:
+    NAVSIM's Lightning checkpoint (``state_dict``, ``global_step``) or a stabledrive one
+    (``planner``, ``scaffold``, ``step``: an exported, retired or merged endpoint). Both are
+    read with ``weights_only=True``."""
+    record = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(record, dict) and "state_dict" in record:
+        planner, scaffold = planner_weights(record["state_dict"])
+        return planner, scaffold, int(record.get("global_step", 0))
+    checkpoint = load_checkpoint(path)
+    return dict(checkpoint["planner"]), dict(checkpoint.get("scaffold") or {}), \
+        int(checkpoint["step"])
+
+
+def export_checkpoint(lightning_checkpoint: Union[str, Path], out_path: Union[str, Path],
+                      cfg: StableDriveConfig, stage: str,
+                      extra: Optional[Dict[str, Any]] = None) -> Path:
+    """Write the stabledrive checkpoint (config, stage, step, planner, scaffold) of a NAVSIM
+    Lightning checkpoint of this agent: what ``stabledrive ckpt retire`` / ``ckpt merge`` read,
+    so T1-off and the midpoint are built from NAVSIM-trained endpoints as on nuScenes.
+
+    Args:
+        lightning_checkpoint: the ``.ckpt`` NAVSIM's ``run_training.py`` wrote.
+        out_path: the checkpoint to write.
+        cfg: the agent's resolved config (``agent_config`` with the agent's arguments).
+        stage: the stage it trained (``smm`` for T0, ``msts`` for T1, ...).
+        extra: JSON-like notes (e.g. the agent's cameras) under ``extra["navsim"]``.
+    """
+    planner, scaffold, step = trained_weights(lightning_checkpoint)
+    payload: Dict[str, Any] = {"config": to_dict(cfg), "stage": Stage(stage).value,
+                               "step": step, "planner": planner,
+                               "extra": {"navsim": {"source": str(lightning_checkpoint),
+                                                    **(extra or {})}}}
+    if scaffold:
+        payload["scaffold"] = scaffold
+    save_checkpoint(out_path, payload)
+    return Path(out_path)
+
+
 @functools.lru_cache(maxsize=None)
 def _agent_class() -> type:
     try:
@@ -299,8 +339,9 @@ def _agent_class() -> type:
             num_history_frames: history frames loaded (NAVSIM's default 4, the current last).
             init_checkpoint: a stabledrive SparseDrive planner checkpoint to start from (its
                 planner tensors; the memory's stay fresh where it has none).
-            checkpoint_path: a NAVSIM Lightning checkpoint of this agent, loaded by
-                ``initialize`` (evaluation).
+            checkpoint_path: a checkpoint of this agent loaded by ``initialize``
+                (evaluation): NAVSIM's Lightning one or a stabledrive one (an exported,
+                retired or merged endpoint; `trained_weights`).
             rear_axle_to_lidar_m: the virtual lidar ahead of the rear axle [m].
             max_boxes: box targets per sample.
         """
@@ -324,6 +365,7 @@ def _agent_class() -> type:
             self._rear_axle_to_lidar_m = rear_axle_to_lidar_m
             self._ego_from_lidar = ego_from_lidar(rear_axle_to_lidar_m)
             self._max_boxes = max_boxes
+            self.stage = Stage(stage)
             torch.manual_seed(self.cfg.train.seed)
             self.model = SparseDrivePlanner(self.cfg.sparsedrive, self.cfg.model)
             self.scaffold = (MotionStageScaffold(self.cfg.scaffold, self.cfg.model.horizon_steps)
@@ -342,8 +384,7 @@ def _agent_class() -> type:
         def initialize(self) -> None:
             if self._checkpoint_path is None:
                 return
-            record = torch.load(self._checkpoint_path, map_location="cpu", weights_only=True)
-            planner, scaffold = planner_weights(record["state_dict"])
+            planner, scaffold, _ = trained_weights(self._checkpoint_path)
             self.model.load_state_dict(planner, strict=True)
             if self.scaffold is not None and scaffold:
                 self.scaffold.load_state_dict(scaffold, strict=True)
@@ -371,6 +412,13 @@ def _agent_class() -> type:
 
         def get_training_callbacks(self) -> List[Any]:
             return []
+
+        def export_checkpoint(self, lightning_checkpoint: Union[str, Path],
+                              out_path: Union[str, Path]) -> Path:
+            """:func:`export_checkpoint` with this agent's config, stage and cameras."""
+            return export_checkpoint(lightning_checkpoint, out_path, self.cfg, self.stage.value,
+                                     {"cameras": list(self._cameras),
+                                      "rear_axle_to_lidar_m": self._rear_axle_to_lidar_m})
 
     return StableDriveCameraAgent
 
