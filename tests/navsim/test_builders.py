@@ -399,3 +399,38 @@ def test_box_future_targets_are_the_cache_agent_futures(scene, token, mini_cache
     # roll): tenths of a degree over tens of metres (measured: max 0.118 m, median 0.040 m).
     assert error.max() < 0.15 and np.median(error) < 0.05
     assert not future["box_future_increments"][:n].numpy()[~known].any()
+
+
+def test_a_box_future_step_is_known_only_while_the_track_is_seen():
+    """A hand-built scene (current frame 1, three future frames): the ego drives 5 m per frame
+    along +x (NAVSIM's ego frame); car "a" stands still and is missed in the second future
+    frame; pedestrian "b" walks 1 m per frame to the left for two future frames; cone "c",
+    nearest (row 0), is never seen again."""
+    from types import SimpleNamespace
+
+    def frame(x_m: float, tracks: dict) -> SimpleNamespace:
+        names = {"a": "vehicle", "b": "pedestrian", "c": "traffic_cone"}
+        boxes = [[gx - x_m, gy, 0.5, 4.0, 2.0, 1.5, 0.0] for gx, gy in tracks.values()]
+        annotations = SimpleNamespace(boxes=np.array(boxes).reshape(-1, 7),
+                                      names=[names[t] for t in tracks],
+                                      velocity_3d=np.zeros((len(tracks), 3)),
+                                      track_tokens=list(tracks))
+        return SimpleNamespace(annotations=annotations,
+                               ego_status=SimpleNamespace(ego_pose=np.array([x_m, 0.0, 0.0])))
+
+    frames = [frame(0.0, {"a": (20.0, 0.0)}),
+              frame(5.0, {"a": (20.0, 0.0), "b": (10.0, 2.0), "c": (8.0, 0.0)}),  # current
+              frame(10.0, {"a": (20.0, 0.0), "b": (10.0, 3.0)}),
+              frame(15.0, {"b": (10.0, 4.0)}),
+              frame(20.0, {"a": (20.0, 0.0)})]
+    scene = SimpleNamespace(scene_metadata=SimpleNamespace(num_history_frames=2), frames=frames)
+    future = nb.box_future_targets(scene, 4, max_boxes=4)
+    # Rows nearest first: c (3 m), b (~5.4 m), a (15 m); then padding.
+    assert future["box_future_mask"].tolist() == [
+        [False] * 4, [True, True, False, False], [True, False, False, False], [False] * 4]
+    # Our lidar frame: x right, y forward; the box moves 1 m left per frame = -1 m in x.
+    np.testing.assert_allclose(future["box_future_increments"][1, :2].numpy(),
+                               [[-1.0, 0.0], [-1.0, 0.0]], atol=1e-6)
+    np.testing.assert_allclose(future["box_future_increments"][2, 0].numpy(), [0.0, 0.0],
+                               atol=1e-6)  # standing still in the world
+    assert not future["box_future_increments"][~future["box_future_mask"]].any()
