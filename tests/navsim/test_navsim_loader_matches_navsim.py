@@ -1,5 +1,8 @@
 """The stand-in loader (tests/helpers/navsim_loader.py) against NAVSIM's own loading code, on the
-mini log: the same scenes, and field for field the same ``AgentInput`` and ``Scene``.
+mini log: the same scenes, and field for field the same ``AgentInput`` and ``Scene``; and our
+camera training agent inside NAVSIM's own agent, dataset and Lightning code (that test also
+needs ``pytorch_lightning``; the source tree then needs ``navsim/agents/abstract_agent.py`` and
+``navsim/planning/training`` too).
 
 Runs (v1.1 or v2.x; v2.x's added fields are skipped on v1.1) where NAVSIM's code is: an
 installed ``navsim`` (a NAVSIM machine), or a source tree of it named by
@@ -159,3 +162,54 @@ def test_the_feature_builder_runs_on_navsims_own_agent_input(navsim_code, dataro
     finally:
         builders._builder_classes.cache_clear()
     assert all(torch.equal(got[key], expected[key]) for key in builders.FEATURE_KEYS)
+
+
+def test_the_camera_agent_trains_and_plans_on_navsims_own_code(navsim_code, dataroot, nusc,
+                                                               tmp_path, monkeypatch):
+    """NAVSIM's own AbstractAgent, training Dataset (with its feature cache), Lightning module
+    and SceneLoader around our camera agent, with the real pytorch_lightning Trainer: the loss
+    falls in 3 steps and ``compute_trajectory`` gives NAVSIM's 8-pose Trajectory."""
+    pl = pytest.importorskip("pytorch_lightning")
+    import torch
+
+    from stabledrive.navsim import builders, camera_agent
+
+    dataclasses, dataloader = navsim_code
+    from navsim.agents.abstract_agent import AbstractAgent
+    from navsim.planning.training.agent_lightning_module import AgentLightningModule
+    from navsim.planning.training.dataset import Dataset
+
+    builders._builder_classes.cache_clear()
+    camera_agent._agent_class.cache_clear()
+    try:
+        cameras = [name for name, on in SIX_CAMERAS.items() if on is True]
+        agent = camera_agent.StableDriveCameraAgent(
+            cameras=cameras, overrides=["train.steps=3", "optim.warmup_steps=0"])
+        assert isinstance(agent, AbstractAgent)
+        log = build_mini_log(dataroot, tmp_path, nusc=nusc)
+        monkeypatch.setattr(dataclasses.Scene, "_build_map_api",
+                            classmethod(lambda cls, name: None))
+        loader = dataloader.SceneLoader(log.logs_folder, log.sensor_folder,
+                                        dataclasses.SceneFilter(has_route=False, max_scenes=1),
+                                        sensor_config=agent.get_sensor_config())
+        dataset = Dataset(loader, agent.get_feature_builders(), agent.get_target_builders(),
+                          cache_path=str(tmp_path / "cache"), force_cache_computation=True)
+        losses: list = []
+
+        class Record(pl.Callback):
+            def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+                losses.append(float(outputs["loss"]))
+
+        trainer = pl.Trainer(max_steps=3, accelerator="cpu", devices=1, logger=False,
+                             enable_progress_bar=False, enable_model_summary=False,
+                             enable_checkpointing=False, default_root_dir=tmp_path,
+                             callbacks=[Record(), *agent.get_training_callbacks()])
+        trainer.fit(AgentLightningModule(agent), torch.utils.data.DataLoader(dataset,
+                                                                             batch_size=1))
+        assert len(losses) == 3 and losses[-1] < 0.9 * losses[0], losses
+        trajectory = agent.compute_trajectory(loader.get_agent_input_from_token(loader.tokens[0]))
+        assert isinstance(trajectory, dataclasses.Trajectory)
+        assert trajectory.poses.shape == (8, 3) and np.isfinite(trajectory.poses).all()
+    finally:
+        builders._builder_classes.cache_clear()
+        camera_agent._agent_class.cache_clear()
