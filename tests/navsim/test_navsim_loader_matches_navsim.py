@@ -19,6 +19,7 @@ import importlib
 import os
 import sys
 import types
+from typing import Any
 
 import numpy as np
 import pytest
@@ -169,7 +170,7 @@ def test_the_camera_agent_trains_and_plans_on_navsims_own_code(navsim_code, data
     """NAVSIM's own AbstractAgent, training Dataset (with its feature cache), Lightning module
     and SceneLoader around our camera agent, with the real pytorch_lightning Trainer: the loss
     falls in 3 steps and ``compute_trajectory`` gives NAVSIM's 8-pose Trajectory."""
-    pl = pytest.importorskip("pytorch_lightning")
+    pl: Any = pytest.importorskip("pytorch_lightning")
     import torch
 
     from stabledrive.navsim import builders, camera_agent
