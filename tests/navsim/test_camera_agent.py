@@ -165,11 +165,19 @@ def test_msts_adds_the_scaffold_terms_and_trains_the_scaffold(navsim, mini_log):
                                     agent.get_target_builders())[0]
     features = {k: v[None] for k, v in features.items()}
     targets = {k: v[None] for k, v in targets.items()}
+    with torch.no_grad():  # anchors of their own per command (fitted ones differ; zeros not)
+        anchor = agent.model.head.motion_plan_head.plan_anchor
+        anchor.copy_(torch.randn(anchor.shape, generator=torch.Generator().manual_seed(0)))
     agent.train()
     predictions = agent.forward(features)
     (row,) = predictions[ca.OUTPUTS_KEY]
     assert row.refined is not None
     loss = agent.compute_loss(features, targets, predictions)
+    # The loss's command is the current frame's (an input in NAVSIM), not an older frame's.
+    for frame, same in ((0, True), (-1, False)):
+        other = {**features, "command": features["command"].clone()}
+        other["command"][:, frame] = (other["command"][:, frame] + 1) % 3
+        assert torch.equal(agent.compute_loss(other, targets, predictions), loss) == same
     loss.backward()
     assert all(p.grad is not None for p in agent.scaffold.parameters() if p.requires_grad)
 

@@ -8,8 +8,11 @@
 * `mini_log`: a NAVSIM / OpenScene-format log of a bundled nuScenes scene with images
   (``stabledrive navsim build-log``);
 * `builders`: model-independent feature / target builders from NAVSIM's ``AgentInput`` /
-  ``Scene`` (camera images, ``lidar2img``, trajectory and box targets).
+  ``Scene`` (camera images, ``lidar2img``, trajectory, box and box-motion targets);
+* `camera_agent`: the NAVSIM training agent of the SparseDrive camera planner
+  (``StableDriveCameraAgent``, NAVSIM imported only when it is asked for).
 
-May import: config, types, geometry, data, metrics, evaluation (for report writing and the
-restricted unpickler). Only the CLI imports this package.
+May import: config, types, geometry, data, metrics, models, training (the camera agent's
+losses and optimiser), evaluation (for report writing and the restricted unpickler). Only the
+CLI imports this package.
 """
