@@ -61,6 +61,7 @@ def _loader(agent, logs_folder, sensor_folder) -> nl.SceneLoader:
                           sensor_config=agent.get_sensor_config())
 
 
+@pytest.mark.slow
 def test_training_through_navsims_lightning_module_lowers_the_loss(navsim, mini_log):
     agent = _agent()
     loader = _loader(agent, mini_log.logs_folder, mini_log.sensor_folder)
@@ -80,6 +81,7 @@ def test_training_through_navsims_lightning_module_lowers_the_loss(navsim, mini_
     assert any(name.startswith("model.memory.") for name in moved)  # SMM trains too
 
 
+@pytest.mark.slow
 def test_training_with_the_real_lightning_trainer_and_evaluating_its_checkpoint(
         navsim, mini_log, tmp_path):
     """Where pytorch_lightning is installed: its Trainer fits the agent through NAVSIM's
