@@ -330,6 +330,11 @@ def test_the_model_reads_as_many_cameras_as_the_agent_loads(navsim):
         ca.agent_config(overrides=["sparsedrive.num_cams=8"], num_cameras=6)
     with pytest.raises(ValueError, match="cameras: expected a non-empty subset"):
         ca.camera_rows(["CAM_F0"])
+    features = {"camera_images": torch.zeros(1, 4, 8, 3, 2, 2),
+                "camera_mask": torch.ones(1, 4, 8, dtype=torch.bool)}
+    features["camera_mask"][0, 2, nb.CAMERA_FIELDS.index("cam_b0")] = False
+    with pytest.raises(ValueError, match=r"cameras \['cam_b0'\] have no image"):
+        ca.plan_rows(None, None, features, ca.camera_rows(CAMERAS))  # type: ignore[arg-type]
 
 
 def test_without_navsim_the_agent_class_names_what_to_install(monkeypatch):

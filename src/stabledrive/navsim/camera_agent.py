@@ -62,7 +62,7 @@ class AgentRow:
 
     Attributes:
         output: the planner's outputs (plans in the current lidar frame).
-        refined: the scaffold's refinement of the GT command's branch (msts), else None.
+        refined: the scaffold's refinement of the current command's branch (msts), else None.
     """
 
     output: SparseDrivePlanOutput
