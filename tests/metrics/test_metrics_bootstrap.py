@@ -19,6 +19,14 @@ def test_two_equal_scenes_by_hand() -> None:
     assert result.excludes_zero and result.num_scenes == 2 and result.num_resamples == 2000
 
 
+def test_one_scene_marks_nothing() -> None:
+    # Every resample of one scene is that scene: a zero-width interval at the estimate.
+    a = np.array([[1.0], [3.0]])
+    result = paired_scene_bootstrap(a, np.zeros_like(a), np.ones_like(a, bool), ["a", "a"])
+    assert (result.low, result.high) == (2.0, 2.0) and result.num_scenes == 1
+    assert not result.excludes_zero
+
+
 def test_scenes_are_weighted_by_their_samples_by_hand() -> None:
     # Scene a: 1 sample with difference 0; scene b: 3 samples with difference 4.
     # Draws: aa -> 0, ab -> (0 + 3 * 4) / 4 = 3, bb -> 4; the pooled estimate is 3.

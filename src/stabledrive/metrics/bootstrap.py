@@ -48,8 +48,9 @@ class PairedDifference:
 
     @property
     def excludes_zero(self) -> bool:
-        """The interval lies strictly on one side of zero."""
-        return self.low > 0.0 or self.high < 0.0
+        """The interval lies strictly on one side of zero, from at least two scenes (one
+        scene resampled is always itself: its zero-width interval is no evidence)."""
+        return self.num_scenes >= 2 and (self.low > 0.0 or self.high < 0.0)
 
 
 def horizon_mean(values: ArrayLike, mask: ArrayLike, weights: ArrayLike | None = None

@@ -103,6 +103,9 @@ def differences_table(rows: Sequence[dict[str, Any]], labels: dict[str, str],
     note = (f"95 % percentile intervals from {num_resamples} paired bootstrap resamples of the "
             f"{rows[0]['num_scenes']} evaluation scenes (seed {seed}); * = the interval "
             "excludes 0. Negative = lower than the reference (better for every column).")
+    if rows[0]["num_scenes"] < 2:
+        note += (" With one evaluation scene every resample is that scene: the intervals have "
+                 "no width and say nothing, so none is marked.")
     lines = ["## Paired differences (StableDrive paper style avg, variant − reference)", "",
              note, "", header, "|" + "---|" * (len(METRICS) + 2)]
     for row in rows:
