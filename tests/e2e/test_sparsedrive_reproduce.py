@@ -52,6 +52,9 @@ def test_reproduce_sparsedrive_smoke_tiny(mini_cache_dir: Path, tmp_path: Path,
     assert set(base["extra"]["init"]["anchors"]) == {"detection", "map", "motion", "plan"}
     assert stages["t1_msts"]["scaffold"] and any(
         k.startswith("memory.") for k in stages["t0_smm"]["planner"])
+    summary = (run / "summary.md").read_text()
+    assert "A smoke test, not a result" in summary
+    assert "SparseDrive-S base from random weights, anchors fitted" in summary
     tables = run / "tables"
     for name in ("main_comparison", "component_ablation", "panel_a_train_retire_midpoint",
                  "lt_subset", "alpha_sweep", "cost", "cost_parts", "perception"):

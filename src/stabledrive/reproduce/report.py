@@ -348,16 +348,17 @@ def perception_table(run_dir: Path, fold: Fold, names: list[str]) -> str:
     return text
 
 
-def camera_summary(summary: Path, run_dir: Path, fold: Fold, perception_steps: int,
+def camera_summary(summary: Path, run_dir: Path, fold: Fold, base_line: str,
                    perception: str) -> None:
     """Open a camera run's ``summary.md`` with the smoke-test note and a camera section
-    (``perception``: the ``perception_table`` Markdown, its title one level down)."""
+    (``base_line``: where the camera base started; ``perception``: the ``perception_table``
+    Markdown, its title one level down)."""
     tables = run_dir / "tables"
     text = summary.read_text()
     title, _, rest = text.partition("\n")
     camera = [title, "", SMOKE_NOTE.format(scenes=", ".join(fold.eval)), "",
               "## Camera planner", "",
-              f"- perception stage: {perception_steps} steps; camera base from it",
+              f"- {base_line}",
               "- only the main pipeline (n = 1) is trained; no cross-validation",
               f"- [perception]({(tables / 'perception.md').relative_to(run_dir)}): "
               "detection mAP / NDS and map AP of every variant",

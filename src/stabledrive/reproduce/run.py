@@ -272,6 +272,17 @@ class Reproduction:
             init = self.train_perception(cache, fold) if self.camera else None
         return self.train_stage(cache, fold, "base", "base", budgets.base, init)
 
+    def base_origin(self) -> str:
+        """Where the camera base started, for the summary."""
+        start = self.cfg.reproduce.init_from
+        if self.cfg.uses_sparsedrive:
+            return (f"SparseDrive-S base from {start}" if start else
+                    "SparseDrive-S base from random weights, anchors fitted on the fold's "
+                    "training scenes")
+        steps = self.cfg.reproduce.perception_steps
+        return (f"perception stage: {steps} steps; camera base from it" if steps else
+                "camera base from random weights (no perception stage)")
+
     def train_perception(self, cache: PlanningCache, fold: Fold) -> Path | None:
         """The camera perception stage (None when ``reproduce.perception_steps`` is 0), on
         every rank like `train_stage`."""
@@ -532,8 +543,7 @@ class Reproduction:
         if self.camera:
             perception = perception_table(self.run_dir, main, [n for n in variants
                                                                if n in LABELS])
-            camera_summary(summary, self.run_dir, main, self.cfg.reproduce.perception_steps,
-                           perception)
+            camera_summary(summary, self.run_dir, main, self.base_origin(), perception)
         return summary
 
     # -- the seed study (reproduce.seeds) ------------------------------------------------------
