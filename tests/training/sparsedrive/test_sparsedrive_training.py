@@ -144,3 +144,15 @@ def test_a_trained_and_an_imported_checkpoint_play_through_the_runner(
         assert perceived.detection_valid.tolist() == [False, True, True]
         assert (np.diff(perceived.box_score, axis=1) <= 0).all()  # best first
         assert np.isfinite(perceived.map_points).all()
+
+
+def test_a_zero_step_stage_writes_its_initial_weights(tmp_path: Path, mini_cache: Any,
+                                                      base_run: Any) -> None:
+    result, _ = base_run
+    zero = train(smoke_config("smm-init", 0), "smm-init", mini_cache, tmp_path,
+                 init=result.checkpoint, split=["scene-0916"], show_progress=False)
+    weights = load_checkpoint(zero.checkpoint)["planner"]
+    base = load_checkpoint(result.checkpoint)["planner"]
+    assert zero.step == 0 and set(weights) - set(base) == {
+        name for name in weights if name.startswith("memory.")}
+    assert all(torch.equal(weights[name], value) for name, value in base.items())

@@ -65,7 +65,7 @@ from stabledrive.training.losses import Losses, scaffold_terms, winner_modes
 from stabledrive.training.perception.loop import camera_indices, resolve_split
 from stabledrive.training.perception.stream import CameraStream, map_target_builder
 from stabledrive.training.run_state import (CHECKPOINT_NAME, PlannerRun, memory_tensors,
-                                            restore_planner_run, split_record)
+                                            restore_planner_run, save_run, split_record)
 from stabledrive.training.scaffold import MotionStageScaffold, ScaffoldOutput
 
 from stabledrive.training.sparsedrive.grid_mask import grid_mask
@@ -378,5 +378,7 @@ def _loop(run: _SparseDriveRun, cfg: StableDriveConfig, stage: Stage, cache: Pla
             finish_step(run, cfg, stage, step, names, losses, {"history_valid": valid},
                         valid, tokens, rows.reset, grad_norm, lr, began, checkpoint_path,
                         context, log, progress, log_samples, meter)
+    if cfg.train.steps == 0 and not resumed:  # e.g. smm-init with 0 steps: the initial weights
+        save_run(run, cfg, stage, 0, checkpoint_path, context)
     return meter, log
 
