@@ -20,6 +20,7 @@ differences, both stricter or declared:
 
 from __future__ import annotations
 
+import pickle
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -468,3 +469,25 @@ class SceneLoader:
         for token, frames in self.scene_frames_dicts.items():
             per_log.setdefault(frames[0]["log_name"], []).append(token)
         return per_log
+
+
+def poisoned_future_log(log_path: Path, token: str, out: Path, command: int = 3) -> Path:
+    """A copy of the log at ``log_path`` under ``out/logs`` whose frames after ``token`` have
+    other poses (+50 m), command (one-hot index ``command``), dynamics and images (the first
+    frame's CAM_B0): a no-future-leakage test reads the same features from it. Returns the
+    logs folder."""
+    from stabledrive.navsim.mini_log import read_log
+
+    frames = read_log(log_path)
+    current = next(k for k, f in enumerate(frames) if f["token"] == token)
+    for frame in frames[current + 1:]:
+        frame["ego2global_translation"] = frame["ego2global_translation"] + 50.0
+        frame["driving_command"] = np.eye(4, dtype=int)[command]
+        frame["ego_dynamic_state"] = [99.0, 99.0, 99.0, 99.0]
+        for camera in frame["cams"].values():
+            if camera:
+                camera["data_path"] = frames[0]["cams"]["CAM_B0"]["data_path"]
+    logs = out / "logs"
+    logs.mkdir()
+    (logs / log_path.name).write_bytes(pickle.dumps(frames))
+    return logs

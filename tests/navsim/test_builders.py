@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import pickle
 from typing import Any
 
 import numpy as np
@@ -21,7 +20,7 @@ from stabledrive.data.camera_dataset import CameraDataset
 from stabledrive.geometry import se3_from_translation_quaternion
 from stabledrive.navsim import builders as nb
 from stabledrive.navsim.agent import ego_from_lidar, navsim_to_lidar_plan
-from stabledrive.navsim.mini_log import NAVSIM_FROM_NUSCENES_CAMERA, build_mini_log, read_log
+from stabledrive.navsim.mini_log import NAVSIM_FROM_NUSCENES_CAMERA, build_mini_log
 from stabledrive.nuscenes_names import CAMERA_CHANNELS
 
 SIX_CAMERAS = nl.SensorConfig(cam_f0=True, cam_l0=True, cam_l1=True, cam_l2=False, cam_r0=True,
@@ -218,18 +217,7 @@ def test_features_read_no_future_frame(scene, features, mini_log, tmp_path, toke
         assert torch.equal(again[key], reference[key]), key
     # 2. A log whose future frames have other images, poses and commands: the same features,
     # other targets (the poisoning bites).
-    frames = read_log(mini_log.log_path)
-    current = next(k for k, f in enumerate(frames) if f["token"] == token)
-    for frame in frames[current + 1:]:
-        frame["ego2global_translation"] = frame["ego2global_translation"] + 50.0
-        frame["driving_command"] = np.array([0, 0, 0, 1])
-        frame["ego_dynamic_state"] = [99.0, 99.0, 99.0, 99.0]
-        for camera in frame["cams"].values():
-            if camera:
-                camera["data_path"] = frames[0]["cams"]["CAM_B0"]["data_path"]
-    logs = tmp_path / "logs"
-    logs.mkdir()
-    (logs / mini_log.log_path.name).write_bytes(pickle.dumps(frames))
+    logs = nl.poisoned_future_log(mini_log.log_path, token, tmp_path, command=3)
     changed = nl.SceneLoader(logs, mini_log.sensor_folder, nl.SceneFilter(has_route=False),
                              sensor_config=SIX_CAMERAS)
     after = nb.agent_input_features(changed.get_agent_input_from_token(token), CFG)

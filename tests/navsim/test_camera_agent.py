@@ -6,7 +6,6 @@ through NAVSIM's Lightning module, all behind the stand-ins of ``helpers.navsim_
 from __future__ import annotations
 
 import dataclasses
-import pickle
 from typing import Any
 
 import numpy as np
@@ -21,7 +20,7 @@ from stabledrive.models.sparsedrive.planner import SparseDriveCyclePlanner
 from stabledrive.navsim import builders as nb
 from stabledrive.navsim import camera_agent as ca
 from stabledrive.navsim.agent import lidar_plan_to_navsim
-from stabledrive.navsim.mini_log import build_mini_log, read_log
+from stabledrive.navsim.mini_log import build_mini_log
 from stabledrive.types import SceneBatch
 
 #: The mini log has no CAM_L2 / CAM_R2 (nuScenes has six cameras).
@@ -272,18 +271,7 @@ def test_features_and_plans_read_no_future_frame(navsim, mini_log, tmp_path):
     assert all(torch.equal(again[key], reference[key]) for key in nb.FEATURE_KEYS)
     # 2. A log whose future frames have other images, poses and commands: the same features
     # (forward reads nothing else), other targets (the poisoning bites).
-    frames = read_log(mini_log.log_path)
-    current = next(k for k, f in enumerate(frames) if f["token"] == token)
-    for frame in frames[current + 1:]:
-        frame["ego2global_translation"] = frame["ego2global_translation"] + 50.0
-        frame["driving_command"] = np.array([1, 0, 0, 0])
-        frame["ego_dynamic_state"] = [99.0, 99.0, 99.0, 99.0]
-        for camera in frame["cams"].values():
-            if camera:
-                camera["data_path"] = frames[0]["cams"]["CAM_B0"]["data_path"]
-    logs = tmp_path / "logs"
-    logs.mkdir()
-    (logs / mini_log.log_path.name).write_bytes(pickle.dumps(frames))
+    logs = nl.poisoned_future_log(mini_log.log_path, token, tmp_path, command=0)
     changed = _loader(agent, logs, mini_log.sensor_folder)
     after = builder.compute_features(changed.get_agent_input_from_token(token))
     before = builder.compute_features(loader.get_agent_input_from_token(token))
