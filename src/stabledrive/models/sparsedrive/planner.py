@@ -52,7 +52,7 @@ from stabledrive.models.sparsedrive.planning_decoder import decode_planning
 from stabledrive.types import MemoryState, PlanOutput
 
 __all__ = ["SparseDriveCyclePlanner", "SparseDriveCycleState", "SparseDrivePlanOutput",
-           "SparseDrivePlanner", "frame_inputs"]
+           "SparseDrivePlanner", "frame_inputs", "play_rows"]
 
 
 def frame_inputs(camera: CameraBatch, command: Tensor | None = None,
@@ -180,6 +180,22 @@ class SparseDrivePlanner(SparseDrive):
         return decision.final_plan, decision.mode
 
 
+def play_rows(model: SparseDrivePlanner, camera: CameraBatch, command: Tensor,
+              states: tuple[SparseDriveState | None, ...], memory: MemoryState
+              ) -> tuple[list[SparseDrivePlanOutput], tuple[SparseDriveState, ...], MemoryState]:
+    """Each of the B rows through ``model`` on its own (module docstring): the rows' outputs,
+    their heads' new states and the rows' new memory (B rows again)."""
+    outputs, carried, memories = [], [], []
+    for row in range(camera.batch_size):
+        index = torch.tensor([row], device=command.device)
+        output, state, row_memory = model(state_rows(camera, index), command[row:row + 1],
+                                          states[row], state_rows(memory, index))
+        outputs.append(output)
+        carried.append(state)
+        memories.append(row_memory)
+    return outputs, tuple(carried), MemoryState.collate(memories)
+
+
 @dataclass(frozen=True)
 class SparseDriveCycleState:
     """What the SparseDrive planner carries between cycles.
@@ -229,19 +245,10 @@ class SparseDriveCyclePlanner:
                              f"describe different samples ({camera.sample_tokens[:2]}... vs "
                              f"{inputs.batch.sample_tokens[:2]}...)")
         camera = dataclasses.replace(camera, reset=camera.reset | inputs.batch.reset)
-        rows: list[SparseDrivePlanOutput] = []
-        memories: list[MemoryState] = []
-        perception: list[SparseDriveState | None] = []
-        for row in range(camera.batch_size):
-            index = torch.tensor([row], device=camera.images.device)
-            output, carried, memory = self.model(
-                state_rows(camera, index), inputs.command[row:row + 1],
-                state.perception[row], state_rows(state.memory, index))
-            rows.append(output)
-            memories.append(memory)
-            perception.append(carried)
+        rows, perception, memory = play_rows(self.model, camera, inputs.command,
+                                             state.perception, state.memory)
         plan = PlanOutput.collate([row.plan for row in rows])
-        new_state = SparseDriveCycleState(MemoryState.collate(memories), tuple(perception))
+        new_state = SparseDriveCycleState(memory, perception)
         return CycleOutput(plan=plan, batch=inputs.batch, perception=tuple(rows)), new_state
 
     def empty_perception_record(self, count: int, max_boxes: int) -> PerceptionRecord:

@@ -54,7 +54,8 @@ from stabledrive.models.sparsedrive.anchors import fit_sparsedrive_anchors
 from stabledrive.models.sparsedrive.instance_bank import InstanceBankState
 from stabledrive.models.sparsedrive.instance_queue import MotionQueueState
 from stabledrive.models.sparsedrive.model import SparseDriveState
-from stabledrive.models.sparsedrive.planner import SparseDrivePlanner, SparseDrivePlanOutput
+from stabledrive.models.sparsedrive.planner import (SparseDrivePlanner, SparseDrivePlanOutput,
+                                                    play_rows)
 from stabledrive.models.protocol import state_rows
 from stabledrive.progress import progress_bar
 from stabledrive.training.distributed import DistributedContext
@@ -130,22 +131,14 @@ class _SparseDriveCycle(nn.Module):
                 states: tuple[SparseDriveState | None, ...], memory: MemoryState
                 ) -> tuple[list[SparseDrivePlanOutput], tuple[SparseDriveState, ...],
                            MemoryState, list[ScaffoldOutput | None]]:
-        outputs, carried, memories, refined = [], [], [], []
-        for row in range(camera.batch_size):
-            index = torch.tensor([row], device=command.device)
-            output, state, row_memory = self.model(state_rows(camera, index),
-                                                   command[row:row + 1], states[row],
-                                                   state_rows(memory, index))
-            refinement = None
-            if self.scaffold is not None:
-                plan = output.plan
-                refinement = self.scaffold(plan.queries, plan.increments, plan.previous_queries,
-                                           plan.history_valid, command=command[row:row + 1])
-            outputs.append(output)
-            carried.append(state)
-            memories.append(row_memory)
-            refined.append(refinement)
-        return outputs, tuple(carried), MemoryState.collate(memories), refined
+        outputs, carried, new_memory = play_rows(self.model, camera, command, states, memory)
+        refined: list[ScaffoldOutput | None] = []
+        for row, output in enumerate(outputs):
+            plan = output.plan
+            refined.append(None if self.scaffold is None else self.scaffold(
+                plan.queries, plan.increments, plan.previous_queries, plan.history_valid,
+                command=command[row:row + 1]))
+        return outputs, carried, new_memory, refined
 
 
 @dataclass
@@ -182,12 +175,12 @@ def build_sparsedrive_optimizer(model: nn.Module, lr: float, backbone_lr_mult: f
 
 
 def _initialise(model: SparseDrivePlanner, cfg: StableDriveConfig, stage: Stage,
-                init: Path | None, cache: PlanningCache, indices: np.ndarray
-                ) -> dict[str, Any]:
-    """Weights of a fresh run (module docstring); returns the run record's entry."""
-    if init is None:
+                init: Path | None, checkpoint: dict[str, Any] | None, cache: PlanningCache,
+                indices: np.ndarray) -> dict[str, Any]:
+    """Weights of a fresh run (module docstring) from ``checkpoint`` (the file ``init``, read),
+    or anchors fitted on ``indices`` without one; returns the run record's entry."""
+    if init is None or checkpoint is None:
         return {"anchors": fit_sparsedrive_anchors(model, cache, indices, cfg.train.seed)}
-    checkpoint = load_checkpoint(init)
     theirs = checkpoint.get("config", {}).get("sparsedrive")
     if theirs is not None and theirs != to_dict(cfg.sparsedrive):
         raise ValueError(f"--init {init}: its SparseDrive config differs from this run's "
@@ -222,14 +215,13 @@ def _build_run(cfg: StableDriveConfig, stage: Stage, cache: PlanningCache,
     extra: dict[str, Any] = {"stage": stage.value, "split": split_record(split),
                              "world_size": context.world_size, "batch_size_per_rank": rows,
                              "num_samples": len(indices)}
+    checkpoint = load_checkpoint(init) if init is not None and not resumed else None
     if not resumed:
-        extra["init"] = _initialise(model, cfg, stage, init, cache, indices)
+        extra["init"] = _initialise(model, cfg, stage, init, checkpoint, cache, indices)
     scaffold = (MotionStageScaffold(cfg.scaffold, cfg.model.horizon_steps)
                 if stage == Stage.MSTS else None)
-    if scaffold is not None and init is not None and not resumed:
-        source = load_checkpoint(init).get("scaffold")
-        if source:
-            scaffold.load_state_dict(source, strict=True)
+    if scaffold is not None and checkpoint is not None and checkpoint.get("scaffold"):
+        scaffold.load_state_dict(checkpoint["scaffold"], strict=True)
     modules: list[nn.Module] = [model] + ([scaffold] if scaffold is not None else [])
     for module in modules:
         module.to(context.device)
@@ -333,6 +325,7 @@ def _loop(run: _SparseDriveRun, cfg: StableDriveConfig, stage: Stage, cache: Pla
     meter = Meter()
     log: StepLog | None = None
     targets_of: dict[int, SparseDriveTargets] = {}
+    ddp = isinstance(run.cycle, nn.parallel.DistributedDataParallel)
     A, P = cfg.model.max_agents, cfg.model.max_polylines
     progress = progress_bar(context.is_main and show_progress, total=cfg.train.steps,
                             initial=start, desc=f"train {stage.value} (sparsedrive)",
@@ -368,7 +361,6 @@ def _loop(run: _SparseDriveRun, cfg: StableDriveConfig, stage: Stage, cache: Pla
                 log = open_step_log(out_dir, cfg, columns, start if resumed else None,
                                     log_samples, context)
             tokens = list(batch.sample_tokens)
-            ddp = isinstance(run.cycle, nn.parallel.DistributedDataParallel)
             grad_norm, lr = optimise(run, losses, parameters, cfg, step, tokens, context,
                                      average=not ddp)
             run.memory = memory.detach()
