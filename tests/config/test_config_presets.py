@@ -114,6 +114,20 @@ def test_camera_learn_is_the_readme_learning_check() -> None:
     assert cfg.perception.map == smoke.perception.map
 
 
+def test_camera_presets_read_no_pose_history_and_sparsedrive_refuses_the_ablation() -> None:
+    """The camera presets keep the ego-past-poses input off (upstream's ego instance reads
+    none); the compact planner takes the ablation, SparseDrive-S refuses it by name."""
+    for name, cfg in PRESETS.items():
+        if cfg.model.perception == Perception.CAMERA:
+            assert not cfg.model.ego_history_input, name
+            assert cfg.model.plan_prior.value == "anchor", name
+    ablation = ["model.ego_history_input=true", "model.plan_prior=velocity"]
+    assert with_overrides(get_preset("camera-smoke"), ablation).model.ego_history_input
+    with pytest.raises(ValueError, match=r"model.ego_history_input=true is an ablation of the "
+                                         r"compact camera planner"):
+        with_overrides(get_preset("sparsedrive-smoke"), ablation)
+
+
 def test_presets_are_complete_so_the_commands_add_nothing(monkeypatch, tmp_path, capsys) -> None:
     import stabledrive.reproduce
     from stabledrive.cli import main

@@ -10,9 +10,10 @@ import math
 import numpy as np
 import pytest
 import torch
+from helpers.camera_checkpoints import CONFIG, camera_planner
 
 from stabledrive.camera_types import DETECTION_CLASS_OF_CATEGORY, DETECTION_CLASSES
-from stabledrive.config import ModelConfig, Perception
+from stabledrive.config import ModelConfig, Perception, PlanPrior
 from stabledrive.data.map_targets import resample_polyline
 from stabledrive.data.maps import POLYLINE_KINDS
 from stabledrive.models.perception.camera_encoder import CameraSceneEncoder, resample_polylines
@@ -138,23 +139,48 @@ def test_resample_polylines_matches_the_numpy_reference() -> None:
 
 
 def test_no_ground_truth_reaches_the_camera_tokens() -> None:
-    """The camera path reads only the ego's past from SceneBatch: replacing every GT agent and
-    map field (values, counts, masks) changes no token."""
+    """By default the camera path reads nothing of SceneBatch's GT: replacing every GT agent
+    and map field (values, counts, masks) and the ego's past poses changes no token."""
     detections, _ = _detections(2, 8)
     instances, ego = _map(2, 6), torch.randn(2, PD)
     encoder = _encoder()
     batch = _scene_batch(2)
     other = _scene_batch(2, A=7, P=5, seed=9)
-    other = dataclasses.replace(other, ego_history_xy=batch.ego_history_xy,
-                                ego_history_mask=batch.ego_history_mask)
+    other = dataclasses.replace(other, ego_history_xy=batch.ego_history_xy * 2 + 1,
+                                ego_history_mask=~batch.ego_history_mask)
     a, b = encoder(batch, detections, instances, ego), encoder(other, detections, instances, ego)
     for name in ("ego", "agents", "map"):
         torch.testing.assert_close(getattr(a.tokens, name), getattr(b.tokens, name), rtol=0,
                                    atol=0)
     torch.testing.assert_close(a.batch.agent_xy, b.batch.agent_xy, rtol=0, atol=0)
-    # ... while the ego's past does enter the ego token.
+
+
+def test_the_ego_history_ablation_reads_the_past_poses_and_nothing_else() -> None:
+    """``model.ego_history_input=true``: the ego's past enters the ego token; the GT agents
+    and map still do not."""
+    detections, _ = _detections(2, 8)
+    instances, ego = _map(2, 6), torch.randn(2, PD)
+    torch.manual_seed(0)
+    encoder = CameraSceneEncoder(dataclasses.replace(CFG, ego_history_input=True), PD,
+                                 MAP_CLASSES, 20)
+    batch = _scene_batch(2)
+    other = _scene_batch(2, A=7, P=5, seed=9)
+    other = dataclasses.replace(other, ego_history_xy=batch.ego_history_xy,
+                                ego_history_mask=batch.ego_history_mask)
+    a, b = encoder(batch, detections, instances, ego), encoder(other, detections, instances, ego)
+    torch.testing.assert_close(a.tokens.ego, b.tokens.ego, rtol=0, atol=0)
     moved = dataclasses.replace(batch, ego_history_xy=batch.ego_history_xy * 2)
     assert not torch.allclose(encoder(moved, detections, instances, ego).tokens.ego, a.tokens.ego)
+
+
+def test_the_velocity_prior_needs_the_ego_history_ablation() -> None:
+    """The velocity prior reads the previous pose: the camera planner refuses it unless the
+    ablation is on, naming both fields."""
+    velocity = dataclasses.replace(CONFIG.model, plan_prior=PlanPrior.VELOCITY)
+    with pytest.raises(ValueError, match=r"plan_prior=velocity.*ego_history_input=true"):
+        camera_planner(dataclasses.replace(CONFIG, model=velocity))
+    ablation = dataclasses.replace(velocity, ego_history_input=True)
+    assert camera_planner(dataclasses.replace(CONFIG, model=ablation)).planner.encoder.ego_history
 
 
 def _planner() -> Planner:

@@ -79,6 +79,13 @@ class ModelConfig:
             obstacles of collision-aware rescoring (oracle perception: every valid agent).
         perception: ``oracle`` (scene tokens from the GT boxes and map, the default) or
             ``camera`` (from the camera front end's detections, map and ego instance).
+        ego_history_input: camera perception only, an opt-in ablation (default off): the
+            compact camera planner's ego token also reads the ego's recorded past poses, and
+            ``plan_prior = velocity`` may use the last one. Past poses are the known open-loop
+            shortcut; upstream SparseDrive's ego instance reads none, so with them L2 and
+            collision are not comparable with SparseDrive / MomAD. The oracle planner always
+            reads them (its scene is ground truth by definition); the SparseDrive-S camera
+            planner never does (``StableDriveConfig`` refuses the flag there).
     """
 
     d_model: int = 256
@@ -106,6 +113,7 @@ class ModelConfig:
     ego_inflation: float = 1.1
     rescoring_confidence: float = 0.5
     perception: Perception = Perception.ORACLE
+    ego_history_input: bool = False
 
     def __post_init__(self) -> None:
         check_positive(self, "d_model", "num_heads", "num_blocks", "num_commands", "num_modes",

@@ -76,7 +76,10 @@ MINI_CPU_FULL = dataclasses.replace(
 #: lr 1e-3 / 3e-3 / 1e-2.
 CAMERA_SMOKE = dataclasses.replace(
     MINI_CPU,
-    model=dataclasses.replace(MINI_CPU.model, perception=Perception.CAMERA),
+    # The anchor prior: the velocity prior reads the ego's previous pose, which the camera
+    # planner reads only with the model.ego_history_input ablation.
+    model=dataclasses.replace(MINI_CPU.model, perception=Perception.CAMERA,
+                              plan_prior=PlanPrior.ANCHOR),
     perception=PerceptionConfig(
         backbone=BackboneKind.RESNET18, backbone_weights="none", backbone_lr_mult=1.0,
         d_model=64,

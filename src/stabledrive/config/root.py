@@ -56,6 +56,10 @@ class StableDriveConfig:
                 f"equal data.map_points_per_polyline ({self.data.map_points_per_polyline})")
         if self.uses_sparsedrive:
             check_planner_sizes(self.sparsedrive, self.model)
+            if self.model.ego_history_input:
+                raise ValueError("model.ego_history_input=true is an ablation of the compact "
+                                 "camera planner (perception.architecture=compact); the "
+                                 "SparseDrive-S planner reads no pose history, as upstream")
         if self.scaffold.d_model != self.model.d_model:
             raise ValueError(f"scaffold.d_model ({self.scaffold.d_model}) must equal "
                              f"model.d_model ({self.model.d_model})")

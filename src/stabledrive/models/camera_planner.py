@@ -12,8 +12,9 @@ the StableDrive planner.
    ``CameraSceneEncoder`` as its encoder) plans from the top detections and map instances,
    rescoring with detection confidence.
 
-``batch`` supplies the ego's past poses, scene id, timestamp, pose and reset flag; the camera
-path never reads its GT agents or map (``CameraScene.batch`` replaces them with the perceived
+``batch`` supplies the scene id, timestamp, pose and reset flag (and the ego's past poses, read
+only with the ``model.ego_history_input`` ablation); the camera path never reads its GT agents
+or map (``CameraScene.batch`` replaces them with the perceived
 ones). State-dict layout: ``backbone.*``, ``detector.*``, ``map_head.*``, ``ego_instance.*``,
 ``planner.*`` (the planner's own layout: ``planner.anchors``, ``planner.encoder.*``,
 ``planner.memory.*`` ...). No scaffold tensor lives here.
@@ -32,7 +33,7 @@ import torch
 from torch import Tensor
 
 from stabledrive.camera_types import CameraBatch
-from stabledrive.config import ModelConfig, Perception, PerceptionConfig
+from stabledrive.config import ModelConfig, Perception, PerceptionConfig, PlanPrior
 from stabledrive.models.perception.camera_encoder import CameraScene, CameraSceneEncoder
 from stabledrive.models.perception.ego_instance import EgoInstance
 from stabledrive.models.perception.front_end import CameraPerception, CameraState
@@ -82,6 +83,11 @@ class CameraPlanner(CameraPerception):
         if model.perception != Perception.CAMERA:
             raise ValueError("CameraPlanner: needs model.perception=camera (got "
                              f"{model.perception.value})")
+        if model.plan_prior == PlanPrior.VELOCITY and not model.ego_history_input:
+            raise ValueError("CameraPlanner: model.plan_prior=velocity reads the ego's previous "
+                             "pose, which the camera planner reads only with the ablation "
+                             "model.ego_history_input=true; set model.plan_prior=anchor (or "
+                             "turn the ablation on)")
         super().__init__(perception, detection_anchors, map_anchors, max_gap_s,
                          load_backbone_weights)
         D = perception.d_model

@@ -10,8 +10,9 @@ Token features (all in the current lidar frame):
     agent: Linear(instance feature) + MLP[centre / 50 m, z / 5 m, cos yaw, sin yaw, l w h / 5 m,
         velocity / 10 m/s, score, class probabilities];
     map: Linear(instance feature) + MLP[points / 50 m, score, class probabilities];
-    ego: Linear(ego instance feature) + MLP[past positions / 10 m and their masks] (the ego
-        history of ``SceneBatch``, as the oracle reads it; no ego status).
+    ego: Linear(ego instance feature): the image only, as SparseDrive's ego instance; with the
+        ``model.ego_history_input`` ablation + MLP[past positions / 10 m and their masks] (the
+        ego history of ``SceneBatch``, as the oracle reads it). No ego status either way.
 The decoded geometry and scores are detached: the perception losses own them; planning
 gradients reach perception through the features.
 
@@ -128,7 +129,8 @@ class CameraScene:
 
 
 class CameraSceneEncoder(nn.Module):
-    """Detections + map instances + ego feature (+ the ego's past) -> ``CameraScene``.
+    """Detections + map instances + ego feature -> ``CameraScene``; with
+    ``model.ego_history_input`` (an ablation) the ego token also reads the ego's past poses.
 
     Args:
         cfg: the planner config (D, heads, norm, Hh, A = max_agents, P = max_polylines, the
@@ -156,7 +158,8 @@ class CameraSceneEncoder(nn.Module):
         self.register_buffer("category_of_class", _CATEGORY_OF_CLASS.clone(), persistent=False)
         num_det, num_map = len(DETECTION_CLASSES), len(map_classes)
         self.ego_feature = nn.Linear(perception_channels, D)
-        self.ego_history = mlp(3 * Hh, D, D)
+        # The ego's recorded past poses: the ``model.ego_history_input`` ablation only.
+        self.ego_history = mlp(3 * Hh, D, D) if cfg.ego_history_input else None
         self.ego_norm = nn.LayerNorm(D)
         self.agent_feature = nn.Linear(perception_channels, D)
         self.agent_geometry = mlp(11 + num_det, D, D)
@@ -176,7 +179,8 @@ class CameraSceneEncoder(nn.Module):
         """Encode one cycle.
 
         Args:
-            batch: this cycle's planner inputs (the ego history is read; its agents and map are
+            batch: this cycle's planner inputs (the ego history is read only with
+                ``model.ego_history_input``; its agents and map are
                 replaced by the perceived ones in ``CameraScene.batch``).
             detections: the detector's final layer (B, Q, ...).
             map_instances: the map head's final layer (B, M, ...).
@@ -206,6 +210,8 @@ class CameraSceneEncoder(nn.Module):
                            agent_index=_pad(agent_index, A), map_index=_pad(map_index, P))
 
     def _ego(self, batch: SceneBatch, ego_feature: Tensor) -> Tensor:
+        if self.ego_history is None:
+            return self.ego_norm(self.ego_feature(ego_feature))
         Hh = self.history_steps
         mask = batch.ego_history_mask[:, :Hh, None].to(ego_feature.dtype)  # (B, Hh, 1)
         xy = batch.ego_history_xy[:, :Hh] / HISTORY_SCALE_M * mask
