@@ -45,7 +45,8 @@ from stabledrive.evaluation.detection import (DetectionReport, detections_to_res
 from stabledrive.evaluation.map_ap import (INTERP_POINTS, MapAPResult, MapPolylines,
                                            map_average_precision, map_predictions)
 from stabledrive.evaluation.map_protocol import MapEvaluation, map_evaluation, simplify_pieces
-from stabledrive.models.runner import PerceptionRecord, RunResult
+from stabledrive.models.perception_record import PerceptionRecord
+from stabledrive.models.runner import RunResult
 from stabledrive.outputs import make_folder, write_text
 
 __all__ = ["evaluate_camera_perception", "map_block", "map_ground_truth", "map_markdown",

@@ -28,17 +28,22 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
+import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor
 
 from stabledrive.camera_types import CameraBatch
 from stabledrive.config import ModelConfig, Perception, PerceptionConfig, PlanPrior
 from stabledrive.models.perception.camera_encoder import CameraScene, CameraSceneEncoder
+from stabledrive.models.perception.instance_bank import decode_boxes
 from stabledrive.models.perception.ego_instance import EgoInstance
 from stabledrive.models.perception.front_end import CameraPerception, CameraState
 from stabledrive.models.perception.map_head import MapHeadOutput
 from stabledrive.models.perception.state import DetectorOutput
+from stabledrive.models.perception_record import PerceptionRecord
 from stabledrive.models.planner import Planner
 from stabledrive.models.protocol import CycleInputs, CycleOutput, Device
 from stabledrive.types import MemoryState, PlanOutput, SceneBatch
@@ -180,6 +185,40 @@ class CameraCyclePlanner:
         return (CycleOutput(plan=output.plan, batch=scene.batch,
                             agent_confidence=scene.agent_confidence, perception=output),
                 CameraPlannerState(memory, perception))
+
+    def empty_perception_record(self, count: int, max_boxes: int) -> PerceptionRecord:
+        """A `PerceptionRecord` of zeros for ``count`` samples: the top ``max_boxes`` boxes
+        (at most one per anchor) and every map instance."""
+        model = self.model
+        boxes = min(max_boxes, int(model.detector.bank.anchors.shape[0]))
+        M, Np = model.map_head.anchors.shape[:2]
+        return PerceptionRecord.zeros(count, boxes, int(M), int(Np),
+                                      len(model.perception_cfg.map.classes))
+
+    def record_perception(self, record: PerceptionRecord, where: NDArray[np.int64],
+                          output: CycleOutput) -> None:
+        """One cycle's final-layer boxes (the most confident first) and map instances into the
+        rows ``where`` of ``record`` (in place)."""
+        perceived: CameraPlanOutput = output.perception
+        final = perceived.detections.final
+        scores = final.scores  # (B, Q)
+        keep = scores.topk(record.box_score.shape[1], dim=1).indices  # (B, Q), descending
+        centre, size, yaw, velocity = (x.double() for x in decode_boxes(final.boxes))
+
+        def take(values: Tensor) -> NDArray[Any]:
+            index = keep.reshape(keep.shape + (1,) * (values.dim() - 2))
+            return values.gather(1, index.expand(keep.shape + values.shape[2:])).cpu().numpy()
+
+        record.detection_valid[where] = perceived.detections.temporal_valid.cpu().numpy()
+        record.map_valid[where] = perceived.map.temporal_valid.cpu().numpy()
+        record.box_center[where] = take(centre)
+        record.box_size[where] = take(size)
+        record.box_yaw[where] = take(yaw)
+        record.box_velocity[where] = take(velocity)
+        record.box_label[where] = take(final.labels)
+        record.box_score[where] = take(scores)
+        record.map_points[where] = perceived.map.final.points.cpu().numpy()
+        record.map_class_logits[where] = perceived.map.final.class_logits.cpu().numpy()
 
     def reselect(self, output: CycleOutput, positions: Tensor, command: Tensor
                  ) -> tuple[Tensor, Tensor]:

@@ -6,11 +6,13 @@ perception the carried perception instances) owned by the caller (``models.runne
 ``evaluation.cost``, the NAVSIM agent). ``planner.reselect(output, positions, command)`` re-runs
 the selection on refined positions (the MSTS scaffold of the T1-on variant).
 
-``OracleCyclePlanner`` (``models.planner``) and ``CameraCyclePlanner``
-(``models.camera_planner``) are the two implementations, thin adapters over the modules whose
-own ``forward`` the training code calls; ``models.loading.load_planner`` builds either from a
-checkpoint. A state is a frozen dataclass (possibly nested) of tensors with a leading batch
-dim: ``state_rows`` / ``put_state_rows`` regroup it by batch row whatever the kind.
+``OracleCyclePlanner`` (``models.planner``), ``CameraCyclePlanner`` (``models.camera_planner``)
+and ``SparseDriveCyclePlanner`` (``models.sparsedrive.planner``) are the implementations, thin
+adapters over the modules whose own ``forward`` the training code calls (the camera ones also
+follow ``PerceptionCyclePlanner``: they record their own perception outputs);
+``models.loading.load_planner`` builds any of them from a checkpoint. A state is a frozen
+dataclass (possibly nested) of tensors with a leading batch dim: ``state_rows`` /
+``put_state_rows`` regroup it by batch row whatever the kind.
 """
 
 from __future__ import annotations
@@ -19,13 +21,17 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Optional, Protocol, TypeVar, Union, cast
 
+import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor, nn
 
-from stabledrive.config import ModelConfig, Perception
+from stabledrive.config import CameraInputConfig, ModelConfig, Perception
+from stabledrive.models.perception_record import PerceptionRecord
 from stabledrive.types import PlanOutput, SceneBatch
 
-__all__ = ["CycleInputs", "CycleOutput", "CyclePlanner", "put_state_rows", "state_rows"]
+__all__ = ["CycleInputs", "CycleOutput", "CyclePlanner", "PerceptionCyclePlanner", "put_state_rows",
+           "state_rows"]
 
 State = TypeVar("State")
 Device = Union[torch.device, str, None]
@@ -98,6 +104,29 @@ class CyclePlanner(Protocol[State]):
                  ) -> tuple[Tensor, Tensor]:
         """Selection on ``positions`` (B, C, K, T, 2) [m] instead of the cycle's own, against
         the agents the cycle planned among: selected (B, T, 2) [m], selected_mode (B,)."""
+        ...
+
+
+class PerceptionCyclePlanner(CyclePlanner[State], Protocol):
+    """A camera ``CyclePlanner`` (``perception`` is ``camera``): it also names the image
+    pipeline it was trained on and records its own perception outputs for the evaluation.
+
+    Attributes:
+        camera_inputs: the image pipeline (size, crop) its ``CameraBatch`` must come from.
+    """
+
+    @property
+    def camera_inputs(self) -> CameraInputConfig: ...
+
+    def empty_perception_record(self, count: int, max_boxes: int) -> PerceptionRecord:
+        """A ``PerceptionRecord`` of zeros for ``count`` samples, at most ``max_boxes`` boxes
+        each."""
+        ...
+
+    def record_perception(self, record: PerceptionRecord, where: NDArray[np.int64],
+                          output: CycleOutput) -> None:
+        """One cycle's detections and map (``output.perception``) into the rows ``where`` of
+        ``record`` (in place)."""
         ...
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, fields
-from typing import TYPE_CHECKING, Any, Optional, cast
+from typing import Any, Optional, cast
 
 import numpy as np
 import torch
@@ -30,15 +30,13 @@ from torch import Tensor
 from stabledrive.config import CameraInputConfig, ModelConfig, Perception
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.nuscenes import DataError
-from stabledrive.models.protocol import CycleInputs, CycleOutput, CyclePlanner, put_state_rows, \
-    state_rows
+from stabledrive.models.perception_record import PerceptionRecord
+from stabledrive.models.protocol import PerceptionCyclePlanner, CycleInputs, CyclePlanner, \
+    put_state_rows, state_rows
 from stabledrive.progress import progress_bar, progress_enabled
 from stabledrive.types import PlanOutput, SceneBatch
 
-if TYPE_CHECKING:  # the camera front end needs torchvision, an optional extra
-    from stabledrive.models.camera_planner import CameraPlanner
-
-__all__ = ["DEFAULT_MAX_BOXES", "PLAN_ARRAYS", "PerceptionRecord", "RunResult", "ScaffoldRefine",
+__all__ = ["DEFAULT_MAX_BOXES", "PLAN_ARRAYS", "RunResult", "ScaffoldRefine",
            "checked_indices", "plan_arrays", "refined_positions", "run_sequential",
            "samples_with_images", "scene_streams", "stream_schedule"]
 
@@ -46,34 +44,6 @@ __all__ = ["DEFAULT_MAX_BOXES", "PLAN_ARRAYS", "PerceptionRecord", "RunResult", 
 ScaffoldRefine = Callable[[PlanOutput, SceneBatch], Tensor]
 #: Boxes kept per sample (SparseDrive's decoder keeps 300; the devkit allows 500).
 DEFAULT_MAX_BOXES = 300
-
-
-@dataclass(frozen=True)
-class PerceptionRecord:
-    """Per-sample perception outputs of a camera run (N samples, the run's order).
-
-    Attributes:
-        detection_valid: (N,) bool the detector used its carried instances.
-        map_valid: (N,) bool the map head used its carried instances.
-        box_center: (N, Q, 3) float64 [m] the Q most confident final-layer boxes, by
-            descending score, in each sample's lidar frame (Q = min(max_boxes, anchors)).
-        box_size: (N, Q, 3) float64 width, length, height [m].
-        box_yaw: (N, Q) float64 [rad]; box_velocity: (N, Q, 2) float64 [m/s].
-        box_label: (N, Q) int64 index into ``DETECTION_CLASSES``; box_score: (N, Q) float32.
-        map_points: (N, M, Np, 2) float32 final-layer polylines [m], lidar frame.
-        map_class_logits: (N, M, C) float32 their class logits (``perception.map.classes``).
-    """
-
-    detection_valid: NDArray[np.bool_]
-    map_valid: NDArray[np.bool_]
-    box_center: NDArray[np.float64]
-    box_size: NDArray[np.float64]
-    box_yaw: NDArray[np.float64]
-    box_velocity: NDArray[np.float64]
-    box_label: NDArray[np.int64]
-    box_score: NDArray[np.float32]
-    map_points: NDArray[np.float32]
-    map_class_logits: NDArray[np.float32]
 
 
 @dataclass(frozen=True)
@@ -177,13 +147,9 @@ def run_sequential(planner: CyclePlanner[Any], cache: PlanningCache,
         from stabledrive.data.camera_dataset import collate_camera_items
 
         collate = collate_camera_items
-        camera_items = _camera_items(cast(Any, planner).camera_inputs, cache, idx,
-                                     camera_items)
-        if hasattr(planner, "record_perception"):  # the planner records its own outputs
-            record = cast(Any, planner).empty_perception_record(len(idx), max_boxes)
-        else:  # the compact front end (CameraPlanner)
-            camera_model = cast("CameraPlanner", planner.model)
-            record = _empty_perception(camera_model, len(idx), max_boxes)
+        camera_planner = cast(PerceptionCyclePlanner, planner)
+        camera_items = _camera_items(camera_planner.camera_inputs, cache, idx, camera_items)
+        record = camera_planner.empty_perception_record(len(idx), max_boxes)
     model = planner.model
     was_training = model.training
     model.to(device).eval()
@@ -211,10 +177,8 @@ def run_sequential(planner: CyclePlanner[Any], cache: PlanningCache,
                     positions = refined_positions(scaffold_refine, plan, output.batch)
                     selected, mode = planner.reselect(output, positions, command)
                 record_cycle(result, where, plan, positions, selected, mode)
-                if record is not None and hasattr(planner, "record_perception"):
-                    cast(Any, planner).record_perception(record, where, output)
-                elif record is not None:
-                    _record_perception(record, where, output)
+                if record is not None:
+                    camera_planner.record_perception(record, where, output)
                 if bar is not None:
                     bar.update(len(rows))
     finally:
@@ -330,42 +294,3 @@ def _camera_items(images: CameraInputConfig, cache: PlanningCache, idx: NDArray[
     return CameraDataset(cache, images, train=False)
 
 
-def _empty_perception(model: CameraPlanner, count: int, max_boxes: int) -> PerceptionRecord:
-    """A ``PerceptionRecord`` of zeros for ``count`` samples of a camera planner."""
-    N = count
-    Q = min(max_boxes, int(model.detector.bank.anchors.shape[0]))
-    M, Np = model.map_head.anchors.shape[:2]
-    C = len(model.perception_cfg.map.classes)
-    return PerceptionRecord(
-        detection_valid=np.zeros(N, bool), map_valid=np.zeros(N, bool),
-        box_center=np.zeros((N, Q, 3)), box_size=np.zeros((N, Q, 3)), box_yaw=np.zeros((N, Q)),
-        box_velocity=np.zeros((N, Q, 2)), box_label=np.zeros((N, Q), np.int64),
-        box_score=np.zeros((N, Q), np.float32), map_points=np.zeros((N, M, Np, 2), np.float32),
-        map_class_logits=np.zeros((N, M, C), np.float32))
-
-
-def _record_perception(record: PerceptionRecord, where: NDArray[np.int64],
-                       output: CycleOutput) -> None:
-    """The perception part of one camera cycle into the rows ``where`` of ``record``."""
-    from stabledrive.models.perception.instance_bank import decode_boxes
-
-    perceived = output.perception
-    final = perceived.detections.final
-    scores = final.scores  # (B, Q)
-    keep = scores.topk(record.box_score.shape[1], dim=1).indices  # (B, Q), descending
-    centre, size, yaw, velocity = (x.double() for x in decode_boxes(final.boxes))
-
-    def take(values: Tensor) -> NDArray:
-        index = keep.reshape(keep.shape + (1,) * (values.dim() - 2))
-        return values.gather(1, index.expand(keep.shape + values.shape[2:])).cpu().numpy()
-
-    record.detection_valid[where] = perceived.detections.temporal_valid.cpu().numpy()
-    record.map_valid[where] = perceived.map.temporal_valid.cpu().numpy()
-    record.box_center[where] = take(centre)
-    record.box_size[where] = take(size)
-    record.box_yaw[where] = take(yaw)
-    record.box_velocity[where] = take(velocity)
-    record.box_label[where] = take(final.labels)
-    record.box_score[where] = take(scores)
-    record.map_points[where] = perceived.map.final.points.cpu().numpy()
-    record.map_class_logits[where] = perceived.map.final.class_logits.cpu().numpy()

@@ -45,7 +45,7 @@ from stabledrive.config.sparsedrive import SparseDriveConfig, check_planner_size
 from stabledrive.models.memory import (MemoryReadout, build_memory, clear_invalid_rows,
                                        history_validity, write_memory)
 from stabledrive.models.protocol import CycleInputs, CycleOutput, Device, state_rows
-from stabledrive.models.runner import PerceptionRecord
+from stabledrive.models.perception_record import PerceptionRecord
 from stabledrive.models.sparsedrive.head import FrameInputs
 from stabledrive.models.sparsedrive.model import SparseDrive, SparseDriveOutput, SparseDriveState
 from stabledrive.models.sparsedrive.planning_decoder import decode_planning
@@ -255,15 +255,9 @@ class SparseDriveCyclePlanner:
         """A `PerceptionRecord` of zeros for ``count`` samples: the top ``max_boxes`` decoded
         detections (of the ``num_output`` upstream keeps) and every map instance."""
         cfg = self.model.config
-        Q = min(max_boxes, cfg.det.num_output)
-        M, Np, C = cfg.map.num_anchor, cfg.map.num_sample, cfg.map.num_classes
-        return PerceptionRecord(
-            detection_valid=np.zeros(count, bool), map_valid=np.zeros(count, bool),
-            box_center=np.zeros((count, Q, 3)), box_size=np.zeros((count, Q, 3)),
-            box_yaw=np.zeros((count, Q)), box_velocity=np.zeros((count, Q, 2)),
-            box_label=np.zeros((count, Q), np.int64), box_score=np.zeros((count, Q), np.float32),
-            map_points=np.zeros((count, M, Np, 2), np.float32),
-            map_class_logits=np.zeros((count, M, C), np.float32))
+        return PerceptionRecord.zeros(count, min(max_boxes, cfg.det.num_output),
+                                      cfg.map.num_anchor, cfg.map.num_sample,
+                                      cfg.map.num_classes)
 
     def record_perception(self, record: PerceptionRecord, where: NDArray[np.int64],
                           output: CycleOutput) -> None:
