@@ -14,8 +14,8 @@ import torch
 from stabledrive.config import DataConfig, to_dict
 from stabledrive.data.cache import PlanningCache
 from stabledrive.data.map_targets import MapTargetBuilder
-from stabledrive.data.maps import LanesJsonMapSource
-from stabledrive.data.sparsedrive_targets import (BUNDLED_CLASSES_LABEL, NO_MAP_LABEL,
+from stabledrive.data.maps import BUNDLED_CLASSES_LABEL, LanesJsonMapSource
+from stabledrive.data.sparsedrive_targets import (NO_MAP_LABEL,
                                                   SparseDriveTargetBuilder, collate_targets,
                                                   point_orderings, sparsedrive_targets)
 from stabledrive.nuscenes_names import CATEGORIES

@@ -13,8 +13,8 @@ from stabledrive.config import MapHeadConfig
 from stabledrive.data.maps import LanesJsonMapSource
 from stabledrive.data.map_targets import MapTargetBuilder, resample_polyline
 from stabledrive.evaluation.map_ap import MapPolylines, map_average_precision
-from stabledrive.evaluation.map_protocol import (UPSTREAM_MAP_CLASSES, map_evaluation,
-                                                 simplify_pieces)
+from stabledrive.data.maps import UPSTREAM_MAP_CLASSES
+from stabledrive.evaluation.map_protocol import map_evaluation, simplify_pieces
 from stabledrive.evaluation.perception import map_ground_truth
 
 UPSTREAM = MapHeadConfig(evaluation_protocol="upstream")

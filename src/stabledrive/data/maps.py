@@ -35,6 +35,16 @@ from numpy.typing import NDArray
 #: * ``ped_crossing``: the closed outline of a pedestrian crossing.
 POLYLINE_KINDS: tuple[str, ...] = ("lane", "lane_connector", "lane_divider", "road_divider",
                                    "road_boundary", "ped_crossing")
+#: SparseDrive's map classes, in label order, and the ``POLYLINE_KINDS`` each is made of (its
+#: targets and its map AP protocol); ``UPSTREAM_CLASSES_LABEL`` / ``BUNDLED_CLASSES_LABEL`` name
+#: them, or the bundled lanes' classes that stand in without the map expansion, in reports.
+UPSTREAM_MAP_CLASSES: dict[str, tuple[str, ...]] = {
+    "ped_crossing": ("ped_crossing",),
+    "divider": ("lane_divider", "road_divider"),
+    "boundary": ("road_boundary",),
+}
+UPSTREAM_CLASSES_LABEL = "upstream classes"
+BUNDLED_CLASSES_LABEL = "bundled-lanes fallback classes"
 #: The kinds the planner's scene encoder embeds (SPEC §2: lane centerlines and road lines);
 #: the planning cache holds only these. A prefix of ``POLYLINE_KINDS``.
 PLANNER_POLYLINE_KINDS: tuple[str, ...] = POLYLINE_KINDS[:5]

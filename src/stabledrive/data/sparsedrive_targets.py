@@ -30,23 +30,16 @@ from torch import Tensor
 from stabledrive.camera_types import detection_labels
 from stabledrive.data.map_expansion import MAP_NAME_PREFIX, map_source_for_cache
 from stabledrive.data.map_targets import MapTargetBuilder
+from stabledrive.data.maps import (BUNDLED_CLASSES_LABEL, UPSTREAM_CLASSES_LABEL,
+                                   UPSTREAM_MAP_CLASSES)
 from stabledrive.types import TensorContainer
 
 if TYPE_CHECKING:
     from stabledrive.data.cache import PlanningCache
 
-__all__ = ["BUNDLED_CLASSES_LABEL", "NUM_COMMANDS", "SparseDriveBatchTargets",
-           "SparseDriveTargetBuilder", "SparseDriveTargets", "UPSTREAM_CLASSES_LABEL",
-           "UPSTREAM_MAP_CLASSES", "collate_targets", "point_orderings", "sparsedrive_targets"]
+__all__ = ["NO_MAP_LABEL", "NUM_COMMANDS", "SparseDriveBatchTargets", "SparseDriveTargetBuilder",
+           "SparseDriveTargets", "collate_targets", "point_orderings", "sparsedrive_targets"]
 
-#: SparseDrive's map classes, in label order, and the ``POLYLINE_KINDS`` each is made of.
-UPSTREAM_MAP_CLASSES: dict[str, tuple[str, ...]] = {
-    "ped_crossing": ("ped_crossing",),
-    "divider": ("lane_divider", "road_divider"),
-    "boundary": ("road_boundary",),
-}
-UPSTREAM_CLASSES_LABEL = "upstream classes"
-BUNDLED_CLASSES_LABEL = "bundled-lanes fallback classes"
 NO_MAP_LABEL = "no map"
 #: Boxes farther than this from the ego are not targets [m] (``class_dist_thred`` 55).
 BOX_RANGE_M = 55.0

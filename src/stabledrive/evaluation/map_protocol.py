@@ -30,17 +30,13 @@ import shapely
 from numpy.typing import NDArray
 
 from stabledrive.config import MapHeadConfig
+from stabledrive.data.maps import (BUNDLED_CLASSES_LABEL, UPSTREAM_CLASSES_LABEL,
+                                   UPSTREAM_MAP_CLASSES)
 from stabledrive.evaluation.map_ap import MapPolylines
 
-__all__ = ["MapEvaluation", "SIMPLIFY_TOLERANCE_M", "UPSTREAM_MAP_CLASSES", "map_evaluation",
+__all__ = ["MapEvaluation", "SIMPLIFY_TOLERANCE_M", "map_evaluation",
            "simplify_pieces"]
 
-#: SparseDrive's evaluation classes and the ``POLYLINE_KINDS`` each is made of.
-UPSTREAM_MAP_CLASSES: dict[str, tuple[str, ...]] = {
-    "ped_crossing": ("ped_crossing",),
-    "divider": ("lane_divider", "road_divider"),
-    "boundary": ("road_boundary",),
-}
 #: Tolerance of the evaluation GT's simplification [m] (upstream's ``simplify(0.2)``).
 SIMPLIFY_TOLERANCE_M = 0.2
 #: Pieces shorter than this are dropped by the bundled protocol [m].
@@ -90,9 +86,9 @@ def map_evaluation(head: MapHeadConfig) -> MapEvaluation:
     covered = {upstream[name] for name in head.classes if name in upstream}
     if len(covered) == len(UPSTREAM_MAP_CLASSES):
         mapping = np.asarray([upstream.get(name, -1) for name in head.classes], dtype=np.int64)
-        return MapEvaluation("upstream", tuple(UPSTREAM_MAP_CLASSES), "upstream classes",
+        return MapEvaluation("upstream", tuple(UPSTREAM_MAP_CLASSES), UPSTREAM_CLASSES_LABEL,
                              mapping, 0.0, SIMPLIFY_TOLERANCE_M)
-    return MapEvaluation("upstream", tuple(head.classes), "bundled-lanes fallback classes",
+    return MapEvaluation("upstream", tuple(head.classes), BUNDLED_CLASSES_LABEL,
                          identity, 0.0, SIMPLIFY_TOLERANCE_M)
 
 
