@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import os
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -94,22 +95,31 @@ sys.exit(main(sys.argv[3:]))
 def _reproduce(out: Path, dataroot: Path, audit: Path, ranks: int = 1, kill: str | None = None
                ) -> subprocess.CompletedProcess:
     """``stabledrive reproduce`` at the TINY budgets, in one process or under torchrun."""
-    script = audit / "audited_stabledrive.py"
-    script.write_text(AUDIT)
     launcher = [sys.executable]
     if ranks > 1:
         launcher += ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
                      str(ranks)]
+    return subprocess.run(_command(launcher, out, dataroot, audit), capture_output=True,
+                          text=True, env=_environment(kill), timeout=600, check=False)
+
+
+def _command(launcher: list[str], out: Path, dataroot: Path, audit: Path) -> list[str]:
+    """The audited ``stabledrive reproduce`` at the TINY budgets, after ``launcher``."""
+    script = audit / "audited_stabledrive.py"
+    script.write_text(AUDIT)
     args = [str(out), str(audit), "reproduce", "--preset", "mini-cpu", "--out", str(out),
             "--dataroot", str(dataroot), "--device", "cpu", "--no-progress"]
     for item in TINY:
         args += ["--set", item]
+    return [*launcher, str(script), *args]
+
+
+def _environment(kill: str | None = None) -> dict[str, str]:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     env.pop(KILL_AFTER_STEP, None)
     if kill:
         env[KILL_AFTER_STEP] = kill
-    return subprocess.run([*launcher, str(script), *args], capture_output=True, text=True,
-                          env=env, timeout=600, check=False)
+    return env
 
 
 def _seeded(folder: Path, cache_dir: Path) -> Path:
@@ -260,6 +270,36 @@ def test_a_killed_rank_and_a_killed_job_resume_to_the_same_tables(
         # Rows 1-2 are the killed run's, timings included: resumed from step 2, not redone.
         assert after[:2] == rows[:2] and after[2:3] != rows[2:3], stage
     assert not (folder / "audit" / "rank1.txt").exists()
+
+
+@pytest.mark.slow
+def test_two_nodes_rendezvous_into_the_two_rank_run(
+        two_ranks: Path, mini_cache_dir: Path, dataroot: Path, tmp_path: Path) -> None:
+    """The multi-node command of docs/reproduce.md (``--nnodes 2 --rdzv-backend c10d
+    --rdzv-endpoint HOST:PORT``), as two one-process nodes on this machine: every process is
+    LOCAL_RANK 0 of its node, yet only global rank 0 writes, and the world of 2 ends with the
+    2-rank run's tables and training logs, byte for byte."""
+    folder = _seeded(tmp_path, mini_cache_dir)
+    out = folder / "run"
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    launcher = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "2",
+                "--nproc_per_node", "1", "--rdzv-backend", "c10d", "--rdzv-endpoint",
+                f"127.0.0.1:{port}", "--rdzv-id", "two-nodes"]
+    command = _command(launcher, out, dataroot, folder / "audit")
+    nodes = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, env=_environment()) for _ in range(2)]
+    outputs = [node.communicate(timeout=600) for node in nodes]
+    for node, (stdout, stderr) in zip(nodes, outputs):
+        assert node.returncode == 0, stdout[-2000:] + stderr[-4000:]
+    assert sum(stdout.count("reproduce: done") for stdout, _ in outputs) == 1
+    assert (folder / "audit" / "rank0.txt").read_text()
+    assert not (folder / "audit" / "rank1.txt").exists()
+    assert _tables(out) == _tables(two_ranks)
+    for stage in STAGES:
+        assert (_log_lines(out, stage)[0].split(",")[1:3]
+                == _log_lines(two_ranks, stage)[0].split(",")[1:3]), stage
 
 
 def _log_lines(out: Path, stage: str) -> list[str]:
