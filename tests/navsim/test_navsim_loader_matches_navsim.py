@@ -8,9 +8,10 @@ Runs (v1.1 or v2.x; v2.x's added fields are skipped on v1.1) where NAVSIM's code
 installed ``navsim`` (a NAVSIM machine), or a source tree of it named by
 ``STABLEDRIVE_NAVSIM_SRC`` (e.g. ``git archive v2.2 navsim/common
 navsim/planning/simulation/planner/pdm_planner/utils`` of autonomousvision/navsim). Without
-nuplan-devkit, the few nuPlan names NAVSIM's ``dataclasses.py`` imports are stood in for by the
-helper's (``StateSE2``, ``TrajectorySampling``, ``MAP_LOCATIONS``) and empty placeholders (map
-factory, point cloud, detections), so NAVSIM's own loading logic is what runs. Skipped elsewhere.
+nuplan-devkit, the few nuPlan names NAVSIM's ``dataclasses.py`` imports come from
+``tests/helpers/nuplan_stand_in.py`` (``StateSE2``, ``TrajectorySampling``, ``MAP_LOCATIONS``
+and empty placeholders: map factory, point cloud, detections), so NAVSIM's own loading logic is
+what runs. Skipped elsewhere.
 """
 
 from __future__ import annotations
@@ -18,13 +19,13 @@ from __future__ import annotations
 import importlib
 import os
 import sys
-import types
 from typing import Any
 
 import numpy as np
 import pytest
 
 from helpers import navsim_loader as nl
+from helpers import nuplan_stand_in
 from stabledrive.navsim.mini_log import build_mini_log
 
 SIX_CAMERAS = dict(cam_f0=True, cam_l0=True, cam_l1=True, cam_l2=False, cam_r0=True,
@@ -32,28 +33,8 @@ SIX_CAMERAS = dict(cam_f0=True, cam_l0=True, cam_l1=True, cam_l2=False, cam_r0=T
 
 
 def _nuplan_placeholders(monkeypatch: pytest.MonkeyPatch) -> None:
-    def module(name: str, **attrs) -> None:
-        mod = types.ModuleType(name)
-        mod.__dict__.update(attrs)
-        monkeypatch.setitem(sys.modules, name, mod)
-
-    for name in ("nuplan", "nuplan.common", "nuplan.common.actor_state", "nuplan.common.maps",
-                 "nuplan.common.maps.nuplan_map", "nuplan.database", "nuplan.database.maps_db",
-                 "nuplan.database.utils", "nuplan.database.utils.pointclouds",
-                 "nuplan.planning", "nuplan.planning.simulation",
-                 "nuplan.planning.simulation.observation",
-                 "nuplan.planning.simulation.trajectory", "navsim.planning.metric_caching"):
-        module(name)
-    module("nuplan.common.actor_state.state_representation", StateSE2=nl.StateSE2)
-    module("nuplan.common.maps.abstract_map", AbstractMap=object)
-    module("nuplan.common.maps.maps_datatypes", TrafficLightStatuses=object)
-    module("nuplan.common.maps.nuplan_map.map_factory", get_maps_api=None)
-    module("nuplan.database.maps_db.gpkg_mapsdb", MAP_LOCATIONS=nl.MAP_LOCATIONS)
-    module("nuplan.database.utils.pointclouds.lidar", LidarPointCloud=object)
-    module("nuplan.planning.simulation.observation.observation_type", DetectionsTracks=object)
-    module("nuplan.planning.simulation.trajectory.trajectory_sampling",
-           TrajectorySampling=nl.TrajectorySampling)
-    module("navsim.planning.metric_caching.metric_cache", MetricCache=object)
+    for name, module in nuplan_stand_in.stand_in_modules().items():
+        monkeypatch.setitem(sys.modules, name, module)
 
 
 @pytest.fixture()
