@@ -1,10 +1,12 @@
 """``stabledrive navsim``: NAVSIM helpers (``build-log``: a NAVSIM-format mini log of the bundled
-data)."""
+data; ``protocol``: the StableDrive protocol as a script of NAVSIM's own Hydra runs; ``export``:
+a NAVSIM-trained camera agent's Lightning checkpoint as a stabledrive checkpoint)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+import shlex
 
 BUILD_LOG_DESCRIPTION = """\
 Convert one nuScenes scene whose keyframes all have their six camera images (scene-0916 of the
@@ -35,6 +37,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     build.add_argument("--out", type=Path, required=True,
                        help="output folder (navsim_logs/ and sensor_blobs/ go under it)")
     build.set_defaults(func=run_build_log)
+    register_protocol(commands)
+    register_export(commands)
 
 
 def run_build_log(args: argparse.Namespace) -> int:
@@ -46,4 +50,135 @@ def run_build_log(args: argparse.Namespace) -> int:
     print(f"navsim build-log: {args.scene}, {log.num_frames} frames -> {log.log_path}\n"
           f"  SceneLoader data_path:            {log.logs_folder}\n"
           f"  SceneLoader original_sensor_path: {log.sensor_folder}")
+    return 0
+
+
+PROTOCOL_DESCRIPTION = """\
+Write OUT/protocol.sh, the StableDrive protocol on NAVSIM as NAVSIM's own Hydra scripts with the
+camera agent (stabledrive.navsim.camera_agent.StableDriveCameraAgent), and the agent's Hydra
+config OUT/config/agent/stabledrive_camera_agent.yaml (found through hydra.searchpath; NAVSIM's
+tree is not edited). Stages, one shell function each (protocol.sh STAGE... runs only those):
+cache (run_dataset_caching.py), t0 (run_training.py, agent stage smm) and t1 (stage msts) from the
+same --init under matched budgets (--steps optimiser steps = trainer max_steps = the agent's
+train.steps, the same batch, seed and overrides), export_t0 / export_t1 (stabledrive navsim
+export), retire (stabledrive ckpt retire T1 -> T1-off) and midpoint (stabledrive ckpt merge,
+alpha 0.5). The script needs NAVSIM_EXP_ROOT and OPENSCENE_DATA_ROOT. See docs/navsim.md.
+"""
+
+
+def register_protocol(commands: argparse._SubParsersAction) -> None:
+    from stabledrive.navsim.builders import CAMERA_FIELDS
+
+    protocol = commands.add_parser(
+        "protocol", help="write the StableDrive protocol on NAVSIM as a script of NAVSIM runs",
+        description=PROTOCOL_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    protocol.add_argument("--navsim-root", type=Path, required=True,
+                          help="NAVSIM's devkit root (holds navsim/planning/script/run_*.py)")
+    protocol.add_argument("--init", type=Path, required=True,
+                          help="the NAVSIM initialisation both endpoints start from (a "
+                               "stabledrive SparseDrive planner checkpoint)")
+    protocol.add_argument("--steps", type=int, required=True,
+                          help="optimiser steps of each endpoint (the matched budget)")
+    protocol.add_argument("--out", type=Path, required=True,
+                          help="folder of protocol.sh, the agent config and the checkpoints")
+    protocol.add_argument("--agent-preset", default="sparsedrive-smoke",
+                          help="the agent's SparseDrive preset (default sparsedrive-smoke)")
+    protocol.add_argument("--agent-override", action="append", default=[],
+                          metavar="SECTION.FIELD=VALUE",
+                          help="an override of the agent's config, the same for both "
+                               "endpoints (repeatable; not train.steps: --steps sets it)")
+    protocol.add_argument("--cameras", nargs="+", default=list(CAMERA_FIELDS),
+                          help="NAVSIM cameras the agent loads (default all 8; on the mini "
+                               "log leave out cam_l2 cam_r2)")
+    protocol.add_argument("--split", default="navtrain",
+                          help="NAVSIM's train_test_split (default navtrain; mini for the "
+                               "mini log)")
+    protocol.add_argument("--log", action="append", default=[], dest="logs",
+                          help="a log of train_logs and val_logs (repeatable; default: "
+                               "NAVSIM's log split)")
+    protocol.add_argument("--no-route", action="store_true",
+                          help="scene filter has_route=false (logs without a route: the mini "
+                               "log)")
+    protocol.add_argument("--batch-size", type=int, default=1,
+                          help="samples per optimiser step and device (default 1)")
+    protocol.add_argument("--accelerator", choices=["gpu", "cpu"], default="gpu",
+                          help="Lightning's accelerator (default gpu)")
+    protocol.add_argument("--devices", type=int, default=1,
+                          help="devices (more than one: DDP; default 1)")
+    protocol.add_argument("--num-workers", type=int, default=4,
+                          help="data-loading workers per device (default 4)")
+    protocol.add_argument("--seed", type=int, default=0, help="NAVSIM's training seed")
+    protocol.add_argument("--experiment-prefix", default="stabledrive",
+                          help="NAVSIM experiment names are PREFIX_cache, PREFIX_t0, ...")
+    protocol.add_argument("--launcher", default="python",
+                          help="shell words that run a NAVSIM script (default python)")
+    protocol.add_argument("--stabledrive", dest="stabledrive_command", default="stabledrive",
+                          help="shell words that run stabledrive (default stabledrive)")
+    protocol.set_defaults(func=run_protocol)
+
+
+def run_protocol(args: argparse.Namespace) -> int:
+    from stabledrive.navsim.protocol import (ProtocolSettings, navsim_script_path,
+                                             write_protocol)
+
+    settings = ProtocolSettings(
+        navsim_root=args.navsim_root, init_checkpoint=args.init, steps=args.steps, out=args.out,
+        preset=args.agent_preset, cameras=tuple(args.cameras),
+        agent_overrides=tuple(args.agent_override), train_test_split=args.split,
+        log_names=tuple(args.logs), has_route=not args.no_route, batch_size=args.batch_size,
+        accelerator=args.accelerator, devices=args.devices, num_workers=args.num_workers,
+        seed=args.seed, experiment_prefix=args.experiment_prefix,
+        launcher=tuple(shlex.split(args.launcher)),
+        stabledrive=tuple(shlex.split(args.stabledrive_command)))
+    for name in ("training", "dataset_caching"):
+        if navsim_script_path(settings, name) is None:
+            raise ValueError(f"--navsim-root {args.navsim_root}: no navsim/planning/script/"
+                             f"run_{name}.py under it (NAVSIM's devkit root expected)")
+    if not args.init.is_file():
+        raise ValueError(f"--init {args.init}: no such checkpoint")
+    files = write_protocol(settings)
+    print(f"navsim protocol: {' -> '.join(stage.name for stage in files.stages)}\n"
+          f"  script:       {files.script}\n  agent config: {files.agent_config}\n"
+          f"  budget: {settings.steps} optimiser steps x batch {settings.batch_size} x "
+          f"{settings.devices} device(s) for T0 and T1")
+    return 0
+
+
+def register_export(commands: argparse._SubParsersAction) -> None:
+    from stabledrive.navsim.builders import CAMERA_FIELDS
+
+    export = commands.add_parser(
+        "export", help="a NAVSIM Lightning checkpoint of the camera agent -> stabledrive",
+        description="Write the stabledrive checkpoint (config, stage, step, planner, scaffold) "
+                    "of a Lightning checkpoint that NAVSIM's run_training.py wrote for "
+                    "StableDriveCameraAgent, which stabledrive ckpt retire / merge read. The "
+                    "agent arguments must be the run's (they rebuild its config).")
+    export.add_argument("checkpoint", type=Path, metavar="CKPT",
+                        help="the .ckpt, or a folder holding exactly one (a run's "
+                             "lightning_logs)")
+    export.add_argument("--agent-preset", default="sparsedrive-smoke",
+                        help="the agent's preset (default sparsedrive-smoke)")
+    export.add_argument("--stage", required=True, help="the agent's stage (smm, msts, ...)")
+    export.add_argument("--cameras", nargs="+", default=list(CAMERA_FIELDS),
+                        help="the agent's cameras (default all 8)")
+    export.add_argument("--agent-override", action="append", default=[],
+                        metavar="SECTION.FIELD=VALUE",
+                        help="the agent's config overrides (repeatable)")
+    export.add_argument("--out", type=Path, required=True, help="the checkpoint to write")
+    export.add_argument("--force", action="store_true", help="replace an existing OUT")
+    export.set_defaults(func=run_export)
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from stabledrive.navsim.camera_agent import agent_config, camera_rows, export_checkpoint
+    from stabledrive.navsim.builders import CAMERA_FIELDS
+    from stabledrive.navsim.protocol import find_lightning_checkpoint
+
+    if args.out.exists() and not args.force:
+        raise ValueError(f"--out {args.out} exists; pass --force to replace it")
+    source = find_lightning_checkpoint(args.checkpoint)
+    cameras = [CAMERA_FIELDS[index] for index in camera_rows(args.cameras)]
+    cfg = agent_config(args.agent_preset, args.stage, args.agent_override, len(cameras))
+    export_checkpoint(source, args.out, cfg, args.stage, {"cameras": cameras})
+    print(f"navsim export: {source} ({args.stage}) -> {args.out}")
     return 0

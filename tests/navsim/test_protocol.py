@@ -1,0 +1,188 @@
+"""``stabledrive navsim protocol``: the StableDrive protocol on NAVSIM as a script of NAVSIM's
+own Hydra runs (cache -> T0 / T1 with matched budgets -> export -> retire -> midpoint), read back
+the way bash runs it."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shlex
+import shutil
+import subprocess
+from pathlib import Path
+from typing import Dict, List
+
+import pytest
+import torch
+
+from stabledrive.checkpoint import load_checkpoint
+from stabledrive.cli import main
+from stabledrive.navsim import camera_agent as ca
+from stabledrive.navsim import protocol as pr
+
+LOG = "n015-2018-10-08-15-36-50+0800"
+SIX = ["cam_f0", "cam_l0", "cam_l1", "cam_r0", "cam_r1", "cam_b0"]
+STEPS = 7
+BASH = shutil.which("bash")
+
+
+@pytest.fixture()
+def navsim_root(tmp_path) -> Path:
+    """A folder laid out as NAVSIM's devkit root (the scripts need not run here)."""
+    scripts = tmp_path / "navsim_root" / "navsim" / "planning" / "script"
+    scripts.mkdir(parents=True)
+    for name in ("run_training.py", "run_dataset_caching.py"):
+        (scripts / name).write_text("")
+    return tmp_path / "navsim_root"
+
+
+def _write(navsim_root: Path, tmp_path: Path, *extra: str) -> Path:
+    init = tmp_path / "init.pt"
+    init.write_bytes(b"only its existence is checked here")
+    out = tmp_path / "protocol"
+    assert main(["navsim", "protocol", "--navsim-root", str(navsim_root), "--init", str(init),
+                 "--steps", str(STEPS), "--out", str(out), "--cameras", *SIX, "--split", "mini",
+                 "--log", LOG, "--no-route", "--agent-override", "optim.warmup_steps=0",
+                 *extra]) == 0
+    return out / "protocol.sh"
+
+
+def _stage_commands(script: Path) -> Dict[str, List[List[str]]]:
+    """Stage -> its commands (argv each, split as bash would; ``$NAVSIM_EXP_ROOT`` left as
+    text) of the script's shell functions."""
+    text = script.read_text().replace("\\\n", " ")
+    stages = {}
+    for name, body in re.findall(r"^(\w+)\(\) \{\n(.*?)^\}", text, flags=re.S | re.M):
+        lines = [line for line in body.splitlines() if line.strip()
+                 and not line.strip().startswith("#")]
+        stages[name] = [shlex.split(line.replace('"$NAVSIM_EXP_ROOT"', "EXP")) for line in lines]
+    return stages
+
+
+def _overrides(argv: List[str]) -> Dict[str, str]:
+    return dict(word.split("=", 1) for word in argv if "=" in word)
+
+
+def test_the_script_runs_the_stages_in_order_with_matched_budgets(navsim_root, tmp_path):
+    script = _write(navsim_root, tmp_path)
+    stages = _stage_commands(script)
+    assert list(stages) == list(pr.STAGE_NAMES)
+    assert all(len(commands) == 1 for commands in stages.values())
+    (cache,), (t0,), (t1,) = stages["cache"], stages["t0"], stages["t1"]
+    scripts = navsim_root / "navsim" / "planning" / "script"
+    assert cache[:2] == ["python", str(scripts / "run_dataset_caching.py")]
+    assert t0[:2] == t1[:2] == ["python", str(scripts / "run_training.py")]
+    a, b = _overrides(t0), _overrides(t1)
+    assert len(a) == len(t0) - 2 and set(a) == set(b)  # every other word is an override
+    assert a["agent.stage"] == "smm" and b["agent.stage"] == "msts"
+    assert (a["experiment_name"], b["experiment_name"]) == ("stabledrive_t0", "stabledrive_t1")
+    differing = {key for key in a if a[key] != b[key]}
+    assert differing == {"agent.stage", "experiment_name"}  # matched budgets, same init
+    assert a["+trainer.params.max_steps"] == str(STEPS)
+    assert json.loads(a["agent.overrides"]) == [f"train.steps={STEPS}", "optim.warmup_steps=0"]
+    assert a["trainer.params.max_epochs"] == "-1" and a["trainer.params.precision"] == "32"
+    assert a["agent.init_checkpoint"] == str((tmp_path / "init.pt").resolve())
+    assert a["use_cache_without_dataset"] == "true" and a["force_cache_computation"] == "false"
+    assert a["cache_path"] == _overrides(cache)["cache_path"] == "EXP/stabledrive_feature_cache"
+    assert a["train_logs"] == a["val_logs"] == f"[{LOG}]"
+    assert a["train_test_split.scene_filter.has_route"] == "false"
+    config = tmp_path / "protocol" / "config"
+    assert a["hydra.searchpath"] == (f"[{pr.NAVSIM_CONFIG_PACKAGE},file://{config.resolve()}]")
+    assert (config / "agent" / f"{pr.AGENT_CONFIG_NAME}.yaml").is_file()
+    # export -> retire -> midpoint chain the files: T0 and T1 from their own run folders.
+    out = (tmp_path / "protocol").resolve()
+    for stage, agent_stage in pr.TRAINING_STAGES.items():
+        (export,) = stages[f"export_{stage}"]
+        assert export[:3] == ["stabledrive", "navsim", "export"]
+        assert export[3] == f"EXP/stabledrive_{stage}/{pr.RUN_UID}/lightning_logs"
+        assert _overrides(t0 if stage == "t0" else t1)["experiment_uid"] == pr.RUN_UID
+        assert export[export.index("--stage") + 1] == agent_stage
+        assert export[export.index("--out") + 1] == str(out / f"{stage}.pt")
+        given = [export[i + 1] for i, word in enumerate(export) if word == "--agent-override"]
+        assert given == json.loads(a["agent.overrides"])
+    (retire,) = stages["retire"]
+    assert retire[:4] == ["stabledrive", "ckpt", "retire", str(out / "t1.pt")]
+    (merge,) = stages["midpoint"]
+    assert merge[3:5] == [str(out / "t0.pt"), str(out / "t1_off.pt")]
+    assert merge[merge.index("--alpha") + 1] == "0.5"
+
+
+@pytest.mark.skipif(BASH is None, reason="no bash")
+def test_bash_passes_each_word_as_written(navsim_root, tmp_path):
+    """The script run by bash with a launcher that prints its arguments: the Hydra overrides
+    arrive as the test above read them, ``$NAVSIM_EXP_ROOT`` expanded; an unknown stage is
+    refused."""
+    script = _write(navsim_root, tmp_path, "--launcher", "printf '%s\\n'",
+                    "--stabledrive", "printf '%s\\n'")
+    env = {**os.environ, "NAVSIM_EXP_ROOT": str(tmp_path / "exp root"),
+           "OPENSCENE_DATA_ROOT": str(tmp_path)}
+    done = subprocess.run([BASH, str(script), "t1", "export_t1"], capture_output=True,
+                          text=True, env=env, check=True)
+    printed: Dict[str, List[str]] = {}
+    for line in done.stdout.splitlines():
+        if line.startswith("== protocol: "):
+            current = printed.setdefault(line[len("== protocol: "):], [])
+        else:
+            current.append(line)
+    root = str(tmp_path / "exp root")
+    expected = {stage: [word.replace("EXP", root, 1) if word.startswith(("EXP", "cache_path="))
+                        else word for word in _stage_commands(script)[stage][0][2:]]
+                for stage in ("t1", "export_t1")}
+    assert printed == expected
+    assert _overrides(printed["t1"])["cache_path"] == f"{root}/stabledrive_feature_cache"
+    assert printed["export_t1"][2] == f"{root}/stabledrive_t1/{pr.RUN_UID}/lightning_logs"
+    refused = subprocess.run([BASH, str(script), "t2"], capture_output=True, text=True, env=env)
+    assert refused.returncode == 2 and "unknown stage t2" in refused.stderr
+    unset = subprocess.run([BASH, str(script), "t0"], capture_output=True, text=True,
+                           env={k: v for k, v in env.items() if k != "NAVSIM_EXP_ROOT"})
+    assert unset.returncode != 0 and "set NAVSIM_EXP_ROOT" in unset.stderr
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--steps", "0"], "steps: expected a positive"),
+    (["--agent-override", "train.steps=3"], "not train.steps"),
+    (["--cameras", "cam_f9"], "cameras: expected a non-empty subset"),
+    (["--log", 'a"b'], "cannot go into a Hydra override"),
+])
+def test_bad_settings_are_one_line_errors(navsim_root, tmp_path, capsys, extra, message):
+    init = tmp_path / "init.pt"
+    init.write_bytes(b"")
+    status = main(["navsim", "protocol", "--navsim-root", str(navsim_root), "--init", str(init),
+                   "--steps", "5", "--out", str(tmp_path / "out"), *extra])
+    err = capsys.readouterr().err
+    assert status == 2 and len(err.strip().splitlines()) == 1 and message in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_folder_without_navsims_scripts_is_refused(tmp_path, capsys):
+    (tmp_path / "init.pt").write_bytes(b"")
+    status = main(["navsim", "protocol", "--navsim-root", str(tmp_path), "--init",
+                   str(tmp_path / "init.pt"), "--steps", "5", "--out", str(tmp_path / "out")])
+    assert status == 2 and "run_training.py" in capsys.readouterr().err
+
+
+def test_export_finds_the_runs_checkpoint_and_writes_ours(tmp_path, capsys):
+    """``navsim export`` of a run folder: the one Lightning checkpoint under it becomes our
+    checkpoint (stage, step, planner tensors); two checkpoints are refused by name."""
+    cfg = ca.agent_config("sparsedrive-smoke", "smm", ["optim.warmup_steps=0"], len(SIX))
+    from stabledrive.models.sparsedrive.planner import SparseDrivePlanner
+
+    torch.manual_seed(0)
+    planner = SparseDrivePlanner(cfg.sparsedrive, cfg.model).state_dict()
+    run = tmp_path / "run" / "lightning_logs" / "version_0" / "checkpoints"
+    run.mkdir(parents=True)
+    torch.save({"state_dict": {f"agent.model.{k}": v for k, v in planner.items()},
+                "global_step": 3, "epoch": 0}, run / "epoch=0-step=3.ckpt")
+    args = ["navsim", "export", str(tmp_path / "run"), "--stage", "smm", "--cameras", *SIX,
+            "--agent-override", "optim.warmup_steps=0", "--out", str(tmp_path / "t0.pt")]
+    assert main(args) == 0
+    exported = load_checkpoint(tmp_path / "t0.pt")
+    assert exported["stage"] == "smm" and exported["step"] == 3
+    assert exported["extra"]["navsim"]["cameras"] == SIX
+    assert set(exported["planner"]) == set(planner)
+    assert all(torch.equal(exported["planner"][k], v) for k, v in planner.items())
+    assert main(args) == 2 and "exists" in capsys.readouterr().err
+    (run / "epoch=0-step=4.ckpt").write_bytes(b"")
+    assert main([*args, "--force"]) == 2
+    assert "2 Lightning checkpoints" in capsys.readouterr().err
