@@ -66,7 +66,8 @@ def test_every_long_command_has_no_progress(path):
 
 @pytest.mark.parametrize("path", [("cost",), ("eval",), ("eval", "compare"),
                                   ("convert-results",), ("data", "build"),
-                                  ("navsim", "build-log")], ids=" ".join)
+                                  ("navsim", "build-log"), ("navsim", "protocol"),
+                                  ("navsim", "export")], ids=" ".join)
 def test_every_flag_is_documented(path):
     undocumented = [a.option_strings or a.dest for a in _subparser(*path)._actions
                     if not a.help and not isinstance(a, (argparse._HelpAction,

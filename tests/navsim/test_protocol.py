@@ -24,7 +24,7 @@ from stabledrive.navsim import protocol as pr
 LOG = "n015-2018-10-08-15-36-50+0800"
 SIX = ["cam_f0", "cam_l0", "cam_l1", "cam_r0", "cam_r1", "cam_b0"]
 STEPS = 7
-BASH = shutil.which("bash")
+BASH = shutil.which("bash") or "bash"
 
 
 @pytest.fixture()
@@ -108,7 +108,7 @@ def test_the_script_runs_the_stages_in_order_with_matched_budgets(navsim_root, t
     assert merge[merge.index("--alpha") + 1] == "0.5"
 
 
-@pytest.mark.skipif(BASH is None, reason="no bash")
+@pytest.mark.skipif(shutil.which("bash") is None, reason="no bash")
 def test_bash_passes_each_word_as_written(navsim_root, tmp_path):
     """The script run by bash with a launcher that prints its arguments: the Hydra overrides
     arrive as the test above read them, ``$NAVSIM_EXP_ROOT`` expanded; an unknown stage is
@@ -186,3 +186,73 @@ def test_export_finds_the_runs_checkpoint_and_writes_ours(tmp_path, capsys):
     (run / "epoch=0-step=4.ckpt").write_bytes(b"")
     assert main([*args, "--force"]) == 2
     assert "2 Lightning checkpoints" in capsys.readouterr().err
+
+
+def _navsim_root() -> Path:
+    """NAVSIM's tree with its scripts (``STABLEDRIVE_NAVSIM_SRC`` or an installed ``navsim``),
+    where Hydra and Lightning import too; else a skip."""
+    import importlib.util
+
+    for name in ("hydra", "omegaconf", "pytorch_lightning"):
+        if importlib.util.find_spec(name) is None:
+            pytest.skip(f"{name} not importable (NAVSIM's scripts need it)")
+    source = os.environ.get("STABLEDRIVE_NAVSIM_SRC")
+    if source is None:
+        spec = importlib.util.find_spec("navsim")
+        if spec is None or spec.origin is None:
+            pytest.skip("NAVSIM not installed and STABLEDRIVE_NAVSIM_SRC not set")
+        source = str(Path(spec.origin).parents[1])
+    if not (Path(source) / "navsim" / "planning" / "script" / "run_training.py").is_file():
+        pytest.skip(f"{source}: no navsim/planning/script/run_training.py")
+    return Path(source)
+
+
+@pytest.mark.slow
+def test_the_first_stages_run_navsims_own_scripts_on_the_mini_log(dataroot, nusc, tmp_path):
+    """The written script's ``cache``, ``t0`` and ``export_t0`` stages: NAVSIM's own
+    run_dataset_caching.py and run_training.py (Hydra, Lightning; nuPlan's names stood in where
+    it is absent, `helpers.navsim_script`) on the mini log, 2 optimiser steps on CPU: the loss
+    NAVSIM logs falls and the exported T0 holds the trained planner. ~70 s; skipped without
+    NAVSIM's scripts (CI)."""
+    import sys
+
+    from stabledrive.checkpoint import save_checkpoint
+    from stabledrive.config import to_dict
+    from stabledrive.models.sparsedrive.planner import SparseDrivePlanner
+    from stabledrive.navsim.mini_log import build_mini_log
+
+    source = _navsim_root()
+    repo = Path(__file__).resolve().parents[2]
+    log = build_mini_log(dataroot, tmp_path / "openscene", nusc=nusc)
+    cfg = ca.agent_config("sparsedrive-smoke", "smm", ["optim.warmup_steps=0"], len(SIX))
+    torch.manual_seed(0)
+    init = SparseDrivePlanner(cfg.sparsedrive, cfg.model).state_dict()
+    save_checkpoint(tmp_path / "init.pt", {"config": to_dict(cfg), "stage": "smm-init",
+                                           "step": 0, "planner": init})
+    out = tmp_path / "protocol"
+    assert main(["navsim", "protocol", "--navsim-root", str(source), "--init",
+                 str(tmp_path / "init.pt"), "--steps", "2", "--out", str(out), "--cameras", *SIX,
+                 "--split", "mini", "--log", LOG, "--no-route", "--accelerator", "cpu",
+                 "--num-workers", "0", "--agent-override", "optim.warmup_steps=0",
+                 "--launcher", shlex.join([sys.executable,
+                                           str(repo / "tests/helpers/navsim_script.py")]),
+                 "--stabledrive", shlex.join([sys.executable, "-m", "stabledrive"])]) == 0
+    exp = tmp_path / "exp"
+    python_path = os.pathsep.join(filter(None, [str(repo / "src"),
+                                                os.environ.get("PYTHONPATH")]))
+    env = {**os.environ, "NAVSIM_EXP_ROOT": str(exp), "PYTHONPATH": python_path,
+           "OPENSCENE_DATA_ROOT": str(log.logs_folder.parents[1]),
+           "NUPLAN_MAPS_ROOT": str(tmp_path / "no_maps"), "STABLEDRIVE_NAVSIM_SRC": str(source)}
+    done = subprocess.run([BASH, str(out / "protocol.sh"), "cache", "t0", "export_t0"],
+                          capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, (done.stdout + done.stderr)[-3000:]
+    (metrics,) = (exp / "stabledrive_t0" / pr.RUN_UID).rglob("metrics.csv")
+    rows = [line.split(",") for line in metrics.read_text().splitlines()]
+    column = rows[0].index("train/loss_step")
+    losses = [float(row[column]) for row in rows[1:] if row[column]]
+    assert len(losses) == 2 and losses[1] < losses[0], losses
+    exported = load_checkpoint(out / "t0.pt")
+    assert exported["stage"] == "smm" and exported["step"] == 2
+    assert set(exported["planner"]) == set(init)
+    assert any(not torch.equal(exported["planner"][k], v) for k, v in init.items()
+               if v.is_floating_point())

@@ -10,7 +10,9 @@
 * `builders`: model-independent feature / target builders from NAVSIM's ``AgentInput`` /
   ``Scene`` (camera images, ``lidar2img``, trajectory, box and box-motion targets);
 * `camera_agent`: the NAVSIM training agent of the SparseDrive camera planner
-  (``StableDriveCameraAgent``, NAVSIM imported only when it is asked for).
+  (``StableDriveCameraAgent``, NAVSIM imported only when it is asked for);
+* `protocol`: the StableDrive protocol on NAVSIM as a script of NAVSIM's own Hydra runs
+  (``stabledrive navsim protocol``) and the export of their Lightning checkpoints.
 
 May import: config, types, geometry, data, metrics, models, training (the camera agent's
 losses and optimiser), evaluation (for report writing and the restricted unpickler). Only the
