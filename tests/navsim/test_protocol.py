@@ -44,7 +44,7 @@ def _write(navsim_root: Path, tmp_path: Path, *extra: str) -> Path:
     assert main(["navsim", "protocol", "--navsim-root", str(navsim_root), "--init", str(init),
                  "--steps", str(STEPS), "--out", str(out), "--cameras", *SIX, "--split", "mini",
                  "--log", LOG, "--no-route", "--agent-override", "optim.warmup_steps=0",
-                 *extra]) == 0
+                 "--worker", "sequential", *extra]) == 0
     return out / "protocol.sh"
 
 
@@ -54,6 +54,7 @@ def _stage_commands(script: Path) -> Dict[str, List[List[str]]]:
     text = script.read_text().replace("\\\n", " ")
     stages = {}
     for name, body in re.findall(r"^(\w+)\(\) \{\n(.*?)^\}", text, flags=re.S | re.M):
+        body = re.sub(r"^  if \[ -e .*?^  fi\n", "", body, flags=re.S | re.M)  # the guard
         lines = [line for line in body.splitlines() if line.strip()
                  and not line.strip().startswith("#")]
         stages[name] = [shlex.split(line.replace('"$NAVSIM_EXP_ROOT"', "EXP")) for line in lines]
@@ -67,7 +68,7 @@ def _overrides(argv: List[str]) -> Dict[str, str]:
 def test_the_script_runs_the_stages_in_order_with_matched_budgets(navsim_root, tmp_path):
     script = _write(navsim_root, tmp_path)
     stages = _stage_commands(script)
-    assert list(stages) == list(pr.STAGE_NAMES)
+    assert list(stages) == ["cache", "t0", "t1", "export_t0", "export_t1", "retire", "midpoint"]
     assert all(len(commands) == 1 for commands in stages.values())
     (cache,), (t0,), (t1,) = stages["cache"], stages["t0"], stages["t1"]
     scripts = navsim_root / "navsim" / "planning" / "script"
@@ -87,6 +88,7 @@ def test_the_script_runs_the_stages_in_order_with_matched_budgets(navsim_root, t
     assert a["cache_path"] == _overrides(cache)["cache_path"] == "EXP/stabledrive_feature_cache"
     assert a["train_logs"] == a["val_logs"] == f"[{LOG}]"
     assert a["train_test_split.scene_filter.has_route"] == "false"
+    assert a["worker"] == _overrides(cache)["worker"] == "sequential"
     config = tmp_path / "protocol" / "config"
     assert a["hydra.searchpath"] == (f"[{pr.NAVSIM_CONFIG_PACKAGE},file://{config.resolve()}]")
     assert (config / "agent" / f"{pr.AGENT_CONFIG_NAME}.yaml").is_file()
@@ -106,6 +108,26 @@ def test_the_script_runs_the_stages_in_order_with_matched_budgets(navsim_root, t
     (merge,) = stages["midpoint"]
     assert merge[3:5] == [str(out / "t0.pt"), str(out / "t1_off.pt")]
     assert merge[merge.index("--alpha") + 1] == "0.5"
+
+
+def test_an_smm_init_run_comes_first_and_t0_t1_start_from_its_export(navsim_root, tmp_path):
+    """``--init-steps``: SMM-init trains from the NAVSIM initialisation for its own budget;
+    T0 and T1 start from its export, their budgets still matched."""
+    stages = _stage_commands(_write(navsim_root, tmp_path, "--init-steps", "3"))
+    assert list(stages) == ["cache", "smm_init", "export_smm_init", "t0", "t1", "export_t0",
+                            "export_t1", "retire", "midpoint"]
+    init, t0, t1 = (_overrides(stages[name][0]) for name in ("smm_init", "t0", "t1"))
+    (export,) = stages["export_smm_init"]
+    exported = str((tmp_path / "protocol" / "smm_init.pt").resolve())
+    assert init["agent.stage"] == "smm-init" and init["+trainer.params.max_steps"] == "3"
+    assert init["agent.init_checkpoint"] == str((tmp_path / "init.pt").resolve())
+    assert json.loads(init["agent.overrides"]) == ["train.steps=3", "optim.warmup_steps=0"]
+    assert export[3] == f"EXP/stabledrive_smm_init/{pr.RUN_UID}/lightning_logs"
+    assert export[export.index("--stage") + 1] == "smm-init"
+    assert export[export.index("--out") + 1] == exported
+    assert t0["agent.init_checkpoint"] == t1["agent.init_checkpoint"] == exported
+    assert {key for key in t0 if t0[key] != t1[key]} == {"agent.stage", "experiment_name"}
+    assert t0["+trainer.params.max_steps"] == str(STEPS)
 
 
 @pytest.mark.skipif(shutil.which("bash") is None, reason="no bash")
@@ -132,6 +154,12 @@ def test_bash_passes_each_word_as_written(navsim_root, tmp_path):
     assert printed == expected
     assert _overrides(printed["t1"])["cache_path"] == f"{root}/stabledrive_feature_cache"
     assert printed["export_t1"][2] == f"{root}/stabledrive_t1/{pr.RUN_UID}/lightning_logs"
+    again = subprocess.run([BASH, str(script), "t1"], capture_output=True, text=True, env=env)
+    assert again.returncode == 0  # printf made no run folder
+    (tmp_path / "exp root" / "stabledrive_t1" / pr.RUN_UID).mkdir(parents=True)
+    again = subprocess.run([BASH, str(script), "t1"], capture_output=True, text=True, env=env)
+    assert again.returncode == 1 and "stabledrive_t1/run exists" in again.stderr, again.stderr
+    assert again.stdout == "== protocol: t1\n"  # NAVSIM's script did not start
     refused = subprocess.run([BASH, str(script), "t2"], capture_output=True, text=True, env=env)
     assert refused.returncode == 2 and "unknown stage t2" in refused.stderr
     unset = subprocess.run([BASH, str(script), "t0"], capture_output=True, text=True,
@@ -141,9 +169,11 @@ def test_bash_passes_each_word_as_written(navsim_root, tmp_path):
 
 @pytest.mark.parametrize("extra, message", [
     (["--steps", "0"], "steps: expected a positive"),
+    (["--init-steps", "-1"], "init_steps: expected >= 0"),
     (["--agent-override", "train.steps=3"], "not train.steps"),
     (["--cameras", "cam_f9"], "cameras: expected a non-empty subset"),
     (["--log", 'a"b'], "cannot go into a Hydra override"),
+    (["--experiment-prefix", "a b"], "experiment_prefix 'a b'"),
 ])
 def test_bad_settings_are_one_line_errors(navsim_root, tmp_path, capsys, extra, message):
     init = tmp_path / "init.pt"
@@ -234,6 +264,7 @@ def test_the_first_stages_run_navsims_own_scripts_on_the_mini_log(dataroot, nusc
                  str(tmp_path / "init.pt"), "--steps", "2", "--out", str(out), "--cameras", *SIX,
                  "--split", "mini", "--log", LOG, "--no-route", "--accelerator", "cpu",
                  "--num-workers", "0", "--agent-override", "optim.warmup_steps=0",
+                 "--worker", "sequential",
                  "--launcher", shlex.join([sys.executable,
                                            str(repo / "tests/helpers/navsim_script.py")]),
                  "--stabledrive", shlex.join([sys.executable, "-m", "stabledrive"])]) == 0

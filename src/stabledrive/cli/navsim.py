@@ -58,11 +58,13 @@ Write OUT/protocol.sh, the StableDrive protocol on NAVSIM as NAVSIM's own Hydra 
 camera agent (stabledrive.navsim.camera_agent.StableDriveCameraAgent), and the agent's Hydra
 config OUT/config/agent/stabledrive_camera_agent.yaml (found through hydra.searchpath; NAVSIM's
 tree is not edited). Stages, one shell function each (protocol.sh STAGE... runs only those):
-cache (run_dataset_caching.py), t0 (run_training.py, agent stage smm) and t1 (stage msts) from the
-same --init under matched budgets (--steps optimiser steps = trainer max_steps = the agent's
-train.steps, the same batch, seed and overrides), export_t0 / export_t1 (stabledrive navsim
-export), retire (stabledrive ckpt retire T1 -> T1-off) and midpoint (stabledrive ckpt merge,
-alpha 0.5). The script needs NAVSIM_EXP_ROOT and OPENSCENE_DATA_ROOT. See docs/navsim.md.
+cache (run_dataset_caching.py), with --init-steps smm_init (run_training.py, agent stage
+smm-init, from --init) and export_smm_init, t0 (run_training.py, agent stage smm) and t1 (stage
+msts) from the same SMM initialisation under matched budgets (--steps optimiser steps =
+trainer max_steps = the agent's train.steps, the same batch, seed and overrides), export_t0 /
+export_t1 (stabledrive navsim export), retire (stabledrive ckpt retire T1 -> T1-off) and
+midpoint (stabledrive ckpt merge, alpha 0.5). The script needs NAVSIM_EXP_ROOT and
+OPENSCENE_DATA_ROOT. See docs/navsim.md.
 """
 
 
@@ -75,8 +77,13 @@ def register_protocol(commands: argparse._SubParsersAction) -> None:
     protocol.add_argument("--navsim-root", type=Path, required=True,
                           help="NAVSIM's devkit root (holds navsim/planning/script/run_*.py)")
     protocol.add_argument("--init", type=Path, required=True,
-                          help="the NAVSIM initialisation both endpoints start from (a "
-                               "stabledrive SparseDrive planner checkpoint)")
+                          help="the NAVSIM initialisation (a stabledrive SparseDrive planner "
+                               "checkpoint): the SMM initialisation itself, or with "
+                               "--init-steps what it trains from")
+    protocol.add_argument("--init-steps", type=int, default=0,
+                          help="optimiser steps of an SMM-init run from --init whose export "
+                               "T0 and T1 start from (default 0: --init is the SMM "
+                               "initialisation, the labelled shortcut)")
     protocol.add_argument("--steps", type=int, required=True,
                           help="optimiser steps of each endpoint (the matched budget)")
     protocol.add_argument("--out", type=Path, required=True,
@@ -107,6 +114,9 @@ def register_protocol(commands: argparse._SubParsersAction) -> None:
                           help="devices (more than one: DDP; default 1)")
     protocol.add_argument("--num-workers", type=int, default=4,
                           help="data-loading workers per device (default 4)")
+    protocol.add_argument("--worker", default=None,
+                          help="NAVSIM's worker config of the dataset caching (default: "
+                               "NAVSIM's, ray_distributed_no_torch; sequential for small runs)")
     protocol.add_argument("--seed", type=int, default=0, help="NAVSIM's training seed")
     protocol.add_argument("--experiment-prefix", default="stabledrive",
                           help="NAVSIM experiment names are PREFIX_cache, PREFIX_t0, ...")
@@ -123,6 +133,7 @@ def run_protocol(args: argparse.Namespace) -> int:
 
     settings = ProtocolSettings(
         navsim_root=args.navsim_root, init_checkpoint=args.init, steps=args.steps, out=args.out,
+        init_steps=args.init_steps, worker=args.worker,
         preset=args.agent_preset, cameras=tuple(args.cameras),
         agent_overrides=tuple(args.agent_override), train_test_split=args.split,
         log_names=tuple(args.logs), has_route=not args.no_route, batch_size=args.batch_size,
@@ -140,7 +151,9 @@ def run_protocol(args: argparse.Namespace) -> int:
     print(f"navsim protocol: {' -> '.join(stage.name for stage in files.stages)}\n"
           f"  script:       {files.script}\n  agent config: {files.agent_config}\n"
           f"  budget: {settings.steps} optimiser steps x batch {settings.batch_size} x "
-          f"{settings.devices} device(s) for T0 and T1")
+          f"{settings.devices} device(s) for T0 and T1; SMM-init: "
+          + (f"{settings.init_steps} steps from {args.init}" if settings.init_steps
+             else f"{args.init} as is"))
     return 0
 
 

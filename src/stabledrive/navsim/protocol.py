@@ -5,16 +5,20 @@ script, so ``protocol.sh t0`` runs one):
 
 1. ``cache``: NAVSIM's ``run_dataset_caching.py`` caches the camera agent's features and targets
    once (they do not depend on the stage);
-2. ``t0`` and ``t1``: NAVSIM's ``run_training.py`` trains T0 (stage ``smm``) and T1 (stage
-   ``msts``, the scaffold trains too), both from the same NAVSIM initialisation
+2. with ``init_steps`` > 0, ``smm_init`` and ``export_smm_init``: NAVSIM's ``run_training.py``
+   trains the SMM initialisation (stage ``smm-init``) from the NAVSIM initialisation for its
+   own budget; with 0 the given checkpoint is the SMM initialisation (SPEC §4's labelled
+   shortcut);
+3. ``t0`` and ``t1``: NAVSIM's ``run_training.py`` trains T0 (stage ``smm``) and T1 (stage
+   ``msts``, the scaffold trains too), both from the same SMM initialisation
    (``agent.init_checkpoint``) under matched budgets: the same optimiser steps
    (``trainer.params.max_steps`` = ``train.steps``, the cosine's length; ``max_epochs=-1`` so the
    steps, not NAVSIM's 100 epochs, end the run), batch size, seed, cache and agent overrides.
    Only ``agent.stage`` and the experiment name differ;
-3. ``export_t0`` / ``export_t1``: ``stabledrive navsim export`` turns each run's Lightning
+4. ``export_t0`` / ``export_t1``: ``stabledrive navsim export`` turns each run's Lightning
    checkpoint into a stabledrive checkpoint (`camera_agent.export_checkpoint`);
-4. ``retire``: ``stabledrive ckpt retire`` T1 -> T1-off (the scaffold dropped);
-5. ``midpoint``: ``stabledrive ckpt merge`` T0 and T1-off at alpha 0.5.
+5. ``retire``: ``stabledrive ckpt retire`` T1 -> T1-off (the scaffold dropped);
+6. ``midpoint``: ``stabledrive ckpt merge`` T0 and T1-off at alpha 0.5.
 
 The agent's Hydra config (``agent/stabledrive_camera_agent.yaml``) is written beside the script
 and found through ``hydra.searchpath``, so NAVSIM's tree is not edited. Every run's output folder
@@ -37,9 +41,7 @@ from stabledrive.outputs import make_folder, write_text
 AGENT_CONFIG_NAME = "stabledrive_camera_agent"
 #: NAVSIM's own config package, which ``hydra.searchpath`` must keep.
 NAVSIM_CONFIG_PACKAGE = "pkg://navsim.planning.script.config.common"
-#: The stages of the script, in order.
-STAGE_NAMES = ("cache", "t0", "t1", "export_t0", "export_t1", "retire", "midpoint")
-#: The training stages: script stage -> the agent's training stage.
+#: The endpoints' training runs: script stage -> the agent's training stage.
 TRAINING_STAGES = {"t0": "smm", "t1": "msts"}
 #: NAVSIM's experiment uid of every run (the output folder's last part).
 RUN_UID = "run"
@@ -56,6 +58,9 @@ class ProtocolSettings:
         init_checkpoint: the NAVSIM initialisation both endpoints start from (a stabledrive
             SparseDrive planner checkpoint with fitted anchors, the agent's model config).
         steps: optimiser steps of each endpoint (the matched budget), > 0.
+        init_steps: optimiser steps of the SMM-init run from ``init_checkpoint`` (the NAVSIM
+            initialisation, e.g. a base planner); 0 uses ``init_checkpoint`` itself as the SMM
+            initialisation (SPEC's labelled shortcut).
         out: the folder of the script, the agent config and the exported checkpoints.
         preset: the agent's SparseDrive preset.
         cameras: the NAVSIM cameras the agent loads (a subset of ``CAMERA_FIELDS``).
@@ -68,6 +73,8 @@ class ProtocolSettings:
         accelerator: Lightning's accelerator (``gpu`` or ``cpu``).
         devices: devices per node (more than one trains with DDP).
         num_workers: data-loading processes per device.
+        worker: NAVSIM's worker config of the dataset caching (``sequential``, ...), or None
+            for NAVSIM's default (``ray_distributed_no_torch``).
         seed: NAVSIM's training seed.
         experiment_prefix: experiment names are ``<prefix>_cache``, ``<prefix>_t0``, ...
         launcher: the shell words that run a NAVSIM script (``python``; a wrapper's words).
@@ -78,6 +85,7 @@ class ProtocolSettings:
     init_checkpoint: Path
     steps: int
     out: Path
+    init_steps: int = 0
     preset: str = "sparsedrive-smoke"
     cameras: Tuple[str, ...] = CAMERA_FIELDS
     agent_overrides: Tuple[str, ...] = ()
@@ -88,6 +96,7 @@ class ProtocolSettings:
     accelerator: str = "gpu"
     devices: int = 1
     num_workers: int = 4
+    worker: Optional[str] = None
     seed: int = 0
     experiment_prefix: str = "stabledrive"
     launcher: Tuple[str, ...] = ("python",)
@@ -96,11 +105,14 @@ class ProtocolSettings:
 
 @dataclass(frozen=True)
 class ProtocolStage:
-    """One stage of the script: its name, what it does, and the commands it runs (argv each)."""
+    """One stage of the script: its name, what it does, the commands it runs (argv each), and
+    the run folder that must not exist yet (a NAVSIM training run: a second run into the same
+    folder would leave two Lightning checkpoints for the export to choose from), or None."""
 
     name: str
     description: str
     commands: Tuple[Tuple[str, ...], ...] = field(default_factory=tuple)
+    new_folder: Optional[str] = None
 
 
 def hydra_value(text: str) -> str:
@@ -127,6 +139,8 @@ def check_settings(settings: ProtocolSettings) -> None:
     """Raise ``ValueError`` naming the setting that cannot make a valid protocol."""
     if settings.steps <= 0:
         raise ValueError(f"steps: expected a positive optimiser step count, got {settings.steps}")
+    if settings.init_steps < 0:
+        raise ValueError(f"init_steps: expected >= 0 optimiser steps, got {settings.init_steps}")
     unknown = [name for name in settings.cameras if name not in CAMERA_FIELDS]
     if unknown or not settings.cameras:
         raise ValueError(f"cameras: expected a non-empty subset of {CAMERA_FIELDS}, got "
@@ -141,7 +155,11 @@ def check_settings(settings: ProtocolSettings) -> None:
     for override in settings.agent_overrides:
         if "=" not in override or override.startswith("train.steps="):
             raise ValueError(f"agent override {override!r}: expected section.field=value, and "
-                             "not train.steps (set by steps, matched for both endpoints)")
+                             "not train.steps (set by steps / init_steps, matched for T0 and "
+                             "T1)")
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", settings.experiment_prefix):
+        raise ValueError(f"experiment_prefix {settings.experiment_prefix!r}: expected letters, "
+                         "digits, '_', '.' or '-' (it names NAVSIM's run folders)")
     if not settings.launcher or not settings.stabledrive:
         raise ValueError("launcher / stabledrive: expected at least one shell word")
 
@@ -178,9 +196,10 @@ def cache_folder(settings: ProtocolSettings) -> str:
     return f"$NAVSIM_EXP_ROOT/{settings.experiment_prefix}_feature_cache"
 
 
-def agent_budget_overrides(settings: ProtocolSettings) -> List[str]:
-    """The agent's config overrides of both endpoints: ``train.steps`` then the user's."""
-    return [f"train.steps={settings.steps}", *settings.agent_overrides]
+def agent_budget_overrides(settings: ProtocolSettings, steps: int) -> List[str]:
+    """The agent's config overrides of a training run of ``steps`` optimiser steps:
+    ``train.steps`` then the user's (the same for every run)."""
+    return [f"train.steps={steps}", *settings.agent_overrides]
 
 
 def common_overrides(settings: ProtocolSettings, stage: str) -> List[str]:
@@ -194,8 +213,9 @@ def common_overrides(settings: ProtocolSettings, stage: str) -> List[str]:
         f"experiment_name={experiment_name(settings, stage)}",
         f"experiment_uid={RUN_UID}",
         f"cache_path={cache_folder(settings)}",
-        "worker=sequential",
     ]
+    if settings.worker is not None:
+        overrides.append(f"worker={hydra_value(settings.worker)}")
     if not settings.has_route:
         overrides.append("train_test_split.scene_filter.has_route=false")
     if settings.log_names:
@@ -204,20 +224,39 @@ def common_overrides(settings: ProtocolSettings, stage: str) -> List[str]:
     return overrides
 
 
-def training_overrides(settings: ProtocolSettings, stage: str) -> List[str]:
-    """``run_training.py``'s overrides of training stage ``t0`` or ``t1``: the common ones, the
-    agent's stage, initialisation and budget, the cached data, the data loader and the Trainer
-    (fp32; ``max_steps`` = the budget; DDP that tolerates heads without gradients on more than
-    one device; the preset's gradient clip)."""
+@dataclass(frozen=True)
+class TrainingRun:
+    """One ``run_training.py`` run of the protocol.
+
+    Attributes:
+        name: its script stage (``smm_init``, ``t0``, ``t1``).
+        agent_stage: the agent's training stage (``smm-init``, ``smm``, ``msts``).
+        steps: its optimiser steps.
+        init_checkpoint: the checkpoint it starts from (absolute path).
+        exported: the stabledrive checkpoint its export writes (absolute path).
+    """
+
+    name: str
+    agent_stage: str
+    steps: int
+    init_checkpoint: str
+    exported: str
+
+
+def training_overrides(settings: ProtocolSettings, run: TrainingRun) -> List[str]:
+    """``run_training.py``'s overrides of a training run: the common ones, the agent's stage,
+    initialisation and budget, the cached data, the data loader and the Trainer (fp32;
+    ``max_steps`` = the budget; DDP that tolerates heads without gradients on more than one
+    device; the preset's gradient clip)."""
     from stabledrive.config import get_preset
 
     clip = get_preset(settings.preset).optim.grad_clip_norm
     workers = settings.num_workers
     overrides = [
-        *common_overrides(settings, stage),
-        f"agent.stage={TRAINING_STAGES[stage]}",
-        f"agent.init_checkpoint={hydra_value(str(Path(settings.init_checkpoint).resolve()))}",
-        f"agent.overrides={hydra_list(agent_budget_overrides(settings))}",
+        *common_overrides(settings, run.name),
+        f"agent.stage={run.agent_stage}",
+        f"agent.init_checkpoint={hydra_value(run.init_checkpoint)}",
+        f"agent.overrides={hydra_list(agent_budget_overrides(settings, run.steps))}",
         "use_cache_without_dataset=true",
         "force_cache_computation=false",
         f"seed={settings.seed}",
@@ -225,7 +264,7 @@ def training_overrides(settings: ProtocolSettings, stage: str) -> List[str]:
         f"dataloader.params.num_workers={workers}",
         f"dataloader.params.pin_memory={'true' if settings.accelerator == 'gpu' else 'false'}",
         f"dataloader.params.prefetch_factor={2 if workers > 0 else 'null'}",
-        f"+trainer.params.max_steps={settings.steps}",
+        f"+trainer.params.max_steps={run.steps}",
         "trainer.params.max_epochs=-1",
         f"trainer.params.accelerator={settings.accelerator}",
         f"+trainer.params.devices={settings.devices}",
@@ -245,43 +284,70 @@ def lightning_logs_folder(settings: ProtocolSettings, stage: str) -> str:
     return f"{run_folder(settings, stage)}/lightning_logs"
 
 
+def training_runs(settings: ProtocolSettings) -> List[TrainingRun]:
+    """The training runs in order: ``smm_init`` (only with ``init_steps`` > 0), then T0 and T1
+    from its export, else from ``init_checkpoint`` itself."""
+    out = Path(settings.out).resolve()
+    init = str(Path(settings.init_checkpoint).resolve())
+    runs = []
+    if settings.init_steps > 0:
+        runs.append(TrainingRun("smm_init", "smm-init", settings.init_steps, init,
+                                str(out / "smm_init.pt")))
+        init = runs[0].exported
+    for name, agent_stage in TRAINING_STAGES.items():
+        runs.append(TrainingRun(name, agent_stage, settings.steps, init, str(out / f"{name}.pt")))
+    return runs
+
+
+def export_stage(settings: ProtocolSettings, run: TrainingRun) -> ProtocolStage:
+    """``stabledrive navsim export`` of a training run's Lightning checkpoint."""
+    return ProtocolStage(
+        f"export_{run.name}", f"{run.name}'s Lightning checkpoint -> {run.exported}",
+        ((*settings.stabledrive, "navsim", "export", lightning_logs_folder(settings, run.name),
+          "--agent-preset", settings.preset, "--stage", run.agent_stage,
+          "--cameras", *settings.cameras,
+          *[word for override in agent_budget_overrides(settings, run.steps)
+            for word in ("--agent-override", override)],
+          "--out", run.exported, "--force"),))
+
+
 def protocol_stages(settings: ProtocolSettings) -> List[ProtocolStage]:
-    """The protocol's stages (``STAGE_NAMES`` order) with their commands."""
+    """The protocol's stages in order with their commands: ``cache``, [``smm_init``,
+    ``export_smm_init``,] ``t0``, ``t1``, ``export_t0``, ``export_t1``, ``retire``,
+    ``midpoint``."""
     check_settings(settings)
     scripts = Path(settings.navsim_root) / "navsim" / "planning" / "script"
     launcher = list(settings.launcher)
     stabledrive = list(settings.stabledrive)
     out = Path(settings.out).resolve()
-    exported = {stage: str(out / f"{stage}.pt") for stage in TRAINING_STAGES}
+    runs = {run.name: run for run in training_runs(settings)}
     stages = [ProtocolStage("cache", "NAVSIM's dataset caching: the agent's features and "
-                            "targets, once for both endpoints",
+                            "targets, once for every run",
                             ((*launcher, str(scripts / "run_dataset_caching.py"),
                               *common_overrides(settings, "cache"),
                               "force_cache_computation=true"),))]
-    for stage, agent_stage in TRAINING_STAGES.items():
-        stages.append(ProtocolStage(
-            stage, f"NAVSIM's training: {stage.upper()} (agent stage {agent_stage}), "
-                   f"{settings.steps} optimiser steps of batch {settings.batch_size} from the "
-                   "NAVSIM initialisation",
-            ((*launcher, str(scripts / "run_training.py"), *training_overrides(settings, stage)),)))
-    for stage, agent_stage in TRAINING_STAGES.items():
-        stages.append(ProtocolStage(
-            f"export_{stage}", f"{stage.upper()}'s Lightning checkpoint -> {exported[stage]}",
-            ((*stabledrive, "navsim", "export", lightning_logs_folder(settings, stage),
-              "--agent-preset", settings.preset, "--stage", agent_stage,
-              "--cameras", *settings.cameras,
-              *[word for override in agent_budget_overrides(settings)
-                for word in ("--agent-override", override)],
-              "--out", exported[stage], "--force"),)))
+
+    def training(run: TrainingRun, what: str) -> ProtocolStage:
+        return ProtocolStage(
+            run.name, f"NAVSIM's training: {what} (agent stage {run.agent_stage}), {run.steps} "
+                      f"optimiser steps of batch {settings.batch_size} from {run.init_checkpoint}",
+            ((*launcher, str(scripts / "run_training.py"), *training_overrides(settings, run)),),
+            new_folder=run_folder(settings, run.name))
+
+    if "smm_init" in runs:
+        stages += [training(runs["smm_init"], "the SMM initialisation from the NAVSIM "
+                                              "initialisation"),
+                   export_stage(settings, runs["smm_init"])]
+    stages += [training(runs["t0"], "T0"), training(runs["t1"], "T1"),
+               export_stage(settings, runs["t0"]), export_stage(settings, runs["t1"])]
     stages.append(ProtocolStage("retire", "T1 -> T1-off (the scaffold dropped)",
-                                ((*stabledrive, "ckpt", "retire", exported["t1"], "--out",
+                                ((*stabledrive, "ckpt", "retire", runs["t1"].exported, "--out",
                                   str(out / "t1_off.pt"), "--force"),)))
     stages.append(ProtocolStage("midpoint", "the fixed midpoint of T0 and T1-off",
-                                ((*stabledrive, "ckpt", "merge", exported["t0"],
+                                ((*stabledrive, "ckpt", "merge", runs["t0"].exported,
                                   str(out / "t1_off.pt"), "--alpha", "0.5", "--out",
                                   str(out / "midpoint.pt"), "--report",
                                   str(out / "midpoint_merge.json"), "--force"),)))
-    assert tuple(stage.name for stage in stages) == STAGE_NAMES
     return stages
 
 
@@ -311,13 +377,19 @@ def command_lines(command: Sequence[str]) -> str:
 def protocol_script(settings: ProtocolSettings, stages: Sequence[ProtocolStage]) -> str:
     """The bash script: one function per stage; run with stage names to run only those, else
     all in order. ``NAVSIM_EXP_ROOT`` and ``OPENSCENE_DATA_ROOT`` must be set."""
+    names = " ".join(stage.name for stage in stages)
+    init = (f"SMM-init: {settings.init_steps} optimiser steps from {settings.init_checkpoint}"
+            if settings.init_steps > 0 else
+            f"SMM-init: {settings.init_checkpoint} as is (0 steps, the labelled shortcut)")
     lines = [
         "#!/usr/bin/env bash",
         "# The StableDrive protocol on NAVSIM (written by `stabledrive navsim protocol`):",
-        "# cache -> T0 (smm) and T1 (msts), matched budgets -> export -> retire -> midpoint.",
+        "# cache -> SMM-init -> T0 (smm) and T1 (msts), matched budgets -> export -> retire ->",
+        "# midpoint.",
+        f"# {init}.",
         f"# Budget of each endpoint: {settings.steps} optimiser steps, batch "
         f"{settings.batch_size} x {settings.devices} device(s), seed {settings.seed}.",
-        "# Usage: protocol.sh [STAGE ...]   (stages: " + " ".join(STAGE_NAMES) + ")",
+        f"# Usage: protocol.sh [STAGE ...]   (stages: {names})",
         "set -euo pipefail",
         ': "${NAVSIM_EXP_ROOT:?set NAVSIM_EXP_ROOT (NAVSIM runs and the feature cache)}"',
         ': "${OPENSCENE_DATA_ROOT:?set OPENSCENE_DATA_ROOT (navsim_logs/, sensor_blobs/)}"',
@@ -326,18 +398,23 @@ def protocol_script(settings: ProtocolSettings, stages: Sequence[ProtocolStage])
     for stage in stages:
         lines.append(f"{stage.name}() {{")
         lines.append(f"  # {stage.description}")
+        if stage.new_folder is not None:
+            folder = shell_word(stage.new_folder)
+            lines += [f"  if [ -e {folder} ]; then",
+                      f"    echo \"protocol.sh: {stage.name}: {stage.new_folder} exists (an "
+                      "earlier run); move it away to train again\" >&2",
+                      "    exit 1", "  fi"]
         for command in stage.commands:
             lines.append("  " + command_lines(command))
         lines.append("}")
         lines.append("")
     lines += [
         "stages=(\"$@\")",
-        "if [ ${#stages[@]} -eq 0 ]; then stages=(" + " ".join(STAGE_NAMES) + "); fi",
+        f"if [ ${{#stages[@]}} -eq 0 ]; then stages=({names}); fi",
         "for stage in \"${stages[@]}\"; do",
         "  case \"$stage\" in",
-        "    " + "|".join(STAGE_NAMES) + ") echo \"== protocol: $stage\"; \"$stage\" ;;",
-        "    *) echo \"protocol.sh: unknown stage $stage (stages: " + " ".join(STAGE_NAMES)
-        + ")\" >&2; exit 2 ;;",
+        "    " + names.replace(" ", "|") + ") echo \"== protocol: $stage\"; \"$stage\" ;;",
+        f"    *) echo \"protocol.sh: unknown stage $stage (stages: {names})\" >&2; exit 2 ;;",
         "  esac",
         "done",
         "",
