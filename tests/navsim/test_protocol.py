@@ -185,6 +185,15 @@ def test_bad_settings_are_one_line_errors(navsim_root, tmp_path, capsys, extra, 
     assert not (tmp_path / "out").exists()
 
 
+def test_hydra_values_are_quoted_or_refused():
+    assert pr.hydra_value("n015-2018-10-08-15-36-50+0800") == "n015-2018-10-08-15-36-50+0800"
+    assert pr.hydra_value("/a b/c,d") == '"/a b/c,d"'
+    assert pr.hydra_list(["train.steps=2", "x"]) == '["train.steps=2",x]'
+    for bad in ('a"b', "a\\b", "a\nb"):
+        with pytest.raises(ValueError, match="cannot go into a Hydra override"):
+            pr.hydra_value(bad)
+
+
 def test_a_folder_without_navsims_scripts_is_refused(tmp_path, capsys):
     (tmp_path / "init.pt").write_bytes(b"")
     status = main(["navsim", "protocol", "--navsim-root", str(tmp_path), "--init",

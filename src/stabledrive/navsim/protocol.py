@@ -55,8 +55,9 @@ class ProtocolSettings:
 
     Attributes:
         navsim_root: NAVSIM's devkit root (its ``navsim/planning/script/run_*.py``).
-        init_checkpoint: the NAVSIM initialisation both endpoints start from (a stabledrive
-            SparseDrive planner checkpoint with fitted anchors, the agent's model config).
+        init_checkpoint: the NAVSIM initialisation (a stabledrive SparseDrive planner
+            checkpoint with fitted anchors, the agent's model config): the SMM initialisation
+            both endpoints start from, or with ``init_steps`` what the SMM-init run trains from.
         steps: optimiser steps of each endpoint (the matched budget), > 0.
         init_steps: optimiser steps of the SMM-init run from ``init_checkpoint`` (the NAVSIM
             initialisation, e.g. a base planner); 0 uses ``init_checkpoint`` itself as the SMM
@@ -65,7 +66,7 @@ class ProtocolSettings:
         preset: the agent's SparseDrive preset.
         cameras: the NAVSIM cameras the agent loads (a subset of ``CAMERA_FIELDS``).
         agent_overrides: ``section.field=value`` overrides of the agent's config, the same for
-            both endpoints (``train.steps`` is set from ``steps``).
+            every run (``train.steps`` is set from ``steps`` / ``init_steps``).
         train_test_split: NAVSIM's split config (``navtrain``; ``mini`` for the mini log).
         log_names: NAVSIM's ``train_logs`` and ``val_logs`` (both), or empty for the split's.
         has_route: NAVSIM's scene filter ``has_route`` (False for nuScenes logs: no route).
@@ -120,13 +121,14 @@ def hydra_value(text: str) -> str:
     double quotes (Hydra's quoted string).
 
     Raises:
-        ValueError: ``text`` holds a quote or a backslash (no unambiguous Hydra quoting here).
+        ValueError: ``text`` holds a double quote, a backslash or a line break (no unambiguous
+            Hydra quoting here).
     """
     if _PLAIN_HYDRA_VALUE.match(text):
         return text
-    if '"' in text or "\\" in text:
-        raise ValueError(f"{text!r}: a quote or backslash cannot go into a Hydra override "
-                         "here; rename the path or log")
+    if any(character in text for character in '"\\\n'):
+        raise ValueError(f"{text!r}: a double quote, backslash or line break cannot go into a "
+                         "Hydra override here; rename the path or log")
     return f'"{text}"'
 
 
