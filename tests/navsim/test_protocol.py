@@ -251,7 +251,7 @@ def test_the_first_stages_run_navsims_own_scripts_on_the_mini_log(dataroot, nusc
     """The written script's ``cache``, ``t0`` and ``export_t0`` stages: NAVSIM's own
     run_dataset_caching.py and run_training.py (Hydra, Lightning; nuPlan's names stood in where
     it is absent, `helpers.navsim_script`) on the mini log, 2 optimiser steps on CPU: the loss
-    NAVSIM logs falls and the exported T0 holds the trained planner. 80-135 s; skipped without
+    NAVSIM logs falls and the exported T0 holds the trained planner. 60-135 s; skipped without
     NAVSIM's scripts (CI)."""
     import sys
 
