@@ -26,6 +26,7 @@ Frames and units: current LIDAR_TOP frame (x right, y forward), metres, seconds.
 from __future__ import annotations
 
 import enum
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
@@ -39,6 +40,7 @@ from stabledrive.types import PlanOutput, Targets
 __all__ = [
     "Losses",
     "MotionStage",
+    "add_scaffold_terms",
     "agent_motion_losses",
     "base_loss",
     "command_branch",
@@ -345,6 +347,13 @@ def scaffold_terms(refined_increments: Tensor, phase_logits: Tensor, winner: Ten
     return terms
 
 
+def add_scaffold_terms(base: Tensor, terms: Mapping[str, Tensor], cfg: LossConfig) -> Tensor:
+    """The MSTS objective from L_base and `scaffold_terms`: ``base + phase_weight * phase +
+    far_weight * far + long_weight * long`` (summed in that order)."""
+    return (base + cfg.phase_weight * terms["phase"] + cfg.far_weight * terms["far"]
+            + cfg.long_weight * terms["long"])
+
+
 def msts_loss(output: PlanOutput, refined_increments: Tensor, phase_logits: Tensor,
               targets: Targets, agent_xy: Tensor, agent_mask: Tensor,
               cfg: LossConfig, context: DistributedContext | None = None) -> Losses:
@@ -371,6 +380,4 @@ def msts_loss(output: PlanOutput, refined_increments: Tensor, phase_logits: Tens
 
     terms.update(scaffold_terms(refined_increments, phase_logits, winner, targets, cfg,
                                 context))
-    total = (base + cfg.phase_weight * terms["phase"] + cfg.far_weight * terms["far"]
-             + cfg.long_weight * terms["long"])
-    return Losses(total=total, terms=terms)
+    return Losses(total=add_scaffold_terms(base, terms, cfg), terms=terms)

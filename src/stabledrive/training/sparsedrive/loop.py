@@ -62,7 +62,7 @@ from stabledrive.training.distributed import DistributedContext
 from stabledrive.training.engine import (TrainResult, build_scheduler, finish_step,
                                          open_step_log, optimise, prepare_parameters)
 from stabledrive.training.loop import load_initial_weights
-from stabledrive.training.losses import Losses, scaffold_terms, winner_modes
+from stabledrive.training.losses import Losses, add_scaffold_terms, scaffold_terms, winner_modes
 from stabledrive.training.perception.loop import camera_indices, resolve_split
 from stabledrive.training.perception.stream import CameraStream, map_target_builder
 from stabledrive.training.run_state import (CHECKPOINT_NAME, PlannerRun, memory_tensors,
@@ -265,8 +265,7 @@ def sparsedrive_step_losses(output: SparseDrivePlanOutput, refined: ScaffoldOutp
                               plan_targets.ego_future_mask)
         extra = scaffold_terms(refined.increments, refined.phase_logits.float(), winner,
                                plan_targets, cfg.loss, context)
-        total = (total + cfg.loss.phase_weight * extra["phase"]
-                 + cfg.loss.far_weight * extra["far"] + cfg.loss.long_weight * extra["long"])
+        total = add_scaffold_terms(total, extra, cfg.loss)
         terms = {**terms, **{name: extra[name] for name in SCAFFOLD_TERMS}}
     return Losses(total=total, terms=terms)
 
