@@ -30,6 +30,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from stabledrive.models.ssm_grad import sequential_scan_from_zero
+
 __all__ = ["MambaBlock", "MambaState", "selective_scan"]
 
 
@@ -125,6 +127,12 @@ def selective_scan(
     state = None if initial_state is None else initial_state.to(dtype)
     if last_only and not return_final_state:
         y = _last_output_closed_form(delta_s, delta_u, A_s, B_s, C_s, state)  # (B, E, 1)
+    elif (state is None and not last_only and not return_final_state
+          and torch.is_grad_enabled()
+          and any(t.requires_grad for t in (delta_s, delta_u, A_s, B_s, C_s))):
+        # The recurrence with a hand-written backward: the same values and gradients bit for
+        # bit, at about a quarter less CPU time for MSTS's horizon scan (`models.ssm_grad`).
+        y = sequential_scan_from_zero(delta_s, delta_u, A_s, B_s, C_s)  # (B, E, L)
     else:
         y, state = _sequential_scan(delta_s, delta_u, A_s, B_s, C_s, state, last_only)
 
