@@ -53,22 +53,22 @@ def sequential_scan_from_zero(delta: Tensor, delta_u: Tensor, A: Tensor, B: Tens
 
 
 def _forward_states(delta: Tensor, delta_u: Tensor, A: Tensor, B: Tensor, C: Tensor
-                    ) -> tuple[Tensor, list[Tensor], list[Tensor]]:
-    """The recurrence: outputs (B, E, L), states x_1..x_L and decays d_2..d_L, each (B, E, N).
-    The operations of `stabledrive.models.ssm`'s `_sequential_scan`, one for one."""
-    states: list[Tensor] = []
-    decays: list[Tensor] = []
+                    ) -> tuple[Tensor, Tensor, Tensor]:
+    """The recurrence: outputs (B, E, L), states x_1..x_L (L, B, E, N) and decays d_2..d_L
+    (L - 1, B, E, N). The operations of `stabledrive.models.ssm`'s `_sequential_scan`, one for
+    one, each step written into its slot of the two buffers."""
+    batch, d_inner, length = delta.shape
+    states = delta.new_empty((length, batch, d_inner, A.shape[1]))
+    decays = delta.new_empty((max(length - 1, 0), batch, d_inner, A.shape[1]))
     outputs = []
-    for step in range(delta.shape[-1]):
+    for step in range(length):
         drive = delta_u[:, :, step, None] * B[:, None, :, step]  # (B, E, N)
-        if states:
-            decay = torch.exp(delta[:, :, step, None] * A)  # (B, E, N)
-            state = torch.addcmul(drive, decay, states[-1])
-            decays.append(decay)
+        if step == 0:
+            states[0] = drive  # zero start: the decayed term vanishes
         else:
-            state = drive  # zero start: the decayed term vanishes
-        states.append(state)
-        outputs.append(state @ C[:, :, step, None])  # (B, E, N) @ (B, N, 1) -> (B, E, 1)
+            decay = torch.mul(delta[:, :, step, None], A, out=decays[step - 1]).exp_()
+            torch.addcmul(drive, decay, states[step - 1], out=states[step])
+        outputs.append(states[step] @ C[:, :, step, None])  # (B, E, N) @ (B, N, 1) -> (B, E, 1)
     return torch.cat(outputs, dim=-1), states, decays
 
 
@@ -79,41 +79,56 @@ class _ZeroStartScan(torch.autograd.Function):
     def forward(ctx: Any, delta: Tensor, delta_u: Tensor, A: Tensor, B: Tensor,
                 C: Tensor) -> Tensor:
         output, states, decays = _forward_states(delta, delta_u, A, B, C)
-        ctx.save_for_backward(delta, delta_u, A, B, C, *states, *decays)
+        ctx.save_for_backward(delta, delta_u, A, B, C, states, decays)
         return output
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor
                  ) -> tuple[Tensor | None, Tensor, Tensor | None, Tensor, Tensor]:
-        delta, delta_u, A, B, C, *saved = ctx.saved_tensors
-        length = delta.shape[-1]
-        states, decays = saved[:length], saved[length:]
+        delta, delta_u, A, B, C, states, decays = ctx.saved_tensors
+        batch, length = delta.shape[0], delta.shape[-1]
+        # Rows whose outputs got no gradient get none (exact zeros): only the others run.
+        rows = grad.reshape(batch, -1).ne(0).any(1).nonzero().squeeze(1)  # (R,)
+        compact = rows.numel() < batch
+        if compact:
+            delta, delta_u, B, C, grad = (t[rows] for t in (delta, delta_u, B, C, grad))
+            states, decays = states[:, rows], decays[:, rows]
         # Each step's slice is added onto zeros, as autograd adds the zero-padded gradients of
         # the steps' slices: the same values, a -0 included (it becomes +0).
         grad_delta = torch.zeros(delta.shape, dtype=delta.dtype, device=delta.device)
         grad_delta_u = torch.zeros(delta_u.shape, dtype=delta_u.dtype, device=delta_u.device)
-        grad_B = torch.zeros(B.shape, dtype=B.dtype, device=B.device)  # (B, N, L)
-        grad_C = torch.zeros(C.shape, dtype=C.dtype, device=C.device)  # (B, N, L)
+        grad_B = torch.zeros(B.shape, dtype=B.dtype, device=B.device)  # (R, N, L)
+        grad_C = torch.zeros(C.shape, dtype=C.dtype, device=C.device)  # (R, N, L)
         grad_A: Tensor | None = None
+        # g_A sums over all B rows, zeros included: a reduction over fewer rows may round
+        # otherwise (it groups them differently).
+        product = (torch.zeros((batch, *states.shape[2:]), dtype=A.dtype, device=A.device)
+                   if compact else None)  # (B, E, N)
         carried: Tensor | None = None  # g_x_{t+1} * d_{t+1}
         for step in range(length - 1, -1, -1):
-            grad_y = grad.narrow(-1, step, 1)  # (B, E, 1)
+            grad_y = grad.narrow(-1, step, 1)  # (R, E, 1)
             # grad_y C_t^T: a product per element, what bmm with inner size 1 rounds to.
-            grad_state = grad_y * C[:, :, step, None].transpose(1, 2)  # (B, E, N)
+            grad_state = grad_y * C[:, :, step, None].transpose(1, 2)  # (R, E, N)
             if carried is not None:
                 grad_state = grad_state + carried
-            grad_C[:, :, step, None].add_(states[step].transpose(1, 2).bmm(grad_y))  # (B,N,1)
+            grad_C[:, :, step, None].add_(states[step].transpose(1, 2).bmm(grad_y))  # (R,N,1)
             if step > 0:
                 decay = decays[step - 1]
-                grad_exponent = grad_state * states[step - 1] * decay  # (B, E, N)
+                grad_exponent = grad_state * states[step - 1] * decay  # (R, E, N)
                 grad_delta[:, :, step, None].add_((grad_exponent * A).sum(2, keepdim=True))
-                part = (grad_exponent * delta[:, :, step, None]).sum(0, keepdim=True)
-                part = part.view(A.shape)  # (E, N)
+                part = grad_exponent * delta[:, :, step, None]  # (R, E, N)
+                if product is not None:
+                    part = product.index_copy_(0, rows, part)
+                part = part.sum(0, keepdim=True).view(A.shape)  # (E, N)
                 grad_A = part if grad_A is None else grad_A + part
                 carried = grad_state * decay
             grad_delta_u[:, :, step, None].add_(
                 (grad_state * B[:, None, :, step]).sum(2, keepdim=True))
             grad_B[:, :, step].add_(
                 (grad_state * delta_u[:, :, step, None]).sum(1, keepdim=True).squeeze(1))
+        if compact:
+            grad_delta, grad_delta_u, grad_B, grad_C = (
+                torch.zeros((batch, *t.shape[1:]), dtype=t.dtype, device=t.device)
+                .index_copy_(0, rows, t) for t in (grad_delta, grad_delta_u, grad_B, grad_C))
         # With one step, delta and A took no part (no decay): no gradient, as autograd gives.
         return (grad_delta if length > 1 else None, grad_delta_u, grad_A, grad_B, grad_C)
