@@ -55,21 +55,32 @@ def sequential_scan_from_zero(delta: Tensor, delta_u: Tensor, A: Tensor, B: Tens
 def _forward_states(delta: Tensor, delta_u: Tensor, A: Tensor, B: Tensor, C: Tensor
                     ) -> tuple[Tensor, Tensor, Tensor]:
     """The recurrence: outputs (B, E, L), states x_1..x_L (L, B, E, N) and decays d_2..d_L
-    (L - 1, B, E, N). The operations of `stabledrive.models.ssm`'s `_sequential_scan`, one for
-    one, each step written into its slot of the two buffers."""
-    batch, d_inner, length = delta.shape
-    states = delta.new_empty((length, batch, d_inner, A.shape[1]))
-    decays = delta.new_empty((max(length - 1, 0), batch, d_inner, A.shape[1]))
-    outputs = []
-    for step in range(length):
-        drive = delta_u[:, :, step, None] * B[:, None, :, step]  # (B, E, N)
-        if step == 0:
-            states[0] = drive  # zero start: the decayed term vanishes
-        else:
-            decay = torch.mul(delta[:, :, step, None], A, out=decays[step - 1]).exp_()
-            torch.addcmul(drive, decay, states[step - 1], out=states[step])
-        outputs.append(states[step] @ C[:, :, step, None])  # (B, E, N) @ (B, N, 1) -> (B, E, 1)
-    return torch.cat(outputs, dim=-1), states, decays
+    (L - 1, B, E, N).
+
+    The operations of `stabledrive.models.ssm`'s `_sequential_scan`, each applied to every
+    step at once where no step waits for another (the drives, the decays, the outputs): an
+    elementwise product or exponential, or a batched matmul per row and step, rounds alike
+    for one step or for all.
+    """
+    length = delta.shape[-1]
+    # delta_t u_t B_t of every step: (L, B, E, 1) * (L, B, 1, N) -> (L, B, E, N).
+    states = (delta_u.permute(2, 0, 1)[..., None] * B.permute(2, 0, 1)[:, :, None, :]
+              ).contiguous()  # each step's (B, E, N) state contiguous, as bmm got it
+    decays = (delta.permute(2, 0, 1)[1:, :, :, None] * A).exp_()  # (L - 1, B, E, N)
+    for step in range(1, length):  # x_1 = drive_1: the zero start's decayed term vanishes
+        torch.addcmul(states[step], decays[step - 1], states[step - 1], out=states[step])
+    outputs = states @ C.permute(2, 0, 1)[..., None]  # (L, B, E, N) @ (L, B, N, 1)
+    return outputs.squeeze(-1).permute(1, 2, 0).contiguous(), states, decays
+
+
+def _sum(products: Tensor, dim: int) -> Tensor:
+    """Per-step gradients (L, R, X, Y) summed over ``dim`` (2 or 3) -> (R, *, L).
+
+    The products are made contiguous first: a product comes out in the layout of its operands
+    (a transposed B, an L-major delta), and a sum may group, and so round, by layout; each step's
+    product autograd formed was a contiguous (R, E, N) tensor.
+    """
+    return products.contiguous().sum(dim).permute(1, 2, 0)
 
 
 class _ZeroStartScan(torch.autograd.Function):
@@ -93,39 +104,32 @@ class _ZeroStartScan(torch.autograd.Function):
         if compact:
             delta, delta_u, B, C, grad = (t[rows] for t in (delta, delta_u, B, C, grad))
             states, decays = states[:, rows], decays[:, rows]
+        grad_y = grad.permute(2, 0, 1)[..., None]  # (L, R, E, 1)
+        # g_x_t = grad_y_t C_t^T + g_x_{t+1} d_{t+1}, from the last step back. The outer product
+        # is a product per element, what bmm with inner size 1 rounds to.
+        grad_states = grad_y * C.permute(2, 0, 1)[:, :, None, :]  # (L, R, E, N)
+        for step in range(length - 2, -1, -1):
+            grad_states[step].add_(grad_states[step + 1] * decays[step])
+        grad_exponents = grad_states[1:] * states[:-1] * decays  # (L - 1, R, E, N)
         # Each step's slice is added onto zeros, as autograd adds the zero-padded gradients of
         # the steps' slices: the same values, a -0 included (it becomes +0).
-        grad_delta = torch.zeros(delta.shape, dtype=delta.dtype, device=delta.device)
-        grad_delta_u = torch.zeros(delta_u.shape, dtype=delta_u.dtype, device=delta_u.device)
-        grad_B = torch.zeros(B.shape, dtype=B.dtype, device=B.device)  # (R, N, L)
-        grad_C = torch.zeros(C.shape, dtype=C.dtype, device=C.device)  # (R, N, L)
+        zeros = [torch.zeros((len(rows), *t.shape[1:]), dtype=t.dtype, device=t.device)
+                 for t in (delta, delta_u, B, C)]
+        grad_delta, grad_delta_u, grad_B, grad_C = zeros  # (R, E, L) x 2, (R, N, L) x 2
+        grad_delta[:, :, 1:].add_(_sum(grad_exponents * A, 3))
+        grad_delta_u.add_(_sum(grad_states * B.permute(2, 0, 1)[:, :, None, :], 3))
+        grad_B.add_(_sum(grad_states * delta_u.permute(2, 0, 1)[..., None], 2))
+        grad_C.add_((states.transpose(2, 3) @ grad_y).squeeze(-1).permute(1, 2, 0))
+        # g_A sums over all B rows, zeros included (a reduction over fewer rows may group, and
+        # so round, otherwise), per step, then over the steps from the last one back.
+        products = grad_exponents * delta.permute(2, 0, 1)[1:, :, :, None]  # (L - 1, R, E, N)
+        if compact:
+            products = torch.zeros((length - 1, batch, *products.shape[2:]), dtype=A.dtype,
+                                   device=A.device).index_copy_(1, rows, products)
+        parts = products.contiguous().sum(1)  # (L - 1, E, N)
         grad_A: Tensor | None = None
-        # g_A sums over all B rows, zeros included: a reduction over fewer rows may round
-        # otherwise (it groups them differently).
-        product = (torch.zeros((batch, *states.shape[2:]), dtype=A.dtype, device=A.device)
-                   if compact else None)  # (B, E, N)
-        carried: Tensor | None = None  # g_x_{t+1} * d_{t+1}
-        for step in range(length - 1, -1, -1):
-            grad_y = grad.narrow(-1, step, 1)  # (R, E, 1)
-            # grad_y C_t^T: a product per element, what bmm with inner size 1 rounds to.
-            grad_state = grad_y * C[:, :, step, None].transpose(1, 2)  # (R, E, N)
-            if carried is not None:
-                grad_state = grad_state + carried
-            grad_C[:, :, step, None].add_(states[step].transpose(1, 2).bmm(grad_y))  # (R,N,1)
-            if step > 0:
-                decay = decays[step - 1]
-                grad_exponent = grad_state * states[step - 1] * decay  # (R, E, N)
-                grad_delta[:, :, step, None].add_((grad_exponent * A).sum(2, keepdim=True))
-                part = grad_exponent * delta[:, :, step, None]  # (R, E, N)
-                if product is not None:
-                    part = product.index_copy_(0, rows, part)
-                part = part.sum(0, keepdim=True).view(A.shape)  # (E, N)
-                grad_A = part if grad_A is None else grad_A + part
-                carried = grad_state * decay
-            grad_delta_u[:, :, step, None].add_(
-                (grad_state * B[:, None, :, step]).sum(2, keepdim=True))
-            grad_B[:, :, step].add_(
-                (grad_state * delta_u[:, :, step, None]).sum(1, keepdim=True).squeeze(1))
+        for step in range(length - 2, -1, -1):
+            grad_A = parts[step] if grad_A is None else grad_A + parts[step]
         if compact:
             grad_delta, grad_delta_u, grad_B, grad_C = (
                 torch.zeros((batch, *t.shape[1:]), dtype=t.dtype, device=t.device)
