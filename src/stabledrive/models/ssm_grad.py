@@ -120,16 +120,20 @@ class _ZeroStartScan(torch.autograd.Function):
         grad_delta_u.add_(_sum(grad_states * B.permute(2, 0, 1)[:, :, None, :], 3))
         grad_B.add_(_sum(grad_states * delta_u.permute(2, 0, 1)[..., None], 2))
         grad_C.add_((states.transpose(2, 3) @ grad_y).squeeze(-1).permute(1, 2, 0))
-        # g_A sums over all B rows, zeros included (a reduction over fewer rows may group, and
-        # so round, otherwise), per step, then over the steps from the last one back.
+        # g_A: per step a sum over all B rows, zeros included, of a contiguous (B, E, N) product
+        # as autograd's (a sum over fewer rows may group, and so round, otherwise); then over
+        # the steps from the last one back. The inactive rows of the one buffer stay zero.
         products = grad_exponents * delta.permute(2, 0, 1)[1:, :, :, None]  # (L - 1, R, E, N)
-        if compact:
-            products = torch.zeros((length - 1, batch, *products.shape[2:]), dtype=A.dtype,
-                                   device=A.device).index_copy_(1, rows, products)
-        parts = products.contiguous().sum(1)  # (L - 1, E, N)
+        row_product = (torch.zeros((batch, *products.shape[2:]), dtype=A.dtype,
+                                   device=A.device) if compact else None)  # (B, E, N)
         grad_A: Tensor | None = None
         for step in range(length - 2, -1, -1):
-            grad_A = parts[step] if grad_A is None else grad_A + parts[step]
+            if row_product is None:
+                product = products[step].contiguous()
+            else:
+                product = row_product.index_copy_(0, rows, products[step])
+            part = product.sum(0)  # (E, N)
+            grad_A = part if grad_A is None else grad_A + part
         if compact:
             grad_delta, grad_delta_u, grad_B, grad_C = (
                 torch.zeros((batch, *t.shape[1:]), dtype=t.dtype, device=t.device)
