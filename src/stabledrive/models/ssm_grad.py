@@ -62,10 +62,12 @@ def _forward_states(delta: Tensor, delta_u: Tensor, A: Tensor, B: Tensor, C: Ten
     elementwise product or exponential, or a batched matmul per row and step, rounds alike
     for one step or for all.
     """
-    length = delta.shape[-1]
-    # delta_t u_t B_t of every step: (L, B, E, 1) * (L, B, 1, N) -> (L, B, E, N).
-    states = (delta_u.permute(2, 0, 1)[..., None] * B.permute(2, 0, 1)[:, :, None, :]
-              ).contiguous()  # each step's (B, E, N) state contiguous, as bmm got it
+    batch, d_inner, length = delta.shape
+    # delta_t u_t B_t of every step: (L, B, E, 1) * (L, B, 1, N) -> (L, B, E, N), written into
+    # a contiguous buffer: each step's (B, E, N) state is then laid out as bmm got it.
+    states = delta.new_empty((length, batch, d_inner, A.shape[1]))
+    torch.mul(delta_u.permute(2, 0, 1)[..., None], B.permute(2, 0, 1)[:, :, None, :],
+              out=states)
     decays = (delta.permute(2, 0, 1)[1:, :, :, None] * A).exp_()  # (L - 1, B, E, N)
     for step in range(1, length):  # x_1 = drive_1: the zero start's decayed term vanishes
         torch.addcmul(states[step], decays[step - 1], states[step - 1], out=states[step])
