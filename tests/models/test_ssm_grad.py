@@ -37,8 +37,9 @@ def _leaves(batch: int, d_inner: int, length: int, d_state: int, seed: int,
 
     a_log = (torch.log(torch.arange(1, d_state + 1, dtype=dtype)).repeat(d_inner, 1)
              + 0.1 * randn(d_inner, d_state))
-    return [t.requires_grad_() for t in (randn(batch, d_inner, length), randn(batch, length, d_inner),
-                                         a_log, randn(batch, length, 2 * d_state))]
+    tensors = (randn(batch, d_inner, length), randn(batch, length, d_inner), a_log,
+               randn(batch, length, 2 * d_state))
+    return [t.requires_grad_() for t in tensors]
 
 
 def _scan_and_grads(scan, leaves, grad_output):
@@ -111,7 +112,9 @@ def test_block_parameter_gradients_equal_the_plain_scan(monkeypatch):
         block.zero_grad(set_to_none=True)
         tokens.grad = None
         (block(tokens) * weight).square().sum().backward()
-        return [tokens.grad.clone()] + [p.grad.clone() for p in block.parameters()]
+        grads = [tokens.grad] + [p.grad for p in block.parameters()]
+        assert all(g is not None for g in grads)
+        return [g.clone() for g in grads if g is not None]
 
     fast = gradients()
     monkeypatch.setattr(ssm, "sequential_scan_from_zero", _recurrence)
