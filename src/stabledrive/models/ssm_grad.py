@@ -62,17 +62,21 @@ def _forward_states(delta: Tensor, delta_u: Tensor, A: Tensor, B: Tensor, C: Ten
     elementwise product or exponential, or a batched matmul per row and step, rounds alike
     for one step or for all.
     """
-    batch, d_inner, length = delta.shape
-    # delta_t u_t B_t of every step: (L, B, E, 1) * (L, B, 1, N) -> (L, B, E, N), written into
-    # a contiguous buffer: each step's (B, E, N) state is then laid out as bmm got it.
-    states = delta.new_empty((length, batch, d_inner, A.shape[1]))
-    torch.mul(delta_u.permute(2, 0, 1)[..., None], B.permute(2, 0, 1)[:, :, None, :],
-              out=states)
-    decays = (delta.permute(2, 0, 1)[1:, :, :, None] * A).exp_()  # (L - 1, B, E, N)
+    length = delta.shape[-1]
+    # delta_t u_t B_t of every step: (L, B, E, 1) * (L, B, 1, N) -> (L, B, E, N). The operands
+    # step-major and contiguous, so is the product: each step's (B, E, N) state is laid out as
+    # bmm got it. (No empty buffer: deterministic mode would fill it first.)
+    states = (_steps(delta_u)[..., None] * _steps(B)[:, :, None, :]).contiguous()  # no copy
+    decays = (_steps(delta)[1:, :, :, None] * A).exp_()  # (L - 1, B, E, N)
     for step in range(1, length):  # x_1 = drive_1: the zero start's decayed term vanishes
         torch.addcmul(states[step], decays[step - 1], states[step - 1], out=states[step])
     outputs = states @ C.permute(2, 0, 1)[..., None]  # (L, B, E, N) @ (L, B, N, 1)
     return outputs.squeeze(-1).permute(1, 2, 0).contiguous(), states, decays
+
+
+def _steps(values: Tensor) -> Tensor:
+    """(B, X, L) per-step values -> (L, B, X), contiguous (a small copy)."""
+    return values.permute(2, 0, 1).contiguous()
 
 
 def _sum(products: Tensor, dim: int) -> Tensor:
@@ -106,10 +110,10 @@ class _ZeroStartScan(torch.autograd.Function):
         if compact:
             delta, delta_u, B, C, grad = (t[rows] for t in (delta, delta_u, B, C, grad))
             states, decays = states[:, rows], decays[:, rows]
-        grad_y = grad.permute(2, 0, 1)[..., None]  # (L, R, E, 1)
+        grad_y = _steps(grad)[..., None]  # (L, R, E, 1)
         # g_x_t = grad_y_t C_t^T + g_x_{t+1} d_{t+1}, from the last step back. The outer product
         # is a product per element, what bmm with inner size 1 rounds to.
-        grad_states = grad_y * C.permute(2, 0, 1)[:, :, None, :]  # (L, R, E, N)
+        grad_states = grad_y * _steps(C)[:, :, None, :]  # (L, R, E, N)
         for step in range(length - 2, -1, -1):
             grad_states[step].add_(grad_states[step + 1] * decays[step])
         grad_exponents = grad_states[1:] * states[:-1] * decays  # (L - 1, R, E, N)
@@ -119,13 +123,13 @@ class _ZeroStartScan(torch.autograd.Function):
                  for t in (delta, delta_u, B, C)]
         grad_delta, grad_delta_u, grad_B, grad_C = zeros  # (R, E, L) x 2, (R, N, L) x 2
         grad_delta[:, :, 1:].add_(_sum(grad_exponents * A, 3))
-        grad_delta_u.add_(_sum(grad_states * B.permute(2, 0, 1)[:, :, None, :], 3))
-        grad_B.add_(_sum(grad_states * delta_u.permute(2, 0, 1)[..., None], 2))
+        grad_delta_u.add_(_sum(grad_states * _steps(B)[:, :, None, :], 3))
+        grad_B.add_(_sum(grad_states * _steps(delta_u)[..., None], 2))
         grad_C.add_((states.transpose(2, 3) @ grad_y).squeeze(-1).permute(1, 2, 0))
         # g_A: per step a sum over all B rows, zeros included, of a contiguous (B, E, N) product
         # as autograd's (a sum over fewer rows may group, and so round, otherwise); then over
         # the steps from the last one back. The inactive rows of the one buffer stay zero.
-        products = grad_exponents * delta.permute(2, 0, 1)[1:, :, :, None]  # (L - 1, R, E, N)
+        products = grad_exponents * _steps(delta)[1:, :, :, None]  # (L - 1, R, E, N)
         row_product = (torch.zeros((batch, *products.shape[2:]), dtype=A.dtype,
                                    device=A.device) if compact else None)  # (B, E, N)
         grad_A: Tensor | None = None
