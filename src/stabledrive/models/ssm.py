@@ -15,7 +15,9 @@ Recurrence per row, channel e and state index n (ZOH-discretised, as in `selecti
     x_t     = exp(delta_t * A) * x_{t-1} + delta_t * B_t * u_t
     y_t     = <x_t, C_t> + D * u_t,   then y_t * silu(z_t) when a gate z is given.
 Where only y_L is wanted (`last_only`, SMM reads U[-1]), it is computed from the unrolled sum
-over steps without the intermediate states (`_last_output_closed_form`).
+over steps without the intermediate states (`_last_output_closed_form`). Where every output of
+a zero-start scan is differentiated (MSTS's horizon Mamba in training), the recurrence runs with a
+hand-written backward (`stabledrive.models.ssm_grad`): the same values and gradients bit for bit.
 """
 
 from __future__ import annotations
@@ -131,7 +133,7 @@ def selective_scan(
           and torch.is_grad_enabled()
           and any(t.requires_grad for t in (delta_s, delta_u, A_s, B_s, C_s))):
         # The recurrence with a hand-written backward: the same values and gradients bit for
-        # bit, at about a quarter less CPU time for MSTS's horizon scan (`models.ssm_grad`).
+        # bit, at about half the CPU time for MSTS's horizon scan (`models.ssm_grad`).
         y = sequential_scan_from_zero(delta_s, delta_u, A_s, B_s, C_s)  # (B, E, L)
     else:
         y, state = _sequential_scan(delta_s, delta_u, A_s, B_s, C_s, state, last_only)

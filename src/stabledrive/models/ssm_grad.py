@@ -5,13 +5,22 @@
 the same order, and returns the same tensors bit for bit; its gradients are bit-for-bit those
 autograd derives from that recurrence on CPU (tests/models/test_ssm_grad.py compares both).
 Why a hand-written backward: autograd's graph of the 12-step horizon scan (MSTS, training only)
-forms each step's outer product grad_y C^T with a batched matmul of inner size 1, scatters every
-step's gradients into fresh zero tensors of the whole sequence and adds them up, and multiplies
-two saved tensors by addcmul's value 1; the backward here forms the outer product as a product
-(the same rounding: one multiply per element), writes each step into one buffer and skips the
-multiplications by one. Per MSTS training step at mini-cpu sizes (48 sequences, E = 128,
-N = 16, L = 12) the scan's forward and backward took about a quarter less CPU time
-(benchmarks/bench_msts.py, docs/results.md "MSTS step cost").
+runs every step through its own nodes, forms each step's outer product grad_y C^T with a batched
+matmul of inner size 1, scatters every step's gradients into fresh zero tensors of the whole
+sequence and adds them up, multiplies two saved tensors by addcmul's value 1, and differentiates
+every sequence although the MSTS loss reads one mode in K (the winner: the gradient of the others
+is exactly zero). The backward here runs only the rows that got a gradient (the others get
+exact zeros), forms the outer product as a product (the same rounding: one multiply per
+element), applies each elementwise product and sum to every step at once (the same operation
+per element and per step, in the layout autograd had), and leaves only the state gradient's
+recurrence a loop over steps. At MSTS's shapes on mini-cpu (48 sequences, 8 of them with a
+gradient, E = 128, N = 16, L = 12) the scan's forward and backward took 8.2 ms of CPU time
+instead of 17.1 ms (one thread, a loaded 2-core AMD EPYC, minimum of 40); the training step's
+figures are in docs/results.md "MSTS step cost".
+
+Bit for bit, with one exception: a gradient entry that is exactly zero may be +0 here where
+autograd gave -0 (the skipped rows' zeros are +0). Zeros of either sign add and multiply alike
+into every other value, so no loss, gradient norm or updated weight differs.
 
 Dimensions as in `stabledrive.models.ssm`: B rows, E inner channels, N state size, L steps.
 
