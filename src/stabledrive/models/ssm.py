@@ -16,8 +16,9 @@ Recurrence per row, channel e and state index n (ZOH-discretised, as in `selecti
     y_t     = <x_t, C_t> + D * u_t,   then y_t * silu(z_t) when a gate z is given.
 Where only y_L is wanted (`last_only`, SMM reads U[-1]), it is computed from the unrolled sum
 over steps without the intermediate states (`_last_output_closed_form`). Where every output of
-a zero-start scan is differentiated (MSTS's horizon Mamba in training), the recurrence runs with a
-hand-written backward (`stabledrive.models.ssm_grad`): the same values and gradients bit for bit.
+a zero-start scan is differentiated on CPU (MSTS's horizon Mamba in training), the recurrence runs
+with a hand-written backward (`stabledrive.models.ssm_grad`): the same values and gradients bit
+for bit.
 """
 
 from __future__ import annotations
@@ -130,10 +131,12 @@ def selective_scan(
     if last_only and not return_final_state:
         y = _last_output_closed_form(delta_s, delta_u, A_s, B_s, C_s, state)  # (B, E, 1)
     elif (state is None and not last_only and not return_final_state
-          and torch.is_grad_enabled()
+          and delta_s.device.type == "cpu" and torch.is_grad_enabled()
           and any(t.requires_grad for t in (delta_s, delta_u, A_s, B_s, C_s))):
         # The recurrence with a hand-written backward: the same values and gradients bit for
-        # bit, at about half the CPU time for MSTS's horizon scan (`models.ssm_grad`).
+        # bit, at about half the CPU time for MSTS's horizon scan (`models.ssm_grad`). On CPU
+        # only: its equality is checked there, and on a GPU its row selection would wait for
+        # the device.
         y = sequential_scan_from_zero(delta_s, delta_u, A_s, B_s, C_s)  # (B, E, L)
     else:
         y, state = _sequential_scan(delta_s, delta_u, A_s, B_s, C_s, state, last_only)
