@@ -39,8 +39,8 @@ Presets:
   mini-cpu-full  mini-cpu plus the 2- and 4-frame history study, five-fold scene-level
                  cross-validation (folds 600 / 100 / 300 steps, each with its own history
                  study) and the seed study (the main comparison over training seeds 0, 1, 2,
-                 tables/seed_spread): the whole protocol, about 27 minutes on an idle 2-core
-                 machine (estimated).
+                 tables/seed_spread): the whole protocol, 62 minutes measured on a shared
+                 2-core machine (about 27 on an idle one, estimated).
   nuscenes-full  v1.0-trainval on GPUs. The paper's numbers: 11,720 updates per branch, total
                  batch 24 (per rank = 24 / world size; an error if it does not divide), AdamW
                  lr 1.5e-4, weight decay 1e-3, 500 warm-up updates, cosine, gradient clip 25.
