@@ -69,7 +69,7 @@ OPENSCENE_DATA_ROOT. See docs/navsim.md.
 
 
 def register_protocol(commands: argparse._SubParsersAction) -> None:
-    from stabledrive.navsim.builders import CAMERA_FIELDS
+    from stabledrive.navsim.mini_log import CAMERA_FIELDS
 
     protocol = commands.add_parser(
         "protocol", help="write the StableDrive protocol on NAVSIM as a script of NAVSIM runs",
@@ -158,7 +158,7 @@ def run_protocol(args: argparse.Namespace) -> int:
 
 
 def register_export(commands: argparse._SubParsersAction) -> None:
-    from stabledrive.navsim.builders import CAMERA_FIELDS
+    from stabledrive.navsim.mini_log import CAMERA_FIELDS
 
     export = commands.add_parser(
         "export", help="a NAVSIM Lightning checkpoint of the camera agent -> stabledrive",
@@ -184,7 +184,7 @@ def register_export(commands: argparse._SubParsersAction) -> None:
 
 def run_export(args: argparse.Namespace) -> int:
     from stabledrive.navsim.camera_agent import agent_config, camera_rows, export_checkpoint
-    from stabledrive.navsim.builders import CAMERA_FIELDS
+    from stabledrive.navsim.mini_log import CAMERA_FIELDS
     from stabledrive.navsim.protocol import find_lightning_checkpoint
 
     if args.out.exists() and not args.force:

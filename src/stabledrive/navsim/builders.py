@@ -71,12 +71,10 @@ from stabledrive.data.camera_dataset import apply_geometry, normalize_imagenet
 from stabledrive.geometry import invert_se3, rotate_yaw, transform_points
 from stabledrive.navsim.agent import (INSTALL_HINT, NAVSIM_NUM_POSES, NAVSIM_STEP_S,
                                       ego_from_lidar, navsim_category, navsim_command)
-from stabledrive.navsim.mini_log import NAVSIM_CAMERAS
+from stabledrive.navsim.mini_log import CAMERA_FIELDS
 
 Array = NDArray[np.float64]
 
-#: The ``Cameras`` dataclass field of each camera of the V axis (``NAVSIM_CAMERAS`` order).
-CAMERA_FIELDS: tuple[str, ...] = tuple(name.lower() for name in NAVSIM_CAMERAS)
 #: Boxes a target holds by default (the nearest ones; a fixed size, so targets stack).
 DEFAULT_MAX_BOXES = 200
 

@@ -82,6 +82,8 @@ Array = NDArray[np.float64]
 #: NAVSIM's eight cameras, in the order of the fields of its ``Cameras`` dataclass.
 NAVSIM_CAMERAS: tuple[str, ...] = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1",
                                    "CAM_R2", "CAM_B0")
+#: The ``Cameras`` dataclass field of each (``NAVSIM_CAMERAS`` order): the agent's camera names.
+CAMERA_FIELDS: tuple[str, ...] = tuple(name.lower() for name in NAVSIM_CAMERAS)
 
 #: nuScenes camera -> the NAVSIM camera looking the same way (nuScenes yaws from the scene-0916
 #: calibration: FRONT 0 deg, FRONT_LEFT +55, FRONT_RIGHT -55, BACK_LEFT +110, BACK_RIGHT -110,

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Optional, Sequence, Tuple
 
-from stabledrive.navsim.builders import CAMERA_FIELDS
+from stabledrive.navsim.mini_log import CAMERA_FIELDS
 from stabledrive.outputs import make_folder, write_text
 
 #: The agent's Hydra config group entry (``agent=<this>``).
