@@ -318,7 +318,7 @@ def protocol_stages(settings: ProtocolSettings) -> List[ProtocolStage]:
     ``export_smm_init``,] ``t0``, ``t1``, ``export_t0``, ``export_t1``, ``retire``,
     ``midpoint``."""
     check_settings(settings)
-    scripts = Path(settings.navsim_root) / "navsim" / "planning" / "script"
+    scripts = script_folder(settings)
     launcher = list(settings.launcher)
     stabledrive = list(settings.stabledrive)
     out = Path(settings.out).resolve()
@@ -468,7 +468,12 @@ def find_lightning_checkpoint(path: Path) -> Path:
     return found[0]
 
 
+def script_folder(settings: ProtocolSettings) -> Path:
+    """NAVSIM's script folder (its ``run_*.py``) under ``navsim_root``."""
+    return Path(settings.navsim_root) / "navsim" / "planning" / "script"
+
+
 def navsim_script_path(settings: ProtocolSettings, name: str) -> Optional[Path]:
     """``run_<name>.py`` of NAVSIM's tree, or None where the root does not have it."""
-    path = Path(settings.navsim_root) / "navsim" / "planning" / "script" / f"run_{name}.py"
+    path = script_folder(settings) / f"run_{name}.py"
     return path if path.is_file() else None
