@@ -12,6 +12,7 @@ needs it).
     losses        base planning loss, GT motion stages, the MSTS objective (pure functions)
     scaffold      MotionStageScaffold: the Motion-Stage Training Scaffold (paper Algorithm 1)
     precision     autocast / GradScaler for train.amp
+    host_memory   freed CPU memory kept for the next step (glibc), no page faults per step
     distributed   torchrun process group, gradient averaging, rank-0 work
 
 Imports go one way: run -> loop / camera_loop / perception.loop -> engine -> run_state, step_log.

@@ -23,6 +23,7 @@ from stabledrive.config import (MemoryKind, Perception, Precision, StableDriveCo
 from stabledrive.data.cache import PlanningCache
 from stabledrive.training.distributed import DistributedContext
 from stabledrive.training.engine import TrainResult, deterministic
+from stabledrive.training.host_memory import keep_freed_memory
 from stabledrive.training.loop import RESUME_SECTIONS, train_oracle
 from stabledrive.training.run_state import CHECKPOINT_NAME, read_resume
 
@@ -145,6 +146,8 @@ def train(cfg: StableDriveConfig, stage: Stage | str, cache: PlanningCache | str
     elif cache.data_config != cfg.data:
         raise ValueError(f"cache {cache.root} was built with data settings "
                          f"{to_dict(cache.data_config)}, the config has {to_dict(cfg.data)}")
+    if context.device.type == "cpu":
+        keep_freed_memory()  # no page faults for the memory each step frees and takes again
     with deterministic(context.device.type == "cpu"):
         if cfg.uses_sparsedrive:
             from stabledrive.training.sparsedrive.loop import train_sparsedrive
