@@ -14,6 +14,7 @@ from stabledrive.checkpoint import (CheckpointError, StateDictMismatchError, fil
 from stabledrive.config import MINI_CPU, ModelConfig, from_dict
 from stabledrive.models.planner import Planner
 from stabledrive.training.engine import NonFiniteLossError, lr_factor
+from stabledrive.training.loop import build_optimizer
 from stabledrive.training.run import config_for_stage, train
 from stabledrive.training.step_log import read_log
 
@@ -56,6 +57,36 @@ def test_schedule_warms_up_then_anneals() -> None:
     assert lr_factor(300, 300, cfg) == pytest.approx(cfg.min_lr_ratio)
     values = [lr_factor(s, 300, cfg) for s in range(50, 301)]
     assert all(a >= b for a, b in zip(values, values[1:]))
+
+
+def test_optimizer_steps_equal_the_one_tensor_at_a_time_adamw() -> None:
+    """build_optimizer's multi-tensor AdamW gives torch's default CPU AdamW's (a loop over the
+    tensors) weights and moments bit for bit, decayed and undecayed groups alike."""
+    cfg = MINI_CPU.optim
+
+    def model() -> torch.nn.Module:
+        torch.manual_seed(0)
+        return torch.nn.Sequential(torch.nn.Linear(8, 16), torch.nn.LayerNorm(16),
+                                   torch.nn.Linear(16, 3))
+
+    fast, plain = model(), model()
+    optimizer = build_optimizer([fast], cfg)
+    reference = torch.optim.AdamW(
+        [{"params": [p for p in plain.parameters() if p.dim() >= 2],
+          "weight_decay": cfg.weight_decay},
+         {"params": [p for p in plain.parameters() if p.dim() < 2], "weight_decay": 0.0}],
+        lr=cfg.lr, betas=(float(cfg.betas[0]), float(cfg.betas[1])), foreach=False)
+    generator = torch.Generator().manual_seed(1)
+    for _ in range(4):
+        inputs = torch.randn(32, 8, generator=generator)
+        for network, step in ((fast, optimizer), (plain, reference)):
+            step.zero_grad()
+            network(inputs).square().mean().backward()
+            step.step()
+    for (name, value), expected in zip(fast.named_parameters(), plain.parameters()):
+        assert torch.equal(value, expected), name
+        for key in ("exp_avg", "exp_avg_sq"):
+            assert torch.equal(optimizer.state[value][key], reference.state[expected][key])
 
 
 def test_base_training_loss_falls(mini_cache, tmp_path) -> None:

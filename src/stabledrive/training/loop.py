@@ -90,7 +90,13 @@ _MEMORY_FIELDS = ("memory", "history_frames", "memory_alpha_init", "mamba.d_stat
 
 
 def build_optimizer(modules: Sequence[nn.Module], cfg: OptimConfig) -> torch.optim.AdamW:
-    """AdamW; weight decay only on matrices (not on biases, norms, scales or SSM A_log / D)."""
+    """AdamW; weight decay only on matrices (not on biases, norms, scales or SSM A_log / D).
+
+    The multi-tensor implementation (``foreach``) on CPU too, where torch would loop over the
+    tensors one by one: the same operations, so the same numbers bit for bit (a seeded run's log
+    and checkpoint are unchanged), at 2-3 ms less per mini-cpu step (docs/results.md "MSTS step
+    cost"). On CUDA it is torch's default already.
+    """
     decay, no_decay = [], []
     for module in modules:
         for parameter in module.parameters():
@@ -103,7 +109,7 @@ def build_optimizer(modules: Sequence[nn.Module], cfg: OptimConfig) -> torch.opt
     return torch.optim.AdamW(
         [{"params": decay, "weight_decay": cfg.weight_decay},
          {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr,
-        betas=(float(cfg.betas[0]), float(cfg.betas[1])))
+        betas=(float(cfg.betas[0]), float(cfg.betas[1])), foreach=True)
 
 
 
