@@ -250,3 +250,16 @@ def load_restricted(path: str | Path) -> Any:
             IndexError, RuntimeError) as error:
         raise UnsafePickleError(f"{path}: not a readable pickle of arrays and tensors "
                                 f"({type(error).__name__}: {error})") from None
+
+
+def loads_restricted(data: bytes, name: str) -> Any:
+    """Unpickle the plain pickle ``data`` (e.g. a gzip file's content) with only the
+    :data:`ALLOWED_GLOBALS`; errors name ``name`` (the file it came from)."""
+    try:
+        return _RestrictedUnpickler(io.BytesIO(data)).load()
+    except UnsafePickleError as error:
+        raise UnsafePickleError(f"{name}: {error}") from None
+    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError,
+            IndexError, RuntimeError) as error:
+        raise UnsafePickleError(f"{name}: not a readable pickle of arrays and tensors "
+                                f"({type(error).__name__}: {error})") from None

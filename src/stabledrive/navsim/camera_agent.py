@@ -9,9 +9,13 @@ features are the history frames' images, calibration, ego poses and driving comm
 
 * ``forward`` plays each row's history frames oldest first from an empty memory (NAVSIM scores
   tokens in any order), the earlier frames without gradients (the memory is detached between
-  steps on nuScenes too), and returns ``trajectory`` (B, 8, 3): the current frame's selected
-  plan (6 s) cut to NAVSIM's 4 s through `agent.lidar_plan_to_navsim`, plus the raw outputs
-  under ``OUTPUTS_KEY`` for ``compute_loss`` (NAVSIM's Lightning module only passes them on);
+  steps on nuScenes too). In training with the stream keys (`navsim.streaming`: features of
+  `stream_order.StreamDataset`, ``stabledrive navsim train``) it instead runs one cycle per row
+  on the current frame from the row's memory and instances carried across the log's frames
+  (``streams``, detached, off the state_dict). Either way it returns ``trajectory`` (B, 8, 3):
+  the current frame's selected plan (6 s) cut to NAVSIM's 4 s through
+  `agent.lidar_plan_to_navsim`, plus the raw outputs under ``OUTPUTS_KEY`` for
+  ``compute_loss`` (NAVSIM's Lightning module only passes them on);
 * ``compute_loss``: our training losses (`training.sparsedrive.loop.sparsedrive_step_losses`,
   the scaffold's terms in msts) on targets of the current frame: ego future = the trajectory
   target (8 of the 12 plan steps known), boxes, velocities and motion of the annotations, the
@@ -44,6 +48,9 @@ from stabledrive.navsim import builders
 from stabledrive.navsim.builders import (CAMERA_FIELDS, DEFAULT_MAX_BOXES,
                                          box_future_targets, camera_batch, scene_targets,
                                          sensor_config_fields)
+from stabledrive.navsim.stream_order import IDENTITY_BUILDER_NAME, sample_identity_targets
+from stabledrive.navsim.streaming import (STREAM_RESET_KEY, RowStream, row_features,
+                                          scaffold_refinement, stream_cycles)
 from stabledrive.navsim.tracking import NUSCENES_REAR_AXLE_TO_LIDAR_M
 from stabledrive.training.engine import build_scheduler
 from stabledrive.training.run import config_for_stage
@@ -118,18 +125,10 @@ def plan_rows(model: SparseDrivePlanner, scaffold: Optional[MotionStageScaffold]
     """
     images = features["camera_images"]
     B, F = int(images.shape[0]), int(images.shape[1])
-    present = features["camera_mask"][:, :, list(cameras)]  # (B, F, V')
-    if not bool(present.all()):
-        missing = [CAMERA_FIELDS[cameras[v]] for v in range(len(cameras))
-                   if not bool(present[..., v].all())]
-        raise ValueError(f"camera_mask: the agent's cameras {missing} have no image in some "
-                         "frames (leave them out of the agent's cameras)")
     device = images.device
     rows = []
     for row in range(B):
-        selected = {key: value[row:row + 1] for key, value in features.items()}
-        for key in ("camera_images", "camera_lidar2img", "camera_mask"):
-            selected[key] = selected[key][:, :, list(cameras)]
+        selected = row_features(features, row, cameras)
         state = None
         memory: MemoryState = model.initial_memory(1, device)
         output: Optional[SparseDrivePlanOutput] = None
@@ -142,12 +141,7 @@ def plan_rows(model: SparseDrivePlanner, scaffold: Optional[MotionStageScaffold]
             with torch.set_grad_enabled(torch.is_grad_enabled() and frame == F - 1):
                 output, state, memory = model(camera, command, state, memory)
         assert output is not None
-        refined = None
-        if scaffold is not None:
-            plan = output.plan
-            refined = scaffold(plan.queries, plan.increments, plan.previous_queries,
-                               plan.history_valid, command=command)
-        rows.append(AgentRow(output, refined))
+        rows.append(AgentRow(output, scaffold_refinement(scaffold, output, command)))
     return rows
 
 
@@ -169,6 +163,21 @@ def agent_predictions(model: SparseDrivePlanner, scaffold: Optional[MotionStageS
     ``OUTPUTS_KEY``."""
     rows = plan_rows(model, scaffold, features, cameras)
     return {"trajectory": navsim_trajectory(rows, rear_axle_to_lidar_m), OUTPUTS_KEY: rows}
+
+
+def agent_stream_predictions(model: SparseDrivePlanner,
+                             scaffold: Optional[MotionStageScaffold],
+                             features: Dict[str, Tensor], cameras: Sequence[int],
+                             streams: Sequence[Optional[RowStream]],
+                             rear_axle_to_lidar_m: float = NUSCENES_REAR_AXLE_TO_LIDAR_M
+                             ) -> Tuple[Dict[str, Any], List[RowStream]]:
+    """The streaming ``forward``'s predictions (as `agent_predictions`'s) and the rows' new
+    streams: one cycle per row on its current frame from its carried stream
+    (`streaming.stream_cycles`)."""
+    cycles, carried = stream_cycles(model, scaffold, features, cameras, streams)
+    rows = [AgentRow(output, refined) for output, refined in cycles]
+    return {"trajectory": navsim_trajectory(rows, rear_axle_to_lidar_m), OUTPUTS_KEY: rows}, \
+        carried
 
 
 def row_targets(targets: Dict[str, Tensor], command: Tensor, row: int, horizon_steps: int,
@@ -328,6 +337,16 @@ def _agent_class() -> type:
             return agent_targets(scene, self._agent_steps, self._ego_from_lidar,
                                  self._max_boxes)
 
+    class StableDriveSampleIdentity(AbstractTargetBuilder):
+        """NAVSIM target builder of each sample's log and time
+        (:func:`stream_order.sample_identity_targets`; the stream order reads it)."""
+
+        def get_unique_name(self) -> str:
+            return IDENTITY_BUILDER_NAME
+
+        def compute_targets(self, scene: Any) -> Dict[str, Tensor]:
+            return sample_identity_targets(scene)
+
     class StableDriveCameraAgent(AbstractAgent):
         """NAVSIM training agent of the SparseDrive camera planner (module docstring).
 
@@ -366,6 +385,9 @@ def _agent_class() -> type:
             self._ego_from_lidar = ego_from_lidar(rear_axle_to_lidar_m)
             self._max_boxes = max_boxes
             self.stage = Stage(stage)
+            # Each training row's carried memory and instances (streaming forward); a plain
+            # list, so never in the state_dict (a resumed run starts new streams).
+            self.streams: List[Optional[RowStream]] = []
             torch.manual_seed(self.cfg.train.seed)
             self.model = SparseDrivePlanner(self.cfg.sparsedrive, self.cfg.model)
             self.scaffold = (MotionStageScaffold(self.cfg.scaffold, self.cfg.model.horizon_steps)
@@ -397,11 +419,20 @@ def _agent_class() -> type:
 
         def get_target_builders(self) -> List[Any]:
             return [StableDriveTargets(self.cfg.sparsedrive.motion.agent_steps,
-                                       self._ego_from_lidar, self._max_boxes)]
+                                       self._ego_from_lidar, self._max_boxes),
+                    StableDriveSampleIdentity()]
 
         def forward(self, features: Dict[str, Tensor]) -> Dict[str, Any]:
-            return agent_predictions(self.model, self.scaffold, features,
-                                     camera_rows(self._cameras), self._rear_axle_to_lidar_m)
+            cameras = camera_rows(self._cameras)
+            if self.training and STREAM_RESET_KEY in features:
+                streams = self.streams or [None] * int(features[STREAM_RESET_KEY].shape[0])
+                predictions, carried = agent_stream_predictions(
+                    self.model, self.scaffold, features, cameras, streams,
+                    self._rear_axle_to_lidar_m)
+                self.streams = list(carried)
+                return predictions
+            return agent_predictions(self.model, self.scaffold, features, cameras,
+                                     self._rear_axle_to_lidar_m)
 
         def compute_loss(self, features: Dict[str, Tensor], targets: Dict[str, Tensor],
                          predictions: Dict[str, Any]) -> Tensor:
