@@ -38,6 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="output folder (navsim_logs/ and sensor_blobs/ go under it)")
     build.set_defaults(func=run_build_log)
     register_protocol(commands)
+    register_train(commands)
     register_export(commands)
 
 
@@ -154,6 +155,39 @@ def run_protocol(args: argparse.Namespace) -> int:
           f"{settings.devices} device(s) for T0 and T1; SMM-init: "
           + (f"{settings.init_steps} steps from {args.init}" if settings.init_steps
              else f"{args.init} as is"))
+    return 0
+
+
+TRAIN_DESCRIPTION = """\
+NAVSIM's training (run_training.py's Hydra command line and config, NAVSIM's CacheOnlyDataset,
+AgentLightningModule and Lightning Trainer) with the camera agent's memory carried across a log's
+frames: the training DataLoader walks each log in time order, one segment per batch row (at most
+--segment-length samples; segments permuted per epoch by `seed`, dealt out per DDP rank), and the
+agent's forward runs one cycle per row from the row's carried memory. Validation rebuilds the
+memory from the history frames, as at test time. Needs use_cache_without_dataset=true (a cache of
+this agent from run_dataset_caching.py) and a split cut one cycle apart
+(train_test_split.scene_filter.frame_interval=1). Runs in NAVSIM's environment; the same as
+`python -m stabledrive.navsim.train` there (Python 3.9). See docs/navsim.md.
+"""
+
+
+def register_train(commands: argparse._SubParsersAction) -> None:
+    train = commands.add_parser(
+        "train", help="NAVSIM's training with memory carried across a log's frames",
+        description=TRAIN_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    train.add_argument("--segment-length", type=int, default=None,
+                       help="samples per stream segment at most (default: 20 s of samples, "
+                            "stream_order.DEFAULT_SEGMENT_LENGTH)")
+    train.add_argument("overrides", nargs=argparse.REMAINDER, metavar="HYDRA_OVERRIDE",
+                       help="run_training.py's overrides (agent=..., train_test_split=..., ...)")
+    train.set_defaults(func=run_train)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from stabledrive.navsim.train import main
+
+    length = [] if args.segment_length is None else ["--segment-length", str(args.segment_length)]
+    main([*length, *args.overrides])
     return 0
 
 
