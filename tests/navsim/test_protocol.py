@@ -73,9 +73,10 @@ def test_the_script_runs_the_stages_in_order_with_matched_budgets(navsim_root, t
     (cache,), (t0,), (t1,) = stages["cache"], stages["t0"], stages["t1"]
     scripts = navsim_root / "navsim" / "planning" / "script"
     assert cache[:2] == ["python", str(scripts / "run_dataset_caching.py")]
-    assert t0[:2] == t1[:2] == ["python", str(scripts / "run_training.py")]
+    # The training: our stream trainer (memory carried across a log's frames) by default.
+    assert t0[:3] == t1[:3] == ["python", "-m", pr.STREAM_TRAINER_MODULE]
     a, b = _overrides(t0), _overrides(t1)
-    assert len(a) == len(t0) - 2 and set(a) == set(b)  # every other word is an override
+    assert len(a) == len(t0) - 3 and set(a) == set(b)  # every other word is an override
     assert a["agent.stage"] == "smm" and b["agent.stage"] == "msts"
     assert (a["experiment_name"], b["experiment_name"]) == ("stabledrive_t0", "stabledrive_t1")
     differing = {key for key in a if a[key] != b[key]}
@@ -108,6 +109,27 @@ def test_the_script_runs_the_stages_in_order_with_matched_budgets(navsim_root, t
     (merge,) = stages["midpoint"]
     assert merge[3:5] == [str(out / "t0.pt"), str(out / "t1_off.pt")]
     assert merge[merge.index("--alpha") + 1] == "0.5"
+
+
+def test_the_trainer_is_a_choice_with_the_same_overrides(navsim_root, tmp_path):
+    """``--trainer navsim`` runs NAVSIM's run_training.py with the stream trainer's overrides
+    word for word; ``--segment-length`` reaches the stream trainer, ``--frame-interval`` every
+    run's scene filter (the cache's too)."""
+    for name in ("stream", "navsim"):
+        (tmp_path / name).mkdir()
+    stream = _stage_commands(_write(navsim_root, tmp_path / "stream", "--segment-length", "7",
+                                    "--frame-interval", "1"))
+    navsim = _stage_commands(_write(navsim_root, tmp_path / "navsim", "--trainer", "navsim",
+                                    "--frame-interval", "1"))
+    scripts = navsim_root / "navsim" / "planning" / "script"
+    for stage in ("t0", "t1"):
+        (words,), (theirs,) = stream[stage], navsim[stage]
+        assert words[:5] == ["python", "-m", pr.STREAM_TRAINER_MODULE, "--segment-length", "7"]
+        assert theirs[:2] == ["python", str(scripts / "run_training.py")]
+        assert [word.replace("/stream/", "/navsim/") for word in words[5:]] == theirs[2:]
+        assert _overrides(theirs)["train_test_split.scene_filter.frame_interval"] == "1"
+    assert _overrides(stream["cache"][0])["train_test_split.scene_filter.frame_interval"] == "1"
+    assert stream["cache"][0][:2] == navsim["cache"][0][:2]  # NAVSIM's caching either way
 
 
 def test_an_smm_init_run_comes_first_and_t0_t1_start_from_its_export(navsim_root, tmp_path):
@@ -174,6 +196,8 @@ def test_bash_passes_each_word_as_written(navsim_root, tmp_path):
     (["--cameras", "cam_f9"], "cameras: expected a non-empty subset"),
     (["--log", 'a"b'], "cannot go into a Hydra override"),
     (["--experiment-prefix", "a b"], "experiment_prefix 'a b'"),
+    (["--segment-length", "0"], "segment_length: expected a positive"),
+    (["--frame-interval", "0"], "frame_interval: expected a positive"),
 ])
 def test_bad_settings_are_one_line_errors(navsim_root, tmp_path, capsys, extra, message):
     init = tmp_path / "init.pt"
@@ -246,13 +270,12 @@ def _navsim_root() -> Path:
     return Path(source)
 
 
-@pytest.mark.slow
-def test_the_first_stages_run_navsims_own_scripts_on_the_mini_log(dataroot, nusc, tmp_path):
-    """The written script's ``cache``, ``t0`` and ``export_t0`` stages: NAVSIM's own
-    run_dataset_caching.py and run_training.py (Hydra, Lightning; nuPlan's names stood in where
-    it is absent, `helpers.navsim_script`) on the mini log, 2 optimiser steps on CPU: the loss
-    NAVSIM logs falls and the exported T0 holds the trained planner. 60-135 s; skipped without
-    NAVSIM's scripts (CI)."""
+def _first_stages_on_the_mini_log(dataroot, nusc, tmp_path, steps: int, *extra: str
+                                  ) -> tuple:
+    """Write the protocol for the mini log (CPU, ``steps`` optimiser steps, ``extra``
+    options) and run its ``cache``, ``t0`` and ``export_t0`` stages with NAVSIM's code (nuPlan's
+    names stood in where it is absent, `helpers.navsim_script`): the ``train/loss_step`` values
+    NAVSIM's Lightning module logged, the initial planner and the exported T0."""
     import sys
 
     from stabledrive.checkpoint import save_checkpoint
@@ -270,10 +293,11 @@ def test_the_first_stages_run_navsims_own_scripts_on_the_mini_log(dataroot, nusc
                                            "step": 0, "planner": init})
     out = tmp_path / "protocol"
     assert main(["navsim", "protocol", "--navsim-root", str(source), "--init",
-                 str(tmp_path / "init.pt"), "--steps", "2", "--out", str(out), "--cameras", *SIX,
+                 str(tmp_path / "init.pt"), "--steps", str(steps), "--out", str(out),
+                 "--cameras", *SIX,
                  "--split", "mini", "--log", LOG, "--no-route", "--accelerator", "cpu",
                  "--num-workers", "0", "--agent-override", "optim.warmup_steps=0",
-                 "--worker", "sequential",
+                 "--worker", "sequential", *extra,
                  "--launcher", shlex.join([sys.executable,
                                            str(repo / "tests/helpers/navsim_script.py")]),
                  "--stabledrive", shlex.join([sys.executable, "-m", "stabledrive"])]) == 0
@@ -290,9 +314,36 @@ def test_the_first_stages_run_navsims_own_scripts_on_the_mini_log(dataroot, nusc
     rows = [line.split(",") for line in metrics.read_text().splitlines()]
     column = rows[0].index("train/loss_step")
     losses = [float(row[column]) for row in rows[1:] if row[column]]
+    return losses, init, load_checkpoint(out / "t0.pt"), done.stdout
+
+
+@pytest.mark.slow
+def test_the_first_stages_run_navsims_own_scripts_on_the_mini_log(dataroot, nusc, tmp_path):
+    """The written script's ``cache``, ``t0`` and ``export_t0`` stages with ``--trainer
+    navsim``: NAVSIM's own run_dataset_caching.py and run_training.py (Hydra, Lightning) on the
+    mini log, 2 optimiser steps on CPU: the loss NAVSIM logs falls and the exported T0 holds
+    the trained planner. 60-135 s; skipped without NAVSIM's scripts (CI)."""
+    losses, init, exported, _ = _first_stages_on_the_mini_log(dataroot, nusc, tmp_path, 2,
+                                                              "--trainer", "navsim")
     assert len(losses) == 2 and losses[1] < losses[0], losses
-    exported = load_checkpoint(out / "t0.pt")
     assert exported["stage"] == "smm" and exported["step"] == 2
     assert set(exported["planner"]) == set(init)
+    assert any(not torch.equal(exported["planner"][k], v) for k, v in init.items()
+               if v.is_floating_point())
+
+
+@pytest.mark.slow
+def test_the_stream_trainer_runs_with_navsims_code_on_the_mini_log(dataroot, nusc, tmp_path):
+    """The same stages with the default stream trainer (``python -m stabledrive.navsim.train``:
+    NAVSIM's config, CacheOnlyDataset, AgentLightningModule and Trainer, the memory carried
+    across the log's frames) on the mini log cut one cycle apart (``--frame-interval 1``: 28
+    samples), 2 rows walking segments of 7: the loss falls over 4 steps and the exported T0
+    holds the trained planner. 60-135 s; skipped without NAVSIM's scripts (CI)."""
+    losses, init, exported, stdout = _first_stages_on_the_mini_log(
+        dataroot, nusc, tmp_path, 4, "--frame-interval", "1", "--segment-length", "7",
+        "--batch-size", "2")
+    assert "28 training samples in 4 stream segments" in stdout, stdout[-2000:]
+    assert len(losses) == 4 and losses[-1] < 0.9 * losses[0], losses
+    assert exported["stage"] == "smm" and exported["step"] == 4
     assert any(not torch.equal(exported["planner"][k], v) for k, v in init.items()
                if v.is_floating_point())

@@ -59,12 +59,14 @@ Write OUT/protocol.sh, the StableDrive protocol on NAVSIM as NAVSIM's own Hydra 
 camera agent (stabledrive.navsim.camera_agent.StableDriveCameraAgent), and the agent's Hydra
 config OUT/config/agent/stabledrive_camera_agent.yaml (found through hydra.searchpath; NAVSIM's
 tree is not edited). Stages, one shell function each (protocol.sh STAGE... runs only those):
-cache (run_dataset_caching.py), with --init-steps smm_init (run_training.py, agent stage
-smm-init, from --init) and export_smm_init, t0 (run_training.py, agent stage smm) and t1 (stage
+cache (run_dataset_caching.py), with --init-steps smm_init (the training, agent stage
+smm-init, from --init) and export_smm_init, t0 (the training, agent stage smm) and t1 (stage
 msts) from the same SMM initialisation under matched budgets (--steps optimiser steps =
 trainer max_steps = the agent's train.steps, the same batch, seed and overrides), export_t0 /
 export_t1 (stabledrive navsim export), retire (stabledrive ckpt retire T1 -> T1-off) and
-midpoint (stabledrive ckpt merge, alpha 0.5). The script needs NAVSIM_EXP_ROOT and
+midpoint (stabledrive ckpt merge, alpha 0.5). The training is `python -m
+stabledrive.navsim.train` (--trainer stream, the default: memory carried across a log's frames)
+or NAVSIM's run_training.py (--trainer navsim). The script needs NAVSIM_EXP_ROOT and
 OPENSCENE_DATA_ROOT. See docs/navsim.md.
 """
 
@@ -121,6 +123,17 @@ def register_protocol(commands: argparse._SubParsersAction) -> None:
     protocol.add_argument("--seed", type=int, default=0, help="NAVSIM's training seed")
     protocol.add_argument("--experiment-prefix", default="stabledrive",
                           help="NAVSIM experiment names are PREFIX_cache, PREFIX_t0, ...")
+    protocol.add_argument("--trainer", choices=["stream", "navsim"], default="stream",
+                          help="the training runs: stream (default; `python -m "
+                               "stabledrive.navsim.train`, memory carried across a log's "
+                               "frames as on nuScenes, needs a split one cycle apart) or navsim "
+                               "(NAVSIM's run_training.py, memory rebuilt per sample)")
+    protocol.add_argument("--segment-length", type=int, default=None,
+                          help="the stream trainer's samples per segment (default: its own, "
+                               "20 s)")
+    protocol.add_argument("--frame-interval", type=int, default=None,
+                          help="NAVSIM's scene filter frame_interval (default: the split's; "
+                               "navtrain has 1, the mini split needs 1 for the stream trainer)")
     protocol.add_argument("--launcher", default="python",
                           help="shell words that run a NAVSIM script (default python)")
     protocol.add_argument("--stabledrive", dest="stabledrive_command", default="stabledrive",
@@ -141,7 +154,8 @@ def run_protocol(args: argparse.Namespace) -> int:
         accelerator=args.accelerator, devices=args.devices, num_workers=args.num_workers,
         seed=args.seed, experiment_prefix=args.experiment_prefix,
         launcher=tuple(shlex.split(args.launcher)),
-        stabledrive=tuple(shlex.split(args.stabledrive_command)))
+        stabledrive=tuple(shlex.split(args.stabledrive_command)), trainer=args.trainer,
+        segment_length=args.segment_length, frame_interval=args.frame_interval)
     for name in ("training", "dataset_caching"):
         if navsim_script_path(settings, name) is None:
             raise ValueError(f"--navsim-root {args.navsim_root}: no navsim/planning/script/"

@@ -9,12 +9,19 @@ script, so ``protocol.sh t0`` runs one):
    trains the SMM initialisation (stage ``smm-init``) from the NAVSIM initialisation for its
    own budget; with 0 the given checkpoint is the SMM initialisation (SPEC §4's labelled
    shortcut);
-3. ``t0`` and ``t1``: NAVSIM's ``run_training.py`` trains T0 (stage ``smm``) and T1 (stage
-   ``msts``, the scaffold trains too), both from the same SMM initialisation
+3. ``t0`` and ``t1``: the training trains T0 (stage ``smm``) and T1 (stage ``msts``, the
+   scaffold trains too), both from the same SMM initialisation
    (``agent.init_checkpoint``) under matched budgets: the same optimiser steps
    (``trainer.params.max_steps`` = ``train.steps``, the cosine's length; ``max_epochs=-1`` so the
    steps, not NAVSIM's 100 epochs, end the run), batch size, seed, cache and agent overrides.
-   Only ``agent.stage`` and the experiment name differ;
+   Only ``agent.stage`` and the experiment name differ.
+
+   The training runs (``smm_init``, ``t0``, ``t1``) are by default ``python -m
+   stabledrive.navsim.train`` (``trainer="stream"``): NAVSIM's training config, datasets,
+   Lightning module and Trainer with the memory carried across a log's frames, as on nuScenes
+   (`navsim.train`; needs a split one cycle apart: navtrain is, ``frame_interval`` sets it for
+   another). ``trainer="navsim"`` runs NAVSIM's own ``run_training.py`` instead (NAVSIM's
+   shuffled order; the agent rebuilds each sample's memory from its history frames);
 4. ``export_t0`` / ``export_t1``: ``stabledrive navsim export`` turns each run's Lightning
    checkpoint into a stabledrive checkpoint (`camera_agent.export_checkpoint`);
 5. ``retire``: ``stabledrive ckpt retire`` T1 -> T1-off (the scaffold dropped);
@@ -45,6 +52,11 @@ NAVSIM_CONFIG_PACKAGE = "pkg://navsim.planning.script.config.common"
 TRAINING_STAGES = {"t0": "smm", "t1": "msts"}
 #: NAVSIM's experiment uid of every run (the output folder's last part).
 RUN_UID = "run"
+#: The training entry points: ``stream`` (memory carried across a log's frames, the module run
+#: with ``python -m``) and ``navsim`` (NAVSIM's ``run_training.py``).
+TRAINERS = ("stream", "navsim")
+#: The stream trainer's module.
+STREAM_TRAINER_MODULE = "stabledrive.navsim.train"
 
 _PLAIN_HYDRA_VALUE = re.compile(r"^[A-Za-z0-9_./:@+-]+$")
 
@@ -80,6 +92,10 @@ class ProtocolSettings:
         experiment_prefix: experiment names are ``<prefix>_cache``, ``<prefix>_t0``, ...
         launcher: the shell words that run a NAVSIM script (``python``; a wrapper's words).
         stabledrive: the shell words that run the ``stabledrive`` command.
+        trainer: ``stream`` or ``navsim`` (module docstring; one of ``TRAINERS``).
+        segment_length: the stream trainer's samples per segment, or None for its default.
+        frame_interval: NAVSIM's scene filter ``frame_interval`` (1: a sample every 0.5 s
+            frame, what the stream trainer needs), or None for the split's.
     """
 
     navsim_root: Path
@@ -102,6 +118,9 @@ class ProtocolSettings:
     experiment_prefix: str = "stabledrive"
     launcher: Tuple[str, ...] = ("python",)
     stabledrive: Tuple[str, ...] = ("stabledrive",)
+    trainer: str = "stream"
+    segment_length: Optional[int] = None
+    frame_interval: Optional[int] = None
 
 
 @dataclass(frozen=True)
@@ -164,6 +183,12 @@ def check_settings(settings: ProtocolSettings) -> None:
                          "digits, '_', '.' or '-' (it names NAVSIM's run folders)")
     if not settings.launcher or not settings.stabledrive:
         raise ValueError("launcher / stabledrive: expected at least one shell word")
+    if settings.trainer not in TRAINERS:
+        raise ValueError(f"trainer: expected one of {TRAINERS}, got {settings.trainer!r}")
+    for name in ("segment_length", "frame_interval"):
+        value = getattr(settings, name)
+        if value is not None and value <= 0:
+            raise ValueError(f"{name}: expected a positive count, got {value}")
 
 
 def agent_config_text(settings: ProtocolSettings) -> str:
@@ -220,6 +245,9 @@ def common_overrides(settings: ProtocolSettings, stage: str) -> List[str]:
         overrides.append(f"worker={hydra_value(settings.worker)}")
     if not settings.has_route:
         overrides.append("train_test_split.scene_filter.has_route=false")
+    if settings.frame_interval is not None:
+        overrides.append(f"train_test_split.scene_filter.frame_interval="
+                         f"{settings.frame_interval}")
     if settings.log_names:
         overrides += [f"train_logs={hydra_list(settings.log_names)}",
                       f"val_logs={hydra_list(settings.log_names)}"]
@@ -330,10 +358,13 @@ def protocol_stages(settings: ProtocolSettings) -> List[ProtocolStage]:
                               "force_cache_computation=true"),))]
 
     def training(run: TrainingRun, what: str) -> ProtocolStage:
+        how = ("in stream order (memory carried across a log's frames)"
+               if settings.trainer == "stream" else "run_training.py")
         return ProtocolStage(
-            run.name, f"NAVSIM's training: {what} (agent stage {run.agent_stage}), {run.steps} "
-                      f"optimiser steps of batch {settings.batch_size} from {run.init_checkpoint}",
-            ((*launcher, str(scripts / "run_training.py"), *training_overrides(settings, run)),),
+            run.name, f"NAVSIM's training, {how}: {what} (agent stage {run.agent_stage}), "
+                      f"{run.steps} optimiser steps of batch {settings.batch_size} from "
+                      f"{run.init_checkpoint}",
+            ((*launcher, *trainer_words(settings), *training_overrides(settings, run)),),
             new_folder=run_folder(settings, run.name))
 
     if "smm_init" in runs:
@@ -351,6 +382,16 @@ def protocol_stages(settings: ProtocolSettings) -> List[ProtocolStage]:
                                   str(out / "midpoint.pt"), "--report",
                                   str(out / "midpoint_merge.json"), "--force"),)))
     return stages
+
+
+def trainer_words(settings: ProtocolSettings) -> List[str]:
+    """The words after the launcher that start a training run: ``-m
+    stabledrive.navsim.train [--segment-length N]`` (stream) or NAVSIM's ``run_training.py``."""
+    if settings.trainer == "navsim":
+        return [str(script_folder(settings) / "run_training.py")]
+    length = ([] if settings.segment_length is None
+              else ["--segment-length", str(settings.segment_length)])
+    return ["-m", STREAM_TRAINER_MODULE, *length]
 
 
 def shell_word(word: str) -> str:
