@@ -4,9 +4,10 @@ torch 2.0.1), while the rest of stabledrive may use 3.10+.
 The path: every stabledrive module that importing ``stabledrive.navsim.agent`` (and its alias
 ``stabledrive.integrations.navsim``) runs, plus ``stabledrive.models.loading``, which the
 agent imports to load a checkpoint; the training path adds ``stabledrive.navsim.camera_agent``
-(the camera training agent) and the training modules it imports. Module-level imports are
-followed; imports inside functions are not (they run only when their function does, e.g. the
-training scaffold for T1-on).
+(the camera training agent) and the training modules it imports, and
+``stabledrive.navsim.train`` (the stream trainer, run in NAVSIM's environment). Module-level
+imports are followed; imports inside functions are not (they run only when their function does,
+e.g. the training scaffold for T1-on).
 
 Three checks: the sources parse with the 3.9 grammar; an AST scan finds no 3.10-only construct
 that the 3.9 grammar accepts but 3.9 fails on at run time (``X | Y`` between types outside
@@ -30,8 +31,10 @@ import pytest
 SRC = Path(__file__).resolve().parents[2] / "src"
 ENTRY_POINTS = ("stabledrive.navsim.agent", "stabledrive.integrations.navsim",
                 "stabledrive.models.loading")
-#: The NAVSIM camera training agent runs there too, with the training modules it imports.
-TRAINING_ENTRY_POINTS = ENTRY_POINTS + ("stabledrive.navsim.camera_agent",)
+#: The NAVSIM camera training agent runs there too, with the training modules it imports, and so
+#: does the stream trainer (`python -m stabledrive.navsim.train` in NAVSIM's environment).
+TRAINING_ENTRY_POINTS = ENTRY_POINTS + ("stabledrive.navsim.camera_agent",
+                                        "stabledrive.navsim.train")
 PATHS = {"inference": ENTRY_POINTS, "training": TRAINING_ENTRY_POINTS}
 PY39 = (3, 9)
 

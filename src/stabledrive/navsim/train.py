@@ -67,7 +67,15 @@ def stream_dataloader(dataset: Any, cache_path: str, params: Any, segment_length
 
 def run(cfg: Any, segment_length: int) -> None:
     """``run_training.py``'s ``main`` with the stream-ordered training DataLoader (module
-    docstring), on a composed NAVSIM training config ``cfg``."""
+    docstring), on a composed NAVSIM training config ``cfg``.
+
+    Raises:
+        ValueError: ``use_cache_without_dataset`` is false or there is no ``cache_path``.
+    """
+    if not cfg.use_cache_without_dataset or cfg.cache_path is None:
+        raise ValueError("use_cache_without_dataset=true and a cache_path are needed: the "
+                         "stream order reads each sample's log and time from NAVSIM's feature "
+                         "cache (run run_dataset_caching.py with this agent first)")
     import pytorch_lightning as pl
     from hydra.utils import instantiate
     from navsim.planning.training.agent_lightning_module import AgentLightningModule
@@ -75,10 +83,6 @@ def run(cfg: Any, segment_length: int) -> None:
     from omegaconf import OmegaConf
     from torch.utils.data import DataLoader
 
-    if not cfg.use_cache_without_dataset or cfg.cache_path is None:
-        raise ValueError("use_cache_without_dataset=true and a cache_path are needed: the "
-                         "stream order reads each sample's log and time from NAVSIM's feature "
-                         "cache (run run_dataset_caching.py with this agent first)")
     pl.seed_everything(cfg.seed, workers=True)
     agent = instantiate(cfg.agent)
     module = AgentLightningModule(agent=agent)
