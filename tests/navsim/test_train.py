@@ -55,7 +55,7 @@ def test_the_training_loader_walks_each_log_in_time_order(tmp_path):
     loader = train.stream_dataloader(dataset, str(tmp_path), params, segment_length=3,
                                      rank=0, world_size=1, seed=0)
     assert len(loader) == 10 // 2
-    walks = {0: [], 1: []}
+    walks: dict[int, list] = {0: [], 1: []}
     for features, _ in loader:
         assert set(features) == {"sample", *st.STREAM_KEYS}
         for row in range(2):
