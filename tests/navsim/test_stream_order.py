@@ -136,3 +136,21 @@ def test_identities_go_through_navsims_cache_layout(tmp_path):
 def test_scene_loader_identities_read_the_current_frame():
     frames = {"tok": [{"log_name": "log-a", "timestamp": t} for t in (1, 2, 3, 4, 5)]}
     assert so.scene_loader_identities(frames, ["tok"], 4) == [so.SampleIdentity("log-a", 4)]
+
+
+def test_without_a_rank_the_sampler_takes_the_process_groups_when_first_used(monkeypatch):
+    """Lightning starts the process group after the DataLoader is built: a sampler made
+    without a rank reads it when first used, and then walks what that rank's sampler walks."""
+    import torch.distributed as dist
+
+    segments = so.stream_segments(_identities({"a": CYCLE * np.arange(8),
+                                               "b": CYCLE * np.arange(8)}), segment_length=4)
+    lazy = so.StreamBatchSampler(segments, batch_size=1, seed=2)
+    monkeypatch.setattr(dist, "is_initialized", lambda: True)
+    monkeypatch.setattr(dist, "get_rank", lambda: 1)
+    monkeypatch.setattr(dist, "get_world_size", lambda: 2)
+    assert len(lazy) == 16 // 2
+    assert _batches(lazy, 1) == _batches(so.StreamBatchSampler(segments, 1, 1, 2, seed=2), 1)
+    assert _batches(lazy, 1) != _batches(so.StreamBatchSampler(segments, 1, 0, 2, seed=2), 1)
+    with pytest.raises(ValueError, match="give both or neither"):
+        so.StreamBatchSampler(segments, 1, rank=0)

@@ -52,8 +52,7 @@ def test_the_training_loader_walks_each_log_in_time_order(tmp_path):
     tokens = _cache(tmp_path, {"log-a": 6, "log-b": 4})
     dataset = CachedSamples(tokens)
     params = {"batch_size": 2, "num_workers": 0, "pin_memory": False, "prefetch_factor": None}
-    loader = train.stream_dataloader(dataset, str(tmp_path), params, segment_length=3,
-                                     rank=0, world_size=1, seed=0)
+    loader = train.stream_dataloader(dataset, str(tmp_path), params, segment_length=3, seed=0)
     assert len(loader) == 10 // 2
     walks: dict[int, list] = {0: [], 1: []}
     for features, _ in loader:

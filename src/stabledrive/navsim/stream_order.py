@@ -26,7 +26,7 @@ import gzip
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Sequence, Tuple, Union
+from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -165,6 +165,15 @@ def stream_segments(identities: Sequence[SampleIdentity],
     return segments
 
 
+def distributed_rank() -> Tuple[int, int]:
+    """(rank, world size) of this process's ``torch.distributed`` group, (0, 1) without one."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
 class StreamBatchSampler(torch.utils.data.Sampler):
     """Batches of ``(sample index, reset)`` pairs, row r of every batch continuing row r's
     segment (module docstring). Infinite underneath (a row's segment goes on across epochs);
@@ -174,23 +183,42 @@ class StreamBatchSampler(torch.utils.data.Sampler):
     Args:
         segments: `stream_segments`' (the same on every rank).
         batch_size: rows per rank B.
-        rank, world_size: this rank's share of the segments.
+        rank, world_size: this rank's share of the segments; None: this process's
+            ``torch.distributed`` rank, read when the sampler is first used (Lightning starts
+            the process group after the DataLoader is built, in a forked or spawned child).
         seed: seeds the per-epoch segment permutation.
     """
 
-    def __init__(self, segments: List[NDArray[np.int64]], batch_size: int, rank: int = 0,
-                 world_size: int = 1, seed: int = 0) -> None:
-        self.order = SceneSequentialSampler(segments, batch_size, rank=rank,
-                                            world_size=world_size, seed=seed)
-        samples = sum(len(segment) for segment in segments)
-        self.batches_per_epoch = max(1, samples // (batch_size * world_size))
+    def __init__(self, segments: List[NDArray[np.int64]], batch_size: int,
+                 rank: Optional[int] = None, world_size: Optional[int] = None,
+                 seed: int = 0) -> None:
+        if (rank is None) != (world_size is None):
+            raise ValueError("rank and world_size: give both or neither")
+        self.segments = segments
+        self.batch_size = batch_size
+        self.seed = seed
+        self._rank = rank
+        self._world_size = world_size
+        self._order: Optional[SceneSequentialSampler] = None
+
+    @property
+    def order(self) -> SceneSequentialSampler:
+        """The rank's `SceneSequentialSampler` (made on first use)."""
+        if self._order is None:
+            rank, world_size = ((self._rank, self._world_size) if self._rank is not None
+                                and self._world_size is not None else distributed_rank())
+            self._order = SceneSequentialSampler(self.segments, self.batch_size, rank=rank,
+                                                 world_size=world_size, seed=self.seed)
+        return self._order
 
     def __len__(self) -> int:
-        return self.batches_per_epoch
+        samples = sum(len(segment) for segment in self.segments)
+        return max(1, samples // (self.batch_size * self.order.world_size))
 
     def __iter__(self) -> Iterator[List[Tuple[int, bool]]]:
-        for _ in range(self.batches_per_epoch):
-            indices, reset = next(self.order)
+        order = self.order
+        for _ in range(len(self)):
+            indices, reset = next(order)
             yield [(int(i), bool(r)) for i, r in zip(indices.tolist(), reset.tolist())]
 
 

@@ -44,7 +44,8 @@ def training_config_folder() -> Path:
 
 
 def stream_dataloader(dataset: Any, cache_path: str, params: Any, segment_length: int,
-                      rank: int, world_size: int, seed: int) -> Any:
+                      seed: int, rank: Optional[int] = None, world_size: Optional[int] = None
+                      ) -> Any:
     """The training DataLoader in stream order over a ``CacheOnlyDataset``.
 
     Args:
@@ -52,8 +53,9 @@ def stream_dataloader(dataset: Any, cache_path: str, params: Any, segment_length
         cache_path: its cache folder (the identities are read there).
         params: ``dataloader.params`` (``batch_size`` = rows per rank; the rest as NAVSIM's).
         segment_length: samples per segment at most.
-        rank, world_size: this process's DDP rank.
         seed: the per-epoch segment permutation's seed.
+        rank, world_size: the DDP rank; None: the process's ``torch.distributed`` rank when
+            the loader is first iterated (`stream_order.StreamBatchSampler`).
     """
     from torch.utils.data import DataLoader
 
@@ -94,10 +96,10 @@ def run(cfg: Any, segment_length: int) -> None:
                          use_distributed_sampler=False)
     params = OmegaConf.to_container(cfg.dataloader.params, resolve=True)
     train_loader = stream_dataloader(datasets[0], cfg.cache_path, params, segment_length,
-                                     trainer.global_rank, trainer.world_size, int(cfg.seed))
+                                     int(cfg.seed))
     print(f"navsim train: {len(datasets[0])} training samples in "
-          f"{len(train_loader.batch_sampler.order.segments)} stream segments, "
-          f"{len(datasets[1])} validation samples", flush=True)
+          f"{len(train_loader.batch_sampler.segments)} stream segments, {len(datasets[1])} "
+          "validation samples", flush=True)
     val_loader = DataLoader(datasets[1], **cfg.dataloader.params, shuffle=False)
     trainer.fit(model=module, train_dataloaders=train_loader, val_dataloaders=val_loader)
 
