@@ -23,6 +23,7 @@
 from __future__ import annotations
 
 import gzip
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +39,8 @@ from stabledrive.data.sampler import SceneSequentialSampler
 from stabledrive.evaluation.safe_pickle import loads_restricted
 from stabledrive.navsim.streaming import (CYCLE_TOLERANCE_US, CYCLE_US, STREAM_LOG_KEY,
                                           STREAM_RESET_KEY, STREAM_TIMESTAMP_KEY)
+
+LOGGER = logging.getLogger(__name__)
 
 #: The agent's sample-identity target builder (its cache file ``<name>.gz``).
 IDENTITY_BUILDER_NAME = "stabledrive_sample_identity"
@@ -209,6 +212,8 @@ class StreamBatchSampler(torch.utils.data.Sampler):
                                 and self._world_size is not None else distributed_rank())
             self._order = SceneSequentialSampler(self.segments, self.batch_size, rank=rank,
                                                  world_size=world_size, seed=self.seed)
+            LOGGER.info("stream order: rank %d of %d, %d rows, first segments %s", rank,
+                        world_size, self.batch_size, self._order.state_dict()["queue"][:8])
         return self._order
 
     def __len__(self) -> int:
