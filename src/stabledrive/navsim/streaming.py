@@ -17,8 +17,9 @@ Frames and time of a stream:
 * its "global" frame is the lidar frame of the stream's first sample; a sample's pose in it is
   chained from the previous one through the sample's own history: with one cycle between
   samples, history frame F-2 of sample k+1 is the current frame of sample k, so
-  ``global_from_current(k+1) = global_from_current(k) @ inv(current_from_frame[F-2])``
-  (float64, the 2-D ego poses of the features);
+  ``global_from_current(k+1) = global_from_current(k) @ inv(current_from_previous)`` with
+  ``current_from_previous = current_from_frame[F-2]`` of sample k+1 (float64, the 2-D ego
+  poses of the features);
 * its clock is NAVSIM's 0.5 s grid from the stream's first sample (0, 0.5 s, 1 s, ...), the
   same spacing as the rebuild's history offsets at test time (`builders.camera_batch`), so
   training and test cycles see the same time steps.
@@ -162,23 +163,26 @@ def stream_cycles(model: SparseDrivePlanner, scaffold: Optional[MotionStageScaff
         stream = streams[row]
         if stream is not None and continues(stream, log, timestamp,
                                             bool(features[STREAM_RESET_KEY][row])):
-            previous_to_current = selected["current_from_frame"][0, F - 2].to(torch.float64)
-            pose = stream.global_from_current @ torch.linalg.inv(previous_to_current.cpu())
+            # (4, 4) the previous sample's current lidar frame -> this sample's
+            current_from_previous = selected["current_from_frame"][0, F - 2].to(torch.float64)
+            global_from_current = (stream.global_from_current
+                                   @ torch.linalg.inv(current_from_previous.cpu()))
             time_us, memory, state = stream.time_us + CYCLE_US, stream.memory, stream.state
             reset = False
         else:
-            pose = torch.eye(4, dtype=torch.float64)
+            global_from_current = torch.eye(4, dtype=torch.float64)
             time_us, state, reset = 0, None, True
             memory = model.initial_memory(1, device)
         camera = dataclasses.replace(
             camera_batch(selected, F - 1, (f"row{row}",), torch.tensor([log])),
-            timestamps_us=torch.tensor([time_us], dtype=torch.int64), lidar2global=pose[None],
+            timestamps_us=torch.tensor([time_us], dtype=torch.int64),
+            lidar2global=global_from_current[None],
             reset=torch.tensor([reset]))
         camera.validate()
         command = torch.nn.functional.one_hot(selected["command"][:, F - 1],
                                               NUM_COMMANDS).to(images.dtype)
         output, new_state, new_memory = model(camera.to(device), command, state, memory)
         cycles.append((output, scaffold_refinement(scaffold, output, command)))
-        carried.append(RowStream(new_memory.detach(), detached(new_state), pose, time_us, log,
-                                 timestamp))
+        carried.append(RowStream(new_memory.detach(), detached(new_state), global_from_current,
+                                 time_us, log, timestamp))
     return cycles, carried
