@@ -126,6 +126,7 @@ def _assert_same(a, b, exact: bool) -> None:
             torch.testing.assert_close(value, other, rtol=1e-5, atol=1e-5, msg=name)
 
 
+@pytest.mark.slow
 def test_a_carried_stream_equals_a_replay_of_the_same_frames(agent, samples):
     """Samples k..k+3 streamed (one cycle each, memory and instances carried) give at every
     step the outputs of a rebuild that plays the same frames from frame k: the history frames
@@ -157,6 +158,7 @@ def test_a_reset_is_a_fresh_memory_and_a_new_log_or_a_gap_resets_too(agent, samp
         _assert_same(output, fresh, exact=True)
 
 
+@pytest.mark.slow
 def test_rows_never_read_another_rows_stream(agent, samples):
     """Two rows walking two segments side by side give each row exactly its single-row
     stream, whichever row it is."""
@@ -171,6 +173,7 @@ def test_rows_never_read_another_rows_stream(agent, samples):
         _assert_same(swapped[step][1], alone_first[step][0], exact=True)
 
 
+@pytest.mark.slow
 def test_training_steps_carry_detached_streams_off_the_state_dict(agent, samples):
     """Two optimiser steps of the agent's own forward (train mode, stream keys) on one row:
     the second step's backward must not reach the first's graph, the carried memory has no
