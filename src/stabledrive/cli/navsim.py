@@ -201,7 +201,10 @@ def run_train(args: argparse.Namespace) -> int:
     from stabledrive.navsim.train import main
 
     length = [] if args.segment_length is None else ["--segment-length", str(args.segment_length)]
-    main([*length, *args.overrides])
+    try:
+        main([*length, *args.overrides])
+    except ImportError as error:  # not NAVSIM's environment: one line naming what to install
+        raise ValueError(str(error)) from None
     return 0
 
 

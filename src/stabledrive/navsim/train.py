@@ -29,6 +29,7 @@ import sys
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
+from stabledrive.navsim.agent import INSTALL_HINT
 from stabledrive.navsim.stream_order import (DEFAULT_SEGMENT_LENGTH, StreamBatchSampler,
                                              StreamDataset, cached_identities, stream_segments)
 
@@ -105,14 +106,25 @@ def run(cfg: Any, segment_length: int) -> None:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
-    """The command line (module docstring): our options, then Hydra's overrides."""
+    """The command line (module docstring): our options, then Hydra's overrides.
+
+    Raises:
+        ImportError: NAVSIM, Hydra or pytorch_lightning do not import (naming what to install).
+    """
     parser = argparse.ArgumentParser(prog="stabledrive.navsim.train", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--segment-length", type=int, default=DEFAULT_SEGMENT_LENGTH,
                         help="samples per stream segment at most (default "
                              f"{DEFAULT_SEGMENT_LENGTH}: 20 s)")
     args, overrides = parser.parse_known_args(list(sys.argv[1:] if argv is None else argv))
-    import hydra
+    try:
+        import hydra
+        import navsim.planning.script  # noqa: F401  (the training config's package)
+        import pytorch_lightning  # noqa: F401
+    except ImportError as error:
+        raise ImportError(f"stabledrive navsim train runs in NAVSIM's environment (NAVSIM, "
+                          f"Hydra, pytorch_lightning): {INSTALL_HINT} (import failed: "
+                          f"{error})") from None
 
     def hydra_main(cfg: Any) -> None:
         run(cfg, args.segment_length)
