@@ -11,7 +11,12 @@
   ``Scene`` (camera images, ``lidar2img``, trajectory, box and box-motion targets);
 * `camera_agent`: the NAVSIM training agent of the SparseDrive camera planner
   (``StableDriveCameraAgent``, NAVSIM imported only when it is asked for);
-* `protocol`: the StableDrive protocol on NAVSIM as a script of NAVSIM's own Hydra runs
+* `streaming`: the camera agent's training forward with memory carried across a log's frames;
+* `stream_order`: sample identities, segments and the stream batch sampler over NAVSIM's
+  samples;
+* `train`: NAVSIM's training in stream order (``stabledrive navsim train``, ``python -m
+  stabledrive.navsim.train``);
+* `protocol`: the StableDrive protocol on NAVSIM as a script of NAVSIM runs
   (``stabledrive navsim protocol``) and the export of their Lightning checkpoints.
 
 May import: config, types, geometry, data, metrics, models, training (the camera agent's
