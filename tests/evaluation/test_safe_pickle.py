@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from stabledrive.evaluation.safe_pickle import UnsafePickleError, load_restricted
+from stabledrive.evaluation.safe_pickle import UnsafePickleError, load_restricted, loads_restricted
 
 PROTOCOLS = (0, 2, 4, 5)
 
@@ -132,3 +132,18 @@ def test_code_in_a_torch_save_file_is_refused(tmp_path):
         with pytest.raises(UnsafePickleError, match=r"global (posix|nt)\.system"):
             load_restricted(path)
     assert not marker.exists()
+
+
+def test_pickle_bytes_read_back_and_code_in_them_is_refused(tmp_path):
+    """``loads_restricted``: the same allowlist on a pickle's bytes (e.g. a gzip file's
+    content, NAVSIM's feature cache); errors name the given source."""
+    data = {"sample_timestamp_us": torch.tensor(5, dtype=torch.int64), "log": "a"}
+    read = loads_restricted(pickle.dumps(data), "cache/x.gz")
+    assert read["log"] == "a" and torch.equal(read["sample_timestamp_us"], torch.tensor(5))
+    marker = tmp_path / "ran"
+    for payload in _payloads(marker).values():
+        with pytest.raises(UnsafePickleError, match="^cache/x.gz: "):
+            loads_restricted(pickle.dumps({"x": payload}), "cache/x.gz")
+    assert not marker.exists()
+    with pytest.raises(UnsafePickleError, match="cache/x.gz: not a readable pickle"):
+        loads_restricted(b"not a pickle", "cache/x.gz")
