@@ -1,8 +1,9 @@
 """The stand-in loader (tests/helpers/navsim_loader.py) against NAVSIM's own loading code, on the
-mini log: the same scenes, and field for field the same ``AgentInput`` and ``Scene``; and our
+mini log: the same scenes, and field for field the same ``AgentInput`` and ``Scene``; our
 camera training agent inside NAVSIM's own agent, dataset and Lightning code (that test also
-needs ``pytorch_lightning``; the source tree then needs ``navsim/agents/abstract_agent.py`` and
-``navsim/planning/training`` too).
+needs ``pytorch_lightning``); and the stream order and streaming forward on NAVSIM's own cache
+(these last two need ``navsim/agents/abstract_agent.py`` and ``navsim/planning/training`` in the
+source tree too).
 
 Runs (v1.1 or v2.x; v2.x's added fields are skipped on v1.1) where NAVSIM's code is: an
 installed ``navsim`` (a NAVSIM machine), or a source tree of it named by
@@ -192,6 +193,59 @@ def test_the_camera_agent_trains_and_plans_on_navsims_own_code(navsim_code, data
         trajectory = agent.compute_trajectory(loader.get_agent_input_from_token(loader.tokens[0]))
         assert isinstance(trajectory, dataclasses.Trajectory)
         assert trajectory.poses.shape == (8, 3) and np.isfinite(trajectory.poses).all()
+    finally:
+        builders._builder_classes.cache_clear()
+        camera_agent._agent_class.cache_clear()
+
+
+def test_the_stream_order_and_forward_run_on_navsims_own_cache(navsim_code, dataroot, nusc,
+                                                                tmp_path, monkeypatch):
+    """NAVSIM's own SceneLoader (``frame_interval=1``), training Dataset (caching our
+    identity builder's file) and CacheOnlyDataset feed the stream order; the streaming forward
+    over the first 4 samples of the log equals, step by step, the rebuild of the same frames
+    from the first one (as `test_streaming.py` shows on the stand-ins)."""
+    import torch
+
+    from stabledrive.navsim import builders, camera_agent, stream_order, streaming
+
+    dataclasses, dataloader = navsim_code
+    from navsim.planning.training.dataset import CacheOnlyDataset, Dataset
+
+    builders._builder_classes.cache_clear()
+    camera_agent._agent_class.cache_clear()
+    try:
+        cameras = [name for name, on in SIX_CAMERAS.items() if on is True]
+        agent = camera_agent.StableDriveCameraAgent(cameras=cameras)
+        log = build_mini_log(dataroot, tmp_path, nusc=nusc)
+        monkeypatch.setattr(dataclasses.Scene, "_build_map_api",
+                            classmethod(lambda cls, name: None))
+        loader = dataloader.SceneLoader(log.logs_folder, log.sensor_folder,
+                                        dataclasses.SceneFilter(has_route=False,
+                                                                frame_interval=1, max_scenes=6),
+                                        sensor_config=agent.get_sensor_config())
+        cache = tmp_path / "cache"
+        Dataset(loader, agent.get_feature_builders(), agent.get_target_builders(),
+                cache_path=str(cache), force_cache_computation=True)
+        samples = CacheOnlyDataset(str(cache), agent.get_feature_builders(),
+                                   agent.get_target_builders(), log_names=[log.log_name])
+        identities = stream_order.cached_identities(cache, samples.tokens)
+        (segment,) = stream_order.stream_segments(identities, segment_length=6)
+        stream = stream_order.StreamDataset(samples, identities)
+        rows = camera_agent.camera_rows(cameras)
+        streams: list = [None]
+        with torch.no_grad():
+            for step, index in enumerate(segment[:4].tolist()):
+                features = {k: v[None] for k, v in stream[(index, step == 0)][0].items()}
+                ((streamed, _),), streams = streaming.stream_cycles(agent.model.eval(), None,
+                                                                    features, rows, streams)
+                replay = {k: v[:, -(step + 1):] if k in builders.FEATURE_KEYS else v
+                          for k, v in features.items()}
+                (rebuilt,) = camera_agent.plan_rows(agent.model, None, replay, rows)
+                torch.testing.assert_close(streamed.plan.queries, rebuilt.output.plan.queries,
+                                           rtol=1e-5, atol=1e-5)
+                torch.testing.assert_close(streamed.plan.selected,
+                                           rebuilt.output.plan.selected, rtol=1e-5, atol=1e-5)
+        assert bool(streamed.plan.history_valid.all())
     finally:
         builders._builder_classes.cache_clear()
         camera_agent._agent_class.cache_clear()
