@@ -38,6 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="output folder (navsim_logs/ and sensor_blobs/ go under it)")
     build.set_defaults(func=run_build_log)
     register_protocol(commands)
+    register_train(commands)
     register_export(commands)
 
 
@@ -58,12 +59,14 @@ Write OUT/protocol.sh, the StableDrive protocol on NAVSIM as NAVSIM's own Hydra 
 camera agent (stabledrive.navsim.camera_agent.StableDriveCameraAgent), and the agent's Hydra
 config OUT/config/agent/stabledrive_camera_agent.yaml (found through hydra.searchpath; NAVSIM's
 tree is not edited). Stages, one shell function each (protocol.sh STAGE... runs only those):
-cache (run_dataset_caching.py), with --init-steps smm_init (run_training.py, agent stage
-smm-init, from --init) and export_smm_init, t0 (run_training.py, agent stage smm) and t1 (stage
+cache (run_dataset_caching.py), with --init-steps smm_init (the training, agent stage
+smm-init, from --init) and export_smm_init, t0 (the training, agent stage smm) and t1 (stage
 msts) from the same SMM initialisation under matched budgets (--steps optimiser steps =
 trainer max_steps = the agent's train.steps, the same batch, seed and overrides), export_t0 /
 export_t1 (stabledrive navsim export), retire (stabledrive ckpt retire T1 -> T1-off) and
-midpoint (stabledrive ckpt merge, alpha 0.5). The script needs NAVSIM_EXP_ROOT and
+midpoint (stabledrive ckpt merge, alpha 0.5). The training is `python -m
+stabledrive.navsim.train` (--trainer stream, the default: memory carried across a log's frames)
+or NAVSIM's run_training.py (--trainer navsim). The script needs NAVSIM_EXP_ROOT and
 OPENSCENE_DATA_ROOT. See docs/navsim.md.
 """
 
@@ -120,6 +123,17 @@ def register_protocol(commands: argparse._SubParsersAction) -> None:
     protocol.add_argument("--seed", type=int, default=0, help="NAVSIM's training seed")
     protocol.add_argument("--experiment-prefix", default="stabledrive",
                           help="NAVSIM experiment names are PREFIX_cache, PREFIX_t0, ...")
+    protocol.add_argument("--trainer", choices=["stream", "navsim"], default="stream",
+                          help="the training runs: stream (default; `python -m "
+                               "stabledrive.navsim.train`, memory carried across a log's "
+                               "frames as on nuScenes, needs a split one cycle apart) or navsim "
+                               "(NAVSIM's run_training.py, memory rebuilt per sample)")
+    protocol.add_argument("--segment-length", type=int, default=None,
+                          help="the stream trainer's samples per segment (default: its own, "
+                               "20 s)")
+    protocol.add_argument("--frame-interval", type=int, default=None,
+                          help="NAVSIM's scene filter frame_interval (default: the split's; "
+                               "navtrain has 1, the mini split needs 1 for the stream trainer)")
     protocol.add_argument("--launcher", default="python",
                           help="shell words that run a NAVSIM script (default python)")
     protocol.add_argument("--stabledrive", dest="stabledrive_command", default="stabledrive",
@@ -140,7 +154,8 @@ def run_protocol(args: argparse.Namespace) -> int:
         accelerator=args.accelerator, devices=args.devices, num_workers=args.num_workers,
         seed=args.seed, experiment_prefix=args.experiment_prefix,
         launcher=tuple(shlex.split(args.launcher)),
-        stabledrive=tuple(shlex.split(args.stabledrive_command)))
+        stabledrive=tuple(shlex.split(args.stabledrive_command)), trainer=args.trainer,
+        segment_length=args.segment_length, frame_interval=args.frame_interval)
     for name in ("training", "dataset_caching"):
         if navsim_script_path(settings, name) is None:
             raise ValueError(f"--navsim-root {args.navsim_root}: no navsim/planning/script/"
@@ -154,6 +169,42 @@ def run_protocol(args: argparse.Namespace) -> int:
           f"{settings.devices} device(s) for T0 and T1; SMM-init: "
           + (f"{settings.init_steps} steps from {args.init}" if settings.init_steps
              else f"{args.init} as is"))
+    return 0
+
+
+TRAIN_DESCRIPTION = """\
+NAVSIM's training (run_training.py's Hydra command line and config, NAVSIM's CacheOnlyDataset,
+AgentLightningModule and Lightning Trainer) with the camera agent's memory carried across a log's
+frames: the training DataLoader walks each log in time order, one segment per batch row (at most
+--segment-length samples; segments permuted per epoch by `seed`, dealt out per DDP rank), and the
+agent's forward runs one cycle per row from the row's carried memory. Validation rebuilds the
+memory from the history frames, as at test time. Needs use_cache_without_dataset=true (a cache of
+this agent from run_dataset_caching.py) and a split cut one cycle apart
+(train_test_split.scene_filter.frame_interval=1). Runs in NAVSIM's environment; the same as
+`python -m stabledrive.navsim.train` there (Python 3.9). See docs/navsim.md.
+"""
+
+
+def register_train(commands: argparse._SubParsersAction) -> None:
+    train = commands.add_parser(
+        "train", help="NAVSIM's training with memory carried across a log's frames",
+        description=TRAIN_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    train.add_argument("--segment-length", type=int, default=None,
+                       help="samples per stream segment at most (default: 20 s of samples, "
+                            "stream_order.DEFAULT_SEGMENT_LENGTH)")
+    train.add_argument("overrides", nargs=argparse.REMAINDER, metavar="HYDRA_OVERRIDE",
+                       help="run_training.py's overrides (agent=..., train_test_split=..., ...)")
+    train.set_defaults(func=run_train)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from stabledrive.navsim.train import main
+
+    length = [] if args.segment_length is None else ["--segment-length", str(args.segment_length)]
+    try:
+        main([*length, *args.overrides])
+    except ImportError as error:  # not NAVSIM's environment: one line naming what to install
+        raise ValueError(str(error)) from None
     return 0
 
 
