@@ -22,11 +22,13 @@ Any other global is refused before anything is called, with its dotted name in t
 from __future__ import annotations
 
 import collections
+import contextlib
 import io
 import pickle
 import re
 import warnings
 from pathlib import Path
+from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
@@ -235,7 +237,7 @@ def load_restricted(path: str | Path) -> Any:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
-    try:
+    with _unreadable_named(str(path)):
         with open(path, "rb") as f:
             if f.read(4) == _ZIP_MAGIC:
                 return _torch_load(path)
@@ -244,19 +246,20 @@ def load_restricted(path: str | Path) -> Any:
         if type(value) is int and value == TORCH_LEGACY_MAGIC_NUMBER:
             return _torch_load(path)
         return value
-    except UnsafePickleError as error:
-        raise UnsafePickleError(f"{path}: {error}") from None
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError,
-            IndexError, RuntimeError) as error:
-        raise UnsafePickleError(f"{path}: not a readable pickle of arrays and tensors "
-                                f"({type(error).__name__}: {error})") from None
 
 
 def loads_restricted(data: bytes, name: str) -> Any:
     """Unpickle the plain pickle ``data`` (e.g. a gzip file's content) with only the
     :data:`ALLOWED_GLOBALS`; errors name ``name`` (the file it came from)."""
-    try:
+    with _unreadable_named(name):
         return _RestrictedUnpickler(io.BytesIO(data)).load()
+
+
+@contextlib.contextmanager
+def _unreadable_named(name: str) -> Iterator[None]:
+    """Any error of unpickling inside the block becomes one `UnsafePickleError` naming ``name``."""
+    try:
+        yield
     except UnsafePickleError as error:
         raise UnsafePickleError(f"{name}: {error}") from None
     except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError,
