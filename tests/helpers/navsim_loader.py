@@ -491,3 +491,9 @@ def poisoned_future_log(log_path: Path, token: str, out: Path, command: int = 3)
     logs.mkdir()
     (logs / log_path.name).write_bytes(pickle.dumps(frames))
     return logs
+
+
+def no_nuplan_map(cls: type, name: str) -> None:
+    """A `Scene._build_map_api` for the mini log, whose map is nuScenes', not a nuPlan map
+    (``monkeypatch.setattr(Scene, "_build_map_api", classmethod(no_nuplan_map))``)."""
+    return None

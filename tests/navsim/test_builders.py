@@ -20,17 +20,12 @@ from stabledrive.data.camera_dataset import CameraDataset
 from stabledrive.geometry import se3_from_translation_quaternion
 from stabledrive.navsim import builders as nb
 from stabledrive.navsim.agent import ego_from_lidar, navsim_to_lidar_plan
-from stabledrive.navsim.mini_log import NAVSIM_FROM_NUSCENES_CAMERA, build_mini_log
+from stabledrive.navsim.mini_log import NAVSIM_FROM_NUSCENES_CAMERA
 from stabledrive.nuscenes_names import CAMERA_CHANNELS
 
 SIX_CAMERAS = nl.SensorConfig(cam_f0=True, cam_l0=True, cam_l1=True, cam_l2=False, cam_r0=True,
                               cam_r1=True, cam_r2=False, cam_b0=True, lidar_pc=False)
 CFG = CameraInputConfig()
-
-
-@pytest.fixture(scope="module")
-def mini_log(dataroot, nusc, tmp_path_factory):
-    return build_mini_log(dataroot, tmp_path_factory.mktemp("navsim"), nusc=nusc)
 
 
 @pytest.fixture(scope="module")
@@ -49,14 +44,10 @@ def features(loader, token):
     return nb.agent_input_features(loader.get_agent_input_from_token(token), CFG)
 
 
-def _no_map(cls, name):
-    return None  # the log's map is nuScenes', not a nuPlan map (test_mini_log.py)
-
-
 @pytest.fixture(scope="module")
 def scene(loader, token):
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(nl.Scene, "_build_map_api", classmethod(_no_map))
+        patch.setattr(nl.Scene, "_build_map_api", classmethod(nl.no_nuplan_map))
         return loader.get_scene_from_token(token)
 
 
@@ -223,7 +214,7 @@ def test_features_read_no_future_frame(scene, features, mini_log, tmp_path, toke
     after = nb.agent_input_features(changed.get_agent_input_from_token(token), CFG)
     for key in nb.FEATURE_KEYS:
         assert torch.equal(after[key], features[key]), key
-    monkeypatch.setattr(nl.Scene, "_build_map_api", classmethod(_no_map))
+    monkeypatch.setattr(nl.Scene, "_build_map_api", classmethod(nl.no_nuplan_map))
     future_scene = changed.get_scene_from_token(token)
     assert not torch.equal(nb.scene_targets(future_scene)["trajectory"],
                            nb.scene_targets(scene)["trajectory"])

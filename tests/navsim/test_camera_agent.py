@@ -20,35 +20,12 @@ from stabledrive.models.sparsedrive.planner import SparseDriveCyclePlanner
 from stabledrive.navsim import builders as nb
 from stabledrive.navsim import camera_agent as ca
 from stabledrive.navsim.agent import lidar_plan_to_navsim
-from stabledrive.navsim.mini_log import build_mini_log
 from stabledrive.types import SceneBatch
 
 #: The mini log has no CAM_L2 / CAM_R2 (nuScenes has six cameras).
 CAMERAS = tuple(name for name in nb.CAMERA_FIELDS if name not in ("cam_l2", "cam_r2"))
 #: A short schedule without warm-up, so a few steps move the weights.
 OVERRIDES = ("train.steps=4", "optim.warmup_steps=0")
-
-
-@pytest.fixture(scope="module")
-def mini_log(dataroot, nusc, tmp_path_factory):
-    return build_mini_log(dataroot, tmp_path_factory.mktemp("navsim"), nusc=nusc)
-
-
-def _no_map(cls, name):
-    return None  # the log's map is nuScenes', not a nuPlan map (test_mini_log.py)
-
-
-@pytest.fixture()
-def navsim(monkeypatch, request):
-    """NAVSIM's agent API of the version ``request.param`` (default v2.2), the agent class
-    rebuilt on it."""
-    api.install(monkeypatch, getattr(request, "param", "v2.2"))
-    monkeypatch.setattr(nl.Scene, "_build_map_api", classmethod(_no_map))
-    nb._builder_classes.cache_clear()
-    ca._agent_class.cache_clear()
-    yield
-    nb._builder_classes.cache_clear()
-    ca._agent_class.cache_clear()
 
 
 def _agent(stage: str = "smm"):

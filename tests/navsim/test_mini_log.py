@@ -24,11 +24,6 @@ SIX_CAMERAS = dict(cam_f0=True, cam_l0=True, cam_l1=True, cam_l2=False, cam_r0=T
 
 
 @pytest.fixture(scope="module")
-def mini_log(dataroot, nusc, tmp_path_factory):
-    return build_mini_log(dataroot, tmp_path_factory.mktemp("navsim"), nusc=nusc)
-
-
-@pytest.fixture(scope="module")
 def frames(mini_log):
     return read_log(mini_log.log_path)
 

@@ -17,31 +17,10 @@ from stabledrive.navsim import builders as nb
 from stabledrive.navsim import camera_agent as ca
 from stabledrive.navsim import stream_order as so
 from stabledrive.navsim import streaming as st
-from stabledrive.navsim.mini_log import build_mini_log
 
 #: The mini log has no CAM_L2 / CAM_R2.
 CAMERAS = tuple(name for name in nb.CAMERA_FIELDS if name not in ("cam_l2", "cam_r2"))
 OVERRIDES = ("train.steps=4", "optim.warmup_steps=0")
-
-
-@pytest.fixture(scope="module")
-def mini_log(dataroot, nusc, tmp_path_factory):
-    return build_mini_log(dataroot, tmp_path_factory.mktemp("navsim"), nusc=nusc)
-
-
-def _no_map(cls, name):
-    return None  # the log's map is nuScenes', not a nuPlan map
-
-
-@pytest.fixture()
-def navsim(monkeypatch):
-    api.install(monkeypatch, "v2.2")
-    monkeypatch.setattr(nl.Scene, "_build_map_api", classmethod(_no_map))
-    nb._builder_classes.cache_clear()
-    ca._agent_class.cache_clear()
-    yield
-    nb._builder_classes.cache_clear()
-    ca._agent_class.cache_clear()
 
 
 @pytest.fixture()
