@@ -78,8 +78,8 @@ def test_two_ranks_average_to_the_global_batch_loss_and_gradient(tmp_path: Path)
     torch.testing.assert_close(mean_loss, alone.detach(), rtol=1e-6, atol=0.0)
     torch.testing.assert_close(ranks[0]["grad"], weight.grad, rtol=1e-6, atol=0.0)
     # The shares' own counts would not give it: their mean is far from the global loss.
-    own = [rows_and_loss(None, masked_l1, focal_loss, first, 4)[0] for first in (0, 4)]
-    assert abs(float((own[0] + own[1]) / 2 - alone)) > 1e-2 * float(alone)
+    own = [rows_and_loss(None, masked_l1, focal_loss, first, 4)[0].item() for first in (0, 4)]
+    assert abs((own[0] + own[1]) / 2 - alone.item()) > 1e-2 * alone.item()
 
 
 def test_one_process_gets_its_own_count_unchanged() -> None:
