@@ -23,7 +23,7 @@ import pytest
 from stabledrive.data.nuscenes import dataroot_from_env
 
 #: Fixtures shared by the test files of one subject (imported by name from tests/helpers).
-pytest_plugins = ["helpers.sparsedrive_fixtures"]
+pytest_plugins = ["helpers.sparsedrive_fixtures", "helpers.navsim_fixtures"]
 
 #: Under pytest-xdist these test files start first, longest first (one test file runs on one
 #: worker with ``--dist loadfile``), so the last file to finish is a short one. CPU seconds

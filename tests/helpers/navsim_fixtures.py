@@ -1,5 +1,6 @@
-"""Fixtures shared by the NAVSIM tests: the converted mini log and NAVSIM's camera-agent API
-behind the stand-ins of ``helpers.navsim_loader`` / ``helpers.navsim_agent_api``."""
+"""Fixtures shared by the NAVSIM tests (a plugin of tests/conftest.py): the converted mini log
+and NAVSIM's camera-agent API behind the stand-ins of ``helpers.navsim_loader`` /
+``helpers.navsim_agent_api``."""
 
 from __future__ import annotations
 
