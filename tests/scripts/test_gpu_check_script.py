@@ -47,8 +47,8 @@ def test_script_parses_and_every_benchmark_call_has_valid_arguments() -> None:
 
 def test_script_names_existing_tests_and_time_limits_fit_eight_minutes() -> None:
     words = [w for command in _commands() for w in command]
-    tests = [w for w in words if w.startswith("tests/")]
-    assert tests and all((ROOT / t).is_file() for t in tests)
+    tests = [w for w in words if w.startswith("tests/")]  # files or node ids
+    assert tests and all((ROOT / t.split("::")[0]).is_file() for t in tests)
     limits = [int(m) for m in re.findall(r"timeout (\d+)", SCRIPT.read_text())]
     assert limits and sum(limits) <= 8 * 60
     # the CUDA tests are collected and skipped on a CPU, not broken
