@@ -1,8 +1,10 @@
-"""scripts/gpu_check.sh cannot run here (no GPU); what a CPU can check of it is checked."""
+"""scripts/gpu_check.sh cannot run here (no GPU), nor scripts/device_bundle.sh --run (it runs
+it); what a CPU can check of them is checked."""
 
 from __future__ import annotations
 
 import importlib.util
+import os
 import re
 import shlex
 import subprocess
@@ -13,6 +15,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "gpu_check.sh"
+BUNDLE = ROOT / "scripts" / "device_bundle.sh"
 
 
 def _bench_module():
@@ -57,3 +60,13 @@ def test_script_names_existing_tests_and_time_limits_fit_eight_minutes() -> None
                               "-rs", "-p", "no:cacheprovider", *tests], capture_output=True,
                              text=True, cwd=ROOT, timeout=300)
         assert run.returncode == 0 and "SKIPPED" in run.stdout, run.stdout + run.stderr
+
+
+def test_device_bundle_parses_and_refuses_a_missing_dataroot(tmp_path: Path) -> None:
+    subprocess.run(["bash", "-n", str(BUNDLE)], check=True)
+    # A folder that is not a nuScenes dataroot (no v1.0-mini tables): refused before any
+    # download or write.
+    run = subprocess.run(["bash", str(BUNDLE)], capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "STABLEDRIVE_DATAROOT": str(tmp_path)})
+    assert run.returncode == 2, run.stdout + run.stderr
+    assert f"no bundled data at {tmp_path} (expected {tmp_path}/v1.0-mini" in run.stderr
