@@ -27,7 +27,6 @@ import pytest
 
 from helpers import navsim_loader as nl
 from helpers import nuplan_stand_in
-from stabledrive.navsim.mini_log import build_mini_log
 
 SIX_CAMERAS = dict(cam_f0=True, cam_l0=True, cam_l1=True, cam_l2=False, cam_r0=True,
                    cam_r1=True, cam_r2=False, cam_b0=True, lidar_pc=False)
@@ -84,22 +83,21 @@ def _same(theirs, ours, path: str) -> None:
         assert theirs == ours, (path, theirs, ours)
 
 
-def test_the_stand_in_loads_the_mini_log_as_navsim_does(navsim_code, dataroot, nusc, tmp_path,
-                                                       monkeypatch):
+def test_the_stand_in_loads_the_mini_log_as_navsim_does(navsim_code, mini_log, monkeypatch):
     dataclasses, dataloader = navsim_code
-    log = build_mini_log(dataroot, tmp_path, nusc=nusc)
-    assert len(dataloader.SceneLoader(log.logs_folder, log.sensor_folder,
+    assert len(dataloader.SceneLoader(mini_log.logs_folder, mini_log.sensor_folder,
                                       dataclasses.SceneFilter())) == 0  # no route
-    theirs = dataloader.SceneLoader(log.logs_folder, log.sensor_folder,
+    theirs = dataloader.SceneLoader(mini_log.logs_folder, mini_log.sensor_folder,
                                     dataclasses.SceneFilter(has_route=False),
                                     sensor_config=dataclasses.SensorConfig(**SIX_CAMERAS))
-    ours = nl.SceneLoader(log.logs_folder, log.sensor_folder, nl.SceneFilter(has_route=False),
+    ours = nl.SceneLoader(mini_log.logs_folder, mini_log.sensor_folder,
+                          nl.SceneFilter(has_route=False),
                           sensor_config=nl.SensorConfig(**SIX_CAMERAS))
     assert theirs.tokens == ours.tokens and len(ours.tokens) == 2
     with pytest.raises(AssertionError, match="singapore-queenstown is invalid"):
         theirs.get_scene_from_token(theirs.tokens[0])
     for scene_class in (dataclasses.Scene, nl.Scene):
-        monkeypatch.setattr(scene_class, "_build_map_api", classmethod(lambda cls, name: None))
+        monkeypatch.setattr(scene_class, "_build_map_api", classmethod(nl.no_nuplan_map))
     for token in ours.tokens:
         _same(theirs.get_agent_input_from_token(token), ours.get_agent_input_from_token(token),
               "agent_input")
@@ -107,7 +105,7 @@ def test_the_stand_in_loads_the_mini_log_as_navsim_does(navsim_code, dataroot, n
         _same(scene, stand_in, "scene")
         _same(scene.get_future_trajectory(8), stand_in.get_future_trajectory(8), "future")
         _same(scene.get_agent_input(), stand_in.get_agent_input(), "scene.get_agent_input()")
-    with_l2 = dataloader.SceneLoader(log.logs_folder, log.sensor_folder,
+    with_l2 = dataloader.SceneLoader(mini_log.logs_folder, mini_log.sensor_folder,
                                      dataclasses.SceneFilter(has_route=False),
                                      sensor_config=dataclasses.SensorConfig(
                                          **{**SIX_CAMERAS, "cam_l2": True}))
@@ -115,8 +113,7 @@ def test_the_stand_in_loads_the_mini_log_as_navsim_does(navsim_code, dataroot, n
         with_l2.get_agent_input_from_token(with_l2.tokens[0])
 
 
-def test_the_feature_builder_runs_on_navsims_own_agent_input(navsim_code, dataroot, nusc,
-                                                             tmp_path):
+def test_the_feature_builder_runs_on_navsims_own_agent_input(navsim_code, mini_log):
     """NAVSIM's AgentInput (its code) -> our builder as NAVSIM's AbstractFeatureBuilder: the
     features of the stand-in's AgentInput."""
     import torch
@@ -125,13 +122,13 @@ def test_the_feature_builder_runs_on_navsims_own_agent_input(navsim_code, dataro
     from stabledrive.navsim import builders
 
     dataclasses, dataloader = navsim_code
-    log = build_mini_log(dataroot, tmp_path, nusc=nusc)
     fields = builders.sensor_config_fields(4, [c for c in builders.CAMERA_FIELDS
                                                if c not in ("cam_l2", "cam_r2")])
-    theirs = dataloader.SceneLoader(log.logs_folder, log.sensor_folder,
+    theirs = dataloader.SceneLoader(mini_log.logs_folder, mini_log.sensor_folder,
                                     dataclasses.SceneFilter(has_route=False),
                                     sensor_config=dataclasses.SensorConfig(**fields))
-    ours = nl.SceneLoader(log.logs_folder, log.sensor_folder, nl.SceneFilter(has_route=False),
+    ours = nl.SceneLoader(mini_log.logs_folder, mini_log.sensor_folder,
+                          nl.SceneFilter(has_route=False),
                           sensor_config=nl.SensorConfig(**fields))
     token = ours.tokens[0]
     cfg = CameraInputConfig()
@@ -147,7 +144,7 @@ def test_the_feature_builder_runs_on_navsims_own_agent_input(navsim_code, dataro
     assert all(torch.equal(got[key], expected[key]) for key in builders.FEATURE_KEYS)
 
 
-def test_the_camera_agent_trains_and_plans_on_navsims_own_code(navsim_code, dataroot, nusc,
+def test_the_camera_agent_trains_and_plans_on_navsims_own_code(navsim_code, mini_log,
                                                                tmp_path, monkeypatch):
     """NAVSIM's own AbstractAgent, training Dataset (with its feature cache), Lightning module
     and SceneLoader around our camera agent, with the real pytorch_lightning Trainer: the loss
@@ -169,10 +166,9 @@ def test_the_camera_agent_trains_and_plans_on_navsims_own_code(navsim_code, data
         agent = camera_agent.StableDriveCameraAgent(
             cameras=cameras, overrides=["train.steps=3", "optim.warmup_steps=0"])
         assert isinstance(agent, AbstractAgent)
-        log = build_mini_log(dataroot, tmp_path, nusc=nusc)
         monkeypatch.setattr(dataclasses.Scene, "_build_map_api",
-                            classmethod(lambda cls, name: None))
-        loader = dataloader.SceneLoader(log.logs_folder, log.sensor_folder,
+                            classmethod(nl.no_nuplan_map))
+        loader = dataloader.SceneLoader(mini_log.logs_folder, mini_log.sensor_folder,
                                         dataclasses.SceneFilter(has_route=False, max_scenes=1),
                                         sensor_config=agent.get_sensor_config())
         dataset = Dataset(loader, agent.get_feature_builders(), agent.get_target_builders(),
@@ -198,7 +194,7 @@ def test_the_camera_agent_trains_and_plans_on_navsims_own_code(navsim_code, data
         camera_agent._agent_class.cache_clear()
 
 
-def test_the_stream_order_and_forward_run_on_navsims_own_cache(navsim_code, dataroot, nusc,
+def test_the_stream_order_and_forward_run_on_navsims_own_cache(navsim_code, mini_log,
                                                                 tmp_path, monkeypatch):
     """NAVSIM's own SceneLoader (``frame_interval=1``), training Dataset (caching our
     identity builder's file) and CacheOnlyDataset feed the stream order; the streaming forward
@@ -216,10 +212,9 @@ def test_the_stream_order_and_forward_run_on_navsims_own_cache(navsim_code, data
     try:
         cameras = [name for name, on in SIX_CAMERAS.items() if on is True]
         agent = camera_agent.StableDriveCameraAgent(cameras=cameras)
-        log = build_mini_log(dataroot, tmp_path, nusc=nusc)
         monkeypatch.setattr(dataclasses.Scene, "_build_map_api",
-                            classmethod(lambda cls, name: None))
-        loader = dataloader.SceneLoader(log.logs_folder, log.sensor_folder,
+                            classmethod(nl.no_nuplan_map))
+        loader = dataloader.SceneLoader(mini_log.logs_folder, mini_log.sensor_folder,
                                         dataclasses.SceneFilter(has_route=False,
                                                                 frame_interval=1, max_scenes=6),
                                         sensor_config=agent.get_sensor_config())
@@ -227,7 +222,7 @@ def test_the_stream_order_and_forward_run_on_navsims_own_cache(navsim_code, data
         Dataset(loader, agent.get_feature_builders(), agent.get_target_builders(),
                 cache_path=str(cache), force_cache_computation=True)
         samples = CacheOnlyDataset(str(cache), agent.get_feature_builders(),
-                                   agent.get_target_builders(), log_names=[log.log_name])
+                                   agent.get_target_builders(), log_names=[mini_log.log_name])
         identities = stream_order.cached_identities(cache, samples.tokens)
         (segment,) = stream_order.stream_segments(identities, segment_length=6)
         stream = stream_order.StreamDataset(samples, identities)
